@@ -1,0 +1,15 @@
+//! Core types shared by every stage of skelgs: cameras (SPEC.md "World and camera"),
+//! the Gaussian cloud as a structure of arrays, standard 3DGS PLY files, images and
+//! atomic file output.
+
+pub mod camera;
+pub mod error;
+pub mod gaussians;
+pub mod image_io;
+pub mod io;
+pub mod ply;
+pub mod scene;
+
+pub use camera::{Camera, Orbit};
+pub use error::{CoreError, Result};
+pub use gaussians::Gaussians;

@@ -1,0 +1,634 @@
+//! Standard 3DGS PLY files (SPEC.md "Gaussians: standard 3DGS PLY").
+//!
+//! Reading accepts binary little-endian and ASCII files, any property order, unknown
+//! properties and elements (skipped), and infers the SH degree from the `f_rest` count.
+//! Writing always produces binary little-endian in the SPEC.md property order.
+
+use std::path::Path;
+
+use crate::error::{CoreError, Result};
+use crate::gaussians::{sh_coeffs, Gaussians, MAX_SH_DEGREE};
+use crate::io;
+
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Format {
+    BinaryLittleEndian,
+    Ascii,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Scalar {
+    I8,
+    U8,
+    I16,
+    U16,
+    I32,
+    U32,
+    F32,
+    F64,
+}
+
+impl Scalar {
+    fn parse(name: &str) -> Option<Scalar> {
+        Some(match name {
+            "char" | "int8" => Scalar::I8,
+            "uchar" | "uint8" => Scalar::U8,
+            "short" | "int16" => Scalar::I16,
+            "ushort" | "uint16" => Scalar::U16,
+            "int" | "int32" => Scalar::I32,
+            "uint" | "uint32" => Scalar::U32,
+            "float" | "float32" => Scalar::F32,
+            "double" | "float64" => Scalar::F64,
+            _ => return None,
+        })
+    }
+
+    fn size(self) -> usize {
+        match self {
+            Scalar::I8 | Scalar::U8 => 1,
+            Scalar::I16 | Scalar::U16 => 2,
+            Scalar::I32 | Scalar::U32 | Scalar::F32 => 4,
+            Scalar::F64 => 8,
+        }
+    }
+
+    /// Reads one little-endian value; `bytes` holds at least `size()` bytes.
+    fn read_le(self, b: &[u8]) -> f64 {
+        match self {
+            Scalar::I8 => b[0] as i8 as f64,
+            Scalar::U8 => b[0] as f64,
+            Scalar::I16 => i16::from_le_bytes([b[0], b[1]]) as f64,
+            Scalar::U16 => u16::from_le_bytes([b[0], b[1]]) as f64,
+            Scalar::I32 => i32::from_le_bytes([b[0], b[1], b[2], b[3]]) as f64,
+            Scalar::U32 => u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as f64,
+            Scalar::F32 => f32::from_le_bytes([b[0], b[1], b[2], b[3]]) as f64,
+            Scalar::F64 => f64::from_le_bytes([b[0], b[1], b[2], b[3], b[4], b[5], b[6], b[7]]),
+        }
+    }
+}
+
+#[derive(Clone, Debug)]
+enum PropertyKind {
+    Scalar(Scalar),
+    List { count: Scalar, item: Scalar },
+}
+
+#[derive(Clone, Debug)]
+struct Property {
+    name: String,
+    kind: PropertyKind,
+}
+
+#[derive(Clone, Debug)]
+struct Element {
+    name: String,
+    count: usize,
+    properties: Vec<Property>,
+}
+
+struct Header {
+    format: Format,
+    elements: Vec<Element>,
+    /// Byte offset of the body.
+    body_start: usize,
+}
+
+fn parse_header(path: &Path, bytes: &[u8]) -> Result<Header> {
+    let err = |message: String| CoreError::Ply {
+        path: path.into(),
+        message,
+    };
+    if !bytes.starts_with(b"ply\n") && !bytes.starts_with(b"ply\r\n") {
+        return Err(err("not a PLY file (it does not start with 'ply')".into()));
+    }
+    let end_marker = b"end_header";
+    let end = bytes
+        .windows(end_marker.len())
+        .position(|w| w == end_marker)
+        .ok_or_else(|| err("PLY header has no 'end_header' line".into()))?;
+    let mut body_start = end + end_marker.len();
+    if bytes.get(body_start) == Some(&b'\r') {
+        body_start += 1;
+    }
+    if bytes.get(body_start) != Some(&b'\n') {
+        return Err(err("'end_header' is not followed by a newline".into()));
+    }
+    body_start += 1;
+    let text = std::str::from_utf8(&bytes[..end])
+        .map_err(|_| err("PLY header is not valid text".into()))?;
+
+    let mut format = None;
+    let mut elements: Vec<Element> = Vec::new();
+    for (n, line) in text.lines().enumerate().skip(1) {
+        let words: Vec<&str> = line.split_whitespace().collect();
+        let at = |m: String| err(format!("header line {}: {m}", n + 1));
+        match words.as_slice() {
+            [] => {}
+            ["comment", ..] | ["obj_info", ..] => {}
+            ["format", kind, _version] => {
+                format =
+                    Some(match *kind {
+                        "binary_little_endian" => Format::BinaryLittleEndian,
+                        "ascii" => Format::Ascii,
+                        "binary_big_endian" => return Err(at(
+                            "big-endian PLY is not supported; convert it to binary_little_endian"
+                                .into(),
+                        )),
+                        other => return Err(at(format!("unknown PLY format '{other}'"))),
+                    });
+            }
+            ["element", name, count] => {
+                let count = count
+                    .parse()
+                    .map_err(|_| at(format!("element count '{count}' is not a number")))?;
+                elements.push(Element {
+                    name: name.to_string(),
+                    count,
+                    properties: Vec::new(),
+                });
+            }
+            ["property", "list", count, item, name] => {
+                let element = elements
+                    .last_mut()
+                    .ok_or_else(|| at("property before any element".into()))?;
+                let count =
+                    Scalar::parse(count).ok_or_else(|| at(format!("unknown type '{count}'")))?;
+                let item =
+                    Scalar::parse(item).ok_or_else(|| at(format!("unknown type '{item}'")))?;
+                element.properties.push(Property {
+                    name: name.to_string(),
+                    kind: PropertyKind::List { count, item },
+                });
+            }
+            ["property", ty, name] => {
+                let element = elements
+                    .last_mut()
+                    .ok_or_else(|| at("property before any element".into()))?;
+                let ty = Scalar::parse(ty).ok_or_else(|| at(format!("unknown type '{ty}'")))?;
+                element.properties.push(Property {
+                    name: name.to_string(),
+                    kind: PropertyKind::Scalar(ty),
+                });
+            }
+            _ => return Err(at(format!("cannot parse '{line}'"))),
+        }
+    }
+    let format = format.ok_or_else(|| err("PLY header has no 'format' line".into()))?;
+    Ok(Header {
+        format,
+        elements,
+        body_start,
+    })
+}
+
+/// Where each Gaussian field is found among the vertex properties.
+struct Layout {
+    sh_degree: u32,
+    /// Property index for each of the 3 + 3 + 1 + 3 + 4 fixed fields.
+    xyz: [usize; 3],
+    dc: [usize; 3],
+    opacity: usize,
+    scale: [usize; 3],
+    rot: [usize; 4],
+    /// Property index of `f_rest_j`, in j order.
+    rest: Vec<usize>,
+}
+
+fn vertex_layout(path: &Path, element: &Element) -> Result<Layout> {
+    let err = |message: String| CoreError::Ply {
+        path: path.into(),
+        message,
+    };
+    let find = |name: &str| -> Result<usize> {
+        let i = element
+            .properties
+            .iter()
+            .position(|p| p.name == name)
+            .ok_or_else(|| err(format!("vertex property '{name}' is missing")))?;
+        match element.properties[i].kind {
+            PropertyKind::Scalar(_) => Ok(i),
+            PropertyKind::List { .. } => Err(err(format!(
+                "vertex property '{name}' is a list, expected a float"
+            ))),
+        }
+    };
+    fn fixed<const N: usize>(
+        find: impl Fn(&str) -> Result<usize>,
+        prefix: &str,
+    ) -> Result<[usize; N]> {
+        let mut out = [0; N];
+        for (j, slot) in out.iter_mut().enumerate() {
+            *slot = find(&format!("{prefix}{j}"))?;
+        }
+        Ok(out)
+    }
+    let rest_count = element
+        .properties
+        .iter()
+        .filter(|p| p.name.starts_with("f_rest_"))
+        .count();
+    let sh_degree = (0..=MAX_SH_DEGREE)
+        .find(|&d| 3 * (sh_coeffs(d) - 1) == rest_count)
+        .ok_or_else(|| {
+            err(format!(
+                "{rest_count} f_rest properties match no SH degree (expected 0, 9, 24 or 45)"
+            ))
+        })?;
+    Ok(Layout {
+        sh_degree,
+        xyz: [find("x")?, find("y")?, find("z")?],
+        dc: fixed(find, "f_dc_")?,
+        opacity: find("opacity")?,
+        scale: fixed(find, "scale_")?,
+        rot: fixed(find, "rot_")?,
+        rest: (0..rest_count)
+            .map(|j| find(&format!("f_rest_{j}")))
+            .collect::<Result<_>>()?,
+    })
+}
+
+/// Reads one vertex's property values as f64; returns the bytes consumed (binary).
+struct VertexReader<'a> {
+    path: &'a Path,
+    element: &'a Element,
+}
+
+impl VertexReader<'_> {
+    fn binary(&self, body: &[u8], mut offset: usize, values: &mut [f64]) -> Result<usize> {
+        for (slot, p) in values.iter_mut().zip(&self.element.properties) {
+            match p.kind {
+                PropertyKind::Scalar(s) => {
+                    let b = self.take(body, offset, s.size())?;
+                    *slot = s.read_le(b);
+                    offset += s.size();
+                }
+                PropertyKind::List { count, item } => {
+                    let n = count.read_le(self.take(body, offset, count.size())?);
+                    offset += count.size();
+                    let len = (n.max(0.0) as usize) * item.size();
+                    self.take(body, offset, len)?;
+                    offset += len;
+                    *slot = f64::NAN;
+                }
+            }
+        }
+        Ok(offset)
+    }
+
+    fn take<'b>(&self, body: &'b [u8], offset: usize, len: usize) -> Result<&'b [u8]> {
+        body.get(offset..offset + len).ok_or_else(|| CoreError::Ply {
+            path: self.path.into(),
+            message: format!(
+                "file is truncated: element '{}' needs more data than the {} bytes after the header",
+                self.element.name,
+                body.len()
+            ),
+        })
+    }
+}
+
+/// Skips an element of a binary body, returning the new offset.
+fn skip_binary_element(reader: &VertexReader, body: &[u8], mut offset: usize) -> Result<usize> {
+    let mut scratch = vec![0.0; reader.element.properties.len()];
+    for _ in 0..reader.element.count {
+        offset = reader.binary(body, offset, &mut scratch)?;
+    }
+    Ok(offset)
+}
+
+/// Reads a 3DGS PLY file.
+pub fn read_ply(path: &Path) -> Result<Gaussians> {
+    let bytes = io::read_file(path)?;
+    parse_ply(path, &bytes)
+}
+
+/// Parses 3DGS PLY bytes; `path` names the source in errors.
+pub fn parse_ply(path: &Path, bytes: &[u8]) -> Result<Gaussians> {
+    let err = |message: String| CoreError::Ply {
+        path: path.into(),
+        message,
+    };
+    let header = parse_header(path, bytes)?;
+    let vertex_index = header
+        .elements
+        .iter()
+        .position(|e| e.name == "vertex")
+        .ok_or_else(|| err("PLY has no 'vertex' element".into()))?;
+    let vertex = &header.elements[vertex_index];
+    let layout = vertex_layout(path, vertex)?;
+    let n = vertex.count;
+    let k = sh_coeffs(layout.sh_degree);
+    let body = &bytes[header.body_start..];
+
+    // Every value of every vertex, as f64, property-major within a vertex.
+    let np = vertex.properties.len();
+    let mut values = vec![
+        0.0f64;
+        n.checked_mul(np)
+            .ok_or_else(|| err("vertex count is too large".into()))?
+    ];
+    match header.format {
+        Format::BinaryLittleEndian => {
+            let mut offset = 0;
+            for element in &header.elements[..vertex_index] {
+                offset = skip_binary_element(&VertexReader { path, element }, body, offset)?;
+            }
+            let reader = VertexReader {
+                path,
+                element: vertex,
+            };
+            let fixed: Option<usize> = vertex
+                .properties
+                .iter()
+                .map(|p| match p.kind {
+                    PropertyKind::Scalar(s) => Some(s.size()),
+                    PropertyKind::List { .. } => None,
+                })
+                .sum();
+            if let Some(stride) = fixed {
+                let need = stride * n;
+                if body.len() < offset + need {
+                    return Err(err(format!(
+                        "file is truncated: {n} vertices need {need} bytes, {} are there",
+                        body.len().saturating_sub(offset)
+                    )));
+                }
+            }
+            for v in values.chunks_mut(np.max(1)).take(n) {
+                offset = reader.binary(body, offset, v)?;
+            }
+        }
+        Format::Ascii => {
+            let text = std::str::from_utf8(body)
+                .map_err(|_| err("ASCII PLY body is not valid text".into()))?;
+            let mut lines = text.lines().filter(|l| !l.trim().is_empty());
+            for element in &header.elements[..vertex_index] {
+                for _ in 0..element.count {
+                    lines.next().ok_or_else(|| {
+                        err(format!(
+                            "file is truncated inside element '{}'",
+                            element.name
+                        ))
+                    })?;
+                }
+            }
+            for (i, v) in values.chunks_mut(np.max(1)).take(n).enumerate() {
+                let line = lines.next().ok_or_else(|| {
+                    err(format!("file is truncated: vertex {i} of {n} is missing"))
+                })?;
+                let mut words = line.split_whitespace();
+                for (slot, p) in v.iter_mut().zip(&vertex.properties) {
+                    let mut next = || -> Result<f64> {
+                        let w = words
+                            .next()
+                            .ok_or_else(|| err(format!("vertex {i}: too few values")))?;
+                        w.parse::<f64>()
+                            .map_err(|_| err(format!("vertex {i}: '{w}' is not a number")))
+                    };
+                    match p.kind {
+                        PropertyKind::Scalar(_) => *slot = next()?,
+                        PropertyKind::List { .. } => {
+                            let count = next()?;
+                            for _ in 0..count.max(0.0) as usize {
+                                next()?;
+                            }
+                            *slot = f64::NAN;
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    let mut g = Gaussians::new(layout.sh_degree);
+    g.means.reserve(3 * n);
+    g.quats.reserve(4 * n);
+    g.log_scales.reserve(3 * n);
+    g.opacity_logits.reserve(n);
+    g.sh.reserve(3 * k * n);
+    for (i, v) in values.chunks(np.max(1)).take(n).enumerate() {
+        let get = |p: usize| -> Result<f32> {
+            let x = v[p] as f32;
+            if x.is_finite() {
+                Ok(x)
+            } else {
+                Err(err(format!(
+                    "vertex {i}: property '{}' is not finite ({})",
+                    vertex.properties[p].name, v[p]
+                )))
+            }
+        };
+        for &p in &layout.xyz {
+            g.means.push(get(p)?);
+        }
+        for &p in &layout.rot {
+            g.quats.push(get(p)?);
+        }
+        for &p in &layout.scale {
+            g.log_scales.push(get(p)?);
+        }
+        g.opacity_logits.push(get(layout.opacity)?);
+        for c in 0..3 {
+            g.sh.push(get(layout.dc[c])?);
+        }
+        // sh is [K,3] coefficient-major; f_rest is channel-major: f_rest[c*(K-1) + k-1].
+        for kk in 1..k {
+            for c in 0..3 {
+                g.sh.push(get(layout.rest[c * (k - 1) + kk - 1])?);
+            }
+        }
+    }
+    Ok(g)
+}
+
+/// The SPEC.md property names, in order, for a degree.
+pub fn property_names(sh_degree: u32) -> Vec<String> {
+    let k = sh_coeffs(sh_degree);
+    let mut names: Vec<String> = [
+        "x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect();
+    names.extend((0..3 * (k - 1)).map(|j| format!("f_rest_{j}")));
+    names.push("opacity".into());
+    names.extend((0..3).map(|j| format!("scale_{j}")));
+    names.extend((0..4).map(|j| format!("rot_{j}")));
+    names
+}
+
+/// Encodes Gaussians as binary little-endian PLY in the SPEC.md property order.
+pub fn encode_ply(g: &Gaussians) -> Result<Vec<u8>> {
+    g.validate()?;
+    let names = property_names(g.sh_degree);
+    let mut out = String::from("ply\nformat binary_little_endian 1.0\ncomment written by skelgs\n");
+    out.push_str(&format!("element vertex {}\n", g.len()));
+    for name in &names {
+        out.push_str(&format!("property float {name}\n"));
+    }
+    out.push_str("end_header\n");
+    let k = g.sh_coeffs();
+    let mut bytes = out.into_bytes();
+    bytes.reserve(g.len() * names.len() * 4);
+    let mut put = |x: f32| bytes.extend_from_slice(&x.to_le_bytes());
+    for i in 0..g.len() {
+        g.means[3 * i..3 * i + 3].iter().for_each(|&x| put(x));
+        (0..3).for_each(|_| put(0.0));
+        let sh = g.sh_of(i);
+        (0..3).for_each(|c| put(sh[c]));
+        for c in 0..3 {
+            for kk in 1..k {
+                put(sh[3 * kk + c]);
+            }
+        }
+        put(g.opacity_logits[i]);
+        g.log_scales[3 * i..3 * i + 3].iter().for_each(|&x| put(x));
+        g.quats[4 * i..4 * i + 4].iter().for_each(|&x| put(x));
+    }
+    Ok(bytes)
+}
+
+/// Writes Gaussians to a standard 3DGS PLY file, atomically.
+pub fn write_ply(path: &Path, g: &Gaussians) -> Result<()> {
+    io::write_atomic(path, &encode_ply(g)?)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::scene;
+
+    fn p() -> &'static Path {
+        Path::new("test.ply")
+    }
+
+    fn header(props: &[&str], n: usize) -> String {
+        let mut h = format!("ply\nformat binary_little_endian 1.0\nelement vertex {n}\n");
+        for name in props {
+            h.push_str(&format!("property float {name}\n"));
+        }
+        h + "end_header\n"
+    }
+
+    #[test]
+    fn round_trip_every_degree() {
+        for degree in 0..=3 {
+            let g = scene::random_ball(57, degree, 7);
+            let bytes = encode_ply(&g).unwrap();
+            let back = parse_ply(p(), &bytes).unwrap();
+            assert_eq!(back, g, "degree {degree}");
+        }
+    }
+
+    #[test]
+    fn any_order_unknown_properties_and_ascii() {
+        // Shuffled properties, an unknown scalar and an unknown list, plus a face element.
+        let names = [
+            "rot_3", "opacity", "z", "x", "y", "f_dc_2", "f_dc_1", "f_dc_0", "scale_0", "scale_1",
+            "scale_2", "rot_0", "rot_1", "rot_2",
+        ];
+        let mut text = String::from("ply\nformat ascii 1.0\nelement vertex 2\n");
+        for name in names {
+            text.push_str(&format!("property float {name}\n"));
+        }
+        text.push_str("property uchar red\nproperty list uchar int tags\nelement face 1\nproperty list uchar int vertex_indices\nend_header\n");
+        text.push_str("0.4 1.5 3 1 2 0.3 0.2 0.1 -1 -2 -3 1 0.1 0.2 7 2 5 6\n");
+        text.push_str("0.0 0.0 0 0 0 0 0 0 0 0 0 1 0 0 0 0\n3 0 1 1\n");
+        let g = parse_ply(p(), text.as_bytes()).unwrap();
+        assert_eq!(g.len(), 2);
+        assert_eq!(g.sh_degree, 0);
+        assert_eq!(&g.means[..3], &[1.0, 2.0, 3.0]);
+        assert_eq!(&g.quats[..4], &[1.0, 0.1, 0.2, 0.4]);
+        assert_eq!(&g.sh[..3], &[0.1, 0.2, 0.3]);
+        assert_eq!(g.opacity_logits[0], 1.5);
+        assert_eq!(&g.log_scales[..3], &[-1.0, -2.0, -3.0]);
+    }
+
+    #[test]
+    fn f_rest_is_channel_major() {
+        let mut names: Vec<String> = property_names(1);
+        names.reverse();
+        let refs: Vec<&str> = names.iter().map(|s| s.as_str()).collect();
+        let mut bytes = header(&refs, 1).into_bytes();
+        for name in &names {
+            let v = match name.strip_prefix("f_rest_") {
+                Some(j) => 10.0 + j.parse::<f32>().unwrap(),
+                None => 0.5,
+            };
+            bytes.extend_from_slice(&v.to_le_bytes());
+        }
+        let g = parse_ply(p(), &bytes).unwrap();
+        assert_eq!(g.sh_degree, 1);
+        // f_rest[c*3 + k-1] = sh[k][c]
+        for kk in 1..4 {
+            for c in 0..3 {
+                assert_eq!(g.sh[3 * kk + c], 10.0 + (c * 3 + kk - 1) as f32);
+            }
+        }
+    }
+
+    fn expect_error(bytes: &[u8], needle: &str) {
+        let e = parse_ply(p(), bytes).unwrap_err().to_string();
+        assert!(
+            e.contains(needle) && e.contains("test.ply"),
+            "expected '{needle}' in: {e}"
+        );
+    }
+
+    #[test]
+    fn bad_inputs_are_named() {
+        let good = encode_ply(&scene::random_ball(3, 0, 1)).unwrap();
+        expect_error(&good[..good.len() - 5], "truncated");
+        expect_error(b"hello", "not a PLY");
+        expect_error(
+            b"ply\nformat binary_little_endian 1.0\nelement vertex 1\n",
+            "end_header",
+        );
+        let be =
+            String::from_utf8_lossy(&good).replace("binary_little_endian", "binary_big_endian");
+        expect_error(be.as_bytes(), "big-endian");
+        let names = property_names(0);
+        let without_opacity: Vec<&str> = names
+            .iter()
+            .map(|s| s.as_str())
+            .filter(|s| *s != "opacity")
+            .collect();
+        expect_error(
+            header(&without_opacity, 0).as_bytes(),
+            "'opacity' is missing",
+        );
+        let mut with_rest: Vec<&str> = names.iter().map(|s| s.as_str()).collect();
+        with_rest.push("f_rest_0");
+        expect_error(header(&with_rest, 0).as_bytes(), "1 f_rest properties");
+        let list = header(&names.iter().map(|s| s.as_str()).collect::<Vec<_>>(), 0)
+            .replace("property float x\n", "property list uchar float x\n");
+        expect_error(list.as_bytes(), "'x' is a list");
+        let mut nan = encode_ply(&scene::random_ball(2, 0, 1)).unwrap();
+        let body = nan.len() - 2 * 17 * 4;
+        nan[body + 17 * 4 + 4..body + 17 * 4 + 8].copy_from_slice(&f32::NAN.to_le_bytes());
+        expect_error(&nan, "vertex 1: property 'y' is not finite");
+        expect_error(
+            b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nend_header\n1\n",
+            "missing",
+        );
+    }
+
+    #[test]
+    fn ascii_truncated_and_garbage() {
+        let names = property_names(0);
+        let mut text = String::from("ply\nformat ascii 1.0\nelement vertex 2\n");
+        for n in &names {
+            text.push_str(&format!("property float {n}\n"));
+        }
+        text.push_str("end_header\n");
+        let row = vec!["0"; names.len()].join(" ");
+        expect_error(
+            format!("{text}{row}\n").as_bytes(),
+            "vertex 1 of 2 is missing",
+        );
+        expect_error(
+            format!("{text}{row}\n{}\n", row.replacen('0', "abc", 1)).as_bytes(),
+            "'abc' is not a number",
+        );
+    }
+}
