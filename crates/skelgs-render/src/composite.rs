@@ -1,0 +1,307 @@
+//! Stage 3 of rasterization: per tile, front-to-back alpha compositing with exactly the
+//! SPEC.md rule, and its backward, which replays each pixel back to front.
+//!
+//! Within a tile the loop runs Gaussian by Gaussian over whole 16-pixel rows (the rows
+//! that the Gaussian's footprint reaches), so the per-pixel arithmetic vectorises; each
+//! pixel still sees its Gaussians in depth order, so the result is the per-pixel rule.
+
+use glam::Vec3;
+use rayon::prelude::*;
+
+use crate::project::{Projected, ScreenGrad, ALPHA_MIN};
+use crate::tiles::{split_by_offsets, TileBins, TILE};
+
+/// Alpha is clamped to this before compositing.
+pub const ALPHA_MAX: f32 = 0.99;
+/// A pixel stops before the Gaussian that would take its transmittance to this or below.
+pub const T_STOP: f32 = 1e-4;
+
+const TILE_PIXELS: usize = TILE * TILE;
+
+/// `e^x` for `x ≤ 0`, accurate to about 1 ulp (Cody–Waite range reduction and the Cephes
+/// minimax polynomial); branch-free so that the compositing loops vectorise.
+#[inline(always)]
+pub fn exp_nonpositive(x: f32) -> f32 {
+    let x = x.clamp(-87.0, 0.0);
+    let n = (x * std::f32::consts::LOG2_E + 12_582_912.0) - 12_582_912.0; // round to nearest
+    let r = x - n * 0.693_359_4 + n * 2.121_944_4e-4;
+    let mut p = 1.987_569_1e-4f32;
+    p = p * r + 1.398_199_9e-3;
+    p = p * r + 8.333_452e-3;
+    p = p * r + 4.166_579_6e-2;
+    p = p * r + 1.666_666_5e-1;
+    p = p * r + 5.000_000_1e-1;
+    let e = p * r * r + r + 1.0;
+    e * f32::from_bits(((n as i32 + 127) as u32) << 23)
+}
+
+/// The Gaussian's falloff σ at offset (dx, dy) and its raw alpha `o e^{−σ}` (before the clamp).
+#[inline(always)]
+fn falloff(dx: f32, dy: f32, conic: [f32; 3], opacity: f32) -> (f32, f32, f32) {
+    let sigma = 0.5 * (conic[0] * dx * dx + conic[2] * dy * dy) + conic[1] * dx * dy;
+    let g = exp_nonpositive(-sigma);
+    (sigma, g, opacity * g)
+}
+
+/// What one Gaussian contributes, gathered once per tile.
+struct Splat {
+    mean: [f32; 2],
+    conic: [f32; 3],
+    opacity: f32,
+    colour: Vec3,
+    rows: (usize, usize),
+}
+
+impl Splat {
+    /// The Gaussian `id` as seen from the tile whose first pixel row is `y0`.
+    fn new(proj: &Projected, id: usize, y0: usize, rows_in_tile: usize) -> Splat {
+        let b = &proj.bounds[4 * id..4 * id + 4];
+        let r0 = (b[1] as usize).max(y0) - y0;
+        let r1 = (b[3] as usize).min(y0 + rows_in_tile - 1) - y0;
+        Splat {
+            mean: [proj.means2d[2 * id], proj.means2d[2 * id + 1]],
+            conic: [
+                proj.conics[3 * id],
+                proj.conics[3 * id + 1],
+                proj.conics[3 * id + 2],
+            ],
+            opacity: proj.opacities[id],
+            colour: Vec3::from_slice(&proj.colours[3 * id..3 * id + 3]),
+            rows: (r0, r1),
+        }
+    }
+}
+
+/// Output buffers of one forward pass and the state its backward needs.
+#[derive(Clone, Debug, Default)]
+pub struct Frame {
+    /// `[H,W,3]` colour composited over the background.
+    pub image: Vec<f32>,
+    /// `[H,W]` `1 − T`.
+    pub alpha: Vec<f32>,
+    /// `[H,W]` final transmittance T.
+    pub transmittance: Vec<f32>,
+    /// `[H,W]` one past the tile-list position of the last Gaussian composited.
+    pub last: Vec<u32>,
+}
+
+/// Composites every tile (parallel over tile rows).
+pub fn forward(
+    bins: &TileBins,
+    proj: &Projected,
+    width: usize,
+    height: usize,
+    background: Vec3,
+    frame: &mut Frame,
+) {
+    let n = width * height;
+    frame.image.resize(3 * n, 0.0);
+    frame.alpha.resize(n, 0.0);
+    frame.transmittance.resize(n, 0.0);
+    frame.last.resize(n, 0);
+    let band = TILE * width;
+    frame
+        .image
+        .par_chunks_mut(3 * band)
+        .zip(frame.alpha.par_chunks_mut(band))
+        .zip(frame.transmittance.par_chunks_mut(band))
+        .zip(frame.last.par_chunks_mut(band))
+        .enumerate()
+        .for_each(|(row, (((image, alpha), trans_out), last_out))| {
+            let y0 = row * TILE;
+            let rows = TILE.min(height - y0);
+            let mut trans = [1.0f32; TILE_PIXELS];
+            let mut colour = [[0.0f32; TILE_PIXELS]; 3];
+            let mut last = [0u32; TILE_PIXELS];
+            let mut alive = [false; TILE_PIXELS];
+            for tx in 0..bins.tiles_x {
+                let x0 = tx * TILE;
+                let cols = TILE.min(width - x0);
+                trans.fill(1.0);
+                colour.iter_mut().for_each(|c| c.fill(0.0));
+                last.fill(0);
+                for (p, a) in alive.iter_mut().enumerate() {
+                    *a = p / TILE < rows && p % TILE < cols;
+                }
+                let mut remaining = rows * cols;
+                for (k, &id) in bins.tile(row * bins.tiles_x + tx).iter().enumerate() {
+                    if remaining == 0 {
+                        break;
+                    }
+                    let s = Splat::new(proj, id as usize, y0, rows);
+                    let k1 = k as u32 + 1;
+                    for r in s.rows.0..=s.rows.1 {
+                        let dy = (y0 + r) as f32 + 0.5 - s.mean[1];
+                        let mut stopped = 0;
+                        for lane in 0..TILE {
+                            let p = r * TILE + lane;
+                            let dx = (x0 + lane) as f32 + 0.5 - s.mean[0];
+                            let (sigma, _, raw) = falloff(dx, dy, s.conic, s.opacity);
+                            let a = raw.min(ALPHA_MAX);
+                            let t = trans[p];
+                            let t_next = t * (1.0 - a);
+                            let ok = alive[p] & (sigma >= 0.0) & (a >= ALPHA_MIN);
+                            let stop = ok & (t_next <= T_STOP);
+                            let comp = ok & !stop;
+                            let w = if comp { a * t } else { 0.0 };
+                            colour[0][p] += w * s.colour.x;
+                            colour[1][p] += w * s.colour.y;
+                            colour[2][p] += w * s.colour.z;
+                            trans[p] = if comp { t_next } else { t };
+                            last[p] = if comp { k1 } else { last[p] };
+                            alive[p] &= !stop;
+                            stopped += stop as usize;
+                        }
+                        remaining -= stopped;
+                    }
+                }
+                for r in 0..rows {
+                    for lane in 0..cols {
+                        let (p, q) = (r * TILE + lane, r * width + x0 + lane);
+                        let t = trans[p];
+                        for c in 0..3 {
+                            image[3 * q + c] = colour[c][p] + t * background[c];
+                        }
+                        alpha[q] = 1.0 - t;
+                        trans_out[q] = t;
+                        last_out[q] = last[p];
+                    }
+                }
+            }
+        });
+}
+
+/// Gradients of the loss with respect to each (tile, Gaussian) pair's screen quantities,
+/// written to `pair_grads` (`[intersections, 9]`, [`ScreenGrad`] layout), parallel over tile rows.
+#[allow(clippy::too_many_arguments)]
+pub fn backward(
+    bins: &TileBins,
+    proj: &Projected,
+    width: usize,
+    height: usize,
+    background: Vec3,
+    frame: &Frame,
+    d_image: &[f32],
+    d_alpha: &[f32],
+    pair_grads: &mut Vec<f32>,
+) {
+    const F: usize = ScreenGrad::FLOATS;
+    pair_grads.clear();
+    pair_grads.resize(F * bins.intersections(), 0.0);
+    let row_offsets: Vec<usize> = (0..=bins.tiles_y)
+        .map(|r| F * bins.offsets[r * bins.tiles_x])
+        .collect();
+    split_by_offsets(pair_grads, &row_offsets)
+        .into_par_iter()
+        .enumerate()
+        .for_each(|(row, out)| {
+            let y0 = row * TILE;
+            let rows = TILE.min(height - y0);
+            let row_start = bins.offsets[row * bins.tiles_x];
+            let mut trans = [0.0f32; TILE_PIXELS];
+            let mut behind = [[0.0f32; TILE_PIXELS]; 3];
+            let mut d_col = [[0.0f32; TILE_PIXELS]; 3];
+            let mut d_trans_final = [0.0f32; TILE_PIXELS];
+            let mut last = [0u32; TILE_PIXELS];
+            for tx in 0..bins.tiles_x {
+                let x0 = tx * TILE;
+                let cols = TILE.min(width - x0);
+                let tile = row * bins.tiles_x + tx;
+                last.fill(0);
+                for r in 0..rows {
+                    for lane in 0..cols {
+                        let (p, q) = (r * TILE + lane, (y0 + r) * width + x0 + lane);
+                        let t = frame.transmittance[q];
+                        trans[p] = t;
+                        let g = Vec3::from_slice(&d_image[3 * q..3 * q + 3]);
+                        for c in 0..3 {
+                            behind[c][p] = 0.0;
+                            d_col[c][p] = g[c];
+                        }
+                        // image = C + T bg and alpha = 1 − T give dL/dT = g·bg − dL/dalpha.
+                        d_trans_final[p] = t * (g.dot(background) - d_alpha[q]);
+                        last[p] = frame.last[q];
+                    }
+                }
+                let ids = bins.tile(tile);
+                let k_end = last.iter().copied().max().unwrap_or(0) as usize;
+                for k in (0..k_end).rev() {
+                    let s = Splat::new(proj, ids[k] as usize, y0, rows);
+                    let mut acc = [[0.0f32; TILE]; F];
+                    for r in s.rows.0..=s.rows.1 {
+                        let dy = (y0 + r) as f32 + 0.5 - s.mean[1];
+                        for lane in 0..TILE {
+                            let p = r * TILE + lane;
+                            let dx = (x0 + lane) as f32 + 0.5 - s.mean[0];
+                            let (sigma, g, raw) = falloff(dx, dy, s.conic, s.opacity);
+                            let a = raw.min(ALPHA_MAX);
+                            let valid = (k < last[p] as usize) & (sigma >= 0.0) & (a >= ALPHA_MIN);
+                            let one_minus = 1.0 - a;
+                            // Transmittance in front of this Gaussian.
+                            let t = trans[p] / one_minus;
+                            let dot = (s.colour.x - behind[0][p]) * d_col[0][p]
+                                + (s.colour.y - behind[1][p]) * d_col[1][p]
+                                + (s.colour.z - behind[2][p]) * d_col[2][p];
+                            let d_a = t * dot - d_trans_final[p] / one_minus;
+                            let w = if valid { a * t } else { 0.0 };
+                            // The clamp at 0.99 passes no gradient where it is active.
+                            let d_raw = if valid & (raw < ALPHA_MAX) { d_a } else { 0.0 };
+                            let d_sigma = -raw * d_raw;
+                            let (ca, cb, cc) = (s.conic[0], s.conic[1], s.conic[2]);
+                            acc[0][lane] -= d_sigma * (ca * dx + cb * dy);
+                            acc[1][lane] -= d_sigma * (cb * dx + cc * dy);
+                            acc[2][lane] += d_sigma * 0.5 * dx * dx;
+                            acc[3][lane] += d_sigma * dx * dy;
+                            acc[4][lane] += d_sigma * 0.5 * dy * dy;
+                            acc[5][lane] += w * d_col[0][p];
+                            acc[6][lane] += w * d_col[1][p];
+                            acc[7][lane] += w * d_col[2][p];
+                            acc[8][lane] += g * d_raw;
+                            if valid {
+                                behind[0][p] = a * s.colour.x + one_minus * behind[0][p];
+                                behind[1][p] = a * s.colour.y + one_minus * behind[1][p];
+                                behind[2][p] = a * s.colour.z + one_minus * behind[2][p];
+                                trans[p] = t;
+                            }
+                        }
+                    }
+                    let slot = F * (bins.offsets[tile] + k - row_start);
+                    for (j, lanes) in acc.iter().enumerate() {
+                        out[slot + j] = lanes.iter().sum();
+                    }
+                }
+            }
+        });
+}
+
+/// Sums the per-pair gradients into per-Gaussian screen gradients `[N, 9]`, in a fixed
+/// order, so that results do not depend on the thread count.
+pub fn reduce_pairs(bins: &TileBins, pair_grads: &[f32], n: usize, screen: &mut Vec<f32>) {
+    const F: usize = ScreenGrad::FLOATS;
+    screen.clear();
+    screen.resize(F * n, 0.0);
+    for (pair, &id) in pair_grads.chunks_exact(F).zip(&bins.ids) {
+        let dst = &mut screen[F * id as usize..F * id as usize + F];
+        for (d, s) in dst.iter_mut().zip(pair) {
+            *d += s;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn fast_exp_is_accurate() {
+        let mut worst = 0.0f64;
+        for i in 0..=200_000 {
+            let x = -87.0 * i as f32 / 200_000.0;
+            let rel = ((exp_nonpositive(x) as f64 - (x as f64).exp()) / (x as f64).exp()).abs();
+            worst = worst.max(rel);
+        }
+        assert!(worst < 3e-7, "max relative error {worst}");
+        assert_eq!(exp_nonpositive(0.0), 1.0);
+        assert!(exp_nonpositive(-1000.0) < 1e-37);
+    }
+}
