@@ -23,6 +23,8 @@ pub enum CoreError {
     Camera { context: String, message: String },
     #[error("invalid Gaussians: {0}")]
     Gaussians(String),
+    #[error("{path}: {message}")]
+    Tensors { path: PathBuf, message: String },
     #[error("{path}: image error: {message}")]
     Image { path: PathBuf, message: String },
 }

@@ -9,6 +9,7 @@ pub mod image_io;
 pub mod io;
 pub mod ply;
 pub mod scene;
+pub mod tensors;
 
 pub use camera::{Camera, Orbit};
 pub use error::{CoreError, Result};

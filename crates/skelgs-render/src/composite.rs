@@ -16,14 +16,14 @@ pub const ALPHA_MAX: f32 = 0.99;
 /// A pixel stops before the Gaussian that would take its transmittance to this or below.
 pub const T_STOP: f32 = 1e-4;
 
-const TILE_PIXELS: usize = TILE * TILE;
-
 /// `e^x` for `x ≤ 0`, accurate to about 1 ulp (Cody–Waite range reduction and the Cephes
 /// minimax polynomial); branch-free so that the compositing loops vectorise.
 #[inline(always)]
 pub fn exp_nonpositive(x: f32) -> f32 {
+    const MAGIC: f32 = 12_582_912.0; // 1.5 · 2^23: adding it rounds to an integer
     let x = x.clamp(-87.0, 0.0);
-    let n = (x * std::f32::consts::LOG2_E + 12_582_912.0) - 12_582_912.0; // round to nearest
+    let shifted = x * std::f32::consts::LOG2_E + MAGIC;
+    let n = shifted - MAGIC;
     let r = x - n * 0.693_359_4 + n * 2.121_944_4e-4;
     let mut p = 1.987_569_1e-4f32;
     p = p * r + 1.398_199_9e-3;
@@ -32,7 +32,14 @@ pub fn exp_nonpositive(x: f32) -> f32 {
     p = p * r + 1.666_666_5e-1;
     p = p * r + 5.000_000_1e-1;
     let e = p * r * r + r + 1.0;
-    e * f32::from_bits(((n as i32 + 127) as u32) << 23)
+    // The low mantissa bits of `shifted` hold n in two's complement; build 2^n from them
+    // with integer arithmetic only (no float-to-int conversion, which would not vectorise).
+    let two_n = (shifted
+        .to_bits()
+        .wrapping_sub(MAGIC.to_bits())
+        .wrapping_add(127))
+        << 23;
+    e * f32::from_bits(two_n)
 }
 
 /// The Gaussian's falloff σ at offset (dx, dy) and its raw alpha `o e^{−σ}` (before the clamp).
@@ -110,18 +117,19 @@ pub fn forward(
         .for_each(|(row, (((image, alpha), trans_out), last_out))| {
             let y0 = row * TILE;
             let rows = TILE.min(height - y0);
-            let mut trans = [1.0f32; TILE_PIXELS];
-            let mut colour = [[0.0f32; TILE_PIXELS]; 3];
-            let mut last = [0u32; TILE_PIXELS];
-            let mut alive = [false; TILE_PIXELS];
             for tx in 0..bins.tiles_x {
                 let x0 = tx * TILE;
                 let cols = TILE.min(width - x0);
-                trans.fill(1.0);
-                colour.iter_mut().for_each(|c| c.fill(0.0));
-                last.fill(0);
-                for (p, a) in alive.iter_mut().enumerate() {
-                    *a = p / TILE < rows && p % TILE < cols;
+                // Tile state as rows of 16 lanes: the lane loops have fixed bounds and no
+                // index checks, so they vectorise.
+                let mut trans = [[1.0f32; TILE]; TILE];
+                let mut colour = [[[0.0f32; TILE]; TILE]; 3];
+                let mut last = [[0u32; TILE]; TILE];
+                let mut alive = [[false; TILE]; TILE];
+                for (r, row) in alive.iter_mut().enumerate() {
+                    for (lane, a) in row.iter_mut().enumerate() {
+                        *a = r < rows && lane < cols;
+                    }
                 }
                 let mut remaining = rows * cols;
                 for (k, &id) in bins.tile(row * bins.tiles_x + tx).iter().enumerate() {
@@ -130,26 +138,29 @@ pub fn forward(
                     }
                     let s = Splat::new(proj, id as usize, y0, rows);
                     let k1 = k as u32 + 1;
+                    let dx0 = x0 as f32 + 0.5 - s.mean[0];
                     for r in s.rows.0..=s.rows.1 {
                         let dy = (y0 + r) as f32 + 0.5 - s.mean[1];
+                        let (tr, al, la) = (&mut trans[r], &mut alive[r], &mut last[r]);
+                        let [c0, c1, c2] = &mut colour;
+                        let (c0, c1, c2) = (&mut c0[r], &mut c1[r], &mut c2[r]);
                         let mut stopped = 0;
                         for lane in 0..TILE {
-                            let p = r * TILE + lane;
-                            let dx = (x0 + lane) as f32 + 0.5 - s.mean[0];
+                            let dx = dx0 + lane as f32;
                             let (sigma, _, raw) = falloff(dx, dy, s.conic, s.opacity);
                             let a = raw.min(ALPHA_MAX);
-                            let t = trans[p];
+                            let t = tr[lane];
                             let t_next = t * (1.0 - a);
-                            let ok = alive[p] & (sigma >= 0.0) & (a >= ALPHA_MIN);
+                            let ok = al[lane] & (sigma >= 0.0) & (a >= ALPHA_MIN);
                             let stop = ok & (t_next <= T_STOP);
                             let comp = ok & !stop;
                             let w = if comp { a * t } else { 0.0 };
-                            colour[0][p] += w * s.colour.x;
-                            colour[1][p] += w * s.colour.y;
-                            colour[2][p] += w * s.colour.z;
-                            trans[p] = if comp { t_next } else { t };
-                            last[p] = if comp { k1 } else { last[p] };
-                            alive[p] &= !stop;
+                            c0[lane] += w * s.colour.x;
+                            c1[lane] += w * s.colour.y;
+                            c2[lane] += w * s.colour.z;
+                            tr[lane] = if comp { t_next } else { t };
+                            la[lane] = if comp { k1 } else { la[lane] };
+                            al[lane] &= !stop;
                             stopped += stop as usize;
                         }
                         remaining -= stopped;
@@ -157,14 +168,14 @@ pub fn forward(
                 }
                 for r in 0..rows {
                     for lane in 0..cols {
-                        let (p, q) = (r * TILE + lane, r * width + x0 + lane);
-                        let t = trans[p];
+                        let q = r * width + x0 + lane;
+                        let t = trans[r][lane];
                         for c in 0..3 {
-                            image[3 * q + c] = colour[c][p] + t * background[c];
+                            image[3 * q + c] = colour[c][r][lane] + t * background[c];
                         }
                         alpha[q] = 1.0 - t;
                         trans_out[q] = t;
-                        last_out[q] = last[p];
+                        last_out[q] = last[r][lane];
                     }
                 }
             }
@@ -198,71 +209,86 @@ pub fn backward(
             let y0 = row * TILE;
             let rows = TILE.min(height - y0);
             let row_start = bins.offsets[row * bins.tiles_x];
-            let mut trans = [0.0f32; TILE_PIXELS];
-            let mut behind = [[0.0f32; TILE_PIXELS]; 3];
-            let mut d_col = [[0.0f32; TILE_PIXELS]; 3];
-            let mut d_trans_final = [0.0f32; TILE_PIXELS];
-            let mut last = [0u32; TILE_PIXELS];
             for tx in 0..bins.tiles_x {
                 let x0 = tx * TILE;
                 let cols = TILE.min(width - x0);
                 let tile = row * bins.tiles_x + tx;
-                last.fill(0);
+                // Per pixel: transmittance in front of the current Gaussian, the colour
+                // composited behind it (normalised by that transmittance), dL/dC and dL/dT_final.
+                let mut trans = [[0.0f32; TILE]; TILE];
+                let mut behind = [[[0.0f32; TILE]; TILE]; 3];
+                let mut d_col = [[[0.0f32; TILE]; TILE]; 3];
+                let mut d_trans_final = [[0.0f32; TILE]; TILE];
+                let mut last = [[0u32; TILE]; TILE];
                 for r in 0..rows {
                     for lane in 0..cols {
-                        let (p, q) = (r * TILE + lane, (y0 + r) * width + x0 + lane);
+                        let q = (y0 + r) * width + x0 + lane;
                         let t = frame.transmittance[q];
-                        trans[p] = t;
+                        trans[r][lane] = t;
                         let g = Vec3::from_slice(&d_image[3 * q..3 * q + 3]);
                         for c in 0..3 {
-                            behind[c][p] = 0.0;
-                            d_col[c][p] = g[c];
+                            d_col[c][r][lane] = g[c];
                         }
                         // image = C + T bg and alpha = 1 − T give dL/dT = g·bg − dL/dalpha.
-                        d_trans_final[p] = t * (g.dot(background) - d_alpha[q]);
-                        last[p] = frame.last[q];
+                        d_trans_final[r][lane] = t * (g.dot(background) - d_alpha[q]);
+                        last[r][lane] = frame.last[q];
                     }
                 }
                 let ids = bins.tile(tile);
-                let k_end = last.iter().copied().max().unwrap_or(0) as usize;
+                let k_end = last.iter().flatten().copied().max().unwrap_or(0) as usize;
                 for k in (0..k_end).rev() {
                     let s = Splat::new(proj, ids[k] as usize, y0, rows);
                     let mut acc = [[0.0f32; TILE]; F];
+                    let dx0 = x0 as f32 + 0.5 - s.mean[0];
+                    let (ca, cb, cc) = (s.conic[0], s.conic[1], s.conic[2]);
+                    let k32 = k as u32;
                     for r in s.rows.0..=s.rows.1 {
                         let dy = (y0 + r) as f32 + 0.5 - s.mean[1];
+                        let (tr, la, dtf) = (&mut trans[r], &last[r], &d_trans_final[r]);
+                        let [b0, b1, b2] = &mut behind;
+                        let (b0, b1, b2) = (&mut b0[r], &mut b1[r], &mut b2[r]);
+                        let (g0, g1, g2) = (&d_col[0][r], &d_col[1][r], &d_col[2][r]);
                         for lane in 0..TILE {
-                            let p = r * TILE + lane;
-                            let dx = (x0 + lane) as f32 + 0.5 - s.mean[0];
+                            let dx = dx0 + lane as f32;
                             let (sigma, g, raw) = falloff(dx, dy, s.conic, s.opacity);
                             let a = raw.min(ALPHA_MAX);
-                            let valid = (k < last[p] as usize) & (sigma >= 0.0) & (a >= ALPHA_MIN);
+                            let valid = (k32 < la[lane]) & (sigma >= 0.0) & (a >= ALPHA_MIN);
                             let one_minus = 1.0 - a;
                             // Transmittance in front of this Gaussian.
-                            let t = trans[p] / one_minus;
-                            let dot = (s.colour.x - behind[0][p]) * d_col[0][p]
-                                + (s.colour.y - behind[1][p]) * d_col[1][p]
-                                + (s.colour.z - behind[2][p]) * d_col[2][p];
-                            let d_a = t * dot - d_trans_final[p] / one_minus;
+                            let t = tr[lane] / one_minus;
+                            let dot = (s.colour.x - b0[lane]) * g0[lane]
+                                + (s.colour.y - b1[lane]) * g1[lane]
+                                + (s.colour.z - b2[lane]) * g2[lane];
+                            let d_a = t * dot - dtf[lane] / one_minus;
                             let w = if valid { a * t } else { 0.0 };
                             // The clamp at 0.99 passes no gradient where it is active.
                             let d_raw = if valid & (raw < ALPHA_MAX) { d_a } else { 0.0 };
                             let d_sigma = -raw * d_raw;
-                            let (ca, cb, cc) = (s.conic[0], s.conic[1], s.conic[2]);
                             acc[0][lane] -= d_sigma * (ca * dx + cb * dy);
                             acc[1][lane] -= d_sigma * (cb * dx + cc * dy);
                             acc[2][lane] += d_sigma * 0.5 * dx * dx;
                             acc[3][lane] += d_sigma * dx * dy;
                             acc[4][lane] += d_sigma * 0.5 * dy * dy;
-                            acc[5][lane] += w * d_col[0][p];
-                            acc[6][lane] += w * d_col[1][p];
-                            acc[7][lane] += w * d_col[2][p];
+                            acc[5][lane] += w * g0[lane];
+                            acc[6][lane] += w * g1[lane];
+                            acc[7][lane] += w * g2[lane];
                             acc[8][lane] += g * d_raw;
-                            if valid {
-                                behind[0][p] = a * s.colour.x + one_minus * behind[0][p];
-                                behind[1][p] = a * s.colour.y + one_minus * behind[1][p];
-                                behind[2][p] = a * s.colour.z + one_minus * behind[2][p];
-                                trans[p] = t;
-                            }
+                            b0[lane] = if valid {
+                                a * s.colour.x + one_minus * b0[lane]
+                            } else {
+                                b0[lane]
+                            };
+                            b1[lane] = if valid {
+                                a * s.colour.y + one_minus * b1[lane]
+                            } else {
+                                b1[lane]
+                            };
+                            b2[lane] = if valid {
+                                a * s.colour.z + one_minus * b2[lane]
+                            } else {
+                                b2[lane]
+                            };
+                            tr[lane] = if valid { t } else { tr[lane] };
                         }
                     }
                     let slot = F * (bins.offsets[tile] + k - row_start);

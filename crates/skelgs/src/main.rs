@@ -1,1 +1,47 @@
-fn main() {}
+//! `skelgs`: editable 4D generation with skeleton-driven 3D Gaussians.
+
+mod bench;
+mod render;
+mod scene_args;
+
+use clap::{Parser, Subcommand};
+
+#[derive(Parser)]
+#[command(
+    name = "skelgs",
+    version,
+    about = "Editable 4D generation with skeleton-driven 3D Gaussians"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Render Gaussians (a 3DGS PLY or a generated scene) to a PNG, optionally with gradients.
+    Render(render::RenderArgs),
+    /// Measure the speed of the system's parts.
+    #[command(subcommand)]
+    Bench(bench::BenchCommand),
+}
+
+fn main() {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
+        .with_writer(std::io::stderr)
+        .with_target(false)
+        .without_time()
+        .init();
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Render(args) => render::run(&args),
+        Command::Bench(cmd) => bench::run(&cmd),
+    };
+    if let Err(e) = result {
+        eprintln!("error: {e:#}");
+        std::process::exit(1);
+    }
+}

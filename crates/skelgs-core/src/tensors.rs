@@ -1,0 +1,169 @@
+//! Named float32/int32 tensors in safetensors files: reading with shape checks that name
+//! the file and the tensor, and atomic writing.
+
+use std::path::Path;
+
+use safetensors::tensor::{Dtype, SafeTensors, TensorView};
+
+use crate::error::{CoreError, Result};
+use crate::io;
+
+/// A tensor to write: name, shape and little-endian data of its dtype.
+pub struct NamedTensor {
+    pub name: String,
+    pub shape: Vec<usize>,
+    dtype: Dtype,
+    data: Vec<u8>,
+}
+
+impl NamedTensor {
+    pub fn f32(name: &str, shape: &[usize], values: &[f32]) -> NamedTensor {
+        assert_eq!(
+            shape.iter().product::<usize>(),
+            values.len(),
+            "tensor {name}: shape does not match data"
+        );
+        NamedTensor {
+            name: name.into(),
+            shape: shape.to_vec(),
+            dtype: Dtype::F32,
+            data: values.iter().flat_map(|v| v.to_le_bytes()).collect(),
+        }
+    }
+
+    pub fn i32(name: &str, shape: &[usize], values: &[i32]) -> NamedTensor {
+        assert_eq!(
+            shape.iter().product::<usize>(),
+            values.len(),
+            "tensor {name}: shape does not match data"
+        );
+        NamedTensor {
+            name: name.into(),
+            shape: shape.to_vec(),
+            dtype: Dtype::I32,
+            data: values.iter().flat_map(|v| v.to_le_bytes()).collect(),
+        }
+    }
+}
+
+/// Writes tensors to a safetensors file atomically.
+pub fn write(path: &Path, tensors: &[NamedTensor]) -> Result<()> {
+    let err = |message: String| CoreError::Tensors {
+        path: path.into(),
+        message,
+    };
+    let views = tensors
+        .iter()
+        .map(|t| {
+            TensorView::new(t.dtype, t.shape.clone(), &t.data)
+                .map(|v| (t.name.clone(), v))
+                .map_err(|e| err(format!("tensor {}: {e}", t.name)))
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let bytes = safetensors::serialize(views, None).map_err(|e| err(e.to_string()))?;
+    io::write_atomic(path, &bytes)
+}
+
+/// A safetensors file read into memory.
+pub struct TensorFile {
+    path: std::path::PathBuf,
+    bytes: Vec<u8>,
+}
+
+impl TensorFile {
+    pub fn open(path: &Path) -> Result<TensorFile> {
+        let bytes = io::read_file(path)?;
+        SafeTensors::deserialize(&bytes).map_err(|e| CoreError::Tensors {
+            path: path.into(),
+            message: format!("not a safetensors file: {e}"),
+        })?;
+        Ok(TensorFile {
+            path: path.into(),
+            bytes,
+        })
+    }
+
+    fn parsed(&self) -> SafeTensors<'_> {
+        SafeTensors::deserialize(&self.bytes).expect("checked in open")
+    }
+
+    /// Names of the tensors in the file.
+    pub fn names(&self) -> Vec<String> {
+        self.parsed()
+            .names()
+            .into_iter()
+            .map(|s| s.to_string())
+            .collect()
+    }
+
+    /// Reads float32 tensor `name`, which must have exactly `shape`.
+    pub fn f32(&self, name: &str, shape: &[usize]) -> Result<Vec<f32>> {
+        let err = |message: String| CoreError::Tensors {
+            path: self.path.clone(),
+            message,
+        };
+        let st = self.parsed();
+        let t = st
+            .tensor(name)
+            .map_err(|_| err(format!("tensor '{name}' is missing")))?;
+        if t.dtype() != Dtype::F32 {
+            return Err(err(format!(
+                "tensor '{name}' has dtype {:?}, expected F32",
+                t.dtype()
+            )));
+        }
+        if t.shape() != shape {
+            return Err(err(format!(
+                "tensor '{name}' has shape {:?}, expected {shape:?}",
+                t.shape()
+            )));
+        }
+        let values: Vec<f32> = t
+            .data()
+            .chunks_exact(4)
+            .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+            .collect();
+        if let Some(i) = values.iter().position(|v| !v.is_finite()) {
+            return Err(err(format!(
+                "tensor '{name}' has a non-finite value at flat index {i}"
+            )));
+        }
+        Ok(values)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn round_trip_and_errors() {
+        let dir = std::env::temp_dir().join(format!("skelgs-tensors-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("t.safetensors");
+        write(
+            &path,
+            &[
+                NamedTensor::f32("a", &[2, 3], &[1., 2., 3., 4., 5., 6.]),
+                NamedTensor::i32("b", &[1], &[7]),
+            ],
+        )
+        .unwrap();
+        let f = TensorFile::open(&path).unwrap();
+        assert_eq!(f.f32("a", &[2, 3]).unwrap(), vec![1., 2., 3., 4., 5., 6.]);
+        let e = f.f32("a", &[3, 2]).unwrap_err().to_string();
+        assert!(
+            e.contains("shape [2, 3], expected [3, 2]") && e.contains("t.safetensors"),
+            "{e}"
+        );
+        assert!(f.f32("b", &[1]).unwrap_err().to_string().contains("dtype"));
+        assert!(f
+            .f32("c", &[1])
+            .unwrap_err()
+            .to_string()
+            .contains("'c' is missing"));
+        std::fs::write(&path, b"garbage").unwrap();
+        assert!(TensorFile::open(&path).is_err());
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}

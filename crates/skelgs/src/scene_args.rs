@@ -1,0 +1,107 @@
+//! Command-line arguments shared by the commands that take a Gaussian scene and a camera.
+
+use std::path::PathBuf;
+
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use glam::Vec3;
+use skelgs_core::{ply, scene, Camera, Gaussians, Orbit};
+
+/// Where the Gaussians come from.
+#[derive(Args, Debug, Clone)]
+#[group(required = true, multiple = false)]
+pub struct SceneSource {
+    /// A standard 3DGS PLY file.
+    #[arg(long, value_name = "FILE")]
+    pub ply: Option<PathBuf>,
+    /// N seeded random Gaussians in a ball of radius 0.5 (scales 0.005–0.03, opacity 0.3–0.9).
+    #[arg(long, value_name = "N")]
+    pub random: Option<usize>,
+}
+
+/// Options of the generated scene.
+#[derive(Args, Debug, Clone)]
+pub struct RandomOptions {
+    /// Seed of `--random`.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// SH degree of `--random` (0–3).
+    #[arg(long, default_value_t = 0, value_parser = clap::value_parser!(u32).range(0..=3))]
+    pub sh_degree: u32,
+}
+
+impl SceneSource {
+    pub fn load(&self, options: &RandomOptions) -> Result<Gaussians> {
+        match (&self.ply, self.random) {
+            (Some(path), _) => Ok(ply::read_ply(path)?),
+            (None, Some(n)) => Ok(scene::random_ball(n, options.sh_degree, options.seed)),
+            (None, None) => bail!("give --ply FILE or --random N"),
+        }
+    }
+}
+
+/// The camera: a SPEC.md camera JSON, or an orbit around the origin.
+#[derive(Args, Debug, Clone)]
+pub struct CameraArgs {
+    /// A SPEC.md camera JSON file (overrides the orbit options).
+    #[arg(long, value_name = "CAM.json")]
+    pub camera: Option<PathBuf>,
+    /// Orbit camera `AZIMUTH,ELEVATION,RADIUS` (degrees, degrees, world units).
+    #[arg(long, value_name = "AZ,EL,R", default_value = "0,0,2", value_parser = parse_triple)]
+    pub orbit: Vec3,
+    /// Image size of the orbit camera.
+    #[arg(long, value_name = "WxH", default_value = "512x512", value_parser = parse_size)]
+    pub size: (u32, u32),
+    /// Vertical field of view of the orbit camera, degrees (Zero-1-to-3's is 49.1).
+    #[arg(long, default_value_t = 49.1)]
+    pub fov: f32,
+}
+
+impl CameraArgs {
+    /// The camera, or the orbit camera turned by `extra_azimuth_deg`.
+    pub fn camera(&self, extra_azimuth_deg: f32) -> Result<Camera> {
+        if let Some(path) = &self.camera {
+            return Ok(Camera::load(path)?);
+        }
+        if !(self.fov > 0.0 && self.fov < 180.0) {
+            bail!("--fov {} must be between 0 and 180 degrees", self.fov);
+        }
+        if !(self.orbit.z > 0.0) {
+            bail!("--orbit radius {} must be positive", self.orbit.z);
+        }
+        let orbit = Orbit {
+            azimuth_deg: self.orbit.x + extra_azimuth_deg,
+            elevation_deg: self.orbit.y,
+            radius: self.orbit.z,
+        };
+        let cam = Camera::orbit(orbit, self.size.0, self.size.1, self.fov);
+        cam.validate()
+            .map_err(anyhow::Error::msg)
+            .context("orbit camera")?;
+        Ok(cam)
+    }
+}
+
+/// Parses `A,B,C` into three floats.
+pub fn parse_triple(s: &str) -> Result<Vec3, String> {
+    let parts: Vec<&str> = s.split(',').map(str::trim).collect();
+    let values: Result<Vec<f32>, _> = parts.iter().map(|p| p.parse::<f32>()).collect();
+    match values {
+        Ok(v) if v.len() == 3 && v.iter().all(|x| x.is_finite()) => Ok(Vec3::new(v[0], v[1], v[2])),
+        _ => Err(format!("'{s}' is not three comma-separated numbers")),
+    }
+}
+
+/// Parses `WxH`.
+pub fn parse_size(s: &str) -> Result<(u32, u32), String> {
+    let bad = || format!("'{s}' is not a size like 512x512");
+    let (w, h) = s.split_once(['x', 'X']).ok_or_else(bad)?;
+    let (w, h): (u32, u32) = (
+        w.trim().parse().map_err(|_| bad())?,
+        h.trim().parse().map_err(|_| bad())?,
+    );
+    if w == 0 || h == 0 || w > 16384 || h > 16384 {
+        return Err(format!("size {w}x{h} must be between 1x1 and 16384x16384"));
+    }
+    Ok((w, h))
+}
