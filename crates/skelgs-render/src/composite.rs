@@ -30,7 +30,7 @@ pub fn exp_nonpositive(x: f32) -> f32 {
     p = p * r + 8.333_452e-3;
     p = p * r + 4.166_579_6e-2;
     p = p * r + 1.666_666_5e-1;
-    p = p * r + 5.000_000_1e-1;
+    p = p * r + 0.5;
     let e = p * r * r + r + 1.0;
     // The low mantissa bits of `shifted` hold n in two's complement; build 2^n from them
     // with integer arithmetic only (no float-to-int conversion, which would not vectorise).

@@ -7,6 +7,11 @@
 //! gradients with respect to the raw stored parameters. [`reference`] holds the slow,
 //! obvious float64 version of the same maths, used by tests and benchmarks only.
 
+// `!(x > y)` is deliberate in the culling tests: it is true for NaN, which must be culled.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
+// The small dense maths reads best with explicit indices, as in the formulas.
+#![allow(clippy::needless_range_loop)]
+
 pub mod composite;
 pub mod project;
 pub mod reference;

@@ -99,7 +99,7 @@ fn check_gradients(g: &Gaussians, cam: &Camera, bg: Vec3) {
     ];
     for (name, field, analytic) in groups {
         let (mut num, mut den) = (0.0f64, 0.0f64);
-        for j in 0..analytic.len() {
+        for (j, &value) in analytic.iter().enumerate() {
             let mut plus = base.clone();
             field(&mut plus)[j] += h;
             let mut minus = base.clone();
@@ -116,7 +116,7 @@ fn check_gradients(g: &Gaussians, cam: &Camera, bg: Vec3) {
             let fd = (reference::weighted_sum(&dp, &w_img, &w_a)
                 - reference::weighted_sum(&dm, &w_img, &w_a))
                 / (2.0 * h);
-            num += (analytic[j] as f64 - fd).powi(2);
+            num += (value as f64 - fd).powi(2);
             den += fd * fd;
         }
         let rel = num.sqrt() / den.sqrt().max(1e-12);

@@ -63,10 +63,10 @@ impl CameraArgs {
         if let Some(path) = &self.camera {
             return Ok(Camera::load(path)?);
         }
-        if !(self.fov > 0.0 && self.fov < 180.0) {
+        if self.fov <= 0.0 || self.fov >= 180.0 {
             bail!("--fov {} must be between 0 and 180 degrees", self.fov);
         }
-        if !(self.orbit.z > 0.0) {
+        if self.orbit.z <= 0.0 {
             bail!("--orbit radius {} must be positive", self.orbit.z);
         }
         let orbit = Orbit {
