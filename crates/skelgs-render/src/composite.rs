@@ -7,6 +7,7 @@
 
 use glam::Vec3;
 use rayon::prelude::*;
+use wide::{f32x8, u32x8};
 
 use crate::project::{Projected, ScreenGrad, ALPHA_MIN};
 use crate::tiles::{split_by_offsets, TileBins, TILE};
@@ -40,6 +41,27 @@ pub fn exp_nonpositive(x: f32) -> f32 {
         .wrapping_add(127))
         << 23;
     e * f32::from_bits(two_n)
+}
+
+/// [`exp_nonpositive`] on eight lanes, with the same operations in the same order, so
+/// that it returns bit for bit what the scalar version returns (the backward relies on it).
+#[inline(always)]
+fn exp_nonpositive_x8(x: f32x8) -> f32x8 {
+    const MAGIC: f32 = 12_582_912.0;
+    let x = x.max(f32x8::splat(-87.0)).min(f32x8::ZERO);
+    let shifted = x * f32x8::splat(std::f32::consts::LOG2_E) + f32x8::splat(MAGIC);
+    let n = shifted - f32x8::splat(MAGIC);
+    let r = x - n * f32x8::splat(0.693_359_4) + n * f32x8::splat(2.121_944_4e-4);
+    let mut p = f32x8::splat(1.987_569_1e-4);
+    p = p * r + f32x8::splat(1.398_199_9e-3);
+    p = p * r + f32x8::splat(8.333_452e-3);
+    p = p * r + f32x8::splat(4.166_579_6e-2);
+    p = p * r + f32x8::splat(1.666_666_5e-1);
+    p = p * r + f32x8::splat(0.5);
+    let e = p * r * r + r + f32x8::ONE;
+    let bits: u32x8 = bytemuck::cast(shifted);
+    let two_n = (bits - u32x8::splat(MAGIC.to_bits()) + u32x8::splat(127)) << 23;
+    e * bytemuck::cast::<u32x8, f32x8>(two_n)
 }
 
 /// The Gaussian's falloff σ at offset (dx, dy) and its raw alpha `o e^{−σ}` (before the clamp).
@@ -120,52 +142,74 @@ pub fn forward(
             for tx in 0..bins.tiles_x {
                 let x0 = tx * TILE;
                 let cols = TILE.min(width - x0);
-                // Tile state as rows of 16 lanes: the lane loops have fixed bounds and no
-                // index checks, so they vectorise.
-                let mut trans = [[1.0f32; TILE]; TILE];
-                let mut colour = [[[0.0f32; TILE]; TILE]; 3];
-                let mut last = [[0u32; TILE]; TILE];
-                let mut alive = [[false; TILE]; TILE];
-                for (r, row) in alive.iter_mut().enumerate() {
-                    for (lane, a) in row.iter_mut().enumerate() {
-                        *a = r < rows && lane < cols;
+                // Tile state as rows of two 8-lane vectors. `last` holds list positions as
+                // floats (exact below 2^24) and `alive` is a lane mask.
+                let lanes = [
+                    f32x8::from([0., 1., 2., 3., 4., 5., 6., 7.]),
+                    f32x8::from([8., 9., 10., 11., 12., 13., 14., 15.]),
+                ];
+                let mut trans = [[f32x8::ONE; 2]; TILE];
+                let mut colour = [[[f32x8::ZERO; 2]; TILE]; 3];
+                let mut last = [[f32x8::ZERO; 2]; TILE];
+                let mut alive = [[f32x8::ZERO; 2]; TILE];
+                for row in alive.iter_mut().take(rows) {
+                    for (h, mask) in row.iter_mut().enumerate() {
+                        *mask = f32x8::splat(cols as f32).simd_gt(lanes[h]);
                     }
                 }
                 let mut remaining = rows * cols;
+                let (alpha_max, alpha_min, t_stop) = (
+                    f32x8::splat(ALPHA_MAX),
+                    f32x8::splat(ALPHA_MIN),
+                    f32x8::splat(T_STOP),
+                );
                 for (k, &id) in bins.tile(row * bins.tiles_x + tx).iter().enumerate() {
                     if remaining == 0 {
                         break;
                     }
                     let s = Splat::new(proj, id as usize, y0, rows);
-                    let k1 = k as u32 + 1;
-                    let dx0 = x0 as f32 + 0.5 - s.mean[0];
+                    let k1 = f32x8::splat((k + 1) as f32);
+                    let (ca, cb, cc) = (
+                        f32x8::splat(s.conic[0]),
+                        f32x8::splat(s.conic[1]),
+                        f32x8::splat(s.conic[2]),
+                    );
+                    let opacity = f32x8::splat(s.opacity);
+                    let col = [
+                        f32x8::splat(s.colour.x),
+                        f32x8::splat(s.colour.y),
+                        f32x8::splat(s.colour.z),
+                    ];
+                    let dx0 = f32x8::splat(x0 as f32 + 0.5 - s.mean[0]);
                     for r in s.rows.0..=s.rows.1 {
-                        let dy = (y0 + r) as f32 + 0.5 - s.mean[1];
-                        let (tr, al, la) = (&mut trans[r], &mut alive[r], &mut last[r]);
-                        let [c0, c1, c2] = &mut colour;
-                        let (c0, c1, c2) = (&mut c0[r], &mut c1[r], &mut c2[r]);
-                        let mut stopped = 0;
-                        for lane in 0..TILE {
-                            let dx = dx0 + lane as f32;
-                            let (sigma, _, raw) = falloff(dx, dy, s.conic, s.opacity);
-                            let a = raw.min(ALPHA_MAX);
-                            let t = tr[lane];
-                            let t_next = t * (1.0 - a);
-                            let ok = al[lane] & (sigma >= 0.0) & (a >= ALPHA_MIN);
-                            let stop = ok & (t_next <= T_STOP);
-                            let comp = ok & !stop;
-                            let w = if comp { a * t } else { 0.0 };
-                            c0[lane] += w * s.colour.x;
-                            c1[lane] += w * s.colour.y;
-                            c2[lane] += w * s.colour.z;
-                            tr[lane] = if comp { t_next } else { t };
-                            la[lane] = if comp { k1 } else { la[lane] };
-                            al[lane] &= !stop;
-                            stopped += stop as usize;
+                        let dy = f32x8::splat((y0 + r) as f32 + 0.5 - s.mean[1]);
+                        for h in 0..2 {
+                            let dx = dx0 + lanes[h];
+                            // Same operations as `falloff`, so the backward sees the same alphas.
+                            let sigma =
+                                f32x8::splat(0.5) * (ca * dx * dx + cc * dy * dy) + cb * dx * dy;
+                            let a =
+                                (opacity * exp_nonpositive_x8(f32x8::ZERO - sigma)).min(alpha_max);
+                            let t = trans[r][h];
+                            let t_next = t * (f32x8::ONE - a);
+                            let ok =
+                                alive[r][h] & sigma.simd_ge(f32x8::ZERO) & a.simd_ge(alpha_min);
+                            let stop = ok & t_next.simd_le(t_stop);
+                            let comp = ok & t_next.simd_gt(t_stop);
+                            let w = comp.select(a * t, f32x8::ZERO);
+                            for c in 0..3 {
+                                colour[c][r][h] += w * col[c];
+                            }
+                            trans[r][h] = comp.select(t_next, t);
+                            last[r][h] = comp.select(k1, last[r][h]);
+                            alive[r][h] = stop.select(f32x8::ZERO, alive[r][h]);
+                            remaining -= stop.to_bitmask().count_ones() as usize;
                         }
-                        remaining -= stopped;
                     }
                 }
+                let trans = trans.map(|row| split_lanes(row));
+                let colour = colour.map(|plane| plane.map(|row| split_lanes(row)));
+                let last = last.map(|row| split_lanes(row));
                 for r in 0..rows {
                     for lane in 0..cols {
                         let q = r * width + x0 + lane;
@@ -175,11 +219,17 @@ pub fn forward(
                         }
                         alpha[q] = 1.0 - t;
                         trans_out[q] = t;
-                        last_out[q] = last[r][lane];
+                        last_out[q] = last[r][lane] as u32;
                     }
                 }
             }
         });
+}
+
+/// A row of two 8-lane vectors as 16 floats.
+fn split_lanes(row: [f32x8; 2]) -> [f32; TILE] {
+    let (a, b) = (row[0].to_array(), row[1].to_array());
+    std::array::from_fn(|i| if i < 8 { a[i] } else { b[i - 8] })
 }
 
 /// Gradients of the loss with respect to each (tile, Gaussian) pair's screen quantities,
@@ -329,5 +379,22 @@ mod tests {
         assert!(worst < 3e-7, "max relative error {worst}");
         assert_eq!(exp_nonpositive(0.0), 1.0);
         assert!(exp_nonpositive(-1000.0) < 1e-37);
+    }
+
+    #[test]
+    fn vector_exp_is_bitwise_the_scalar_exp() {
+        for i in 0..100_000 {
+            let base = -90.0 * i as f32 / 100_000.0;
+            let x: [f32; 8] = std::array::from_fn(|j| base - j as f32 * 1.7e-4);
+            let v = exp_nonpositive_x8(f32x8::from(x)).to_array();
+            for j in 0..8 {
+                assert_eq!(
+                    v[j].to_bits(),
+                    exp_nonpositive(x[j]).to_bits(),
+                    "x = {}",
+                    x[j]
+                );
+            }
+        }
     }
 }
