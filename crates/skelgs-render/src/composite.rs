@@ -207,9 +207,9 @@ pub fn forward(
                         }
                     }
                 }
-                let trans = trans.map(|row| split_lanes(row));
-                let colour = colour.map(|plane| plane.map(|row| split_lanes(row)));
-                let last = last.map(|row| split_lanes(row));
+                let trans = trans.map(split_lanes);
+                let colour = colour.map(|plane| plane.map(split_lanes));
+                let last = last.map(split_lanes);
                 for r in 0..rows {
                     for lane in 0..cols {
                         let q = r * width + x0 + lane;
