@@ -18,30 +18,36 @@ pub struct NamedTensor {
 
 impl NamedTensor {
     pub fn f32(name: &str, shape: &[usize], values: &[f32]) -> NamedTensor {
-        assert_eq!(
-            shape.iter().product::<usize>(),
+        NamedTensor::new(
+            name,
+            shape,
+            Dtype::F32,
             values.len(),
-            "tensor {name}: shape does not match data"
-        );
-        NamedTensor {
-            name: name.into(),
-            shape: shape.to_vec(),
-            dtype: Dtype::F32,
-            data: values.iter().flat_map(|v| v.to_le_bytes()).collect(),
-        }
+            values.iter().flat_map(|v| v.to_le_bytes()).collect(),
+        )
     }
 
     pub fn i32(name: &str, shape: &[usize], values: &[i32]) -> NamedTensor {
+        NamedTensor::new(
+            name,
+            shape,
+            Dtype::I32,
+            values.len(),
+            values.iter().flat_map(|v| v.to_le_bytes()).collect(),
+        )
+    }
+
+    fn new(name: &str, shape: &[usize], dtype: Dtype, count: usize, data: Vec<u8>) -> NamedTensor {
         assert_eq!(
             shape.iter().product::<usize>(),
-            values.len(),
+            count,
             "tensor {name}: shape does not match data"
         );
         NamedTensor {
             name: name.into(),
             shape: shape.to_vec(),
-            dtype: Dtype::I32,
-            data: values.iter().flat_map(|v| v.to_le_bytes()).collect(),
+            dtype,
+            data,
         }
     }
 }

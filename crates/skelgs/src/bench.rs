@@ -8,7 +8,7 @@ use glam::Vec3;
 use rayon::prelude::*;
 use skelgs_render::{Gradients, Rasterizer};
 
-use crate::scene_args::{CameraArgs, RandomOptions, SceneSource};
+use crate::scene_args::SceneArgs;
 
 #[derive(Subcommand, Debug)]
 pub enum BenchCommand {
@@ -19,11 +19,7 @@ pub enum BenchCommand {
 #[derive(Args, Debug)]
 pub struct BenchRenderArgs {
     #[command(flatten)]
-    pub source: SceneSource,
-    #[command(flatten)]
-    pub random: RandomOptions,
-    #[command(flatten)]
-    pub camera: CameraArgs,
+    pub scene: SceneArgs,
     /// Views per step, on an orbit evenly spaced in azimuth (a training step of a later
     /// stage renders the reference and anchor views together).
     #[arg(long, default_value_t = 1)]
@@ -47,9 +43,13 @@ fn bench_render(args: &BenchRenderArgs) -> Result<()> {
         args.views >= 1 && args.iters >= 1,
         "--views and --iters must be at least 1"
     );
-    let g = args.source.load(&args.random)?;
+    let g = args.scene.gaussians()?;
     let cameras = (0..args.views)
-        .map(|v| args.camera.camera(360.0 * v as f32 / args.views as f32))
+        .map(|v| {
+            args.scene
+                .camera
+                .camera(360.0 * v as f32 / args.views as f32)
+        })
         .collect::<Result<Vec<_>>>()?;
     let mut views: Vec<(Rasterizer, Gradients)> = cameras
         .iter()

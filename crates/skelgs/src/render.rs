@@ -10,16 +10,12 @@ use skelgs_core::image_io;
 use skelgs_core::tensors::{self, NamedTensor, TensorFile};
 use skelgs_render::{Gradients, Rasterizer};
 
-use crate::scene_args::{parse_triple, CameraArgs, RandomOptions, SceneSource};
+use crate::scene_args::{parse_triple, SceneArgs};
 
 #[derive(Args, Debug)]
 pub struct RenderArgs {
     #[command(flatten)]
-    pub source: SceneSource,
-    #[command(flatten)]
-    pub random: RandomOptions,
-    #[command(flatten)]
-    pub camera: CameraArgs,
+    pub scene: SceneArgs,
     /// Background colour `R,G,B` in [0, 1].
     #[arg(long, value_name = "R,G,B", default_value = "1,1,1", value_parser = parse_triple)]
     pub background: Vec3,
@@ -40,8 +36,8 @@ pub struct RenderArgs {
 }
 
 pub fn run(args: &RenderArgs) -> Result<()> {
-    let g = args.source.load(&args.random)?;
-    let cam = args.camera.camera(0.0)?;
+    let g = args.scene.gaussians()?;
+    let cam = args.scene.camera.camera(0.0)?;
     let (w, h) = (cam.width as usize, cam.height as usize);
     let mut r = Rasterizer::new();
     r.forward(&g, &cam, args.background);

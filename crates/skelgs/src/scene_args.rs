@@ -7,6 +7,24 @@ use clap::Args;
 use glam::Vec3;
 use skelgs_core::{ply, scene, Camera, Gaussians, Orbit};
 
+/// A scene and the camera to look at it with.
+#[derive(Args, Debug, Clone)]
+pub struct SceneArgs {
+    #[command(flatten)]
+    pub source: SceneSource,
+    #[command(flatten)]
+    pub random: RandomOptions,
+    #[command(flatten)]
+    pub camera: CameraArgs,
+}
+
+impl SceneArgs {
+    /// The Gaussians of the scene.
+    pub fn gaussians(&self) -> Result<Gaussians> {
+        self.source.load(&self.random)
+    }
+}
+
 /// Where the Gaussians come from.
 #[derive(Args, Debug, Clone)]
 #[group(required = true, multiple = false)]
