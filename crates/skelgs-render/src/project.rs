@@ -361,10 +361,9 @@ pub fn project_backward(
                 // Colour: c = max(Σ sh_k Y_k(dir) + 0.5, 0), dir = normalise(mean − centre).
                 let coeffs = g.sh_of(i);
                 let (dir, dist) = intr.view_dir(mean);
-                let raw = sh::colour(degree, dir, coeffs);
-                let d_raw = Vec3::select(raw.cmpge(Vec3::ZERO), sg.colour, Vec3::ZERO);
                 let mut y = [0.0; 16];
-                sh::basis(degree, dir, &mut y);
+                let raw = sh::colour_and_basis(degree, dir, coeffs, &mut y);
+                let d_raw = Vec3::select(raw.cmpge(Vec3::ZERO), sg.colour, Vec3::ZERO);
                 for kk in 0..k {
                     for c in 0..3 {
                         d_sh[3 * kk + c] += d_raw[c] * y[kk];

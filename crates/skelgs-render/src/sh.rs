@@ -81,7 +81,12 @@ pub fn basis_gradient(degree: u32, d: Vec3, out: &mut [Vec3; 16]) {
 /// The unclamped colour `Σ_k sh[k] Y_k(d) + 0.5` per channel; `sh` is `[K,3]`.
 pub fn colour(degree: u32, d: Vec3, sh: &[f32]) -> Vec3 {
     let mut y = [0.0; 16];
-    basis(degree, d, &mut y);
+    colour_and_basis(degree, d, sh, &mut y)
+}
+
+/// [`colour`], also leaving the basis values in `y` (the backward needs both).
+pub fn colour_and_basis(degree: u32, d: Vec3, sh: &[f32], y: &mut [f32; 16]) -> Vec3 {
+    basis(degree, d, y);
     let mut c = Vec3::splat(0.5);
     for (k, coeffs) in sh.chunks_exact(3).enumerate() {
         c += y[k] * Vec3::new(coeffs[0], coeffs[1], coeffs[2]);

@@ -17,6 +17,7 @@ pub struct TileBins {
     pub offsets: Vec<usize>,
     pub ids: Vec<u32>,
     keys: Vec<u64>,
+    cursor: Vec<usize>,
 }
 
 impl TileBins {
@@ -66,7 +67,8 @@ impl TileBins {
         let total = self.offsets[tiles];
         self.keys.clear();
         self.keys.resize(total, 0);
-        let mut cursor: Vec<usize> = self.offsets[..tiles].to_vec();
+        self.cursor.clear();
+        self.cursor.extend_from_slice(&self.offsets[..tiles]);
         for i in (0..proj.len()).filter(|&i| proj.is_visible(i)) {
             let (tx0, ty0, tx1, ty1) = tile_rect(i);
             // Depths of visible Gaussians are > 0, so their bit patterns sort like the values.
@@ -74,8 +76,8 @@ impl TileBins {
             for ty in ty0..=ty1 {
                 for tx in tx0..=tx1 {
                     let t = ty * self.tiles_x + tx;
-                    self.keys[cursor[t]] = key;
-                    cursor[t] += 1;
+                    self.keys[self.cursor[t]] = key;
+                    self.cursor[t] += 1;
                 }
             }
         }
