@@ -25,6 +25,8 @@ pub enum CoreError {
     Gaussians(String),
     #[error("{path}: {message}")]
     Tensors { path: PathBuf, message: String },
+    #[error("{path}: {message}")]
+    Dataset { path: PathBuf, message: String },
     #[error("{path}: image error: {message}")]
     Image { path: PathBuf, message: String },
 }

@@ -19,13 +19,10 @@ pub fn encode_png(width: u32, height: u32, rgb: &[f32], alpha: Option<&[f32]>) -
         3 * n,
         "RGB buffer does not match {width}x{height}"
     );
-    let mut out = Vec::new();
-    let result = match alpha {
+    match alpha {
         None => {
             let bytes: Vec<u8> = rgb.iter().map(|&v| to_u8(v)).collect();
-            image::RgbImage::from_raw(width, height, bytes)
-                .expect("size checked")
-                .write_to(&mut Cursor::new(&mut out), image::ImageFormat::Png)
+            encode(image::RgbImage::from_raw(width, height, bytes).expect("size checked"))
         }
         Some(a) => {
             assert_eq!(a.len(), n, "alpha buffer does not match {width}x{height}");
@@ -34,15 +31,43 @@ pub fn encode_png(width: u32, height: u32, rgb: &[f32], alpha: Option<&[f32]>) -
                 bytes.extend(c.iter().map(|&v| to_u8(v)));
                 bytes.push(to_u8(al));
             }
-            image::RgbaImage::from_raw(width, height, bytes)
-                .expect("size checked")
-                .write_to(&mut Cursor::new(&mut out), image::ImageFormat::Png)
+            encode_png_rgba8(width, height, &bytes)
         }
-    };
-    result.map_err(|e| CoreError::Image {
-        path: "<memory>".into(),
-        message: e.to_string(),
-    })?;
+    }
+}
+
+/// Encodes straight 8-bit RGBA (`[H,W,4]`) as PNG bytes.
+pub fn encode_png_rgba8(width: u32, height: u32, rgba: &[u8]) -> Result<Vec<u8>> {
+    assert_eq!(
+        rgba.len(),
+        4 * width as usize * height as usize,
+        "RGBA buffer does not match {width}x{height}"
+    );
+    encode(image::RgbaImage::from_raw(width, height, rgba.to_vec()).expect("size checked"))
+}
+
+/// Encodes 8-bit RGB (`[H,W,3]`) as PNG bytes.
+pub fn encode_png_rgb8(width: u32, height: u32, rgb: &[u8]) -> Result<Vec<u8>> {
+    assert_eq!(
+        rgb.len(),
+        3 * width as usize * height as usize,
+        "RGB buffer does not match {width}x{height}"
+    );
+    encode(image::RgbImage::from_raw(width, height, rgb.to_vec()).expect("size checked"))
+}
+
+fn encode<P, C>(img: image::ImageBuffer<P, C>) -> Result<Vec<u8>>
+where
+    P: image::PixelWithColorType,
+    [P::Subpixel]: image::EncodableLayout,
+    C: std::ops::Deref<Target = [P::Subpixel]>,
+{
+    let mut out = Vec::new();
+    img.write_to(&mut Cursor::new(&mut out), image::ImageFormat::Png)
+        .map_err(|e| CoreError::Image {
+            path: "<memory>".into(),
+            message: e.to_string(),
+        })?;
     Ok(out)
 }
 

@@ -1,10 +1,13 @@
 //! Core types shared by every stage of skelgs: cameras (SPEC.md "World and camera"),
 //! the Gaussian cloud as a structure of arrays, standard 3DGS PLY files, images and
-//! atomic file output.
+//! atomic file output; datasets and their ground truth.
 
 pub mod camera;
+pub mod canvas;
+pub mod dataset;
 pub mod error;
 pub mod gaussians;
+pub mod ground_truth;
 pub mod image_io;
 pub mod io;
 pub mod ply;
@@ -12,5 +15,6 @@ pub mod scene;
 pub mod tensors;
 
 pub use camera::{Camera, Orbit};
+pub use dataset::{Dataset, DatasetInfo, Role, View};
 pub use error::{CoreError, Result};
 pub use gaussians::Gaussians;

@@ -1,6 +1,7 @@
 //! `skelgs`: editable 4D generation with skeleton-driven 3D Gaussians.
 
 mod bench;
+mod dataset_cmd;
 mod render;
 mod scene_args;
 
@@ -21,6 +22,9 @@ struct Cli {
 enum Command {
     /// Render Gaussians (a 3DGS PLY or a generated scene) to a PNG, optionally with gradients.
     Render(render::RenderArgs),
+    /// Check a dataset or look at it.
+    #[command(subcommand)]
+    Dataset(dataset_cmd::DatasetCommand),
     /// Measure the speed of the system's parts.
     #[command(subcommand)]
     Bench(bench::BenchCommand),
@@ -38,6 +42,7 @@ fn main() {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Render(args) => render::run(&args),
+        Command::Dataset(cmd) => dataset_cmd::run(&cmd),
         Command::Bench(cmd) => bench::run(&cmd),
     };
     if let Err(e) = result {
