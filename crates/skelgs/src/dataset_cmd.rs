@@ -31,6 +31,9 @@ pub struct ShowArgs {
     /// Number of frames (columns), evenly sampled with both ends included.
     #[arg(long, default_value_t = 8, value_parser = clap::value_parser!(u32).range(1..=64))]
     pub frames: u32,
+    /// Only these views (comma-separated names), in this order; all views by default.
+    #[arg(long, value_name = "NAMES", value_delimiter = ',')]
+    pub views: Vec<String>,
     /// Height of each thumbnail in pixels.
     #[arg(long, default_value_t = 128, value_parser = clap::value_parser!(u32).range(16..=1024))]
     pub thumb: u32,
@@ -116,6 +119,26 @@ fn show(args: &ShowArgs) -> Result<()> {
     let ds = Dataset::open(&args.dir)?;
     let info = &ds.info;
     let frames = sample_frames(info.frames, args.frames as usize);
+    let rows: Vec<usize> = if args.views.is_empty() {
+        (0..info.views.len()).collect()
+    } else {
+        args.views
+            .iter()
+            .map(|name| {
+                info.view_index(name).ok_or_else(|| {
+                    anyhow::anyhow!(
+                        "{}: no view \"{name}\" (it has: {})",
+                        args.dir.display(),
+                        info.views
+                            .iter()
+                            .map(|v| v.name.as_str())
+                            .collect::<Vec<_>>()
+                            .join(", ")
+                    )
+                })
+            })
+            .collect::<Result<_>>()?
+    };
     let scale = if args.thumb >= 96 { 2 } else { 1 };
     let line = GLYPH * scale;
     let pad = 4 * scale;
@@ -125,11 +148,13 @@ fn show(args: &ShowArgs) -> Result<()> {
         let c = &info.views[v].camera;
         ((th as f32 * c.width as f32 / c.height as f32).round() as u32).max(1)
     };
-    let tw = (0..info.views.len()).map(thumb_width).max().unwrap_or(th);
-    let labels: Vec<(String, String)> = info
-        .views
+    let tw = rows.iter().map(|&v| thumb_width(v)).max().unwrap_or(th);
+    let labels: Vec<(String, String)> = rows
         .iter()
-        .map(|v| (v.name.clone(), v.role.as_str().to_string()))
+        .map(|&v| {
+            let v = &info.views[v];
+            (v.name.clone(), v.role.as_str().to_string())
+        })
         .collect();
     let label_w = labels
         .iter()
@@ -140,7 +165,7 @@ fn show(args: &ShowArgs) -> Result<()> {
     let title_h = line + 2 * pad;
     let header_h = line + pad;
     let width = label_w + frames.len() as u32 * (tw + pad) + pad;
-    let height = title_h + header_h + info.views.len() as u32 * (th + pad) + pad;
+    let height = title_h + header_h + rows.len() as u32 * (th + pad) + pad;
     let mut sheet = Canvas::new(width, height, PAPER);
     let title = format!(
         "{}  {} frames @ {} fps  {} views",
@@ -156,17 +181,26 @@ fn show(args: &ShowArgs) -> Result<()> {
     sheet.text(pad as i64, pad as i64, &title, scale, INK);
     for (c, &f) in frames.iter().enumerate() {
         let x = label_w + c as u32 * (tw + pad);
-        let text = format!("frame {f}");
-        let tx = x as i64 + (tw as i64 - Canvas::text_width(&text, scale) as i64) / 2;
-        sheet.text(tx, title_h as i64, &text, scale, INK);
+        // The longest header that fits over the column.
+        let (text, s) = [
+            (format!("frame {f}"), scale),
+            (format!("frame {f}"), 1),
+            (f.to_string(), 1),
+        ]
+        .into_iter()
+        .find(|(t, s)| Canvas::text_width(t, *s) <= tw)
+        .unwrap_or((f.to_string(), 1));
+        let tx = x as i64 + (tw as i64 - Canvas::text_width(&text, s) as i64) / 2;
+        sheet.text(tx, (title_h + line - GLYPH * s) as i64, &text, s, INK);
     }
 
-    let cells: Vec<(usize, usize)> = (0..info.views.len())
-        .flat_map(|v| (0..frames.len()).map(move |c| (v, c)))
+    let cells: Vec<(usize, usize)> = (0..rows.len())
+        .flat_map(|r| (0..frames.len()).map(move |c| (r, c)))
         .collect();
     let thumbs: Vec<Result<(u32, Vec<u8>), String>> = cells
         .par_iter()
-        .map(|&(v, c)| {
+        .map(|&(r, c)| {
+            let v = rows[r];
             let target = ds.load(v, frames[c]).map_err(|e| e.to_string())?;
             let rgb: Vec<u8> = target.rgb.iter().map(|&x| to_u8(x)).collect();
             let img =
@@ -177,9 +211,9 @@ fn show(args: &ShowArgs) -> Result<()> {
         })
         .collect();
     let mut failures = 0;
-    for (&(v, c), thumb) in cells.iter().zip(thumbs) {
+    for (&(r, c), thumb) in cells.iter().zip(thumbs) {
         let x = (label_w + c as u32 * (tw + pad)) as i64;
-        let y = (title_h + header_h + v as u32 * (th + pad)) as i64;
+        let y = (title_h + header_h + r as u32 * (th + pad)) as i64;
         match thumb {
             Ok((w, rgb)) => sheet.blit(x + (tw - w) as i64 / 2, y, w, th, &rgb),
             Err(message) => {
@@ -208,7 +242,7 @@ fn show(args: &ShowArgs) -> Result<()> {
         args.out.display(),
         width,
         height,
-        info.views.len(),
+        rows.len(),
         frames.len(),
         if failures > 0 {
             format!(", {failures} unreadable: run `skelgs dataset check`")

@@ -4,6 +4,7 @@ mod bench;
 mod dataset_cmd;
 mod render;
 mod scene_args;
+mod synth_cmd;
 
 use clap::{Parser, Subcommand};
 
@@ -22,6 +23,9 @@ struct Cli {
 enum Command {
     /// Render Gaussians (a 3DGS PLY or a generated scene) to a PNG, optionally with gradients.
     Render(render::RenderArgs),
+    /// Render a procedural rigged subject (worm, quadruped, biped) into a dataset with its
+    /// ground-truth skeleton and motion.
+    Synth(synth_cmd::SynthArgs),
     /// Check a dataset or look at it.
     #[command(subcommand)]
     Dataset(dataset_cmd::DatasetCommand),
@@ -42,6 +46,7 @@ fn main() {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Render(args) => render::run(&args),
+        Command::Synth(args) => synth_cmd::run(&args),
         Command::Dataset(cmd) => dataset_cmd::run(&cmd),
         Command::Bench(cmd) => bench::run(&cmd),
     };

@@ -42,6 +42,10 @@ fn help_for_every_command() {
         vec!["render", "--help"],
         vec!["bench", "--help"],
         vec!["bench", "render", "--help"],
+        vec!["synth", "--help"],
+        vec!["dataset", "--help"],
+        vec!["dataset", "check", "--help"],
+        vec!["dataset", "show", "--help"],
     ] {
         let text = run_ok(skelgs().args(&args));
         assert!(text.contains("Usage"), "{args:?}: {text}");
@@ -182,4 +186,102 @@ fn bad_input_gives_one_clear_line() {
         err.contains("w_image") && err.contains("[2, 2, 3], expected [8, 8, 3]"),
         "{err}"
     );
+}
+
+#[test]
+fn synth_then_check_then_show() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("worm");
+    let out = run_ok(
+        skelgs()
+            .args([
+                "synth", "worm", "--frames", "3", "--size", "48", "--seed", "2", "--out",
+            ])
+            .arg(&dir),
+    );
+    assert!(out.contains("3 frames x 11 views at 48x48"), "{out}");
+    let out = run_ok(skelgs().args(["dataset", "check"]).arg(&dir));
+    assert!(
+        out.contains("33 frame files decoded") && out.contains("ground_truth.json: 5 joints"),
+        "{out}"
+    );
+    assert!(out.trim_end().ends_with("valid"), "{out}");
+
+    let sheet = tmp.path().join("sheet.png");
+    run_ok(
+        skelgs()
+            .args(["dataset", "show", "--frames", "2", "--thumb", "32", "--out"])
+            .arg(&sheet)
+            .arg(&dir),
+    );
+    let img = image::open(&sheet).unwrap();
+    assert!(
+        img.width() > 2 * 32 && img.height() > 11 * 32,
+        "{}x{}",
+        img.width(),
+        img.height()
+    );
+    let err = run_err(
+        skelgs()
+            .args(["dataset", "show", "--views", "ref,side", "--out"])
+            .arg(&sheet)
+            .arg(&dir),
+    );
+    assert!(err.contains("no view \"side\""), "{err}");
+
+    // Break it: every problem is listed on stdout and the exit status says so.
+    std::fs::remove_file(dir.join("eval_1/0002.png")).unwrap();
+    std::fs::write(dir.join("anchor_3/0000.png"), b"not a png").unwrap();
+    let out = skelgs()
+        .args(["dataset", "check"])
+        .arg(&dir)
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        stdout.contains("eval_1: missing frame file: 0002.png"),
+        "{stdout}"
+    );
+    assert!(
+        stdout.contains("anchor_3/0000.png: not a readable PNG"),
+        "{stdout}"
+    );
+    assert!(
+        stderr.contains("is not a valid dataset: 2 errors"),
+        "{stderr}"
+    );
+}
+
+#[test]
+fn synth_refuses_to_overwrite_a_folder_that_is_not_a_dataset() {
+    let tmp = tempfile::tempdir().unwrap();
+    std::fs::write(tmp.path().join("thesis.tex"), "years of work").unwrap();
+    let err = run_err(
+        skelgs()
+            .args(["synth", "biped", "--frames", "1", "--size", "32", "--out"])
+            .arg(tmp.path()),
+    );
+    assert!(err.contains("refusing to replace it"), "{err}");
+    assert!(tmp.path().join("thesis.tex").exists());
+    let err = run_err(skelgs().args(["synth", "dragon", "--out", "x"]));
+    assert!(err.contains("invalid value 'dragon'"), "{err}");
+}
+
+#[test]
+fn shared_datasets_pass_the_check() {
+    let Some(shared) = shared() else { return };
+    for name in ["rigged_simple", "cesium_man"] {
+        let dir = shared.join("data").join(name);
+        if !dir.is_dir() {
+            eprintln!("skipping {name}: {} is absent", dir.display());
+            continue;
+        }
+        let out = run_ok(skelgs().args(["dataset", "check"]).arg(&dir));
+        assert!(
+            out.contains("352 frame files decoded") && out.trim_end().ends_with("valid"),
+            "{out}"
+        );
+    }
 }

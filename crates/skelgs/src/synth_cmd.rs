@@ -1,0 +1,82 @@
+//! `skelgs synth`: a procedural rigged subject rendered into a dataset with ground truth.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use clap::Args;
+use indicatif::{ProgressBar, ProgressStyle};
+use skelgs_synth::dataset::{synthesize, SynthOptions};
+use skelgs_synth::raster::RenderOptions;
+use skelgs_synth::subjects::{Subject, SUBJECTS};
+
+#[derive(Args, Debug)]
+pub struct SynthArgs {
+    /// The subject.
+    #[arg(value_parser = clap::builder::PossibleValuesParser::new(SUBJECTS))]
+    pub subject: String,
+    /// Output dataset folder (replaced if it is an earlier dataset).
+    #[arg(long, value_name = "DIR")]
+    pub out: PathBuf,
+    /// Number of frames.
+    #[arg(long, default_value_t = 32, value_parser = clap::value_parser!(u32).range(1..=10000))]
+    pub frames: u32,
+    /// Width and height of every view in pixels.
+    #[arg(long, default_value_t = 256, value_parser = clap::value_parser!(u32).range(16..=4096))]
+    pub size: u32,
+    /// Frames per second: the motion is defined in seconds.
+    #[arg(long, default_value_t = 16.0)]
+    pub fps: f32,
+    /// Seed of the colours, girth and motion variation.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Antialiasing samples per pixel along each axis.
+    #[arg(long, default_value_t = 4, value_parser = clap::value_parser!(u32).range(1..=16))]
+    pub supersample: u32,
+}
+
+pub fn run(args: &SynthArgs) -> Result<()> {
+    anyhow::ensure!(
+        args.fps.is_finite() && args.fps > 0.0,
+        "--fps must be a positive number, got {}",
+        args.fps
+    );
+    let subject = Subject::build(&args.subject, args.seed).expect("clap checked the name");
+    let options = SynthOptions {
+        frames: args.frames as usize,
+        size: args.size,
+        fps: args.fps,
+        seed: args.seed,
+        render: RenderOptions {
+            supersample: args.supersample,
+            ..RenderOptions::default()
+        },
+    };
+    let views = skelgs_synth::dataset::dataset_views(args.size).len();
+    let images = views * options.frames;
+    let bar = ProgressBar::new(images as u64).with_style(
+        ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} images, {elapsed} (eta {eta})")
+            .expect("valid template")
+            .progress_chars("=> "),
+    );
+    bar.set_message(format!("synth {}", subject.name));
+    let start = Instant::now();
+    let dataset = synthesize(&subject, &options, &args.out, &|| bar.inc(1))
+        .with_context(|| format!("writing the {} dataset", subject.name))?;
+    bar.finish_and_clear();
+    let seconds = start.elapsed().as_secs_f64();
+    println!(
+        "wrote {}: {} ({} joints, {} triangles), {} frames x {} views at {}x{} in {:.2} s ({:.1} ms per image)",
+        dataset.dir.display(),
+        subject.name,
+        subject.skeleton.len(),
+        subject.body.mesh.triangles.len(),
+        options.frames,
+        views,
+        args.size,
+        args.size,
+        seconds,
+        1e3 * seconds / images as f64
+    );
+    Ok(())
+}
