@@ -320,6 +320,7 @@ mod tests {
             let radius = cam.fy as f64 * r as f64 / ((d * d - r * r) as f64).sqrt();
             let expected = std::f64::consts::PI * radius * radius;
             let rel = (area - expected).abs() / expected;
+            eprintln!("sphere r {r} at d {d}, {size} px: area {area:.1} px, analytic {expected:.1} px, relative error {rel:.2e}");
             assert!(rel < 0.01, "area {area:.1} vs {expected:.1} ({rel:.4})");
         }
     }
