@@ -54,6 +54,15 @@ impl NamedTensor {
 
 /// Writes tensors to a safetensors file atomically.
 pub fn write(path: &Path, tensors: &[NamedTensor]) -> Result<()> {
+    write_with_metadata(path, tensors, None)
+}
+
+/// Writes tensors plus a string-to-string metadata header (safetensors `__metadata__`).
+pub fn write_with_metadata(
+    path: &Path,
+    tensors: &[NamedTensor],
+    metadata: Option<std::collections::HashMap<String, String>>,
+) -> Result<()> {
     let err = |message: String| CoreError::Tensors {
         path: path.into(),
         message,
@@ -66,7 +75,7 @@ pub fn write(path: &Path, tensors: &[NamedTensor]) -> Result<()> {
                 .map_err(|e| err(format!("tensor {}: {e}", t.name)))
         })
         .collect::<Result<Vec<_>>>()?;
-    let bytes = safetensors::serialize(views, None).map_err(|e| err(e.to_string()))?;
+    let bytes = safetensors::serialize(views, metadata).map_err(|e| err(e.to_string()))?;
     io::write_atomic(path, &bytes)
 }
 
@@ -100,6 +109,17 @@ impl TensorFile {
             .into_iter()
             .map(|s| s.to_string())
             .collect()
+    }
+
+    /// The metadata header, empty when the file has none.
+    pub fn metadata(&self) -> std::collections::HashMap<String, String> {
+        let (_, meta) = SafeTensors::read_metadata(&self.bytes).expect("checked in open");
+        meta.metadata().clone().unwrap_or_default()
+    }
+
+    /// The shape of tensor `name`, when it exists.
+    pub fn shape(&self, name: &str) -> Option<Vec<usize>> {
+        self.parsed().tensor(name).ok().map(|t| t.shape().to_vec())
     }
 
     /// Reads float32 tensor `name`, which must have exactly `shape`.

@@ -13,9 +13,11 @@
 #![allow(clippy::needless_range_loop)]
 
 pub mod composite;
+pub mod loss;
 pub mod project;
 pub mod reference;
 pub mod sh;
+pub mod ssim;
 pub mod tiles;
 
 use glam::Vec3;

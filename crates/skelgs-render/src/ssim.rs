@@ -1,0 +1,188 @@
+//! SSIM with the standard 11×11 Gaussian window (σ = 1.5), as 3DGS uses it for its D-SSIM
+//! loss and for evaluation: local statistics by a separable "same" convolution with zero
+//! padding, `C1 = 0.01²`, `C2 = 0.03²` for data in [0, 1], averaged over pixels and
+//! channels. The backward is written by hand (and checked by finite differences). The
+//! arithmetic is float64: it costs little next to rendering, and the mean of many
+//! nearly-equal terms keeps its precision.
+
+/// Window radius: 11 taps.
+const RADIUS: usize = 5;
+const SIGMA: f64 = 1.5;
+const C1: f64 = 0.01 * 0.01;
+const C2: f64 = 0.03 * 0.03;
+
+fn window() -> [f64; 2 * RADIUS + 1] {
+    let mut g = [0.0f64; 2 * RADIUS + 1];
+    for (i, v) in g.iter_mut().enumerate() {
+        let d = i as f64 - RADIUS as f64;
+        *v = (-d * d / (2.0 * SIGMA * SIGMA)).exp();
+    }
+    let sum: f64 = g.iter().sum();
+    g.map(|v| v / sum)
+}
+
+/// Separable Gaussian blur with zero padding ("same" size). The window is symmetric, so
+/// this operator is its own transpose, which the backward relies on.
+fn blur(plane: &[f64], w: usize, h: usize, tmp: &mut Vec<f64>, out: &mut Vec<f64>) {
+    let g = window();
+    tmp.clear();
+    tmp.resize(w * h, 0.0);
+    out.clear();
+    out.resize(w * h, 0.0);
+    for y in 0..h {
+        let row = &plane[y * w..(y + 1) * w];
+        for x in 0..w {
+            let lo = x.saturating_sub(RADIUS);
+            let hi = (x + RADIUS).min(w - 1);
+            let mut acc = 0.0;
+            for (xx, &v) in row.iter().enumerate().take(hi + 1).skip(lo) {
+                acc += g[xx + RADIUS - x] * v;
+            }
+            tmp[y * w + x] = acc;
+        }
+    }
+    for y in 0..h {
+        let lo = y.saturating_sub(RADIUS);
+        let hi = (y + RADIUS).min(h - 1);
+        for x in 0..w {
+            let mut acc = 0.0;
+            for yy in lo..=hi {
+                acc += g[yy + RADIUS - y] * tmp[yy * w + x];
+            }
+            out[y * w + x] = acc;
+        }
+    }
+}
+
+/// Mean SSIM of `pred` against `target`, interleaved `[H, W, C]` images. When `grad` is
+/// given, adds `weight · d(1 − SSIM)/d pred` into it. Returns the SSIM.
+pub fn ssim(
+    pred: &[f32],
+    target: &[f32],
+    width: usize,
+    height: usize,
+    channels: usize,
+    grad: Option<(&mut [f32], f32)>,
+) -> f64 {
+    let n = width * height;
+    assert_eq!(pred.len(), n * channels, "pred must be [H,W,C]");
+    assert_eq!(target.len(), n * channels, "target must be [H,W,C]");
+    let mut grad = grad;
+    let total = (n * channels) as f64;
+    let (mut tmp, mut x, mut y) = (Vec::new(), vec![0.0f64; n], vec![0.0f64; n]);
+    let mut blurred: [Vec<f64>; 5] = Default::default();
+    let mut sum = 0.0f64;
+    for c in 0..channels {
+        for i in 0..n {
+            x[i] = pred[i * channels + c] as f64;
+            y[i] = target[i * channels + c] as f64;
+        }
+        let xx: Vec<f64> = x.iter().map(|v| v * v).collect();
+        let yy: Vec<f64> = y.iter().map(|v| v * v).collect();
+        let xy: Vec<f64> = x.iter().zip(&y).map(|(a, b)| a * b).collect();
+        for (k, plane) in [&x, &y, &xx, &yy, &xy].into_iter().enumerate() {
+            blur(plane, width, height, &mut tmp, &mut blurred[k]);
+        }
+        let [mx, my, exx, eyy, exy] = &blurred;
+        // Per-pixel SSIM S = A1 A2 / (B1 B2) and, for the backward, dS/dμx, dS/dE[x²],
+        // dS/dE[xy] (E[·] the windowed means; σ² = E[x²] − μ², σxy = E[xy] − μx μy).
+        let mut d_mu = vec![0.0f64; n];
+        let mut d_exx = vec![0.0f64; n];
+        let mut d_exy = vec![0.0f64; n];
+        for i in 0..n {
+            let (ux, uy) = (mx[i], my[i]);
+            let a1 = 2.0 * ux * uy + C1;
+            let a2 = 2.0 * (exy[i] - ux * uy) + C2;
+            let b1 = ux * ux + uy * uy + C1;
+            let b2 = (exx[i] - ux * ux) + (eyy[i] - uy * uy) + C2;
+            let s = a1 * a2 / (b1 * b2);
+            sum += s;
+            d_mu[i] = s * (2.0 * uy / a1 - 2.0 * uy / a2 - 2.0 * ux / b1 + 2.0 * ux / b2);
+            d_exx[i] = -s / b2;
+            d_exy[i] = 2.0 * s / a2;
+        }
+        if let Some((g, weight)) = grad.as_mut() {
+            // d(1 − mean S)/dx_q = −(1/N) [blur(dμ) + 2 x_q blur(dE[x²]) + y_q blur(dE[xy])].
+            let scale = -(*weight as f64) / total;
+            let mut b_mu = Vec::new();
+            let mut b_exx = Vec::new();
+            let mut b_exy = Vec::new();
+            blur(&d_mu, width, height, &mut tmp, &mut b_mu);
+            blur(&d_exx, width, height, &mut tmp, &mut b_exx);
+            blur(&d_exy, width, height, &mut tmp, &mut b_exy);
+            for i in 0..n {
+                g[i * channels + c] +=
+                    (scale * (b_mu[i] + 2.0 * x[i] * b_exx[i] + y[i] * b_exy[i])) as f32;
+            }
+        }
+    }
+    sum / total
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn image(w: usize, h: usize, c: usize, seed: u32) -> Vec<f32> {
+        (0..w * h * c)
+            .map(|i| {
+                let mut v = (i as u32 ^ seed << 20).wrapping_mul(0x9E37_79B1);
+                v ^= v >> 15;
+                v = v.wrapping_mul(0x85EB_CA77);
+                v ^= v >> 13;
+                (v >> 8) as f32 / (1u32 << 24) as f32
+            })
+            .collect()
+    }
+
+    #[test]
+    fn identical_images_have_ssim_one() {
+        let a = image(20, 14, 3, 1);
+        assert!((ssim(&a, &a, 20, 14, 3, None) - 1.0).abs() < 1e-6);
+        // Independent noise is structurally unrelated: SSIM near 0 away from the border
+        // (the zero padding makes border windows look correlated, as in 3DGS).
+        let (a, b) = (image(96, 96, 1, 1), image(96, 96, 1, 2));
+        let s = ssim(&a, &b, 96, 96, 1, None);
+        assert!(s.abs() < 0.15, "{s}");
+    }
+
+    #[test]
+    fn window_is_normalised_and_symmetric() {
+        let g = window();
+        assert!((g.iter().sum::<f64>() - 1.0).abs() < 1e-6);
+        for i in 0..=RADIUS {
+            assert_eq!(g[i], g[2 * RADIUS - i]);
+        }
+    }
+
+    #[test]
+    fn backward_matches_finite_differences() {
+        // Central differences of the float64 forward; the inputs are float32, so the
+        // step is 1e-3: |analytic − numeric| ≤ 1e-3 · max|grad| + 1e-7.
+        let (w, h, c) = (13, 12, 2);
+        let target = image(w, h, c, 7);
+        let pred: Vec<f32> = image(w, h, c, 3)
+            .iter()
+            .zip(&target)
+            .map(|(p, t)| 0.6 * t + 0.4 * p)
+            .collect();
+        let mut g = vec![0.0; pred.len()];
+        ssim(&pred, &target, w, h, c, Some((&mut g, 1.0)));
+        let gmax = g.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+        let eps = 1e-3;
+        for i in (0..pred.len()).step_by(7) {
+            let mut p = pred.clone();
+            p[i] = pred[i] + eps;
+            let (hi, up) = (p[i], 1.0 - ssim(&p, &target, w, h, c, None));
+            p[i] = pred[i] - eps;
+            let (lo, down) = (p[i], 1.0 - ssim(&p, &target, w, h, c, None));
+            let numeric = (up - down) / (hi - lo) as f64;
+            let err = (numeric - g[i] as f64).abs();
+            assert!(
+                err <= 1e-3 * gmax as f64 + 1e-7,
+                "pixel {i}: analytic {} numeric {numeric}",
+                g[i]
+            );
+        }
+    }
+}
