@@ -1,0 +1,334 @@
+//! Fit configuration: presets, TOML overrides, and validation that names the key.
+
+use serde::{Deserialize, Serialize};
+
+use crate::FitError;
+
+/// Which photometric loss the RGB term uses.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RgbLoss {
+    /// Mean squared error (the paper's reconstruction loss).
+    L2,
+    /// `(1 − λ) L1 + λ D-SSIM`, as 3DGS.
+    L1Dssim,
+}
+
+/// Learning rates of the Gaussian parameters (DreamGaussian's, for objects of radius 0.5;
+/// positions scale with the object radius).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GaussianLr {
+    pub position_init: f32,
+    pub position_final: f32,
+    /// Damping of the position rate over the first `position_delay_steps` steps.
+    pub position_delay_mult: f32,
+    pub position_delay_steps: u32,
+    pub feature: f32,
+    pub opacity: f32,
+    pub scaling: f32,
+    pub rotation: f32,
+}
+
+/// Densification and pruning (3DGS): clone or split where the view-averaged screen-space
+/// position gradient is large, prune transparent and oversized Gaussians, reset opacity.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DensifyConfig {
+    /// First step at which to densify, and the step after which it stops.
+    pub from: u32,
+    pub until: u32,
+    pub every: u32,
+    /// Threshold on the mean |dL/dmean2d| per pixel of the loss normalised by its total
+    /// weight (so it does not depend on the loss weights).
+    pub grad_threshold: f32,
+    /// Gaussians with max scale ≤ `percent_dense · extent` are cloned, larger ones split.
+    pub percent_dense: f32,
+    /// Scene extent in units of the object radius (DreamGaussian: 4 at radius 0.5).
+    pub extent_radii: f32,
+    pub min_opacity: f32,
+    /// Opacity reset interval in steps (0: never).
+    pub opacity_reset_every: u32,
+    /// After the first reset, prune Gaussians whose 3σ screen radius exceeds this fraction
+    /// of the image width, or whose world scale exceeds 0.1 · extent.
+    pub max_screen_fraction: f32,
+    /// Densification stops adding beyond this many Gaussians.
+    pub max_gaussians: u32,
+}
+
+/// The static stage (paper §3.1).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StaticConfig {
+    pub steps: u32,
+    pub num_points: u32,
+    /// Radius of the initial sphere; 0 estimates the object radius from the masks.
+    pub init_radius: f32,
+    pub sh_degree: u32,
+    /// Anchor views rendered per step besides the reference view (0 … all).
+    pub anchors_per_step: u32,
+    pub lambda_rgb: f32,
+    pub lambda_mask: f32,
+    pub rgb_loss: RgbLoss,
+    /// λ of D-SSIM in the `l1_dssim` loss.
+    pub lambda_dssim: f32,
+    pub lr: GaussianLr,
+    pub densify: DensifyConfig,
+    /// Checkpoint interval in steps (a checkpoint is also written at the end).
+    pub checkpoint_every: u32,
+}
+
+/// Everything a fit is configured by.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FitConfig {
+    pub seed: u64,
+    #[serde(rename = "static")]
+    pub static_stage: StaticConfig,
+}
+
+/// Named starting points for a configuration.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Preset {
+    /// The paper's step counts.
+    Paper,
+    /// Short, for demos and tests.
+    Quick,
+}
+
+impl Preset {
+    pub fn parse(s: &str) -> Option<Preset> {
+        match s {
+            "paper" => Some(Preset::Paper),
+            "quick" => Some(Preset::Quick),
+            _ => None,
+        }
+    }
+
+    pub fn config(self) -> FitConfig {
+        let paper = FitConfig {
+            seed: 0,
+            static_stage: StaticConfig {
+                steps: 1500,
+                num_points: 10_000,
+                init_radius: 0.0,
+                sh_degree: 0,
+                anchors_per_step: 2,
+                lambda_rgb: 2e4,
+                lambda_mask: 1e3,
+                rgb_loss: RgbLoss::L2,
+                lambda_dssim: 0.2,
+                lr: GaussianLr {
+                    position_init: 1e-3,
+                    position_final: 2e-5,
+                    position_delay_mult: 0.02,
+                    position_delay_steps: 0,
+                    feature: 0.01,
+                    opacity: 0.05,
+                    scaling: 0.005,
+                    rotation: 0.005,
+                },
+                densify: DensifyConfig {
+                    from: 100,
+                    until: 1000,
+                    every: 100,
+                    grad_threshold: 2e-3,
+                    percent_dense: 0.01,
+                    extent_radii: 8.0,
+                    min_opacity: 0.01,
+                    opacity_reset_every: 700,
+                    max_screen_fraction: 0.2,
+                    max_gaussians: 200_000,
+                },
+                checkpoint_every: 500,
+            },
+        };
+        match self {
+            Preset::Paper => paper,
+            Preset::Quick => {
+                let mut c = paper;
+                let s = &mut c.static_stage;
+                s.steps = 300;
+                s.num_points = 5_000;
+                s.densify.from = 50;
+                s.densify.until = 220;
+                s.densify.every = 50;
+                s.densify.opacity_reset_every = 0;
+                s.checkpoint_every = 100;
+                c
+            }
+        }
+    }
+}
+
+impl FitConfig {
+    /// `preset` with the keys of a TOML document laid over it. Unknown keys are refused.
+    pub fn from_toml(preset: Preset, text: &str, origin: &str) -> Result<FitConfig, FitError> {
+        let overrides: toml::Table =
+            text.parse()
+                .map_err(|e: toml::de::Error| FitError::Config {
+                    key: origin.to_string(),
+                    message: e.message().to_string(),
+                })?;
+        let mut merged = toml::Table::try_from(preset.config()).expect("config serialises");
+        merge(&mut merged, overrides);
+        let config: FitConfig =
+            toml::Value::Table(merged)
+                .try_into()
+                .map_err(|e: toml::de::Error| FitError::Config {
+                    key: origin.to_string(),
+                    message: e.message().to_string(),
+                })?;
+        config.validate()?;
+        Ok(config)
+    }
+
+    /// Refuses out-of-range values, naming the key.
+    pub fn validate(&self) -> Result<(), FitError> {
+        let s = &self.static_stage;
+        let bad = |key: &str, message: String| {
+            Err(FitError::Config {
+                key: format!("static.{key}"),
+                message,
+            })
+        };
+        if s.steps == 0 {
+            return bad("steps", "must be at least 1".into());
+        }
+        if s.num_points == 0 {
+            return bad("num_points", "must be at least 1".into());
+        }
+        if !(s.init_radius >= 0.0 && s.init_radius.is_finite()) {
+            return bad(
+                "init_radius",
+                format!("{} is not ≥ 0 (0 = estimate)", s.init_radius),
+            );
+        }
+        if s.sh_degree > skelgs_core::gaussians::MAX_SH_DEGREE {
+            return bad("sh_degree", format!("{} is above 3", s.sh_degree));
+        }
+        for (key, v) in [("lambda_rgb", s.lambda_rgb), ("lambda_mask", s.lambda_mask)] {
+            if !(v >= 0.0 && v.is_finite()) {
+                return bad(key, format!("{v} must be ≥ 0"));
+            }
+        }
+        if s.lambda_rgb + s.lambda_mask <= 0.0 {
+            return bad(
+                "lambda_rgb",
+                "lambda_rgb and lambda_mask are both 0: nothing to fit".into(),
+            );
+        }
+        if !(0.0..=1.0).contains(&s.lambda_dssim) {
+            return bad(
+                "lambda_dssim",
+                format!("{} is outside [0, 1]", s.lambda_dssim),
+            );
+        }
+        let lr = &s.lr;
+        for (key, v) in [
+            ("lr.position_init", lr.position_init),
+            ("lr.position_final", lr.position_final),
+            ("lr.feature", lr.feature),
+            ("lr.opacity", lr.opacity),
+            ("lr.scaling", lr.scaling),
+            ("lr.rotation", lr.rotation),
+        ] {
+            if !(v >= 0.0 && v.is_finite() && v < 1.0) {
+                return bad(key, format!("{v} is outside [0, 1)"));
+            }
+        }
+        if (lr.position_init > 0.0) != (lr.position_final > 0.0) {
+            return bad(
+                "lr.position_final",
+                "must be 0 exactly when lr.position_init is".into(),
+            );
+        }
+        if !(0.0..=1.0).contains(&lr.position_delay_mult) {
+            return bad(
+                "lr.position_delay_mult",
+                format!("{} is outside [0, 1]", lr.position_delay_mult),
+            );
+        }
+        let d = &s.densify;
+        if d.every == 0 {
+            return bad("densify.every", "must be at least 1".into());
+        }
+        for (key, v) in [
+            ("densify.grad_threshold", d.grad_threshold),
+            ("densify.percent_dense", d.percent_dense),
+            ("densify.extent_radii", d.extent_radii),
+            ("densify.max_screen_fraction", d.max_screen_fraction),
+        ] {
+            if !(v > 0.0 && v.is_finite()) {
+                return bad(key, format!("{v} must be positive"));
+            }
+        }
+        if !(0.0..1.0).contains(&d.min_opacity) {
+            return bad(
+                "densify.min_opacity",
+                format!("{} is outside [0, 1)", d.min_opacity),
+            );
+        }
+        if s.checkpoint_every == 0 {
+            return bad("checkpoint_every", "must be at least 1".into());
+        }
+        Ok(())
+    }
+}
+
+/// Lays `over` onto `base`, recursing into tables.
+fn merge(base: &mut toml::Table, over: toml::Table) {
+    for (k, v) in over {
+        match (base.get_mut(&k), v) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(o)) => merge(b, o),
+            (_, v) => {
+                base.insert(k, v);
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn presets_are_valid_and_overrides_apply() {
+        Preset::Paper.config().validate().unwrap();
+        Preset::Quick.config().validate().unwrap();
+        let c = FitConfig::from_toml(
+            Preset::Quick,
+            "seed = 4\n[static]\nsteps = 7\n[static.densify]\nfrom = 3\n",
+            "x.toml",
+        )
+        .unwrap();
+        assert_eq!(
+            (c.seed, c.static_stage.steps, c.static_stage.densify.from),
+            (4, 7, 3)
+        );
+        assert_eq!(
+            c.static_stage.num_points, 5_000,
+            "untouched keys keep the preset"
+        );
+    }
+
+    #[test]
+    fn unknown_keys_and_bad_values_are_named() {
+        let e = FitConfig::from_toml(Preset::Paper, "[static]\nstep = 7\n", "x.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("unknown field `step`"), "{e}");
+        let e = FitConfig::from_toml(Preset::Paper, "[static.lr]\nopacity = 2.0\n", "x.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("static.lr.opacity"), "{e}");
+        let e = FitConfig::from_toml(Preset::Paper, "[static]\nsteps = -3\n", "x.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("x.toml"), "{e}");
+        let e = FitConfig::from_toml(Preset::Paper, "[static]\nrgb_loss = \"l7\"\n", "x.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("l7"), "{e}");
+    }
+}

@@ -1,0 +1,30 @@
+//! Training for skelgs: parameter groups and Adam ([`optim`]), the trainable Gaussian
+//! cloud ([`model`]), adaptive density control ([`densify`]), configuration
+//! ([`config`]), the stages (the static one in [`stage_static`]), checkpoints and the
+//! asset folder ([`asset`]), and evaluation ([`eval`]).
+
+pub mod config;
+pub mod densify;
+pub mod model;
+pub mod optim;
+
+use std::path::PathBuf;
+
+/// Errors of a fit, each naming what is wrong.
+#[derive(Debug, thiserror::Error)]
+pub enum FitError {
+    #[error(transparent)]
+    Core(#[from] skelgs_core::CoreError),
+    #[error("config {key}: {message}")]
+    Config { key: String, message: String },
+    #[error("{path}: {message}")]
+    Asset { path: PathBuf, message: String },
+    #[error("{dir} is not a valid dataset:\n{report}")]
+    InvalidDataset { dir: PathBuf, report: String },
+    #[error("step {step}: {what} is not finite; stopped. {checkpoint}")]
+    NonFinite {
+        step: u32,
+        what: String,
+        checkpoint: String,
+    },
+}
