@@ -39,8 +39,9 @@ pub struct DensifyConfig {
     pub from: u32,
     pub until: u32,
     pub every: u32,
-    /// Threshold on the mean |dL/dmean2d| per pixel of the loss normalised by its total
-    /// weight (so it does not depend on the loss weights).
+    /// Threshold on the view-averaged |dL/dmean2d| in 3DGS's NDC units (pixel gradient ×
+    /// width / 2), of the loss divided by its total weight, so that it depends neither on
+    /// the image size nor on the loss weights.
     pub grad_threshold: f32,
     /// Gaussians with max scale ≤ `percent_dense · extent` are cloned, larger ones split.
     pub percent_dense: f32,
@@ -132,7 +133,7 @@ impl Preset {
                     from: 100,
                     until: 1000,
                     every: 100,
-                    grad_threshold: 2e-3,
+                    grad_threshold: 1e-4,
                     percent_dense: 0.01,
                     extent_radii: 8.0,
                     min_opacity: 0.01,

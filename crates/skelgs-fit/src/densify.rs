@@ -13,7 +13,8 @@ use crate::model::GaussianModel;
 /// Per-Gaussian statistics gathered between densification steps.
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct DensifyStats {
-    /// Σ over views where visible of |dL/dmean2d| (pixels, normalised loss).
+    /// Σ over views where visible of |dL/dmean2d| in 3DGS's NDC units (the pixel-space
+    /// gradient times half the image width), of the loss normalised by its weights.
     pub grad_accum: Vec<f32>,
     /// Number of views in which each Gaussian was visible.
     pub visible: Vec<f32>,
@@ -50,7 +51,7 @@ impl DensifyStats {
                 continue;
             }
             let (gx, gy) = (screen_grads[9 * i], screen_grads[9 * i + 1]);
-            self.grad_accum[i] += scale * (gx * gx + gy * gy).sqrt();
+            self.grad_accum[i] += scale * 0.5 * width as f32 * (gx * gx + gy * gy).sqrt();
             self.visible[i] += 1.0;
             self.max_radius[i] = self.max_radius[i].max(r as f32 / width as f32);
         }
@@ -85,6 +86,22 @@ pub fn densify_and_prune(
                 split.push(i);
             }
         }
+    }
+    if tracing::enabled!(tracing::Level::DEBUG) {
+        let mut avg: Vec<f32> = (0..n)
+            .filter(|&i| stats.visible[i] > 0.0)
+            .map(|i| stats.grad_accum[i] / stats.visible[i])
+            .collect();
+        avg.sort_by(f32::total_cmp);
+        let q = |f: f32| {
+            avg.get(((avg.len() as f32 - 1.0) * f) as usize)
+                .copied()
+                .unwrap_or(0.0)
+        };
+        tracing::debug!(
+            "densify: mean |dL/dmean2d| quantiles 50% {:.2e} 90% {:.2e} 99% {:.2e}; threshold {:.2e}",
+            q(0.5), q(0.9), q(0.99), cfg.grad_threshold
+        );
     }
     // Each clone adds one, each split adds one net (two children replace the parent).
     let room = (cfg.max_gaussians as usize).saturating_sub(n);

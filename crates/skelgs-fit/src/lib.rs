@@ -3,10 +3,13 @@
 //! ([`config`]), the stages (the static one in [`stage_static`]), checkpoints and the
 //! asset folder ([`asset`]), and evaluation ([`eval`]).
 
+pub mod asset;
 pub mod config;
 pub mod densify;
+pub mod eval;
 pub mod model;
 pub mod optim;
+pub mod stage_static;
 
 use std::path::PathBuf;
 

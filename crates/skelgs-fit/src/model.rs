@@ -55,8 +55,8 @@ impl GaussianModel {
         let scales = nearest_neighbour_scales(&points);
         for (p, s) in points.iter().zip(scales) {
             let mut sh = vec![0.0; 3 * k];
-            for c in 0..3 {
-                sh[c] = rgb_to_sh0(rng.random::<f32>());
+            for c in sh.iter_mut().take(3) {
+                *c = rgb_to_sh0(rng.random::<f32>());
             }
             g.push(
                 *p,
@@ -195,8 +195,8 @@ impl GaussianModel {
         add(&mut self.opacity_logits.grad, &grads.opacity_logits);
         for i in 0..self.len() {
             let row = &grads.sh[3 * k * i..3 * k * (i + 1)];
-            for c in 0..3 {
-                self.sh_dc.grad[3 * i + c] += row[c];
+            for (d, g) in self.sh_dc.grad[3 * i..3 * i + 3].iter_mut().zip(row) {
+                *d += g;
             }
             if let Some(rest) = &mut self.sh_rest {
                 for (j, v) in row[3..].iter().enumerate() {

@@ -94,7 +94,7 @@ pub struct ParamGroup {
 impl ParamGroup {
     pub fn new(name: &str, row: usize, values: Vec<f32>, schedule: Schedule) -> ParamGroup {
         assert!(
-            row > 0 && values.len() % row == 0,
+            row > 0 && values.len().is_multiple_of(row),
             "{name}: values are not whole rows"
         );
         let n = values.len();
@@ -159,7 +159,11 @@ impl ParamGroup {
 
     /// Appends rows with zero gradient and zero moments (a new parameter's fresh state).
     pub fn append_rows(&mut self, values: &[f32]) {
-        assert_eq!(values.len() % self.row, 0, "{}: partial row", self.name);
+        assert!(
+            values.len().is_multiple_of(self.row),
+            "{}: partial row",
+            self.name
+        );
         self.values.extend_from_slice(values);
         let n = self.values.len();
         for buf in [&mut self.grad, &mut self.m, &mut self.v] {

@@ -2,6 +2,8 @@
 
 mod bench;
 mod dataset_cmd;
+mod eval_cmd;
+mod fit_cmd;
 mod render;
 mod scene_args;
 mod synth_cmd;
@@ -21,6 +23,10 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// Fit an asset to a dataset (the static stage: a canonical 3D Gaussian model).
+    Fit(fit_cmd::FitArgs),
+    /// Score an asset on a dataset's eval views: PSNR, SSIM, mask IoU.
+    Eval(eval_cmd::EvalArgs),
     /// Render Gaussians (a 3DGS PLY or a generated scene) to a PNG, optionally with gradients.
     Render(render::RenderArgs),
     /// Render a procedural rigged subject (worm, quadruped, biped) into a dataset with its
@@ -45,6 +51,8 @@ fn main() {
         .init();
     let cli = Cli::parse();
     let result = match cli.command {
+        Command::Fit(args) => fit_cmd::run(&args),
+        Command::Eval(args) => eval_cmd::run(&args),
         Command::Render(args) => render::run(&args),
         Command::Synth(args) => synth_cmd::run(&args),
         Command::Dataset(cmd) => dataset_cmd::run(&cmd),

@@ -1,0 +1,132 @@
+//! The asset folder (DESIGN.md "Assets"): `asset.json`, `canonical.ply`, and the stage
+//! checkpoints. This is the static part; later stages add the rig and the field.
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+use skelgs_core::{io, ply, Gaussians};
+
+use crate::config::FitConfig;
+use crate::FitError;
+
+/// The `format` string of `asset.json`.
+pub const ASSET_FORMAT: &str = "skelgs-asset/1";
+pub const MANIFEST: &str = "asset.json";
+pub const CANONICAL: &str = "canonical.ply";
+
+/// Which dataset an asset was fitted to.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct DatasetRef {
+    pub path: String,
+    pub name: String,
+}
+
+/// One line of a loss history.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct HistoryEntry {
+    pub step: u32,
+    pub loss: f64,
+    /// PSNR of the reference view at this step (dB).
+    pub psnr: f64,
+    pub gaussians: usize,
+}
+
+/// What a stage's run measured.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct StageStatistics {
+    pub steps: u32,
+    pub seconds: f64,
+    pub gaussians: usize,
+    pub final_loss: f64,
+    pub final_psnr_reference: f64,
+    /// Radius of the initial sphere (world units).
+    pub init_radius: f32,
+    pub cloned: usize,
+    pub split: usize,
+    pub pruned: usize,
+}
+
+/// One entry per stage that has run.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PerStage<T> {
+    #[serde(
+        rename = "static",
+        default = "none",
+        skip_serializing_if = "Option::is_none"
+    )]
+    pub static_stage: Option<T>,
+}
+
+fn none<T>() -> Option<T> {
+    None
+}
+
+/// `asset.json`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct AssetManifest {
+    pub format: String,
+    pub dataset: DatasetRef,
+    pub frames: usize,
+    pub fps: f32,
+    /// The dataset frame the canonical model was fitted to.
+    pub canonical_frame: usize,
+    /// The stages that have completed, in order.
+    pub stages: Vec<String>,
+    pub canonical: String,
+    pub config: FitConfig,
+    pub statistics: PerStage<StageStatistics>,
+    pub loss_history: PerStage<Vec<HistoryEntry>>,
+}
+
+/// An asset read back: its manifest and canonical Gaussians.
+#[derive(Clone, Debug)]
+pub struct Asset {
+    pub dir: PathBuf,
+    pub manifest: AssetManifest,
+    pub canonical: Gaussians,
+}
+
+impl AssetManifest {
+    pub fn save(&self, dir: &Path) -> Result<(), FitError> {
+        let text = serde_json::to_string_pretty(self).expect("serialisable");
+        io::write_atomic(&dir.join(MANIFEST), text.as_bytes())?;
+        Ok(())
+    }
+}
+
+impl Asset {
+    /// Reads `asset.json` and the canonical PLY, checking the format version.
+    pub fn load(dir: &Path) -> Result<Asset, FitError> {
+        let path = dir.join(MANIFEST);
+        let err = |message: String| FitError::Asset {
+            path: path.clone(),
+            message,
+        };
+        if !dir.is_dir() {
+            return Err(FitError::Asset {
+                path: dir.to_path_buf(),
+                message: "is not an asset folder".into(),
+            });
+        }
+        let bytes = std::fs::read(&path).map_err(|e| err(format!("unreadable: {e}")))?;
+        let value: serde_json::Value =
+            serde_json::from_slice(&bytes).map_err(|e| err(format!("invalid JSON: {e}")))?;
+        match value.get("format").and_then(|f| f.as_str()) {
+            Some(ASSET_FORMAT) => {}
+            Some(other) => {
+                return Err(err(format!(
+                    "format is \"{other}\", expected \"{ASSET_FORMAT}\""
+                )))
+            }
+            None => return Err(err("no \"format\": not a skelgs asset".into())),
+        }
+        let manifest: AssetManifest =
+            serde_json::from_value(value).map_err(|e| err(e.to_string()))?;
+        let canonical = ply::read_ply(&dir.join(&manifest.canonical))?;
+        Ok(Asset {
+            dir: dir.to_path_buf(),
+            manifest,
+            canonical,
+        })
+    }
+}

@@ -1,0 +1,110 @@
+//! Novel-view evaluation: PSNR, SSIM and mask IoU on the dataset's eval views (never
+//! trained on), composited on the dataset background, for the frames an asset covers.
+
+use serde::{Deserialize, Serialize};
+use skelgs_core::dataset::Dataset;
+use skelgs_core::{Gaussians, Role};
+use skelgs_render::loss::{mask_iou, mse, psnr, ssim};
+use skelgs_render::Rasterizer;
+
+use crate::FitError;
+
+/// Scores of one view at one frame.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct FrameScore {
+    pub frame: usize,
+    pub psnr: f64,
+    pub ssim: f64,
+    pub mask_iou: f64,
+}
+
+/// Scores of one eval view over the frames.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ViewScores {
+    pub view: String,
+    pub psnr: f64,
+    pub ssim: f64,
+    pub mask_iou: f64,
+    pub frames: Vec<FrameScore>,
+}
+
+/// The report of `skelgs eval`: means over eval views and frames, then the details.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EvalReport {
+    pub psnr: f64,
+    pub ssim: f64,
+    pub mask_iou: f64,
+    pub frames: Vec<usize>,
+    pub views: Vec<ViewScores>,
+}
+
+/// Scores one rendered image against its target.
+pub fn score(
+    rendered_rgb: &[f32],
+    rendered_alpha: &[f32],
+    target: &skelgs_core::dataset::Target,
+) -> (f64, f64, f64) {
+    let (w, h) = (target.width as usize, target.height as usize);
+    (
+        psnr(mse(rendered_rgb, &target.rgb, 0.0, None)),
+        ssim(rendered_rgb, &target.rgb, w, h, 3, None),
+        mask_iou(rendered_alpha, &target.alpha),
+    )
+}
+
+/// Evaluates `gaussians_at(frame)` on every eval view of `dataset` at `frames`.
+pub fn evaluate(
+    dataset: &Dataset,
+    frames: &[usize],
+    mut gaussians_at: impl FnMut(usize) -> Gaussians,
+) -> Result<EvalReport, FitError> {
+    let eval_views = dataset.info.views_with_role(Role::Eval);
+    if eval_views.is_empty() {
+        return Err(FitError::Asset {
+            path: dataset.dir.clone(),
+            message: "the dataset has no eval views to evaluate on".into(),
+        });
+    }
+    let mut raster = Rasterizer::new();
+    let mut views: Vec<ViewScores> = eval_views
+        .iter()
+        .map(|&v| ViewScores {
+            view: dataset.info.views[v].name.clone(),
+            psnr: 0.0,
+            ssim: 0.0,
+            mask_iou: 0.0,
+            frames: Vec::new(),
+        })
+        .collect();
+    for &frame in frames {
+        let g = gaussians_at(frame);
+        for (scores, &v) in views.iter_mut().zip(&eval_views) {
+            let target = dataset.load(v, frame)?;
+            let out = raster.forward(&g, &dataset.info.views[v].camera, dataset.info.background);
+            let (p, s, iou) = score(&out.image, &out.alpha, &target);
+            scores.frames.push(FrameScore {
+                frame,
+                psnr: p,
+                ssim: s,
+                mask_iou: iou,
+            });
+        }
+    }
+    let mean = |xs: &mut dyn Iterator<Item = f64>| {
+        let v: Vec<f64> = xs.collect();
+        v.iter().sum::<f64>() / v.len().max(1) as f64
+    };
+    for s in &mut views {
+        s.psnr = mean(&mut s.frames.iter().map(|f| f.psnr));
+        s.ssim = mean(&mut s.frames.iter().map(|f| f.ssim));
+        s.mask_iou = mean(&mut s.frames.iter().map(|f| f.mask_iou));
+    }
+    let all = || views.iter().flat_map(|v| v.frames.iter());
+    Ok(EvalReport {
+        psnr: mean(&mut all().map(|f| f.psnr)),
+        ssim: mean(&mut all().map(|f| f.ssim)),
+        mask_iou: mean(&mut all().map(|f| f.mask_iou)),
+        frames: frames.to_vec(),
+        views,
+    })
+}

@@ -1,0 +1,166 @@
+//! `skelgs fit`: fit an asset to a dataset, stage by stage.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use indicatif::{ProgressBar, ProgressStyle};
+use skelgs_core::dataset::{self, Dataset};
+use skelgs_fit::asset::{self, AssetManifest, DatasetRef, PerStage};
+use skelgs_fit::config::{FitConfig, Preset};
+use skelgs_fit::stage_static;
+
+#[derive(Args, Debug)]
+pub struct FitArgs {
+    /// The dataset folder.
+    pub dataset: PathBuf,
+    /// The asset folder to write.
+    #[arg(long, value_name = "ASSET")]
+    pub out: PathBuf,
+    /// Stages to run, comma-separated (the later stages come with their issues).
+    #[arg(long, value_delimiter = ',', default_value = "static",
+          value_parser = clap::builder::PossibleValuesParser::new(["static"]))]
+    pub stages: Vec<String>,
+    /// The frame of the canonical model (default: the middle frame).
+    #[arg(long, value_name = "K")]
+    pub frame: Option<usize>,
+    /// Starting configuration: `paper` (the paper's step counts) or `quick` (demos, tests).
+    #[arg(long, default_value = "paper", value_parser = clap::builder::PossibleValuesParser::new(["paper", "quick"]))]
+    pub preset: String,
+    /// A TOML file whose keys override the preset (unknown keys are refused).
+    #[arg(long, value_name = "FILE.toml")]
+    pub config: Option<PathBuf>,
+    /// Override the configuration's seed.
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Continue from the asset's last checkpoint (same configuration required).
+    #[arg(long)]
+    pub resume: bool,
+}
+
+/// The configuration the arguments describe.
+fn config(args: &FitArgs) -> Result<FitConfig> {
+    let preset = Preset::parse(&args.preset).expect("clap checked the preset");
+    let mut config = match &args.config {
+        Some(path) => {
+            let text = std::fs::read_to_string(path)
+                .with_context(|| format!("reading {}", path.display()))?;
+            FitConfig::from_toml(preset, &text, &path.display().to_string())?
+        }
+        None => preset.config(),
+    };
+    if let Some(seed) = args.seed {
+        config.seed = seed;
+    }
+    Ok(config)
+}
+
+/// An existing output folder is reused only when it is empty or an asset.
+fn prepare_out(dir: &Path) -> Result<()> {
+    if dir.exists() {
+        let empty = std::fs::read_dir(dir)
+            .with_context(|| format!("reading {}", dir.display()))?
+            .next()
+            .is_none();
+        let is_asset =
+            dir.join(asset::MANIFEST).is_file() || dir.join(stage_static::CHECKPOINT).is_file();
+        if !empty && !is_asset {
+            bail!(
+                "{}: refusing to write an asset into a folder that is neither empty nor an asset",
+                dir.display()
+            );
+        }
+    }
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    Ok(())
+}
+
+pub fn run(args: &FitArgs) -> Result<()> {
+    let report = dataset::check(&args.dataset);
+    if !report.is_valid() {
+        let lines: Vec<String> = report.problems.iter().map(|p| p.to_string()).collect();
+        bail!(
+            "{} is not a valid dataset (see `skelgs dataset check`):\n{}",
+            args.dataset.display(),
+            lines.join("\n")
+        );
+    }
+    let ds = Dataset::open(&args.dataset)?;
+    let frame = args.frame.unwrap_or(ds.info.frames / 2);
+    if frame >= ds.info.frames {
+        bail!(
+            "--frame {frame} is out of range: {} has frames 0..{}",
+            args.dataset.display(),
+            ds.info.frames - 1
+        );
+    }
+    let config = config(args)?;
+    prepare_out(&args.out)?;
+
+    let views = stage_static::training_views(&ds, frame)?;
+    let steps = config.static_stage.steps;
+    let bar = ProgressBar::new(steps as u64).with_style(
+        ProgressStyle::with_template("static [{bar:25}] {pos}/{len} {msg} {elapsed} (eta {eta})")
+            .expect("valid template")
+            .progress_chars("=> "),
+    );
+    tracing::info!(
+        "static stage: frame {frame}, {} training views, {} steps, preset {}",
+        views.len(),
+        steps,
+        args.preset
+    );
+    let result = stage_static::run(
+        &views,
+        ds.info.background,
+        frame,
+        &config,
+        &args.out,
+        args.resume,
+        &mut |r| {
+            bar.set_position(r.step as u64);
+            if r.step % 10 == 0 || r.step == r.steps {
+                bar.set_message(format!(
+                    "loss {:.3} psnr {:.2} dB {} Gaussians",
+                    r.loss, r.psnr_reference, r.gaussians
+                ));
+            }
+        },
+    )?;
+    bar.finish_and_clear();
+
+    stage_static::write_canonical(&result.model, &args.out.join(asset::CANONICAL))?;
+    let manifest = AssetManifest {
+        format: asset::ASSET_FORMAT.into(),
+        dataset: DatasetRef {
+            path: args.dataset.display().to_string(),
+            name: ds.info.name.clone(),
+        },
+        frames: ds.info.frames,
+        fps: ds.info.fps,
+        canonical_frame: frame,
+        stages: vec!["static".into()],
+        canonical: asset::CANONICAL.into(),
+        config,
+        statistics: PerStage {
+            static_stage: Some(result.statistics.clone()),
+        },
+        loss_history: PerStage {
+            static_stage: Some(result.history),
+        },
+    };
+    manifest.save(&args.out)?;
+    let s = &result.statistics;
+    println!(
+        "wrote {}: {} Gaussians (cloned {}, split {}, pruned {}), reference-view PSNR {:.2} dB, {} steps in {:.1} s",
+        args.out.display(),
+        s.gaussians,
+        s.cloned,
+        s.split,
+        s.pruned,
+        s.final_psnr_reference,
+        s.steps,
+        s.seconds
+    );
+    Ok(())
+}
