@@ -24,6 +24,11 @@ pub enum FitError {
     Asset { path: PathBuf, message: String },
     #[error("{dir} is not a valid dataset:\n{report}")]
     InvalidDataset { dir: PathBuf, report: String },
+    #[error("stopped after step {step}; {}", match checkpoint {
+        Some(s) => format!("--resume continues from the checkpoint of step {s}"),
+        None => "no checkpoint was written yet".to_string(),
+    })]
+    Interrupted { step: u32, checkpoint: Option<u32> },
     #[error("step {step}: {what} is not finite; stopped. {checkpoint}")]
     NonFinite {
         step: u32,

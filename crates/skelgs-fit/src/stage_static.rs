@@ -2,6 +2,7 @@
 //! view and anchor views, with densification, checkpoints and exact resume.
 
 use std::collections::HashMap;
+use std::ops::ControlFlow;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -190,7 +191,9 @@ fn view_loss(
     )
 }
 
-/// Runs (or resumes) the static stage, checkpointing into `asset_dir`.
+/// Runs (or resumes) the static stage, checkpointing into `asset_dir`. `progress` sees
+/// every step; returning `ControlFlow::Break` stops the run (the last checkpoint stays
+/// valid for `--resume`).
 pub fn run(
     views: &[TrainView],
     background: Vec3,
@@ -198,7 +201,7 @@ pub fn run(
     config: &FitConfig,
     asset_dir: &Path,
     resume: bool,
-    progress: &mut dyn FnMut(&StepReport),
+    progress: &mut dyn FnMut(&StepReport) -> ControlFlow<()>,
 ) -> Result<StaticResult, FitError> {
     let cfg = &config.static_stage;
     let checkpoint_path = asset_dir.join(CHECKPOINT);
@@ -365,17 +368,23 @@ pub fn run(
         };
         state.history.push(entry);
         state.step = done;
-        progress(&StepReport {
+        if done % cfg.checkpoint_every == 0 || done == cfg.steps {
+            state.seconds = seconds_before + start.elapsed().as_secs_f64();
+            save_checkpoint(&checkpoint_path, &state, config, frame)?;
+            last_good = Some(done);
+        }
+        let report = StepReport {
             step: done,
             steps: cfg.steps,
             loss,
             psnr_reference: entry.psnr,
             gaussians: entry.gaussians,
-        });
-        if done % cfg.checkpoint_every == 0 || done == cfg.steps {
-            state.seconds = seconds_before + start.elapsed().as_secs_f64();
-            save_checkpoint(&checkpoint_path, &state, config, frame)?;
-            last_good = Some(done);
+        };
+        if progress(&report).is_break() {
+            return Err(FitError::Interrupted {
+                step: done,
+                checkpoint: last_good,
+            });
         }
     }
     state.seconds = seconds_before + start.elapsed().as_secs_f64();

@@ -4,10 +4,14 @@ use std::path::PathBuf;
 
 use anyhow::{bail, Result};
 use clap::Args;
+use skelgs_core::canvas::{Canvas, GLYPH};
 use skelgs_core::dataset::Dataset;
+use skelgs_core::image_io::to_u8;
 use skelgs_core::io;
+use skelgs_core::Role;
 use skelgs_fit::asset::Asset;
-use skelgs_fit::eval::evaluate;
+use skelgs_fit::eval::{evaluate, EvalReport};
+use skelgs_render::Rasterizer;
 
 #[derive(Args, Debug)]
 pub struct EvalArgs {
@@ -18,6 +22,10 @@ pub struct EvalArgs {
     /// Also write the report as JSON.
     #[arg(long, value_name = "OUT.json")]
     pub json: Option<PathBuf>,
+    /// Also write a picture: per eval view, the ground truth, the render and their
+    /// difference (×4).
+    #[arg(long, value_name = "SHEET.png")]
+    pub sheet: Option<PathBuf>,
 }
 
 pub fn run(args: &EvalArgs) -> Result<()> {
@@ -49,5 +57,82 @@ pub fn run(args: &EvalArgs) -> Result<()> {
     if let Some(path) = &args.json {
         io::write_atomic(path, serde_json::to_string_pretty(&report)?.as_bytes())?;
     }
+    if let Some(path) = &args.sheet {
+        comparison_sheet(&ds, &asset.canonical, frame, &report, path)?;
+        println!("wrote {}", path.display());
+    }
+    Ok(())
+}
+
+/// Ground truth | render | 4 × |difference| for every eval view at `frame`.
+fn comparison_sheet(
+    ds: &Dataset,
+    g: &skelgs_core::Gaussians,
+    frame: usize,
+    report: &EvalReport,
+    path: &std::path::Path,
+) -> Result<()> {
+    let eval = ds.info.views_with_role(Role::Eval);
+    let cams: Vec<_> = eval
+        .iter()
+        .map(|&v| ds.info.views[v].camera.clone())
+        .collect();
+    let tw = cams.iter().map(|c| c.width).max().unwrap_or(0);
+    let th = cams.iter().map(|c| c.height).max().unwrap_or(0);
+    let (pad, line) = (6u32, GLYPH * 2);
+    let label_w = 12 * GLYPH * 2;
+    let width = label_w + 3 * (tw + pad) + pad;
+    let height = line + 2 * pad + eval.len() as u32 * (th + line + 2 * pad) + pad;
+    let mut sheet = Canvas::new(width, height, [214, 214, 214]);
+    for (c, title) in ["ground truth", "render", "|diff| x4"].iter().enumerate() {
+        sheet.text(
+            (label_w + c as u32 * (tw + pad)) as i64,
+            pad as i64,
+            title,
+            2,
+            [30, 30, 30],
+        );
+    }
+    let mut raster = Rasterizer::new();
+    for (row, (&v, cam)) in eval.iter().zip(&cams).enumerate() {
+        let target = ds.load(v, frame)?;
+        let out = raster.forward(g, cam, ds.info.background);
+        let to8 = |x: &[f32]| x.iter().map(|&v| to_u8(v)).collect::<Vec<u8>>();
+        let diff: Vec<f32> = out
+            .image
+            .iter()
+            .zip(&target.rgb)
+            .map(|(a, b)| 4.0 * (a - b).abs())
+            .collect();
+        let y = (line + 2 * pad + row as u32 * (th + line + 2 * pad)) as i64;
+        for (c, img) in [to8(&target.rgb), to8(&out.image), to8(&diff)]
+            .iter()
+            .enumerate()
+        {
+            sheet.blit(
+                (label_w + c as u32 * (tw + pad)) as i64,
+                y,
+                cam.width,
+                cam.height,
+                img,
+            );
+        }
+        let scores = &report.views[row];
+        sheet.text(
+            pad as i64,
+            y + th as i64 / 2 - line as i64,
+            &scores.view,
+            2,
+            [30, 30, 30],
+        );
+        sheet.text(
+            pad as i64,
+            y + th as i64 / 2 + 4,
+            &format!("{:.2} dB", scores.psnr),
+            2,
+            [90, 90, 90],
+        );
+    }
+    sheet.save_png(path)?;
     Ok(())
 }

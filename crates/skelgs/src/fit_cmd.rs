@@ -125,6 +125,7 @@ pub fn run(args: &FitArgs) -> Result<()> {
                     r.loss, r.psnr_reference, r.gaussians
                 ));
             }
+            std::ops::ControlFlow::Continue(())
         },
     )?;
     bar.finish_and_clear();

@@ -7,6 +7,7 @@ mod fit_cmd;
 mod render;
 mod scene_args;
 mod synth_cmd;
+mod video;
 
 use clap::{Parser, Subcommand};
 
@@ -27,7 +28,8 @@ enum Command {
     Fit(fit_cmd::FitArgs),
     /// Score an asset on a dataset's eval views: PSNR, SSIM, mask IoU.
     Eval(eval_cmd::EvalArgs),
-    /// Render Gaussians (a 3DGS PLY or a generated scene) to a PNG, optionally with gradients.
+    /// Render an asset, a 3DGS PLY or a generated scene: a PNG (optionally with gradients)
+    /// or a turntable GIF/MP4.
     Render(render::RenderArgs),
     /// Render a procedural rigged subject (worm, quadruped, biped) into a dataset with its
     /// ground-truth skeleton and motion.

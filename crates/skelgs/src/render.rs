@@ -1,5 +1,6 @@
-//! `skelgs render`: one image of a Gaussian scene, and optionally the gradients of a
-//! weighted sum of it (the check that the fixtures and research extensions need).
+//! `skelgs render`: one image of a Gaussian scene (an asset, a PLY or a generated one),
+//! a turntable as GIF or MP4, and optionally the gradients of a weighted sum of the
+//! image (the check that the fixtures and research extensions need).
 
 use std::path::PathBuf;
 
@@ -19,9 +20,16 @@ pub struct RenderArgs {
     /// Background colour `R,G,B` in [0, 1].
     #[arg(long, value_name = "R,G,B", default_value = "1,1,1", value_parser = parse_triple)]
     pub background: Vec3,
-    /// Output PNG.
-    #[arg(long, value_name = "OUT.png")]
+    /// Output: a PNG, or with `--turntable` a `.gif` or `.mp4` (MP4 needs ffmpeg).
+    #[arg(long, value_name = "OUT.png|gif|mp4")]
     pub out: PathBuf,
+    /// Render N views turning once around the object (starting at the orbit azimuth).
+    #[arg(long, value_name = "N", value_parser = clap::value_parser!(u32).range(1..=3600),
+          conflicts_with_all = ["loss_weights", "camera"])]
+    pub turntable: Option<u32>,
+    /// Frames per second of the turntable.
+    #[arg(long, default_value_t = 24, value_parser = clap::value_parser!(u32).range(1..=120))]
+    pub fps: u32,
     /// Write RGBA (alpha = 1 − transmittance) instead of RGB.
     #[arg(long)]
     pub rgba: bool,
@@ -37,6 +45,9 @@ pub struct RenderArgs {
 
 pub fn run(args: &RenderArgs) -> Result<()> {
     let g = args.scene.gaussians()?;
+    if let Some(n) = args.turntable {
+        return turntable(args, &g, n);
+    }
     let cam = args.scene.camera.camera(0.0)?;
     let (w, h) = (cam.width as usize, cam.height as usize);
     let mut r = Rasterizer::new();
@@ -77,5 +88,32 @@ pub fn run(args: &RenderArgs) -> Result<()> {
         )?;
         tracing::info!("wrote gradients to {}", out.display());
     }
+    Ok(())
+}
+
+/// Renders `n` views around the object and encodes them as a GIF or, with ffmpeg, an MP4.
+fn turntable(args: &RenderArgs, g: &skelgs_core::Gaussians, n: u32) -> Result<()> {
+    let ext = args
+        .out
+        .extension()
+        .and_then(|e| e.to_str())
+        .map(str::to_ascii_lowercase);
+    let mut r = Rasterizer::new();
+    let mut frames = Vec::with_capacity(n as usize);
+    for k in 0..n {
+        let cam = args.scene.camera.camera(360.0 * k as f32 / n as f32)?;
+        r.forward(g, &cam, args.background);
+        let rgb: Vec<u8> = r.frame.image.iter().map(|&v| image_io::to_u8(v)).collect();
+        frames.push((cam.width, cam.height, rgb));
+    }
+    match ext.as_deref() {
+        Some("gif") => crate::video::write_gif(&args.out, &frames, args.fps)?,
+        Some("mp4") => crate::video::write_mp4(&args.out, &frames, args.fps)?,
+        _ => anyhow::bail!(
+            "--turntable writes .gif or .mp4, not {}",
+            args.out.display()
+        ),
+    }
+    tracing::info!("wrote a {n}-view turntable to {}", args.out.display());
     Ok(())
 }

@@ -29,6 +29,9 @@ impl SceneArgs {
 #[derive(Args, Debug, Clone)]
 #[group(required = true, multiple = false)]
 pub struct SceneSource {
+    /// An asset folder written by `skelgs fit` (its canonical model).
+    #[arg(value_name = "ASSET")]
+    pub asset: Option<PathBuf>,
     /// A standard 3DGS PLY file.
     #[arg(long, value_name = "FILE")]
     pub ply: Option<PathBuf>,
@@ -50,10 +53,13 @@ pub struct RandomOptions {
 
 impl SceneSource {
     pub fn load(&self, options: &RandomOptions) -> Result<Gaussians> {
+        if let Some(dir) = &self.asset {
+            return Ok(skelgs_fit::asset::Asset::load(dir)?.canonical);
+        }
         match (&self.ply, self.random) {
             (Some(path), _) => Ok(ply::read_ply(path)?),
             (None, Some(n)) => Ok(scene::random_ball(n, options.sh_degree, options.seed)),
-            (None, None) => bail!("give --ply FILE or --random N"),
+            (None, None) => bail!("give an ASSET folder, --ply FILE or --random N"),
         }
     }
 }

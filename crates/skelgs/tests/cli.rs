@@ -43,6 +43,8 @@ fn help_for_every_command() {
         vec!["bench", "--help"],
         vec!["bench", "render", "--help"],
         vec!["synth", "--help"],
+        vec!["fit", "--help"],
+        vec!["eval", "--help"],
         vec!["dataset", "--help"],
         vec!["dataset", "check", "--help"],
         vec!["dataset", "show", "--help"],
@@ -284,4 +286,164 @@ fn shared_datasets_pass_the_check() {
             "{out}"
         );
     }
+}
+
+#[test]
+fn fit_then_eval_then_render_an_asset() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("worm");
+    run_ok(
+        skelgs()
+            .args(["synth", "worm", "--frames", "3", "--size", "48", "--out"])
+            .arg(&data),
+    );
+    let config = tmp.path().join("short.toml");
+    std::fs::write(
+        &config,
+        "seed = 3\n[static]\nsteps = 40\nnum_points = 600\ncheckpoint_every = 20\n",
+    )
+    .unwrap();
+    let asset = tmp.path().join("asset");
+    let out = run_ok(
+        skelgs()
+            .arg("fit")
+            .arg(&data)
+            .args(["--preset", "quick", "--config"])
+            .arg(&config)
+            .arg("--out")
+            .arg(&asset),
+    );
+    assert!(out.contains("40 steps"), "{out}");
+    let manifest: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(asset.join("asset.json")).unwrap()).unwrap();
+    assert_eq!(manifest["format"], "skelgs-asset/1");
+    assert_eq!(manifest["canonical_frame"], 1, "the middle of 3 frames");
+    assert_eq!(manifest["config"]["seed"], 3);
+    assert_eq!(
+        manifest["loss_history"]["static"].as_array().unwrap().len(),
+        40
+    );
+    let ply = std::fs::read(asset.join("canonical.ply")).unwrap();
+    assert!(ply.starts_with(b"ply\n"));
+
+    // Resuming a finished fit changes nothing.
+    run_ok(
+        skelgs()
+            .arg("fit")
+            .arg(&data)
+            .args(["--preset", "quick", "--resume", "--config"])
+            .arg(&config)
+            .arg("--out")
+            .arg(&asset),
+    );
+    assert_eq!(std::fs::read(asset.join("canonical.ply")).unwrap(), ply);
+
+    let json = tmp.path().join("eval.json");
+    let sheet = tmp.path().join("eval.png");
+    let out = run_ok(
+        skelgs()
+            .arg("eval")
+            .arg(&asset)
+            .arg(&data)
+            .arg("--json")
+            .arg(&json)
+            .arg("--sheet")
+            .arg(&sheet),
+    );
+    assert!(out.contains("eval_3") && out.contains("mean"), "{out}");
+    let report: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    for key in ["psnr", "ssim", "mask_iou"] {
+        assert!(report[key].as_f64().unwrap().is_finite(), "{key}");
+    }
+    assert_eq!(report["frames"], serde_json::json!([1]));
+    assert_eq!(report["views"].as_array().unwrap().len(), 4);
+    assert!(image::open(&sheet).is_ok());
+
+    let gif = tmp.path().join("spin.gif");
+    run_ok(
+        skelgs()
+            .arg("render")
+            .arg(&asset)
+            .args(["--turntable", "4", "--size", "32x32", "--out"])
+            .arg(&gif),
+    );
+    let decoder = image::codecs::gif::GifDecoder::new(std::io::BufReader::new(
+        std::fs::File::open(&gif).unwrap(),
+    ))
+    .unwrap();
+    use image::AnimationDecoder;
+    assert_eq!(decoder.into_frames().count(), 4);
+    let err = run_err(skelgs().arg("render").arg(&asset).args([
+        "--turntable",
+        "4",
+        "--out",
+        "spin.webm",
+    ]));
+    assert!(err.contains(".gif or .mp4"), "{err}");
+}
+
+#[test]
+fn fit_refuses_bad_datasets_and_bad_configs() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("biped");
+    run_ok(
+        skelgs()
+            .args(["synth", "biped", "--frames", "2", "--size", "32", "--out"])
+            .arg(&data),
+    );
+    let config = tmp.path().join("bad.toml");
+    std::fs::write(&config, "[static]\nstesp = 10\n").unwrap();
+    let err = run_err(
+        skelgs()
+            .arg("fit")
+            .arg(&data)
+            .arg("--config")
+            .arg(&config)
+            .arg("--out")
+            .arg(tmp.path().join("a")),
+    );
+    assert!(
+        err.contains("bad.toml") && err.contains("unknown field `stesp`"),
+        "{err}"
+    );
+    std::fs::write(&config, "[static.densify]\nevery = 0\n").unwrap();
+    let err = run_err(
+        skelgs()
+            .arg("fit")
+            .arg(&data)
+            .arg("--config")
+            .arg(&config)
+            .arg("--out")
+            .arg(tmp.path().join("a")),
+    );
+    assert!(err.contains("static.densify.every"), "{err}");
+    let err = run_err(
+        skelgs()
+            .arg("fit")
+            .arg(&data)
+            .args(["--frame", "5", "--out"])
+            .arg(tmp.path().join("a")),
+    );
+    assert!(err.contains("--frame 5 is out of range"), "{err}");
+
+    std::fs::remove_file(data.join("anchor_2/0001.png")).unwrap();
+    let err = run_err(
+        skelgs()
+            .arg("fit")
+            .arg(&data)
+            .arg("--out")
+            .arg(tmp.path().join("a")),
+    );
+    assert!(
+        err.contains("is not a valid dataset")
+            && err.contains("anchor_2: missing frame file: 0001.png"),
+        "{err}"
+    );
+    let err = run_err(
+        skelgs()
+            .arg("eval")
+            .arg(tmp.path().join("nothing"))
+            .arg(&data),
+    );
+    assert!(err.contains("is not an asset folder"), "{err}");
 }

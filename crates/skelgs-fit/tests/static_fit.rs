@@ -1,0 +1,188 @@
+//! The static stage end to end on a small synthetic dataset: quality, exact resume, and
+//! the non-finite guard.
+
+use std::ops::ControlFlow;
+use std::path::Path;
+
+use skelgs_core::dataset::Dataset;
+use skelgs_fit::config::{FitConfig, Preset};
+use skelgs_fit::eval::evaluate;
+use skelgs_fit::stage_static::{self, training_views, StaticResult};
+use skelgs_fit::FitError;
+use skelgs_synth::dataset::{synthesize, SynthOptions};
+use skelgs_synth::subjects::Subject;
+
+fn dataset(dir: &Path) -> Dataset {
+    let options = SynthOptions {
+        frames: 4,
+        size: 64,
+        ..SynthOptions::default()
+    };
+    synthesize(
+        &Subject::build("quadruped", 0).unwrap(),
+        &options,
+        dir,
+        &|| {},
+    )
+    .unwrap()
+}
+
+fn fit(
+    ds: &Dataset,
+    config: &FitConfig,
+    out: &Path,
+    resume: bool,
+    stop_at: Option<u32>,
+) -> Result<StaticResult, FitError> {
+    std::fs::create_dir_all(out).unwrap();
+    let views = training_views(ds, 2)?;
+    stage_static::run(
+        &views,
+        ds.info.background,
+        2,
+        config,
+        out,
+        resume,
+        &mut |r| {
+            if Some(r.step) == stop_at {
+                ControlFlow::Break(())
+            } else {
+                ControlFlow::Continue(())
+            }
+        },
+    )
+}
+
+#[test]
+fn quick_static_fit_reaches_the_stated_quality_on_eval_views() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ds = dataset(&tmp.path().join("data"));
+    let config = Preset::Quick.config();
+    let result = fit(&ds, &config, &tmp.path().join("asset"), false, None).unwrap();
+    let g = result.model.gaussians();
+    let report = evaluate(&ds, &[2], |_| g.clone()).unwrap();
+    eprintln!(
+        "quick fit of quadruped@64: eval PSNR {:.2} dB, SSIM {:.4}, mask IoU {:.4}, {} Gaussians",
+        report.psnr,
+        report.ssim,
+        report.mask_iou,
+        g.len()
+    );
+    // Stated target: 28 dB and IoU 0.85 on the four held-out views (measured: ≈ 32 dB, 0.94).
+    assert!(report.psnr >= 28.0, "eval PSNR {:.2}", report.psnr);
+    assert!(
+        report.mask_iou >= 0.85,
+        "eval mask IoU {:.3}",
+        report.mask_iou
+    );
+    assert_eq!(report.views.len(), 4);
+    // Training improved the reference view a lot.
+    let h = &result.history;
+    assert!(h.last().unwrap().psnr > h[0].psnr + 10.0);
+}
+
+#[test]
+fn resume_equals_an_uninterrupted_run() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ds = dataset(&tmp.path().join("data"));
+    let mut config = Preset::Quick.config();
+    let s = &mut config.static_stage;
+    s.steps = 60;
+    s.num_points = 800;
+    s.checkpoint_every = 20;
+    s.densify.from = 10;
+    s.densify.until = 50;
+    s.densify.every = 10;
+    s.densify.opacity_reset_every = 30;
+
+    let whole = fit(&ds, &config, &tmp.path().join("a"), false, None).unwrap();
+    let err = fit(&ds, &config, &tmp.path().join("b"), false, Some(50))
+        .err()
+        .unwrap();
+    assert!(
+        matches!(
+            err,
+            FitError::Interrupted {
+                step: 50,
+                checkpoint: Some(40)
+            }
+        ),
+        "{err}"
+    );
+    let resumed = fit(&ds, &config, &tmp.path().join("b"), true, None).unwrap();
+
+    assert_eq!(
+        resumed.model, whole.model,
+        "parameters and Adam moments are bitwise equal"
+    );
+    assert_eq!(resumed.history, whole.history);
+    let (mut a, mut b) = (whole.statistics.clone(), resumed.statistics.clone());
+    a.seconds = 0.0;
+    b.seconds = 0.0;
+    assert_eq!(a, b);
+    assert!(
+        whole.statistics.split + whole.statistics.cloned > 0,
+        "the test crosses densification"
+    );
+
+    // A checkpoint of another configuration is refused, naming the file.
+    let mut other = config.clone();
+    other.seed = 9;
+    let e = fit(&ds, &other, &tmp.path().join("b"), true, None)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(
+        e.contains("checkpoint_static.safetensors") && e.contains("another configuration"),
+        "{e}"
+    );
+}
+
+#[test]
+fn a_non_finite_loss_stops_the_run_and_keeps_the_checkpoint() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ds = dataset(&tmp.path().join("data"));
+    let mut config = Preset::Quick.config();
+    config.static_stage.steps = 30;
+    config.static_stage.checkpoint_every = 10;
+    config.static_stage.num_points = 300;
+    let out = tmp.path().join("asset");
+    std::fs::create_dir_all(&out).unwrap();
+    let mut views = training_views(&ds, 2).unwrap();
+    let ok = stage_static::run(
+        &views,
+        ds.info.background,
+        2,
+        &config,
+        &out,
+        false,
+        &mut |r| {
+            if r.step == 15 {
+                ControlFlow::Break(())
+            } else {
+                ControlFlow::Continue(())
+            }
+        },
+    );
+    assert!(ok.is_err());
+    // Poison the reference target: the resumed run meets a NaN loss at step 10.
+    views[0].target.rgb[5] = f32::NAN;
+    let e = stage_static::run(
+        &views,
+        ds.info.background,
+        2,
+        &config,
+        &out,
+        true,
+        &mut |_| ControlFlow::Continue(()),
+    )
+    .err()
+    .unwrap();
+    let text = e.to_string();
+    assert!(matches!(e, FitError::NonFinite { step: 10, .. }), "{text}");
+    assert!(
+        text.contains("the loss (NaN)") && text.contains("last good checkpoint (step 10)"),
+        "{text}"
+    );
+    assert!(out.join(stage_static::CHECKPOINT).exists());
+}
