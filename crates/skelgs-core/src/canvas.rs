@@ -50,6 +50,29 @@ impl Canvas {
         }
     }
 
+    /// A one-pixel line from `a` to `b` (Bresenham), clipped to the canvas.
+    pub fn line(&mut self, a: (i64, i64), b: (i64, i64), colour: [u8; 3]) {
+        let (mut x, mut y) = a;
+        let (dx, dy) = ((b.0 - x).abs(), -(b.1 - y).abs());
+        let (sx, sy) = ((b.0 - x).signum(), (b.1 - y).signum());
+        let mut err = dx + dy;
+        loop {
+            self.put(x, y, colour);
+            if (x, y) == b {
+                break;
+            }
+            let e2 = 2 * err;
+            if e2 >= dy {
+                err += dy;
+                x += sx;
+            }
+            if e2 <= dx {
+                err += dx;
+                y += sy;
+            }
+        }
+    }
+
     /// Copies an `[h, w, 3]` RGB8 image with its top-left corner at `(x, y)`.
     pub fn blit(&mut self, x: i64, y: i64, w: u32, h: u32, rgb: &[u8]) {
         assert_eq!(rgb.len(), 3 * w as usize * h as usize, "blit size mismatch");
@@ -116,6 +139,16 @@ mod tests {
             .iter()
             .all(|&(x, y)| (2..2 + 16).contains(&x) && (2..10).contains(&y)));
         assert_eq!(Canvas::text_width("A1", 2), 32);
+    }
+
+    #[test]
+    fn lines_join_their_end_points() {
+        let mut c = Canvas::new(10, 10, [0, 0, 0]);
+        c.line((1, 1), (8, 4), [255, 0, 0]);
+        let lit = c.pixels.chunks(3).filter(|p| p[0] == 255).count();
+        assert_eq!(lit, 8, "one pixel per column of the steeper axis");
+        assert_eq!(c.pixels[3 * (10 + 1)], 255);
+        assert_eq!(c.pixels[3 * (4 * 10 + 8)], 255);
     }
 
     #[test]

@@ -151,6 +151,36 @@ pub fn run(args: &FitArgs) -> Result<()> {
         },
     };
     manifest.save(&args.out)?;
+    if let Some(history) = &manifest.loss_history.static_stage {
+        let curve = args.out.join("loss_static.png");
+        crate::plot::plot(
+            &curve,
+            &format!("static stage: {}", ds.info.name),
+            &[
+                crate::plot::Series {
+                    label: "loss (log)",
+                    colour: [200, 60, 30],
+                    points: history.iter().map(|h| (h.step as f64, h.loss)).collect(),
+                    log: true,
+                },
+                crate::plot::Series {
+                    label: "reference PSNR dB",
+                    colour: [30, 90, 200],
+                    points: history.iter().map(|h| (h.step as f64, h.psnr)).collect(),
+                    log: false,
+                },
+                crate::plot::Series {
+                    label: "Gaussians",
+                    colour: [40, 140, 60],
+                    points: history
+                        .iter()
+                        .map(|h| (h.step as f64, h.gaussians as f64))
+                        .collect(),
+                    log: false,
+                },
+            ],
+        )?;
+    }
     let s = &result.statistics;
     println!(
         "wrote {}: {} Gaussians (cloned {}, split {}, pruned {}), reference-view PSNR {:.2} dB, {} steps in {:.1} s",

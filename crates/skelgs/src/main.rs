@@ -4,6 +4,7 @@ mod bench;
 mod dataset_cmd;
 mod eval_cmd;
 mod fit_cmd;
+mod plot;
 mod render;
 mod scene_args;
 mod synth_cmd;

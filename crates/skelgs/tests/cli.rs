@@ -323,6 +323,10 @@ fn fit_then_eval_then_render_an_asset() {
         manifest["loss_history"]["static"].as_array().unwrap().len(),
         40
     );
+    assert!(
+        image::open(asset.join("loss_static.png")).is_ok(),
+        "the loss curve"
+    );
     let ply = std::fs::read(asset.join("canonical.ply")).unwrap();
     assert!(ply.starts_with(b"ply\n"));
 

@@ -1,0 +1,94 @@
+//! Small line plots for the pictures the commands write (loss curves).
+
+use std::path::Path;
+
+use anyhow::Result;
+use skelgs_core::canvas::{Canvas, GLYPH};
+
+/// One curve: a label, a colour and `(x, y)` points.
+pub struct Series<'a> {
+    pub label: &'a str,
+    pub colour: [u8; 3],
+    pub points: Vec<(f64, f64)>,
+    /// Plot `log10 y` instead of `y`.
+    pub log: bool,
+}
+
+/// Plots each series in its own panel, stacked, with its range printed, to a PNG.
+pub fn plot(path: &Path, title: &str, series: &[Series]) -> Result<()> {
+    let (w, panel_h, margin) = (640u32, 200u32, 12u32);
+    let top = 2 * GLYPH + 2 * margin;
+    let h = top + series.len() as u32 * (panel_h + margin) + margin;
+    let mut c = Canvas::new(w, h, [250, 250, 250]);
+    c.text(margin as i64, margin as i64, title, 2, [30, 30, 30]);
+    for (k, s) in series.iter().enumerate() {
+        let y0 = (top + k as u32 * (panel_h + margin)) as i64;
+        let (x_left, x_right) = (margin as i64, (w - margin) as i64);
+        let (y_top, y_bottom) = (y0 + 2 * GLYPH as i64 + 4, y0 + panel_h as i64);
+        c.fill_rect(
+            x_left,
+            y_top,
+            (x_right - x_left) as u32,
+            (y_bottom - y_top) as u32,
+            [236, 236, 236],
+        );
+        let pts: Vec<(f64, f64)> = s
+            .points
+            .iter()
+            .filter(|p| p.1.is_finite() && (!s.log || p.1 > 0.0))
+            .map(|&(x, y)| (x, if s.log { y.log10() } else { y }))
+            .collect();
+        if pts.is_empty() {
+            continue;
+        }
+        let (xmin, xmax) = pts
+            .iter()
+            .fold((f64::MAX, f64::MIN), |(a, b), p| (a.min(p.0), b.max(p.0)));
+        let (ymin, ymax) = pts
+            .iter()
+            .fold((f64::MAX, f64::MIN), |(a, b), p| (a.min(p.1), b.max(p.1)));
+        let shown = |v: f64| if s.log { 10f64.powf(v) } else { v };
+        c.text(
+            x_left,
+            y0,
+            &format!(
+                "{}: {} .. {}",
+                s.label,
+                number(shown(ymin)),
+                number(shown(ymax))
+            ),
+            2,
+            s.colour,
+        );
+        let to_px = |(x, y): (f64, f64)| {
+            let fx = if xmax > xmin {
+                (x - xmin) / (xmax - xmin)
+            } else {
+                0.5
+            };
+            let fy = if ymax > ymin {
+                (y - ymin) / (ymax - ymin)
+            } else {
+                0.5
+            };
+            (
+                x_left + (fx * (x_right - x_left - 1) as f64).round() as i64,
+                y_bottom - 1 - (fy * (y_bottom - y_top - 1) as f64).round() as i64,
+            )
+        };
+        for pair in pts.windows(2) {
+            c.line(to_px(pair[0]), to_px(pair[1]), s.colour);
+        }
+    }
+    c.save_png(path)?;
+    Ok(())
+}
+
+/// A number with as many decimals as its size deserves.
+fn number(v: f64) -> String {
+    match v.abs() {
+        a if a >= 100.0 => format!("{v:.0}"),
+        a if a >= 1.0 => format!("{v:.2}"),
+        _ => format!("{v:.4}"),
+    }
+}
