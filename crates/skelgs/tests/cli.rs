@@ -384,6 +384,24 @@ fn fit_then_eval_then_render_an_asset() {
         "spin.webm",
     ]));
     assert!(err.contains(".gif or .mp4"), "{err}");
+    let mp4 = tmp.path().join("spin.mp4");
+    let mut cmd = skelgs();
+    cmd.arg("render")
+        .arg(&asset)
+        .args(["--turntable", "4", "--size", "32x32", "--out"])
+        .arg(&mp4);
+    if Command::new("ffmpeg").arg("-version").output().is_ok() {
+        run_ok(&mut cmd);
+        let bytes = std::fs::read(&mp4).unwrap();
+        assert_eq!(&bytes[4..8], b"ftyp", "an MP4 container");
+    } else {
+        let err = run_err(&mut cmd);
+        assert!(
+            err.contains("needs ffmpeg, which is not installed"),
+            "{err}"
+        );
+        eprintln!("ffmpeg is absent: checked the message instead of the video");
+    }
 }
 
 #[test]
