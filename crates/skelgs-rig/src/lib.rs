@@ -3,5 +3,19 @@
 //! mesh, [`joints`] on the medial axis, the kinematic [`tree`], [`skinning`] weights,
 //! and [`skeleton`] import and export.
 
+pub mod extract;
 pub mod grid;
+pub mod joints;
+pub mod skeleton;
+pub mod skinning;
 pub mod surface;
+pub mod tree;
+
+/// Errors of building or importing a rig, naming the source.
+#[derive(Debug, thiserror::Error)]
+pub enum RigError {
+    #[error(transparent)]
+    Core(#[from] skelgs_core::CoreError),
+    #[error("{origin}: {message}")]
+    Invalid { origin: String, message: String },
+}
