@@ -4,6 +4,7 @@
 //! and [`skeleton`] import and export.
 
 pub mod extract;
+pub mod gltf_io;
 pub mod grid;
 pub mod joints;
 pub mod skeleton;
