@@ -73,6 +73,17 @@ impl Canvas {
         }
     }
 
+    /// A filled disc of radius `r` pixels centred at `(x, y)`.
+    pub fn disc(&mut self, x: i64, y: i64, r: i64, colour: [u8; 3]) {
+        for dy in -r..=r {
+            for dx in -r..=r {
+                if dx * dx + dy * dy <= r * r {
+                    self.put(x + dx, y + dy, colour);
+                }
+            }
+        }
+    }
+
     /// Copies an `[h, w, 3]` RGB8 image with its top-left corner at `(x, y)`.
     pub fn blit(&mut self, x: i64, y: i64, w: u32, h: u32, rgb: &[u8]) {
         assert_eq!(rgb.len(), 3 * w as usize * h as usize, "blit size mismatch");

@@ -13,6 +13,8 @@ use crate::FitError;
 pub const ASSET_FORMAT: &str = "skelgs-asset/1";
 pub const MANIFEST: &str = "asset.json";
 pub const CANONICAL: &str = "canonical.ply";
+pub const RIG_TENSORS: &str = "rig.safetensors";
+pub const SURFACE: &str = "surface.ply";
 
 /// Which dataset an asset was fitted to.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -76,6 +78,39 @@ pub struct AssetManifest {
     pub config: FitConfig,
     pub statistics: PerStage<StageStatistics>,
     pub loss_history: PerStage<Vec<HistoryEntry>>,
+    /// The skeleton in the rig JSON schema of SPEC.md (`{"joints": [...]}`), world space,
+    /// rest pose = the canonical frame.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub skeleton: Option<serde_json::Value>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub skinning: Option<SkinningInfo>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rig: Option<RigInfo>,
+}
+
+/// How the skinning weights were made and where they are.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SkinningInfo {
+    pub k: usize,
+    pub mode: skelgs_rig::skinning::SkinningMode,
+    /// Holds `skin_indices` `[N, K]` (i32) and `skin_weights` `[N, K]` (f32).
+    pub file: String,
+}
+
+/// Where the skeleton came from and what making it cost.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RigInfo {
+    /// `extracted`, or `imported from PATH`.
+    pub source: String,
+    pub joints: usize,
+    /// The extraction options, when extracted.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub options: Option<skelgs_rig::extract::RigOptions>,
+    /// The surface mesh file inside the asset, when extracted.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub surface: Option<String>,
+    /// Seconds per step.
+    pub timings: Vec<(String, f64)>,
 }
 
 /// An asset read back: its manifest and canonical Gaussians.
@@ -95,6 +130,19 @@ impl AssetManifest {
 }
 
 impl Asset {
+    /// The asset's skeleton, if it has been rigged.
+    pub fn skeleton(&self) -> Result<Option<skelgs_rig::skeleton::Skeleton>, FitError> {
+        match &self.manifest.skeleton {
+            None => Ok(None),
+            Some(v) => skelgs_rig::skeleton::Skeleton::from_json(
+                v,
+                &self.dir.join(MANIFEST).display().to_string(),
+            )
+            .map(Some)
+            .map_err(FitError::from),
+        }
+    }
+
     /// Reads `asset.json` and the canonical PLY, checking the format version.
     pub fn load(dir: &Path) -> Result<Asset, FitError> {
         let path = dir.join(MANIFEST);

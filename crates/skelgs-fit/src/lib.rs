@@ -9,6 +9,7 @@ pub mod densify;
 pub mod eval;
 pub mod model;
 pub mod optim;
+pub mod rigging;
 pub mod stage_static;
 
 use std::path::PathBuf;
@@ -18,6 +19,8 @@ use std::path::PathBuf;
 pub enum FitError {
     #[error(transparent)]
     Core(#[from] skelgs_core::CoreError),
+    #[error(transparent)]
+    Rig(#[from] skelgs_rig::RigError),
     #[error("config {key}: {message}")]
     Config { key: String, message: String },
     #[error("{path}: {message}")]

@@ -77,8 +77,11 @@ struct Blob {
     reach: Vec3,
 }
 
+/// Empty voxels around the Gaussians' bounds.
+pub const MARGIN: usize = 6;
+
 /// The density of `g` on a grid with `resolution` cells along the longest side of the
-/// Gaussians' 3σ bounding box (plus a two-voxel margin).
+/// Gaussians' 3σ bounding box (plus a margin of [`MARGIN`] voxels).
 pub fn density(g: &Gaussians, resolution: usize) -> Grid {
     let blobs: Vec<Blob> = (0..g.len())
         .filter(|&i| g.opacity(i) > 1e-3 && g.mean(i).is_finite())
@@ -108,12 +111,13 @@ pub fn density(g: &Gaussians, resolution: usize) -> Grid {
         hi = Vec3::splat(0.5);
     }
     let voxel = (hi - lo).max_element().max(1e-6) / resolution.max(2) as f32;
-    let origin = lo - 2.0 * voxel;
+    // A margin of MARGIN voxels on every side, wider than any closing.
+    let origin = lo - MARGIN as f32 * voxel;
     let dims = ((hi - lo) / voxel)
         .ceil()
         .as_uvec3()
         .to_array()
-        .map(|d| d as usize + 5);
+        .map(|d| d as usize + 2 * MARGIN + 1);
     let mut grid = Grid {
         origin,
         voxel,
@@ -165,7 +169,9 @@ pub fn density(g: &Gaussians, resolution: usize) -> Grid {
 
 /// The solid: grid points with density ≥ `iso`, plus every point that cannot be reached
 /// from the grid's border without crossing such points (cavities of a hollow shell of
-/// surface Gaussians are filled).
+/// surface Gaussians are filled). Gaps in the shell narrower than about twice
+/// `closing` voxels are bridged first (a morphological closing), so that the outside does
+/// not leak into the cavity through them.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Occupancy {
     pub grid: Grid,
@@ -173,46 +179,19 @@ pub struct Occupancy {
 }
 
 impl Occupancy {
-    pub fn new(density: &Grid, iso: f32) -> Occupancy {
-        let [nx, ny, nz] = density.dims;
-        let mut outside = vec![false; density.values.len()];
-        let mut stack = Vec::new();
-        for k in 0..nz {
-            for j in 0..ny {
-                for i in 0..nx {
-                    let border =
-                        i == 0 || j == 0 || k == 0 || i == nx - 1 || j == ny - 1 || k == nz - 1;
-                    let idx = density.index(i, j, k);
-                    if border && density.values[idx] < iso {
-                        outside[idx] = true;
-                        stack.push([i, j, k]);
-                    }
-                }
-            }
-        }
-        while let Some([i, j, k]) = stack.pop() {
-            let neighbours = [
-                (i.wrapping_sub(1), j, k),
-                (i + 1, j, k),
-                (i, j.wrapping_sub(1), k),
-                (i, j + 1, k),
-                (i, j, k.wrapping_sub(1)),
-                (i, j, k + 1),
-            ];
-            for (a, b, c) in neighbours {
-                if a >= nx || b >= ny || c >= nz {
-                    continue;
-                }
-                let idx = density.index(a, b, c);
-                if !outside[idx] && density.values[idx] < iso {
-                    outside[idx] = true;
-                    stack.push([a, b, c]);
-                }
-            }
-        }
+    pub fn new(density: &Grid, iso: f32, closing: usize) -> Occupancy {
+        let occupied: Vec<bool> = density.values.iter().map(|&v| v >= iso).collect();
+        let walls = dilate(&occupied, density.dims, closing);
+        let far_outside = flood_outside(&walls, density.dims);
+        // Undo the dilation on the outside: grow it back, but never into the density.
+        let outside = dilate(&far_outside, density.dims, closing);
         Occupancy {
             grid: density.clone(),
-            inside: outside.iter().map(|o| !o).collect(),
+            inside: outside
+                .iter()
+                .zip(&occupied)
+                .map(|(&o, &occ)| occ || !o)
+                .collect(),
         }
     }
 
@@ -245,6 +224,69 @@ impl Occupancy {
     pub fn volume(&self) -> f32 {
         self.inside.iter().filter(|&&b| b).count() as f32 * self.grid.voxel.powi(3)
     }
+}
+
+/// Grid points reachable from the border through points that are not walls (6-connected).
+fn flood_outside(walls: &[bool], [nx, ny, nz]: [usize; 3]) -> Vec<bool> {
+    let mut outside = vec![false; walls.len()];
+    let mut stack = Vec::new();
+    for k in 0..nz {
+        for j in 0..ny {
+            for i in 0..nx {
+                let border =
+                    i == 0 || j == 0 || k == 0 || i == nx - 1 || j == ny - 1 || k == nz - 1;
+                let idx = (k * ny + j) * nx + i;
+                if border && !walls[idx] {
+                    outside[idx] = true;
+                    stack.push([i, j, k]);
+                }
+            }
+        }
+    }
+    while let Some([i, j, k]) = stack.pop() {
+        let neighbours = [
+            (i.wrapping_sub(1), j, k),
+            (i + 1, j, k),
+            (i, j.wrapping_sub(1), k),
+            (i, j + 1, k),
+            (i, j, k.wrapping_sub(1)),
+            (i, j, k + 1),
+        ];
+        for (a, b, c) in neighbours {
+            if a >= nx || b >= ny || c >= nz {
+                continue;
+            }
+            let idx = (c * ny + b) * nx + a;
+            if !outside[idx] && !walls[idx] {
+                outside[idx] = true;
+                stack.push([a, b, c]);
+            }
+        }
+    }
+    outside
+}
+
+/// Dilation by a cube of half-width `r` voxels (separable running maxima).
+fn dilate(set: &[bool], [nx, ny, nz]: [usize; 3], r: usize) -> Vec<bool> {
+    if r == 0 {
+        return set.to_vec();
+    }
+    let mut cur = set.to_vec();
+    let strides = [1, nx, nx * ny];
+    let dims = [nx, ny, nz];
+    for axis in 0..3 {
+        let (n, stride) = (dims[axis], strides[axis]);
+        let mut next = vec![false; cur.len()];
+        for (idx, out) in next.iter_mut().enumerate() {
+            let pos = (idx / stride) % n;
+            let lo = pos.saturating_sub(r);
+            let hi = (pos + r).min(n - 1);
+            let base = idx - pos * stride;
+            *out = (lo..=hi).any(|p| cur[base + p * stride]);
+        }
+        cur = next;
+    }
+    cur
 }
 
 #[cfg(test)]
@@ -283,7 +325,7 @@ mod tests {
                 0.0
             }
         });
-        let occ = Occupancy::new(&g, 0.5);
+        let occ = Occupancy::new(&g, 0.5, 0);
         assert!(occ.contains(Vec3::ZERO), "the cavity is filled");
         assert!(!occ.contains(Vec3::splat(0.4)));
         let v = occ.volume();
@@ -291,5 +333,26 @@ mod tests {
         assert!((v - expected).abs() / expected < 0.1, "{v} vs {expected}");
         assert!(occ.segment_inside(Vec3::new(-0.25, 0.0, 0.0), Vec3::new(0.25, 0.0, 0.0)));
         assert!(!occ.segment_inside(Vec3::ZERO, Vec3::new(0.45, 0.0, 0.0)));
+
+        // A shell with a hole leaks without the closing and holds with it.
+        let holed = Grid::from_fn(Vec3::splat(-0.5), 0.02, [51; 3], |p| {
+            let hole = p.x > 0.25 && p.y.abs() < 0.03 && p.z.abs() < 0.03;
+            if (p.length() - 0.3).abs() < 0.02 && !hole {
+                1.0
+            } else {
+                0.0
+            }
+        });
+        assert!(
+            !Occupancy::new(&holed, 0.5, 0).contains(Vec3::ZERO),
+            "leaks through the hole"
+        );
+        let closed = Occupancy::new(&holed, 0.5, 3);
+        assert!(closed.contains(Vec3::ZERO));
+        assert!(
+            !closed.contains(Vec3::splat(0.4)),
+            "the outside stays outside"
+        );
+        assert!((closed.volume() - expected).abs() / expected < 0.1);
     }
 }

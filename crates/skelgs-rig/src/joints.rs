@@ -21,7 +21,7 @@ pub struct Ball {
 /// Parameters of the selection (lengths in units of the object radius, so that they
 /// hold for any scale).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(default, deny_unknown_fields)]
 pub struct JointOptions {
     pub surface_samples: usize,
     pub candidates: usize,
@@ -33,6 +33,12 @@ pub struct JointOptions {
     pub min_radius: f32,
     /// At most this many balls are chosen before merging.
     pub max_candidates: usize,
+    /// Selection stops once this fraction of the surface samples is covered (the last
+    /// few percent would only add thin balls at the surface).
+    pub coverage: f32,
+    /// A candidate is kept only if its radius is at least this fraction of the largest
+    /// radius within half its radius: this keeps the points near the medial axis.
+    pub medial_ratio: f32,
     /// Chosen balls closer than this are merged.
     pub merge_distance: f32,
     pub seed: u64,
@@ -47,7 +53,9 @@ impl Default for JointOptions {
             spread: 0.5,
             min_radius: 0.02,
             max_candidates: 70,
-            merge_distance: 0.12,
+            coverage: 0.97,
+            medial_ratio: 0.85,
+            merge_distance: 0.1,
             seed: 0,
         }
     }
@@ -126,6 +134,22 @@ pub fn select(mesh: &TriMesh, occ: &Occupancy, scale: f32, opts: &JointOptions) 
                 .sqrt(),
         })
         .collect();
+    // Keep the candidates near the medial axis: locally (nearly) the largest balls.
+    let centres: Vec<[f32; 3]> = balls.iter().map(|b| b.centre.to_array()).collect();
+    let ctree: ImmutableKdTree<f32, 3> = ImmutableKdTree::new_from_slice(&centres);
+    let balls: Vec<Ball> = balls
+        .iter()
+        .filter(|b| {
+            let half = 0.5 * b.radius;
+            let local_max = ctree
+                .within_unsorted::<SquaredEuclidean>(&b.centre.to_array(), half * half)
+                .into_iter()
+                .map(|n| balls[n.item as usize].radius)
+                .fold(b.radius, f32::max);
+            b.radius >= opts.medial_ratio * local_max
+        })
+        .copied()
+        .collect();
     let covers: Vec<Vec<u32>> = balls
         .iter()
         .map(|b| {
@@ -147,7 +171,8 @@ pub fn select(mesh: &TriMesh, occ: &Occupancy, scale: f32, opts: &JointOptions) 
     let mut uncovered = samples.len();
     let mut nearest_chosen = vec![f32::INFINITY; balls.len()];
     let mut chosen: Vec<usize> = Vec::new();
-    while chosen.len() < opts.max_candidates && uncovered > 0 {
+    let target_uncovered = ((1.0 - opts.coverage.clamp(0.0, 1.0)) * samples.len() as f32) as usize;
+    while chosen.len() < opts.max_candidates && uncovered > target_uncovered {
         let mut best = None;
         let mut best_score = f32::NEG_INFINITY;
         for (c, ball) in balls.iter().enumerate() {

@@ -3,6 +3,7 @@
 //! mesh, [`joints`] on the medial axis, the kinematic [`tree`], [`skinning`] weights,
 //! and [`skeleton`] import and export.
 
+pub mod align;
 pub mod extract;
 pub mod gltf_io;
 pub mod grid;

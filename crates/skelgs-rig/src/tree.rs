@@ -14,7 +14,7 @@ use crate::skeleton::Skeleton;
 
 /// Parameters of the tree (lengths in object radii).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(default, deny_unknown_fields)]
 pub struct TreeOptions {
     /// A leaf branch shorter than this many radii of the joint it hangs from is pruned.
     pub prune_factor: f32,
@@ -39,8 +39,15 @@ fn find(p: &mut [usize], mut x: usize) -> usize {
     x
 }
 
-/// Builds the skeleton over `balls`. `scale` is the object radius.
-pub fn build(mut balls: Vec<Ball>, occ: &Occupancy, scale: f32, opts: &TreeOptions) -> Skeleton {
+/// Builds the skeleton over `balls`. `scale` is the object radius; junction joints are
+/// added only while there are fewer than `max_joints`.
+pub fn build(
+    mut balls: Vec<Ball>,
+    occ: &Occupancy,
+    scale: f32,
+    opts: &TreeOptions,
+    max_joints: usize,
+) -> Skeleton {
     if balls.is_empty() {
         return Skeleton {
             names: vec![],
@@ -69,6 +76,7 @@ pub fn build(mut balls: Vec<Ball>, occ: &Occupancy, scale: f32, opts: &TreeOptio
         }
     }
     connect_components(&mut balls, &mut adjacency, occ);
+    let adjacency = add_junction_joints(&mut balls, &mut adjacency, max_joints);
 
     // Root: the thickest joint near the centre of the joints.
     let centroid = balls.iter().map(|b| b.centre).sum::<Vec3>() / balls.len() as f32;
@@ -262,6 +270,47 @@ fn connect_components(balls: &mut Vec<Ball>, adjacency: &mut Vec<Vec<usize>>, oc
             at = next;
         }
     }
+}
+
+/// Where a thin part leaves a thick one (a leg from a body), the pivot sits near the
+/// thick part's surface, not at either ball centre: an edge between a ball and one of
+/// less than 0.6 times its radius, longer than both radii together, gets a joint at the
+/// thick ball's radius from its centre.
+fn add_junction_joints(
+    balls: &mut Vec<Ball>,
+    adjacency: &mut [Vec<usize>],
+    max_joints: usize,
+) -> Vec<Vec<usize>> {
+    let mut adj: Vec<Vec<usize>> = adjacency.to_vec();
+    let n = balls.len();
+    for a in 0..n {
+        for b in adj[a].clone() {
+            if b >= n || a >= b || balls.len() >= max_joints {
+                continue;
+            }
+            let (thick, thin) = if balls[a].radius >= balls[b].radius {
+                (a, b)
+            } else {
+                (b, a)
+            };
+            let (t, s) = (balls[thick], balls[thin]);
+            let length = (s.centre - t.centre).length();
+            if s.radius < 0.6 * t.radius && length > t.radius + s.radius {
+                let at = t.centre + (s.centre - t.centre) * (t.radius / length);
+                balls.push(Ball {
+                    centre: at,
+                    radius: s.radius,
+                });
+                let new = balls.len() - 1;
+                adj[thick].retain(|&x| x != thin);
+                adj[thin].retain(|&x| x != thick);
+                adj[thick].push(new);
+                adj[thin].push(new);
+                adj.push(vec![thick, thin]);
+            }
+        }
+    }
+    adj
 }
 
 /// Marks joints to keep: a leaf branch (up to the first joint with several children)

@@ -149,8 +149,15 @@ pub fn run(args: &FitArgs) -> Result<()> {
         loss_history: PerStage {
             static_stage: Some(result.history),
         },
+        // A new canonical model invalidates any earlier rig: `skelgs rig` makes it anew.
+        skeleton: None,
+        skinning: None,
+        rig: None,
     };
     manifest.save(&args.out)?;
+    for stale in [asset::RIG_TENSORS, asset::SURFACE] {
+        let _ = std::fs::remove_file(args.out.join(stale));
+    }
     if let Some(history) = &manifest.loss_history.static_stage {
         let curve = args.out.join("loss_static.png");
         crate::plot::plot(

@@ -4,8 +4,10 @@ mod bench;
 mod dataset_cmd;
 mod eval_cmd;
 mod fit_cmd;
+mod overlay;
 mod plot;
 mod render;
+mod rig_cmd;
 mod scene_args;
 mod synth_cmd;
 mod video;
@@ -27,6 +29,8 @@ struct Cli {
 enum Command {
     /// Fit an asset to a dataset (the static stage: a canonical 3D Gaussian model).
     Fit(fit_cmd::FitArgs),
+    /// Give an asset its skeleton (extracted or imported) and skinning weights.
+    Rig(rig_cmd::RigArgs),
     /// Score an asset on a dataset's eval views: PSNR, SSIM, mask IoU.
     Eval(eval_cmd::EvalArgs),
     /// Render an asset, a 3DGS PLY or a generated scene: a PNG (optionally with gradients)
@@ -56,6 +60,7 @@ fn main() {
     let result = match cli.command {
         Command::Fit(args) => fit_cmd::run(&args),
         Command::Eval(args) => eval_cmd::run(&args),
+        Command::Rig(args) => rig_cmd::run(&args),
         Command::Render(args) => render::run(&args),
         Command::Synth(args) => synth_cmd::run(&args),
         Command::Dataset(cmd) => dataset_cmd::run(&cmd),

@@ -7,9 +7,12 @@ use std::path::PathBuf;
 use anyhow::{Context, Result};
 use clap::Args;
 use glam::Vec3;
-use skelgs_core::image_io;
+use skelgs_core::canvas::Canvas;
 use skelgs_core::tensors::{self, NamedTensor, TensorFile};
+use skelgs_core::{image_io, io, Camera};
+use skelgs_fit::asset::Asset;
 use skelgs_render::{Gradients, Rasterizer};
+use skelgs_rig::skeleton::Skeleton;
 
 use crate::scene_args::{parse_triple, SceneArgs};
 
@@ -27,6 +30,9 @@ pub struct RenderArgs {
     #[arg(long, value_name = "N", value_parser = clap::value_parser!(u32).range(1..=3600),
           conflicts_with_all = ["loss_weights", "camera"])]
     pub turntable: Option<u32>,
+    /// Draw the asset's skeleton (joints and bones) over the render.
+    #[arg(long, requires = "asset", conflicts_with = "rgba")]
+    pub skeleton: bool,
     /// Frames per second of the turntable.
     #[arg(long, default_value_t = 24, value_parser = clap::value_parser!(u32).range(1..=120))]
     pub fps: u32,
@@ -43,17 +49,72 @@ pub struct RenderArgs {
     pub grads_out: Option<PathBuf>,
 }
 
+/// The asset's skeleton when `--skeleton` asks for it.
+fn skeleton(args: &RenderArgs) -> Result<Option<Skeleton>> {
+    if !args.skeleton {
+        return Ok(None);
+    }
+    let dir = args
+        .scene
+        .source
+        .asset
+        .as_ref()
+        .expect("clap requires an asset");
+    match Asset::load(dir)?.skeleton()? {
+        Some(s) => Ok(Some(s)),
+        None => anyhow::bail!(
+            "{} has no skeleton yet: run `skelgs rig {}` first",
+            dir.display(),
+            dir.display()
+        ),
+    }
+}
+
+/// The last render as RGB8, with the skeleton drawn over it when given.
+fn picture(r: &Rasterizer, cam: &Camera, skeleton: Option<&Skeleton>) -> Vec<u8> {
+    let rgb: Vec<u8> = r.frame.image.iter().map(|&v| image_io::to_u8(v)).collect();
+    match skeleton {
+        None => rgb,
+        Some(s) => {
+            let mut canvas = Canvas {
+                width: cam.width,
+                height: cam.height,
+                pixels: rgb,
+            };
+            crate::overlay::draw_skeleton(&mut canvas, s, cam);
+            canvas.pixels
+        }
+    }
+}
+
 pub fn run(args: &RenderArgs) -> Result<()> {
     let g = args.scene.gaussians()?;
+    let skeleton = skeleton(args)?;
     if let Some(n) = args.turntable {
-        return turntable(args, &g, n);
+        return turntable(args, &g, n, skeleton.as_ref());
     }
     let cam = args.scene.camera.camera(0.0)?;
     let (w, h) = (cam.width as usize, cam.height as usize);
     let mut r = Rasterizer::new();
     r.forward(&g, &cam, args.background);
-    let alpha = args.rgba.then_some(r.frame.alpha.as_slice());
-    image_io::save_png(&args.out, cam.width, cam.height, &r.frame.image, alpha)?;
+    if args.rgba {
+        image_io::save_png(
+            &args.out,
+            cam.width,
+            cam.height,
+            &r.frame.image,
+            Some(&r.frame.alpha),
+        )?;
+    } else {
+        io::write_atomic(
+            &args.out,
+            &image_io::encode_png_rgb8(
+                cam.width,
+                cam.height,
+                &picture(&r, &cam, skeleton.as_ref()),
+            )?,
+        )?;
+    }
     tracing::info!(
         "rendered {} Gaussians ({} tile intersections) at {w}x{h} to {}",
         g.len(),
@@ -92,7 +153,12 @@ pub fn run(args: &RenderArgs) -> Result<()> {
 }
 
 /// Renders `n` views around the object and encodes them as a GIF or, with ffmpeg, an MP4.
-fn turntable(args: &RenderArgs, g: &skelgs_core::Gaussians, n: u32) -> Result<()> {
+fn turntable(
+    args: &RenderArgs,
+    g: &skelgs_core::Gaussians,
+    n: u32,
+    skeleton: Option<&Skeleton>,
+) -> Result<()> {
     let ext = args
         .out
         .extension()
@@ -103,8 +169,7 @@ fn turntable(args: &RenderArgs, g: &skelgs_core::Gaussians, n: u32) -> Result<()
     for k in 0..n {
         let cam = args.scene.camera.camera(360.0 * k as f32 / n as f32)?;
         r.forward(g, &cam, args.background);
-        let rgb: Vec<u8> = r.frame.image.iter().map(|&v| image_io::to_u8(v)).collect();
-        frames.push((cam.width, cam.height, rgb));
+        frames.push((cam.width, cam.height, picture(&r, &cam, skeleton)));
     }
     match ext.as_deref() {
         Some("gif") => crate::video::write_gif(&args.out, &frames, args.fps)?,

@@ -1,0 +1,136 @@
+//! `skelgs rig`: the skeleton and skinning weights of an asset.
+
+use std::path::PathBuf;
+
+use anyhow::{bail, Result};
+use clap::Args;
+use skelgs_fit::asset::Asset;
+use skelgs_fit::rigging::{rig_asset, RigSource};
+use skelgs_rig::align::RigTransform;
+use skelgs_rig::extract::RigOptions;
+use skelgs_rig::skinning::SkinningMode;
+
+#[derive(Args, Debug)]
+pub struct RigArgs {
+    /// The asset folder (after `skelgs fit`).
+    pub asset: PathBuf,
+    /// Import this rig instead of extracting one: a glTF/GLB with a skin (UniRig's
+    /// output, a Blender export) or a SPEC.md rig JSON.
+    #[arg(long, value_name = "FILE")]
+    pub import: Option<PathBuf>,
+    /// Map the imported rig: `S,TX,TY,TZ[,RX,RY,RZ]` (p ↦ S·R p + T, degrees).
+    #[arg(long, value_name = "S,TX,TY,TZ[,RX,RY,RZ]", requires = "import", value_parser = RigTransform::parse)]
+    pub rig_transform: Option<RigTransform>,
+    /// At most this many extracted joints.
+    #[arg(long, default_value_t = 40, value_parser = clap::value_parser!(u32).range(1..=256))]
+    pub max_joints: u32,
+    /// Skinning distance: to the joint (`idw`, the paper) or to the bone segment (`bone`).
+    #[arg(long, default_value = "idw", value_parser = ["idw", "bone"])]
+    pub skinning: String,
+    /// Joints per Gaussian.
+    #[arg(long, default_value_t = 4, value_parser = clap::value_parser!(u32).range(1..=16))]
+    pub k: u32,
+    /// Density grid cells along the longest side.
+    #[arg(long, default_value_t = 128, value_parser = clap::value_parser!(u32).range(16..=512))]
+    pub resolution: u32,
+    /// Density iso-level of the surface.
+    #[arg(long, default_value_t = 0.5)]
+    pub iso: f32,
+    /// Compare with the true joints of this dataset's `ground_truth.json` at the canonical
+    /// frame: symmetric Chamfer distance.
+    #[arg(long, value_name = "DATASET")]
+    pub compare: Option<PathBuf>,
+    /// Also write the surface mesh here (`.ply` or `.obj`), e.g. for an external rigger.
+    #[arg(long, value_name = "FILE")]
+    pub mesh_out: Option<PathBuf>,
+}
+
+pub fn run(args: &RigArgs) -> Result<()> {
+    if !(args.iso.is_finite() && args.iso > 0.0) {
+        bail!("--iso must be a positive number, got {}", args.iso);
+    }
+    let mut asset = Asset::load(&args.asset)?;
+    let opts = RigOptions {
+        resolution: args.resolution as usize,
+        iso: args.iso,
+        max_joints: args.max_joints as usize,
+        ..RigOptions::default()
+    };
+    let source = match &args.import {
+        Some(path) => RigSource::Import {
+            path,
+            transform: args.rig_transform,
+            surface: &opts,
+        },
+        None => RigSource::Extract(&opts),
+    };
+    let mode = if args.skinning == "bone" {
+        SkinningMode::Bone
+    } else {
+        SkinningMode::Idw
+    };
+    let rigged = rig_asset(&mut asset, source, args.k as usize, mode)?;
+    if let (Some(path), Some(mesh)) = (&args.mesh_out, &rigged.surface) {
+        match path
+            .extension()
+            .and_then(|e| e.to_str())
+            .map(str::to_ascii_lowercase)
+            .as_deref()
+        {
+            Some("obj") => mesh.write_obj(path)?,
+            Some("ply") => mesh.write_ply(path)?,
+            _ => bail!("--mesh-out {}: write a .ply or .obj", path.display()),
+        }
+        println!(
+            "wrote the surface ({} vertices, {} triangles) to {}",
+            mesh.positions.len(),
+            mesh.triangles.len(),
+            path.display()
+        );
+    }
+    let steps: Vec<String> = rigged
+        .timings
+        .iter()
+        .map(|(n, s)| format!("{n} {:.3} s", s))
+        .collect();
+    println!(
+        "rigged {}: {} joints, {} Gaussians skinned (K = {}, {}); {}",
+        args.asset.display(),
+        rigged.skeleton.len(),
+        rigged.weights.indices.len() / rigged.weights.k.max(1),
+        rigged.weights.k,
+        args.skinning,
+        steps.join(", ")
+    );
+    if let Some(dir) = &args.compare {
+        let ds = skelgs_core::Dataset::open(dir)?;
+        let Some(gt) = ds.ground_truth()? else {
+            bail!("{} has no ground_truth.json to compare with", dir.display());
+        };
+        let frame = asset.manifest.canonical_frame;
+        let truth: Vec<glam::Vec3> = gt
+            .positions
+            .get(frame)
+            .ok_or_else(|| anyhow::anyhow!("the ground truth has no frame {frame}"))?
+            .iter()
+            .map(|p| glam::Vec3::from(*p))
+            .collect();
+        let ours = &rigged.skeleton.positions;
+        let nearest = |p: &glam::Vec3, set: &[glam::Vec3]| {
+            set.iter()
+                .map(|q| (*p - *q).length())
+                .fold(f32::INFINITY, f32::min)
+        };
+        let to_truth = ours.iter().map(|p| nearest(p, &truth)).sum::<f32>() / ours.len() as f32;
+        let to_ours = truth.iter().map(|p| nearest(p, ours)).sum::<f32>() / truth.len() as f32;
+        println!(
+            "against {} ({} true joints, frame {frame}): Chamfer {:.4} (extracted→true {:.4}, true→extracted {:.4})",
+            dir.display(),
+            truth.len(),
+            0.5 * (to_truth + to_ours),
+            to_truth,
+            to_ours
+        );
+    }
+    Ok(())
+}
