@@ -44,6 +44,7 @@ fn help_for_every_command() {
         vec!["bench", "render", "--help"],
         vec!["synth", "--help"],
         vec!["fit", "--help"],
+        vec!["rig", "--help"],
         vec!["eval", "--help"],
         vec!["dataset", "--help"],
         vec!["dataset", "check", "--help"],
@@ -468,4 +469,139 @@ fn fit_refuses_bad_datasets_and_bad_configs() {
             .arg(&data),
     );
     assert!(err.contains("is not an asset folder"), "{err}");
+}
+
+#[test]
+fn rig_an_asset_extracted_and_imported() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("quadruped");
+    run_ok(
+        skelgs()
+            .args([
+                "synth",
+                "quadruped",
+                "--frames",
+                "3",
+                "--size",
+                "64",
+                "--out",
+            ])
+            .arg(&data),
+    );
+    let asset = tmp.path().join("asset");
+    run_ok(
+        skelgs()
+            .arg("fit")
+            .arg(&data)
+            .args(["--preset", "quick", "--out"])
+            .arg(&asset),
+    );
+    let png = tmp.path().join("plain.png");
+    let err = run_err(
+        skelgs()
+            .arg("render")
+            .arg(&asset)
+            .args(["--skeleton", "--size", "64x64", "--out"])
+            .arg(&png),
+    );
+    assert!(err.contains("has no skeleton yet"), "{err}");
+
+    let obj = tmp.path().join("surface.obj");
+    let out = run_ok(
+        skelgs()
+            .arg("rig")
+            .arg(&asset)
+            .arg("--mesh-out")
+            .arg(&obj)
+            .arg("--compare")
+            .arg(&data),
+    );
+    assert!(out.contains("joints") && out.contains("Chamfer"), "{out}");
+    assert!(std::fs::read_to_string(&obj)
+        .unwrap()
+        .starts_with("# skelgs surface\nv "));
+    assert!(asset.join("surface.ply").exists());
+    let manifest: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(asset.join("asset.json")).unwrap()).unwrap();
+    let joints = manifest["skeleton"]["joints"].as_array().unwrap().clone();
+    assert!(joints.len() >= 5, "{} joints", joints.len());
+    assert_eq!(joints[0]["parent"], -1);
+    assert_eq!(manifest["skinning"]["k"], 4);
+    assert_eq!(manifest["stages"], serde_json::json!(["static", "rig"]));
+    let n = manifest["statistics"]["static"]["gaussians"]
+        .as_u64()
+        .unwrap() as usize;
+    let file = std::fs::read(asset.join("rig.safetensors")).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&file).unwrap();
+    assert_eq!(st.tensor("skin_indices").unwrap().shape(), &[n, 4]);
+    let w: Vec<f32> = st
+        .tensor("skin_weights")
+        .unwrap()
+        .data()
+        .chunks(4)
+        .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+        .collect();
+    for row in w.chunks(4) {
+        assert!(row.iter().all(|&x| x >= 0.0) && (row.iter().sum::<f32>() - 1.0).abs() < 1e-5);
+    }
+
+    let overlay = tmp.path().join("skeleton.png");
+    run_ok(
+        skelgs()
+            .arg("render")
+            .arg(&asset)
+            .args(["--skeleton", "--orbit", "0,0,2", "--size", "96x96", "--out"])
+            .arg(&overlay),
+    );
+    let img = image::open(&overlay).unwrap().to_rgb8();
+    let red = img
+        .pixels()
+        .filter(|p| p[0] > 200 && p[1] < 80 && p[2] < 80)
+        .count();
+    assert!(red > 10, "joints are drawn ({red} red pixels)");
+
+    // Import: the same joints as a rig JSON, scaled by 10 (a rig in other units).
+    let scaled: Vec<serde_json::Value> = joints
+        .iter()
+        .map(|j| {
+            let p: Vec<f64> = j["position"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|v| 10.0 * v.as_f64().unwrap())
+                .collect();
+            serde_json::json!({"name": j["name"], "parent": j["parent"], "position": p})
+        })
+        .collect();
+    let rig = tmp.path().join("rig.json");
+    std::fs::write(
+        &rig,
+        serde_json::to_vec(&serde_json::json!({"joints": scaled})).unwrap(),
+    )
+    .unwrap();
+    let err = run_err(skelgs().arg("rig").arg(&asset).arg("--import").arg(&rig));
+    assert!(
+        err.contains("rig.json") && err.contains("--rig-transform"),
+        "{err}"
+    );
+    let out = run_ok(
+        skelgs()
+            .arg("rig")
+            .arg(&asset)
+            .arg("--import")
+            .arg(&rig)
+            .args(["--rig-transform", "0.1,0,0,0", "--skinning", "bone"]),
+    );
+    assert!(out.contains(&format!("{} joints", joints.len())), "{out}");
+    let manifest: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(asset.join("asset.json")).unwrap()).unwrap();
+    assert_eq!(manifest["skinning"]["mode"], "bone");
+    assert!(manifest["rig"]["source"]
+        .as_str()
+        .unwrap()
+        .starts_with("imported from"));
+
+    std::fs::write(&rig, r#"{"joints": [{"name": "a", "parent": 1, "position": [0,0,0]}, {"name": "b", "parent": 0, "position": [0,0.1,0]}]}"#).unwrap();
+    let err = run_err(skelgs().arg("rig").arg(&asset).arg("--import").arg(&rig));
+    assert!(err.contains("no root"), "{err}");
 }
