@@ -8,6 +8,7 @@ pub mod extract;
 pub mod gltf_io;
 pub mod grid;
 pub mod joints;
+pub mod kinematics;
 pub mod skeleton;
 pub mod skinning;
 pub mod surface;
