@@ -515,6 +515,7 @@ mod tests {
     }
 
     /// The deformed cloud in float64 (the same maths as `deform`, without the f32 output).
+    #[allow(clippy::too_many_arguments)]
     fn deformed64(
         s: &Skeleton,
         theta: &[f64],
