@@ -79,6 +79,64 @@ pub struct StaticConfig {
     pub checkpoint_every: u32,
 }
 
+/// The photometric and mask loss terms of a stage.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Losses {
+    pub lambda_rgb: f32,
+    pub lambda_mask: f32,
+    pub rgb_loss: RgbLoss,
+    pub lambda_dssim: f32,
+}
+
+impl StaticConfig {
+    pub fn losses(&self) -> Losses {
+        Losses {
+            lambda_rgb: self.lambda_rgb,
+            lambda_mask: self.lambda_mask,
+            rgb_loss: self.rgb_loss,
+            lambda_dssim: self.lambda_dssim,
+        }
+    }
+}
+
+/// The rigid stage (paper §3.2): per-frame joint rotations and a root translation.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RigidConfig {
+    pub steps: u32,
+    /// Anchor views rendered per step besides the reference view.
+    pub anchors_per_step: u32,
+    /// Half-width of the pose smoothing window (paper eq. 8; 0 switches it off).
+    pub window: u32,
+    /// Learning rates of the quaternion components and of the root translation
+    /// (world units), decaying exponentially over the steps.
+    pub lr_pose_init: f32,
+    pub lr_pose_final: f32,
+    pub lr_root_init: f32,
+    pub lr_root_final: f32,
+    pub lambda_rgb: f32,
+    pub lambda_mask: f32,
+    pub rgb_loss: RgbLoss,
+    pub lambda_dssim: f32,
+}
+
+impl RigidConfig {
+    pub fn losses(&self) -> Losses {
+        Losses {
+            lambda_rgb: self.lambda_rgb,
+            lambda_mask: self.lambda_mask,
+            rgb_loss: self.rgb_loss,
+            lambda_dssim: self.lambda_dssim,
+        }
+    }
+}
+
+impl Default for RigidConfig {
+    fn default() -> Self {
+        Preset::Paper.config().rigid
+    }
+}
+
 /// Everything a fit is configured by.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -86,6 +144,8 @@ pub struct FitConfig {
     pub seed: u64,
     #[serde(rename = "static")]
     pub static_stage: StaticConfig,
+    #[serde(default)]
+    pub rigid: RigidConfig,
 }
 
 /// Named starting points for a configuration.
@@ -143,6 +203,19 @@ impl Preset {
                 },
                 checkpoint_every: 500,
             },
+            rigid: RigidConfig {
+                steps: 2500,
+                anchors_per_step: 2,
+                window: 1,
+                lr_pose_init: 5e-3,
+                lr_pose_final: 5e-4,
+                lr_root_init: 2e-3,
+                lr_root_final: 2e-4,
+                lambda_rgb: 2e4,
+                lambda_mask: 1e3,
+                rgb_loss: RgbLoss::L2,
+                lambda_dssim: 0.2,
+            },
         };
         match self {
             Preset::Paper => paper,
@@ -156,6 +229,7 @@ impl Preset {
                 s.densify.every = 50;
                 s.densify.opacity_reset_every = 0;
                 s.checkpoint_every = 100;
+                c.rigid.steps = 400;
                 c
             }
         }
@@ -272,6 +346,32 @@ impl FitConfig {
         }
         if s.checkpoint_every == 0 {
             return bad("checkpoint_every", "must be at least 1".into());
+        }
+        let r = &self.rigid;
+        let bad_rigid = |key: &str, message: String| {
+            Err(FitError::Config {
+                key: format!("rigid.{key}"),
+                message,
+            })
+        };
+        for (key, v) in [
+            ("lr_pose_init", r.lr_pose_init),
+            ("lr_pose_final", r.lr_pose_final),
+            ("lr_root_init", r.lr_root_init),
+            ("lr_root_final", r.lr_root_final),
+        ] {
+            if !(v > 0.0 && v < 1.0) {
+                return bad_rigid(key, format!("{v} is outside (0, 1)"));
+            }
+        }
+        if r.lambda_rgb < 0.0 || r.lambda_mask < 0.0 || r.lambda_rgb + r.lambda_mask <= 0.0 {
+            return bad_rigid(
+                "lambda_rgb",
+                "the loss weights must be ≥ 0 and not both 0".into(),
+            );
+        }
+        if r.window > 16 {
+            return bad_rigid("window", format!("{} is above 16", r.window));
         }
         Ok(())
     }

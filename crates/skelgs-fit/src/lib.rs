@@ -10,6 +10,7 @@ pub mod eval;
 pub mod model;
 pub mod optim;
 pub mod rigging;
+pub mod stage_rigid;
 pub mod stage_static;
 
 use std::path::PathBuf;

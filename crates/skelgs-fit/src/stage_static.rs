@@ -17,7 +17,7 @@ use skelgs_render::loss::{dssim, l1, mse, psnr};
 use skelgs_render::{Gradients, Rasterizer};
 
 use crate::asset::{HistoryEntry, StageStatistics};
-use crate::config::{FitConfig, RgbLoss, StaticConfig};
+use crate::config::{FitConfig, Losses, RgbLoss};
 use crate::densify::{densify_and_prune, reset_opacity, DensifyReport, DensifyStats};
 use crate::model::GaussianModel;
 use crate::optim::Adam;
@@ -65,7 +65,7 @@ struct State {
 
 /// A fresh random stream for `(seed, purpose, step)`, so that a resumed run draws the
 /// same numbers as an uninterrupted one without saving generator state.
-fn stream(seed: u64, purpose: u64, step: u32) -> Pcg64Mcg {
+pub(crate) fn stream(seed: u64, purpose: u64, step: u32) -> Pcg64Mcg {
     let mixed = seed
         .wrapping_mul(0x9E37_79B9_7F4A_7C15)
         .wrapping_add(purpose.wrapping_mul(0xC2B2_AE3D_27D4_EB4F))
@@ -126,15 +126,15 @@ pub fn object_radius_from_masks(views: &[TrainView]) -> f32 {
 }
 
 /// Per-view loss value and its gradient buffers (reused across steps).
-struct LossBuffers {
-    d_image: Vec<f32>,
-    d_alpha: Vec<f32>,
+pub(crate) struct LossBuffers {
+    pub(crate) d_image: Vec<f32>,
+    pub(crate) d_alpha: Vec<f32>,
 }
 
 /// `λ_rgb · L_rgb + λ_mask · L_mask` of one view, each term averaged over its pixels, with
 /// `weight` on the gradient. Returns (weighted loss, RGB MSE).
-fn view_loss(
-    cfg: &StaticConfig,
+pub(crate) fn view_loss(
+    cfg: &Losses,
     image: &[f32],
     alpha: &[f32],
     target: &Target,
@@ -285,7 +285,7 @@ pub fn run(
             let view = &views[v];
             let frame_out = raster.forward(&gaussians, &view.camera, background);
             let (l, rgb_mse) = view_loss(
-                cfg,
+                &cfg.losses(),
                 &frame_out.image,
                 &frame_out.alpha,
                 &view.target,

@@ -1,0 +1,222 @@
+//! Stage 2 (paper §3.2): the skeleton drives the frozen canonical Gaussians through every
+//! frame; per-frame joint rotations `θ [T, B, 4]` and a root translation `t_o [T, 3]` are
+//! fitted to each frame's reference and anchor views.
+
+use std::ops::ControlFlow;
+use std::time::Instant;
+
+use rand::seq::index::sample;
+use rand::Rng;
+use skelgs_core::dataset::Dataset;
+use skelgs_core::{Gaussians, Role};
+use skelgs_render::loss::psnr;
+use skelgs_render::{Gradients, Rasterizer};
+use skelgs_rig::kinematics::{self, identity_poses};
+use skelgs_rig::skeleton::Skeleton;
+use skelgs_rig::skinning::SkinWeights;
+
+use crate::asset::HistoryEntry;
+use crate::config::FitConfig;
+use crate::optim::{Adam, ParamGroup, Schedule};
+use crate::stage_static::{stream, view_loss, LossBuffers, StepReport};
+use crate::FitError;
+
+const PURPOSE_RIGID: u64 = 11;
+
+/// The fitted motion.
+pub struct RigidResult {
+    /// `[T, B, 4]` raw joint rotations (w, x, y, z).
+    pub theta: Vec<f32>,
+    /// `[T, 3]`.
+    pub root: Vec<f32>,
+    pub history: Vec<HistoryEntry>,
+    pub seconds: f64,
+}
+
+/// The canonical Gaussians deformed to `frame` by the poses.
+pub fn posed(
+    canonical: &Gaussians,
+    skeleton: &Skeleton,
+    skin: &SkinWeights,
+    theta: &[f32],
+    root: &[f32],
+    frames: usize,
+    frame: usize,
+    window: usize,
+) -> Gaussians {
+    let t64: Vec<f64> = theta.iter().map(|&v| v as f64).collect();
+    let r64: Vec<f64> = root.iter().map(|&v| v as f64).collect();
+    let k = kinematics::forward(skeleton, &t64, &r64, frames, frame, window);
+    let mut g = canonical.clone();
+    kinematics::deform(
+        &k,
+        &canonical.means,
+        &canonical.quats,
+        skin,
+        &mut g.means,
+        &mut g.quats,
+    );
+    g
+}
+
+/// Fits the poses of every frame of `dataset`.
+pub fn run(
+    dataset: &Dataset,
+    canonical: &Gaussians,
+    skeleton: &Skeleton,
+    skin: &SkinWeights,
+    config: &FitConfig,
+    progress: &mut dyn FnMut(&StepReport) -> ControlFlow<()>,
+) -> Result<RigidResult, FitError> {
+    let cfg = &config.rigid;
+    let info = &dataset.info;
+    let (frames, joints) = (info.frames, skeleton.len());
+    let window = cfg.window as usize;
+    let reference = info.reference();
+    let anchors = info.views_with_role(Role::Anchor);
+    let per_step = (cfg.anchors_per_step as usize).min(anchors.len());
+    let weight = 1.0 / (1 + per_step) as f32;
+    let losses = cfg.losses();
+
+    let (theta0, root0) = identity_poses(frames, joints);
+    let mut theta = ParamGroup::new(
+        "poses",
+        4,
+        theta0.iter().map(|&v| v as f32).collect(),
+        Schedule::exponential(cfg.lr_pose_init, cfg.lr_pose_final, cfg.steps),
+    );
+    let mut root = ParamGroup::new(
+        "root_translation",
+        3,
+        root0.iter().map(|&v| v as f32).collect(),
+        Schedule::exponential(cfg.lr_root_init, cfg.lr_root_final, cfg.steps),
+    );
+    let adam = Adam::default();
+    let mut raster = Rasterizer::new();
+    let mut deformed = canonical.clone();
+    let mut grads = Gradients::default();
+    let mut buf = LossBuffers {
+        d_image: Vec::new(),
+        d_alpha: Vec::new(),
+    };
+    let n = canonical.len();
+    let (mut scratch_means, mut scratch_quats) = (vec![0.0f32; 3 * n], vec![0.0f32; 4 * n]);
+    let mut history = Vec::with_capacity(cfg.steps as usize);
+    let start = Instant::now();
+
+    for step in 0..cfg.steps {
+        let mut rng = stream(config.seed, PURPOSE_RIGID, step);
+        let frame = rng.random_range(0..frames);
+        let mut views = vec![reference];
+        views.extend(
+            sample(&mut rng, anchors.len(), per_step)
+                .into_iter()
+                .map(|i| anchors[i]),
+        );
+
+        let t64: Vec<f64> = theta.values.iter().map(|&v| v as f64).collect();
+        let r64: Vec<f64> = root.values.iter().map(|&v| v as f64).collect();
+        let k = kinematics::forward(skeleton, &t64, &r64, frames, frame, window);
+        kinematics::deform(
+            &k,
+            &canonical.means,
+            &canonical.quats,
+            skin,
+            &mut deformed.means,
+            &mut deformed.quats,
+        );
+        grads.reset(&deformed);
+        let (mut loss, mut ref_mse) = (0.0f64, 0.0f64);
+        for &v in &views {
+            let target = dataset.load(v, frame)?;
+            let out = raster.forward(&deformed, &info.views[v].camera, info.background);
+            let (l, rgb_mse) =
+                view_loss(&losses, &out.image, &out.alpha, &target, weight, &mut buf);
+            loss += weight as f64 * l;
+            if v == reference {
+                ref_mse = rgb_mse;
+            }
+            raster.backward(&deformed, &buf.d_image, &buf.d_alpha, &mut grads);
+        }
+        let joint_grads = kinematics::deform_backward(
+            &k,
+            &canonical.means,
+            &canonical.quats,
+            skin,
+            &grads.means,
+            &grads.quats,
+            &mut scratch_means,
+            &mut scratch_quats,
+        );
+        let mut d_theta = vec![0.0f64; t64.len()];
+        let mut d_root = vec![0.0f64; r64.len()];
+        kinematics::forward_backward(
+            skeleton,
+            &k,
+            &joint_grads,
+            frames,
+            window,
+            &mut d_theta,
+            &mut d_root,
+        );
+        theta
+            .grad
+            .iter_mut()
+            .zip(&d_theta)
+            .for_each(|(g, d)| *g = *d as f32);
+        root.grad
+            .iter_mut()
+            .zip(&d_root)
+            .for_each(|(g, d)| *g = *d as f32);
+        let bad = if !loss.is_finite() {
+            Some(format!("the loss ({loss})"))
+        } else if let Some(i) = theta.first_non_finite_grad() {
+            Some(format!(
+                "the gradient of the pose of joint {} at frame {}",
+                (i / 4) % joints,
+                i / 4 / joints
+            ))
+        } else {
+            root.first_non_finite_grad()
+                .map(|i| format!("the gradient of the root translation at frame {}", i / 3))
+        };
+        if let Some(what) = bad {
+            return Err(FitError::NonFinite {
+                step,
+                what,
+                checkpoint: "The rigid stage keeps no checkpoint yet; the static model and rig are untouched.".into(),
+            });
+        }
+        theta.adam_step(&adam, step);
+        root.adam_step(&adam, step);
+        let entry = HistoryEntry {
+            step,
+            loss,
+            psnr: psnr(ref_mse),
+            gaussians: n,
+        };
+        history.push(entry);
+        let report = StepReport {
+            step: step + 1,
+            steps: cfg.steps,
+            loss,
+            psnr_reference: entry.psnr,
+            gaussians: n,
+        };
+        if progress(&report).is_break() {
+            return Err(FitError::Interrupted {
+                step: step + 1,
+                checkpoint: None,
+            });
+        }
+        // Scratch gradients of the canonical model are not used: it is frozen.
+        scratch_means.iter_mut().for_each(|v| *v = 0.0);
+        scratch_quats.iter_mut().for_each(|v| *v = 0.0);
+    }
+    Ok(RigidResult {
+        theta: theta.values,
+        root: root.values,
+        history,
+        seconds: start.elapsed().as_secs_f64(),
+    })
+}

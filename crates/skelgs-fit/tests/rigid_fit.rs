@@ -1,0 +1,87 @@
+//! The rigid stage on a small synthetic clip: posing the skeleton beats holding the
+//! static model still.
+
+use std::ops::ControlFlow;
+
+use glam::Vec3;
+use skelgs_fit::config::Preset;
+use skelgs_fit::eval::evaluate;
+use skelgs_fit::stage_rigid::{self, posed};
+use skelgs_fit::stage_static::{self, training_views};
+use skelgs_rig::extract::{extract, RigOptions};
+use skelgs_rig::skinning::{skin, SkinningMode};
+use skelgs_synth::dataset::{synthesize, SynthOptions};
+use skelgs_synth::subjects::Subject;
+
+#[test]
+fn rigid_fit_beats_the_static_model_held_still() {
+    let tmp = tempfile::tempdir().unwrap();
+    let options = SynthOptions {
+        frames: 8,
+        size: 64,
+        ..SynthOptions::default()
+    };
+    let ds = synthesize(
+        &Subject::build("worm", 0).unwrap(),
+        &options,
+        &tmp.path().join("d"),
+        &|| {},
+    )
+    .unwrap();
+    let config = Preset::Quick.config();
+    let frame = 4;
+    let views = training_views(&ds, frame).unwrap();
+    std::fs::create_dir_all(tmp.path().join("a")).unwrap();
+    let static_fit = stage_static::run(
+        &views,
+        ds.info.background,
+        frame,
+        &config,
+        &tmp.path().join("a"),
+        false,
+        &mut |_| ControlFlow::Continue(()),
+    )
+    .unwrap();
+    let canonical = static_fit.model.gaussians();
+    let rig = extract(&canonical, &RigOptions::default()).unwrap();
+    let points: Vec<Vec3> = (0..canonical.len()).map(|i| canonical.mean(i)).collect();
+    let weights = skin(&points, &rig.skeleton, 4, SkinningMode::Idw);
+
+    let frames: Vec<usize> = (0..8).collect();
+    let still = evaluate(&ds, &frames, |_| canonical.clone()).unwrap();
+    let motion = stage_rigid::run(
+        &ds,
+        &canonical,
+        &rig.skeleton,
+        &weights,
+        &config,
+        &mut |_| ControlFlow::Continue(()),
+    )
+    .unwrap();
+    let window = config.rigid.window as usize;
+    let rigid = evaluate(&ds, &frames, |t| {
+        posed(
+            &canonical,
+            &rig.skeleton,
+            &weights,
+            &motion.theta,
+            &motion.root,
+            8,
+            t,
+            window,
+        )
+    })
+    .unwrap();
+    eprintln!(
+        "worm@64, 8 frames: static held still {:.2} dB / IoU {:.3}; rigid {:.2} dB / IoU {:.3} ({} joints, {:.1} s)",
+        still.psnr, still.mask_iou, rigid.psnr, rigid.mask_iou, rig.skeleton.len(), motion.seconds
+    );
+    // Stated margin: at least 2 dB over all frames and eval views.
+    assert!(
+        rigid.psnr > still.psnr + 2.0,
+        "rigid {:.2} vs still {:.2}",
+        rigid.psnr,
+        still.psnr
+    );
+    assert!(rigid.mask_iou > still.mask_iou);
+}
