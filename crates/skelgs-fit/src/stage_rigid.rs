@@ -214,8 +214,12 @@ pub fn run(
         scratch_quats.iter_mut().for_each(|v| *v = 0.0);
     }
     Ok(RigidResult {
-        theta: theta.values,
-        root: root.values,
+        motion: Motion {
+            frames,
+            theta: theta.values,
+            root: root.values,
+            window,
+        },
         history,
         seconds: start.elapsed().as_secs_f64(),
     })

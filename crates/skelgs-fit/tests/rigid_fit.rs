@@ -6,7 +6,7 @@ use std::ops::ControlFlow;
 use glam::Vec3;
 use skelgs_fit::config::Preset;
 use skelgs_fit::eval::evaluate;
-use skelgs_fit::stage_rigid::{self, posed};
+use skelgs_fit::stage_rigid;
 use skelgs_fit::stage_static::{self, training_views};
 use skelgs_rig::extract::{extract, RigOptions};
 use skelgs_rig::skinning::{skin, SkinningMode};
