@@ -23,40 +23,48 @@ use crate::FitError;
 
 const PURPOSE_RIGID: u64 = 11;
 
-/// The fitted motion.
-pub struct RigidResult {
+/// A skeletal motion: raw poses and root translations of every frame.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Motion {
+    pub frames: usize,
     /// `[T, B, 4]` raw joint rotations (w, x, y, z).
     pub theta: Vec<f32>,
     /// `[T, 3]`.
     pub root: Vec<f32>,
-    pub history: Vec<HistoryEntry>,
-    pub seconds: f64,
+    /// Half-width of the smoothing window.
+    pub window: usize,
 }
 
-/// The canonical Gaussians deformed to `frame` by the poses.
-pub fn posed(
-    canonical: &Gaussians,
-    skeleton: &Skeleton,
-    skin: &SkinWeights,
-    theta: &[f32],
-    root: &[f32],
-    frames: usize,
-    frame: usize,
-    window: usize,
-) -> Gaussians {
-    let t64: Vec<f64> = theta.iter().map(|&v| v as f64).collect();
-    let r64: Vec<f64> = root.iter().map(|&v| v as f64).collect();
-    let k = kinematics::forward(skeleton, &t64, &r64, frames, frame, window);
-    let mut g = canonical.clone();
-    kinematics::deform(
-        &k,
-        &canonical.means,
-        &canonical.quats,
-        skin,
-        &mut g.means,
-        &mut g.quats,
-    );
-    g
+impl Motion {
+    /// The canonical Gaussians deformed to `frame`.
+    pub fn posed(
+        &self,
+        canonical: &Gaussians,
+        skeleton: &Skeleton,
+        skin: &SkinWeights,
+        frame: usize,
+    ) -> Gaussians {
+        let t64: Vec<f64> = self.theta.iter().map(|&v| v as f64).collect();
+        let r64: Vec<f64> = self.root.iter().map(|&v| v as f64).collect();
+        let k = kinematics::forward(skeleton, &t64, &r64, self.frames, frame, self.window);
+        let mut g = canonical.clone();
+        kinematics::deform(
+            &k,
+            &canonical.means,
+            &canonical.quats,
+            skin,
+            &mut g.means,
+            &mut g.quats,
+        );
+        g
+    }
+}
+
+/// The fitted motion and its history.
+pub struct RigidResult {
+    pub motion: Motion,
+    pub history: Vec<HistoryEntry>,
+    pub seconds: f64,
 }
 
 /// Fits the poses of every frame of `dataset`.
