@@ -58,18 +58,8 @@ fn rigid_fit_beats_the_static_model_held_still() {
         &mut |_| ControlFlow::Continue(()),
     )
     .unwrap();
-    let window = config.rigid.window as usize;
     let rigid = evaluate(&ds, &frames, |t| {
-        posed(
-            &canonical,
-            &rig.skeleton,
-            &weights,
-            &motion.theta,
-            &motion.root,
-            8,
-            t,
-            window,
-        )
+        motion.motion.posed(&canonical, &rig.skeleton, &weights, t)
     })
     .unwrap();
     eprintln!(
