@@ -122,8 +122,8 @@ impl TensorFile {
         self.parsed().tensor(name).ok().map(|t| t.shape().to_vec())
     }
 
-    /// Reads float32 tensor `name`, which must have exactly `shape`.
-    pub fn f32(&self, name: &str, shape: &[usize]) -> Result<Vec<f32>> {
+    /// The raw little-endian bytes of tensor `name`, checked for dtype and shape.
+    fn bytes(&self, name: &str, shape: &[usize], dtype: Dtype) -> Result<Vec<u8>> {
         let err = |message: String| CoreError::Tensors {
             path: self.path.clone(),
             message,
@@ -132,9 +132,9 @@ impl TensorFile {
         let t = st
             .tensor(name)
             .map_err(|_| err(format!("tensor '{name}' is missing")))?;
-        if t.dtype() != Dtype::F32 {
+        if t.dtype() != dtype {
             return Err(err(format!(
-                "tensor '{name}' has dtype {:?}, expected F32",
+                "tensor '{name}' has dtype {:?}, expected {dtype:?}",
                 t.dtype()
             )));
         }
@@ -144,17 +144,32 @@ impl TensorFile {
                 t.shape()
             )));
         }
-        let values: Vec<f32> = t
-            .data()
+        Ok(t.data().to_vec())
+    }
+
+    /// Reads float32 tensor `name`, which must have exactly `shape` and finite values.
+    pub fn f32(&self, name: &str, shape: &[usize]) -> Result<Vec<f32>> {
+        let values: Vec<f32> = self
+            .bytes(name, shape, Dtype::F32)?
             .chunks_exact(4)
             .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
             .collect();
         if let Some(i) = values.iter().position(|v| !v.is_finite()) {
-            return Err(err(format!(
-                "tensor '{name}' has a non-finite value at flat index {i}"
-            )));
+            return Err(CoreError::Tensors {
+                path: self.path.clone(),
+                message: format!("tensor '{name}' has a non-finite value at flat index {i}"),
+            });
         }
         Ok(values)
+    }
+
+    /// Reads int32 tensor `name`, which must have exactly `shape`.
+    pub fn i32(&self, name: &str, shape: &[usize]) -> Result<Vec<i32>> {
+        Ok(self
+            .bytes(name, shape, Dtype::I32)?
+            .chunks_exact(4)
+            .map(|b| i32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+            .collect())
     }
 }
 

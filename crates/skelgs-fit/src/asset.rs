@@ -57,6 +57,8 @@ pub struct PerStage<T> {
         skip_serializing_if = "Option::is_none"
     )]
     pub static_stage: Option<T>,
+    #[serde(default = "none", skip_serializing_if = "Option::is_none")]
+    pub rigid: Option<T>,
 }
 
 fn none<T>() -> Option<T> {
@@ -130,6 +132,66 @@ impl AssetManifest {
 }
 
 impl Asset {
+    /// The skinning weights, if the asset has been rigged.
+    pub fn skin(&self) -> Result<Option<skelgs_rig::skinning::SkinWeights>, FitError> {
+        let Some(info) = &self.manifest.skinning else {
+            return Ok(None);
+        };
+        let file = skelgs_core::tensors::TensorFile::open(&self.dir.join(&info.file))?;
+        let n = self.canonical.len();
+        let indices = file.i32("skin_indices", &[n, info.k])?;
+        let weights = file.f32("skin_weights", &[n, info.k])?;
+        Ok(Some(skelgs_rig::skinning::SkinWeights {
+            k: info.k,
+            indices: indices.into_iter().map(|i| i as u32).collect(),
+            weights,
+        }))
+    }
+
+    /// The fitted motion, if the rigid stage has run.
+    pub fn motion(&self) -> Result<Option<crate::stage_rigid::Motion>, FitError> {
+        if !self.manifest.stages.iter().any(|s| s == "rigid") {
+            return Ok(None);
+        }
+        let (Some(skeleton), Some(info)) = (self.skeleton()?, &self.manifest.skinning) else {
+            return Ok(None);
+        };
+        let file = skelgs_core::tensors::TensorFile::open(&self.dir.join(&info.file))?;
+        let t = self.manifest.frames;
+        Ok(Some(crate::stage_rigid::Motion {
+            frames: t,
+            theta: file.f32("poses", &[t, skeleton.len(), 4])?,
+            root: file.f32("root_translation", &[t, 3])?,
+            window: self.manifest.config.rigid.window as usize,
+        }))
+    }
+
+    /// The frames the asset covers: all of them once it moves, else the canonical one.
+    pub fn frames(&self) -> Result<Vec<usize>, FitError> {
+        Ok(if self.motion()?.is_some() {
+            (0..self.manifest.frames).collect()
+        } else {
+            vec![self.manifest.canonical_frame]
+        })
+    }
+
+    /// A reusable evaluator of the Gaussians at any frame.
+    pub fn animator(&self) -> Result<Animator<'_>, FitError> {
+        let motion = self.motion()?;
+        let rig = match &motion {
+            Some(_) => Some((
+                self.skeleton()?.expect("motion needs a skeleton"),
+                self.skin()?.expect("motion needs weights"),
+            )),
+            None => None,
+        };
+        Ok(Animator {
+            asset: self,
+            motion,
+            rig,
+        })
+    }
+
     /// The asset's skeleton, if it has been rigged.
     pub fn skeleton(&self) -> Result<Option<skelgs_rig::skeleton::Skeleton>, FitError> {
         match &self.manifest.skeleton {
@@ -176,5 +238,56 @@ impl Asset {
             manifest,
             canonical,
         })
+    }
+}
+
+/// The Gaussians of an asset at any frame (the canonical model when it does not move).
+pub struct Animator<'a> {
+    asset: &'a Asset,
+    pub motion: Option<crate::stage_rigid::Motion>,
+    rig: Option<(
+        skelgs_rig::skeleton::Skeleton,
+        skelgs_rig::skinning::SkinWeights,
+    )>,
+}
+
+impl Animator<'_> {
+    pub fn gaussians_at(&self, frame: usize) -> Gaussians {
+        match (&self.motion, &self.rig) {
+            (Some(m), Some((skeleton, skin))) => m.posed(
+                &self.asset.canonical,
+                skeleton,
+                skin,
+                frame.min(m.frames - 1),
+            ),
+            _ => self.asset.canonical.clone(),
+        }
+    }
+
+    /// World joint positions at `frame` (the rest pose when it does not move).
+    pub fn joints_at(
+        &self,
+        skeleton: &skelgs_rig::skeleton::Skeleton,
+        frame: usize,
+    ) -> Vec<glam::Vec3> {
+        match &self.motion {
+            Some(m) => {
+                let t: Vec<f64> = m.theta.iter().map(|&v| v as f64).collect();
+                let r: Vec<f64> = m.root.iter().map(|&v| v as f64).collect();
+                let k = skelgs_rig::kinematics::forward(
+                    skeleton,
+                    &t,
+                    &r,
+                    m.frames,
+                    frame.min(m.frames - 1),
+                    m.window,
+                );
+                skelgs_rig::kinematics::joint_positions(skeleton, &k)
+                    .iter()
+                    .map(|p| p.as_vec3())
+                    .collect()
+            }
+            None => skeleton.positions.clone(),
+        }
     }
 }

@@ -232,3 +232,44 @@ pub fn run(
         seconds: start.elapsed().as_secs_f64(),
     })
 }
+
+/// Stores the motion in the asset: `poses [T, B, 4]` and `root_translation [T, 3]` join
+/// the skinning weights in `rig.safetensors`; `asset.json` records the stage.
+pub fn store(asset: &mut crate::asset::Asset, result: &RigidResult) -> Result<(), FitError> {
+    use skelgs_core::tensors::{self, NamedTensor};
+    let skin = asset.skin()?.ok_or_else(|| FitError::Asset {
+        path: asset.dir.clone(),
+        message: "has no skinning weights: run `skelgs rig` first".into(),
+    })?;
+    let info = asset.manifest.skinning.clone().expect("skin() found it");
+    let m = &result.motion;
+    let joints = m.theta.len() / 4 / m.frames;
+    let n = asset.canonical.len();
+    let indices: Vec<i32> = skin.indices.iter().map(|&i| i as i32).collect();
+    tensors::write(
+        &asset.dir.join(&info.file),
+        &[
+            NamedTensor::i32("skin_indices", &[n, skin.k], &indices),
+            NamedTensor::f32("skin_weights", &[n, skin.k], &skin.weights),
+            NamedTensor::f32("poses", &[m.frames, joints, 4], &m.theta),
+            NamedTensor::f32("root_translation", &[m.frames, 3], &m.root),
+        ],
+    )?;
+    let last = result.history.last().copied();
+    let man = &mut asset.manifest;
+    man.statistics.rigid = Some(crate::asset::StageStatistics {
+        steps: result.history.len() as u32,
+        seconds: result.seconds,
+        gaussians: n,
+        final_loss: last.map_or(f64::NAN, |h| h.loss),
+        final_psnr_reference: last.map_or(f64::NAN, |h| h.psnr),
+        init_radius: 0.0,
+        cloned: 0,
+        split: 0,
+        pruned: 0,
+    });
+    man.loss_history.rigid = Some(result.history.clone());
+    man.stages.retain(|s| s != "rigid");
+    man.stages.push("rigid".into());
+    man.save(&asset.dir)
+}

@@ -31,15 +31,18 @@ pub struct EvalArgs {
 pub fn run(args: &EvalArgs) -> Result<()> {
     let asset = Asset::load(&args.asset)?;
     let ds = Dataset::open(&args.dataset)?;
-    let frame = asset.manifest.canonical_frame;
-    if frame >= ds.info.frames {
+    if asset.manifest.frames != ds.info.frames {
         bail!(
-            "the asset's frame {frame} is beyond {} ({} frames): is it the dataset the asset was fitted to?",
+            "the asset covers {} frames but {} has {}: is it the dataset the asset was fitted to?",
+            asset.manifest.frames,
             args.dataset.display(),
             ds.info.frames
         );
     }
-    let report = evaluate(&ds, &[frame], |_| asset.canonical.clone())?;
+    let frames = asset.frames()?;
+    let animator = asset.animator()?;
+    let report = evaluate(&ds, &frames, |t| animator.gaussians_at(t))?;
+    let frame = asset.manifest.canonical_frame;
     println!(
         "{:<12} {:>8} {:>8} {:>9}",
         "view", "PSNR", "SSIM", "mask IoU"
@@ -58,7 +61,7 @@ pub fn run(args: &EvalArgs) -> Result<()> {
         io::write_atomic(path, serde_json::to_string_pretty(&report)?.as_bytes())?;
     }
     if let Some(path) = &args.sheet {
-        comparison_sheet(&ds, &asset.canonical, frame, &report, path)?;
+        comparison_sheet(&ds, &animator.gaussians_at(frame), frame, &report, path)?;
         println!("wrote {}", path.display());
     }
     Ok(())

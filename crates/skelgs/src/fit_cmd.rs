@@ -6,9 +6,13 @@ use anyhow::{bail, Context, Result};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use skelgs_core::dataset::{self, Dataset};
+use skelgs_fit::asset::Asset;
 use skelgs_fit::asset::{self, AssetManifest, DatasetRef, PerStage};
 use skelgs_fit::config::{FitConfig, Preset};
-use skelgs_fit::stage_static;
+use skelgs_fit::rigging::{rig_asset, RigSource};
+use skelgs_fit::{stage_rigid, stage_static};
+use skelgs_rig::extract::RigOptions;
+use skelgs_rig::skinning::SkinningMode;
 
 #[derive(Args, Debug)]
 pub struct FitArgs {
@@ -17,10 +21,15 @@ pub struct FitArgs {
     /// The asset folder to write.
     #[arg(long, value_name = "ASSET")]
     pub out: PathBuf,
-    /// Stages to run, comma-separated (the later stages come with their issues).
-    #[arg(long, value_delimiter = ',', default_value = "static",
-          value_parser = clap::builder::PossibleValuesParser::new(["static"]))]
+    /// Stages to run, comma-separated, in pipeline order: `static` (canonical model),
+    /// `rig` (skeleton and weights), `rigid` (per-frame poses). Later stages use the
+    /// asset's earlier ones.
+    #[arg(long, value_delimiter = ',', default_value = "static,rig,rigid",
+          value_parser = clap::builder::PossibleValuesParser::new(["static", "rig", "rigid"]))]
     pub stages: Vec<String>,
+    /// The motion model: `rigid` (skeleton only; the non-rigid field comes with its issue).
+    #[arg(long, default_value = "rigid", value_parser = clap::builder::PossibleValuesParser::new(["rigid"]))]
+    pub mode: String,
     /// The frame of the canonical model (default: the middle frame).
     #[arg(long, value_name = "K")]
     pub frame: Option<usize>,
@@ -97,13 +106,85 @@ pub fn run(args: &FitArgs) -> Result<()> {
     let config = config(args)?;
     prepare_out(&args.out)?;
 
-    let views = stage_static::training_views(&ds, frame)?;
-    let steps = config.static_stage.steps;
-    let bar = ProgressBar::new(steps as u64).with_style(
-        ProgressStyle::with_template("static [{bar:25}] {pos}/{len} {msg} {elapsed} (eta {eta})")
-            .expect("valid template")
-            .progress_chars("=> "),
+    let run_stage = |name: &str| args.stages.iter().any(|s| s == name);
+    if run_stage("static") {
+        run_static(args, &ds, frame, config.clone())?;
+    }
+    if run_stage("rig") {
+        let mut asset =
+            Asset::load(&args.out).context("the rig stage needs the static stage's asset")?;
+        let rigged = rig_asset(
+            &mut asset,
+            RigSource::Extract(&RigOptions::default()),
+            4,
+            SkinningMode::Idw,
+        )?;
+        println!("rigged: {} joints", rigged.skeleton.len());
+    }
+    if run_stage("rigid") {
+        run_rigid(args, &ds, &config)?;
+    }
+    Ok(())
+}
+
+fn progress_bar(stage: &str, steps: u32) -> ProgressBar {
+    ProgressBar::new(steps as u64).with_style(
+        ProgressStyle::with_template(&format!(
+            "{stage} [{{bar:25}}] {{pos}}/{{len}} {{msg}} {{elapsed}} (eta {{eta}})"
+        ))
+        .expect("valid template")
+        .progress_chars("=> "),
+    )
+}
+
+fn run_rigid(args: &FitArgs, ds: &Dataset, config: &FitConfig) -> Result<()> {
+    let mut asset = Asset::load(&args.out).context("the rigid stage needs a rigged asset")?;
+    let skeleton = asset.skeleton()?.ok_or_else(|| {
+        anyhow::anyhow!(
+            "{} has no skeleton: run the rig stage first",
+            args.out.display()
+        )
+    })?;
+    let skin = asset.skin()?.expect("a skeleton comes with weights");
+    // The rigid stage runs with the configuration of this call.
+    asset.manifest.config.rigid = config.rigid.clone();
+    let bar = progress_bar("rigid", config.rigid.steps);
+    let result = stage_rigid::run(
+        ds,
+        &asset.canonical,
+        &skeleton,
+        &skin,
+        &asset.manifest.config,
+        &mut |r| {
+            bar.set_position(r.step as u64);
+            if r.step % 10 == 0 || r.step == r.steps {
+                bar.set_message(format!(
+                    "loss {:.3} psnr {:.2} dB",
+                    r.loss, r.psnr_reference
+                ));
+            }
+            std::ops::ControlFlow::Continue(())
+        },
+    )?;
+    bar.finish_and_clear();
+    stage_rigid::store(&mut asset, &result)?;
+    let params = result.motion.theta.len() + result.motion.root.len();
+    println!(
+        "rigid: {} frames x {} joints ({} pose parameters), reference-view PSNR {:.2} dB at the last step, {} steps in {:.1} s",
+        result.motion.frames,
+        skeleton.len(),
+        params,
+        result.history.last().map_or(f64::NAN, |h| h.psnr),
+        result.history.len(),
+        result.seconds
     );
+    Ok(())
+}
+
+fn run_static(args: &FitArgs, ds: &Dataset, frame: usize, config: FitConfig) -> Result<()> {
+    let views = stage_static::training_views(ds, frame)?;
+    let steps = config.static_stage.steps;
+    let bar = progress_bar("static", steps);
     tracing::info!(
         "static stage: frame {frame}, {} training views, {} steps, preset {}",
         views.len(),
@@ -145,9 +226,11 @@ pub fn run(args: &FitArgs) -> Result<()> {
         config,
         statistics: PerStage {
             static_stage: Some(result.statistics.clone()),
+            rigid: None,
         },
         loss_history: PerStage {
             static_stage: Some(result.history),
+            rigid: None,
         },
         // A new canonical model invalidates any earlier rig: `skelgs rig` makes it anew.
         skeleton: None,

@@ -9,8 +9,9 @@ use clap::Args;
 use glam::Vec3;
 use skelgs_core::canvas::Canvas;
 use skelgs_core::tensors::{self, NamedTensor, TensorFile};
+use skelgs_core::Dataset;
 use skelgs_core::{image_io, io, Camera};
-use skelgs_fit::asset::Asset;
+use skelgs_fit::asset::{Animator, Asset};
 use skelgs_render::{Gradients, Rasterizer};
 use skelgs_rig::skeleton::Skeleton;
 
@@ -30,6 +31,18 @@ pub struct RenderArgs {
     #[arg(long, value_name = "N", value_parser = clap::value_parser!(u32).range(1..=3600),
           conflicts_with_all = ["loss_weights", "camera"])]
     pub turntable: Option<u32>,
+    /// Render the asset at this frame: its fitted pose (the canonical model if it does
+    /// not move yet).
+    #[arg(long, value_name = "T", requires = "asset", conflicts_with = "frames")]
+    pub frame: Option<usize>,
+    /// `all`: render every frame of the asset into `--out` (.gif or .mp4).
+    #[arg(long, value_name = "all", requires = "asset", conflicts_with = "turntable",
+          value_parser = clap::builder::PossibleValuesParser::new(["all"]))]
+    pub frames: Option<String>,
+    /// With `--frames all`: the dataset's reference video beside our render from its
+    /// reference camera and from its first eval camera.
+    #[arg(long, value_name = "DATASET", requires = "frames")]
+    pub beside: Option<PathBuf>,
     /// Draw the asset's skeleton (joints and bones) over the render.
     #[arg(long, requires = "asset", conflicts_with = "rgba")]
     pub skeleton: bool,
@@ -87,9 +100,102 @@ fn picture(r: &Rasterizer, cam: &Camera, skeleton: Option<&Skeleton>) -> Vec<u8>
     }
 }
 
+/// The skeleton moved to `frame`.
+fn posed_skeleton(skeleton: &Skeleton, animator: &Animator, frame: usize) -> Skeleton {
+    Skeleton {
+        positions: animator.joints_at(skeleton, frame),
+        ..skeleton.clone()
+    }
+}
+
+/// Every frame of the asset, from the orbit camera or beside the dataset's videos.
+fn clip(args: &RenderArgs, skeleton: Option<&Skeleton>) -> Result<()> {
+    let dir = args
+        .scene
+        .source
+        .asset
+        .as_ref()
+        .expect("clap requires an asset");
+    let asset = Asset::load(dir)?;
+    let animator = asset.animator()?;
+    let frames = asset.manifest.frames;
+    let beside = args.beside.as_ref().map(|d| Dataset::open(d)).transpose()?;
+    let mut r = Rasterizer::new();
+    let mut out = Vec::with_capacity(frames);
+    for t in 0..frames {
+        let g = animator.gaussians_at(t);
+        let posed = skeleton.map(|s| posed_skeleton(s, &animator, t));
+        match &beside {
+            None => {
+                let cam = args.scene.camera.camera(0.0)?;
+                r.forward(&g, &cam, args.background);
+                out.push((cam.width, cam.height, picture(&r, &cam, posed.as_ref())));
+            }
+            Some(ds) => {
+                let info = &ds.info;
+                let reference = info.reference();
+                let mut panels = Vec::new();
+                let truth = ds.load(reference, t.min(info.frames - 1))?;
+                let cam = &info.views[reference].camera;
+                panels.push((
+                    cam.width,
+                    cam.height,
+                    truth
+                        .rgb
+                        .iter()
+                        .map(|&v| image_io::to_u8(v))
+                        .collect::<Vec<u8>>(),
+                ));
+                let mut views = vec![reference];
+                views.extend(
+                    info.views_with_role(skelgs_core::Role::Eval)
+                        .first()
+                        .copied(),
+                );
+                for v in views {
+                    let cam = &info.views[v].camera;
+                    r.forward(&g, cam, info.background);
+                    panels.push((cam.width, cam.height, picture(&r, cam, posed.as_ref())));
+                }
+                let (w, h) = (
+                    panels.iter().map(|p| p.0).sum::<u32>(),
+                    panels.iter().map(|p| p.1).max().unwrap_or(0),
+                );
+                let mut canvas = Canvas::new(w, h, [255, 255, 255]);
+                let mut x = 0;
+                for (pw, ph, px) in &panels {
+                    canvas.blit(x, 0, *pw, *ph, px);
+                    x += *pw as i64;
+                }
+                out.push((w, h, canvas.pixels));
+            }
+        }
+    }
+    crate::video::write_by_extension(&args.out, &out, args.fps)?;
+    tracing::info!("wrote {frames} frames to {}", args.out.display());
+    Ok(())
+}
+
 pub fn run(args: &RenderArgs) -> Result<()> {
-    let g = args.scene.gaussians()?;
     let skeleton = skeleton(args)?;
+    if args.frames.is_some() {
+        return clip(args, skeleton.as_ref());
+    }
+    let (g, skeleton) = match (&args.scene.source.asset, args.frame) {
+        (Some(dir), Some(t)) => {
+            let asset = Asset::load(dir)?;
+            if t >= asset.manifest.frames {
+                anyhow::bail!(
+                    "--frame {t} is out of range: the asset has frames 0..{}",
+                    asset.manifest.frames - 1
+                );
+            }
+            let animator = asset.animator()?;
+            let posed = skeleton.as_ref().map(|s| posed_skeleton(s, &animator, t));
+            (animator.gaussians_at(t), posed)
+        }
+        _ => (args.scene.gaussians()?, skeleton),
+    };
     if let Some(n) = args.turntable {
         return turntable(args, &g, n, skeleton.as_ref());
     }
@@ -159,11 +265,6 @@ fn turntable(
     n: u32,
     skeleton: Option<&Skeleton>,
 ) -> Result<()> {
-    let ext = args
-        .out
-        .extension()
-        .and_then(|e| e.to_str())
-        .map(str::to_ascii_lowercase);
     let mut r = Rasterizer::new();
     let mut frames = Vec::with_capacity(n as usize);
     for k in 0..n {
@@ -171,14 +272,7 @@ fn turntable(
         r.forward(g, &cam, args.background);
         frames.push((cam.width, cam.height, picture(&r, &cam, skeleton)));
     }
-    match ext.as_deref() {
-        Some("gif") => crate::video::write_gif(&args.out, &frames, args.fps)?,
-        Some("mp4") => crate::video::write_mp4(&args.out, &frames, args.fps)?,
-        _ => anyhow::bail!(
-            "--turntable writes .gif or .mp4, not {}",
-            args.out.display()
-        ),
-    }
+    crate::video::write_by_extension(&args.out, &frames, args.fps)?;
     tracing::info!("wrote a {n}-view turntable to {}", args.out.display());
     Ok(())
 }

@@ -89,3 +89,20 @@ pub fn write_mp4(path: &Path, frames: &[RgbFrame], fps: u32) -> Result<()> {
     let _ = std::fs::remove_dir_all(&tmp);
     result
 }
+
+/// Writes `.gif` or `.mp4` by the extension of `path`.
+pub fn write_by_extension(path: &Path, frames: &[RgbFrame], fps: u32) -> Result<()> {
+    match path
+        .extension()
+        .and_then(|e| e.to_str())
+        .map(str::to_ascii_lowercase)
+        .as_deref()
+    {
+        Some("gif") => write_gif(path, frames, fps),
+        Some("mp4") => write_mp4(path, frames, fps),
+        _ => bail!(
+            "animations are written as .gif or .mp4, not {}",
+            path.display()
+        ),
+    }
+}

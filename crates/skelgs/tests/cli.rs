@@ -309,7 +309,7 @@ fn fit_then_eval_then_render_an_asset() {
         skelgs()
             .arg("fit")
             .arg(&data)
-            .args(["--preset", "quick", "--config"])
+            .args(["--preset", "quick", "--stages", "static", "--config"])
             .arg(&config)
             .arg("--out")
             .arg(&asset),
@@ -336,7 +336,7 @@ fn fit_then_eval_then_render_an_asset() {
         skelgs()
             .arg("fit")
             .arg(&data)
-            .args(["--preset", "quick", "--resume", "--config"])
+            .args(["--preset", "quick", "--stages", "static", "--resume", "--config"])
             .arg(&config)
             .arg("--out")
             .arg(&asset),
@@ -493,7 +493,7 @@ fn rig_an_asset_extracted_and_imported() {
         skelgs()
             .arg("fit")
             .arg(&data)
-            .args(["--preset", "quick", "--out"])
+            .args(["--preset", "quick", "--stages", "static", "--out"])
             .arg(&asset),
     );
     let png = tmp.path().join("plain.png");
@@ -604,4 +604,126 @@ fn rig_an_asset_extracted_and_imported() {
     std::fs::write(&rig, r#"{"joints": [{"name": "a", "parent": 1, "position": [0,0,0]}, {"name": "b", "parent": 0, "position": [0,0.1,0]}]}"#).unwrap();
     let err = run_err(skelgs().arg("rig").arg(&asset).arg("--import").arg(&rig));
     assert!(err.contains("no root"), "{err}");
+}
+
+#[test]
+fn the_full_pipeline_moves_the_asset_through_every_frame() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("worm");
+    run_ok(
+        skelgs()
+            .args(["synth", "worm", "--frames", "4", "--size", "48", "--out"])
+            .arg(&data),
+    );
+    let config = tmp.path().join("short.toml");
+    std::fs::write(
+        &config,
+        "[static]\nsteps = 60\nnum_points = 800\n[rigid]\nsteps = 40\n",
+    )
+    .unwrap();
+    let asset = tmp.path().join("asset");
+    let out = run_ok(
+        skelgs()
+            .arg("fit")
+            .arg(&data)
+            .args(["--preset", "quick", "--config"])
+            .arg(&config)
+            .arg("--out")
+            .arg(&asset),
+    );
+    assert!(
+        out.contains("rigid: 4 frames x") && out.contains("pose parameters"),
+        "{out}"
+    );
+    let manifest: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(asset.join("asset.json")).unwrap()).unwrap();
+    assert_eq!(
+        manifest["stages"],
+        serde_json::json!(["static", "rig", "rigid"])
+    );
+    assert_eq!(
+        manifest["loss_history"]["rigid"].as_array().unwrap().len(),
+        40
+    );
+    let joints = manifest["skeleton"]["joints"].as_array().unwrap().len();
+    let file = std::fs::read(asset.join("rig.safetensors")).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&file).unwrap();
+    assert_eq!(st.tensor("poses").unwrap().shape(), &[4, joints, 4]);
+    assert_eq!(st.tensor("root_translation").unwrap().shape(), &[4, 3]);
+
+    // Eval covers every frame now.
+    let json = tmp.path().join("eval.json");
+    run_ok(
+        skelgs()
+            .arg("eval")
+            .arg(&asset)
+            .arg(&data)
+            .arg("--json")
+            .arg(&json),
+    );
+    let report: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    assert_eq!(report["frames"], serde_json::json!([0, 1, 2, 3]));
+
+    let png = tmp.path().join("f2.png");
+    run_ok(
+        skelgs()
+            .arg("render")
+            .arg(&asset)
+            .args(["--frame", "2", "--skeleton", "--size", "48x48", "--out"])
+            .arg(&png),
+    );
+    assert!(image::open(&png).is_ok());
+    let err = run_err(
+        skelgs()
+            .arg("render")
+            .arg(&asset)
+            .args(["--frame", "9", "--out"])
+            .arg(&png),
+    );
+    assert!(err.contains("--frame 9 is out of range"), "{err}");
+    let gif = tmp.path().join("clip.gif");
+    run_ok(
+        skelgs()
+            .arg("render")
+            .arg(&asset)
+            .args(["--frames", "all", "--beside"])
+            .arg(&data)
+            .arg("--out")
+            .arg(&gif),
+    );
+    use image::AnimationDecoder;
+    let decoder = image::codecs::gif::GifDecoder::new(std::io::BufReader::new(
+        std::fs::File::open(&gif).unwrap(),
+    ))
+    .unwrap();
+    let frames: Vec<_> = decoder.into_frames().collect::<Result<_, _>>().unwrap();
+    assert_eq!(frames.len(), 4);
+    assert_eq!(
+        frames[0].buffer().width(),
+        3 * 48,
+        "truth | reference view | eval view"
+    );
+
+    // Re-rigging drops the motion, which no longer fits the new skeleton.
+    run_ok(skelgs().arg("rig").arg(&asset).args(["--max-joints", "6"]));
+    let manifest: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(asset.join("asset.json")).unwrap()).unwrap();
+    assert_eq!(manifest["stages"], serde_json::json!(["static", "rig"]));
+    assert!(manifest["loss_history"].get("rigid").is_none());
+    // The rigid stage alone continues from the rigged asset.
+    run_ok(
+        skelgs()
+            .arg("fit")
+            .arg(&data)
+            .args(["--preset", "quick", "--stages", "rigid", "--config"])
+            .arg(&config)
+            .arg("--out")
+            .arg(&asset),
+    );
+    let manifest: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(asset.join("asset.json")).unwrap()).unwrap();
+    assert_eq!(
+        manifest["stages"],
+        serde_json::json!(["static", "rig", "rigid"])
+    );
 }
