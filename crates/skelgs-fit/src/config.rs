@@ -101,7 +101,7 @@ impl StaticConfig {
 
 /// The rigid stage (paper §3.2): per-frame joint rotations and a root translation.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(default, deny_unknown_fields)]
 pub struct RigidConfig {
     pub steps: u32,
     /// Anchor views rendered per step besides the reference view.
@@ -118,6 +118,8 @@ pub struct RigidConfig {
     pub lambda_mask: f32,
     pub rgb_loss: RgbLoss,
     pub lambda_dssim: f32,
+    /// Checkpoint interval in steps (a checkpoint is also written at the end).
+    pub checkpoint_every: u32,
 }
 
 impl RigidConfig {
@@ -215,6 +217,7 @@ impl Preset {
                 lambda_mask: 1e3,
                 rgb_loss: RgbLoss::L2,
                 lambda_dssim: 0.2,
+                checkpoint_every: 500,
             },
         };
         match self {
@@ -369,6 +372,9 @@ impl FitConfig {
                 "lambda_rgb",
                 "the loss weights must be ≥ 0 and not both 0".into(),
             );
+        }
+        if r.checkpoint_every == 0 {
+            return bad_rigid("checkpoint_every", "must be at least 1".into());
         }
         if r.window > 16 {
             return bad_rigid("window", format!("{} is above 16", r.window));

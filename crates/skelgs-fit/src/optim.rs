@@ -1,6 +1,7 @@
 //! Named parameter groups and Adam, with the exponential learning-rate schedule of 3DGS.
 
 use serde::{Deserialize, Serialize};
+use skelgs_core::tensors::{NamedTensor, TensorFile};
 
 /// Adam's constants, as 3DGS uses them.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
@@ -177,6 +178,32 @@ impl ParamGroup {
         self.values = values;
         self.m.iter_mut().for_each(|x| *x = 0.0);
         self.v.iter_mut().for_each(|x| *x = 0.0);
+    }
+
+    /// Values and Adam moments as checkpoint tensors `NAME.values`, `NAME.m`, `NAME.v`.
+    pub fn to_tensors(&self) -> [NamedTensor; 3] {
+        let shape = [self.rows(), self.row];
+        [
+            NamedTensor::f32(&format!("{}.values", self.name), &shape, &self.values),
+            NamedTensor::f32(&format!("{}.m", self.name), &shape, &self.m),
+            NamedTensor::f32(&format!("{}.v", self.name), &shape, &self.v),
+        ]
+    }
+
+    /// Restores `rows` rows of values and moments from a checkpoint, and the step count.
+    pub fn restore(
+        &mut self,
+        file: &TensorFile,
+        rows: usize,
+        steps: u32,
+    ) -> skelgs_core::Result<()> {
+        let shape = [rows, self.row];
+        self.values = file.f32(&format!("{}.values", self.name), &shape)?;
+        self.m = file.f32(&format!("{}.m", self.name), &shape)?;
+        self.v = file.f32(&format!("{}.v", self.name), &shape)?;
+        self.grad = vec![0.0; self.values.len()];
+        self.steps = steps;
+        Ok(())
     }
 
     /// The first non-finite gradient entry, if any.

@@ -2,12 +2,15 @@
 //! frame; per-frame joint rotations `θ [T, B, 4]` and a root translation `t_o [T, 3]` are
 //! fitted to each frame's reference and anchor views.
 
+use std::collections::HashMap;
 use std::ops::ControlFlow;
+use std::path::Path;
 use std::time::Instant;
 
 use rand::seq::index::sample;
 use rand::Rng;
 use skelgs_core::dataset::Dataset;
+use skelgs_core::tensors::{self, NamedTensor, TensorFile};
 use skelgs_core::{Gaussians, Role};
 use skelgs_render::loss::psnr;
 use skelgs_render::{Gradients, Rasterizer};
@@ -67,13 +70,99 @@ pub struct RigidResult {
     pub seconds: f64,
 }
 
-/// Fits the poses of every frame of `dataset`.
+/// The checkpoint file of the rigid stage inside the asset folder.
+pub const CHECKPOINT: &str = "checkpoint_rigid.safetensors";
+const CHECKPOINT_FORMAT: &str = "skelgs-checkpoint/1";
+
+/// Where the stage checkpoints, and whether it continues from the checkpoint there.
+pub struct Checkpointing<'a> {
+    pub dir: &'a Path,
+    pub resume: bool,
+}
+
+fn save_checkpoint(
+    path: &Path,
+    groups: [&ParamGroup; 2],
+    step: u32,
+    history: &[HistoryEntry],
+    seconds: f64,
+    config: &FitConfig,
+) -> Result<(), FitError> {
+    let tensors: Vec<NamedTensor> = groups.iter().flat_map(|g| g.to_tensors()).collect();
+    let meta: HashMap<String, String> = [
+        ("format", CHECKPOINT_FORMAT.to_string()),
+        ("stage", "rigid".into()),
+        ("step", step.to_string()),
+        (
+            "group_steps",
+            format!("[{}, {}]", groups[0].steps, groups[1].steps),
+        ),
+        ("seconds", serde_json::json!(seconds).to_string()),
+        (
+            "config",
+            serde_json::to_string(config).expect("serialisable"),
+        ),
+        (
+            "history",
+            serde_json::to_string(history).expect("serialisable"),
+        ),
+    ]
+    .into_iter()
+    .map(|(k, v)| (k.to_string(), v))
+    .collect();
+    tensors::write_with_metadata(path, &tensors, Some(meta))?;
+    Ok(())
+}
+
+/// Restores the groups and returns (next step, history, seconds so far).
+fn load_checkpoint(
+    path: &Path,
+    groups: [&mut ParamGroup; 2],
+    config: &FitConfig,
+) -> Result<(u32, Vec<HistoryEntry>, f64), FitError> {
+    let err = |message: String| FitError::Asset {
+        path: path.to_path_buf(),
+        message,
+    };
+    let file = TensorFile::open(path)?;
+    let meta = file.metadata();
+    let get = |k: &str| {
+        meta.get(k)
+            .cloned()
+            .ok_or_else(|| err(format!("checkpoint metadata has no \"{k}\"")))
+    };
+    if get("format")? != CHECKPOINT_FORMAT || get("stage")? != "rigid" {
+        return Err(err("not a rigid-stage checkpoint of this version".into()));
+    }
+    let saved: FitConfig =
+        serde_json::from_str(&get("config")?).map_err(|e| err(format!("config: {e}")))?;
+    if &saved != config {
+        return Err(err("was written with another configuration; resume with the same --preset/--config, or start afresh without --resume".into()));
+    }
+    let step: u32 = get("step")?
+        .parse()
+        .map_err(|e| err(format!("step: {e}")))?;
+    let steps: [u32; 2] =
+        serde_json::from_str(&get("group_steps")?).map_err(|e| err(format!("group_steps: {e}")))?;
+    let history: Vec<HistoryEntry> =
+        serde_json::from_str(&get("history")?).map_err(|e| err(format!("history: {e}")))?;
+    let seconds: f64 = get("seconds")?.parse().unwrap_or(0.0);
+    for (g, s) in groups.into_iter().zip(steps) {
+        let rows = g.rows();
+        g.restore(&file, rows, s)?;
+    }
+    Ok((step, history, seconds))
+}
+
+/// Fits the poses of every frame of `dataset`, checkpointing into `checkpoints.dir`.
+#[allow(clippy::too_many_arguments)]
 pub fn run(
     dataset: &Dataset,
     canonical: &Gaussians,
     skeleton: &Skeleton,
     skin: &SkinWeights,
     config: &FitConfig,
+    checkpoints: &Checkpointing,
     progress: &mut dyn FnMut(&StepReport) -> ControlFlow<()>,
 ) -> Result<RigidResult, FitError> {
     let cfg = &config.rigid;
@@ -109,10 +198,17 @@ pub fn run(
     };
     let n = canonical.len();
     let (mut scratch_means, mut scratch_quats) = (vec![0.0f32; 3 * n], vec![0.0f32; 4 * n]);
-    let mut history = Vec::with_capacity(cfg.steps as usize);
+    let checkpoint_path = checkpoints.dir.join(CHECKPOINT);
+    let resumed = checkpoints.resume && checkpoint_path.exists();
+    let (first, mut history, seconds_before) = if resumed {
+        load_checkpoint(&checkpoint_path, [&mut theta, &mut root], config)?
+    } else {
+        (0, Vec::with_capacity(cfg.steps as usize), 0.0)
+    };
+    let mut last_good = resumed.then_some(first);
     let start = Instant::now();
 
-    for step in 0..cfg.steps {
+    for step in first..cfg.steps {
         let mut rng = stream(config.seed, PURPOSE_RIGID, step);
         let frame = rng.random_range(0..frames);
         let mut views = vec![reference];
@@ -192,7 +288,10 @@ pub fn run(
             return Err(FitError::NonFinite {
                 step,
                 what,
-                checkpoint: "The rigid stage keeps no checkpoint yet; the static model and rig are untouched.".into(),
+                checkpoint: match last_good {
+                    Some(s) => format!("The last good checkpoint (step {s}) is kept at {}.", checkpoint_path.display()),
+                    None => "No rigid checkpoint was written yet; the static model and rig are untouched.".into(),
+                },
             });
         }
         theta.adam_step(&adam, step);
@@ -204,6 +303,19 @@ pub fn run(
             gaussians: n,
         };
         history.push(entry);
+        let done = step + 1;
+        if done % cfg.checkpoint_every == 0 || done == cfg.steps {
+            let seconds = seconds_before + start.elapsed().as_secs_f64();
+            save_checkpoint(
+                &checkpoint_path,
+                [&theta, &root],
+                done,
+                &history,
+                seconds,
+                config,
+            )?;
+            last_good = Some(done);
+        }
         let report = StepReport {
             step: step + 1,
             steps: cfg.steps,
@@ -214,7 +326,7 @@ pub fn run(
         if progress(&report).is_break() {
             return Err(FitError::Interrupted {
                 step: step + 1,
-                checkpoint: None,
+                checkpoint: last_good,
             });
         }
         // Scratch gradients of the canonical model are not used: it is frozen.
@@ -229,14 +341,13 @@ pub fn run(
             window,
         },
         history,
-        seconds: start.elapsed().as_secs_f64(),
+        seconds: seconds_before + start.elapsed().as_secs_f64(),
     })
 }
 
 /// Stores the motion in the asset: `poses [T, B, 4]` and `root_translation [T, 3]` join
 /// the skinning weights in `rig.safetensors`; `asset.json` records the stage.
 pub fn store(asset: &mut crate::asset::Asset, result: &RigidResult) -> Result<(), FitError> {
-    use skelgs_core::tensors::{self, NamedTensor};
     let skin = asset.skin()?.ok_or_else(|| FitError::Asset {
         path: asset.dir.clone(),
         message: "has no skinning weights: run `skelgs rig` first".into(),

@@ -421,14 +421,7 @@ fn save_checkpoint(
     let mut t = Vec::new();
     let mut group_steps = HashMap::new();
     for g in s.model.groups() {
-        let shape = [g.rows(), g.row];
-        t.push(NamedTensor::f32(
-            &format!("{}.values", g.name),
-            &shape,
-            &g.values,
-        ));
-        t.push(NamedTensor::f32(&format!("{}.m", g.name), &shape, &g.m));
-        t.push(NamedTensor::f32(&format!("{}.v", g.name), &shape, &g.v));
+        t.extend(g.to_tensors());
         group_steps.insert(g.name.clone(), g.steps);
     }
     let n = s.model.len();
@@ -535,14 +528,10 @@ fn load_checkpoint(path: &Path, config: &FitConfig, frame: usize) -> Result<Stat
     let mut model =
         GaussianModel::from_gaussians(&placeholder(n, sh_degree), &cfg.lr, cfg.steps, init_radius);
     for g in model.groups_mut() {
-        let shape = [n, g.row];
-        g.values = file.f32(&format!("{}.values", g.name), &shape)?;
-        g.m = file.f32(&format!("{}.m", g.name), &shape)?;
-        g.v = file.f32(&format!("{}.v", g.name), &shape)?;
-        g.grad = vec![0.0; g.values.len()];
-        g.steps = *group_steps
+        let steps = *group_steps
             .get(&g.name)
             .ok_or_else(|| err(format!("no step count for {}", g.name)))?;
+        g.restore(&file, n, steps)?;
     }
     let stats = DensifyStats {
         grad_accum: file.f32("densify.grad_accum", &[n])?,

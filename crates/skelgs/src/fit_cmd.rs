@@ -149,12 +149,17 @@ fn run_rigid(args: &FitArgs, ds: &Dataset, config: &FitConfig) -> Result<()> {
     // The rigid stage runs with the configuration of this call.
     asset.manifest.config.rigid = config.rigid.clone();
     let bar = progress_bar("rigid", config.rigid.steps);
+    let checkpoints = stage_rigid::Checkpointing {
+        dir: &args.out,
+        resume: args.resume,
+    };
     let result = stage_rigid::run(
         ds,
         &asset.canonical,
         &skeleton,
         &skin,
         &asset.manifest.config,
+        &checkpoints,
         &mut |r| {
             bar.set_position(r.step as u64);
             if r.step % 10 == 0 || r.step == r.steps {
@@ -238,7 +243,7 @@ fn run_static(args: &FitArgs, ds: &Dataset, frame: usize, config: FitConfig) -> 
         rig: None,
     };
     manifest.save(&args.out)?;
-    for stale in [asset::RIG_TENSORS, asset::SURFACE] {
+    for stale in [asset::RIG_TENSORS, asset::SURFACE, stage_rigid::CHECKPOINT] {
         let _ = std::fs::remove_file(args.out.join(stale));
     }
     if let Some(history) = &manifest.loss_history.static_stage {

@@ -336,7 +336,9 @@ fn fit_then_eval_then_render_an_asset() {
         skelgs()
             .arg("fit")
             .arg(&data)
-            .args(["--preset", "quick", "--stages", "static", "--resume", "--config"])
+            .args([
+                "--preset", "quick", "--stages", "static", "--resume", "--config",
+            ])
             .arg(&config)
             .arg("--out")
             .arg(&asset),
