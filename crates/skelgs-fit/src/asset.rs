@@ -39,7 +39,10 @@ pub struct StageStatistics {
     pub steps: u32,
     pub seconds: f64,
     pub gaussians: usize,
+    /// NaN (JSON null) when the stage ran no step.
+    #[serde(deserialize_with = "nan_when_null")]
     pub final_loss: f64,
+    #[serde(deserialize_with = "nan_when_null")]
     pub final_psnr_reference: f64,
     /// Radius of the initial sphere (world units).
     pub init_radius: f32,
@@ -59,6 +62,11 @@ pub struct PerStage<T> {
     pub static_stage: Option<T>,
     #[serde(default = "none", skip_serializing_if = "Option::is_none")]
     pub rigid: Option<T>,
+}
+
+/// JSON has no NaN: serde_json writes it as null, and this reads null back as NaN.
+fn nan_when_null<'de, D: serde::Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+    Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::NAN))
 }
 
 fn none<T>() -> Option<T> {
