@@ -728,4 +728,18 @@ fn the_full_pipeline_moves_the_asset_through_every_frame() {
         manifest["stages"],
         serde_json::json!(["static", "rig", "rigid"])
     );
+
+    // Zero rigid steps: the static model held still (identity poses); the asset still
+    // reads back (its final loss is NaN, JSON null).
+    std::fs::write(&config, "[rigid]\nsteps = 0\n").unwrap();
+    run_ok(
+        skelgs()
+            .arg("fit")
+            .arg(&data)
+            .args(["--preset", "quick", "--stages", "rigid", "--config"])
+            .arg(&config)
+            .arg("--out")
+            .arg(&asset),
+    );
+    run_ok(skelgs().arg("eval").arg(&asset).arg(&data));
 }
