@@ -1,0 +1,338 @@
+//! The deformation field: HexPlane features of the rigidly deformed position and the
+//! time, decoded by a small MLP (one hidden ReLU layer) into three heads, Δposition,
+//! Δrotation (a quaternion residual) and Δlog-scale. The heads' last layer starts at
+//! zero, so a new field is exactly the identity.
+
+use rand::{Rng, SeedableRng};
+use serde::{Deserialize, Serialize};
+
+use crate::hexplane::{HexPlane, HexPlaneConfig};
+
+/// Outputs per query: Δp (3), Δq (4), Δlog s (3).
+pub const OUTPUTS: usize = 10;
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FieldConfig {
+    pub hexplane: HexPlaneConfig,
+    pub hidden: usize,
+}
+
+/// A dense layer `y = W x + b`, `W` row-major `[out, in]`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Dense {
+    pub inputs: usize,
+    pub outputs: usize,
+    pub weight: Vec<f32>,
+    pub bias: Vec<f32>,
+}
+
+impl Dense {
+    fn forward(&self, x: &[f32], y: &mut [f32]) {
+        for o in 0..self.outputs {
+            let row = &self.weight[o * self.inputs..(o + 1) * self.inputs];
+            y[o] = self.bias[o] + row.iter().zip(x).map(|(w, v)| w * v).sum::<f32>();
+        }
+    }
+
+    /// Adds dW, db into `grad` and returns dx.
+    fn backward(&self, x: &[f32], dy: &[f32], grad: &mut Dense) -> Vec<f32> {
+        let mut dx = vec![0.0f32; self.inputs];
+        for o in 0..self.outputs {
+            let row = &self.weight[o * self.inputs..(o + 1) * self.inputs];
+            let grow = &mut grad.weight[o * self.inputs..(o + 1) * self.inputs];
+            for i in 0..self.inputs {
+                grow[i] += dy[o] * x[i];
+                dx[i] += dy[o] * row[i];
+            }
+            grad.bias[o] += dy[o];
+        }
+        dx
+    }
+
+    fn zeros_like(&self) -> Dense {
+        Dense {
+            inputs: self.inputs,
+            outputs: self.outputs,
+            weight: vec![0.0; self.weight.len()],
+            bias: vec![0.0; self.bias.len()],
+        }
+    }
+}
+
+/// The field's parameters; also used, zeroed, as its gradient.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Field {
+    pub planes: HexPlane,
+    pub hidden: Dense,
+    pub heads: Dense,
+}
+
+/// What the backward of one query needs from its forward.
+pub struct QueryCache {
+    features: Vec<f32>,
+    hidden: Vec<f32>,
+}
+
+/// Gradients of the field's parameters.
+pub struct FieldGrad {
+    pub planes: Vec<[Vec<f32>; 6]>,
+    pub hidden: Dense,
+    pub heads: Dense,
+}
+
+impl Field {
+    /// A field that starts as the identity: hidden layer He-initialised, heads zero.
+    pub fn new(cfg: &FieldConfig, seed: u64) -> Field {
+        let planes = HexPlane::new(&cfg.hexplane, seed);
+        let inputs = planes.output_dim();
+        let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(seed ^ 0xA5A5);
+        let bound = (6.0 / inputs as f32).sqrt();
+        Field {
+            hidden: Dense {
+                inputs,
+                outputs: cfg.hidden,
+                weight: (0..inputs * cfg.hidden)
+                    .map(|_| rng.random_range(-bound..bound))
+                    .collect(),
+                bias: vec![0.0; cfg.hidden],
+            },
+            heads: Dense {
+                inputs: cfg.hidden,
+                outputs: OUTPUTS,
+                weight: vec![0.0; cfg.hidden * OUTPUTS],
+                bias: vec![0.0; OUTPUTS],
+            },
+            planes,
+        }
+    }
+
+    pub fn parameter_count(&self) -> usize {
+        self.planes.parameter_count()
+            + self.hidden.weight.len()
+            + self.hidden.bias.len()
+            + self.heads.weight.len()
+            + self.heads.bias.len()
+    }
+
+    /// Memory of the parameters in MiB (f32).
+    pub fn memory_mib(&self) -> f64 {
+        4.0 * self.parameter_count() as f64 / (1024.0 * 1024.0)
+    }
+
+    /// The field at the normalised point `q ∈ [−1, 1]⁴`: `[Δp, Δq, Δlog s]`.
+    pub fn query(&self, q: [f32; 4]) -> ([f32; OUTPUTS], QueryCache) {
+        let mut features = vec![0.0f32; self.planes.output_dim()];
+        self.planes.sample(q, &mut features);
+        let mut hidden = vec![0.0f32; self.hidden.outputs];
+        self.hidden.forward(&features, &mut hidden);
+        hidden.iter_mut().for_each(|h| *h = h.max(0.0));
+        let mut out = [0.0f32; OUTPUTS];
+        self.heads.forward(&hidden, &mut out);
+        (out, QueryCache { features, hidden })
+    }
+
+    pub fn zero_grad(&self) -> FieldGrad {
+        FieldGrad {
+            planes: self.planes.zero_grad(),
+            hidden: self.hidden.zeros_like(),
+            heads: self.heads.zeros_like(),
+        }
+    }
+
+    /// Back-propagates `d_out` of the query at `q`; adds into `grad`, returns d/dq.
+    pub fn query_backward(
+        &self,
+        q: [f32; 4],
+        cache: &QueryCache,
+        d_out: &[f32; OUTPUTS],
+        grad: &mut FieldGrad,
+    ) -> [f32; 4] {
+        let mut dh = self.heads.backward(&cache.hidden, d_out, &mut grad.heads);
+        for (d, h) in dh.iter_mut().zip(&cache.hidden) {
+            if *h <= 0.0 {
+                *d = 0.0;
+            }
+        }
+        let df = self.hidden.backward(&cache.features, &dh, &mut grad.hidden);
+        self.planes.sample_backward(q, &df, &mut grad.planes)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn cfg() -> FieldConfig {
+        FieldConfig {
+            hexplane: HexPlaneConfig {
+                features: 3,
+                resolution: 4,
+                time_resolution: 5,
+                multires: vec![1, 2],
+            },
+            hidden: 6,
+        }
+    }
+
+    /// A field with every parameter random (heads too), for gradient checks.
+    fn random_field() -> Field {
+        let mut f = Field::new(&cfg(), 3);
+        let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(9);
+        for p in f.planes.planes.iter_mut().flatten() {
+            p.data
+                .iter_mut()
+                .for_each(|v| *v = rng.random_range(0.3..1.2));
+        }
+        for v in f
+            .heads
+            .weight
+            .iter_mut()
+            .chain(f.heads.bias.iter_mut())
+            .chain(f.hidden.bias.iter_mut())
+        {
+            *v = rng.random_range(-0.5..0.5);
+        }
+        f
+    }
+
+    /// A plain float64 version of the whole query, written independently.
+    fn naive(f: &Field, q: [f64; 4]) -> [f64; OUTPUTS] {
+        let c = f.planes.features;
+        let mut feats = Vec::new();
+        for planes in &f.planes.planes {
+            let mut prod = vec![1.0f64; c];
+            for (p, plane) in planes.iter().enumerate() {
+                let (a, b) = crate::hexplane::PLANES[p];
+                let gu = (q[a].clamp(-1.0, 1.0) + 1.0) * 0.5 * (plane.width - 1) as f64;
+                let gv = (q[b].clamp(-1.0, 1.0) + 1.0) * 0.5 * (plane.height - 1) as f64;
+                let i = (gu.floor() as usize).min(plane.width - 2);
+                let j = (gv.floor() as usize).min(plane.height - 2);
+                let (fu, fv) = (gu - i as f64, gv - j as f64);
+                for k in 0..c {
+                    let at =
+                        |jj: usize, ii: usize| plane.data[(jj * plane.width + ii) * c + k] as f64;
+                    let v = at(j, i) * (1.0 - fu) * (1.0 - fv)
+                        + at(j, i + 1) * fu * (1.0 - fv)
+                        + at(j + 1, i) * (1.0 - fu) * fv
+                        + at(j + 1, i + 1) * fu * fv;
+                    prod[k] *= v;
+                }
+            }
+            feats.extend(prod);
+        }
+        let dense = |d: &Dense, x: &[f64]| -> Vec<f64> {
+            (0..d.outputs)
+                .map(|o| {
+                    d.bias[o] as f64
+                        + (0..d.inputs)
+                            .map(|i| d.weight[o * d.inputs + i] as f64 * x[i])
+                            .sum::<f64>()
+                })
+                .collect()
+        };
+        let h: Vec<f64> = dense(&f.hidden, &feats)
+            .into_iter()
+            .map(|v| v.max(0.0))
+            .collect();
+        let out = dense(&f.heads, &h);
+        std::array::from_fn(|i| out[i])
+    }
+
+    #[test]
+    fn a_new_field_is_the_identity() {
+        let f = Field::new(&cfg(), 1);
+        let (out, _) = f.query([0.3, -0.2, 0.9, 0.1]);
+        assert_eq!(out, [0.0; OUTPUTS]);
+    }
+
+    #[test]
+    fn forward_matches_the_naive_version() {
+        let f = random_field();
+        for q in [
+            [0.3f32, -0.2, 0.9, 0.1],
+            [-1.0, 1.0, 0.0, -1.0],
+            [0.77, 0.01, -0.5, 0.99],
+        ] {
+            let (out, _) = f.query(q);
+            let reference = naive(&f, q.map(|v| v as f64));
+            for (a, b) in out.iter().zip(&reference) {
+                assert!((*a as f64 - b).abs() < 1e-5 * (1.0 + b.abs()), "{a} vs {b}");
+            }
+        }
+    }
+
+    #[test]
+    fn gradients_match_finite_differences() {
+        let f = random_field();
+        let q = [0.31f32, -0.27, 0.62, 0.13];
+        let probe: [f32; OUTPUTS] = std::array::from_fn(|i| 0.3 * i as f32 - 1.1);
+        let loss = |f: &Field, q: [f64; 4]| {
+            naive(f, q)
+                .iter()
+                .zip(&probe)
+                .map(|(a, b)| a * *b as f64)
+                .sum::<f64>()
+        };
+        let (_, cache) = f.query(q);
+        let mut grad = f.zero_grad();
+        let dq = f.query_backward(q, &cache, &probe, &mut grad);
+        let q64 = q.map(|v| v as f64);
+        let h = 1e-4;
+        let tol = |n: f64| 2e-4 * (1.0 + n.abs());
+        // Input position and time.
+        for a in 0..4 {
+            let (mut up, mut down) = (q64, q64);
+            up[a] += h;
+            down[a] -= h;
+            let numeric = (loss(&f, up) - loss(&f, down)) / (2.0 * h);
+            assert!(
+                (dq[a] as f64 - numeric).abs() < tol(numeric),
+                "dq[{a}] {} vs {numeric}",
+                dq[a]
+            );
+        }
+        // Every parameter kind: plane features, hidden and head weights and biases.
+        let perturb = |f: &Field, edit: &dyn Fn(&mut Field, f32)| {
+            let mut up = f.clone();
+            edit(&mut up, h as f32);
+            let mut down = f.clone();
+            edit(&mut down, -h as f32);
+            // The edit is applied in f32; divide by the step actually taken.
+            (loss(&up, q64) - loss(&down, q64)) / (2.0 * h)
+        };
+        for s in 0..2 {
+            for p in 0..6 {
+                for i in (0..f.planes.planes[s][p].data.len()).step_by(7) {
+                    let numeric = perturb(&f, &|g, d| g.planes.planes[s][p].data[i] += d);
+                    let analytic = grad.planes[s][p][i] as f64;
+                    assert!(
+                        (analytic - numeric).abs() < tol(numeric),
+                        "plane {s}/{p}[{i}]: {analytic} vs {numeric}"
+                    );
+                }
+            }
+        }
+        for i in 0..f.hidden.weight.len() {
+            let numeric = perturb(&f, &|g, d| g.hidden.weight[i] += d);
+            assert!(
+                (grad.hidden.weight[i] as f64 - numeric).abs() < tol(numeric),
+                "hidden.weight[{i}]"
+            );
+        }
+        for i in 0..f.heads.weight.len() {
+            let numeric = perturb(&f, &|g, d| g.heads.weight[i] += d);
+            assert!(
+                (grad.heads.weight[i] as f64 - numeric).abs() < tol(numeric),
+                "heads.weight[{i}]"
+            );
+        }
+        for i in 0..OUTPUTS {
+            let numeric = perturb(&f, &|g, d| g.heads.bias[i] += d);
+            assert!(
+                (grad.heads.bias[i] as f64 - numeric).abs() < tol(numeric),
+                "heads.bias[{i}]"
+            );
+        }
+    }
+}
