@@ -5,6 +5,7 @@
 // Dense-layer and plane indices read best as in the formulas.
 #![allow(clippy::needless_range_loop)]
 
+pub mod apply;
 pub mod field;
 pub mod hexplane;
 pub mod regularise;

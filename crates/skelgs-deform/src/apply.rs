@@ -1,0 +1,193 @@
+//! The field applied to Gaussians: queried at each (rigidly deformed) position and the
+//! frame's time, it offsets the position, adds a quaternion residual (the rasterizer
+//! normalises rotations) and offsets the log-scales.
+
+use crate::field::{Field, FieldGrad, QueryCache, OUTPUTS};
+
+/// The box the field's spatial coordinates span: `x_n = 2 (x − lo) / (hi − lo) − 1`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Bounds {
+    pub lo: [f32; 3],
+    pub hi: [f32; 3],
+}
+
+impl Bounds {
+    /// The bounds of `means` (`[N, 3]`), padded by `pad` of their size on every side.
+    pub fn of(means: &[f32], pad: f32) -> Bounds {
+        let (mut lo, mut hi) = ([f32::INFINITY; 3], [f32::NEG_INFINITY; 3]);
+        for p in means.chunks_exact(3) {
+            for a in 0..3 {
+                lo[a] = lo[a].min(p[a]);
+                hi[a] = hi[a].max(p[a]);
+            }
+        }
+        for a in 0..3 {
+            let size = (hi[a] - lo[a]).max(1e-3);
+            lo[a] -= pad * size;
+            hi[a] += pad * size;
+        }
+        Bounds { lo, hi }
+    }
+
+    fn normalise(&self, p: &[f32]) -> [f32; 3] {
+        std::array::from_fn(|a| 2.0 * (p[a] - self.lo[a]) / (self.hi[a] - self.lo[a]) - 1.0)
+    }
+
+    fn scale(&self, a: usize) -> f32 {
+        2.0 / (self.hi[a] - self.lo[a])
+    }
+}
+
+/// Frame `frame` of `frames` as the time coordinate in [−1, 1].
+pub fn time_coordinate(frame: usize, frames: usize) -> f32 {
+    if frames <= 1 {
+        0.0
+    } else {
+        2.0 * frame as f32 / (frames - 1) as f32 - 1.0
+    }
+}
+
+/// Offsets `means`, `quats` and `log_scales` (`[N,3]`, `[N,4]`, `[N,3]`) in place by the
+/// field at time `t`; returns what the backward needs.
+pub fn apply(
+    field: &Field,
+    bounds: &Bounds,
+    t: f32,
+    means: &mut [f32],
+    quats: &mut [f32],
+    log_scales: &mut [f32],
+) -> Vec<QueryCache> {
+    let n = means.len() / 3;
+    (0..n)
+        .map(|i| {
+            let x = bounds.normalise(&means[3 * i..3 * i + 3]);
+            let (out, cache) = field.query([x[0], x[1], x[2], t]);
+            for a in 0..3 {
+                means[3 * i + a] += out[a];
+                log_scales[3 * i + a] += out[7 + a];
+            }
+            for a in 0..4 {
+                quats[4 * i + a] += out[3 + a];
+            }
+            cache
+        })
+        .collect()
+}
+
+/// Back-propagates gradients of the offset Gaussians: adds into the field gradient, and
+/// turns `d_means` into the gradient with respect to the positions before the offset
+/// (the rotation and scale gradients pass through unchanged).
+#[allow(clippy::too_many_arguments)]
+pub fn apply_backward(
+    field: &Field,
+    bounds: &Bounds,
+    t: f32,
+    means_before: &[f32],
+    caches: &[QueryCache],
+    d_means: &mut [f32],
+    d_quats: &[f32],
+    d_log_scales: &[f32],
+    grad: &mut FieldGrad,
+) {
+    for (i, cache) in caches.iter().enumerate() {
+        let x = bounds.normalise(&means_before[3 * i..3 * i + 3]);
+        let mut d_out = [0.0f32; OUTPUTS];
+        d_out[..3].copy_from_slice(&d_means[3 * i..3 * i + 3]);
+        d_out[3..7].copy_from_slice(&d_quats[4 * i..4 * i + 4]);
+        d_out[7..].copy_from_slice(&d_log_scales[3 * i..3 * i + 3]);
+        let dq = field.query_backward([x[0], x[1], x[2], t], cache, &d_out, grad);
+        for a in 0..3 {
+            d_means[3 * i + a] += dq[a] * bounds.scale(a);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::field::FieldConfig;
+    use crate::hexplane::HexPlaneConfig;
+    use rand::{Rng, SeedableRng};
+
+    #[test]
+    fn offsets_and_their_gradients() {
+        let cfg = FieldConfig {
+            hexplane: HexPlaneConfig {
+                features: 2,
+                resolution: 3,
+                time_resolution: 4,
+                multires: vec![1],
+            },
+            hidden: 5,
+        };
+        let mut field = Field::new(&cfg, 1);
+        let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(2);
+        let n = 6;
+        let means: Vec<f32> = (0..3 * n).map(|_| rng.random_range(-0.4..0.4)).collect();
+        let quats: Vec<f32> = (0..4 * n).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let scales: Vec<f32> = (0..3 * n).map(|_| rng.random_range(-4.0..-2.0)).collect();
+        let bounds = Bounds::of(&means, 0.1);
+        let t = time_coordinate(1, 4);
+        // Zero heads: the field changes nothing.
+        let (mut m, mut q, mut s) = (means.clone(), quats.clone(), scales.clone());
+        apply(&field, &bounds, t, &mut m, &mut q, &mut s);
+        assert_eq!((&m, &q, &s), (&means, &quats, &scales));
+
+        for v in field
+            .heads
+            .weight
+            .iter_mut()
+            .chain(field.heads.bias.iter_mut())
+        {
+            *v = rng.random_range(-0.3..0.3);
+        }
+        let probe: Vec<f32> = (0..10 * n).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let loss = |means: &[f32]| {
+            let (mut m, mut q, mut s) = (means.to_vec(), quats.clone(), scales.clone());
+            apply(&field, &bounds, t, &mut m, &mut q, &mut s);
+            let out: Vec<f32> = m.iter().chain(&q).chain(&s).copied().collect();
+            out.iter()
+                .zip(&probe)
+                .map(|(a, b)| (*a as f64) * (*b as f64))
+                .sum::<f64>()
+        };
+        let (mut m, mut q, mut s) = (means.clone(), quats.clone(), scales.clone());
+        let caches = apply(&field, &bounds, t, &mut m, &mut q, &mut s);
+        let mut d_means = probe[..3 * n].to_vec();
+        let mut grad = field.zero_grad();
+        apply_backward(
+            &field,
+            &bounds,
+            t,
+            &means,
+            &caches,
+            &mut d_means,
+            &probe[3 * n..7 * n],
+            &probe[7 * n..],
+            &mut grad,
+        );
+        for i in 0..3 * n {
+            let h = 1e-3f32;
+            let (mut up, mut down) = (means.clone(), means.clone());
+            up[i] += h;
+            down[i] -= h;
+            let numeric = (loss(&up) - loss(&down)) / (up[i] - down[i]) as f64;
+            assert!(
+                (d_means[i] as f64 - numeric).abs() < 1e-3 * (1.0 + numeric.abs()),
+                "means[{i}]: {} vs {numeric}",
+                d_means[i]
+            );
+        }
+        // The head biases see the probe summed over the Gaussians.
+        for o in 0..10 {
+            let expected: f32 = (0..n)
+                .map(|i| match o {
+                    0..=2 => probe[3 * i + o],
+                    3..=6 => probe[3 * n + 4 * i + o - 3],
+                    _ => probe[7 * n + 3 * i + o - 7],
+                })
+                .sum();
+            assert!((grad.heads.bias[o] - expected).abs() < 1e-5);
+        }
+    }
+}
