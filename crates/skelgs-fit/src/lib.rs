@@ -4,6 +4,7 @@
 //! asset folder ([`asset`]), and evaluation ([`eval`]).
 
 pub mod asset;
+pub mod checkpoint;
 pub mod config;
 pub mod densify;
 pub mod eval;

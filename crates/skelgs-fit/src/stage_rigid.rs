@@ -2,7 +2,6 @@
 //! frame; per-frame joint rotations `θ [T, B, 4]` and a root translation `t_o [T, 3]` are
 //! fitted to each frame's reference and anchor views.
 
-use std::collections::HashMap;
 use std::ops::ControlFlow;
 use std::path::Path;
 use std::time::Instant;
@@ -10,7 +9,7 @@ use std::time::Instant;
 use rand::seq::index::sample;
 use rand::Rng;
 use skelgs_core::dataset::Dataset;
-use skelgs_core::tensors::{self, NamedTensor, TensorFile};
+use skelgs_core::tensors::{self, NamedTensor};
 use skelgs_core::{Gaussians, Role};
 use skelgs_render::loss::psnr;
 use skelgs_render::{Gradients, Rasterizer};
@@ -19,6 +18,7 @@ use skelgs_rig::skeleton::Skeleton;
 use skelgs_rig::skinning::SkinWeights;
 
 use crate::asset::HistoryEntry;
+use crate::checkpoint::{self, value, Checkpoint};
 use crate::config::FitConfig;
 use crate::optim::{Adam, ParamGroup, Schedule};
 use crate::stage_static::{stream, view_loss, LossBuffers, StepReport};
@@ -72,7 +72,6 @@ pub struct RigidResult {
 
 /// The checkpoint file of the rigid stage inside the asset folder.
 pub const CHECKPOINT: &str = "checkpoint_rigid.safetensors";
-const CHECKPOINT_FORMAT: &str = "skelgs-checkpoint/1";
 
 /// Where the stage checkpoints, and whether it continues from the checkpoint there.
 pub struct Checkpointing<'a> {
@@ -89,29 +88,18 @@ fn save_checkpoint(
     config: &FitConfig,
 ) -> Result<(), FitError> {
     let tensors: Vec<NamedTensor> = groups.iter().flat_map(|g| g.to_tensors()).collect();
-    let meta: HashMap<String, String> = [
-        ("format", CHECKPOINT_FORMAT.to_string()),
-        ("stage", "rigid".into()),
-        ("step", step.to_string()),
-        (
-            "group_steps",
-            format!("[{}, {}]", groups[0].steps, groups[1].steps),
-        ),
-        ("seconds", serde_json::json!(seconds).to_string()),
-        (
-            "config",
-            serde_json::to_string(config).expect("serialisable"),
-        ),
-        (
-            "history",
-            serde_json::to_string(history).expect("serialisable"),
-        ),
-    ]
-    .into_iter()
-    .map(|(k, v)| (k.to_string(), v))
-    .collect();
-    tensors::write_with_metadata(path, &tensors, Some(meta))?;
-    Ok(())
+    checkpoint::save(
+        path,
+        "rigid",
+        config,
+        &tensors,
+        &[
+            ("step", value(step)),
+            ("group_steps", value([groups[0].steps, groups[1].steps])),
+            ("seconds", value(seconds)),
+            ("history", value(history)),
+        ],
+    )
 }
 
 /// Restores the groups and returns (next step, history, seconds so far).
@@ -120,38 +108,13 @@ fn load_checkpoint(
     groups: [&mut ParamGroup; 2],
     config: &FitConfig,
 ) -> Result<(u32, Vec<HistoryEntry>, f64), FitError> {
-    let err = |message: String| FitError::Asset {
-        path: path.to_path_buf(),
-        message,
-    };
-    let file = TensorFile::open(path)?;
-    let meta = file.metadata();
-    let get = |k: &str| {
-        meta.get(k)
-            .cloned()
-            .ok_or_else(|| err(format!("checkpoint metadata has no \"{k}\"")))
-    };
-    if get("format")? != CHECKPOINT_FORMAT || get("stage")? != "rigid" {
-        return Err(err("not a rigid-stage checkpoint of this version".into()));
-    }
-    let saved: FitConfig =
-        serde_json::from_str(&get("config")?).map_err(|e| err(format!("config: {e}")))?;
-    if &saved != config {
-        return Err(err("was written with another configuration; resume with the same --preset/--config, or start afresh without --resume".into()));
-    }
-    let step: u32 = get("step")?
-        .parse()
-        .map_err(|e| err(format!("step: {e}")))?;
-    let steps: [u32; 2] =
-        serde_json::from_str(&get("group_steps")?).map_err(|e| err(format!("group_steps: {e}")))?;
-    let history: Vec<HistoryEntry> =
-        serde_json::from_str(&get("history")?).map_err(|e| err(format!("history: {e}")))?;
-    let seconds: f64 = get("seconds")?.parse().unwrap_or(0.0);
+    let c = Checkpoint::open(path, "rigid", config)?;
+    let steps: [u32; 2] = c.field("group_steps")?;
     for (g, s) in groups.into_iter().zip(steps) {
         let rows = g.rows();
-        g.restore(&file, rows, s)?;
+        g.restore(&c.file, rows, s)?;
     }
-    Ok((step, history, seconds))
+    Ok((c.field("step")?, c.field("history")?, c.field("seconds")?))
 }
 
 /// Fits the poses of every frame of `dataset`, checkpointing into `checkpoints.dir`.

@@ -3,7 +3,7 @@
 
 use std::collections::HashMap;
 use std::ops::ControlFlow;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::time::Instant;
 
 use glam::Vec3;
@@ -11,12 +11,13 @@ use rand::seq::index::sample;
 use rand::SeedableRng;
 use rand_pcg::Pcg64Mcg;
 use skelgs_core::dataset::{Dataset, Target};
-use skelgs_core::tensors::{self, NamedTensor, TensorFile};
+use skelgs_core::tensors::NamedTensor;
 use skelgs_core::{ply, Camera, Gaussians, Role};
 use skelgs_render::loss::{dssim, l1, mse, psnr};
 use skelgs_render::{Gradients, Rasterizer};
 
 use crate::asset::{HistoryEntry, StageStatistics};
+use crate::checkpoint::{self, value, Checkpoint};
 use crate::config::{FitConfig, Losses, RgbLoss};
 use crate::densify::{densify_and_prune, reset_opacity, DensifyReport, DensifyStats};
 use crate::model::GaussianModel;
@@ -25,7 +26,6 @@ use crate::FitError;
 
 /// The checkpoint file of the static stage inside the asset folder.
 pub const CHECKPOINT: &str = "checkpoint_static.safetensors";
-const CHECKPOINT_FORMAT: &str = "skelgs-checkpoint/1";
 
 /// A view with its camera and target image for the fitted frame.
 pub struct TrainView {
@@ -436,93 +436,44 @@ fn save_checkpoint(
         &[n],
         &s.stats.max_radius,
     ));
-    let json = |v: serde_json::Value| v.to_string();
-    let meta: HashMap<String, String> = [
-        ("format", CHECKPOINT_FORMAT.to_string()),
-        ("stage", "static".into()),
-        ("step", s.step.to_string()),
-        ("frame", frame.to_string()),
-        ("sh_degree", s.model.sh_degree.to_string()),
-        ("init_radius", json(serde_json::json!(s.init_radius))),
-        ("seconds", json(serde_json::json!(s.seconds))),
-        (
-            "config",
-            serde_json::to_string(config).expect("serialisable"),
-        ),
-        ("group_steps", json(serde_json::json!(group_steps))),
-        (
-            "history",
-            serde_json::to_string(&s.history).expect("serialisable"),
-        ),
-        (
-            "totals",
-            json(serde_json::json!([
-                s.totals.cloned,
-                s.totals.split,
-                s.totals.pruned
-            ])),
-        ),
-    ]
-    .into_iter()
-    .map(|(k, v)| (k.to_string(), v))
-    .collect();
-    tensors::write_with_metadata(path, &t, Some(meta))?;
-    Ok(())
+    checkpoint::save(
+        path,
+        "static",
+        config,
+        &t,
+        &[
+            ("step", value(s.step)),
+            ("frame", value(frame)),
+            ("sh_degree", value(s.model.sh_degree)),
+            ("init_radius", value(s.init_radius)),
+            ("seconds", value(s.seconds)),
+            ("group_steps", value(&group_steps)),
+            ("history", value(&s.history)),
+            (
+                "totals",
+                value([s.totals.cloned, s.totals.split, s.totals.pruned]),
+            ),
+        ],
+    )
 }
 
 fn load_checkpoint(path: &Path, config: &FitConfig, frame: usize) -> Result<State, FitError> {
-    let err = |message: String| FitError::Asset {
-        path: PathBuf::from(path),
-        message,
-    };
-    let file = TensorFile::open(path)?;
-    let meta = file.metadata();
-    let get = |k: &str| {
-        meta.get(k)
-            .cloned()
-            .ok_or_else(|| err(format!("checkpoint metadata has no \"{k}\"")))
-    };
-    if get("format")? != CHECKPOINT_FORMAT || get("stage")? != "static" {
-        return Err(err("not a static-stage checkpoint of this version".into()));
-    }
-    let saved: FitConfig =
-        serde_json::from_str(&get("config")?).map_err(|e| err(format!("config: {e}")))?;
-    if &saved != config {
-        return Err(err(
-            "was written with another configuration; resume with the same --preset/--config, or start afresh without --resume".into(),
-        ));
-    }
-    let saved_frame: usize = get("frame")?
-        .parse()
-        .map_err(|e| err(format!("frame: {e}")))?;
+    let c = Checkpoint::open(path, "static", config)?;
+    let saved_frame: usize = c.field("frame")?;
     if saved_frame != frame {
-        return Err(err(format!(
-            "was fitted to frame {saved_frame}, not {frame}"
-        )));
+        return Err(c.error(format!("was fitted to frame {saved_frame}, not {frame}")));
     }
-    let parse = |k: &str| -> Result<serde_json::Value, FitError> {
-        serde_json::from_str(&get(k)?).map_err(|e| err(format!("{k}: {e}")))
-    };
-    let step: u32 = get("step")?
-        .parse()
-        .map_err(|e| err(format!("step: {e}")))?;
-    let sh_degree: u32 = get("sh_degree")?
-        .parse()
-        .map_err(|e| err(format!("sh_degree: {e}")))?;
-    let init_radius = parse("init_radius")?
-        .as_f64()
-        .ok_or_else(|| err("init_radius".into()))? as f32;
-    let seconds = parse("seconds")?.as_f64().unwrap_or(0.0);
-    let group_steps: HashMap<String, u32> = serde_json::from_value(parse("group_steps")?)
-        .map_err(|e| err(format!("group_steps: {e}")))?;
-    let history: Vec<HistoryEntry> =
-        serde_json::from_value(parse("history")?).map_err(|e| err(format!("history: {e}")))?;
-    let totals: [usize; 3] =
-        serde_json::from_value(parse("totals")?).map_err(|e| err(format!("totals: {e}")))?;
-
-    let n = file
+    let step: u32 = c.field("step")?;
+    let sh_degree: u32 = c.field("sh_degree")?;
+    let init_radius: f32 = c.field("init_radius")?;
+    let seconds: f64 = c.field("seconds")?;
+    let group_steps: HashMap<String, u32> = c.field("group_steps")?;
+    let history: Vec<HistoryEntry> = c.field("history")?;
+    let totals: [usize; 3] = c.field("totals")?;
+    let n = c
+        .file
         .shape("opacity_logits.values")
-        .ok_or_else(|| err("tensor opacity_logits.values is missing".into()))?[0];
+        .ok_or_else(|| c.error("tensor opacity_logits.values is missing".into()))?[0];
     // Rebuild the groups (and so their schedules) from the configuration, then restore.
     let cfg = &config.static_stage;
     let mut model =
@@ -530,13 +481,13 @@ fn load_checkpoint(path: &Path, config: &FitConfig, frame: usize) -> Result<Stat
     for g in model.groups_mut() {
         let steps = *group_steps
             .get(&g.name)
-            .ok_or_else(|| err(format!("no step count for {}", g.name)))?;
-        g.restore(&file, n, steps)?;
+            .ok_or_else(|| c.error(format!("no step count for {}", g.name)))?;
+        g.restore(&c.file, n, steps)?;
     }
     let stats = DensifyStats {
-        grad_accum: file.f32("densify.grad_accum", &[n])?,
-        visible: file.f32("densify.visible", &[n])?,
-        max_radius: file.f32("densify.max_radius", &[n])?,
+        grad_accum: c.file.f32("densify.grad_accum", &[n])?,
+        visible: c.file.f32("densify.visible", &[n])?,
+        max_radius: c.file.f32("densify.max_radius", &[n])?,
     };
     Ok(State {
         model,
