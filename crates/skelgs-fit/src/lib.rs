@@ -13,6 +13,7 @@ pub mod optim;
 pub mod rigging;
 pub mod stage_rigid;
 pub mod stage_static;
+pub mod targets;
 
 use std::path::PathBuf;
 

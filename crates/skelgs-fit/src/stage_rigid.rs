@@ -22,9 +22,12 @@ use crate::checkpoint::{self, value, Checkpoint};
 use crate::config::FitConfig;
 use crate::optim::{Adam, ParamGroup, Schedule};
 use crate::stage_static::{stream, view_loss, LossBuffers, StepReport};
+use crate::targets::TargetCache;
 use crate::FitError;
 
 const PURPOSE_RIGID: u64 = 11;
+/// Decoded training frames kept in memory (bytes); a 32-frame, 7-view clip at 256² fits.
+const TARGET_BUDGET: usize = 512 << 20;
 
 /// A skeletal motion: raw poses and root translations of every frame.
 #[derive(Clone, Debug, PartialEq)]
@@ -169,6 +172,7 @@ pub fn run(
         (0, Vec::with_capacity(cfg.steps as usize), 0.0)
     };
     let mut last_good = resumed.then_some(first);
+    let mut targets = TargetCache::new(dataset, TARGET_BUDGET);
     let start = Instant::now();
 
     for step in first..cfg.steps {
@@ -195,7 +199,7 @@ pub fn run(
         grads.reset(&deformed);
         let (mut loss, mut ref_mse) = (0.0f64, 0.0f64);
         for &v in &views {
-            let target = dataset.load(v, frame)?;
+            let target = targets.get(v, frame)?;
             let out = raster.forward(&deformed, &info.views[v].camera, info.background);
             let (l, rgb_mse) =
                 view_loss(&losses, &out.image, &out.alpha, &target, weight, &mut buf);
