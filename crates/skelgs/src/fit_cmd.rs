@@ -42,7 +42,7 @@ pub struct FitArgs {
     /// Override the configuration's seed.
     #[arg(long)]
     pub seed: Option<u64>,
-    /// Continue from the asset's last checkpoint (same configuration required).
+    /// Continue each stage from its checkpoint in the asset (same configuration required).
     #[arg(long)]
     pub resume: bool,
 }

@@ -27,7 +27,8 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
-    /// Fit an asset to a dataset (the static stage: a canonical 3D Gaussian model).
+    /// Fit an asset to a dataset: canonical Gaussians (static), skeleton and weights (rig),
+    /// per-frame joint poses (rigid).
     Fit(fit_cmd::FitArgs),
     /// Give an asset its skeleton (extracted or imported) and skinning weights.
     Rig(rig_cmd::RigArgs),
