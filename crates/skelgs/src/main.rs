@@ -34,8 +34,8 @@ enum Command {
     Rig(rig_cmd::RigArgs),
     /// Score an asset on a dataset's eval views: PSNR, SSIM, mask IoU.
     Eval(eval_cmd::EvalArgs),
-    /// Render an asset, a 3DGS PLY or a generated scene: a PNG (optionally with gradients)
-    /// or a turntable GIF/MP4.
+    /// Render an asset (at any frame, optionally with its skeleton), a 3DGS PLY or a generated
+    /// scene: a PNG (optionally with gradients), a turntable or the whole clip as GIF/MP4.
     Render(render::RenderArgs),
     /// Render a procedural rigged subject (worm, quadruped, biped) into a dataset with its
     /// ground-truth skeleton and motion.
