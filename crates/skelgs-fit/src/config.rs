@@ -88,6 +88,40 @@ pub struct Losses {
     pub lambda_dssim: f32,
 }
 
+impl Losses {
+    /// Refuses negative or non-finite weights, an all-zero loss and a D-SSIM share outside
+    /// [0, 1], naming the key under `section`.
+    pub fn validate(&self, section: &str) -> Result<(), FitError> {
+        let bad = |key: &str, message: String| {
+            Err(FitError::Config {
+                key: format!("{section}.{key}"),
+                message,
+            })
+        };
+        for (key, v) in [
+            ("lambda_rgb", self.lambda_rgb),
+            ("lambda_mask", self.lambda_mask),
+        ] {
+            if !(v >= 0.0 && v.is_finite()) {
+                return bad(key, format!("{v} must be ≥ 0"));
+            }
+        }
+        if self.lambda_rgb + self.lambda_mask <= 0.0 {
+            return bad(
+                "lambda_rgb",
+                "lambda_rgb and lambda_mask are both 0: nothing to fit".into(),
+            );
+        }
+        if !(0.0..=1.0).contains(&self.lambda_dssim) {
+            return bad(
+                "lambda_dssim",
+                format!("{} is outside [0, 1]", self.lambda_dssim),
+            );
+        }
+        Ok(())
+    }
+}
+
 impl StaticConfig {
     pub fn losses(&self) -> Losses {
         Losses {
@@ -285,23 +319,7 @@ impl FitConfig {
         if s.sh_degree > skelgs_core::gaussians::MAX_SH_DEGREE {
             return bad("sh_degree", format!("{} is above 3", s.sh_degree));
         }
-        for (key, v) in [("lambda_rgb", s.lambda_rgb), ("lambda_mask", s.lambda_mask)] {
-            if !(v >= 0.0 && v.is_finite()) {
-                return bad(key, format!("{v} must be ≥ 0"));
-            }
-        }
-        if s.lambda_rgb + s.lambda_mask <= 0.0 {
-            return bad(
-                "lambda_rgb",
-                "lambda_rgb and lambda_mask are both 0: nothing to fit".into(),
-            );
-        }
-        if !(0.0..=1.0).contains(&s.lambda_dssim) {
-            return bad(
-                "lambda_dssim",
-                format!("{} is outside [0, 1]", s.lambda_dssim),
-            );
-        }
+        s.losses().validate("static")?;
         let lr = &s.lr;
         for (key, v) in [
             ("lr.position_init", lr.position_init),
@@ -367,12 +385,7 @@ impl FitConfig {
                 return bad_rigid(key, format!("{v} is outside (0, 1)"));
             }
         }
-        if r.lambda_rgb < 0.0 || r.lambda_mask < 0.0 || r.lambda_rgb + r.lambda_mask <= 0.0 {
-            return bad_rigid(
-                "lambda_rgb",
-                "the loss weights must be ≥ 0 and not both 0".into(),
-            );
-        }
+        r.losses().validate("rigid")?;
         if r.checkpoint_every == 0 {
             return bad_rigid("checkpoint_every", "must be at least 1".into());
         }
