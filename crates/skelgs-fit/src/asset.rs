@@ -280,16 +280,7 @@ impl Animator<'_> {
     ) -> Vec<glam::Vec3> {
         match &self.motion {
             Some(m) => {
-                let t: Vec<f64> = m.theta.iter().map(|&v| v as f64).collect();
-                let r: Vec<f64> = m.root.iter().map(|&v| v as f64).collect();
-                let k = skelgs_rig::kinematics::forward(
-                    skeleton,
-                    &t,
-                    &r,
-                    m.frames,
-                    frame.min(m.frames - 1),
-                    m.window,
-                );
+                let k = m.kinematics(skeleton, frame);
                 skelgs_rig::kinematics::joint_positions(skeleton, &k)
                     .iter()
                     .map(|p| p.as_vec3())

@@ -41,7 +41,33 @@ pub struct Motion {
     pub window: usize,
 }
 
+/// Forward kinematics of `frame` from poses stored as f32 (`[T, B, 4]`, `[T, 3]`).
+pub fn frame_kinematics(
+    skeleton: &Skeleton,
+    theta: &[f32],
+    root: &[f32],
+    frames: usize,
+    frame: usize,
+    window: usize,
+) -> kinematics::FrameKinematics {
+    let t64: Vec<f64> = theta.iter().map(|&v| v as f64).collect();
+    let r64: Vec<f64> = root.iter().map(|&v| v as f64).collect();
+    kinematics::forward(skeleton, &t64, &r64, frames, frame, window)
+}
+
 impl Motion {
+    /// Forward kinematics at `frame` (clamped to the clip).
+    pub fn kinematics(&self, skeleton: &Skeleton, frame: usize) -> kinematics::FrameKinematics {
+        frame_kinematics(
+            skeleton,
+            &self.theta,
+            &self.root,
+            self.frames,
+            frame.min(self.frames - 1),
+            self.window,
+        )
+    }
+
     /// The canonical Gaussians deformed to `frame`.
     pub fn posed(
         &self,
@@ -50,9 +76,7 @@ impl Motion {
         skin: &SkinWeights,
         frame: usize,
     ) -> Gaussians {
-        let t64: Vec<f64> = self.theta.iter().map(|&v| v as f64).collect();
-        let r64: Vec<f64> = self.root.iter().map(|&v| v as f64).collect();
-        let k = kinematics::forward(skeleton, &t64, &r64, self.frames, frame, self.window);
+        let k = self.kinematics(skeleton, frame);
         let mut g = canonical.clone();
         kinematics::deform(
             &k,
@@ -185,9 +209,7 @@ pub fn run(
                 .map(|i| anchors[i]),
         );
 
-        let t64: Vec<f64> = theta.values.iter().map(|&v| v as f64).collect();
-        let r64: Vec<f64> = root.values.iter().map(|&v| v as f64).collect();
-        let k = kinematics::forward(skeleton, &t64, &r64, frames, frame, window);
+        let k = frame_kinematics(skeleton, &theta.values, &root.values, frames, frame, window);
         kinematics::deform(
             &k,
             &canonical.means,
@@ -219,8 +241,8 @@ pub fn run(
             &mut scratch_means,
             &mut scratch_quats,
         );
-        let mut d_theta = vec![0.0f64; t64.len()];
-        let mut d_root = vec![0.0f64; r64.len()];
+        let mut d_theta = vec![0.0f64; theta.values.len()];
+        let mut d_root = vec![0.0f64; root.values.len()];
         kinematics::forward_backward(
             skeleton,
             &k,
