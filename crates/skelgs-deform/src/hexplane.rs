@@ -122,6 +122,7 @@ impl HexPlane {
         let c = self.features;
         let mut dq = [0.0f32; 4];
         let mut feats = vec![vec![0.0f32; c]; 6];
+        let mut g = vec![0.0f32; c];
         for (s, planes) in self.planes.iter().enumerate() {
             for (p, plane) in planes.iter().enumerate() {
                 bilinear(plane, c, q[PLANES[p].0], q[PLANES[p].1], &mut feats[p]);
@@ -129,7 +130,7 @@ impl HexPlane {
             let d = &d_out[s * c..(s + 1) * c];
             for p in 0..6 {
                 // d(product)/d(f_p) = product of the other five.
-                let mut g = d.to_vec();
+                g.copy_from_slice(d);
                 for (other, f) in feats.iter().enumerate() {
                     if other != p {
                         g.iter_mut().zip(f).for_each(|(x, y)| *x *= y);

@@ -62,23 +62,18 @@ pub struct RenderArgs {
     pub grads_out: Option<PathBuf>,
 }
 
-/// The asset's skeleton when `--skeleton` asks for it.
-fn skeleton(args: &RenderArgs) -> Result<Option<Skeleton>> {
+/// The asset's skeleton when `--skeleton` asks for it (clap makes it need an asset).
+fn skeleton(args: &RenderArgs, asset: Option<&Asset>) -> Result<Option<Skeleton>> {
     if !args.skeleton {
         return Ok(None);
     }
-    let dir = args
-        .scene
-        .source
-        .asset
-        .as_ref()
-        .expect("clap requires an asset");
-    match Asset::load(dir)?.skeleton()? {
+    let asset = asset.expect("clap requires an asset");
+    match asset.skeleton()? {
         Some(s) => Ok(Some(s)),
         None => anyhow::bail!(
             "{} has no skeleton yet: run `skelgs rig {}` first",
-            dir.display(),
-            dir.display()
+            asset.dir.display(),
+            asset.dir.display()
         ),
     }
 }
@@ -109,14 +104,7 @@ fn posed_skeleton(skeleton: &Skeleton, animator: &Animator, frame: usize) -> Ske
 }
 
 /// Every frame of the asset, from the orbit camera or beside the dataset's videos.
-fn clip(args: &RenderArgs, skeleton: Option<&Skeleton>) -> Result<()> {
-    let dir = args
-        .scene
-        .source
-        .asset
-        .as_ref()
-        .expect("clap requires an asset");
-    let asset = Asset::load(dir)?;
+fn clip(args: &RenderArgs, asset: &Asset, skeleton: Option<&Skeleton>) -> Result<()> {
     let animator = asset.animator()?;
     let frames = asset.manifest.frames;
     let beside = args.beside.as_ref().map(|d| Dataset::open(d)).transpose()?;
@@ -177,13 +165,24 @@ fn clip(args: &RenderArgs, skeleton: Option<&Skeleton>) -> Result<()> {
 }
 
 pub fn run(args: &RenderArgs) -> Result<()> {
-    let skeleton = skeleton(args)?;
+    // An asset is read once, whatever is drawn from it.
+    let asset = args
+        .scene
+        .source
+        .asset
+        .as_ref()
+        .map(|d| Asset::load(d))
+        .transpose()?;
+    let skeleton = skeleton(args, asset.as_ref())?;
     if args.frames.is_some() {
-        return clip(args, skeleton.as_ref());
+        return clip(
+            args,
+            asset.as_ref().expect("clap requires an asset"),
+            skeleton.as_ref(),
+        );
     }
-    let (g, skeleton) = match (&args.scene.source.asset, args.frame) {
-        (Some(dir), Some(t)) => {
-            let asset = Asset::load(dir)?;
+    let (g, skeleton) = match (&asset, args.frame) {
+        (Some(asset), Some(t)) => {
             if t >= asset.manifest.frames {
                 anyhow::bail!(
                     "--frame {t} is out of range: the asset has frames 0..{}",
@@ -194,7 +193,8 @@ pub fn run(args: &RenderArgs) -> Result<()> {
             let posed = skeleton.as_ref().map(|s| posed_skeleton(s, &animator, t));
             (animator.gaussians_at(t), posed)
         }
-        _ => (args.scene.gaussians()?, skeleton),
+        (Some(asset), None) => (asset.canonical.clone(), skeleton),
+        (None, _) => (args.scene.gaussians()?, skeleton),
     };
     if let Some(n) = args.turntable {
         return turntable(args, &g, n, skeleton.as_ref());
