@@ -2,10 +2,17 @@
 //! frame's time, it offsets the position, adds a quaternion residual (the rasterizer
 //! normalises rotations) and offsets the log-scales.
 
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
 use crate::field::{Field, FieldGrad, QueryCache, OUTPUTS};
 
+/// Gaussians per backward chunk: each chunk sums into its own gradient, and the chunks
+/// are added in order, so the result does not depend on the thread count.
+const CHUNK: usize = 2048;
+
 /// The box the field's spatial coordinates span: `x_n = 2 (x − lo) / (hi − lo) − 1`.
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Bounds {
     pub lo: [f32; 3],
     pub hi: [f32; 3],
@@ -57,17 +64,19 @@ pub fn apply(
     quats: &mut [f32],
     log_scales: &mut [f32],
 ) -> Vec<QueryCache> {
-    let n = means.len() / 3;
-    (0..n)
-        .map(|i| {
-            let x = bounds.normalise(&means[3 * i..3 * i + 3]);
+    means
+        .par_chunks_mut(3)
+        .zip(quats.par_chunks_mut(4))
+        .zip(log_scales.par_chunks_mut(3))
+        .map(|((m, q), s)| {
+            let x = bounds.normalise(m);
             let (out, cache) = field.query([x[0], x[1], x[2], t]);
             for a in 0..3 {
-                means[3 * i + a] += out[a];
-                log_scales[3 * i + a] += out[7 + a];
+                m[a] += out[a];
+                s[a] += out[7 + a];
             }
             for a in 0..4 {
-                quats[4 * i + a] += out[3 + a];
+                q[a] += out[3 + a];
             }
             cache
         })
@@ -89,16 +98,29 @@ pub fn apply_backward(
     d_log_scales: &[f32],
     grad: &mut FieldGrad,
 ) {
-    for (i, cache) in caches.iter().enumerate() {
-        let x = bounds.normalise(&means_before[3 * i..3 * i + 3]);
-        let mut d_out = [0.0f32; OUTPUTS];
-        d_out[..3].copy_from_slice(&d_means[3 * i..3 * i + 3]);
-        d_out[3..7].copy_from_slice(&d_quats[4 * i..4 * i + 4]);
-        d_out[7..].copy_from_slice(&d_log_scales[3 * i..3 * i + 3]);
-        let dq = field.query_backward([x[0], x[1], x[2], t], cache, &d_out, grad);
-        for a in 0..3 {
-            d_means[3 * i + a] += dq[a] * bounds.scale(a);
-        }
+    let partials: Vec<FieldGrad> = d_means
+        .par_chunks_mut(3 * CHUNK)
+        .zip(caches.par_chunks(CHUNK))
+        .enumerate()
+        .map(|(c, (d_means, caches))| {
+            let mut partial = field.zero_grad();
+            for (j, cache) in caches.iter().enumerate() {
+                let i = c * CHUNK + j;
+                let x = bounds.normalise(&means_before[3 * i..3 * i + 3]);
+                let mut d_out = [0.0f32; OUTPUTS];
+                d_out[..3].copy_from_slice(&d_means[3 * j..3 * j + 3]);
+                d_out[3..7].copy_from_slice(&d_quats[4 * i..4 * i + 4]);
+                d_out[7..].copy_from_slice(&d_log_scales[3 * i..3 * i + 3]);
+                let dq = field.query_backward([x[0], x[1], x[2], t], cache, &d_out, &mut partial);
+                for a in 0..3 {
+                    d_means[3 * j + a] += dq[a] * bounds.scale(a);
+                }
+            }
+            partial
+        })
+        .collect();
+    for p in &partials {
+        grad.add(p);
     }
 }
 

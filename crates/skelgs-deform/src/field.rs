@@ -120,6 +120,43 @@ impl Field {
         4.0 * self.parameter_count() as f64 / (1024.0 * 1024.0)
     }
 
+    /// Plane features as one flat vector (scales, then planes, in order) and the MLP
+    /// (hidden weight, hidden bias, head weight, head bias): the two parameter groups an
+    /// optimiser sees.
+    pub fn flat_planes(&self) -> Vec<f32> {
+        self.planes
+            .planes
+            .iter()
+            .flatten()
+            .flat_map(|p| p.data.iter().copied())
+            .collect()
+    }
+
+    pub fn flat_mlp(&self) -> Vec<f32> {
+        mlp_slices(&self.hidden, &self.heads)
+            .into_iter()
+            .flatten()
+            .copied()
+            .collect()
+    }
+
+    /// Sets the planes from [`Field::flat_planes`]' layout.
+    pub fn set_flat_planes(&mut self, values: &[f32]) {
+        scatter(
+            self.planes
+                .planes
+                .iter_mut()
+                .flatten()
+                .map(|p| p.data.as_mut_slice()),
+            values,
+        );
+    }
+
+    /// Sets the MLP from [`Field::flat_mlp`]' layout.
+    pub fn set_flat_mlp(&mut self, values: &[f32]) {
+        scatter(mlp_slices_mut(&mut self.hidden, &mut self.heads), values);
+    }
+
     /// The field at the normalised point `q ∈ [−1, 1]⁴`: `[Δp, Δq, Δlog s]`.
     pub fn query(&self, q: [f32; 4]) -> ([f32; OUTPUTS], QueryCache) {
         let mut features = vec![0.0f32; self.planes.output_dim()];
@@ -157,6 +194,70 @@ impl Field {
         let df = self.hidden.backward(&cache.features, &dh, &mut grad.hidden);
         self.planes.sample_backward(q, &df, &mut grad.planes)
     }
+}
+
+impl FieldGrad {
+    /// The plane gradients in [`Field::flat_planes`]' layout, written into `out`.
+    pub fn write_flat_planes(&self, out: &mut [f32]) {
+        gather(self.planes.iter().flatten().map(|v| v.as_slice()), out);
+    }
+
+    /// The MLP gradients in [`Field::flat_mlp`]' layout, written into `out`.
+    pub fn write_flat_mlp(&self, out: &mut [f32]) {
+        gather(mlp_slices(&self.hidden, &self.heads), out);
+    }
+
+    /// Adds `other` into `self` (same shapes).
+    pub fn add(&mut self, other: &FieldGrad) {
+        let pairs = self
+            .planes
+            .iter_mut()
+            .flatten()
+            .zip(other.planes.iter().flatten());
+        for (a, b) in pairs {
+            a.iter_mut().zip(b).for_each(|(x, y)| *x += y);
+        }
+        let mine = mlp_slices_mut(&mut self.hidden, &mut self.heads);
+        for (a, b) in mine
+            .into_iter()
+            .zip(mlp_slices(&other.hidden, &other.heads))
+        {
+            a.iter_mut().zip(b).for_each(|(x, y)| *x += y);
+        }
+    }
+}
+
+fn mlp_slices<'a>(hidden: &'a Dense, heads: &'a Dense) -> [&'a [f32]; 4] {
+    [&hidden.weight, &hidden.bias, &heads.weight, &heads.bias]
+}
+
+fn mlp_slices_mut<'a>(hidden: &'a mut Dense, heads: &'a mut Dense) -> [&'a mut [f32]; 4] {
+    [
+        &mut hidden.weight,
+        &mut hidden.bias,
+        &mut heads.weight,
+        &mut heads.bias,
+    ]
+}
+
+/// Copies consecutive pieces of `values` into `parts`; the lengths must add up.
+fn scatter<'a>(parts: impl IntoIterator<Item = &'a mut [f32]>, values: &[f32]) {
+    let mut at = 0;
+    for part in parts {
+        part.copy_from_slice(&values[at..at + part.len()]);
+        at += part.len();
+    }
+    assert_eq!(at, values.len(), "flat parameter length");
+}
+
+/// Concatenates `parts` into `out`; the lengths must add up.
+fn gather<'a>(parts: impl IntoIterator<Item = &'a [f32]>, out: &mut [f32]) {
+    let mut at = 0;
+    for part in parts {
+        out[at..at + part.len()].copy_from_slice(part);
+        at += part.len();
+    }
+    assert_eq!(at, out.len(), "flat gradient length");
 }
 
 #[cfg(test)]
@@ -334,5 +435,27 @@ mod tests {
                 "heads.bias[{i}]"
             );
         }
+    }
+
+    #[test]
+    fn flat_parameters_round_trip() {
+        let f = random_field();
+        let mut g = Field::new(&cfg(), 5);
+        g.set_flat_planes(&f.flat_planes());
+        g.set_flat_mlp(&f.flat_mlp());
+        assert_eq!(g, f);
+        assert_eq!(
+            f.flat_planes().len() + f.flat_mlp().len(),
+            f.parameter_count()
+        );
+        let (_, cache) = f.query([0.1, 0.2, 0.3, 0.4]);
+        let mut grad = f.zero_grad();
+        f.query_backward([0.1, 0.2, 0.3, 0.4], &cache, &[1.0; OUTPUTS], &mut grad);
+        let mut twice = f.zero_grad();
+        twice.add(&grad);
+        twice.add(&grad);
+        let mut flat = vec![0.0; f.flat_mlp().len()];
+        twice.write_flat_mlp(&mut flat);
+        assert_eq!(flat[flat.len() - OUTPUTS..], [2.0; OUTPUTS]);
     }
 }

@@ -8,39 +8,43 @@ use crate::hexplane::{HexPlane, PLANES};
 /// Mean squared difference between neighbouring cells of the spatial planes (xy, xz, yz).
 pub fn plane_tv(hp: &HexPlane, weight: f32, grad: &mut [[Vec<f32>; 6]]) -> f64 {
     let c = hp.features;
-    let (mut sum, mut count) = (0.0f64, 0usize);
-    let mut terms: Vec<(usize, usize, usize, usize, f32)> = Vec::new(); // (scale, plane, i, j, diff)
-    for (s, planes) in hp.planes.iter().enumerate() {
-        for (p, plane) in planes.iter().enumerate() {
-            if PLANES[p].1 == 3 {
-                continue;
-            }
-            let (w, h) = (plane.width, plane.height);
-            for v in 0..h {
-                for u in 0..w {
+    let spatial = || {
+        hp.planes.iter().enumerate().flat_map(|(s, planes)| {
+            planes
+                .iter()
+                .enumerate()
+                .filter(|(p, _)| PLANES[*p].1 != 3)
+                .map(move |(p, plane)| (s, p, plane))
+        })
+    };
+    // Differences: (w − 1) h along u and w (h − 1) along v, per feature.
+    let count: usize = spatial()
+        .map(|(_, _, pl)| c * ((pl.width - 1) * pl.height + pl.width * (pl.height - 1)))
+        .sum();
+    let scale = weight * 2.0 / count.max(1) as f32;
+    let mut sum = 0.0f64;
+    for (s, p, plane) in spatial() {
+        let (w, h, data) = (plane.width, plane.height, &plane.data);
+        let g = &mut grad[s][p];
+        for v in 0..h {
+            for u in 0..w {
+                let here = (v * w + u) * c;
+                for there in [
+                    (u + 1 < w).then_some(here + c),
+                    (v + 1 < h).then_some(here + w * c),
+                ]
+                .into_iter()
+                .flatten()
+                {
                     for k in 0..c {
-                        let here = (v * w + u) * c + k;
-                        for there in [
-                            (u + 1 < w).then(|| here + c),
-                            (v + 1 < h).then(|| here + w * c),
-                        ]
-                        .into_iter()
-                        .flatten()
-                        {
-                            let d = plane.data[there] - plane.data[here];
-                            sum += (d * d) as f64;
-                            count += 1;
-                            terms.push((s, p, here, there, d));
-                        }
+                        let d = data[there + k] - data[here + k];
+                        sum += (d * d) as f64;
+                        g[there + k] += scale * d;
+                        g[here + k] -= scale * d;
                     }
                 }
             }
         }
-    }
-    let n = count.max(1) as f32;
-    for (s, p, here, there, d) in terms {
-        grad[s][p][there] += weight * 2.0 * d / n;
-        grad[s][p][here] -= weight * 2.0 * d / n;
     }
     sum / count.max(1) as f64
 }
@@ -48,34 +52,37 @@ pub fn plane_tv(hp: &HexPlane, weight: f32, grad: &mut [[Vec<f32>; 6]]) -> f64 {
 /// Mean squared second difference along time of the time planes (xt, yt, zt).
 pub fn time_smoothness(hp: &HexPlane, weight: f32, grad: &mut [[Vec<f32>; 6]]) -> f64 {
     let c = hp.features;
-    let (mut sum, mut count) = (0.0f64, 0usize);
-    let mut terms = Vec::new();
-    for (s, planes) in hp.planes.iter().enumerate() {
-        for (p, plane) in planes.iter().enumerate() {
-            if PLANES[p].1 != 3 {
-                continue;
-            }
-            let (w, h) = (plane.width, plane.height); // height = time
-            for t in 1..h.saturating_sub(1) {
-                for u in 0..w {
-                    for k in 0..c {
-                        let at = |tt: usize| (tt * w + u) * c + k;
-                        let d =
-                            plane.data[at(t + 1)] - 2.0 * plane.data[at(t)] + plane.data[at(t - 1)];
-                        sum += (d * d) as f64;
-                        count += 1;
-                        terms.push((s, p, at(t - 1), at(t), at(t + 1), d));
-                    }
+    let temporal = || {
+        hp.planes.iter().enumerate().flat_map(|(s, planes)| {
+            planes
+                .iter()
+                .enumerate()
+                .filter(|(p, _)| PLANES[*p].1 == 3)
+                .map(move |(p, plane)| (s, p, plane))
+        })
+    };
+    // The plane's height is time.
+    let count: usize = temporal()
+        .map(|(_, _, pl)| c * pl.width * pl.height.saturating_sub(2))
+        .sum();
+    let scale = weight * 2.0 / count.max(1) as f32;
+    let mut sum = 0.0f64;
+    for (s, p, plane) in temporal() {
+        let (w, h, data) = (plane.width, plane.height, &plane.data);
+        let g = &mut grad[s][p];
+        for t in 1..h.saturating_sub(1) {
+            for u in 0..w {
+                let at = |tt: usize| (tt * w + u) * c;
+                let (a, b, cc) = (at(t - 1), at(t), at(t + 1));
+                for k in 0..c {
+                    let d = data[cc + k] - 2.0 * data[b + k] + data[a + k];
+                    sum += (d * d) as f64;
+                    g[a + k] += scale * d;
+                    g[b + k] -= 2.0 * scale * d;
+                    g[cc + k] += scale * d;
                 }
             }
         }
-    }
-    let n = count.max(1) as f32;
-    for (s, p, a, b, cc, d) in terms {
-        let g = weight * 2.0 * d / n;
-        grad[s][p][a] += g;
-        grad[s][p][b] -= 2.0 * g;
-        grad[s][p][cc] += g;
     }
     sum / count.max(1) as f64
 }

@@ -15,6 +15,7 @@ pub const MANIFEST: &str = "asset.json";
 pub const CANONICAL: &str = "canonical.ply";
 pub const RIG_TENSORS: &str = "rig.safetensors";
 pub const SURFACE: &str = "surface.ply";
+pub const DEFORM: &str = "deform.safetensors";
 
 /// Which dataset an asset was fitted to.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -62,6 +63,8 @@ pub struct PerStage<T> {
     pub static_stage: Option<T>,
     #[serde(default = "none", skip_serializing_if = "Option::is_none")]
     pub rigid: Option<T>,
+    #[serde(default = "none", skip_serializing_if = "Option::is_none")]
+    pub nonrigid: Option<T>,
 }
 
 /// JSON has no NaN: serde_json writes it as null, and this reads null back as NaN.
@@ -96,6 +99,19 @@ pub struct AssetManifest {
     pub skinning: Option<SkinningInfo>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub rig: Option<RigInfo>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub deformation: Option<DeformationInfo>,
+}
+
+/// The non-rigid field of the asset.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct DeformationInfo {
+    /// Holds the planes and MLP weights (see [`crate::deformation`]).
+    pub file: String,
+    pub input: crate::deformation::FieldInput,
+    pub parameters: usize,
+    pub memory_mib: f64,
+    pub time_resolution: usize,
 }
 
 /// How the skinning weights were made and where they are.
@@ -132,6 +148,24 @@ pub struct Asset {
 }
 
 impl AssetManifest {
+    /// Removes `stage` and what it recorded (a rig's stage is `rig`: its skeleton and
+    /// weights are replaced by whoever calls this, not removed).
+    pub fn forget(&mut self, stage: &str) {
+        self.stages.retain(|s| s != stage);
+        match stage {
+            "rigid" => {
+                self.statistics.rigid = None;
+                self.loss_history.rigid = None;
+            }
+            "nonrigid" => {
+                self.statistics.nonrigid = None;
+                self.loss_history.nonrigid = None;
+                self.deformation = None;
+            }
+            _ => {}
+        }
+    }
+
     pub fn save(&self, dir: &Path) -> Result<(), FitError> {
         let text = serde_json::to_string_pretty(self).expect("serialisable");
         io::write_atomic(&dir.join(MANIFEST), text.as_bytes())?;
@@ -174,13 +208,38 @@ impl Asset {
         }))
     }
 
+    /// The non-rigid field, if that stage has run.
+    pub fn deformation(&self) -> Result<Option<crate::deformation::Deformation>, FitError> {
+        match (
+            &self.manifest.deformation,
+            self.manifest.stages.iter().any(|s| s == "nonrigid"),
+        ) {
+            (Some(info), true) => {
+                let d = crate::deformation::Deformation::load(&self.dir.join(&info.file))?;
+                if d.frames != self.manifest.frames {
+                    return Err(FitError::Asset {
+                        path: self.dir.join(&info.file),
+                        message: format!(
+                            "covers {} frames, but the asset has {}",
+                            d.frames, self.manifest.frames
+                        ),
+                    });
+                }
+                Ok(Some(d))
+            }
+            _ => Ok(None),
+        }
+    }
+
     /// The frames the asset covers: all of them once it moves, else the canonical one.
     pub fn frames(&self) -> Result<Vec<usize>, FitError> {
-        Ok(if self.motion()?.is_some() {
-            (0..self.manifest.frames).collect()
-        } else {
-            vec![self.manifest.canonical_frame]
-        })
+        Ok(
+            if self.motion()?.is_some() || self.manifest.deformation.is_some() {
+                (0..self.manifest.frames).collect()
+            } else {
+                vec![self.manifest.canonical_frame]
+            },
+        )
     }
 
     /// A reusable evaluator of the Gaussians at any frame.
@@ -197,6 +256,7 @@ impl Asset {
             asset: self,
             motion,
             rig,
+            deformation: self.deformation()?,
         })
     }
 
@@ -257,11 +317,13 @@ pub struct Animator<'a> {
         skelgs_rig::skeleton::Skeleton,
         skelgs_rig::skinning::SkinWeights,
     )>,
+    pub deformation: Option<crate::deformation::Deformation>,
 }
 
 impl Animator<'_> {
+    /// The Gaussians at `frame`: posed by the skeleton, then offset by the field.
     pub fn gaussians_at(&self, frame: usize) -> Gaussians {
-        match (&self.motion, &self.rig) {
+        let mut g = match (&self.motion, &self.rig) {
             (Some(m), Some((skeleton, skin))) => m.posed(
                 &self.asset.canonical,
                 skeleton,
@@ -269,7 +331,11 @@ impl Animator<'_> {
                 frame.min(m.frames - 1),
             ),
             _ => self.asset.canonical.clone(),
+        };
+        if let Some(d) = &self.deformation {
+            d.apply(&mut g, frame);
         }
+        g
     }
 
     /// World joint positions at `frame` (the rest pose when it does not move).

@@ -30,6 +30,44 @@ pub struct GaussianLr {
     pub rotation: f32,
 }
 
+impl GaussianLr {
+    /// Refuses rates outside [0, 1) and an inconsistent position schedule, naming the key
+    /// under `section`.
+    fn validate(&self, section: &str) -> Result<(), FitError> {
+        let bad = |key: &str, message: String| {
+            Err(FitError::Config {
+                key: format!("{section}.lr.{key}"),
+                message,
+            })
+        };
+        for (key, v) in [
+            ("position_init", self.position_init),
+            ("position_final", self.position_final),
+            ("feature", self.feature),
+            ("opacity", self.opacity),
+            ("scaling", self.scaling),
+            ("rotation", self.rotation),
+        ] {
+            if !(v >= 0.0 && v.is_finite() && v < 1.0) {
+                return bad(key, format!("{v} is outside [0, 1)"));
+            }
+        }
+        if (self.position_init > 0.0) != (self.position_final > 0.0) {
+            return bad(
+                "position_final",
+                "must be 0 exactly when lr.position_init is".into(),
+            );
+        }
+        if !(0.0..=1.0).contains(&self.position_delay_mult) {
+            return bad(
+                "position_delay_mult",
+                format!("{} is outside [0, 1]", self.position_delay_mult),
+            );
+        }
+        Ok(())
+    }
+}
+
 /// Densification and pruning (3DGS): clone or split where the view-averaged screen-space
 /// position gradient is large, prune transparent and oversized Gaussians, reset opacity.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -173,6 +211,78 @@ impl Default for RigidConfig {
     }
 }
 
+/// The non-rigid stage (paper §3.3): a HexPlane + MLP field on top of the skeletal motion
+/// (or, in `nonrigid` mode, on the canonical model alone), trained together with the
+/// canonical Gaussians; the skeleton, weights and poses stay frozen.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct NonrigidConfig {
+    pub steps: u32,
+    /// Anchor views rendered per step besides the reference view.
+    pub anchors_per_step: u32,
+    /// Features per plane.
+    pub features: usize,
+    /// Spatial plane resolution at multiplier 1, and the multipliers (one scale each).
+    pub resolution: usize,
+    pub multires: Vec<usize>,
+    /// Frames per time cell: the time resolution is `frames / frames_per_time_cell + 1`,
+    /// so the field's memory grows linearly with the clip.
+    pub frames_per_time_cell: usize,
+    /// Width of the MLP's hidden layer.
+    pub hidden: usize,
+    /// Padding of the field's box around the posed Gaussians of all frames, as a
+    /// fraction of its size per side.
+    pub bounds_padding: f32,
+    /// Learning rates of the plane features and of the MLP, decaying exponentially.
+    pub lr_planes_init: f32,
+    pub lr_planes_final: f32,
+    pub lr_mlp_init: f32,
+    pub lr_mlp_final: f32,
+    /// Rates of the canonical Gaussians (positions scale with the object radius).
+    pub lr: GaussianLr,
+    pub lambda_rgb: f32,
+    pub lambda_mask: f32,
+    pub rgb_loss: RgbLoss,
+    pub lambda_dssim: f32,
+    /// Regulariser weights: spatial plane TV, second difference along time, and the L1
+    /// pull of the time planes towards the identity.
+    pub lambda_plane_tv: f32,
+    pub lambda_time_smoothness: f32,
+    pub lambda_time_l1: f32,
+    /// Checkpoint interval in steps (a checkpoint is also written at the end).
+    pub checkpoint_every: u32,
+}
+
+impl NonrigidConfig {
+    pub fn losses(&self) -> Losses {
+        Losses {
+            lambda_rgb: self.lambda_rgb,
+            lambda_mask: self.lambda_mask,
+            rgb_loss: self.rgb_loss,
+            lambda_dssim: self.lambda_dssim,
+        }
+    }
+
+    /// The field's shape for a clip of `frames` frames.
+    pub fn field(&self, frames: usize) -> skelgs_deform::field::FieldConfig {
+        skelgs_deform::field::FieldConfig {
+            hexplane: skelgs_deform::hexplane::HexPlaneConfig {
+                features: self.features,
+                resolution: self.resolution,
+                time_resolution: (frames / self.frames_per_time_cell + 1).max(2),
+                multires: self.multires.clone(),
+            },
+            hidden: self.hidden,
+        }
+    }
+}
+
+impl Default for NonrigidConfig {
+    fn default() -> Self {
+        Preset::Paper.config().nonrigid
+    }
+}
+
 /// Everything a fit is configured by.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -182,6 +292,8 @@ pub struct FitConfig {
     pub static_stage: StaticConfig,
     #[serde(default)]
     pub rigid: RigidConfig,
+    #[serde(default)]
+    pub nonrigid: NonrigidConfig,
 }
 
 /// Named starting points for a configuration.
@@ -253,6 +365,38 @@ impl Preset {
                 lambda_dssim: 0.2,
                 checkpoint_every: 500,
             },
+            nonrigid: NonrigidConfig {
+                steps: 7000,
+                anchors_per_step: 2,
+                features: 16,
+                resolution: 32,
+                multires: vec![1, 2],
+                frames_per_time_cell: 2,
+                hidden: 64,
+                bounds_padding: 0.1,
+                lr_planes_init: 1.6e-3,
+                lr_planes_final: 1.6e-5,
+                lr_mlp_init: 1.6e-4,
+                lr_mlp_final: 1.6e-6,
+                lr: GaussianLr {
+                    position_init: 1.6e-4,
+                    position_final: 1.6e-6,
+                    position_delay_mult: 0.02,
+                    position_delay_steps: 0,
+                    feature: 0.0025,
+                    opacity: 0.05,
+                    scaling: 0.005,
+                    rotation: 0.001,
+                },
+                lambda_rgb: 2e4,
+                lambda_mask: 1e3,
+                rgb_loss: RgbLoss::L2,
+                lambda_dssim: 0.2,
+                lambda_plane_tv: 0.04,
+                lambda_time_smoothness: 0.2,
+                lambda_time_l1: 0.02,
+                checkpoint_every: 1000,
+            },
         };
         match self {
             Preset::Paper => paper,
@@ -267,6 +411,8 @@ impl Preset {
                 s.densify.opacity_reset_every = 0;
                 s.checkpoint_every = 100;
                 c.rigid.steps = 400;
+                c.nonrigid.steps = 600;
+                c.nonrigid.checkpoint_every = 200;
                 c
             }
         }
@@ -320,31 +466,7 @@ impl FitConfig {
             return bad("sh_degree", format!("{} is above 3", s.sh_degree));
         }
         s.losses().validate("static")?;
-        let lr = &s.lr;
-        for (key, v) in [
-            ("lr.position_init", lr.position_init),
-            ("lr.position_final", lr.position_final),
-            ("lr.feature", lr.feature),
-            ("lr.opacity", lr.opacity),
-            ("lr.scaling", lr.scaling),
-            ("lr.rotation", lr.rotation),
-        ] {
-            if !(v >= 0.0 && v.is_finite() && v < 1.0) {
-                return bad(key, format!("{v} is outside [0, 1)"));
-            }
-        }
-        if (lr.position_init > 0.0) != (lr.position_final > 0.0) {
-            return bad(
-                "lr.position_final",
-                "must be 0 exactly when lr.position_init is".into(),
-            );
-        }
-        if !(0.0..=1.0).contains(&lr.position_delay_mult) {
-            return bad(
-                "lr.position_delay_mult",
-                format!("{} is outside [0, 1]", lr.position_delay_mult),
-            );
-        }
+        s.lr.validate("static")?;
         let d = &s.densify;
         if d.every == 0 {
             return bad("densify.every", "must be at least 1".into());
@@ -391,6 +513,64 @@ impl FitConfig {
         }
         if r.window > 16 {
             return bad_rigid("window", format!("{} is above 16", r.window));
+        }
+        self.validate_nonrigid()
+    }
+
+    fn validate_nonrigid(&self) -> Result<(), FitError> {
+        let n = &self.nonrigid;
+        let bad = |key: &str, message: String| {
+            Err(FitError::Config {
+                key: format!("nonrigid.{key}"),
+                message,
+            })
+        };
+        for (key, v, max) in [
+            ("features", n.features, 256),
+            ("resolution", n.resolution, 512),
+            ("frames_per_time_cell", n.frames_per_time_cell, 1024),
+            ("hidden", n.hidden, 1024),
+        ] {
+            if v == 0 || v > max {
+                return bad(key, format!("{v} is outside 1..={max}"));
+            }
+        }
+        if n.resolution < 2 {
+            return bad("resolution", "must be at least 2".into());
+        }
+        if n.multires.is_empty() || n.multires.iter().any(|&m| m == 0 || m > 16) {
+            return bad(
+                "multires",
+                format!("{:?}: give one to eight multipliers in 1..=16", n.multires),
+            );
+        }
+        if n.multires.len() > 8 {
+            return bad("multires", "at most eight scales".into());
+        }
+        for (key, v) in [
+            ("lr_planes_init", n.lr_planes_init),
+            ("lr_planes_final", n.lr_planes_final),
+            ("lr_mlp_init", n.lr_mlp_init),
+            ("lr_mlp_final", n.lr_mlp_final),
+        ] {
+            if !(v > 0.0 && v < 1.0) {
+                return bad(key, format!("{v} is outside (0, 1)"));
+            }
+        }
+        for (key, v) in [
+            ("bounds_padding", n.bounds_padding),
+            ("lambda_plane_tv", n.lambda_plane_tv),
+            ("lambda_time_smoothness", n.lambda_time_smoothness),
+            ("lambda_time_l1", n.lambda_time_l1),
+        ] {
+            if !(v >= 0.0 && v.is_finite()) {
+                return bad(key, format!("{v} must be ≥ 0"));
+            }
+        }
+        n.lr.validate("nonrigid")?;
+        n.losses().validate("nonrigid")?;
+        if n.checkpoint_every == 0 {
+            return bad("checkpoint_every", "must be at least 1".into());
         }
         Ok(())
     }

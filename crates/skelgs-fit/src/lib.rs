@@ -6,11 +6,13 @@
 pub mod asset;
 pub mod checkpoint;
 pub mod config;
+pub mod deformation;
 pub mod densify;
 pub mod eval;
 pub mod model;
 pub mod optim;
 pub mod rigging;
+pub mod stage_nonrigid;
 pub mod stage_rigid;
 pub mod stage_static;
 pub mod targets;

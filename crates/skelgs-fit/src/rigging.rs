@@ -119,11 +119,11 @@ pub fn rig_asset(
         surface: surface.as_ref().map(|_| SURFACE.to_string()),
         timings: timings.clone(),
     });
-    // A new skeleton makes any fitted motion meaningless: the rigid stage starts over.
-    m.stages.retain(|s| s != "rig" && s != "rigid");
+    // A new skeleton makes any fitted motion meaningless: the dynamic stages start over.
+    for stage in ["rig", "rigid", "nonrigid"] {
+        m.forget(stage);
+    }
     m.stages.push("rig".into());
-    m.statistics.rigid = None;
-    m.loss_history.rigid = None;
     m.save(&asset.dir)?;
     Ok(Rigged {
         skeleton,

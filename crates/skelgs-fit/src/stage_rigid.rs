@@ -6,8 +6,6 @@ use std::ops::ControlFlow;
 use std::path::Path;
 use std::time::Instant;
 
-use rand::seq::index::sample;
-use rand::Rng;
 use skelgs_core::dataset::Dataset;
 use skelgs_core::tensors::{self, NamedTensor};
 use skelgs_core::{Gaussians, Role};
@@ -22,12 +20,10 @@ use crate::checkpoint::{self, value, Checkpoint};
 use crate::config::FitConfig;
 use crate::optim::{Adam, ParamGroup, Schedule};
 use crate::stage_static::{stream, view_loss, LossBuffers, StepReport};
-use crate::targets::TargetCache;
+use crate::targets::{draw_step, TargetCache, DEFAULT_BUDGET};
 use crate::FitError;
 
 const PURPOSE_RIGID: u64 = 11;
-/// Decoded training frames kept in memory (bytes); a 32-frame, 7-view clip at 256² fits.
-const TARGET_BUDGET: usize = 512 << 20;
 
 /// A skeletal motion: raw poses and root translations of every frame.
 #[derive(Clone, Debug, PartialEq)]
@@ -196,18 +192,12 @@ pub fn run(
         (0, Vec::with_capacity(cfg.steps as usize), 0.0)
     };
     let mut last_good = resumed.then_some(first);
-    let mut targets = TargetCache::new(dataset, TARGET_BUDGET);
+    let mut targets = TargetCache::new(dataset, DEFAULT_BUDGET);
     let start = Instant::now();
 
     for step in first..cfg.steps {
         let mut rng = stream(config.seed, PURPOSE_RIGID, step);
-        let frame = rng.random_range(0..frames);
-        let mut views = vec![reference];
-        views.extend(
-            sample(&mut rng, anchors.len(), per_step)
-                .into_iter()
-                .map(|i| anchors[i]),
-        );
+        let (frame, views) = draw_step(&mut rng, frames, reference, &anchors, per_step);
 
         let k = frame_kinematics(skeleton, &theta.values, &root.values, frames, frame, window);
         kinematics::deform(
@@ -369,6 +359,8 @@ pub fn store(asset: &mut crate::asset::Asset, result: &RigidResult) -> Result<()
         pruned: 0,
     });
     man.loss_history.rigid = Some(result.history.clone());
+    // A field fitted on top of another motion no longer applies.
+    man.forget("nonrigid");
     man.stages.retain(|s| s != "rigid");
     man.stages.push("rigid".into());
     man.save(&asset.dir)

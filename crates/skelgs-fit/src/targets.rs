@@ -9,6 +9,29 @@ use skelgs_core::dataset::{Dataset, Target};
 
 use crate::FitError;
 
+/// Decoded training frames a stage keeps in memory (bytes); a 32-frame, 7-view clip at
+/// 256² fits.
+pub const DEFAULT_BUDGET: usize = 512 << 20;
+
+/// The views of one training step of a dynamic stage: a random frame, its reference view
+/// and `per_step` distinct random anchors.
+pub(crate) fn draw_step(
+    rng: &mut impl rand::Rng,
+    frames: usize,
+    reference: usize,
+    anchors: &[usize],
+    per_step: usize,
+) -> (usize, Vec<usize>) {
+    let frame = rng.random_range(0..frames);
+    let mut views = vec![reference];
+    views.extend(
+        rand::seq::index::sample(rng, anchors.len(), per_step.min(anchors.len()))
+            .into_iter()
+            .map(|i| anchors[i]),
+    );
+    (frame, views)
+}
+
 /// Decoded frames by (view, frame), up to a byte budget.
 pub struct TargetCache<'a> {
     dataset: &'a Dataset,

@@ -1,5 +1,6 @@
 //! `skelgs fit`: fit an asset to a dataset, stage by stage.
 
+use std::ops::ControlFlow;
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
@@ -10,9 +11,44 @@ use skelgs_fit::asset::Asset;
 use skelgs_fit::asset::{self, AssetManifest, DatasetRef, PerStage};
 use skelgs_fit::config::{FitConfig, Preset};
 use skelgs_fit::rigging::{rig_asset, RigSource};
-use skelgs_fit::{stage_rigid, stage_static};
+use skelgs_fit::stage_static::StepReport;
+use skelgs_fit::{stage_nonrigid, stage_rigid, stage_static};
 use skelgs_rig::extract::RigOptions;
 use skelgs_rig::skinning::SkinningMode;
+
+/// The stages of the pipeline, in order.
+pub const STAGES: [&str; 4] = ["static", "rig", "rigid", "nonrigid"];
+
+/// The motion model of a fit (paper Table 3's rows).
+/// The discriminants index per-mode arrays.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum Mode {
+    /// Skeleton (LBS of fitted joint rotations) plus the non-rigid field on top.
+    Full,
+    /// Skeleton only.
+    Rigid,
+    /// The field alone deforms the canonical Gaussians; no skeleton.
+    Nonrigid,
+}
+
+impl Mode {
+    pub fn name(self) -> &'static str {
+        match self {
+            Mode::Full => "full",
+            Mode::Rigid => "rigid",
+            Mode::Nonrigid => "nonrigid",
+        }
+    }
+
+    /// The stages this mode runs.
+    pub fn stages(self) -> &'static [&'static str] {
+        match self {
+            Mode::Full => &STAGES,
+            Mode::Rigid => &STAGES[..3],
+            Mode::Nonrigid => &["static", "nonrigid"],
+        }
+    }
+}
 
 #[derive(Args, Debug)]
 pub struct FitArgs {
@@ -21,15 +57,16 @@ pub struct FitArgs {
     /// The asset folder to write.
     #[arg(long, value_name = "ASSET")]
     pub out: PathBuf,
-    /// Stages to run, comma-separated, in pipeline order: `static` (canonical model),
-    /// `rig` (skeleton and weights), `rigid` (per-frame poses). Later stages use the
-    /// asset's earlier ones.
-    #[arg(long, value_delimiter = ',', default_value = "static,rig,rigid",
-          value_parser = clap::builder::PossibleValuesParser::new(["static", "rig", "rigid"]))]
+    /// The motion model: `full` (skeleton + non-rigid field: static, rig, rigid,
+    /// nonrigid), `rigid` (skeleton only: static, rig, rigid) or `nonrigid` (field only:
+    /// static, nonrigid).
+    #[arg(long, value_enum, default_value = "full")]
+    pub mode: Mode,
+    /// Run only these of the mode's stages, comma-separated (e.g. `rigid,nonrigid` to
+    /// redo the motion of an asset). Later stages use the asset's earlier ones.
+    #[arg(long, value_delimiter = ',',
+          value_parser = clap::builder::PossibleValuesParser::new(STAGES))]
     pub stages: Vec<String>,
-    /// The motion model: `rigid` (skeleton only; the non-rigid field comes with its issue).
-    #[arg(long, default_value = "rigid", value_parser = clap::builder::PossibleValuesParser::new(["rigid"]))]
-    pub mode: String,
     /// The frame of the canonical model (default: the middle frame).
     #[arg(long, value_name = "K")]
     pub frame: Option<usize>,
@@ -47,10 +84,10 @@ pub struct FitArgs {
     pub resume: bool,
 }
 
-/// The configuration the arguments describe.
-fn config(args: &FitArgs) -> Result<FitConfig> {
-    let preset = Preset::parse(&args.preset).expect("clap checked the preset");
-    let mut config = match &args.config {
+/// A preset with an optional TOML file and seed laid over it.
+pub fn load_config(preset: &str, file: Option<&Path>, seed: Option<u64>) -> Result<FitConfig> {
+    let preset = Preset::parse(preset).expect("clap checked the preset");
+    let mut config = match file {
         Some(path) => {
             let text = std::fs::read_to_string(path)
                 .with_context(|| format!("reading {}", path.display()))?;
@@ -58,14 +95,14 @@ fn config(args: &FitArgs) -> Result<FitConfig> {
         }
         None => preset.config(),
     };
-    if let Some(seed) = args.seed {
+    if let Some(seed) = seed {
         config.seed = seed;
     }
     Ok(config)
 }
 
 /// An existing output folder is reused only when it is empty or an asset.
-fn prepare_out(dir: &Path) -> Result<()> {
+pub fn prepare_out(dir: &Path) -> Result<()> {
     if dir.exists() {
         let empty = std::fs::read_dir(dir)
             .with_context(|| format!("reading {}", dir.display()))?
@@ -85,16 +122,19 @@ fn prepare_out(dir: &Path) -> Result<()> {
 }
 
 pub fn run(args: &FitArgs) -> Result<()> {
-    let report = dataset::check(&args.dataset);
-    if !report.is_valid() {
-        let lines: Vec<String> = report.problems.iter().map(|p| p.to_string()).collect();
+    let mode_stages = args.mode.stages();
+    if let Some(s) = args
+        .stages
+        .iter()
+        .find(|s| !mode_stages.contains(&s.as_str()))
+    {
         bail!(
-            "{} is not a valid dataset (see `skelgs dataset check`):\n{}",
-            args.dataset.display(),
-            lines.join("\n")
+            "--stages {s} is not a stage of --mode {} (its stages: {})",
+            args.mode.name(),
+            mode_stages.join(",")
         );
     }
-    let ds = Dataset::open(&args.dataset)?;
+    let ds = open_dataset(&args.dataset)?;
     let frame = args.frame.unwrap_or(ds.info.frames / 2);
     if frame >= ds.info.frames {
         bail!(
@@ -103,28 +143,35 @@ pub fn run(args: &FitArgs) -> Result<()> {
             ds.info.frames - 1
         );
     }
-    let config = config(args)?;
+    let config = load_config(&args.preset, args.config.as_deref(), args.seed)?;
     prepare_out(&args.out)?;
-
-    let run_stage = |name: &str| args.stages.iter().any(|s| s == name);
-    if run_stage("static") {
-        run_static(args, &ds, frame, config.clone())?;
-    }
-    if run_stage("rig") {
-        let mut asset =
-            Asset::load(&args.out).context("the rig stage needs the static stage's asset")?;
-        let rigged = rig_asset(
-            &mut asset,
-            RigSource::Extract(&RigOptions::default()),
-            4,
-            SkinningMode::Idw,
-        )?;
-        println!("rigged: {} joints", rigged.skeleton.len());
-    }
-    if run_stage("rigid") {
-        run_rigid(args, &ds, &config)?;
+    let pipeline = Pipeline {
+        dataset_path: &args.dataset,
+        ds: &ds,
+        out: &args.out,
+        config: &config,
+        resume: args.resume,
+    };
+    for &stage in mode_stages {
+        if args.stages.is_empty() || args.stages.iter().any(|s| s == stage) {
+            pipeline.run_stage(stage, frame, args.mode)?;
+        }
     }
     Ok(())
+}
+
+/// Opens a dataset after checking it, listing every problem.
+pub fn open_dataset(path: &Path) -> Result<Dataset> {
+    let report = dataset::check(path);
+    if !report.is_valid() {
+        let lines: Vec<String> = report.problems.iter().map(|p| p.to_string()).collect();
+        bail!(
+            "{} is not a valid dataset (see `skelgs dataset check`):\n{}",
+            path.display(),
+            lines.join("\n")
+        );
+    }
+    Ok(Dataset::open(path)?)
 }
 
 fn progress_bar(stage: &str, steps: u32) -> ProgressBar {
@@ -137,156 +184,263 @@ fn progress_bar(stage: &str, steps: u32) -> ProgressBar {
     )
 }
 
-fn run_rigid(args: &FitArgs, ds: &Dataset, config: &FitConfig) -> Result<()> {
-    let mut asset = Asset::load(&args.out).context("the rigid stage needs a rigged asset")?;
-    let skeleton = asset.skeleton()?.ok_or_else(|| {
-        anyhow::anyhow!(
-            "{} has no skeleton: run the rig stage first",
-            args.out.display()
-        )
-    })?;
-    let skin = asset.skin()?.expect("a skeleton comes with weights");
-    // The rigid stage runs with the configuration of this call.
-    asset.manifest.config.rigid = config.rigid.clone();
-    let bar = progress_bar("rigid", config.rigid.steps);
-    let checkpoints = stage_rigid::Checkpointing {
-        dir: &args.out,
-        resume: args.resume,
-    };
-    let result = stage_rigid::run(
-        ds,
-        &asset.canonical,
-        &skeleton,
-        &skin,
-        &asset.manifest.config,
-        &checkpoints,
-        &mut |r| {
-            bar.set_position(r.step as u64);
-            if r.step % 10 == 0 || r.step == r.steps {
-                bar.set_message(format!(
-                    "loss {:.3} psnr {:.2} dB",
-                    r.loss, r.psnr_reference
-                ));
-            }
-            std::ops::ControlFlow::Continue(())
-        },
-    )?;
-    bar.finish_and_clear();
-    stage_rigid::store(&mut asset, &result)?;
-    let params = result.motion.theta.len() + result.motion.root.len();
-    println!(
-        "rigid: {} frames x {} joints ({} pose parameters), reference-view PSNR {:.2} dB at the last step, {} steps in {:.1} s",
-        result.motion.frames,
-        skeleton.len(),
-        params,
-        result.history.last().map_or(f64::NAN, |h| h.psnr),
-        result.history.len(),
-        result.seconds
-    );
-    Ok(())
+/// A progress callback for a stage's step reports.
+fn report_to(bar: &ProgressBar) -> impl FnMut(&StepReport) -> ControlFlow<()> + '_ {
+    move |r| {
+        bar.set_position(r.step as u64);
+        if r.step % 10 == 0 || r.step == r.steps {
+            bar.set_message(format!(
+                "loss {:.3} psnr {:.2} dB {} Gaussians",
+                r.loss, r.psnr_reference, r.gaussians
+            ));
+        }
+        ControlFlow::Continue(())
+    }
 }
 
-fn run_static(args: &FitArgs, ds: &Dataset, frame: usize, config: FitConfig) -> Result<()> {
-    let views = stage_static::training_views(ds, frame)?;
-    let steps = config.static_stage.steps;
-    let bar = progress_bar("static", steps);
-    tracing::info!(
-        "static stage: frame {frame}, {} training views, {} steps, preset {}",
-        views.len(),
-        steps,
-        args.preset
-    );
-    let result = stage_static::run(
-        &views,
-        ds.info.background,
-        frame,
-        &config,
-        &args.out,
-        args.resume,
-        &mut |r| {
-            bar.set_position(r.step as u64);
-            if r.step % 10 == 0 || r.step == r.steps {
-                bar.set_message(format!(
-                    "loss {:.3} psnr {:.2} dB {} Gaussians",
-                    r.loss, r.psnr_reference, r.gaussians
-                ));
-            }
-            std::ops::ControlFlow::Continue(())
-        },
-    )?;
-    bar.finish_and_clear();
+/// One fit: a dataset, an asset folder and a configuration.
+pub struct Pipeline<'a> {
+    pub dataset_path: &'a Path,
+    pub ds: &'a Dataset,
+    pub out: &'a Path,
+    pub config: &'a FitConfig,
+    pub resume: bool,
+}
 
-    stage_static::write_canonical(&result.model, &args.out.join(asset::CANONICAL))?;
-    let manifest = AssetManifest {
-        format: asset::ASSET_FORMAT.into(),
-        dataset: DatasetRef {
-            path: args.dataset.display().to_string(),
-            name: ds.info.name.clone(),
-        },
-        frames: ds.info.frames,
-        fps: ds.info.fps,
-        canonical_frame: frame,
-        stages: vec!["static".into()],
-        canonical: asset::CANONICAL.into(),
-        config,
-        statistics: PerStage {
-            static_stage: Some(result.statistics.clone()),
-            rigid: None,
-        },
-        loss_history: PerStage {
-            static_stage: Some(result.history),
-            rigid: None,
-        },
-        // A new canonical model invalidates any earlier rig: `skelgs rig` makes it anew.
-        skeleton: None,
-        skinning: None,
-        rig: None,
-    };
-    manifest.save(&args.out)?;
-    for stale in [asset::RIG_TENSORS, asset::SURFACE, stage_rigid::CHECKPOINT] {
-        let _ = std::fs::remove_file(args.out.join(stale));
+impl Pipeline<'_> {
+    /// Runs `stage` of `mode` (`frame` is the canonical frame of the static stage).
+    pub fn run_stage(&self, stage: &str, frame: usize, mode: Mode) -> Result<()> {
+        match stage {
+            "static" => self.static_stage(frame),
+            "rig" => self.rig(),
+            "rigid" => self.rigid(),
+            "nonrigid" => self.nonrigid(mode),
+            other => unreachable!("unknown stage {other}"),
+        }
     }
-    if let Some(history) = &manifest.loss_history.static_stage {
-        let curve = args.out.join("loss_static.png");
-        crate::plot::plot(
-            &curve,
-            &format!("static stage: {}", ds.info.name),
-            &[
-                crate::plot::Series {
-                    label: "loss (log)",
-                    colour: [200, 60, 30],
-                    points: history.iter().map(|h| (h.step as f64, h.loss)).collect(),
-                    log: true,
-                },
-                crate::plot::Series {
-                    label: "reference PSNR dB",
-                    colour: [30, 90, 200],
-                    points: history.iter().map(|h| (h.step as f64, h.psnr)).collect(),
-                    log: false,
-                },
-                crate::plot::Series {
-                    label: "Gaussians",
-                    colour: [40, 140, 60],
-                    points: history
-                        .iter()
-                        .map(|h| (h.step as f64, h.gaussians as f64))
-                        .collect(),
-                    log: false,
-                },
-            ],
+
+    fn load(&self, what: &str) -> Result<Asset> {
+        Asset::load(self.out)
+            .with_context(|| format!("the {what} stage needs the asset of the earlier stages"))
+    }
+
+    fn rig(&self) -> Result<()> {
+        let mut asset = self.load("rig")?;
+        let rigged = rig_asset(
+            &mut asset,
+            RigSource::Extract(&RigOptions::default()),
+            4,
+            SkinningMode::Idw,
         )?;
+        println!("rigged: {} joints", rigged.skeleton.len());
+        Ok(())
     }
-    let s = &result.statistics;
-    println!(
-        "wrote {}: {} Gaussians (cloned {}, split {}, pruned {}), reference-view PSNR {:.2} dB, {} steps in {:.1} s",
-        args.out.display(),
-        s.gaussians,
-        s.cloned,
-        s.split,
-        s.pruned,
-        s.final_psnr_reference,
-        s.steps,
-        s.seconds
-    );
-    Ok(())
+
+    fn rigid(&self) -> Result<()> {
+        let mut asset = self.load("rigid")?;
+        let skeleton = asset.skeleton()?.ok_or_else(|| {
+            anyhow::anyhow!(
+                "{} has no skeleton: run the rig stage first",
+                self.out.display()
+            )
+        })?;
+        let skin = asset.skin()?.expect("a skeleton comes with weights");
+        // The stage runs with the configuration of this call.
+        asset.manifest.config.rigid = self.config.rigid.clone();
+        let bar = progress_bar("rigid", self.config.rigid.steps);
+        let result = stage_rigid::run(
+            self.ds,
+            &asset.canonical,
+            &skeleton,
+            &skin,
+            &asset.manifest.config,
+            &self.checkpointing(),
+            &mut report_to(&bar),
+        )?;
+        bar.finish_and_clear();
+        stage_rigid::store(&mut asset, &result)?;
+        let _ = std::fs::remove_file(self.out.join(asset::DEFORM));
+        crate::plot::history(
+            &self.out.join("loss_rigid.png"),
+            "rigid",
+            &self.ds.info.name,
+            &result.history,
+        )?;
+        let params = result.motion.theta.len() + result.motion.root.len();
+        println!(
+            "rigid: {} frames x {} joints ({} pose parameters), reference-view PSNR {:.2} dB at the last step, {} steps in {:.1} s",
+            result.motion.frames,
+            skeleton.len(),
+            params,
+            result.history.last().map_or(f64::NAN, |h| h.psnr),
+            result.history.len(),
+            result.seconds
+        );
+        Ok(())
+    }
+
+    fn checkpointing(&self) -> stage_rigid::Checkpointing<'_> {
+        stage_rigid::Checkpointing {
+            dir: self.out,
+            resume: self.resume,
+        }
+    }
+
+    fn nonrigid(&self, mode: Mode) -> Result<()> {
+        let mut asset = self.load("nonrigid")?;
+        asset.manifest.config.nonrigid = self.config.nonrigid.clone();
+        let radius = asset
+            .manifest
+            .statistics
+            .static_stage
+            .as_ref()
+            .map_or(0.5, |s| s.init_radius);
+        let rigged = match mode {
+            Mode::Full => {
+                let motion = asset.motion()?.ok_or_else(|| {
+                    anyhow::anyhow!(
+                        "{} has no motion: run the rigid stage first (or use --mode nonrigid)",
+                        self.out.display()
+                    )
+                })?;
+                let skeleton = asset.skeleton()?.expect("a motion has a skeleton");
+                let skin = asset.skin()?.expect("a motion has weights");
+                Some((skeleton, skin, motion))
+            }
+            _ => {
+                // The field is the whole motion: a skeleton would pose the Gaussians twice.
+                if asset.manifest.skeleton.is_some() {
+                    println!("nonrigid mode: dropping the asset's skeleton and motion");
+                }
+                let m = &mut asset.manifest;
+                for stage in ["rig", "rigid"] {
+                    m.forget(stage);
+                }
+                m.skeleton = None;
+                m.skinning = None;
+                m.rig = None;
+                for stale in [asset::RIG_TENSORS, asset::SURFACE, stage_rigid::CHECKPOINT] {
+                    let _ = std::fs::remove_file(self.out.join(stale));
+                }
+                None
+            }
+        };
+        let rig = rigged
+            .as_ref()
+            .map(|(skeleton, skin, motion)| stage_nonrigid::Rig {
+                skeleton,
+                skin,
+                motion,
+            });
+        let bar = progress_bar("nonrigid", self.config.nonrigid.steps);
+        let result = stage_nonrigid::run(
+            self.ds,
+            &asset.canonical,
+            radius,
+            rig,
+            &asset.manifest.config,
+            &self.checkpointing(),
+            &mut report_to(&bar),
+        )?;
+        bar.finish_and_clear();
+        stage_nonrigid::store(&mut asset, &result)?;
+        crate::plot::history(
+            &self.out.join("loss_nonrigid.png"),
+            "nonrigid",
+            &self.ds.info.name,
+            &result.history,
+        )?;
+        let d = &result.deformation;
+        println!(
+            "nonrigid: field of {} parameters ({:.2} MiB, time resolution {}), reference-view PSNR {:.2} dB at the last step, {} steps in {:.1} s",
+            d.field.parameter_count(),
+            d.field.memory_mib(),
+            d.config.hexplane.time_resolution,
+            result.history.last().map_or(f64::NAN, |h| h.psnr),
+            result.history.len(),
+            result.seconds
+        );
+        Ok(())
+    }
+
+    fn static_stage(&self, frame: usize) -> Result<()> {
+        let (ds, config) = (self.ds, self.config);
+        let views = stage_static::training_views(ds, frame)?;
+        let steps = config.static_stage.steps;
+        let bar = progress_bar("static", steps);
+        tracing::info!(
+            "static stage: frame {frame}, {} training views, {} steps",
+            views.len(),
+            steps,
+        );
+        let result = stage_static::run(
+            &views,
+            ds.info.background,
+            frame,
+            config,
+            self.out,
+            self.resume,
+            &mut report_to(&bar),
+        )?;
+        bar.finish_and_clear();
+
+        stage_static::write_canonical(&result.model, &self.out.join(asset::CANONICAL))?;
+        let manifest = AssetManifest {
+            format: asset::ASSET_FORMAT.into(),
+            dataset: DatasetRef {
+                path: self.dataset_path.display().to_string(),
+                name: ds.info.name.clone(),
+            },
+            frames: ds.info.frames,
+            fps: ds.info.fps,
+            canonical_frame: frame,
+            stages: vec!["static".into()],
+            canonical: asset::CANONICAL.into(),
+            config: config.clone(),
+            statistics: PerStage {
+                static_stage: Some(result.statistics.clone()),
+                rigid: None,
+                nonrigid: None,
+            },
+            loss_history: PerStage {
+                static_stage: Some(result.history.clone()),
+                rigid: None,
+                nonrigid: None,
+            },
+            // A new canonical model invalidates any later stage: they are made anew.
+            skeleton: None,
+            skinning: None,
+            rig: None,
+            deformation: None,
+        };
+        manifest.save(self.out)?;
+        for stale in [
+            asset::RIG_TENSORS,
+            asset::SURFACE,
+            asset::DEFORM,
+            stage_rigid::CHECKPOINT,
+            stage_nonrigid::CHECKPOINT,
+        ] {
+            let _ = std::fs::remove_file(self.out.join(stale));
+        }
+        crate::plot::history(
+            &self.out.join("loss_static.png"),
+            "static",
+            &ds.info.name,
+            &result.history,
+        )?;
+        let s = &result.statistics;
+        println!(
+            "wrote {}: {} Gaussians (cloned {}, split {}, pruned {}), reference-view PSNR {:.2} dB, {} steps in {:.1} s",
+            self.out.display(),
+            s.gaussians,
+            s.cloned,
+            s.split,
+            s.pruned,
+            s.final_psnr_reference,
+            s.steps,
+            s.seconds
+        );
+        Ok(())
+    }
 }

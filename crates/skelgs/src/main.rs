@@ -1,5 +1,6 @@
 //! `skelgs`: editable 4D generation with skeleton-driven 3D Gaussians.
 
+mod ablate_cmd;
 mod bench;
 mod dataset_cmd;
 mod eval_cmd;
@@ -28,8 +29,11 @@ struct Cli {
 #[derive(Subcommand)]
 enum Command {
     /// Fit an asset to a dataset: canonical Gaussians (static), skeleton and weights (rig),
-    /// per-frame joint poses (rigid).
+    /// per-frame joint poses (rigid), and the non-rigid field on top (nonrigid).
     Fit(fit_cmd::FitArgs),
+    /// Fit the three motion models (full, rigid only, non-rigid only) from one static
+    /// stage and tabulate their quality, size and time (the paper's Table 3).
+    Ablate(ablate_cmd::AblateArgs),
     /// Give an asset its skeleton (extracted or imported) and skinning weights.
     Rig(rig_cmd::RigArgs),
     /// Score an asset on a dataset's eval views: PSNR, SSIM, mask IoU.
@@ -60,6 +64,7 @@ fn main() {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Fit(args) => fit_cmd::run(&args),
+        Command::Ablate(args) => ablate_cmd::run(&args),
         Command::Eval(args) => eval_cmd::run(&args),
         Command::Rig(args) => rig_cmd::run(&args),
         Command::Render(args) => render::run(&args),

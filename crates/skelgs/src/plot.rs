@@ -92,3 +92,42 @@ fn number(v: f64) -> String {
         _ => format!("{v:.4}"),
     }
 }
+
+/// The loss curve of one stage: loss (log), reference-view PSNR, and the Gaussian count
+/// when it changed.
+pub fn history(
+    path: &Path,
+    stage: &str,
+    dataset: &str,
+    history: &[skelgs_fit::asset::HistoryEntry],
+) -> Result<()> {
+    if history.is_empty() {
+        return Ok(());
+    }
+    let mut series = vec![
+        Series {
+            label: "loss (log)",
+            colour: [200, 60, 30],
+            points: history.iter().map(|h| (h.step as f64, h.loss)).collect(),
+            log: true,
+        },
+        Series {
+            label: "reference PSNR dB",
+            colour: [30, 90, 200],
+            points: history.iter().map(|h| (h.step as f64, h.psnr)).collect(),
+            log: false,
+        },
+    ];
+    if history.iter().any(|h| h.gaussians != history[0].gaussians) {
+        series.push(Series {
+            label: "Gaussians",
+            colour: [40, 140, 60],
+            points: history
+                .iter()
+                .map(|h| (h.step as f64, h.gaussians as f64))
+                .collect(),
+            log: false,
+        });
+    }
+    plot(path, &format!("{stage} stage: {dataset}"), &series)
+}

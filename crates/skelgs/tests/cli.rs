@@ -44,6 +44,7 @@ fn help_for_every_command() {
         vec!["bench", "render", "--help"],
         vec!["synth", "--help"],
         vec!["fit", "--help"],
+        vec!["ablate", "--help"],
         vec!["rig", "--help"],
         vec!["eval", "--help"],
         vec!["dataset", "--help"],
@@ -620,7 +621,7 @@ fn the_full_pipeline_moves_the_asset_through_every_frame() {
     let config = tmp.path().join("short.toml");
     std::fs::write(
         &config,
-        "[static]\nsteps = 60\nnum_points = 800\n[rigid]\nsteps = 40\n",
+        "[static]\nsteps = 60\nnum_points = 800\n[rigid]\nsteps = 40\n[nonrigid]\nsteps = 30\n",
     )
     .unwrap();
     let asset = tmp.path().join("asset");
@@ -637,12 +638,26 @@ fn the_full_pipeline_moves_the_asset_through_every_frame() {
         out.contains("rigid: 4 frames x") && out.contains("pose parameters"),
         "{out}"
     );
+    assert!(out.contains("nonrigid: field of"), "{out}");
     let manifest: serde_json::Value =
         serde_json::from_slice(&std::fs::read(asset.join("asset.json")).unwrap()).unwrap();
     assert_eq!(
         manifest["stages"],
-        serde_json::json!(["static", "rig", "rigid"])
+        serde_json::json!(["static", "rig", "rigid", "nonrigid"])
     );
+    assert_eq!(
+        manifest["loss_history"]["nonrigid"]
+            .as_array()
+            .unwrap()
+            .len(),
+        30
+    );
+    assert_eq!(manifest["deformation"]["input"], "posed");
+    let file = std::fs::read(asset.join("deform.safetensors")).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&file).unwrap();
+    // 4 frames, 2 frames per time cell: 3 time samples; 16 features at resolution 32.
+    assert_eq!(st.tensor("planes.0.xt").unwrap().shape(), &[3, 32, 16]);
+    assert_eq!(st.tensor("heads.weight").unwrap().shape(), &[10, 64]);
     assert_eq!(
         manifest["loss_history"]["rigid"].as_array().unwrap().len(),
         40
@@ -712,6 +727,8 @@ fn the_full_pipeline_moves_the_asset_through_every_frame() {
         serde_json::from_slice(&std::fs::read(asset.join("asset.json")).unwrap()).unwrap();
     assert_eq!(manifest["stages"], serde_json::json!(["static", "rig"]));
     assert!(manifest["loss_history"].get("rigid").is_none());
+    assert!(manifest["loss_history"].get("nonrigid").is_none());
+    assert!(manifest.get("deformation").is_none());
     // The rigid stage alone continues from the rigged asset.
     run_ok(
         skelgs()
@@ -742,4 +759,75 @@ fn the_full_pipeline_moves_the_asset_through_every_frame() {
             .arg(&asset),
     );
     run_ok(skelgs().arg("eval").arg(&asset).arg(&data));
+}
+
+#[test]
+fn ablate_fits_three_modes_from_one_static_stage() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("worm");
+    run_ok(
+        skelgs()
+            .args(["synth", "worm", "--frames", "4", "--size", "48", "--out"])
+            .arg(&data),
+    );
+    let config = tmp.path().join("short.toml");
+    std::fs::write(
+        &config,
+        "[static]\nsteps = 40\nnum_points = 600\n[rigid]\nsteps = 20\n[nonrigid]\nsteps = 20\n",
+    )
+    .unwrap();
+    let out_dir = tmp.path().join("ablation");
+    let ablate = || {
+        let mut c = skelgs();
+        c.arg("ablate")
+            .arg(&data)
+            .args(["--preset", "quick", "--config"])
+            .arg(&config)
+            .arg("--out")
+            .arg(&out_dir);
+        c
+    };
+    let out = run_ok(&mut ablate());
+    assert!(
+        out.contains("| full |") && out.contains("| rigid |") && out.contains("| nonrigid |"),
+        "{out}"
+    );
+    let table: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out_dir.join("ablation.json")).unwrap()).unwrap();
+    let rows = table["rows"].as_array().unwrap();
+    assert_eq!(rows.len(), 3);
+    let row = |mode: &str| rows.iter().find(|r| r["mode"] == mode).unwrap();
+    // Rigid has no field, non-rigid no skeleton, full both.
+    assert_eq!(row("rigid")["field_parameters"], 0);
+    assert_eq!(row("nonrigid")["motion_parameters"], 0);
+    assert!(row("full")["field_parameters"].as_u64().unwrap() > 0);
+    assert!(row("full")["motion_parameters"].as_u64().unwrap() > 0);
+    // The static stage is shared: every mode starts from the same canonical model.
+    let statics: Vec<f64> = rows
+        .iter()
+        .map(|r| r["seconds"][0][1].as_f64().unwrap())
+        .collect();
+    assert!(statics.iter().all(|s| *s == statics[0]), "{statics:?}");
+    let manifest = |mode: &str| -> serde_json::Value {
+        serde_json::from_slice(&std::fs::read(out_dir.join(mode).join("asset.json")).unwrap())
+            .unwrap()
+    };
+    assert!(manifest("nonrigid").get("skeleton").is_none());
+    assert_eq!(manifest("nonrigid")["deformation"]["input"], "canonical");
+    assert!(std::path::Path::new(&out_dir.join("ablation.md")).is_file());
+
+    // Resuming a finished ablation runs no stage again.
+    let again = run_ok(ablate().arg("--resume"));
+    assert!(!again.contains("== static"), "{again}");
+
+    // A field-only asset renders at any frame.
+    let png = tmp.path().join("n.png");
+    run_ok(
+        skelgs()
+            .arg("render")
+            .arg(out_dir.join("nonrigid"))
+            .args(["--frame", "3", "--size", "48x48", "--out"])
+            .arg(&png),
+    );
+    assert!(image::open(&png).is_ok());
 }

@@ -1,0 +1,247 @@
+//! The fitted non-rigid field of an asset, `deform.safetensors`: the HexPlane planes and
+//! MLP weights as named tensors, with the field's shape, its box and the clip length in
+//! the header.
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+use skelgs_core::tensors::{self, NamedTensor, TensorFile};
+use skelgs_core::Gaussians;
+use skelgs_deform::apply::{self, time_coordinate, Bounds};
+use skelgs_deform::field::{Field, FieldConfig};
+use skelgs_deform::hexplane::PLANES;
+
+use crate::FitError;
+
+/// The `format` of `deform.safetensors`.
+pub const DEFORM_FORMAT: &str = "skelgs-deform/1";
+
+/// What the field deforms: the skeleton-posed Gaussians (`full` mode) or the canonical
+/// ones (`nonrigid` mode, no skeleton).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FieldInput {
+    Posed,
+    Canonical,
+}
+
+/// A field with everything needed to evaluate it at a frame.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Deformation {
+    pub config: FieldConfig,
+    pub bounds: Bounds,
+    /// Clip length: frame `f` is time `2 f / (frames − 1) − 1`.
+    pub frames: usize,
+    pub input: FieldInput,
+    pub field: Field,
+}
+
+/// Tensor name of plane `p` of scale `s`, e.g. `planes.1.xt`.
+fn plane_name(s: usize, p: usize) -> String {
+    const AXES: [char; 4] = ['x', 'y', 'z', 't'];
+    let (a, b) = PLANES[p];
+    format!("planes.{s}.{}{}", AXES[a], AXES[b])
+}
+
+impl Deformation {
+    /// Offsets `g` (already posed, or canonical for `FieldInput::Canonical`) by the field
+    /// at `frame`.
+    pub fn apply(&self, g: &mut Gaussians, frame: usize) {
+        let t = time_coordinate(frame.min(self.frames - 1), self.frames);
+        apply::apply(
+            &self.field,
+            &self.bounds,
+            t,
+            &mut g.means,
+            &mut g.quats,
+            &mut g.log_scales,
+        );
+    }
+
+    /// The field's parameters as named tensors: planes `[H, W, C]`, dense layers
+    /// `[out, in]` and `[out]`.
+    pub fn tensors(&self) -> Vec<NamedTensor> {
+        let f = &self.field;
+        let c = f.planes.features;
+        let mut t = Vec::new();
+        for (s, planes) in f.planes.planes.iter().enumerate() {
+            for (p, plane) in planes.iter().enumerate() {
+                t.push(NamedTensor::f32(
+                    &plane_name(s, p),
+                    &[plane.height, plane.width, c],
+                    &plane.data,
+                ));
+            }
+        }
+        for (name, d) in [("hidden", &f.hidden), ("heads", &f.heads)] {
+            t.push(NamedTensor::f32(
+                &format!("{name}.weight"),
+                &[d.outputs, d.inputs],
+                &d.weight,
+            ));
+            t.push(NamedTensor::f32(
+                &format!("{name}.bias"),
+                &[d.outputs],
+                &d.bias,
+            ));
+        }
+        t
+    }
+
+    fn header(&self) -> HashMap<String, String> {
+        let json = |v: serde_json::Value| v.to_string();
+        HashMap::from([
+            ("format".to_string(), DEFORM_FORMAT.to_string()),
+            ("field".into(), json(serde_json::json!(self.config))),
+            ("bounds".into(), json(serde_json::json!(self.bounds))),
+            ("frames".into(), self.frames.to_string()),
+            ("input".into(), json(serde_json::json!(self.input))),
+        ])
+    }
+
+    /// Writes `deform.safetensors` atomically.
+    pub fn save(&self, path: &Path) -> Result<(), FitError> {
+        tensors::write_with_metadata(path, &self.tensors(), Some(self.header()))?;
+        Ok(())
+    }
+
+    /// Reads a field written by [`Deformation::save`], checking the version, every shape
+    /// against the stored configuration, and that all values are finite.
+    pub fn load(path: &Path) -> Result<Deformation, FitError> {
+        let file = TensorFile::open(path)?;
+        let meta = file.metadata();
+        let err = |message: String| FitError::Asset {
+            path: path.to_path_buf(),
+            message,
+        };
+        let get = |key: &str| {
+            meta.get(key)
+                .ok_or_else(|| err(format!("the header has no \"{key}\"")))
+        };
+        if get("format")? != DEFORM_FORMAT {
+            return Err(err(format!(
+                "format is \"{}\", expected \"{DEFORM_FORMAT}\"",
+                get("format")?
+            )));
+        }
+        fn parse<T: serde::de::DeserializeOwned>(text: &str) -> Result<T, String> {
+            serde_json::from_str(text).map_err(|e| e.to_string())
+        }
+        let config: FieldConfig =
+            parse(get("field")?).map_err(|e| err(format!("field config: {e}")))?;
+        let bounds: Bounds = parse(get("bounds")?).map_err(|e| err(format!("bounds: {e}")))?;
+        let frames: usize = parse(get("frames")?).map_err(|e| err(format!("frames: {e}")))?;
+        let input: FieldInput = parse(get("input")?).map_err(|e| err(format!("input: {e}")))?;
+        if frames == 0 {
+            return Err(err("frames is 0".into()));
+        }
+        let box_ok = (0..3).all(|a| {
+            bounds.lo[a].is_finite() && bounds.hi[a].is_finite() && bounds.hi[a] > bounds.lo[a]
+        });
+        if !box_ok {
+            return Err(err(format!(
+                "the bounds {bounds:?} are empty or not finite"
+            )));
+        }
+        let h = &config.hexplane;
+        if h.features == 0 || h.resolution < 2 || h.multires.is_empty() || config.hidden == 0 {
+            return Err(err(format!(
+                "the field config {config:?} has an empty size"
+            )));
+        }
+        let mut field = Field::new(&config, 0);
+        let c = h.features;
+        for (s, planes) in field.planes.planes.iter_mut().enumerate() {
+            for (p, plane) in planes.iter_mut().enumerate() {
+                plane.data = file.f32(&plane_name(s, p), &[plane.height, plane.width, c])?;
+            }
+        }
+        for (name, d) in [("hidden", &mut field.hidden), ("heads", &mut field.heads)] {
+            d.weight = file.f32(&format!("{name}.weight"), &[d.outputs, d.inputs])?;
+            d.bias = file.f32(&format!("{name}.bias"), &[d.outputs])?;
+        }
+        Ok(Deformation {
+            config,
+            bounds,
+            frames,
+            input,
+            field,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use skelgs_deform::hexplane::HexPlaneConfig;
+
+    fn small() -> Deformation {
+        let config = FieldConfig {
+            hexplane: HexPlaneConfig {
+                features: 2,
+                resolution: 3,
+                time_resolution: 5,
+                multires: vec![1, 2],
+            },
+            hidden: 4,
+        };
+        let mut field = Field::new(&config, 7);
+        field.heads.bias[0] = 0.25;
+        Deformation {
+            config,
+            bounds: Bounds {
+                lo: [-1.0; 3],
+                hi: [1.0; 3],
+            },
+            frames: 9,
+            input: FieldInput::Posed,
+            field,
+        }
+    }
+
+    #[test]
+    fn round_trip_and_corruptions() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("deform.safetensors");
+        let d = small();
+        d.save(&path).unwrap();
+        assert_eq!(Deformation::load(&path).unwrap(), d);
+
+        // A tensor of the wrong shape is named.
+        let mut tensors = d.tensors();
+        tensors[3] = NamedTensor::f32("planes.0.xt", &[2, 2, 2], &[0.0; 8]);
+        tensors::write_with_metadata(&path, &tensors, Some(d.header())).unwrap();
+        let e = Deformation::load(&path).unwrap_err().to_string();
+        assert!(e.contains("planes.0.xt") && e.contains("shape"), "{e}");
+
+        // A NaN weight is refused.
+        let mut bad = d.clone();
+        bad.field.hidden.weight[1] = f32::NAN;
+        tensors::write_with_metadata(&path, &bad.tensors(), Some(d.header())).unwrap();
+        let e = Deformation::load(&path).unwrap_err().to_string();
+        assert!(
+            e.contains("hidden.weight") && e.contains("non-finite"),
+            "{e}"
+        );
+
+        // Another format version.
+        let mut header = d.header();
+        header.insert("format".into(), "skelgs-deform/9".into());
+        tensors::write_with_metadata(&path, &d.tensors(), Some(header)).unwrap();
+        let e = Deformation::load(&path).unwrap_err().to_string();
+        assert!(e.contains("skelgs-deform/9"), "{e}");
+
+        // The head bias offsets every position.
+        let mut g = Gaussians::new(0);
+        g.push(
+            glam::Vec3::ZERO,
+            [1.0, 0.0, 0.0, 0.0],
+            glam::Vec3::splat(-3.0),
+            0.0,
+            &[0.0; 3],
+        );
+        d.apply(&mut g, 4);
+        assert!((g.means[0] - 0.25).abs() < 1e-6);
+    }
+}

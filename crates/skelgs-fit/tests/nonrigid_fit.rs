@@ -1,0 +1,212 @@
+//! The non-rigid stage on a small synthetic clip: a fresh field is exactly the rigid
+//! result, training it improves on the rigid motion, the field alone (no skeleton) beats
+//! holding the model still, and a resumed run equals an uninterrupted one.
+
+use std::ops::ControlFlow;
+
+use glam::Vec3;
+use skelgs_core::dataset::Dataset;
+use skelgs_core::Gaussians;
+use skelgs_fit::config::{FitConfig, Preset};
+use skelgs_fit::eval::evaluate;
+use skelgs_fit::stage_nonrigid::{self, Rig};
+use skelgs_fit::stage_rigid::{self, Checkpointing, Motion};
+use skelgs_fit::stage_static::{self, training_views};
+use skelgs_rig::extract::{extract, RigOptions};
+use skelgs_rig::skeleton::Skeleton;
+use skelgs_rig::skinning::{skin, SkinWeights, SkinningMode};
+use skelgs_synth::dataset::{synthesize, SynthOptions};
+use skelgs_synth::subjects::Subject;
+
+struct Fitted {
+    ds: Dataset,
+    canonical: Gaussians,
+    skeleton: Skeleton,
+    weights: SkinWeights,
+    motion: Motion,
+}
+
+/// Static, rig and rigid stages on `subject` at `size`² over `frames` frames.
+fn rigid_fit(
+    dir: &std::path::Path,
+    subject: &str,
+    frames: usize,
+    size: u32,
+    config: &FitConfig,
+) -> Fitted {
+    let options = SynthOptions {
+        frames,
+        size,
+        ..SynthOptions::default()
+    };
+    let ds = synthesize(
+        &Subject::build(subject, 0).unwrap(),
+        &options,
+        &dir.join("d"),
+        &|| {},
+    )
+    .unwrap();
+    let frame = frames / 2;
+    let views = training_views(&ds, frame).unwrap();
+    std::fs::create_dir_all(dir.join("a")).unwrap();
+    let canonical = stage_static::run(
+        &views,
+        ds.info.background,
+        frame,
+        config,
+        &dir.join("a"),
+        false,
+        &mut |_| ControlFlow::Continue(()),
+    )
+    .unwrap()
+    .model
+    .gaussians();
+    let rig = extract(&canonical, &RigOptions::default()).unwrap();
+    let points: Vec<Vec3> = (0..canonical.len()).map(|i| canonical.mean(i)).collect();
+    let weights = skin(&points, &rig.skeleton, 4, SkinningMode::Idw);
+    let motion = stage_rigid::run(
+        &ds,
+        &canonical,
+        &rig.skeleton,
+        &weights,
+        config,
+        &Checkpointing {
+            dir: &dir.join("a"),
+            resume: false,
+        },
+        &mut |_| ControlFlow::Continue(()),
+    )
+    .unwrap()
+    .motion;
+    Fitted {
+        ds,
+        canonical,
+        skeleton: rig.skeleton,
+        weights,
+        motion,
+    }
+}
+
+fn nonrigid(
+    f: &Fitted,
+    with_rig: bool,
+    config: &FitConfig,
+    dir: &std::path::Path,
+    resume: bool,
+    stop: Option<u32>,
+) -> Result<stage_nonrigid::NonrigidResult, skelgs_fit::FitError> {
+    std::fs::create_dir_all(dir).unwrap();
+    let rig = with_rig.then_some(Rig {
+        skeleton: &f.skeleton,
+        skin: &f.weights,
+        motion: &f.motion,
+    });
+    stage_nonrigid::run(
+        &f.ds,
+        &f.canonical,
+        0.5,
+        rig,
+        config,
+        &Checkpointing { dir, resume },
+        &mut |r| {
+            if Some(r.step) == stop {
+                ControlFlow::Break(())
+            } else {
+                ControlFlow::Continue(())
+            }
+        },
+    )
+}
+
+#[test]
+fn the_field_refines_the_rigid_motion() {
+    let tmp = tempfile::tempdir().unwrap();
+    let mut config = Preset::Quick.config();
+    let f = rigid_fit(tmp.path(), "worm", 8, 64, &config);
+    let frames: Vec<usize> = (0..8).collect();
+    let posed =
+        |canonical: &Gaussians, t: usize| f.motion.posed(canonical, &f.skeleton, &f.weights, t);
+    let rigid = evaluate(&f.ds, &frames, |t| posed(&f.canonical, t)).unwrap();
+    let still = evaluate(&f.ds, &frames, |_| f.canonical.clone()).unwrap();
+
+    // No step: the canonical model comes back bitwise and the fresh field is the identity.
+    config.nonrigid.steps = 0;
+    let untrained = nonrigid(&f, true, &config, &tmp.path().join("n0"), false, None).unwrap();
+    assert_eq!(untrained.canonical, f.canonical);
+    for t in [0, 5] {
+        let mut g = posed(&untrained.canonical, t);
+        untrained.deformation.apply(&mut g, t);
+        assert_eq!(g, posed(&f.canonical, t), "frame {t}");
+    }
+
+    config.nonrigid = Preset::Quick.config().nonrigid;
+    let full = nonrigid(&f, true, &config, &tmp.path().join("n1"), false, None).unwrap();
+    let full_eval = evaluate(&f.ds, &frames, |t| {
+        let mut g = posed(&full.canonical, t);
+        full.deformation.apply(&mut g, t);
+        g
+    })
+    .unwrap();
+    let alone = nonrigid(&f, false, &config, &tmp.path().join("n2"), false, None).unwrap();
+    let alone_eval = evaluate(&f.ds, &frames, |t| {
+        let mut g = alone.canonical.clone();
+        alone.deformation.apply(&mut g, t);
+        g
+    })
+    .unwrap();
+    eprintln!(
+        "worm@64, 8 frames: still {:.2} dB, rigid {:.2} dB, non-rigid only {:.2} dB, full {:.2} dB ({:.1} s)",
+        still.psnr, rigid.psnr, alone_eval.psnr, full_eval.psnr, full.seconds
+    );
+    // Stated margins over all frames and eval views: the field adds at least 0.3 dB to
+    // the rigid motion, and alone it moves the model better than holding it still.
+    assert!(
+        full_eval.psnr > rigid.psnr + 0.3,
+        "full {:.2} vs rigid {:.2}",
+        full_eval.psnr,
+        rigid.psnr
+    );
+    assert!(
+        alone_eval.psnr > still.psnr + 0.3,
+        "non-rigid only {:.2} vs still {:.2}",
+        alone_eval.psnr,
+        still.psnr
+    );
+}
+
+#[test]
+fn nonrigid_resume_equals_an_uninterrupted_run() {
+    let tmp = tempfile::tempdir().unwrap();
+    let mut config = Preset::Quick.config();
+    config.static_stage.steps = 60;
+    config.rigid.steps = 20;
+    config.nonrigid.steps = 30;
+    config.nonrigid.checkpoint_every = 10;
+    let f = rigid_fit(tmp.path(), "biped", 4, 48, &config);
+    let whole = nonrigid(&f, true, &config, &tmp.path().join("w"), false, None).unwrap();
+    let err = nonrigid(&f, true, &config, &tmp.path().join("r"), false, Some(25))
+        .err()
+        .unwrap();
+    assert!(
+        matches!(
+            err,
+            skelgs_fit::FitError::Interrupted {
+                step: 25,
+                checkpoint: Some(20)
+            }
+        ),
+        "{err}"
+    );
+    let resumed = nonrigid(&f, true, &config, &tmp.path().join("r"), true, None).unwrap();
+    assert_eq!(resumed.canonical, whole.canonical, "bitwise equal");
+    assert_eq!(resumed.deformation, whole.deformation);
+    assert_eq!(resumed.history, whole.history);
+
+    // Another configuration cannot resume that checkpoint.
+    config.nonrigid.lambda_plane_tv *= 2.0;
+    let err = nonrigid(&f, true, &config, &tmp.path().join("r"), true, None)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(err.contains("another configuration"), "{err}");
+}
