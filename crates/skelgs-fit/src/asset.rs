@@ -101,6 +101,25 @@ pub struct AssetManifest {
     pub rig: Option<RigInfo>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub deformation: Option<DeformationInfo>,
+    /// Present once the fitted motion has been edited, retimed or imported.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub motion: Option<MotionInfo>,
+}
+
+/// Where an edited motion came from.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct MotionInfo {
+    /// Smoothing window of the stored poses: 0, since edits and imports store the
+    /// rotations the skinning uses.
+    pub window: usize,
+    /// Frames of the fitted clip (the field's time axis).
+    pub source_frames: usize,
+    /// For a retimed clip, the fitted clip's (fractional) frame each frame shows: where
+    /// the field is evaluated.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub source_time: Option<Vec<f32>>,
+    /// What was done, in order.
+    pub edits: Vec<String>,
 }
 
 /// The non-rigid field of the asset.
@@ -148,6 +167,21 @@ pub struct Asset {
 }
 
 impl AssetManifest {
+    /// Frames of the clip the asset was fitted on (the field's time axis).
+    pub fn source_frames(&self) -> usize {
+        self.motion
+            .as_ref()
+            .map_or(self.frames, |m| m.source_frames)
+    }
+
+    /// The fitted clip's frame that frame `frame` shows (itself unless retimed).
+    pub fn source_time(&self, frame: usize) -> f32 {
+        match self.motion.as_ref().and_then(|m| m.source_time.as_ref()) {
+            Some(times) => times[frame.min(times.len() - 1)],
+            None => frame as f32,
+        }
+    }
+
     /// Removes `stage` and what it recorded (a rig's stage is `rig`: its skeleton and
     /// weights are replaced by whoever calls this, not removed).
     pub fn forget(&mut self, stage: &str) {
@@ -204,8 +238,36 @@ impl Asset {
             frames: t,
             theta: file.f32("poses", &[t, skeleton.len(), 4])?,
             root: file.f32("root_translation", &[t, 3])?,
-            window: self.manifest.config.rigid.window as usize,
+            window: self
+                .manifest
+                .motion
+                .as_ref()
+                .map_or(self.manifest.config.rigid.window as usize, |m| m.window),
         }))
+    }
+
+    /// Writes `motion` with the skinning weights into `rig.safetensors` (poses
+    /// `[T, B, 4]`, root translation `[T, 3]`); the manifest is the caller's.
+    pub fn write_motion(&self, motion: &crate::stage_rigid::Motion) -> Result<(), FitError> {
+        use skelgs_core::tensors::{self, NamedTensor};
+        let skin = self.skin()?.ok_or_else(|| FitError::Asset {
+            path: self.dir.clone(),
+            message: "has no skinning weights: run `skelgs rig` first".into(),
+        })?;
+        let info = self.manifest.skinning.as_ref().expect("skin() found it");
+        let joints = motion.joints();
+        let n = self.canonical.len();
+        let indices: Vec<i32> = skin.indices.iter().map(|&i| i as i32).collect();
+        tensors::write(
+            &self.dir.join(&info.file),
+            &[
+                NamedTensor::i32("skin_indices", &[n, skin.k], &indices),
+                NamedTensor::f32("skin_weights", &[n, skin.k], &skin.weights),
+                NamedTensor::f32("poses", &[motion.frames, joints, 4], &motion.theta),
+                NamedTensor::f32("root_translation", &[motion.frames, 3], &motion.root),
+            ],
+        )?;
+        Ok(())
     }
 
     /// The non-rigid field, if that stage has run.
@@ -216,12 +278,13 @@ impl Asset {
         ) {
             (Some(info), true) => {
                 let d = crate::deformation::Deformation::load(&self.dir.join(&info.file))?;
-                if d.frames != self.manifest.frames {
+                if d.frames != self.manifest.source_frames() {
                     return Err(FitError::Asset {
                         path: self.dir.join(&info.file),
                         message: format!(
-                            "covers {} frames, but the asset has {}",
-                            d.frames, self.manifest.frames
+                            "covers {} frames, but the asset was fitted on {}",
+                            d.frames,
+                            self.manifest.source_frames()
                         ),
                     });
                 }
@@ -323,7 +386,17 @@ pub struct Animator<'a> {
 impl Animator<'_> {
     /// The Gaussians at `frame`: posed by the skeleton, then offset by the field.
     pub fn gaussians_at(&self, frame: usize) -> Gaussians {
-        let mut g = match (&self.motion, &self.rig) {
+        self.gaussians_with(self.motion.as_ref(), frame)
+    }
+
+    /// The Gaussians at `frame` posed by `motion` (an edited one, say) instead of the
+    /// asset's, then offset by the field at that frame's time.
+    pub fn gaussians_with(
+        &self,
+        motion: Option<&crate::stage_rigid::Motion>,
+        frame: usize,
+    ) -> Gaussians {
+        let mut g = match (motion, &self.rig) {
             (Some(m), Some((skeleton, skin))) => m.posed(
                 &self.asset.canonical,
                 skeleton,
@@ -333,7 +406,7 @@ impl Animator<'_> {
             _ => self.asset.canonical.clone(),
         };
         if let Some(d) = &self.deformation {
-            d.apply(&mut g, frame);
+            d.apply_at(&mut g, self.asset.manifest.source_time(frame));
         }
         g
     }

@@ -48,7 +48,18 @@ impl Deformation {
     /// Offsets `g` (already posed, or canonical for `FieldInput::Canonical`) by the field
     /// at `frame`.
     pub fn apply(&self, g: &mut Gaussians, frame: usize) {
-        let t = time_coordinate(frame.min(self.frames - 1), self.frames);
+        self.apply_at(g, frame as f32);
+    }
+
+    /// Offsets `g` by the field at the fractional frame `frame` of the fitted clip
+    /// (a retimed motion shows frames between the fitted ones).
+    pub fn apply_at(&self, g: &mut Gaussians, frame: f32) {
+        let last = self.frames.saturating_sub(1);
+        let t = if last == 0 {
+            time_coordinate(0, 1)
+        } else {
+            2.0 * frame.clamp(0.0, last as f32) / last as f32 - 1.0
+        };
         apply::apply(
             &self.field,
             &self.bounds,

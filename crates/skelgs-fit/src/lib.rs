@@ -4,6 +4,7 @@
 //! asset folder ([`asset`]), and evaluation ([`eval`]).
 
 pub mod asset;
+pub mod asset_check;
 pub mod checkpoint;
 pub mod config;
 pub mod deformation;

@@ -7,7 +7,7 @@ use std::path::Path;
 use std::time::Instant;
 
 use skelgs_core::dataset::Dataset;
-use skelgs_core::tensors::{self, NamedTensor};
+use skelgs_core::tensors::NamedTensor;
 use skelgs_core::{Gaussians, Role};
 use skelgs_render::loss::psnr;
 use skelgs_render::{Gradients, Rasterizer};
@@ -25,66 +25,7 @@ use crate::FitError;
 
 const PURPOSE_RIGID: u64 = 11;
 
-/// A skeletal motion: raw poses and root translations of every frame.
-#[derive(Clone, Debug, PartialEq)]
-pub struct Motion {
-    pub frames: usize,
-    /// `[T, B, 4]` raw joint rotations (w, x, y, z).
-    pub theta: Vec<f32>,
-    /// `[T, 3]`.
-    pub root: Vec<f32>,
-    /// Half-width of the smoothing window.
-    pub window: usize,
-}
-
-/// Forward kinematics of `frame` from poses stored as f32 (`[T, B, 4]`, `[T, 3]`).
-pub fn frame_kinematics(
-    skeleton: &Skeleton,
-    theta: &[f32],
-    root: &[f32],
-    frames: usize,
-    frame: usize,
-    window: usize,
-) -> kinematics::FrameKinematics {
-    let t64: Vec<f64> = theta.iter().map(|&v| v as f64).collect();
-    let r64: Vec<f64> = root.iter().map(|&v| v as f64).collect();
-    kinematics::forward(skeleton, &t64, &r64, frames, frame, window)
-}
-
-impl Motion {
-    /// Forward kinematics at `frame` (clamped to the clip).
-    pub fn kinematics(&self, skeleton: &Skeleton, frame: usize) -> kinematics::FrameKinematics {
-        frame_kinematics(
-            skeleton,
-            &self.theta,
-            &self.root,
-            self.frames,
-            frame.min(self.frames - 1),
-            self.window,
-        )
-    }
-
-    /// The canonical Gaussians deformed to `frame`.
-    pub fn posed(
-        &self,
-        canonical: &Gaussians,
-        skeleton: &Skeleton,
-        skin: &SkinWeights,
-        frame: usize,
-    ) -> Gaussians {
-        let k = self.kinematics(skeleton, frame);
-        let mut g = canonical.clone();
-        kinematics::deform(
-            &k,
-            &canonical.means,
-            &canonical.quats,
-            skin,
-            &mut g.means,
-            &mut g.quats,
-        );
-        g
-    }
-}
+pub use skelgs_rig::motion::{frame_kinematics, Motion};
 
 /// The fitted motion and its history.
 pub struct RigidResult {
@@ -327,24 +268,9 @@ pub fn run(
 /// Stores the motion in the asset: `poses [T, B, 4]` and `root_translation [T, 3]` join
 /// the skinning weights in `rig.safetensors`; `asset.json` records the stage.
 pub fn store(asset: &mut crate::asset::Asset, result: &RigidResult) -> Result<(), FitError> {
-    let skin = asset.skin()?.ok_or_else(|| FitError::Asset {
-        path: asset.dir.clone(),
-        message: "has no skinning weights: run `skelgs rig` first".into(),
-    })?;
-    let info = asset.manifest.skinning.clone().expect("skin() found it");
-    let m = &result.motion;
-    let joints = m.theta.len() / 4 / m.frames;
+    asset.write_motion(&result.motion)?;
+    asset.manifest.motion = None;
     let n = asset.canonical.len();
-    let indices: Vec<i32> = skin.indices.iter().map(|&i| i as i32).collect();
-    tensors::write(
-        &asset.dir.join(&info.file),
-        &[
-            NamedTensor::i32("skin_indices", &[n, skin.k], &indices),
-            NamedTensor::f32("skin_weights", &[n, skin.k], &skin.weights),
-            NamedTensor::f32("poses", &[m.frames, joints, 4], &m.theta),
-            NamedTensor::f32("root_translation", &[m.frames, 3], &m.root),
-        ],
-    )?;
     let last = result.history.last().copied();
     let man = &mut asset.manifest;
     man.statistics.rigid = Some(crate::asset::StageStatistics {

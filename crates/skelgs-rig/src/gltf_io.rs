@@ -19,25 +19,8 @@ pub fn import_gltf(path: &Path) -> Result<Skeleton, RigError> {
         origin: origin.clone(),
         message,
     };
-    let bytes = io::read_file(path)?;
-    let gltf =
-        gltf::Gltf::from_slice(&bytes).map_err(|e| bad(format!("not a readable glTF: {e}")))?;
+    let (gltf, buffers) = load(path)?;
     let doc = &gltf.document;
-    let mut buffers: Vec<Option<Vec<u8>>> = Vec::new();
-    for buffer in doc.buffers() {
-        buffers.push(match buffer.source() {
-            gltf::buffer::Source::Bin => gltf.blob.clone(),
-            gltf::buffer::Source::Uri(uri) if uri.starts_with("data:") => {
-                return Err(bad(
-                    "base64 data: buffers are not supported; export a .glb instead".into(),
-                ))
-            }
-            gltf::buffer::Source::Uri(uri) => {
-                let file = path.parent().unwrap_or(Path::new(".")).join(uri);
-                Some(io::read_file(&file)?)
-            }
-        });
-    }
     let mut skins = doc.skins();
     let skin = skins
         .next()
@@ -158,6 +141,39 @@ pub fn write_skeleton_glb(skeleton: &Skeleton, path: &Path) -> Result<(), RigErr
         &glb(&serde_json::to_vec(&doc).expect("serialisable"), &bin),
     )?;
     Ok(())
+}
+
+/// The data of each buffer of a glTF, by index.
+pub type Buffers = Vec<Option<Vec<u8>>>;
+
+/// Reads a `.glb` or `.gltf` and its buffers (external `.bin` files from beside it;
+/// base64 `data:` buffers are refused).
+pub fn load(path: &Path) -> Result<(gltf::Gltf, Buffers), RigError> {
+    let bad = |message: String| RigError::Invalid {
+        origin: path.display().to_string(),
+        message,
+    };
+    let bytes = io::read_file(path)?;
+    // Structure only: files may carry attributes of extensions the gltf crate's
+    // validation does not know (KHR_gaussian_splatting's among them).
+    let gltf = gltf::Gltf::from_slice_without_validation(&bytes)
+        .map_err(|e| bad(format!("not a readable glTF: {e}")))?;
+    let mut buffers = Vec::new();
+    for buffer in gltf.document.buffers() {
+        buffers.push(match buffer.source() {
+            gltf::buffer::Source::Bin => gltf.blob.clone(),
+            gltf::buffer::Source::Uri(uri) if uri.starts_with("data:") => {
+                return Err(bad(
+                    "base64 data: buffers are not supported; export a .glb instead".into(),
+                ))
+            }
+            gltf::buffer::Source::Uri(uri) => {
+                let file = path.parent().unwrap_or(Path::new(".")).join(uri);
+                Some(io::read_file(&file)?)
+            }
+        });
+    }
+    Ok((gltf, buffers))
 }
 
 /// The GLB container: header, JSON chunk (space padded), BIN chunk (zero padded).

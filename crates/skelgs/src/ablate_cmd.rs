@@ -5,7 +5,7 @@
 
 use std::path::{Path, PathBuf};
 
-use anyhow::{Context, Result};
+use anyhow::Result;
 use clap::Args;
 use serde::Serialize;
 use skelgs_core::io;
@@ -71,20 +71,6 @@ fn has_stage(dir: &Path, stage: &str) -> bool {
     Asset::load(dir).is_ok_and(|a| a.manifest.stages.iter().any(|s| s == stage))
 }
 
-/// Copies the files of asset folder `from` into `to` (replacing what is there).
-fn copy_asset(from: &Path, to: &Path) -> Result<()> {
-    std::fs::create_dir_all(to).with_context(|| format!("creating {}", to.display()))?;
-    for entry in std::fs::read_dir(from).with_context(|| format!("reading {}", from.display()))? {
-        let entry = entry?;
-        if entry.file_type()?.is_file() {
-            let bytes = std::fs::read(entry.path())
-                .with_context(|| format!("reading {}", entry.path().display()))?;
-            io::write_atomic(&to.join(entry.file_name()), &bytes)?;
-        }
-    }
-    Ok(())
-}
-
 pub fn run(args: &AblateArgs) -> Result<()> {
     let ds = fit_cmd::open_dataset(&args.dataset)?;
     let frame = args.frame.unwrap_or(ds.info.frames / 2);
@@ -116,7 +102,7 @@ pub fn run(args: &AblateArgs) -> Result<()> {
         pipeline(Mode::Rigid).run_stage("static", frame, Mode::Rigid)?;
     }
     if !done(Mode::Nonrigid, "static") {
-        copy_asset(dir(Mode::Rigid), dir(Mode::Nonrigid))?;
+        crate::edit_cmd::copy_asset(dir(Mode::Rigid), dir(Mode::Nonrigid))?;
     }
     for stage in ["rig", "rigid"] {
         if !done(Mode::Rigid, stage) {
@@ -125,7 +111,7 @@ pub fn run(args: &AblateArgs) -> Result<()> {
         }
     }
     if !done(Mode::Full, "rigid") {
-        copy_asset(dir(Mode::Rigid), dir(Mode::Full))?;
+        crate::edit_cmd::copy_asset(dir(Mode::Rigid), dir(Mode::Full))?;
     }
     for mode in [Mode::Full, Mode::Nonrigid] {
         if !done(mode, "nonrigid") {

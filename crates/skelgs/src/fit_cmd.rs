@@ -412,6 +412,7 @@ impl Pipeline<'_> {
             skinning: None,
             rig: None,
             deformation: None,
+            motion: None,
         };
         manifest.save(self.out)?;
         for stale in [

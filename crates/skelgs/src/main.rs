@@ -1,9 +1,13 @@
 //! `skelgs`: editable 4D generation with skeleton-driven 3D Gaussians.
 
 mod ablate_cmd;
+mod asset_cmd;
 mod bench;
 mod dataset_cmd;
+mod demo_cmd;
+mod edit_cmd;
 mod eval_cmd;
+mod export_cmd;
 mod fit_cmd;
 mod overlay;
 mod plot;
@@ -28,12 +32,27 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// The whole job on a built-in example: synthesise a subject, fit it, evaluate it,
+    /// export GLB and BVH, render a turntable and an edited motion; prints where
+    /// everything is.
+    Demo(demo_cmd::DemoArgs),
     /// Fit an asset to a dataset: canonical Gaussians (static), skeleton and weights (rig),
     /// per-frame joint poses (rigid), and the non-rigid field on top (nonrigid).
     Fit(fit_cmd::FitArgs),
     /// Fit the three motion models (full, rigid only, non-rigid only) from one static
     /// stage and tabulate their quality, size and time (the paper's Table 3).
     Ablate(ablate_cmd::AblateArgs),
+    /// Edit an asset's motion: pose joints at key frames (with a smooth falloff), move
+    /// the root, retime; no optimisation.
+    Edit(edit_cmd::EditArgs),
+    /// Export an asset: GLB (armature, skin, animation, proxy mesh, Gaussians), BVH, or
+    /// the deformed Gaussians of every frame as PLY.
+    Export(export_cmd::ExportArgs),
+    /// Put a motion from a GLB or BVH (e.g. edited in Blender) onto an asset's skeleton.
+    ImportMotion(export_cmd::ImportMotionArgs),
+    /// Check an asset folder.
+    #[command(subcommand)]
+    Asset(asset_cmd::AssetCommand),
     /// Give an asset its skeleton (extracted or imported) and skinning weights.
     Rig(rig_cmd::RigArgs),
     /// Score an asset on a dataset's eval views: PSNR, SSIM, mask IoU.
@@ -62,18 +81,31 @@ fn main() {
         .without_time()
         .init();
     let cli = Cli::parse();
-    let result = match cli.command {
+    if let Err(e) = dispatch(cli.command) {
+        eprintln!("error: {e:#}");
+        std::process::exit(1);
+    }
+}
+
+/// Runs one command.
+fn dispatch(command: Command) -> anyhow::Result<()> {
+    match command {
+        Command::Demo(args) => demo_cmd::run(&args, &|argv: &[String]| {
+            let mut full = vec!["skelgs".to_string()];
+            full.extend_from_slice(argv);
+            dispatch(Cli::try_parse_from(full)?.command)
+        }),
         Command::Fit(args) => fit_cmd::run(&args),
         Command::Ablate(args) => ablate_cmd::run(&args),
+        Command::Edit(args) => edit_cmd::run(&args),
+        Command::Export(args) => export_cmd::run(&args),
+        Command::ImportMotion(args) => export_cmd::import_motion(&args),
+        Command::Asset(cmd) => asset_cmd::run(&cmd),
         Command::Eval(args) => eval_cmd::run(&args),
         Command::Rig(args) => rig_cmd::run(&args),
         Command::Render(args) => render::run(&args),
         Command::Synth(args) => synth_cmd::run(&args),
         Command::Dataset(cmd) => dataset_cmd::run(&cmd),
         Command::Bench(cmd) => bench::run(&cmd),
-    };
-    if let Err(e) = result {
-        eprintln!("error: {e:#}");
-        std::process::exit(1);
     }
 }

@@ -831,3 +831,288 @@ fn ablate_fits_three_modes_from_one_static_stage() {
     );
     assert!(image::open(&png).is_ok());
 }
+
+#[test]
+fn edit_export_import_and_check_an_asset() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("worm");
+    run_ok(
+        skelgs()
+            .args(["synth", "worm", "--frames", "6", "--size", "48", "--out"])
+            .arg(&data),
+    );
+    let config = tmp.path().join("short.toml");
+    std::fs::write(
+        &config,
+        "[static]\nsteps = 40\nnum_points = 600\n[rigid]\nsteps = 20\n[nonrigid]\nsteps = 10\n",
+    )
+    .unwrap();
+    let asset = tmp.path().join("asset");
+    run_ok(
+        skelgs()
+            .arg("fit")
+            .arg(&data)
+            .args(["--preset", "quick", "--config"])
+            .arg(&config)
+            .arg("--out")
+            .arg(&asset),
+    );
+    let out = run_ok(skelgs().args(["asset", "check"]).arg(&asset));
+    assert!(out.contains("valid asset"), "{out}");
+    let manifest = |dir: &std::path::Path| -> serde_json::Value {
+        serde_json::from_slice(&std::fs::read(dir.join("asset.json")).unwrap()).unwrap()
+    };
+    let joint = manifest(&asset)["skeleton"]["joints"][1]["name"]
+        .as_str()
+        .unwrap()
+        .to_string();
+
+    // An edit: exact at the key, written as a new asset that checks and renders.
+    let edited = tmp.path().join("edited");
+    let out = run_ok(
+        skelgs()
+            .arg("edit")
+            .arg(&asset)
+            .args([
+                "--rotate",
+                &format!("{joint}@3=40,0,0"),
+                "--window",
+                "2",
+                "--out",
+            ])
+            .arg(&edited),
+    );
+    assert!(out.contains("1 edit(s)"), "{out}");
+    run_ok(skelgs().args(["asset", "check"]).arg(&edited));
+    assert_eq!(manifest(&edited)["motion"]["window"], 0);
+    let file = std::fs::read(edited.join("rig.safetensors")).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&file).unwrap();
+    let poses: Vec<f32> = st
+        .tensor("poses")
+        .unwrap()
+        .data()
+        .chunks_exact(4)
+        .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+        .collect();
+    let joints = poses.len() / 4 / 6;
+    let q = &poses[4 * (3 * joints + 1)..4 * (3 * joints + 1) + 4];
+    let half = 20f32.to_radians();
+    assert!(
+        (q[0] - half.cos()).abs() < 1e-5 && (q[1] - half.sin()).abs() < 1e-5,
+        "{q:?}"
+    );
+    let png = tmp.path().join("e.png");
+    run_ok(
+        skelgs()
+            .arg("render")
+            .arg(&edited)
+            .args(["--frame", "3", "--skeleton", "--size", "48x48", "--out"])
+            .arg(&png),
+    );
+    // Retiming: twice as fast halves the clip.
+    let fast = tmp.path().join("fast");
+    run_ok(
+        skelgs()
+            .arg("edit")
+            .arg(&edited)
+            .args(["--speed", "2", "--out"])
+            .arg(&fast),
+    );
+    assert_eq!(manifest(&fast)["frames"], 3);
+    run_ok(skelgs().args(["asset", "check"]).arg(&fast));
+
+    // Export, and the GLB's motion back onto the asset equals the edited motion.
+    let glb = tmp.path().join("a.glb");
+    let bvh = tmp.path().join("a.bvh");
+    let plys = tmp.path().join("plys");
+    let out = run_ok(
+        skelgs()
+            .arg("export")
+            .arg(&edited)
+            .arg("--glb")
+            .arg(&glb)
+            .arg("--bvh")
+            .arg(&bvh)
+            .arg("--ply-frames")
+            .arg(&plys),
+    );
+    assert!(out.contains("6 frames of animation"), "{out}");
+    assert_eq!(std::fs::read_dir(&plys).unwrap().count(), 6);
+    for (source, name) in [(&glb, "from_glb"), (&bvh, "from_bvh")] {
+        let back = tmp.path().join(name);
+        run_ok(
+            skelgs()
+                .arg("import-motion")
+                .arg(&asset)
+                .arg(source)
+                .arg("--out")
+                .arg(&back),
+        );
+        let file = std::fs::read(back.join("rig.safetensors")).unwrap();
+        let st = safetensors::SafeTensors::deserialize(&file).unwrap();
+        let got: Vec<f32> = st
+            .tensor("poses")
+            .unwrap()
+            .data()
+            .chunks_exact(4)
+            .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+            .collect();
+        for (a, b) in got.chunks(4).zip(poses.chunks(4)) {
+            let dot: f32 = a.iter().zip(b).map(|(x, y)| x * y).sum();
+            assert!(dot.abs() > 1.0 - 1e-5, "{name}: {a:?} vs {b:?}");
+        }
+    }
+
+    // Corruptions are named.
+    let broken = tmp.path().join("broken");
+    run_ok(
+        skelgs()
+            .arg("edit")
+            .arg(&asset)
+            .args(["--reverse", "--out"])
+            .arg(&broken),
+    );
+    let good = manifest(&broken);
+    let mut m = good.clone();
+    m["stages"] = serde_json::json!(["rig", "static"]);
+    std::fs::write(broken.join("asset.json"), m.to_string()).unwrap();
+    let err = run_err(skelgs().args(["asset", "check"]).arg(&broken));
+    assert!(err.contains("out of order"), "{err}");
+    std::fs::write(broken.join("asset.json"), good.to_string()).unwrap();
+    run_ok(skelgs().args(["asset", "check"]).arg(&broken));
+    std::fs::write(broken.join("deform.safetensors"), b"junk").unwrap();
+    let err = run_err(skelgs().args(["asset", "check"]).arg(&broken));
+    assert!(err.contains("deform.safetensors"), "{err}");
+    let err = run_err(
+        skelgs()
+            .arg("edit")
+            .arg(&asset)
+            .args(["--rotate", "nosuchjoint@1=1,2,3", "--out"])
+            .arg(&broken),
+    );
+    assert!(err.contains("no joint \"nosuchjoint\""), "{err}");
+}
+
+/// Float32 tensor `name` of a safetensors file.
+fn tensor_f32(path: &std::path::Path, name: &str) -> Vec<f32> {
+    let file = std::fs::read(path).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&file).unwrap();
+    st.tensor(name)
+        .unwrap()
+        .data()
+        .chunks_exact(4)
+        .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+        .collect()
+}
+
+#[test]
+fn blender_imports_the_export_and_its_edit_comes_back() {
+    let has_blender = Command::new("blender")
+        .arg("--version")
+        .output()
+        .is_ok_and(|o| o.status.success());
+    if !has_blender {
+        eprintln!("skipping: blender is not installed (apt-get install blender python3-numpy)");
+        return;
+    }
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("worm");
+    run_ok(
+        skelgs()
+            .args(["synth", "worm", "--frames", "6", "--size", "48", "--out"])
+            .arg(&data),
+    );
+    let config = tmp.path().join("short.toml");
+    std::fs::write(
+        &config,
+        "[static]\nsteps = 40\nnum_points = 600\n[rigid]\nsteps = 20\n",
+    )
+    .unwrap();
+    let asset = tmp.path().join("asset");
+    run_ok(
+        skelgs()
+            .arg("fit")
+            .arg(&data)
+            .args(["--mode", "rigid", "--preset", "quick", "--config"])
+            .arg(&config)
+            .arg("--out")
+            .arg(&asset),
+    );
+    let (glb, bvh) = (tmp.path().join("a.glb"), tmp.path().join("a.bvh"));
+    run_ok(
+        skelgs()
+            .arg("export")
+            .arg(&asset)
+            .arg("--glb")
+            .arg(&glb)
+            .arg("--bvh")
+            .arg(&bvh),
+    );
+    let manifest: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(asset.join("asset.json")).unwrap()).unwrap();
+    let joints = manifest["skeleton"]["joints"].as_array().unwrap();
+    let bone = joints[1]["name"].as_str().unwrap();
+    let (edited_glb, report) = (tmp.path().join("b.glb"), tmp.path().join("report.json"));
+    let script =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tools/blender_roundtrip.py");
+    let out = Command::new("blender")
+        .args(["-b", "--factory-startup", "--python-exit-code", "1", "-P"])
+        .arg(&script)
+        .arg("--")
+        .arg(&glb)
+        .arg(&bvh)
+        .arg(&edited_glb)
+        .arg(&report)
+        .args(["16", bone, "2", "30"])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "blender failed:\n{}\n{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let r: serde_json::Value = serde_json::from_slice(&std::fs::read(&report).unwrap()).unwrap();
+    eprintln!("blender import: {r}");
+    assert_eq!(r["bones"], joints.len());
+    assert_eq!(r["frames"], 6);
+    assert!(!r["skinned_meshes"].as_array().unwrap().is_empty(), "{r}");
+    assert_eq!(r["bvh_bones"], joints.len());
+    assert_eq!(r["bvh_frames"], 6);
+
+    // The Blender edit comes back: 30° at (frame 2, that bone), nothing else changed.
+    let (plain, back) = (tmp.path().join("plain"), tmp.path().join("back"));
+    for (file, dir) in [(&glb, &plain), (&edited_glb, &back)] {
+        run_ok(
+            skelgs()
+                .arg("import-motion")
+                .arg(&asset)
+                .arg(file)
+                .arg("--out")
+                .arg(dir),
+        );
+    }
+    let a = tensor_f32(&plain.join("rig.safetensors"), "poses");
+    let b = tensor_f32(&back.join("rig.safetensors"), "poses");
+    assert_eq!(a.len(), b.len());
+    let n = joints.len();
+    for (i, (qa, qb)) in a.chunks(4).zip(b.chunks(4)).enumerate() {
+        let dot: f32 = qa.iter().zip(qb).map(|(x, y)| x * y).sum();
+        let sign = dot.signum();
+        let err = qa
+            .iter()
+            .zip(qb)
+            .map(|(x, y)| (x - sign * y).abs())
+            .fold(0.0f32, f32::max);
+        if i == 2 * n + 1 {
+            let angle = 2.0 * dot.abs().min(1.0).acos();
+            assert!(
+                (angle.to_degrees() - 30.0).abs() < 0.1,
+                "edited by {}°",
+                angle.to_degrees()
+            );
+        } else {
+            assert!(err < 1e-4, "frame {} joint {}: error {err}", i / n, i % n);
+        }
+    }
+}

@@ -1,0 +1,191 @@
+//! `skelgs asset check`: everything an asset folder promises, verified, with every
+//! problem named by file.
+
+use std::path::Path;
+
+use crate::asset::{Asset, MANIFEST};
+
+/// What a valid asset holds.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Summary {
+    pub gaussians: usize,
+    pub joints: usize,
+    pub frames: usize,
+    pub stages: Vec<String>,
+    pub field_parameters: usize,
+}
+
+/// The stages in pipeline order; an asset's stages are an ordered subset starting with
+/// `static`, and each needs the ones before it (the field alone needs only `static`).
+const ORDER: [&str; 4] = ["static", "rig", "rigid", "nonrigid"];
+
+/// Checks the asset at `dir`: the manifest, the canonical PLY, the skeleton's tree, the
+/// shapes, ranges and finiteness of every tensor, and that the stages agree with the
+/// files. Returns the problems (empty when valid) and, when it could be read, a summary.
+pub fn check(dir: &Path) -> (Vec<String>, Option<Summary>) {
+    let mut problems = Vec::new();
+    let asset = match Asset::load(dir) {
+        Ok(a) => a,
+        Err(e) => return (vec![e.to_string()], None),
+    };
+    let m = &asset.manifest;
+    let manifest = dir.join(MANIFEST).display().to_string();
+    let mut say = |what: String| problems.push(what);
+
+    // Stages: known, in order, each with what it needs.
+    let mut last = None;
+    for s in &m.stages {
+        match ORDER.iter().position(|o| o == s) {
+            None => say(format!("{manifest}: unknown stage \"{s}\"")),
+            Some(i) => {
+                if last.is_some_and(|l| i <= l) {
+                    say(format!(
+                        "{manifest}: stage \"{s}\" is out of order in {:?}",
+                        m.stages
+                    ));
+                }
+                last = Some(i);
+            }
+        }
+    }
+    let has = |s: &str| m.stages.iter().any(|x| x == s);
+    if m.stages.first().map(String::as_str) != Some("static") {
+        say(format!(
+            "{manifest}: the stages {:?} do not start with \"static\"",
+            m.stages
+        ));
+    }
+    if has("rigid") && !has("rig") {
+        say(format!("{manifest}: stage \"rigid\" without \"rig\""));
+    }
+    if m.frames == 0 {
+        say(format!("{manifest}: frames is 0"));
+    }
+    if !(m.fps.is_finite() && m.fps > 0.0) {
+        say(format!("{manifest}: fps {} is not positive", m.fps));
+    }
+    if m.canonical_frame >= m.frames.max(1)
+        && m.motion.as_ref().is_none_or(|mi| mi.source_time.is_none())
+    {
+        say(format!(
+            "{manifest}: canonical_frame {} is outside the clip's {} frames",
+            m.canonical_frame, m.frames
+        ));
+    }
+    if let Err(e) = asset.canonical.validate() {
+        say(format!("{}: {e}", dir.join(&m.canonical).display()));
+    }
+
+    // The rig: a tree, weights in range and normalised, finite poses.
+    let skeleton = match asset.skeleton() {
+        Ok(s) => s,
+        Err(e) => {
+            say(e.to_string());
+            None
+        }
+    };
+    if has("rig") && (skeleton.is_none() || m.skinning.is_none()) {
+        say(format!(
+            "{manifest}: stage \"rig\" but no skeleton or skinning"
+        ));
+    }
+    if let (Some(skeleton), Some(_)) = (&skeleton, &m.skinning) {
+        match asset.skin() {
+            Err(e) => say(e.to_string()),
+            Ok(Some(w)) => {
+                let file = dir.join(&m.skinning.as_ref().expect("checked").file);
+                let b = skeleton.len();
+                for (i, row) in w.indices.chunks(w.k).enumerate() {
+                    if let Some(j) = row.iter().find(|&&j| j as usize >= b) {
+                        say(format!(
+                            "{}: Gaussian {i} is skinned to joint {j}, but the skeleton has {b}",
+                            file.display()
+                        ));
+                        break;
+                    }
+                }
+                for (i, row) in w.weights.chunks(w.k).enumerate() {
+                    let sum: f32 = row.iter().sum();
+                    if row.iter().any(|&v| v < 0.0) || (sum - 1.0).abs() > 1e-3 {
+                        say(format!(
+                            "{}: the weights of Gaussian {i} {row:?} are not ≥ 0 with sum 1",
+                            file.display()
+                        ));
+                        break;
+                    }
+                }
+            }
+            Ok(None) => {}
+        }
+    }
+    if has("rigid") {
+        match asset.motion() {
+            Err(e) => say(e.to_string()),
+            Ok(None) => say(format!("{manifest}: stage \"rigid\" but no motion")),
+            Ok(Some(motion)) => {
+                if let Some(f) = motion
+                    .theta
+                    .chunks(4)
+                    .position(|q| q.iter().map(|v| v * v).sum::<f32>() < 1e-12)
+                {
+                    let b = motion.joints();
+                    say(format!(
+                        "{}: the rotation of joint {} at frame {} is zero",
+                        dir.join(crate::asset::RIG_TENSORS).display(),
+                        f % b,
+                        f / b
+                    ));
+                }
+            }
+        }
+    }
+    if let Some(info) = &m.motion {
+        if let Some(times) = &info.source_time {
+            let source = m.source_frames();
+            if times.len() != m.frames {
+                say(format!(
+                    "{manifest}: motion.source_time has {} entries for {} frames",
+                    times.len(),
+                    m.frames
+                ));
+            }
+            if let Some(t) = times
+                .iter()
+                .find(|t| !(t.is_finite() && **t >= 0.0 && **t <= (source.max(1) - 1) as f32))
+            {
+                say(format!(
+                    "{manifest}: motion.source_time {t} is outside the fitted clip's 0..={}",
+                    source.max(1) - 1
+                ));
+            }
+        }
+    }
+
+    // The field.
+    let mut field_parameters = 0;
+    if has("nonrigid") {
+        match asset.deformation() {
+            Err(e) => say(e.to_string()),
+            Ok(None) => say(format!("{manifest}: stage \"nonrigid\" but no deformation")),
+            Ok(Some(d)) => {
+                field_parameters = d.field.parameter_count();
+                let posed = d.input == crate::deformation::FieldInput::Posed;
+                if posed != has("rigid") {
+                    say(format!(
+                        "{manifest}: the field deforms {} Gaussians, but the stages are {:?}",
+                        if posed { "posed" } else { "canonical" },
+                        m.stages
+                    ));
+                }
+            }
+        }
+    }
+    let summary = Summary {
+        gaussians: asset.canonical.len(),
+        joints: skeleton.as_ref().map_or(0, |s| s.len()),
+        frames: m.frames,
+        stages: m.stages.clone(),
+        field_parameters,
+    };
+    (problems, Some(summary))
+}
