@@ -14,6 +14,21 @@ use crate::scene_args::SceneArgs;
 pub enum BenchCommand {
     /// Forward and backward time of the rasterizer: V views per step, rendered in parallel.
     Render(BenchRenderArgs),
+    /// Latency of a motion edit: set a joint's rotation at a frame (with its falloff),
+    /// pose the asset with the edited motion (LBS and the field) and render that frame.
+    Edit(BenchEditArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct BenchEditArgs {
+    /// An asset with a skeletal motion.
+    pub asset: std::path::PathBuf,
+    /// Render size (square).
+    #[arg(long, default_value_t = 256)]
+    pub size: u32,
+    /// Timed edits (after two warm-up ones).
+    #[arg(long, default_value_t = 50)]
+    pub iters: usize,
 }
 
 #[derive(Args, Debug)]
@@ -35,6 +50,7 @@ pub struct BenchRenderArgs {
 pub fn run(cmd: &BenchCommand) -> Result<()> {
     match cmd {
         BenchCommand::Render(args) => bench_render(args),
+        BenchCommand::Edit(args) => bench_edit(args),
     }
 }
 
@@ -127,5 +143,72 @@ fn bench_render(args: &BenchRenderArgs) -> Result<()> {
         println!("total     {:9.2} ms per step", forward_ms + backward_ms);
         println!("tile intersections per frame: {}", per_frame.round());
     }
+    Ok(())
+}
+
+fn bench_edit(args: &BenchEditArgs) -> Result<()> {
+    let asset = skelgs_fit::asset::Asset::load(&args.asset)?;
+    let (Some(skeleton), Some(motion)) = (asset.skeleton()?, asset.motion()?) else {
+        anyhow::bail!("{} has no skeletal motion to edit", args.asset.display());
+    };
+    let animator = asset.animator()?;
+    let baked = motion.baked(&skeleton);
+    // The datasets' camera: radius 2, fx = 280 at 256².
+    let cam = skelgs_synth::dataset::orbit_camera(0.0, 10.0, args.size);
+    let frame = motion.frames / 2;
+    let joint = skeleton.len() / 2;
+    let mut r = Rasterizer::new();
+    let (mut edit_ms, mut pose_ms, mut render_ms) = (Vec::new(), Vec::new(), Vec::new());
+    for iter in 0..args.iters + 2 {
+        let angle = 5.0 + iter as f32;
+        let t0 = Instant::now();
+        let mut m = baked.clone();
+        m.set_rotation(
+            joint,
+            frame..=frame,
+            glam::Quat::from_rotation_x(angle.to_radians()),
+            4,
+        )?;
+        let t1 = Instant::now();
+        let g = animator.gaussians_with(Some(&m), frame);
+        let t2 = Instant::now();
+        r.forward(&g, &cam, Vec3::ONE);
+        let t3 = Instant::now();
+        if iter >= 2 {
+            edit_ms.push((t1 - t0).as_secs_f64() * 1e3);
+            pose_ms.push((t2 - t1).as_secs_f64() * 1e3);
+            render_ms.push((t3 - t2).as_secs_f64() * 1e3);
+        }
+    }
+    let median = |v: &mut Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let (e, p, rr) = (
+        median(&mut edit_ms),
+        median(&mut pose_ms),
+        median(&mut render_ms),
+    );
+    println!(
+        "{} Gaussians, {} joints, {} frames, {}x{}, field {}; medians of {} edits:",
+        asset.canonical.len(),
+        skeleton.len(),
+        motion.frames,
+        args.size,
+        args.size,
+        if animator.deformation.is_some() {
+            "on"
+        } else {
+            "off"
+        },
+        args.iters
+    );
+    println!("edit (set rotation, falloff window 4)  {e:8.3} ms");
+    println!("pose (LBS + field)                     {p:8.3} ms");
+    println!("render                                 {rr:8.3} ms");
+    println!(
+        "edit + re-render                       {:8.3} ms",
+        e + p + rr
+    );
     Ok(())
 }

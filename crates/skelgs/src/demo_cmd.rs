@@ -118,7 +118,7 @@ pub fn run(args: &DemoArgs, skelgs: &dyn Fn(&[String]) -> Result<()>) -> Result<
         "--out",
         &edited,
         "--rotate-axis",
-        &format!("{joint}=1,0,0,50"),
+        &format!("{joint}=0,0,1,60"),
         "--range",
         &format!("0:{last}"),
     ]))?;
@@ -134,7 +134,7 @@ pub fn run(args: &DemoArgs, skelgs: &dyn Fn(&[String]) -> Result<()>) -> Result<
         &path("edited_motion.gif"),
     ]))?;
     println!(
-        "\ndone in {:.0} s. In {}:\n  data/              the synthetic dataset (ref, 6 anchors, 4 eval views)\n  asset/             the fitted asset (canonical.ply opens in 3DGS viewers)\n  eval.json, eval.png  novel-view scores and truth | render | difference\n  asset.glb          armature + animation + skinned mesh + Gaussians (Blender: File > Import > glTF)\n  motion.bvh         the motion as BVH\n  turntable.gif      the canonical model from all sides\n  motion.gif         reference video | render | eval view, with the skeleton\n  edited/, edited_motion.gif  the motion with joint {joint} posed 50° about X",
+        "\ndone in {:.0} s. In {}:\n  data/              the synthetic dataset (ref, 6 anchors, 4 eval views)\n  asset/             the fitted asset (canonical.ply opens in 3DGS viewers)\n  eval.json, eval.png  novel-view scores and truth | render | difference\n  asset.glb          armature + animation + skinned mesh + Gaussians (Blender: File > Import > glTF)\n  motion.bvh         the motion as BVH\n  turntable.gif      the canonical model from all sides\n  motion.gif         reference video | render | eval view, with the skeleton\n  edited/, edited_motion.gif  the motion with joint {joint} turned 60° about Z",
         start.elapsed().as_secs_f64(),
         args.out.display()
     );
