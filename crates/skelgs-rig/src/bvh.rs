@@ -297,13 +297,13 @@ pub fn parse(text: &str) -> Result<Bvh, String> {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::motion::angle_between;
 
-    #[test]
-    fn round_trip() {
-        let sk = Skeleton {
+    /// Four joints: hips → spine → head, hips → leg.
+    pub(crate) fn four_joints() -> Skeleton {
+        Skeleton {
             names: vec!["hips".into(), "spine".into(), "head".into(), "leg".into()],
             parents: vec![-1, 0, 1, 0],
             positions: vec![
@@ -312,7 +312,12 @@ mod tests {
                 Vec3::new(0.0, 0.5, 0.05),
                 Vec3::new(0.1, -0.2, 0.0),
             ],
-        };
+        }
+    }
+
+    #[test]
+    fn round_trip() {
+        let sk = four_joints();
         let mut m = Motion::rest(3, 4);
         m.set_rotation(1, 1..=1, Quat::from_euler(EulerRot::XYZ, 0.3, -0.5, 0.2), 0)
             .unwrap();

@@ -332,19 +332,6 @@ mod tests {
     use crate::motion_import::import_motion;
     use glam::{EulerRot, Quat};
 
-    fn skeleton() -> Skeleton {
-        Skeleton {
-            names: vec!["hips".into(), "spine".into(), "head".into(), "leg".into()],
-            parents: vec![-1, 0, 1, 0],
-            positions: vec![
-                Vec3::new(0.0, 0.1, 0.0),
-                Vec3::new(0.0, 0.3, 0.0),
-                Vec3::new(0.0, 0.5, 0.05),
-                Vec3::new(0.1, -0.2, 0.0),
-            ],
-        }
-    }
-
     fn motion() -> Motion {
         let mut m = Motion::rest(5, 4);
         for t in 0..5 {
@@ -366,7 +353,7 @@ mod tests {
 
     #[test]
     fn the_glb_reads_back_and_its_motion_comes_back() {
-        let sk = skeleton();
+        let sk = crate::bvh::tests::four_joints();
         let m = motion();
         let mut g = Gaussians::new(1);
         for i in 0..3 {
@@ -446,7 +433,7 @@ mod tests {
 
     #[test]
     fn bvh_motion_comes_back_through_the_importer() {
-        let sk = skeleton();
+        let sk = crate::bvh::tests::four_joints();
         let m = motion();
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("m.bvh");

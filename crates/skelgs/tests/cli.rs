@@ -980,6 +980,65 @@ fn edit_export_import_and_check_an_asset() {
     assert!(err.contains("out of order"), "{err}");
     std::fs::write(broken.join("asset.json"), good.to_string()).unwrap();
     run_ok(skelgs().args(["asset", "check"]).arg(&broken));
+    // A rig file with poses of the wrong shape, then with weights that do not sum to 1.
+    let rig = broken.join("rig.safetensors");
+    let good_rig = std::fs::read(&rig).unwrap();
+    let rewrite = |edit: &TensorEdit| {
+        let st = safetensors::SafeTensors::deserialize(&good_rig).unwrap();
+        let mut out: Vec<(String, Vec<usize>, Vec<u8>, safetensors::Dtype)> = Vec::new();
+        for (name, t) in st.tensors() {
+            let (shape, bytes) = if t.dtype() == safetensors::Dtype::F32 {
+                let v: Vec<f32> = t
+                    .data()
+                    .chunks_exact(4)
+                    .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+                    .collect();
+                let (shape, v) = edit(&name, v);
+                let shape = if shape.is_empty() {
+                    t.shape().to_vec()
+                } else {
+                    shape
+                };
+                (shape, v.iter().flat_map(|x| x.to_le_bytes()).collect())
+            } else {
+                (t.shape().to_vec(), t.data().to_vec())
+            };
+            out.push((name, shape, bytes, t.dtype()));
+        }
+        let views: Vec<(String, safetensors::tensor::TensorView)> = out
+            .iter()
+            .map(|(n, shape, bytes, dtype)| {
+                (
+                    n.clone(),
+                    safetensors::tensor::TensorView::new(*dtype, shape.clone(), bytes).unwrap(),
+                )
+            })
+            .collect();
+        std::fs::write(&rig, safetensors::serialize(views, None).unwrap()).unwrap();
+    };
+    rewrite(&|name, v| {
+        if name == "poses" {
+            let n = v.len() / 4;
+            (vec![n, 4, 1], v)
+        } else {
+            (vec![], v)
+        }
+    });
+    let err = run_err(skelgs().args(["asset", "check"]).arg(&broken));
+    assert!(
+        err.contains("rig.safetensors") && err.contains("'poses'"),
+        "{err}"
+    );
+    rewrite(&|name, v| {
+        if name == "skin_weights" {
+            (vec![], v.iter().map(|_| 0.5).collect())
+        } else {
+            (vec![], v)
+        }
+    });
+    let err = run_err(skelgs().args(["asset", "check"]).arg(&broken));
+    assert!(err.contains("not ≥ 0 with sum 1"), "{err}");
+    std::fs::write(&rig, &good_rig).unwrap();
     std::fs::write(broken.join("deform.safetensors"), b"junk").unwrap();
     let err = run_err(skelgs().args(["asset", "check"]).arg(&broken));
     assert!(err.contains("deform.safetensors"), "{err}");
@@ -992,6 +1051,9 @@ fn edit_export_import_and_check_an_asset() {
     );
     assert!(err.contains("no joint \"nosuchjoint\""), "{err}");
 }
+
+/// A change of a float tensor (name, values) → (new shape, or empty to keep it; values).
+type TensorEdit = dyn Fn(&str, Vec<f32>) -> (Vec<usize>, Vec<f32>);
 
 /// Float32 tensor `name` of a safetensors file.
 fn tensor_f32(path: &std::path::Path, name: &str) -> Vec<f32> {
