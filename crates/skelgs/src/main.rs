@@ -11,6 +11,7 @@ mod export_cmd;
 mod fit_cmd;
 mod overlay;
 mod plot;
+mod prior_cmd;
 mod render;
 mod rig_cmd;
 mod scene_args;
@@ -50,6 +51,9 @@ enum Command {
     Export(export_cmd::ExportArgs),
     /// Put a motion from a GLB or BVH (e.g. edited in Blender) onto an asset's skeleton.
     ImportMotion(export_cmd::ImportMotionArgs),
+    /// The diffusion prior (Zero-1-to-3): verify a model folder against reference outputs.
+    #[command(subcommand)]
+    Prior(prior_cmd::PriorCommand),
     /// Check an asset folder.
     #[command(subcommand)]
     Asset(asset_cmd::AssetCommand),
@@ -101,6 +105,7 @@ fn dispatch(command: Command) -> anyhow::Result<()> {
         Command::Export(args) => export_cmd::run(&args),
         Command::ImportMotion(args) => export_cmd::import_motion(&args),
         Command::Asset(cmd) => asset_cmd::run(&cmd),
+        Command::Prior(cmd) => prior_cmd::run(&cmd),
         Command::Eval(args) => eval_cmd::run(&args),
         Command::Rig(args) => rig_cmd::run(&args),
         Command::Render(args) => render::run(&args),

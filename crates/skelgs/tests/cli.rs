@@ -45,6 +45,12 @@ fn help_for_every_command() {
         vec!["synth", "--help"],
         vec!["fit", "--help"],
         vec!["ablate", "--help"],
+        vec!["prior", "verify", "--help"],
+        vec!["edit", "--help"],
+        vec!["export", "--help"],
+        vec!["import-motion", "--help"],
+        vec!["asset", "check", "--help"],
+        vec!["demo", "--help"],
         vec!["rig", "--help"],
         vec!["eval", "--help"],
         vec!["dataset", "--help"],
@@ -1176,5 +1182,26 @@ fn blender_imports_the_export_and_its_edit_comes_back() {
         } else {
             assert!(err < 1e-4, "frame {} joint {}: error {err}", i / n, i % n);
         }
+    }
+}
+
+#[test]
+fn prior_verify_checks_a_fixture_folder() {
+    let Some(shared) = shared() else { return };
+    let folder = shared.join("fixtures/zero123/tiny_ashawkey");
+    let mut cmd = skelgs();
+    cmd.args(["prior", "verify"]).arg(&folder);
+    if cfg!(feature = "zero123") {
+        let out = run_ok(&mut cmd);
+        assert!(
+            out.contains("within tolerance") && out.contains("sds.grad_image"),
+            "{out}"
+        );
+        // A folder that is not a model is named.
+        let err = run_err(skelgs().args(["prior", "verify"]).arg(&shared));
+        assert!(err.contains("not a zero123 folder"), "{err}");
+    } else {
+        let err = run_err(&mut cmd);
+        assert!(err.contains("without the zero123 feature"), "{err}");
     }
 }

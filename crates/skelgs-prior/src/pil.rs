@@ -1,0 +1,137 @@
+//! Pillow's 8-bit bicubic resize, reproduced exactly: CLIP's image processor resizes
+//! with it, so an embedding matches the reference only if the resized pixels do.
+//!
+//! The kernel is the cubic with a = −0.5; a pass maps `in` pixels to `out` with
+//! `scale = in/out`, support `2 · max(scale, 1)` input pixels, weights normalised to
+//! sum 1 and rounded to 22-bit fixed point; the horizontal pass runs first, and each
+//! pass rounds to 8 bits (accumulating from 2²¹, shifting by 22, clamping).
+
+const PRECISION_BITS: u32 = 22;
+
+fn cubic(x: f64) -> f64 {
+    const A: f64 = -0.5;
+    let x = x.abs();
+    if x < 1.0 {
+        ((A + 2.0) * x - (A + 3.0)) * x * x + 1.0
+    } else if x < 2.0 {
+        (((x - 5.0) * x + 8.0) * x - 4.0) * A
+    } else {
+        0.0
+    }
+}
+
+/// Fixed-point taps of each output pixel: (first input pixel, coefficients).
+fn taps(input: usize, output: usize) -> Vec<(usize, Vec<i32>)> {
+    let scale = input as f64 / output as f64;
+    let filterscale = scale.max(1.0);
+    let support = 2.0 * filterscale;
+    (0..output)
+        .map(|i| {
+            let center = (i as f64 + 0.5) * scale;
+            // C's (int) truncates toward zero.
+            let lo = ((center - support + 0.5) as i64).max(0) as usize;
+            let hi = ((center + support + 0.5) as i64).min(input as i64) as usize;
+            let w: Vec<f64> = (lo..hi)
+                .map(|x| cubic((x as f64 - center + 0.5) / filterscale))
+                .collect();
+            let sum: f64 = w.iter().sum();
+            let one = (1u64 << PRECISION_BITS) as f64;
+            let fixed = w
+                .iter()
+                .map(|&v| {
+                    let v = if sum != 0.0 { v / sum } else { v };
+                    (v * one + if v < 0.0 { -0.5 } else { 0.5 }) as i32
+                })
+                .collect();
+            (lo, fixed)
+        })
+        .collect()
+}
+
+fn clip8(acc: i64) -> u8 {
+    (acc >> PRECISION_BITS).clamp(0, 255) as u8
+}
+
+/// Resizes an 8-bit HWC image with `channels` channels from `w × h` to `ow × oh`.
+pub fn resize_bicubic_u8(
+    src: &[u8],
+    w: usize,
+    h: usize,
+    channels: usize,
+    ow: usize,
+    oh: usize,
+) -> Vec<u8> {
+    assert_eq!(src.len(), w * h * channels, "image size");
+    let half = 1i64 << (PRECISION_BITS - 1);
+    // Horizontal pass (skipped when the width does not change).
+    let horizontal = if ow == w {
+        src.to_vec()
+    } else {
+        let t = taps(w, ow);
+        let mut out = vec![0u8; ow * h * channels];
+        for y in 0..h {
+            for (x, (lo, k)) in t.iter().enumerate() {
+                for c in 0..channels {
+                    let mut acc = half;
+                    for (j, &kk) in k.iter().enumerate() {
+                        acc += src[(y * w + lo + j) * channels + c] as i64 * kk as i64;
+                    }
+                    out[(y * ow + x) * channels + c] = clip8(acc);
+                }
+            }
+        }
+        out
+    };
+    if oh == h {
+        return horizontal;
+    }
+    let t = taps(h, oh);
+    let mut out = vec![0u8; ow * oh * channels];
+    for (y, (lo, k)) in t.iter().enumerate() {
+        for x in 0..ow {
+            for c in 0..channels {
+                let mut acc = half;
+                for (j, &kk) in k.iter().enumerate() {
+                    acc += horizontal[((lo + j) * ow + x) * channels + c] as i64 * kk as i64;
+                }
+                out[(y * ow + x) * channels + c] = clip8(acc);
+            }
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_same_size_is_the_identity_and_flat_stays_flat() {
+        let img: Vec<u8> = (0..4 * 3 * 3).map(|i| (i * 7 % 256) as u8).collect();
+        assert_eq!(resize_bicubic_u8(&img, 4, 3, 3, 4, 3), img);
+        let flat = vec![77u8; 10 * 10 * 3];
+        assert!(resize_bicubic_u8(&flat, 10, 10, 3, 7, 7)
+            .iter()
+            .all(|&v| v == 77));
+    }
+
+    /// Bit-exact against Pillow on the fixture's 256² → 224² image.
+    #[test]
+    fn matches_pillow_on_the_fixture() {
+        let dir = std::env::var("SKELGS_SHARED").unwrap_or_else(|_| {
+            concat!(env!("CARGO_MANIFEST_DIR"), "/../../../shared").to_string()
+        });
+        let path =
+            std::path::Path::new(&dir).join("fixtures/zero123/tiny_ashawkey/expected.safetensors");
+        let Ok(bytes) = std::fs::read(&path) else {
+            eprintln!("skipping: {} is absent", path.display());
+            return;
+        };
+        let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+        let src = st.tensor("clip_b.image_u8_hwc").unwrap();
+        let want = st.tensor("clip_b.resized_u8_hwc").unwrap();
+        let got = resize_bicubic_u8(src.data(), 256, 256, 3, 224, 224);
+        let diff = got.iter().zip(want.data()).filter(|(a, b)| a != b).count();
+        assert_eq!(diff, 0, "{diff} pixels differ from Pillow");
+    }
+}

@@ -1,0 +1,356 @@
+//! Loading a zero123 folder: find each part's weights (safetensors, an fp16 variant, or
+//! a `.bin` pickle), read its config, and build the candle modules, with errors that name
+//! the missing file or tensor.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use candle_core::{DType, Device, Tensor};
+use candle_nn::VarBuilder;
+use candle_transformers::models::clip::text_model::Activation;
+use candle_transformers::models::clip::vision_model::{ClipVisionConfig, ClipVisionTransformer};
+use candle_transformers::models::stable_diffusion::unet_2d::{
+    BlockConfig, UNet2DConditionModel, UNet2DConditionModelConfig,
+};
+use candle_transformers::models::stable_diffusion::vae::{AutoEncoderKL, AutoEncoderKLConfig};
+
+use super::config::{
+    AttentionHeads, ClipConfig, LayersPerBlock, Layout, SchedulerConfig, UNetConfig, VaeConfig,
+};
+use super::Zero123;
+use crate::PriorError;
+
+fn load_err(path: &Path, message: impl std::fmt::Display) -> PriorError {
+    PriorError::Load {
+        path: path.display().to_string(),
+        message: message.to_string(),
+    }
+}
+
+fn read_config<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T, PriorError> {
+    let text =
+        std::fs::read_to_string(path).map_err(|e| load_err(path, format!("unreadable: {e}")))?;
+    serde_json::from_str(&text).map_err(|e| load_err(path, format!("not a valid config: {e}")))
+}
+
+/// The weights file of a part: the f32 safetensors, else the fp16 variant, else a pickle.
+fn weights_file(dir: &Path, stem: &str, pickle: &str) -> Result<PathBuf, PriorError> {
+    let candidates = [
+        format!("{stem}.safetensors"),
+        format!("{stem}.fp16.safetensors"),
+        pickle.to_string(),
+    ];
+    candidates
+        .iter()
+        .map(|c| dir.join(c))
+        .find(|p| p.is_file())
+        .ok_or_else(|| {
+            load_err(
+                dir,
+                format!("has none of the weight files {}", candidates.join(", ")),
+            )
+        })
+}
+
+/// All tensors of a weights file, as f32 on `device`.
+fn read_tensors(path: &Path, device: &Device) -> Result<HashMap<String, Tensor>, PriorError> {
+    let is_pickle = path.extension().is_some_and(|e| e == "bin");
+    let raw: HashMap<String, Tensor> = if is_pickle {
+        candle_core::pickle::read_all(path)
+            .map_err(|e| load_err(path, format!("not a readable PyTorch pickle: {e}")))?
+            .into_iter()
+            .collect()
+    } else {
+        candle_core::safetensors::load(path, &Device::Cpu)
+            .map_err(|e| load_err(path, format!("not a readable safetensors file: {e}")))?
+    };
+    raw.into_iter()
+        .map(|(k, t)| {
+            let t = t
+                .to_dtype(DType::F32)
+                .and_then(|t| t.to_device(device))
+                .map_err(|e| load_err(path, format!("tensor {k}: {e}")))?;
+            Ok((k, t))
+        })
+        .collect()
+}
+
+/// The VAE built so that `encode(x).sample()` returns the encoder's *mean*: candle keeps
+/// the mean private and `sample()` adds `std · noise`, so the log-variance half of
+/// `quant_conv` is replaced by weight 0 and bias −1e4 (std = exp(−5000) = 0 in f32).
+/// The decoder is untouched.
+fn vae_with_mean_sampling(
+    mut tensors: HashMap<String, Tensor>,
+    cfg: &VaeConfig,
+    path: &Path,
+    device: &Device,
+) -> Result<AutoEncoderKL, PriorError> {
+    let l = cfg.latent_channels;
+    let err = |e: candle_core::Error| load_err(path, e);
+    for (name, fill) in [("quant_conv.weight", 0.0f64), ("quant_conv.bias", -1e4)] {
+        let t = tensors
+            .get(name)
+            .ok_or_else(|| load_err(path, format!("tensor {name} is missing")))?;
+        let mean = t.narrow(0, 0, l).map_err(err)?;
+        let logvar =
+            (t.narrow(0, l, l).map_err(err)?.zeros_like().map_err(err)? + fill).map_err(err)?;
+        let joined = Tensor::cat(&[&mean, &logvar], 0).map_err(err)?;
+        tensors.insert(name.to_string(), joined);
+    }
+    let vb = VarBuilder::from_tensors(tensors, DType::F32, device);
+    AutoEncoderKL::new(
+        vb,
+        cfg.in_channels,
+        cfg.out_channels,
+        AutoEncoderKLConfig {
+            block_out_channels: cfg.block_out_channels.clone(),
+            layers_per_block: cfg.layers_per_block,
+            latent_channels: cfg.latent_channels,
+            norm_num_groups: cfg.norm_num_groups,
+            use_quant_conv: true,
+            use_post_quant_conv: true,
+        },
+    )
+    .map_err(|e| load_err(path, e))
+}
+
+fn unet_config(cfg: &UNetConfig) -> UNet2DConditionModelConfig {
+    let n = cfg.block_out_channels.len();
+    let heads = |i: usize| match &cfg.attention_head_dim {
+        AttentionHeads::One(h) => *h,
+        AttentionHeads::PerBlock(v) => v[i.min(v.len() - 1)],
+    };
+    let layers = |i: usize| match &cfg.transformer_layers_per_block {
+        None => 1,
+        Some(LayersPerBlock::One(k)) => *k,
+        Some(LayersPerBlock::PerBlock(v)) => v[i.min(v.len() - 1)],
+    };
+    let blocks = (0..n)
+        .map(|i| BlockConfig {
+            out_channels: cfg.block_out_channels[i],
+            use_cross_attn: cfg
+                .down_block_types
+                .get(i)
+                .is_some_and(|t| t.contains("CrossAttn"))
+                .then(|| layers(i)),
+            attention_head_dim: heads(i),
+        })
+        .collect();
+    UNet2DConditionModelConfig {
+        center_input_sample: cfg.center_input_sample,
+        flip_sin_to_cos: cfg.flip_sin_to_cos,
+        freq_shift: cfg.freq_shift,
+        blocks,
+        layers_per_block: cfg.layers_per_block,
+        downsample_padding: cfg.downsample_padding,
+        mid_block_scale_factor: cfg.mid_block_scale_factor.unwrap_or(1.0),
+        norm_num_groups: cfg.norm_num_groups,
+        norm_eps: cfg.norm_eps,
+        cross_attention_dim: cfg.cross_attention_dim,
+        sliced_attention_size: None,
+        use_linear_projection: cfg.use_linear_projection,
+    }
+}
+
+/// `ᾱ_t` of the scheduler, recomputed in float64.
+fn alphas_cumprod(cfg: &SchedulerConfig, path: &Path) -> Result<Vec<f64>, PriorError> {
+    let n = cfg.num_train_timesteps;
+    if n < 2 {
+        return Err(load_err(
+            path,
+            format!("num_train_timesteps {n} is too small"),
+        ));
+    }
+    let lerp = |a: f64, b: f64, i: usize| a + (b - a) * i as f64 / (n - 1) as f64;
+    let betas: Vec<f64> = match cfg.beta_schedule.as_str() {
+        "scaled_linear" => (0..n)
+            .map(|i| lerp(cfg.beta_start.sqrt(), cfg.beta_end.sqrt(), i).powi(2))
+            .collect(),
+        "linear" => (0..n)
+            .map(|i| lerp(cfg.beta_start, cfg.beta_end, i))
+            .collect(),
+        other => {
+            return Err(load_err(
+                path,
+                format!("beta_schedule \"{other}\" is not supported"),
+            ))
+        }
+    };
+    if cfg.prediction_type != "epsilon" {
+        return Err(load_err(
+            path,
+            format!(
+                "prediction_type \"{}\" is not supported (epsilon only)",
+                cfg.prediction_type
+            ),
+        ));
+    }
+    let mut acc = 1.0;
+    Ok(betas
+        .iter()
+        .map(|b| {
+            acc *= 1.0 - b;
+            acc
+        })
+        .collect())
+}
+
+pub fn load(folder: &Path, device: &Device) -> Result<Zero123, PriorError> {
+    if !folder.is_dir() {
+        return Err(load_err(folder, "is not a folder"));
+    }
+    let layout = if folder.join("clip_camera_projection").is_dir() {
+        Layout::ClipCameraProjection
+    } else if folder.join("cc_projection").is_dir() {
+        Layout::CcProjection
+    } else {
+        return Err(load_err(
+            folder,
+            "has neither clip_camera_projection/ nor cc_projection/: not a zero123 folder",
+        ));
+    };
+    for part in ["unet", "vae", "image_encoder", "scheduler"] {
+        if !folder.join(part).is_dir() {
+            return Err(load_err(folder, format!("has no {part}/ folder")));
+        }
+    }
+
+    // CLIP image encoder with its projection.
+    let dir = folder.join("image_encoder");
+    let clip_cfg: ClipConfig = read_config(&dir.join("config.json"))?;
+    if clip_cfg.hidden_act != "quick_gelu" {
+        return Err(load_err(
+            &dir.join("config.json"),
+            format!(
+                "hidden_act \"{}\": only quick_gelu is supported",
+                clip_cfg.hidden_act
+            ),
+        ));
+    }
+    let path = weights_file(&dir, "model", "pytorch_model.bin")?;
+    let vb = VarBuilder::from_tensors(read_tensors(&path, device)?, DType::F32, device);
+    let clip = ClipVisionTransformer::new(
+        vb.pp("vision_model"),
+        &ClipVisionConfig {
+            embed_dim: clip_cfg.hidden_size,
+            activation: Activation::QuickGelu,
+            intermediate_size: clip_cfg.intermediate_size,
+            num_hidden_layers: clip_cfg.num_hidden_layers,
+            num_attention_heads: clip_cfg.num_attention_heads,
+            projection_dim: clip_cfg.projection_dim,
+            num_channels: clip_cfg.num_channels,
+            image_size: clip_cfg.image_size,
+            patch_size: clip_cfg.patch_size,
+        },
+    )
+    .map_err(|e| load_err(&path, e))?;
+    let visual_projection = candle_nn::linear_no_bias(
+        clip_cfg.hidden_size,
+        clip_cfg.projection_dim,
+        vb.pp("visual_projection"),
+    )
+    .map_err(|e| load_err(&path, e))?;
+
+    // Camera projection: sizes from the weight, [P, P + 4].
+    let dir = folder.join(layout.folder());
+    let path = weights_file(
+        &dir,
+        "diffusion_pytorch_model",
+        "diffusion_pytorch_model.bin",
+    )?;
+    let tensors = read_tensors(&path, device)?;
+    let key = format!("{}.weight", layout.prefix());
+    let shape = tensors
+        .get(&key)
+        .ok_or_else(|| {
+            load_err(
+                &path,
+                format!("tensor {key} is missing (expected [P, P + 4])"),
+            )
+        })?
+        .dims()
+        .to_vec();
+    if shape.len() != 2 || shape[1] != shape[0] + 4 || shape[0] != clip_cfg.projection_dim {
+        return Err(load_err(
+            &path,
+            format!(
+                "tensor {key} has shape {shape:?}, expected [{p}, {}] for CLIP's projection_dim {p}",
+                clip_cfg.projection_dim + 4,
+                p = clip_cfg.projection_dim
+            ),
+        ));
+    }
+    let vb = VarBuilder::from_tensors(tensors, DType::F32, device);
+    let projection = candle_nn::linear(shape[1], shape[0], vb.pp(layout.prefix()))
+        .map_err(|e| load_err(&path, e))?;
+
+    // UNet.
+    let dir = folder.join("unet");
+    let unet_cfg: UNetConfig = read_config(&dir.join("config.json"))?;
+    if unet_cfg.in_channels != 8 {
+        return Err(load_err(
+            &dir.join("config.json"),
+            format!(
+                "in_channels is {}, zero123 has 8 (noisy latent + input-view latent)",
+                unet_cfg.in_channels
+            ),
+        ));
+    }
+    if unet_cfg.cross_attention_dim != clip_cfg.projection_dim {
+        return Err(load_err(
+            &dir.join("config.json"),
+            format!(
+                "cross_attention_dim {} differs from CLIP's projection_dim {}",
+                unet_cfg.cross_attention_dim, clip_cfg.projection_dim
+            ),
+        ));
+    }
+    let path = weights_file(
+        &dir,
+        "diffusion_pytorch_model",
+        "diffusion_pytorch_model.bin",
+    )?;
+    let vb = VarBuilder::from_tensors(read_tensors(&path, device)?, DType::F32, device);
+    let unet = UNet2DConditionModel::new(
+        vb,
+        unet_cfg.in_channels,
+        unet_cfg.out_channels,
+        false,
+        unet_config(&unet_cfg),
+    )
+    .map_err(|e| load_err(&path, e))?;
+
+    // VAE.
+    let dir = folder.join("vae");
+    let vae_cfg: VaeConfig = read_config(&dir.join("config.json"))?;
+    let path = weights_file(
+        &dir,
+        "diffusion_pytorch_model",
+        "diffusion_pytorch_model.bin",
+    )?;
+    let vae = vae_with_mean_sampling(read_tensors(&path, device)?, &vae_cfg, &path, device)?;
+
+    let sched_path = folder.join("scheduler").join("scheduler_config.json");
+    let sched: SchedulerConfig = read_config(&sched_path)?;
+    if sched.set_alpha_to_one {
+        return Err(load_err(
+            &sched_path,
+            "set_alpha_to_one true is not zero123's scheduler",
+        ));
+    }
+    let factor = 1usize << (vae_cfg.block_out_channels.len().saturating_sub(1));
+    Ok(Zero123 {
+        device: device.clone(),
+        layout,
+        image_size: unet_cfg.sample_size * factor,
+        latent_size: unet_cfg.sample_size,
+        clip_size: clip_cfg.image_size,
+        alphas_cumprod: alphas_cumprod(&sched, &sched_path)?,
+        steps_offset: sched.steps_offset,
+        clip,
+        visual_projection,
+        projection,
+        unet,
+        vae,
+    })
+}
