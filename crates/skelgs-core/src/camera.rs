@@ -94,6 +94,21 @@ impl Camera {
         }
     }
 
+    /// The azimuth, elevation (degrees) and distance of the camera centre about the
+    /// world origin, inverting SPEC.md's orbit formula.
+    pub fn orbit_of_centre(&self) -> Orbit {
+        let c = self.centre();
+        let radius = c.length();
+        Orbit {
+            azimuth_deg: c.x.atan2(c.z).to_degrees(),
+            elevation_deg: (c.y / radius.max(1e-12))
+                .clamp(-1.0, 1.0)
+                .asin()
+                .to_degrees(),
+            radius,
+        }
+    }
+
     /// The camera centre in world space, `-Rᵀ t`.
     pub fn centre(&self) -> Vec3 {
         -(self.rotation.transpose() * self.translation)
@@ -235,6 +250,26 @@ mod tests {
             "world_to_camera": [[1,0,0,0],[0,-1,0,0],[0,0,-1,2],[0,0,0,1]],
             "orbit": {"azimuth_deg": 0, "elevation_deg": 0, "radius": 2.0}
         })
+    }
+
+    #[test]
+    fn orbit_of_centre_inverts_the_orbit() {
+        for (az, el, r) in [(0.0, 0.0, 2.0), (75.0, 20.0, 1.5), (-120.0, -35.0, 3.0)] {
+            let c = Camera::orbit(
+                Orbit {
+                    azimuth_deg: az,
+                    elevation_deg: el,
+                    radius: r,
+                },
+                64,
+                64,
+                40.0,
+            );
+            let o = c.orbit_of_centre();
+            assert!((o.azimuth_deg - az).abs() < 1e-3, "{o:?}");
+            assert!((o.elevation_deg - el).abs() < 1e-3, "{o:?}");
+            assert!((o.radius - r).abs() < 1e-5, "{o:?}");
+        }
     }
 
     #[test]

@@ -283,6 +283,35 @@ impl Default for NonrigidConfig {
     }
 }
 
+/// Score distillation from a diffusion prior (paper supplementary, DreamGaussian/STAG4D):
+/// extra views per step at random azimuths and elevations around the reference, each
+/// pulled by the prior's SDS gradient. Used only when the fit is given a prior.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PriorConfig {
+    /// SDS views rendered per step.
+    pub views_per_step: u32,
+    /// Weight of the SDS gradient (the paper: 1, with reconstruction 2e4 and mask 1e3).
+    pub lambda_sds: f32,
+    /// SDS views' elevations are within ± this of the reference view's (degrees).
+    pub elevation_range_deg: f32,
+    /// Their camera: Zero-1-to-3's field of view and distance.
+    pub fov_deg: f32,
+    pub radius: f32,
+}
+
+impl Default for PriorConfig {
+    fn default() -> Self {
+        PriorConfig {
+            views_per_step: 1,
+            lambda_sds: 1.0,
+            elevation_range_deg: 30.0,
+            fov_deg: 49.1,
+            radius: 2.0,
+        }
+    }
+}
+
 /// Everything a fit is configured by.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -294,6 +323,8 @@ pub struct FitConfig {
     pub rigid: RigidConfig,
     #[serde(default)]
     pub nonrigid: NonrigidConfig,
+    #[serde(default)]
+    pub prior: PriorConfig,
 }
 
 /// Named starting points for a configuration.
@@ -365,6 +396,7 @@ impl Preset {
                 lambda_dssim: 0.2,
                 checkpoint_every: 500,
             },
+            prior: PriorConfig::default(),
             nonrigid: NonrigidConfig {
                 steps: 7000,
                 anchors_per_step: 2,
@@ -514,7 +546,30 @@ impl FitConfig {
         if r.window > 16 {
             return bad_rigid("window", format!("{} is above 16", r.window));
         }
-        self.validate_nonrigid()
+        self.validate_nonrigid()?;
+        let p = &self.prior;
+        let bad_prior = |key: &str, message: String| {
+            Err(FitError::Config {
+                key: format!("prior.{key}"),
+                message,
+            })
+        };
+        if !(p.lambda_sds >= 0.0 && p.lambda_sds.is_finite()) {
+            return bad_prior("lambda_sds", format!("{} must be ≥ 0", p.lambda_sds));
+        }
+        if !(0.0..=89.0).contains(&p.elevation_range_deg) {
+            return bad_prior(
+                "elevation_range_deg",
+                format!("{} is outside [0, 89]", p.elevation_range_deg),
+            );
+        }
+        if !(p.fov_deg > 1.0 && p.fov_deg < 170.0) {
+            return bad_prior("fov_deg", format!("{} is outside (1, 170)", p.fov_deg));
+        }
+        if !(p.radius > 0.0 && p.radius.is_finite()) {
+            return bad_prior("radius", format!("{} must be positive", p.radius));
+        }
+        Ok(())
     }
 
     fn validate_nonrigid(&self) -> Result<(), FitError> {

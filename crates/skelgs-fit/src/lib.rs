@@ -27,6 +27,8 @@ pub enum FitError {
     Core(#[from] skelgs_core::CoreError),
     #[error(transparent)]
     Rig(#[from] skelgs_rig::RigError),
+    #[error("the diffusion prior: {0}")]
+    Prior(String),
     #[error("config {key}: {message}")]
     Config { key: String, message: String },
     #[error("{path}: {message}")]

@@ -76,6 +76,7 @@ pub(crate) fn stream(seed: u64, purpose: u64, step: u32) -> Pcg64Mcg {
 const PURPOSE_INIT: u64 = 1;
 const PURPOSE_VIEWS: u64 = 2;
 const PURPOSE_DENSIFY: u64 = 3;
+const PURPOSE_SDS: u64 = 4;
 
 /// The reference view and the anchors of `frame`.
 pub fn training_views(dataset: &Dataset, frame: usize) -> Result<Vec<TrainView>, FitError> {
@@ -203,6 +204,56 @@ pub fn run(
     resume: bool,
     progress: &mut dyn FnMut(&StepReport) -> ControlFlow<()>,
 ) -> Result<StaticResult, FitError> {
+    run_with_prior(
+        views, background, frame, config, asset_dir, resume, None, progress,
+    )
+}
+
+/// An SDS view of one step: a random azimuth and an elevation within the configured
+/// range of the reference view's, at the prior's image size, and its camera relative to
+/// the reference (Zero-1-to-3's polar angle grows downwards: Δpolar = −Δelevation).
+fn sds_view(
+    rng: &mut impl rand::Rng,
+    reference: &Camera,
+    cfg: &crate::config::PriorConfig,
+    size: usize,
+) -> (Camera, skelgs_prior::RelativeCamera) {
+    let r = cfg.elevation_range_deg;
+    let ref_orbit = reference.orbit_of_centre();
+    let d_az: f32 = rng.random_range(-180.0..180.0);
+    let d_el: f32 = rng.random_range(-r..=r);
+    let el = (ref_orbit.elevation_deg + d_el).clamp(-89.0, 89.0);
+    let camera = Camera::orbit(
+        skelgs_core::camera::Orbit {
+            azimuth_deg: ref_orbit.azimuth_deg + d_az,
+            elevation_deg: el,
+            radius: cfg.radius,
+        },
+        size as u32,
+        size as u32,
+        cfg.fov_deg,
+    );
+    let relative = skelgs_prior::RelativeCamera {
+        d_polar_deg: -(el - ref_orbit.elevation_deg),
+        d_azimuth_deg: d_az,
+        d_radius: 0.0,
+    };
+    (camera, relative)
+}
+
+/// [`run`] with score distillation from `prior` (its SDS views per step as
+/// `config.prior` says).
+#[allow(clippy::too_many_arguments)]
+pub fn run_with_prior(
+    views: &[TrainView],
+    background: Vec3,
+    frame: usize,
+    config: &FitConfig,
+    asset_dir: &Path,
+    resume: bool,
+    mut prior: Option<&mut (dyn skelgs_prior::Guidance + '_)>,
+    progress: &mut dyn FnMut(&StepReport) -> ControlFlow<()>,
+) -> Result<StaticResult, FitError> {
     let cfg = &config.static_stage;
     let checkpoint_path = asset_dir.join(CHECKPOINT);
     let resumed = resume && checkpoint_path.exists();
@@ -306,6 +357,49 @@ pub fn run(
                 view.camera.width,
                 normalise,
             );
+        }
+        if let Some(guidance) = prior.as_deref_mut() {
+            let p = &config.prior;
+            let size = guidance.image_size();
+            let mut rng = stream(config.seed, PURPOSE_SDS, step);
+            for _ in 0..p.views_per_step {
+                let (camera, relative) = sds_view(&mut rng, &views[0].camera, p, size);
+                let out = raster.forward(&gaussians, &camera, background);
+                // Interleaved [H, W, 3] ↔ the prior's planar [3, H, W].
+                let n = size * size;
+                let mut planar = vec![0.0f32; 3 * n];
+                for (i, px) in out.image.chunks_exact(3).enumerate() {
+                    for c in 0..3 {
+                        planar[c * n + i] = px[c];
+                    }
+                }
+                let seed = rand::Rng::random::<u64>(&mut rng);
+                let progress = step as f32 / cfg.steps.max(1) as f32;
+                let g = guidance
+                    .sds(
+                        &skelgs_prior::Image {
+                            width: size,
+                            height: size,
+                            data: planar,
+                        },
+                        relative,
+                        progress,
+                        seed,
+                    )
+                    .map_err(|e| FitError::Prior(e.to_string()))?;
+                let scale = p.lambda_sds / p.views_per_step as f32;
+                buf.d_image.clear();
+                buf.d_image.resize(3 * n, 0.0);
+                for i in 0..n {
+                    for c in 0..3 {
+                        buf.d_image[3 * i + c] = scale * g.image[c * n + i];
+                    }
+                }
+                buf.d_alpha.clear();
+                buf.d_alpha.resize(n, 0.0);
+                raster.backward(&gaussians, &buf.d_image, &buf.d_alpha, &mut grads);
+                loss += (scale as f64) * g.loss;
+            }
         }
         state.model.accumulate(&grads);
         let bad = if !loss.is_finite() {

@@ -186,3 +186,100 @@ fn a_non_finite_loss_stops_the_run_and_keeps_the_checkpoint() {
     );
     assert!(out.join(stage_static::CHECKPOINT).exists());
 }
+
+/// A stand-in prior whose SDS gradient is the image itself (it pulls every SDS view
+/// towards black) and which records the views it was shown.
+struct Darken {
+    size: usize,
+    calls: Vec<skelgs_prior::RelativeCamera>,
+    fail_at: Option<usize>,
+}
+
+impl skelgs_prior::Guidance for Darken {
+    fn image_size(&self) -> usize {
+        self.size
+    }
+
+    fn sds(
+        &mut self,
+        rendered: &skelgs_prior::Image,
+        camera: skelgs_prior::RelativeCamera,
+        _progress: f32,
+        _seed: u64,
+    ) -> Result<skelgs_prior::SdsGradient, skelgs_prior::PriorError> {
+        assert_eq!((rendered.width, rendered.height), (self.size, self.size));
+        self.calls.push(camera);
+        if Some(self.calls.len()) == self.fail_at {
+            return Err(skelgs_prior::PriorError::Run("out of memory".into()));
+        }
+        Ok(skelgs_prior::SdsGradient {
+            image: rendered.data.iter().map(|v| 1e3 * v).collect(),
+            loss: 0.0,
+            timestep: 500,
+        })
+    }
+}
+
+#[test]
+fn the_prior_sees_its_views_and_moves_the_fit() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ds = dataset(&tmp.path().join("data"));
+    let mut config = Preset::Quick.config();
+    config.static_stage.steps = 30;
+    config.prior.views_per_step = 2;
+    let views = training_views(&ds, 2).unwrap();
+    let run = |dir: &str, prior: Option<&mut dyn skelgs_prior::Guidance>| {
+        let out = tmp.path().join(dir);
+        std::fs::create_dir_all(&out).unwrap();
+        stage_static::run_with_prior(
+            &views,
+            ds.info.background,
+            2,
+            &config,
+            &out,
+            false,
+            prior,
+            &mut |_| ControlFlow::Continue(()),
+        )
+    };
+    let plain = run("plain", None).unwrap();
+    let mut darken = Darken {
+        size: 32,
+        calls: Vec::new(),
+        fail_at: None,
+    };
+    let guided = run("guided", Some(&mut darken)).unwrap();
+    assert_eq!(darken.calls.len(), 60, "2 SDS views per step");
+    for c in &darken.calls {
+        assert!(
+            c.d_polar_deg.abs() <= 30.0 + 1e-4 && c.d_azimuth_deg.abs() <= 180.0,
+            "{c:?}"
+        );
+        assert_eq!(c.d_radius, 0.0);
+    }
+    // The pull towards black darkens the model.
+    let mean_dc = |r: &StaticResult| {
+        let v = &r.model.sh_dc.values;
+        v.iter().sum::<f32>() / v.len() as f32
+    };
+    assert!(
+        mean_dc(&guided) < mean_dc(&plain) - 0.01,
+        "{} vs {}",
+        mean_dc(&guided),
+        mean_dc(&plain)
+    );
+    // A failing prior stops the fit with its message.
+    let mut failing = Darken {
+        size: 32,
+        calls: Vec::new(),
+        fail_at: Some(5),
+    };
+    let e = run("failing", Some(&mut failing))
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(
+        e.contains("diffusion prior") && e.contains("out of memory"),
+        "{e}"
+    );
+}

@@ -57,6 +57,9 @@ pub struct SdsGradient {
 /// A source of score-distillation gradients for rendered views. The fit does not know
 /// which model is behind it.
 pub trait Guidance {
+    /// The side of the square images it judges.
+    fn image_size(&self) -> usize;
+
     /// The SDS gradient of `rendered` seen from `camera` (relative to the conditioning
     /// view). `progress` in [0, 1] anneals the timestep; `seed` makes the draw of the
     /// timestep and the noise reproducible.

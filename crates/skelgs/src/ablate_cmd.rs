@@ -93,6 +93,7 @@ pub fn run(args: &AblateArgs) -> Result<()> {
         out: dir(mode),
         config: &config,
         resume: args.resume,
+        prior: None,
     };
     let done = |mode: Mode, stage: &str| args.resume && has_stage(dir(mode), stage);
 

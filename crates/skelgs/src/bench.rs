@@ -17,6 +17,20 @@ pub enum BenchCommand {
     /// Latency of a motion edit: set a joint's rotation at a frame (with its falloff),
     /// pose the asset with the edited motion (LBS and the field) and render that frame.
     Edit(BenchEditArgs),
+    /// Time of one SDS step of Zero-1-to-3 (UNet with guidance, VAE encoder forward and
+    /// backward to the image): a model folder, or zero123-xl's full shapes with zero
+    /// weights (no download needed). Needs the `zero123` feature.
+    Sds(BenchSdsArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct BenchSdsArgs {
+    /// A zero123 folder; without it, zero123-xl's shapes with zero weights.
+    #[arg(long, value_name = "FOLDER")]
+    pub model: Option<std::path::PathBuf>,
+    /// Timed steps (after one warm-up).
+    #[arg(long, default_value_t = 3)]
+    pub iters: usize,
 }
 
 #[derive(Args, Debug)]
@@ -51,6 +65,7 @@ pub fn run(cmd: &BenchCommand) -> Result<()> {
     match cmd {
         BenchCommand::Render(args) => bench_render(args),
         BenchCommand::Edit(args) => bench_edit(args),
+        BenchCommand::Sds(args) => bench_sds(args),
     }
 }
 
@@ -211,4 +226,78 @@ fn bench_edit(args: &BenchEditArgs) -> Result<()> {
         e + p + rr
     );
     Ok(())
+}
+
+#[cfg(feature = "zero123")]
+fn bench_sds(args: &BenchSdsArgs) -> Result<()> {
+    use skelgs_prior::zero123::{seeded_normal, Device, Zero123};
+    use skelgs_prior::RelativeCamera;
+    let device = Device::Cpu;
+    let t0 = Instant::now();
+    let model = match &args.model {
+        Some(f) => Zero123::load(f, &device)?,
+        None => Zero123::full_size_zeros(&device)?,
+    };
+    let load_s = t0.elapsed().as_secs_f64();
+    let s = model.image_size;
+    let image = seeded_normal(1, &[1, 3, s, s], &device)?;
+    let image = skelgs_prior::zero123::clamp01(&image)?;
+    let pixels = model.clip_pixels(&vec![128u8; 3 * s * s], s, s)?;
+    let t1 = Instant::now();
+    let cond = model.condition(&pixels, &image)?;
+    let cond_s = t1.elapsed().as_secs_f64();
+    let camera = RelativeCamera {
+        d_polar_deg: 10.0,
+        d_azimuth_deg: 45.0,
+        d_radius: 0.0,
+    };
+    let noise = seeded_normal(2, &[1, 4, model.latent_size, model.latent_size], &device)?;
+    let mut times = Vec::new();
+    for i in 0..args.iters + 1 {
+        let t = Instant::now();
+        let parts = model.sds_parts(&image, &cond, camera, 500, &noise, 5.0)?;
+        let dt = t.elapsed().as_secs_f64();
+        anyhow::ensure!(parts.loss.is_finite(), "the SDS loss is not finite");
+        if i > 0 {
+            times.push(dt);
+        }
+    }
+    times.sort_by(f64::total_cmp);
+    // The parts of one step, timed apart.
+    let projected = model.project(&cond.image_embeds, &[camera])?;
+    let t = Instant::now();
+    model.eps(&noise, &cond, &projected, 500)?;
+    let unet_s = t.elapsed().as_secs_f64();
+    let t = Instant::now();
+    model.encode_mean(&image)?;
+    let encode_s = t.elapsed().as_secs_f64();
+    println!(
+        "{}: image {s}², latent {}², {} threads",
+        args.model
+            .as_ref()
+            .map_or("zero123-xl shapes, zero weights".to_string(), |m| m
+                .display()
+                .to_string()),
+        model.latent_size,
+        rayon::current_num_threads()
+    );
+    println!("load                          {load_s:8.2} s");
+    println!("conditioning (CLIP + VAE)     {cond_s:8.2} s");
+    println!(
+        "SDS step, median of {}        {:8.2} s",
+        times.len(),
+        times[times.len() / 2]
+    );
+    println!("  UNet, batch [cond, uncond]  {unet_s:8.2} s");
+    println!("  VAE encoder forward         {encode_s:8.2} s");
+    println!(
+        "  encoder backward (rest)     {:8.2} s",
+        times[times.len() / 2] - unet_s - encode_s
+    );
+    Ok(())
+}
+
+#[cfg(not(feature = "zero123"))]
+fn bench_sds(_: &BenchSdsArgs) -> Result<()> {
+    anyhow::bail!("this skelgs was built without the zero123 feature: cargo build --release --features zero123")
 }

@@ -82,6 +82,23 @@ pub struct FitArgs {
     /// Continue each stage from its checkpoint in the asset (same configuration required).
     #[arg(long)]
     pub resume: bool,
+    /// Guide the static stage with a diffusion prior's score distillation (for real
+    /// videos without true side views): `zero123`, with --zero123 naming the weights.
+    #[arg(long, value_parser = ["zero123"], requires = "zero123")]
+    pub prior: Option<String>,
+    /// A diffusers-layout zero123 folder (e.g. zero123-xl), for --prior zero123.
+    #[arg(long, value_name = "WEIGHTS")]
+    pub zero123: Option<PathBuf>,
+    /// Where the prior runs: cpu, or cuda (a build with the `cuda` feature).
+    #[arg(long, default_value = "cpu", value_parser = ["cpu", "cuda"])]
+    pub device: String,
+}
+
+/// The prior a fit is guided by.
+#[derive(Clone, Debug)]
+pub struct PriorChoice {
+    pub weights: PathBuf,
+    pub device: String,
 }
 
 /// A preset with an optional TOML file and seed laid over it.
@@ -151,6 +168,10 @@ pub fn run(args: &FitArgs) -> Result<()> {
         out: &args.out,
         config: &config,
         resume: args.resume,
+        prior: args.zero123.as_ref().map(|w| PriorChoice {
+            weights: w.clone(),
+            device: args.device.clone(),
+        }),
     };
     for &stage in mode_stages {
         if args.stages.is_empty() || args.stages.iter().any(|s| s == stage) {
@@ -205,6 +226,59 @@ pub struct Pipeline<'a> {
     pub out: &'a Path,
     pub config: &'a FitConfig,
     pub resume: bool,
+    pub prior: Option<PriorChoice>,
+}
+
+/// Zero-1-to-3 conditioned on the reference view of `frame`.
+#[cfg(feature = "zero123")]
+fn make_guidance(
+    choice: &PriorChoice,
+    ds: &Dataset,
+    frame: usize,
+) -> Result<Box<dyn skelgs_prior::Guidance>> {
+    use skelgs_core::image_io::to_u8;
+    use skelgs_prior::zero123::{device, Tensor, Zero123, Zero123Guidance};
+    let model = Zero123::load(&choice.weights, &device(&choice.device)?)?;
+    let reference = ds.info.reference();
+    let target = ds.load(reference, frame)?;
+    let (w, h) = (target.width as usize, target.height as usize);
+    let rgb: Vec<u8> = target.rgb.iter().map(|&v| to_u8(v)).collect();
+    let pixels = model.clip_pixels(&rgb, w, h)?;
+    let s = model.image_size;
+    let small = skelgs_prior::pil::resize_bicubic_u8(&rgb, w, h, 3, s, s);
+    let mut planar = vec![0f32; 3 * s * s];
+    for (i, px) in small.chunks_exact(3).enumerate() {
+        for c in 0..3 {
+            planar[c * s * s + i] = px[c] as f32 / 255.0;
+        }
+    }
+    let image = Tensor::from_vec(planar, (1, 3, s, s), &model.device)?;
+    let cond = model.condition(&pixels, &image)?;
+    tracing::info!(
+        "zero123 prior from {} ({:?} layout), conditioned on {} frame {frame}",
+        choice.weights.display(),
+        model.layout,
+        ds.info.views[reference].name
+    );
+    Ok(Box::new(Zero123Guidance {
+        model,
+        cond,
+        guidance_scale: 5.0,
+        t_range: (0.02, 0.98),
+    }))
+}
+
+#[cfg(not(feature = "zero123"))]
+fn make_guidance(
+    choice: &PriorChoice,
+    _: &Dataset,
+    _: usize,
+) -> Result<Box<dyn skelgs_prior::Guidance>> {
+    bail!(
+        "--prior zero123 --zero123 {} (on {}) needs a skelgs built with the zero123 feature: cargo build --release --features zero123",
+        choice.weights.display(),
+        choice.device
+    )
 }
 
 impl Pipeline<'_> {
@@ -373,13 +447,18 @@ impl Pipeline<'_> {
             views.len(),
             steps,
         );
-        let result = stage_static::run(
+        let mut guidance = match &self.prior {
+            Some(choice) => Some(make_guidance(choice, ds, frame)?),
+            None => None,
+        };
+        let result = stage_static::run_with_prior(
             &views,
             ds.info.background,
             frame,
             config,
             self.out,
             self.resume,
+            guidance.as_deref_mut(),
             &mut report_to(&bar),
         )?;
         bar.finish_and_clear();

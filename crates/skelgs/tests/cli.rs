@@ -1205,3 +1205,56 @@ fn prior_verify_checks_a_fixture_folder() {
         assert!(err.contains("without the zero123 feature"), "{err}");
     }
 }
+
+#[test]
+fn fit_with_the_zero123_prior() {
+    let Some(shared) = shared() else { return };
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("worm");
+    run_ok(
+        skelgs()
+            .args(["synth", "worm", "--frames", "2", "--size", "48", "--out"])
+            .arg(&data),
+    );
+    let config = tmp.path().join("short.toml");
+    std::fs::write(
+        &config,
+        "[static]\nsteps = 12\nnum_points = 400\n[prior]\nviews_per_step = 1\n",
+    )
+    .unwrap();
+    let asset = tmp.path().join("asset");
+    let mut cmd = skelgs();
+    cmd.arg("fit")
+        .arg(&data)
+        .args([
+            "--stages",
+            "static",
+            "--preset",
+            "quick",
+            "--prior",
+            "zero123",
+            "--zero123",
+        ])
+        .arg(shared.join("fixtures/zero123/tiny_ashawkey"))
+        .arg("--config")
+        .arg(&config)
+        .arg("--out")
+        .arg(&asset);
+    if cfg!(feature = "zero123") {
+        let out = run_ok(&mut cmd);
+        assert!(out.contains("12 steps"), "{out}");
+        run_ok(skelgs().args(["asset", "check"]).arg(&asset));
+    } else {
+        let err = run_err(&mut cmd);
+        assert!(err.contains("zero123 feature"), "{err}");
+    }
+    // --prior needs its weights.
+    let err = run_err(
+        skelgs()
+            .arg("fit")
+            .arg(&data)
+            .args(["--prior", "zero123", "--out"])
+            .arg(&asset),
+    );
+    assert!(err.contains("--zero123"), "{err}");
+}

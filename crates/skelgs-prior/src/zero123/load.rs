@@ -354,3 +354,68 @@ pub fn load(folder: &Path, device: &Device) -> Result<Zero123, PriorError> {
         vae,
     })
 }
+
+/// zero123-xl's shapes with every weight zero (for timing without a download): UNet
+/// [320, 640, 1280, 1280] with three cross-attention levels, 2 layers, 8 heads, cross
+/// dim 768, latent 32²; VAE [128, 256, 512, 512], 2 layers; CLIP ViT-L/14 with a 768
+/// projection; camera projection 772 → 768.
+pub fn zero123_xl_zeros(device: &Device) -> Result<Zero123, PriorError> {
+    let err = |e: candle_core::Error| PriorError::Run(e.to_string());
+    let vb = VarBuilder::zeros(DType::F32, device);
+    let clip = ClipVisionTransformer::new(
+        vb.pp("vision_model"),
+        &ClipVisionConfig {
+            embed_dim: 1024,
+            activation: Activation::QuickGelu,
+            intermediate_size: 4096,
+            num_hidden_layers: 24,
+            num_attention_heads: 16,
+            projection_dim: 768,
+            num_channels: 3,
+            image_size: 224,
+            patch_size: 14,
+        },
+    )
+    .map_err(err)?;
+    let visual_projection =
+        candle_nn::linear_no_bias(1024, 768, vb.pp("visual_projection")).map_err(err)?;
+    let projection = candle_nn::linear(772, 768, vb.pp("proj")).map_err(err)?;
+    let unet_cfg: UNetConfig = serde_json::from_value(serde_json::json!({
+        "block_out_channels": [320, 640, 1280, 1280],
+        "down_block_types": ["CrossAttnDownBlock2D", "CrossAttnDownBlock2D", "CrossAttnDownBlock2D", "DownBlock2D"],
+        "layers_per_block": 2, "attention_head_dim": 8, "cross_attention_dim": 768,
+        "in_channels": 8, "sample_size": 32
+    }))
+    .expect("a valid config");
+    let unet = UNet2DConditionModel::new(vb.pp("unet"), 8, 4, false, unet_config(&unet_cfg))
+        .map_err(err)?;
+    let vae = AutoEncoderKL::new(
+        vb.pp("vae"),
+        3,
+        3,
+        AutoEncoderKLConfig {
+            block_out_channels: vec![128, 256, 512, 512],
+            layers_per_block: 2,
+            latent_channels: 4,
+            norm_num_groups: 32,
+            use_quant_conv: true,
+            use_post_quant_conv: true,
+        },
+    )
+    .map_err(err)?;
+    let sched: SchedulerConfig = serde_json::from_value(serde_json::json!({})).expect("defaults");
+    Ok(Zero123 {
+        device: device.clone(),
+        layout: Layout::ClipCameraProjection,
+        image_size: 256,
+        latent_size: 32,
+        clip_size: 224,
+        alphas_cumprod: alphas_cumprod(&sched, Path::new("zero123-xl defaults"))?,
+        steps_offset: 1,
+        clip,
+        visual_projection,
+        projection,
+        unet,
+        vae,
+    })
+}

@@ -14,13 +14,13 @@ mod config;
 mod load;
 pub mod verify;
 
-use candle_core::{DType, Module, Tensor, Var, D};
+use candle_core::{DType, Module, Var, D};
 use candle_nn::Linear;
 use candle_transformers::models::clip::vision_model::ClipVisionTransformer;
 use candle_transformers::models::stable_diffusion::unet_2d::UNet2DConditionModel;
 use candle_transformers::models::stable_diffusion::vae::AutoEncoderKL;
 
-pub use candle_core::Device;
+pub use candle_core::{Device, Tensor};
 pub use config::Layout;
 
 use crate::{Image, PriorError, RelativeCamera, SdsGradient};
@@ -85,6 +85,11 @@ impl Zero123 {
     /// Loads the model in `folder` (f32, on `device`).
     pub fn load(folder: &std::path::Path, device: &Device) -> Result<Zero123, PriorError> {
         load::load(folder, device)
+    }
+
+    /// zero123-xl's full shapes with zero weights: for timing without the real weights.
+    pub fn full_size_zeros(device: &Device) -> Result<Zero123, PriorError> {
+        load::zero123_xl_zeros(device)
     }
 
     /// CLIP pixel values `[1, 3, S, S]` of an 8-bit HWC RGB image: Pillow's bicubic resize
@@ -325,6 +330,11 @@ impl Zero123 {
     }
 }
 
+/// `x` clamped to [0, 1].
+pub fn clamp01(x: &Tensor) -> Result<Tensor, PriorError> {
+    x.clamp(0f32, 1f32).map_err(run_err)
+}
+
 /// The device named `cpu` or `cuda` (the latter in a build with the `cuda` feature).
 pub fn device(name: &str) -> Result<Device, PriorError> {
     match name {
@@ -373,6 +383,10 @@ pub struct Zero123Guidance {
 }
 
 impl crate::Guidance for Zero123Guidance {
+    fn image_size(&self) -> usize {
+        self.model.image_size
+    }
+
     fn sds(
         &mut self,
         rendered: &Image,
