@@ -11,6 +11,7 @@ mod export_cmd;
 mod fit_cmd;
 mod overlay;
 mod plot;
+mod prepare_cmd;
 mod prior_cmd;
 mod render;
 mod rig_cmd;
@@ -51,6 +52,9 @@ enum Command {
     Export(export_cmd::ExportArgs),
     /// Put a motion from a GLB or BVH (e.g. edited in Blender) onto an asset's skeleton.
     ImportMotion(export_cmd::ImportMotionArgs),
+    /// Turn a monocular video (RGBA frames, alpha = mask) into a dataset, optionally with
+    /// six Zero-1-to-3 anchor views per frame.
+    Prepare(prepare_cmd::PrepareArgs),
     /// The diffusion prior (Zero-1-to-3): verify a model folder against reference outputs.
     #[command(subcommand)]
     Prior(prior_cmd::PriorCommand),
@@ -106,6 +110,7 @@ fn dispatch(command: Command) -> anyhow::Result<()> {
         Command::ImportMotion(args) => export_cmd::import_motion(&args),
         Command::Asset(cmd) => asset_cmd::run(&cmd),
         Command::Prior(cmd) => prior_cmd::run(&cmd),
+        Command::Prepare(args) => prepare_cmd::run(&args),
         Command::Eval(args) => eval_cmd::run(&args),
         Command::Rig(args) => rig_cmd::run(&args),
         Command::Render(args) => render::run(&args),

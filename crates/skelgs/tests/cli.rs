@@ -51,6 +51,7 @@ fn help_for_every_command() {
         vec!["import-motion", "--help"],
         vec!["asset", "check", "--help"],
         vec!["demo", "--help"],
+        vec!["prepare", "--help"],
         vec!["rig", "--help"],
         vec!["eval", "--help"],
         vec!["dataset", "--help"],
@@ -1257,4 +1258,86 @@ fn fit_with_the_zero123_prior() {
             .arg(&asset),
     );
     assert!(err.contains("--zero123"), "{err}");
+}
+
+#[test]
+fn prepare_a_video_into_a_dataset() {
+    let tmp = tempfile::tempdir().unwrap();
+    let video = tmp.path().join("video");
+    std::fs::create_dir_all(&video).unwrap();
+    // Three 40x30 RGBA frames of a square moving right, transparent around it.
+    for k in 0..3u32 {
+        let img = image::RgbaImage::from_fn(40, 30, |x, y| {
+            if (8 + 4 * k..18 + 4 * k).contains(&x) && (10..20).contains(&y) {
+                image::Rgba([200, 40, 40, 255])
+            } else {
+                image::Rgba([0, 0, 0, 0])
+            }
+        });
+        img.save(video.join(format!("{k}.png"))).unwrap();
+    }
+    let data = tmp.path().join("data");
+    run_ok(
+        skelgs()
+            .arg("prepare")
+            .arg(&video)
+            .args(["--size", "32", "--out"])
+            .arg(&data),
+    );
+    let out = run_ok(skelgs().args(["dataset", "check"]).arg(&data));
+    assert!(out.contains("valid"), "{out}");
+    let manifest: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(data.join("dataset.json")).unwrap()).unwrap();
+    assert_eq!(manifest["frames"], 3);
+    // One crop for the whole clip: the square still moves across the frames.
+    let centre_x = |k: usize| {
+        let img = image::open(data.join(format!("ref/{k:04}.png")))
+            .unwrap()
+            .to_rgba8();
+        let xs: Vec<u32> = img
+            .enumerate_pixels()
+            .filter(|p| p.2[3] > 127)
+            .map(|p| p.0)
+            .collect();
+        xs.iter().sum::<u32>() as f32 / xs.len() as f32
+    };
+    assert!(
+        centre_x(2) > centre_x(0) + 3.0,
+        "{} vs {}",
+        centre_x(2),
+        centre_x(0)
+    );
+    // A gap in the numbering is named.
+    std::fs::rename(video.join("1.png"), video.join("7.png")).unwrap();
+    let err = run_err(
+        skelgs()
+            .arg("prepare")
+            .arg(&video)
+            .arg("--out")
+            .arg(tmp.path().join("gap")),
+    );
+    assert!(err.contains("frame 1 is missing"), "{err}");
+    std::fs::rename(video.join("7.png"), video.join("1.png")).unwrap();
+
+    // Six Zero-1-to-3 anchors per frame (the tiny model: the plumbing, not the pictures).
+    let Some(shared) = shared() else { return };
+    let mut cmd = skelgs();
+    cmd.arg("prepare")
+        .arg(&video)
+        .args(["--size", "32", "--steps", "3", "--anchors-zero123"])
+        .arg(shared.join("fixtures/zero123/tiny_ashawkey"))
+        .arg("--out")
+        .arg(tmp.path().join("anchored"));
+    if cfg!(feature = "zero123") {
+        run_ok(&mut cmd);
+        let m: serde_json::Value = serde_json::from_slice(
+            &std::fs::read(tmp.path().join("anchored/dataset.json")).unwrap(),
+        )
+        .unwrap();
+        assert_eq!(m["views"].as_array().unwrap().len(), 7);
+        assert!(tmp.path().join("anchored/anchor_5/0002.png").is_file());
+    } else {
+        let err = run_err(&mut cmd);
+        assert!(err.contains("zero123 feature"), "{err}");
+    }
 }
