@@ -210,14 +210,13 @@ pub fn run(
 }
 
 /// An SDS view of one step: a random azimuth and an elevation within the configured
-/// range of the reference view's, at the prior's image size, and its camera relative to
-/// the reference (Zero-1-to-3's polar angle grows downwards: Δpolar = −Δelevation).
+/// range of the reference view's, at the prior's image size, and where it looks from.
 fn sds_view(
     rng: &mut impl rand::Rng,
     reference: &Camera,
     cfg: &crate::config::PriorConfig,
     size: usize,
-) -> (Camera, skelgs_prior::RelativeCamera) {
+) -> (Camera, skelgs_prior::ViewAngles) {
     let r = cfg.elevation_range_deg;
     let ref_orbit = reference.orbit_of_centre();
     let d_az: f32 = rng.random_range(-180.0..180.0);
@@ -233,12 +232,12 @@ fn sds_view(
         size as u32,
         cfg.fov_deg,
     );
-    let relative = skelgs_prior::RelativeCamera {
-        d_polar_deg: -(el - ref_orbit.elevation_deg),
-        d_azimuth_deg: d_az,
-        d_radius: 0.0,
+    let angles = skelgs_prior::ViewAngles {
+        azimuth_deg: ref_orbit.azimuth_deg + d_az,
+        elevation_deg: el,
+        radius: cfg.radius,
     };
-    (camera, relative)
+    (camera, angles)
 }
 
 /// [`run`] with score distillation from `prior` (its SDS views per step as
@@ -363,7 +362,7 @@ pub fn run_with_prior(
             let size = guidance.image_size();
             let mut rng = stream(config.seed, PURPOSE_SDS, step);
             for _ in 0..p.views_per_step {
-                let (camera, relative) = sds_view(&mut rng, &views[0].camera, p, size);
+                let (camera, angles) = sds_view(&mut rng, &views[0].camera, p, size);
                 let out = raster.forward(&gaussians, &camera, background);
                 // Interleaved [H, W, 3] ↔ the prior's planar [3, H, W].
                 let n = size * size;
@@ -382,7 +381,7 @@ pub fn run_with_prior(
                             height: size,
                             data: planar,
                         },
-                        relative,
+                        angles,
                         progress,
                         seed,
                     )

@@ -191,7 +191,7 @@ fn a_non_finite_loss_stops_the_run_and_keeps_the_checkpoint() {
 /// towards black) and which records the views it was shown.
 struct Darken {
     size: usize,
-    calls: Vec<skelgs_prior::RelativeCamera>,
+    calls: Vec<skelgs_prior::ViewAngles>,
     fail_at: Option<usize>,
 }
 
@@ -203,7 +203,7 @@ impl skelgs_prior::Guidance for Darken {
     fn sds(
         &mut self,
         rendered: &skelgs_prior::Image,
-        camera: skelgs_prior::RelativeCamera,
+        camera: skelgs_prior::ViewAngles,
         _progress: f32,
         _seed: u64,
     ) -> Result<skelgs_prior::SdsGradient, skelgs_prior::PriorError> {
@@ -250,12 +250,11 @@ fn the_prior_sees_its_views_and_moves_the_fit() {
     };
     let guided = run("guided", Some(&mut darken)).unwrap();
     assert_eq!(darken.calls.len(), 60, "2 SDS views per step");
+    // The reference camera of the synthetic data is at elevation 0, azimuth 0.
     for c in &darken.calls {
-        assert!(
-            c.d_polar_deg.abs() <= 30.0 + 1e-4 && c.d_azimuth_deg.abs() <= 180.0,
-            "{c:?}"
-        );
-        assert_eq!(c.d_radius, 0.0);
+        assert!(c.elevation_deg.abs() <= 30.0 + 1e-3, "{c:?}");
+        assert!(c.azimuth_deg.abs() <= 180.0 + 1e-3, "{c:?}");
+        assert_eq!(c.radius, 2.0);
     }
     // The pull towards black darkens the model.
     let mean_dc = |r: &StaticResult| {

@@ -22,6 +22,47 @@ pub struct RelativeCamera {
     pub d_radius: f32,
 }
 
+/// Where a camera looks from, about the object at the origin (SPEC.md's orbit).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ViewAngles {
+    pub azimuth_deg: f32,
+    pub elevation_deg: f32,
+    pub radius: f32,
+}
+
+impl ViewAngles {
+    /// The camera of `self` relative to `from` (Zero-1-to-3's polar angle is measured
+    /// from the up axis, so Δpolar = −Δelevation).
+    pub fn relative_to(&self, from: &ViewAngles) -> RelativeCamera {
+        RelativeCamera {
+            d_polar_deg: -(self.elevation_deg - from.elevation_deg),
+            d_azimuth_deg: wrap_degrees(self.azimuth_deg - from.azimuth_deg),
+            d_radius: self.radius - from.radius,
+        }
+    }
+
+    /// Angle between the two viewing directions (degrees).
+    pub fn angle_to(&self, other: &ViewAngles) -> f32 {
+        let dir = |v: &ViewAngles| {
+            let (az, el) = (v.azimuth_deg.to_radians(), v.elevation_deg.to_radians());
+            [el.cos() * az.sin(), el.sin(), el.cos() * az.cos()]
+        };
+        let (a, b) = (dir(self), dir(other));
+        let dot: f32 = (0..3).map(|i| a[i] * b[i]).sum();
+        dot.clamp(-1.0, 1.0).acos().to_degrees()
+    }
+}
+
+/// An angle in (−180, 180].
+pub fn wrap_degrees(a: f32) -> f32 {
+    let r = a.rem_euclid(360.0);
+    if r > 180.0 {
+        r - 360.0
+    } else {
+        r
+    }
+}
+
 impl RelativeCamera {
     /// Zero-1-to-3's camera embedding `[Δpolar (rad), sin Δaz, cos Δaz, Δradius]`.
     pub fn embedding(&self) -> [f32; 4] {
@@ -60,13 +101,14 @@ pub trait Guidance {
     /// The side of the square images it judges.
     fn image_size(&self) -> usize;
 
-    /// The SDS gradient of `rendered` seen from `camera` (relative to the conditioning
-    /// view). `progress` in [0, 1] anneals the timestep; `seed` makes the draw of the
-    /// timestep and the noise reproducible.
+    /// The SDS gradient of `rendered`, seen from `view`. The prior picks its
+    /// conditioning view (the reference, or the nearest anchor). `progress` in [0, 1]
+    /// anneals the timestep; `seed` makes the draw of the timestep and the noise
+    /// reproducible.
     fn sds(
         &mut self,
         rendered: &Image,
-        camera: RelativeCamera,
+        view: ViewAngles,
         progress: f32,
         seed: u64,
     ) -> Result<SdsGradient, PriorError>;
@@ -84,6 +126,37 @@ pub enum PriorError {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn relative_cameras_and_the_nearest_view() {
+        let reference = ViewAngles {
+            azimuth_deg: 0.0,
+            elevation_deg: 0.0,
+            radius: 2.0,
+        };
+        let view = ViewAngles {
+            azimuth_deg: -170.0,
+            elevation_deg: 20.0,
+            radius: 2.0,
+        };
+        let anchor = ViewAngles {
+            azimuth_deg: 210.0,
+            elevation_deg: -10.0,
+            radius: 2.0,
+        };
+        let r = view.relative_to(&reference);
+        assert_eq!(
+            (r.d_polar_deg, r.d_azimuth_deg, r.d_radius),
+            (-20.0, -170.0, 0.0)
+        );
+        // Across the ±180° seam: 210° is −150°, 20° away in azimuth.
+        let a = view.relative_to(&anchor);
+        assert!((a.d_azimuth_deg - -20.0).abs() < 1e-4 && (a.d_polar_deg - -30.0).abs() < 1e-4);
+        assert!(view.angle_to(&anchor) < view.angle_to(&reference));
+        assert!((reference.angle_to(&reference)).abs() < 1e-3);
+        assert_eq!(wrap_degrees(540.0), 180.0);
+        assert_eq!(wrap_degrees(-190.0), 170.0);
+    }
 
     #[test]
     fn camera_embedding_is_radians_then_sin_cos() {

@@ -239,30 +239,41 @@ fn make_guidance(
     use skelgs_core::image_io::to_u8;
     use skelgs_prior::zero123::{device, Tensor, Zero123, Zero123Guidance};
     let model = Zero123::load(&choice.weights, &device(&choice.device)?)?;
-    let reference = ds.info.reference();
-    let target = ds.load(reference, frame)?;
-    let (w, h) = (target.width as usize, target.height as usize);
-    let rgb: Vec<u8> = target.rgb.iter().map(|&v| to_u8(v)).collect();
-    let pixels = model.clip_pixels(&rgb, w, h)?;
     let s = model.image_size;
-    let small = skelgs_prior::pil::resize_bicubic_u8(&rgb, w, h, 3, s, s);
-    let mut planar = vec![0f32; 3 * s * s];
-    for (i, px) in small.chunks_exact(3).enumerate() {
-        for c in 0..3 {
-            planar[c * s * s + i] = px[c] as f32 / 255.0;
+    // The reference view and every anchor of the canonical frame condition the prior.
+    let mut order = vec![ds.info.reference()];
+    order.extend(ds.info.views_with_role(skelgs_core::Role::Anchor));
+    let mut views = Vec::new();
+    for v in order {
+        let target = ds.load(v, frame)?;
+        let (w, h) = (target.width as usize, target.height as usize);
+        let rgb: Vec<u8> = target.rgb.iter().map(|&x| to_u8(x)).collect();
+        let pixels = model.clip_pixels(&rgb, w, h)?;
+        let small = skelgs_prior::pil::resize_bicubic_u8(&rgb, w, h, 3, s, s);
+        let mut planar = vec![0f32; 3 * s * s];
+        for (i, px) in small.chunks_exact(3).enumerate() {
+            for c in 0..3 {
+                planar[c * s * s + i] = px[c] as f32 / 255.0;
+            }
         }
+        let image = Tensor::from_vec(planar, (1, 3, s, s), &model.device)?;
+        let o = ds.info.views[v].camera.orbit_of_centre();
+        let angles = skelgs_prior::ViewAngles {
+            azimuth_deg: o.azimuth_deg,
+            elevation_deg: o.elevation_deg,
+            radius: o.radius,
+        };
+        views.push((angles, model.condition(&pixels, &image)?));
     }
-    let image = Tensor::from_vec(planar, (1, 3, s, s), &model.device)?;
-    let cond = model.condition(&pixels, &image)?;
     tracing::info!(
-        "zero123 prior from {} ({:?} layout), conditioned on {} frame {frame}",
+        "zero123 prior from {} ({:?} layout), conditioned on {} view(s) of frame {frame}",
         choice.weights.display(),
         model.layout,
-        ds.info.views[reference].name
+        views.len()
     );
     Ok(Box::new(Zero123Guidance {
         model,
-        cond,
+        views,
         guidance_scale: 5.0,
         t_range: (0.02, 0.98),
     }))

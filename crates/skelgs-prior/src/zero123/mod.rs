@@ -373,11 +373,14 @@ pub fn seeded_normal(seed: u64, shape: &[usize], device: &Device) -> Result<Tens
     Tensor::from_vec(v, shape, device).map_err(run_err)
 }
 
-/// The model as a [`crate::Guidance`]: conditioned on one input view, timestep annealed
-/// from 0.98 to 0.02 of the schedule with progress (DreamGaussian), guidance scale 5.
+/// The model as a [`crate::Guidance`]: conditioned on the reference view and, when a
+/// dataset has them, its anchors: an SDS view is judged relative to the nearest of them
+/// (STAG4D); timestep annealed from 0.98 to 0.02 of the schedule with progress
+/// (DreamGaussian), guidance scale 5.
 pub struct Zero123Guidance {
     pub model: Zero123,
-    pub cond: Conditioning,
+    /// Conditioning views and where they look from; the first is the reference.
+    pub views: Vec<(crate::ViewAngles, Conditioning)>,
     pub guidance_scale: f64,
     pub t_range: (f32, f32),
 }
@@ -390,11 +393,17 @@ impl crate::Guidance for Zero123Guidance {
     fn sds(
         &mut self,
         rendered: &Image,
-        camera: RelativeCamera,
+        view: crate::ViewAngles,
         progress: f32,
         seed: u64,
     ) -> Result<SdsGradient, PriorError> {
         let m = &self.model;
+        let (from, cond) = self
+            .views
+            .iter()
+            .min_by(|a, b| view.angle_to(&a.0).total_cmp(&view.angle_to(&b.0)))
+            .ok_or_else(|| PriorError::Run("no conditioning view".into()))?;
+        let camera = view.relative_to(from);
         if (rendered.width, rendered.height) != (m.image_size, m.image_size) {
             return Err(PriorError::Run(format!(
                 "the rendered view is {}x{}, the model takes {}x{}",
@@ -411,7 +420,7 @@ impl crate::Guidance for Zero123Guidance {
         )
         .map_err(run_err)?;
         let noise = seeded_normal(seed, &[1, 4, m.latent_size, m.latent_size], &m.device)?;
-        let parts = m.sds_parts(&image, &self.cond, camera, t, &noise, self.guidance_scale)?;
+        let parts = m.sds_parts(&image, cond, camera, t, &noise, self.guidance_scale)?;
         Ok(SdsGradient {
             image: parts
                 .grad_image
