@@ -95,3 +95,25 @@ fn copy_dir(from: &std::path::Path, to: &std::path::Path) {
         }
     }
 }
+
+/// The half-precision path (what CUDA runs) on the CPU: every output stays within a few
+/// f16 rounding steps of the f32 reference.
+#[test]
+fn half_precision_runs_the_same_cases() {
+    let Some(dir) = fixture("tiny_ashawkey") else {
+        return;
+    };
+    let model =
+        Zero123::load_with_dtype(&dir, &Device::Cpu, skelgs_prior::zero123::DType::F16).unwrap();
+    let checks = skelgs_prior::zero123::verify::verify_model(&model, &dir, &Device::Cpu).unwrap();
+    let worst = checks
+        .iter()
+        .filter(|c| !c.name.contains("Pillow") && !c.name.contains("alphas"))
+        .map(|c| (c.rel, c.name.clone()))
+        .fold(
+            (0.0f64, String::new()),
+            |a, b| if b.0 > a.0 { b } else { a },
+        );
+    eprintln!("f16 on the CPU: worst rel {:.2e} ({})", worst.0, worst.1);
+    assert!(worst.0 < 2e-2, "{worst:?}");
+}

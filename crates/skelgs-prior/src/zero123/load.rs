@@ -53,7 +53,11 @@ fn weights_file(dir: &Path, stem: &str, pickle: &str) -> Result<PathBuf, PriorEr
 }
 
 /// All tensors of a weights file, as f32 on `device`.
-fn read_tensors(path: &Path, device: &Device) -> Result<HashMap<String, Tensor>, PriorError> {
+fn read_tensors(
+    path: &Path,
+    device: &Device,
+    dtype: DType,
+) -> Result<HashMap<String, Tensor>, PriorError> {
     let is_pickle = path.extension().is_some_and(|e| e == "bin");
     let raw: HashMap<String, Tensor> = if is_pickle {
         candle_core::pickle::read_all(path)
@@ -67,7 +71,7 @@ fn read_tensors(path: &Path, device: &Device) -> Result<HashMap<String, Tensor>,
     raw.into_iter()
         .map(|(k, t)| {
             let t = t
-                .to_dtype(DType::F32)
+                .to_dtype(dtype)
                 .and_then(|t| t.to_device(device))
                 .map_err(|e| load_err(path, format!("tensor {k}: {e}")))?;
             Ok((k, t))
@@ -84,6 +88,7 @@ fn vae_with_mean_sampling(
     cfg: &VaeConfig,
     path: &Path,
     device: &Device,
+    dtype: DType,
 ) -> Result<AutoEncoderKL, PriorError> {
     let l = cfg.latent_channels;
     let err = |e: candle_core::Error| load_err(path, e);
@@ -97,7 +102,7 @@ fn vae_with_mean_sampling(
         let joined = Tensor::cat(&[&mean, &logvar], 0).map_err(err)?;
         tensors.insert(name.to_string(), joined);
     }
-    let vb = VarBuilder::from_tensors(tensors, DType::F32, device);
+    let vb = VarBuilder::from_tensors(tensors, dtype, device);
     AutoEncoderKL::new(
         vb,
         cfg.in_channels,
@@ -195,7 +200,7 @@ fn alphas_cumprod(cfg: &SchedulerConfig, path: &Path) -> Result<Vec<f64>, PriorE
         .collect())
 }
 
-pub fn load(folder: &Path, device: &Device) -> Result<Zero123, PriorError> {
+pub fn load(folder: &Path, device: &Device, dtype: DType) -> Result<Zero123, PriorError> {
     if !folder.is_dir() {
         return Err(load_err(folder, "is not a folder"));
     }
@@ -228,7 +233,7 @@ pub fn load(folder: &Path, device: &Device) -> Result<Zero123, PriorError> {
         ));
     }
     let path = weights_file(&dir, "model", "pytorch_model.bin")?;
-    let vb = VarBuilder::from_tensors(read_tensors(&path, device)?, DType::F32, device);
+    let vb = VarBuilder::from_tensors(read_tensors(&path, device, dtype)?, dtype, device);
     let clip = ClipVisionTransformer::new(
         vb.pp("vision_model"),
         &ClipVisionConfig {
@@ -258,7 +263,7 @@ pub fn load(folder: &Path, device: &Device) -> Result<Zero123, PriorError> {
         "diffusion_pytorch_model",
         "diffusion_pytorch_model.bin",
     )?;
-    let tensors = read_tensors(&path, device)?;
+    let tensors = read_tensors(&path, device, dtype)?;
     let key = format!("{}.weight", layout.prefix());
     let shape = tensors
         .get(&key)
@@ -280,7 +285,7 @@ pub fn load(folder: &Path, device: &Device) -> Result<Zero123, PriorError> {
             ),
         ));
     }
-    let vb = VarBuilder::from_tensors(tensors, DType::F32, device);
+    let vb = VarBuilder::from_tensors(tensors, dtype, device);
     let projection = candle_nn::linear(shape[1], shape[0], vb.pp(layout.prefix()))
         .map_err(|e| load_err(&path, e))?;
 
@@ -310,7 +315,7 @@ pub fn load(folder: &Path, device: &Device) -> Result<Zero123, PriorError> {
         "diffusion_pytorch_model",
         "diffusion_pytorch_model.bin",
     )?;
-    let vb = VarBuilder::from_tensors(read_tensors(&path, device)?, DType::F32, device);
+    let vb = VarBuilder::from_tensors(read_tensors(&path, device, dtype)?, dtype, device);
     let unet = UNet2DConditionModel::new(
         vb,
         unet_cfg.in_channels,
@@ -328,7 +333,13 @@ pub fn load(folder: &Path, device: &Device) -> Result<Zero123, PriorError> {
         "diffusion_pytorch_model",
         "diffusion_pytorch_model.bin",
     )?;
-    let vae = vae_with_mean_sampling(read_tensors(&path, device)?, &vae_cfg, &path, device)?;
+    let vae = vae_with_mean_sampling(
+        read_tensors(&path, device, dtype)?,
+        &vae_cfg,
+        &path,
+        device,
+        dtype,
+    )?;
 
     let sched_path = folder.join("scheduler").join("scheduler_config.json");
     let sched: SchedulerConfig = read_config(&sched_path)?;
@@ -341,6 +352,7 @@ pub fn load(folder: &Path, device: &Device) -> Result<Zero123, PriorError> {
     let factor = 1usize << (vae_cfg.block_out_channels.len().saturating_sub(1));
     Ok(Zero123 {
         device: device.clone(),
+        dtype,
         layout,
         image_size: unet_cfg.sample_size * factor,
         latent_size: unet_cfg.sample_size,
@@ -406,6 +418,7 @@ pub fn zero123_xl_zeros(device: &Device) -> Result<Zero123, PriorError> {
     let sched: SchedulerConfig = serde_json::from_value(serde_json::json!({})).expect("defaults");
     Ok(Zero123 {
         device: device.clone(),
+        dtype: DType::F32,
         layout: Layout::ClipCameraProjection,
         image_size: 256,
         latent_size: 32,

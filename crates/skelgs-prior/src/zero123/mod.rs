@@ -14,13 +14,13 @@ mod config;
 mod load;
 pub mod verify;
 
-use candle_core::{DType, Module, Var, D};
+use candle_core::{Module, Var, D};
 use candle_nn::Linear;
 use candle_transformers::models::clip::vision_model::ClipVisionTransformer;
 use candle_transformers::models::stable_diffusion::unet_2d::UNet2DConditionModel;
 use candle_transformers::models::stable_diffusion::vae::AutoEncoderKL;
 
-pub use candle_core::{Device, Tensor};
+pub use candle_core::{DType, Device, Tensor};
 pub use config::Layout;
 
 use crate::{Image, PriorError, RelativeCamera, SdsGradient};
@@ -40,6 +40,8 @@ fn run_err(e: candle_core::Error) -> PriorError {
 /// A loaded zero123 model.
 pub struct Zero123 {
     pub device: Device,
+    /// The weights' and activations' precision: f32 on the CPU, f16 on CUDA by default.
+    pub dtype: DType,
     pub layout: Layout,
     /// Side of the VAE's input image and of the latent.
     pub image_size: usize,
@@ -82,9 +84,30 @@ pub struct SdsParts {
 }
 
 impl Zero123 {
-    /// Loads the model in `folder` (f32, on `device`).
+    /// Loads the model in `folder` on `device`, in f32 on the CPU and f16 on CUDA.
     pub fn load(folder: &std::path::Path, device: &Device) -> Result<Zero123, PriorError> {
-        load::load(folder, device)
+        let dtype = if device.is_cuda() {
+            DType::F16
+        } else {
+            DType::F32
+        };
+        load::load(folder, device, dtype)
+    }
+
+    /// Loads the model in `folder` on `device` in `dtype` (F32, F16 or BF16).
+    pub fn load_with_dtype(
+        folder: &std::path::Path,
+        device: &Device,
+        dtype: DType,
+    ) -> Result<Zero123, PriorError> {
+        load::load(folder, device, dtype)
+    }
+
+    /// `x` on the model's device in its precision (inputs arrive as f32).
+    fn input(&self, x: &Tensor) -> Result<Tensor, PriorError> {
+        x.to_device(&self.device)
+            .and_then(|x| x.to_dtype(self.dtype))
+            .map_err(run_err)
     }
 
     /// zero123-xl's full shapes with zero weights: for timing without the real weights.
@@ -113,7 +136,8 @@ impl Zero123 {
                 planar[c * s * s + i] = (px[c] as f32 / 255.0 - CLIP_MEAN[c]) / CLIP_STD[c];
             }
         }
-        Tensor::from_vec(planar, (1, 3, s, s), &self.device).map_err(run_err)
+        let t = Tensor::from_vec(planar, (1, 3, s, s), &self.device).map_err(run_err)?;
+        self.input(&t)
     }
 
     /// CLIP's pooled output (post-layernorm CLS) and the image embedding (its projection,
@@ -127,7 +151,8 @@ impl Zero123 {
     /// The camera embeddings `[B, 1, 4]`.
     pub fn camera_tensor(&self, cameras: &[RelativeCamera]) -> Result<Tensor, PriorError> {
         let v: Vec<f32> = cameras.iter().flat_map(|c| c.embedding()).collect();
-        Tensor::from_vec(v, (cameras.len(), 1, 4), &self.device).map_err(run_err)
+        let t = Tensor::from_vec(v, (cameras.len(), 1, 4), &self.device).map_err(run_err)?;
+        self.input(&t)
     }
 
     /// The projected conditioning `[B, 1, P]`: `proj(concat(embeds, camera))`, embedding
@@ -139,6 +164,7 @@ impl Zero123 {
     ) -> Result<Tensor, PriorError> {
         let b = cameras.len();
         let t = self.camera_tensor(cameras)?;
+        let image_embeds = &self.input(image_embeds)?;
         let f = || -> candle_core::Result<Tensor> {
             let e = image_embeds.unsqueeze(1)?.repeat((b, 1, 1))?;
             let input = Tensor::cat(&[&e, &t], D::Minus1)?;
@@ -149,6 +175,12 @@ impl Zero123 {
 
     /// The VAE encoder's mean of images `[B, 3, H, W]` in [0, 1] (unscaled).
     pub fn encode_mean(&self, image: &Tensor) -> Result<Tensor, PriorError> {
+        // A tracked input (the SDS path) already has the model's precision.
+        let image = &if image.dtype() == self.dtype {
+            image.clone()
+        } else {
+            self.input(image)?
+        };
         let f = || -> candle_core::Result<Tensor> {
             let x = ((image * 2.0)? - 1.0)?;
             self.vae.encode(&x)?.sample()
@@ -158,7 +190,7 @@ impl Zero123 {
 
     /// The raw decoder output (≈ [−1, 1]) of scaled latents.
     pub fn decode_raw(&self, latent_scaled: &Tensor) -> Result<Tensor, PriorError> {
-        let z = (latent_scaled / LATENT_SCALE).map_err(run_err)?;
+        let z = (self.input(latent_scaled)? / LATENT_SCALE).map_err(run_err)?;
         self.vae.decode(&z).map_err(run_err)
     }
 
@@ -171,11 +203,13 @@ impl Zero123 {
         projected: &Tensor,
         t: usize,
     ) -> Result<(Tensor, Tensor), PriorError> {
+        let (latent_noisy, projected) = (&self.input(latent_noisy)?, &self.input(projected)?);
+        let cond_latent = self.input(&cond.latent)?;
         let f = || -> candle_core::Result<(Tensor, Tensor)> {
-            let zeros = cond.latent.zeros_like()?;
+            let zeros = cond_latent.zeros_like()?;
             let sample = Tensor::cat(
                 &[
-                    &Tensor::cat(&[latent_noisy, &cond.latent], 1)?,
+                    &Tensor::cat(&[latent_noisy, &cond_latent], 1)?,
                     &Tensor::cat(&[latent_noisy, &zeros], 1)?,
                 ],
                 0,
@@ -214,7 +248,8 @@ impl Zero123 {
         guidance: f64,
     ) -> Result<SdsParts, PriorError> {
         let projected = self.project(&cond.image_embeds, &[camera])?;
-        let image = Var::from_tensor(rendered).map_err(run_err)?;
+        let image = Var::from_tensor(&self.input(rendered)?).map_err(run_err)?;
+        let noise = &self.input(noise)?;
         let latent = (self.encode_mean(image.as_tensor())? * LATENT_SCALE).map_err(run_err)?;
         let a = self.alphas_cumprod[t] as f32 as f64;
         let f = || -> candle_core::Result<Tensor> {
@@ -226,7 +261,12 @@ impl Zero123 {
         let g = || -> candle_core::Result<(Tensor, Tensor, Tensor, f64)> {
             let eps_cfg = (&eps_uncond + ((&eps_cond - &eps_uncond)? * guidance)?)?;
             let grad_latent = ((&eps_cfg - noise)? * w)?;
-            let loss = (grad_latent.sqr()?.sum_all()?.to_scalar::<f32>()? as f64) * 0.5;
+            let loss = grad_latent
+                .to_dtype(DType::F64)?
+                .sqr()?
+                .sum_all()?
+                .to_scalar::<f64>()?
+                * 0.5;
             // d loss / d latent is grad_latent: back-propagate it through the encoder.
             let surrogate = (&latent * &grad_latent)?.sum_all()?;
             let grads = surrogate.backward()?;
@@ -281,7 +321,7 @@ impl Zero123 {
         guidance: f64,
     ) -> Result<(Vec<Tensor>, Vec<Tensor>), PriorError> {
         let projected = self.project(&cond.image_embeds, &[camera])?;
-        let mut x = noise.clone();
+        let mut x = self.input(noise)?;
         let (mut trajectory, mut eps_rows) = (vec![x.clone()], Vec::new());
         for (t, a, a_prev) in self.ddim_schedule(steps) {
             let (a, a_prev) = (a as f32 as f64, a_prev as f32 as f64);
@@ -317,7 +357,7 @@ impl Zero123 {
         let (trajectory, _) = self.ddim(cond, camera, &noise, steps, guidance)?;
         let raw = self.decode_raw(trajectory.last().expect("steps + 1 rows"))?;
         let f = || -> candle_core::Result<Vec<f32>> {
-            ((raw / 2.0)? + 0.5)?
+            ((raw.to_dtype(DType::F32)? / 2.0)? + 0.5)?
                 .clamp(0f32, 1f32)?
                 .flatten_all()?
                 .to_vec1::<f32>()

@@ -79,7 +79,15 @@ impl Cases {
 
 /// Runs every case in `folder`; returns the checks (pass or not).
 pub fn verify(folder: &Path, device: &Device) -> Result<Vec<Check>, PriorError> {
-    let model = Zero123::load(folder, device)?;
+    verify_model(&Zero123::load(folder, device)?, folder, device)
+}
+
+/// [`verify`] with the model already loaded (in any precision).
+pub fn verify_model(
+    model: &Zero123,
+    folder: &Path,
+    device: &Device,
+) -> Result<Vec<Check>, PriorError> {
     let expected_path = folder.join("expected.safetensors");
     let cases_path = folder.join("cases.json");
     let load_err = |p: &Path, m: String| PriorError::Load {
