@@ -117,3 +117,39 @@ fn half_precision_runs_the_same_cases() {
     eprintln!("f16 on the CPU: worst rel {:.2e} ({})", worst.0, worst.1);
     assert!(worst.0 < 2e-2, "{worst:?}");
 }
+
+#[test]
+fn a_projection_of_the_wrong_shape_names_the_expected_one() {
+    let Some(src) = fixture("tiny_ashawkey") else {
+        return;
+    };
+    let tmp = tempfile::tempdir().unwrap();
+    let copy = tmp.path().join("m");
+    copy_dir(&src, &copy);
+    let bytes: Vec<u8> = vec![0u8; 48 * 51 * 4];
+    let bias: Vec<u8> = vec![0u8; 48 * 4];
+    let views = vec![
+        (
+            "proj.weight".to_string(),
+            safetensors::tensor::TensorView::new(safetensors::Dtype::F32, vec![48, 51], &bytes)
+                .unwrap(),
+        ),
+        (
+            "proj.bias".to_string(),
+            safetensors::tensor::TensorView::new(safetensors::Dtype::F32, vec![48], &bias).unwrap(),
+        ),
+    ];
+    std::fs::write(
+        copy.join("clip_camera_projection/diffusion_pytorch_model.safetensors"),
+        safetensors::serialize(views, None).unwrap(),
+    )
+    .unwrap();
+    let e = Zero123::load(&copy, &Device::Cpu)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(
+        e.contains("proj.weight") && e.contains("[48, 51]") && e.contains("[48, 52]"),
+        "{e}"
+    );
+}
