@@ -87,6 +87,18 @@ impl Checkpoint {
     }
 }
 
+/// What a stopped stage leaves: its last good checkpoint, or `none` when it has written
+/// none yet (for the message of a stop).
+pub fn left_behind(last_good: Option<u32>, path: &Path, none: &str) -> String {
+    match last_good {
+        Some(s) => format!(
+            "The last good checkpoint (step {s}) is kept at {}.",
+            path.display()
+        ),
+        None => none.to_string(),
+    }
+}
+
 /// A metadata value.
 pub fn value(v: impl Serialize) -> serde_json::Value {
     serde_json::to_value(v).expect("serialisable")

@@ -31,8 +31,8 @@ use crate::deformation::{Deformation, FieldInput};
 use crate::model::GaussianModel;
 use crate::optim::{Adam, ParamGroup, Schedule};
 use crate::stage_rigid::{Checkpointing, Motion};
-use crate::stage_static::{stream, view_loss, LossBuffers, StepReport};
-use crate::targets::{draw_step, TargetCache, DEFAULT_BUDGET};
+use crate::stage_static::{stream, LossBuffers, StepReport};
+use crate::targets::{draw_step, render_views, TargetCache, DEFAULT_BUDGET};
 use crate::FitError;
 
 const PURPOSE_NONRIGID: u64 = 21;
@@ -268,18 +268,17 @@ pub fn run(
         );
 
         grads.reset(&work);
-        let (mut loss, mut ref_mse) = (0.0f64, 0.0f64);
-        for &v in &views {
-            let target = targets.get(v, frame)?;
-            let out = raster.forward(&work, &info.views[v].camera, info.background);
-            let (l, rgb_mse) =
-                view_loss(&losses, &out.image, &out.alpha, &target, weight, &mut buf);
-            loss += weight as f64 * l;
-            if v == reference {
-                ref_mse = rgb_mse;
-            }
-            raster.backward(&work, &buf.d_image, &buf.d_alpha, &mut grads);
-        }
+        let (mut loss, ref_mse) = render_views(
+            &mut raster,
+            &work,
+            &views,
+            frame,
+            &mut targets,
+            &losses,
+            weight,
+            &mut buf,
+            &mut grads,
+        )?;
 
         // Backward: field (planes, MLP, posed positions), then LBS to the canonical model.
         let mut field_grad = state.field.zero_grad();
@@ -337,16 +336,11 @@ pub fn run(
             return Err(FitError::NonFinite {
                 step,
                 what,
-                checkpoint: match last_good {
-                    Some(s) => format!(
-                        "The last good checkpoint (step {s}) is kept at {}.",
-                        checkpoint_path.display()
-                    ),
-                    None => {
-                        "No non-rigid checkpoint was written yet; the rigid asset is untouched."
-                            .into()
-                    }
-                },
+                checkpoint: checkpoint::left_behind(
+                    last_good,
+                    &checkpoint_path,
+                    "No non-rigid checkpoint was written yet; the rigid asset is untouched.",
+                ),
             });
         }
         for g in state.groups_mut() {

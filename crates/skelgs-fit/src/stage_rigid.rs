@@ -19,8 +19,8 @@ use crate::asset::HistoryEntry;
 use crate::checkpoint::{self, value, Checkpoint};
 use crate::config::FitConfig;
 use crate::optim::{Adam, ParamGroup, Schedule};
-use crate::stage_static::{stream, view_loss, LossBuffers, StepReport};
-use crate::targets::{draw_step, TargetCache, DEFAULT_BUDGET};
+use crate::stage_static::{stream, LossBuffers, StepReport};
+use crate::targets::{draw_step, render_views, TargetCache, DEFAULT_BUDGET};
 use crate::FitError;
 
 const PURPOSE_RIGID: u64 = 11;
@@ -150,18 +150,17 @@ pub fn run(
             &mut deformed.quats,
         );
         grads.reset(&deformed);
-        let (mut loss, mut ref_mse) = (0.0f64, 0.0f64);
-        for &v in &views {
-            let target = targets.get(v, frame)?;
-            let out = raster.forward(&deformed, &info.views[v].camera, info.background);
-            let (l, rgb_mse) =
-                view_loss(&losses, &out.image, &out.alpha, &target, weight, &mut buf);
-            loss += weight as f64 * l;
-            if v == reference {
-                ref_mse = rgb_mse;
-            }
-            raster.backward(&deformed, &buf.d_image, &buf.d_alpha, &mut grads);
-        }
+        let (loss, ref_mse) = render_views(
+            &mut raster,
+            &deformed,
+            &views,
+            frame,
+            &mut targets,
+            &losses,
+            weight,
+            &mut buf,
+            &mut grads,
+        )?;
         let joint_grads = kinematics::deform_backward(
             &k,
             &canonical.means,
@@ -208,10 +207,11 @@ pub fn run(
             return Err(FitError::NonFinite {
                 step,
                 what,
-                checkpoint: match last_good {
-                    Some(s) => format!("The last good checkpoint (step {s}) is kept at {}.", checkpoint_path.display()),
-                    None => "No rigid checkpoint was written yet; the static model and rig are untouched.".into(),
-                },
+                checkpoint: checkpoint::left_behind(
+                    last_good,
+                    &checkpoint_path,
+                    "No rigid checkpoint was written yet; the static model and rig are untouched.",
+                ),
             });
         }
         theta.adam_step(&adam, step);

@@ -413,13 +413,11 @@ pub fn run_with_prior(
             return Err(FitError::NonFinite {
                 step,
                 what,
-                checkpoint: match last_good {
-                    Some(s) => format!(
-                        "The last good checkpoint (step {s}) is kept at {}.",
-                        checkpoint_path.display()
-                    ),
-                    None => "No checkpoint was written yet.".into(),
-                },
+                checkpoint: checkpoint::left_behind(
+                    last_good,
+                    &checkpoint_path,
+                    "No checkpoint was written yet.",
+                ),
             });
         }
         state.model.adam_step(&adam, step);
