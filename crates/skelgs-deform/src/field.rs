@@ -207,6 +207,20 @@ impl FieldGrad {
         gather(mlp_slices(&self.hidden, &self.heads), out);
     }
 
+    /// Sets every gradient back to zero, keeping the buffers.
+    pub fn clear(&mut self) {
+        let mlp = mlp_slices_mut(&mut self.hidden, &mut self.heads);
+        for v in self
+            .planes
+            .iter_mut()
+            .flatten()
+            .map(|v| v.as_mut_slice())
+            .chain(mlp)
+        {
+            v.fill(0.0);
+        }
+    }
+
     /// Adds `other` into `self` (same shapes).
     pub fn add(&mut self, other: &FieldGrad) {
         let pairs = self
@@ -457,5 +471,8 @@ mod tests {
         let mut flat = vec![0.0; f.flat_mlp().len()];
         twice.write_flat_mlp(&mut flat);
         assert_eq!(flat[flat.len() - OUTPUTS..], [2.0; OUTPUTS]);
+        twice.clear();
+        twice.write_flat_mlp(&mut flat);
+        assert!(flat.iter().all(|&v| v == 0.0));
     }
 }

@@ -237,6 +237,8 @@ pub fn run(
         d_alpha: Vec::new(),
     };
     let (mut d_canon_means, mut d_canon_quats) = (vec![0.0f32; 3 * n], vec![0.0f32; 4 * n]);
+    // Gradients of the field, reused step after step.
+    let mut field_grad = state.field.zero_grad();
     let start = Instant::now();
 
     for step in first..cfg.steps {
@@ -281,7 +283,7 @@ pub fn run(
         )?;
 
         // Backward: field (planes, MLP, posed positions), then LBS to the canonical model.
-        let mut field_grad = state.field.zero_grad();
+        field_grad.clear();
         apply::apply_backward(
             &state.field,
             &bounds,

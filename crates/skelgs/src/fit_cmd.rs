@@ -237,9 +237,8 @@ fn make_guidance(
     frame: usize,
 ) -> Result<Box<dyn skelgs_prior::Guidance>> {
     use skelgs_core::image_io::to_u8;
-    use skelgs_prior::zero123::{device, Tensor, Zero123, Zero123Guidance};
+    use skelgs_prior::zero123::{device, Zero123, Zero123Guidance};
     let model = Zero123::load(&choice.weights, &device(&choice.device)?)?;
-    let s = model.image_size;
     // The reference view and every anchor of the canonical frame condition the prior.
     let mut order = vec![ds.info.reference()];
     order.extend(ds.info.views_with_role(skelgs_core::Role::Anchor));
@@ -248,22 +247,13 @@ fn make_guidance(
         let target = ds.load(v, frame)?;
         let (w, h) = (target.width as usize, target.height as usize);
         let rgb: Vec<u8> = target.rgb.iter().map(|&x| to_u8(x)).collect();
-        let pixels = model.clip_pixels(&rgb, w, h)?;
-        let small = skelgs_prior::pil::resize_bicubic_u8(&rgb, w, h, 3, s, s);
-        let mut planar = vec![0f32; 3 * s * s];
-        for (i, px) in small.chunks_exact(3).enumerate() {
-            for c in 0..3 {
-                planar[c * s * s + i] = px[c] as f32 / 255.0;
-            }
-        }
-        let image = Tensor::from_vec(planar, (1, 3, s, s), &model.device)?;
         let o = ds.info.views[v].camera.orbit_of_centre();
         let angles = skelgs_prior::ViewAngles {
             azimuth_deg: o.azimuth_deg,
             elevation_deg: o.elevation_deg,
             radius: o.radius,
         };
-        views.push((angles, model.condition(&pixels, &image)?));
+        views.push((angles, model.condition_rgb8(&rgb, w, h)?));
     }
     tracing::info!(
         "zero123 prior from {} ({:?} layout), conditioned on {} view(s) of frame {frame}",

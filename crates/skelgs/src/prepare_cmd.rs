@@ -215,10 +215,9 @@ fn anchors(
     frames: &[image::RgbaImage],
     writer: &DatasetWriter,
 ) -> Result<()> {
-    use skelgs_prior::zero123::{device, Tensor, Zero123};
+    use skelgs_prior::zero123::{device, Zero123};
     use skelgs_prior::RelativeCamera;
     let model = Zero123::load(weights, &device(&args.device)?)?;
-    let s = model.image_size;
     let bar = indicatif::ProgressBar::new((6 * frames.len()) as u64);
     for (k, f) in frames.iter().enumerate() {
         // Zero-1-to-3 is conditioned on the view composited over white.
@@ -230,18 +229,7 @@ fn anchors(
             })
             .collect();
         let size = f.width() as usize;
-        let pixels = model.clip_pixels(&rgb, size, size)?;
-        let small = skelgs_prior::pil::resize_bicubic_u8(&rgb, size, size, 3, s, s);
-        let mut planar = vec![0f32; 3 * s * s];
-        for (i, px) in small.chunks_exact(3).enumerate() {
-            for c in 0..3 {
-                planar[c * s * s + i] = px[c] as f32 / 255.0;
-            }
-        }
-        let cond = model.condition(
-            &pixels,
-            &Tensor::from_vec(planar, (1, 3, s, s), &model.device)?,
-        )?;
+        let cond = model.condition_rgb8(&rgb, size, size)?;
         for (i, &(az, el)) in skelgs_synth::dataset::ANCHORS.iter().enumerate() {
             let camera = RelativeCamera {
                 d_polar_deg: -el,

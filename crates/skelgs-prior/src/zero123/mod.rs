@@ -234,6 +234,27 @@ impl Zero123 {
         })
     }
 
+    /// The conditioning of an 8-bit HWC RGB input view of any size: CLIP's pixels from
+    /// it (see [`Zero123::clip_pixels`]) and the VAE latent of its Pillow-bicubic resize
+    /// to the model's image size.
+    pub fn condition_rgb8(
+        &self,
+        rgb_u8: &[u8],
+        width: usize,
+        height: usize,
+    ) -> Result<Conditioning, PriorError> {
+        let s = self.image_size;
+        let small = crate::pil::resize_bicubic_u8(rgb_u8, width, height, 3, s, s);
+        let mut planar = vec![0f32; 3 * s * s];
+        for (i, px) in small.chunks_exact(3).enumerate() {
+            for c in 0..3 {
+                planar[c * s * s + i] = px[c] as f32 / 255.0;
+            }
+        }
+        let image = Tensor::from_vec(planar, (1, 3, s, s), &self.device).map_err(run_err)?;
+        self.condition(&self.clip_pixels(rgb_u8, width, height)?, &image)
+    }
+
     /// One SDS evaluation (DreamGaussian's recipe) of `rendered` `[1, 3, H, W]` in [0, 1]
     /// at timestep `t` with `noise`, guidance scale `guidance`. The gradient reaches the
     /// image through the VAE encoder only (none through the UNet).
