@@ -4,7 +4,10 @@
 
 use std::path::PathBuf;
 
-use skelgs_prior::zero123::{verify::verify, Device, Layout, Zero123};
+use skelgs_prior::zero123::{
+    clamp01, seeded_normal, verify::verify, Device, EncoderBackward, Layout, LoadOptions, Zero123,
+};
+use skelgs_prior::RelativeCamera;
 
 fn fixture(name: &str) -> Option<PathBuf> {
     let shared = std::env::var("SKELGS_SHARED")
@@ -103,8 +106,11 @@ fn half_precision_runs_the_same_cases() {
     let Some(dir) = fixture("tiny_ashawkey") else {
         return;
     };
-    let model =
-        Zero123::load_with_dtype(&dir, &Device::Cpu, skelgs_prior::zero123::DType::F16).unwrap();
+    let options = LoadOptions {
+        dtype: skelgs_prior::zero123::DType::F16,
+        ..LoadOptions::for_device(&Device::Cpu)
+    };
+    let model = Zero123::load_with(&dir, &Device::Cpu, options).unwrap();
     let checks = skelgs_prior::zero123::verify::verify_model(&model, &dir, &Device::Cpu).unwrap();
     let worst = checks
         .iter()
@@ -152,4 +158,56 @@ fn a_projection_of_the_wrong_shape_names_the_expected_one() {
         e.contains("proj.weight") && e.contains("[48, 51]") && e.contains("[48, 52]"),
         "{e}"
     );
+}
+
+/// The SDS image gradient through the input-only encoder backward equals candle's
+/// autograd (which also differentiates the frozen kernels) on both models.
+#[test]
+fn the_input_only_encoder_backward_equals_candle_autograd() {
+    for name in ["tiny_ashawkey", "tiny_kxic"] {
+        let Some(dir) = fixture(name) else { return };
+        let cpu = &Device::Cpu;
+        let load = |encoder_backward| {
+            let options = LoadOptions {
+                encoder_backward,
+                ..LoadOptions::for_device(cpu)
+            };
+            Zero123::load_with(&dir, cpu, options).unwrap()
+        };
+        let (fast, reference) = (
+            load(EncoderBackward::InputOnly),
+            load(EncoderBackward::Autograd),
+        );
+        let s = fast.image_size;
+        let image = clamp01(
+            &seeded_normal(3, &[1, 3, s, s], cpu)
+                .unwrap()
+                .affine(0.3, 0.5)
+                .unwrap(),
+        )
+        .unwrap();
+        let view: Vec<u8> = (0..3 * s * s).map(|i| (i * 37 % 251) as u8).collect();
+        let noise = seeded_normal(4, &[1, 4, fast.latent_size, fast.latent_size], cpu).unwrap();
+        let camera = RelativeCamera {
+            d_polar_deg: -10.0,
+            d_azimuth_deg: 60.0,
+            d_radius: 0.0,
+        };
+        let grad = |m: &Zero123| -> Vec<f32> {
+            let cond = m.condition_rgb8(&view, s, s).unwrap();
+            let parts = m
+                .sds_parts(&image, &cond, camera, 600, &noise, 5.0)
+                .unwrap();
+            parts.grad_image.flatten_all().unwrap().to_vec1().unwrap()
+        };
+        let (g, g_ref) = (grad(&fast), grad(&reference));
+        let scale = g_ref.iter().fold(0f32, |m, v| m.max(v.abs()));
+        let worst = g
+            .iter()
+            .zip(&g_ref)
+            .fold(0f32, |m, (a, b)| m.max((a - b).abs()));
+        eprintln!("{name}: max |Δ| / max |g| = {:.2e}", worst / scale);
+        assert!(scale > 0.0, "{name}: the gradient is zero");
+        assert!(worst <= 1e-5 * scale, "{name}: {worst} vs scale {scale}");
+    }
 }

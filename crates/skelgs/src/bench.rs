@@ -31,6 +31,10 @@ pub struct BenchSdsArgs {
     /// Timed steps (after one warm-up).
     #[arg(long, default_value_t = 3)]
     pub iters: usize,
+    /// Also time the step with candle's autograd through the VAE encoder (which computes
+    /// every frozen kernel's gradient too): the before of the input-only backward.
+    #[arg(long)]
+    pub baseline: bool,
 }
 
 #[derive(Args, Debug)]
@@ -230,13 +234,45 @@ fn bench_edit(args: &BenchEditArgs) -> Result<()> {
 
 #[cfg(feature = "zero123")]
 fn bench_sds(args: &BenchSdsArgs) -> Result<()> {
-    use skelgs_prior::zero123::{seeded_normal, Device, Zero123};
+    use skelgs_prior::zero123::EncoderBackward;
+    let mut kinds = vec![EncoderBackward::InputOnly];
+    if args.baseline {
+        kinds.push(EncoderBackward::Autograd);
+    }
+    println!(
+        "{}, {} threads",
+        args.model
+            .as_ref()
+            .map_or("zero123-xl shapes, zero weights".to_string(), |m| m
+                .display()
+                .to_string()),
+        rayon::current_num_threads()
+    );
+    for kind in kinds {
+        bench_sds_with(args, kind)?;
+    }
+    Ok(())
+}
+
+/// One SDS configuration: load, condition, then the median step and its parts.
+#[cfg(feature = "zero123")]
+fn bench_sds_with(
+    args: &BenchSdsArgs,
+    encoder_backward: skelgs_prior::zero123::EncoderBackward,
+) -> Result<()> {
+    use skelgs_prior::zero123::{seeded_normal, Device, LoadOptions, Zero123};
     use skelgs_prior::RelativeCamera;
     let device = Device::Cpu;
     let t0 = Instant::now();
     let model = match &args.model {
-        Some(f) => Zero123::load(f, &device)?,
-        None => Zero123::full_size_zeros(&device)?,
+        Some(f) => {
+            let options = LoadOptions {
+                encoder_backward,
+                ..LoadOptions::for_device(&device)
+            };
+            Zero123::load_with(f, &device, options)?
+        }
+        None => Zero123::full_size_zeros(&device, encoder_backward)?,
     };
     let load_s = t0.elapsed().as_secs_f64();
     let s = model.image_size;
@@ -263,6 +299,7 @@ fn bench_sds(args: &BenchSdsArgs) -> Result<()> {
         }
     }
     times.sort_by(f64::total_cmp);
+    let step_s = times[times.len() / 2];
     // The parts of one step, timed apart.
     let projected = model.project(&cond.image_embeds, &[camera])?;
     let t = Instant::now();
@@ -272,27 +309,20 @@ fn bench_sds(args: &BenchSdsArgs) -> Result<()> {
     model.encode_mean(&image)?;
     let encode_s = t.elapsed().as_secs_f64();
     println!(
-        "{}: image {s}², latent {}², {} threads",
-        args.model
-            .as_ref()
-            .map_or("zero123-xl shapes, zero weights".to_string(), |m| m
-                .display()
-                .to_string()),
-        model.latent_size,
-        rayon::current_num_threads()
+        "encoder backward: {encoder_backward:?}; image {s}², latent {}²",
+        model.latent_size
     );
-    println!("load                          {load_s:8.2} s");
-    println!("conditioning (CLIP + VAE)     {cond_s:8.2} s");
+    println!("  load                          {load_s:8.2} s");
+    println!("  conditioning (CLIP + VAE)     {cond_s:8.2} s");
     println!(
-        "SDS step, median of {}        {:8.2} s",
-        times.len(),
-        times[times.len() / 2]
+        "  SDS step, median of {}        {step_s:8.2} s",
+        times.len()
     );
-    println!("  UNet, batch [cond, uncond]  {unet_s:8.2} s");
-    println!("  VAE encoder forward         {encode_s:8.2} s");
+    println!("    UNet, batch [cond, uncond]  {unet_s:8.2} s");
+    println!("    VAE encoder forward         {encode_s:8.2} s");
     println!(
-        "  encoder backward (rest)     {:8.2} s",
-        times[times.len() / 2] - unet_s - encode_s
+        "    encoder backward (rest)     {:8.2} s",
+        step_s - unet_s - encode_s
     );
     Ok(())
 }

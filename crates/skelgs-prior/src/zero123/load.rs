@@ -17,7 +17,8 @@ use candle_transformers::models::stable_diffusion::vae::{AutoEncoderKL, AutoEnco
 use super::config::{
     AttentionHeads, ClipConfig, LayersPerBlock, Layout, SchedulerConfig, UNetConfig, VaeConfig,
 };
-use super::Zero123;
+use super::encoder::{EncoderShape, VaeEncoder};
+use super::{EncoderBackward, LoadOptions, Zero123};
 use crate::PriorError;
 
 fn load_err(path: &Path, message: impl std::fmt::Display) -> PriorError {
@@ -79,32 +80,26 @@ fn read_tensors(
         .collect()
 }
 
-/// The VAE built so that `encode(x).sample()` returns the encoder's *mean*: candle keeps
-/// the mean private and `sample()` adds `std · noise`, so the log-variance half of
-/// `quant_conv` is replaced by weight 0 and bias −1e4 (std = exp(−5000) = 0 in f32).
-/// The decoder is untouched.
-fn vae_with_mean_sampling(
-    mut tensors: HashMap<String, Tensor>,
+/// The VAE: our encoder (to the mean) and candle's `AutoEncoderKL` for the decoder,
+/// sharing the tensors.
+fn vae(
+    vb: &VarBuilder,
     cfg: &VaeConfig,
-    path: &Path,
-    device: &Device,
-    dtype: DType,
-) -> Result<AutoEncoderKL, PriorError> {
-    let l = cfg.latent_channels;
-    let err = |e: candle_core::Error| load_err(path, e);
-    for (name, fill) in [("quant_conv.weight", 0.0f64), ("quant_conv.bias", -1e4)] {
-        let t = tensors
-            .get(name)
-            .ok_or_else(|| load_err(path, format!("tensor {name} is missing")))?;
-        let mean = t.narrow(0, 0, l).map_err(err)?;
-        let logvar =
-            (t.narrow(0, l, l).map_err(err)?.zeros_like().map_err(err)? + fill).map_err(err)?;
-        let joined = Tensor::cat(&[&mean, &logvar], 0).map_err(err)?;
-        tensors.insert(name.to_string(), joined);
-    }
-    let vb = VarBuilder::from_tensors(tensors, dtype, device);
-    AutoEncoderKL::new(
+    backward: EncoderBackward,
+) -> candle_core::Result<(VaeEncoder, AutoEncoderKL)> {
+    let encoder = VaeEncoder::load(
         vb,
+        &EncoderShape {
+            in_channels: cfg.in_channels,
+            block_out_channels: &cfg.block_out_channels,
+            layers_per_block: cfg.layers_per_block,
+            latent_channels: cfg.latent_channels,
+            norm_num_groups: cfg.norm_num_groups,
+        },
+        backward == EncoderBackward::InputOnly,
+    )?;
+    let vae = AutoEncoderKL::new(
+        vb.clone(),
         cfg.in_channels,
         cfg.out_channels,
         AutoEncoderKLConfig {
@@ -115,8 +110,8 @@ fn vae_with_mean_sampling(
             use_quant_conv: true,
             use_post_quant_conv: true,
         },
-    )
-    .map_err(|e| load_err(path, e))
+    )?;
+    Ok((encoder, vae))
 }
 
 fn unet_config(cfg: &UNetConfig) -> UNet2DConditionModelConfig {
@@ -200,7 +195,8 @@ fn alphas_cumprod(cfg: &SchedulerConfig, path: &Path) -> Result<Vec<f64>, PriorE
         .collect())
 }
 
-pub fn load(folder: &Path, device: &Device, dtype: DType) -> Result<Zero123, PriorError> {
+pub fn load(folder: &Path, device: &Device, options: LoadOptions) -> Result<Zero123, PriorError> {
+    let dtype = options.dtype;
     if !folder.is_dir() {
         return Err(load_err(folder, "is not a folder"));
     }
@@ -333,13 +329,9 @@ pub fn load(folder: &Path, device: &Device, dtype: DType) -> Result<Zero123, Pri
         "diffusion_pytorch_model",
         "diffusion_pytorch_model.bin",
     )?;
-    let vae = vae_with_mean_sampling(
-        read_tensors(&path, device, dtype)?,
-        &vae_cfg,
-        &path,
-        device,
-        dtype,
-    )?;
+    let vb = VarBuilder::from_tensors(read_tensors(&path, device, dtype)?, dtype, device);
+    let (encoder, vae) =
+        vae(&vb, &vae_cfg, options.encoder_backward).map_err(|e| load_err(&path, e))?;
 
     let sched_path = folder.join("scheduler").join("scheduler_config.json");
     let sched: SchedulerConfig = read_config(&sched_path)?;
@@ -363,6 +355,7 @@ pub fn load(folder: &Path, device: &Device, dtype: DType) -> Result<Zero123, Pri
         visual_projection,
         projection,
         unet,
+        encoder,
         vae,
     })
 }
@@ -371,7 +364,7 @@ pub fn load(folder: &Path, device: &Device, dtype: DType) -> Result<Zero123, Pri
 /// [320, 640, 1280, 1280] with three cross-attention levels, 2 layers, 8 heads, cross
 /// dim 768, latent 32²; VAE [128, 256, 512, 512], 2 layers; CLIP ViT-L/14 with a 768
 /// projection; camera projection 772 → 768.
-pub fn zero123_xl_zeros(device: &Device) -> Result<Zero123, PriorError> {
+pub fn zero123_xl_zeros(device: &Device, backward: EncoderBackward) -> Result<Zero123, PriorError> {
     let err = |e: candle_core::Error| PriorError::Run(e.to_string());
     let vb = VarBuilder::zeros(DType::F32, device);
     let clip = ClipVisionTransformer::new(
@@ -401,20 +394,12 @@ pub fn zero123_xl_zeros(device: &Device) -> Result<Zero123, PriorError> {
     .expect("a valid config");
     let unet = UNet2DConditionModel::new(vb.pp("unet"), 8, 4, false, unet_config(&unet_cfg))
         .map_err(err)?;
-    let vae = AutoEncoderKL::new(
-        vb.pp("vae"),
-        3,
-        3,
-        AutoEncoderKLConfig {
-            block_out_channels: vec![128, 256, 512, 512],
-            layers_per_block: 2,
-            latent_channels: 4,
-            norm_num_groups: 32,
-            use_quant_conv: true,
-            use_post_quant_conv: true,
-        },
-    )
-    .map_err(err)?;
+    let vae_cfg: VaeConfig = serde_json::from_value(serde_json::json!({
+        "block_out_channels": [128, 256, 512, 512], "layers_per_block": 2,
+        "latent_channels": 4, "norm_num_groups": 32
+    }))
+    .expect("a valid config");
+    let (encoder, vae) = vae(&vb.pp("vae"), &vae_cfg, backward).map_err(err)?;
     let sched: SchedulerConfig = serde_json::from_value(serde_json::json!({})).expect("defaults");
     Ok(Zero123 {
         device: device.clone(),
@@ -429,6 +414,7 @@ pub fn zero123_xl_zeros(device: &Device) -> Result<Zero123, PriorError> {
         visual_projection,
         projection,
         unet,
+        encoder,
         vae,
     })
 }

@@ -11,6 +11,8 @@
 //! batches are `[cond, uncond]`.
 
 mod config;
+mod cpu;
+pub mod encoder;
 mod load;
 pub mod verify;
 
@@ -22,6 +24,7 @@ use candle_transformers::models::stable_diffusion::vae::AutoEncoderKL;
 
 pub use candle_core::{DType, Device, Tensor};
 pub use config::Layout;
+pub use encoder::VaeEncoder;
 
 use crate::{Image, PriorError, RelativeCamera, SdsGradient};
 
@@ -56,9 +59,41 @@ pub struct Zero123 {
     visual_projection: Linear,
     projection: Linear,
     unet: UNet2DConditionModel,
-    /// The VAE, loaded so that `encode(x).sample()` is the encoder's mean (see
-    /// `load::vae_with_mean_sampling`).
+    /// The VAE encoder to the latent mean (ours, for its input-only backward).
+    encoder: VaeEncoder,
+    /// candle's VAE, for its decoder.
     vae: AutoEncoderKL,
+}
+
+/// How the VAE encoder's backward (the SDS gradient's path to the image) is computed.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum EncoderBackward {
+    /// Input gradients only, through the frozen weights (CPU; elsewhere as `Autograd`).
+    InputOnly,
+    /// candle's autograd, which also computes every kernel's gradient.
+    Autograd,
+}
+
+/// How a model is loaded.
+#[derive(Clone, Copy, Debug)]
+pub struct LoadOptions {
+    /// The weights' and activations' precision (F32, F16 or BF16).
+    pub dtype: DType,
+    pub encoder_backward: EncoderBackward,
+}
+
+impl LoadOptions {
+    /// f32 on the CPU, f16 on CUDA; the input-only encoder backward.
+    pub fn for_device(device: &Device) -> LoadOptions {
+        LoadOptions {
+            dtype: if device.is_cuda() {
+                DType::F16
+            } else {
+                DType::F32
+            },
+            encoder_backward: EncoderBackward::InputOnly,
+        }
+    }
 }
 
 /// The conditioning of one input view: its CLIP embedding and its VAE latent.
@@ -84,23 +119,18 @@ pub struct SdsParts {
 }
 
 impl Zero123 {
-    /// Loads the model in `folder` on `device`, in f32 on the CPU and f16 on CUDA.
+    /// Loads the model in `folder` on `device` with [`LoadOptions::for_device`].
     pub fn load(folder: &std::path::Path, device: &Device) -> Result<Zero123, PriorError> {
-        let dtype = if device.is_cuda() {
-            DType::F16
-        } else {
-            DType::F32
-        };
-        load::load(folder, device, dtype)
+        load::load(folder, device, LoadOptions::for_device(device))
     }
 
-    /// Loads the model in `folder` on `device` in `dtype` (F32, F16 or BF16).
-    pub fn load_with_dtype(
+    /// Loads the model in `folder` on `device` with `options`.
+    pub fn load_with(
         folder: &std::path::Path,
         device: &Device,
-        dtype: DType,
+        options: LoadOptions,
     ) -> Result<Zero123, PriorError> {
-        load::load(folder, device, dtype)
+        load::load(folder, device, options)
     }
 
     /// `x` on the model's device in its precision (inputs arrive as f32).
@@ -110,9 +140,13 @@ impl Zero123 {
             .map_err(run_err)
     }
 
-    /// zero123-xl's full shapes with zero weights: for timing without the real weights.
-    pub fn full_size_zeros(device: &Device) -> Result<Zero123, PriorError> {
-        load::zero123_xl_zeros(device)
+    /// zero123-xl's full shapes with zero weights, in f32: for timing without the real
+    /// weights.
+    pub fn full_size_zeros(
+        device: &Device,
+        encoder_backward: EncoderBackward,
+    ) -> Result<Zero123, PriorError> {
+        load::zero123_xl_zeros(device, encoder_backward)
     }
 
     /// CLIP pixel values `[1, 3, S, S]` of an 8-bit HWC RGB image: Pillow's bicubic resize
@@ -183,7 +217,7 @@ impl Zero123 {
         };
         let f = || -> candle_core::Result<Tensor> {
             let x = ((image * 2.0)? - 1.0)?;
-            self.vae.encode(&x)?.sample()
+            self.encoder.forward(&x)
         };
         f().map_err(run_err)
     }

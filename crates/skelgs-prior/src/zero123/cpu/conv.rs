@@ -1,0 +1,322 @@
+//! The CPU convolution of the VAE encoder, forward and input gradient: tiles of output
+//! rows, each an im2col block (filled row by row with contiguous copies) times the
+//! kernel in one GEMM written straight into the NCHW output. candle's own CPU
+//! convolution gathers its im2col tiles element by element and spends more time there
+//! than in the GEMM.
+
+use gemm::Parallelism;
+use rayon::prelude::*;
+
+use super::Element;
+
+/// Output pixels per tile: large enough for an efficient GEMM, small enough that the
+/// im2col block stays in cache and there are tiles for every thread.
+const TILE_PIXELS: usize = 1024;
+
+/// One image's convolution: `[c_in, h, w]` by a square `[c_out, c_in, k, k]` kernel with
+/// symmetric zero padding and a stride.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct ConvShape {
+    pub c_in: usize,
+    pub h: usize,
+    pub w: usize,
+    pub c_out: usize,
+    pub k: usize,
+    pub padding: usize,
+    pub stride: usize,
+}
+
+impl ConvShape {
+    pub fn out_h(&self) -> usize {
+        (self.h + 2 * self.padding - self.k) / self.stride + 1
+    }
+
+    pub fn out_w(&self) -> usize {
+        (self.w + 2 * self.padding - self.k) / self.stride + 1
+    }
+}
+
+/// A raw pointer handed to the tiles, which write disjoint columns of the output.
+struct SharedOut<T>(*mut T);
+unsafe impl<T: Send> Send for SharedOut<T> {}
+unsafe impl<T: Send> Sync for SharedOut<T> {}
+
+impl<T> SharedOut<T> {
+    fn at(&self, offset: usize) -> *mut T {
+        // SAFETY: callers stay inside the output buffer.
+        unsafe { self.0.add(offset) }
+    }
+}
+
+/// The im2col block of output rows `y0..y1`: row `(ci·k + ky)·k + kx` holds the input
+/// seen by kernel tap `(ci, ky, kx)` at each output pixel of the tile.
+fn fill_columns<T: Element>(input: &[T], s: &ConvShape, y0: usize, y1: usize, col: &mut [T]) {
+    let (w_out, n) = (s.out_w(), (y1 - y0) * s.out_w());
+    let p = s.padding as isize;
+    for ci in 0..s.c_in {
+        let plane = &input[ci * s.h * s.w..(ci + 1) * s.h * s.w];
+        for ky in 0..s.k {
+            for kx in 0..s.k {
+                let r = (ci * s.k + ky) * s.k + kx;
+                let row = &mut col[r * n..(r + 1) * n];
+                for (j, y) in (y0..y1).enumerate() {
+                    let dst = &mut row[j * w_out..(j + 1) * w_out];
+                    let iy = (y * s.stride + ky) as isize - p;
+                    if iy < 0 || iy >= s.h as isize {
+                        dst.fill(T::ZERO);
+                        continue;
+                    }
+                    let src = &plane[iy as usize * s.w..(iy as usize + 1) * s.w];
+                    let shift = kx as isize - p;
+                    if s.stride == 1 {
+                        // Output x reads input x + shift: one contiguous run, zeros outside.
+                        let lo = (-shift).clamp(0, w_out as isize) as usize;
+                        let hi = (s.w as isize - shift).clamp(lo as isize, w_out as isize) as usize;
+                        dst[..lo].fill(T::ZERO);
+                        dst[lo..hi].copy_from_slice(
+                            &src[(lo as isize + shift) as usize..(hi as isize + shift) as usize],
+                        );
+                        dst[hi..].fill(T::ZERO);
+                    } else {
+                        for (x, d) in dst.iter_mut().enumerate() {
+                            let ix = (x * s.stride) as isize + shift;
+                            *d = if ix >= 0 && ix < s.w as isize {
+                                src[ix as usize]
+                            } else {
+                                T::ZERO
+                            };
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// `conv(input, kernel) + bias` for one image: `[c_in, h, w]` → `[c_out, h_out, w_out]`.
+pub fn conv2d<T: Element>(input: &[T], kernel: &[T], bias: Option<&[T]>, s: &ConvShape) -> Vec<T> {
+    assert_eq!(input.len(), s.c_in * s.h * s.w, "input size");
+    assert_eq!(kernel.len(), s.c_out * s.c_in * s.k * s.k, "kernel size");
+    let (h_out, w_out) = (s.out_h(), s.out_w());
+    let pixels = h_out * w_out;
+    let depth = s.c_in * s.k * s.k;
+    let mut out = vec![T::ZERO; s.c_out * pixels];
+    if let Some(bias) = bias {
+        for (row, &b) in out.chunks_exact_mut(pixels).zip(bias) {
+            row.fill(b);
+        }
+    }
+    // A 1×1 stride-1 convolution is a plain matrix product with the input.
+    let direct = s.k == 1 && s.stride == 1 && s.padding == 0;
+    let rows_per_tile = (TILE_PIXELS / w_out).max(1);
+    let tiles = h_out.div_ceil(rows_per_tile);
+    let shared = SharedOut(out.as_mut_ptr());
+    let shared = &shared;
+    (0..tiles)
+        .into_par_iter()
+        .for_each_init(Vec::new, |col: &mut Vec<T>, tile| {
+            let y0 = tile * rows_per_tile;
+            let y1 = (y0 + rows_per_tile).min(h_out);
+            let n = (y1 - y0) * w_out;
+            let (rhs, rhs_rs) = if direct {
+                (input[y0 * w_out..].as_ptr(), pixels)
+            } else {
+                col.resize(depth * n, T::ZERO);
+                fill_columns(input, s, y0, y1, col);
+                (col.as_ptr(), n)
+            };
+            // SAFETY: the tile writes output columns y0·w_out .. y1·w_out of every row
+            // (row stride `pixels`), which no other tile touches; the operands are read
+            // within their lengths (`depth` × `n` with the given strides).
+            unsafe {
+                gemm::gemm(
+                    s.c_out,
+                    n,
+                    depth,
+                    shared.at(y0 * w_out),
+                    1,
+                    pixels as isize,
+                    bias.is_some(),
+                    kernel.as_ptr(),
+                    1,
+                    depth as isize,
+                    rhs,
+                    1,
+                    rhs_rs as isize,
+                    T::ONE,
+                    T::ONE,
+                    false,
+                    false,
+                    false,
+                    Parallelism::None,
+                );
+            }
+        });
+    out
+}
+
+/// `kernel` `[c_out, c_in, k, k]` as the kernel of its input gradient: channels swapped
+/// and both spatial axes reversed, `[c_in, c_out, k, k]`.
+pub fn flip_kernel<T: Element>(kernel: &[T], c_out: usize, c_in: usize, k: usize) -> Vec<T> {
+    let mut flipped = vec![T::ZERO; kernel.len()];
+    for co in 0..c_out {
+        for ci in 0..c_in {
+            for ky in 0..k {
+                for kx in 0..k {
+                    flipped[((ci * c_out + co) * k + (k - 1 - ky)) * k + (k - 1 - kx)] =
+                        kernel[((co * c_in + ci) * k + ky) * k + kx];
+                }
+            }
+        }
+    }
+    flipped
+}
+
+/// `∂L/∂input` of [`conv2d`] for one image, from `grad` `[c_out, h_out, w_out]` and the
+/// flipped kernel ([`flip_kernel`]): the convolution of the gradient, zero-dilated by the
+/// stride, with padding `k − 1 − p` (plus, on the bottom and right, the input rows and
+/// columns the forward's stride skipped).
+pub fn conv2d_input_grad<T: Element>(grad: &[T], flipped: &[T], s: &ConvShape) -> Vec<T> {
+    let (h_out, w_out) = (s.out_h(), s.out_w());
+    assert_eq!(grad.len(), s.c_out * h_out * w_out, "gradient size");
+    let edge = s.k - 1 - s.padding;
+    if s.stride == 1 {
+        let back = ConvShape {
+            c_in: s.c_out,
+            h: h_out,
+            w: w_out,
+            c_out: s.c_in,
+            k: s.k,
+            padding: edge,
+            stride: 1,
+        };
+        return conv2d(grad, flipped, None, &back);
+    }
+    let extra_h = (s.h + 2 * s.padding - s.k) % s.stride;
+    let extra_w = (s.w + 2 * s.padding - s.k) % s.stride;
+    let hd = (h_out - 1) * s.stride + 1 + 2 * edge + extra_h;
+    let wd = (w_out - 1) * s.stride + 1 + 2 * edge + extra_w;
+    let mut dilated = vec![T::ZERO; s.c_out * hd * wd];
+    for c in 0..s.c_out {
+        for y in 0..h_out {
+            let row = (c * hd + edge + y * s.stride) * wd + edge;
+            for x in 0..w_out {
+                dilated[row + x * s.stride] = grad[(c * h_out + y) * w_out + x];
+            }
+        }
+    }
+    let back = ConvShape {
+        c_in: s.c_out,
+        h: hd,
+        w: wd,
+        c_out: s.c_in,
+        k: s.k,
+        padding: 0,
+        stride: 1,
+    };
+    conv2d(&dilated, flipped, None, &back)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn values(n: usize, seed: u64) -> Vec<f64> {
+        let mut state = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+        (0..n)
+            .map(|_| {
+                state ^= state << 13;
+                state ^= state >> 7;
+                state ^= state << 17;
+                (state >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0
+            })
+            .collect()
+    }
+
+    /// The definition, summed directly.
+    fn naive(input: &[f64], kernel: &[f64], bias: &[f64], s: &ConvShape) -> Vec<f64> {
+        let (h_out, w_out) = (s.out_h(), s.out_w());
+        let mut out = vec![0.0; s.c_out * h_out * w_out];
+        for co in 0..s.c_out {
+            for y in 0..h_out {
+                for x in 0..w_out {
+                    let mut acc = bias[co];
+                    for ci in 0..s.c_in {
+                        for ky in 0..s.k {
+                            for kx in 0..s.k {
+                                let iy = (y * s.stride + ky) as isize - s.padding as isize;
+                                let ix = (x * s.stride + kx) as isize - s.padding as isize;
+                                if iy >= 0 && ix >= 0 && (iy as usize) < s.h && (ix as usize) < s.w
+                                {
+                                    acc += kernel[((co * s.c_in + ci) * s.k + ky) * s.k + kx]
+                                        * input[(ci * s.h + iy as usize) * s.w + ix as usize];
+                                }
+                            }
+                        }
+                    }
+                    out[(co * h_out + y) * w_out + x] = acc;
+                }
+            }
+        }
+        out
+    }
+
+    fn shapes() -> Vec<ConvShape> {
+        let mut v = Vec::new();
+        for (k, padding, stride) in [(3, 1, 1), (3, 0, 2), (1, 0, 1), (3, 1, 2), (1, 0, 2)] {
+            // Sizes around the tile width, so some tiles are partial; odd and even sides.
+            for (h, w) in [(7, 6), (6, 7), (40, 33), (3, 1100)] {
+                v.push(ConvShape {
+                    c_in: 3,
+                    h,
+                    w,
+                    c_out: 5,
+                    k,
+                    padding,
+                    stride,
+                });
+            }
+        }
+        v
+    }
+
+    #[test]
+    fn forward_matches_the_definition() {
+        for s in shapes() {
+            let input = values(s.c_in * s.h * s.w, 1);
+            let kernel = values(s.c_out * s.c_in * s.k * s.k, 2);
+            let bias = values(s.c_out, 3);
+            let got = conv2d(&input, &kernel, Some(&bias), &s);
+            let want = naive(&input, &kernel, &bias, &s);
+            for (a, b) in got.iter().zip(&want) {
+                assert!((a - b).abs() < 1e-12, "{s:?}: {a} vs {b}");
+            }
+            let no_bias = conv2d(&input, &kernel, None, &s);
+            let want = naive(&input, &kernel, &vec![0.0; s.c_out], &s);
+            for (a, b) in no_bias.iter().zip(&want) {
+                assert!((a - b).abs() < 1e-12, "{s:?} without bias: {a} vs {b}");
+            }
+        }
+    }
+
+    /// `⟨conv(x), g⟩ = ⟨x, conv_input_grad(g)⟩` for random x and g: the input gradient is
+    /// the adjoint of the (linear) forward, which is what the backward must be.
+    #[test]
+    fn the_input_gradient_is_the_adjoint() {
+        for s in shapes() {
+            let input = values(s.c_in * s.h * s.w, 4);
+            let kernel = values(s.c_out * s.c_in * s.k * s.k, 5);
+            let grad = values(s.c_out * s.out_h() * s.out_w(), 6);
+            let y = conv2d(&input, &kernel, None, &s);
+            let flipped = flip_kernel(&kernel, s.c_out, s.c_in, s.k);
+            let gx = conv2d_input_grad(&grad, &flipped, &s);
+            assert_eq!(gx.len(), input.len(), "{s:?}");
+            let lhs: f64 = y.iter().zip(&grad).map(|(a, b)| a * b).sum();
+            let rhs: f64 = input.iter().zip(&gx).map(|(a, b)| a * b).sum();
+            assert!(
+                (lhs - rhs).abs() < 1e-10 * lhs.abs().max(1.0),
+                "{s:?}: {lhs} vs {rhs}"
+            );
+        }
+    }
+}

@@ -1,0 +1,201 @@
+//! GroupNorm followed by SiLU, as every norm of the VAE encoder is used:
+//! `z = silu(γ_c (x − μ_g) / √(σ²_g + ε) + β_c)`, with the mean and (biased) variance
+//! over each image's group of channels, and its input gradient (γ and β are frozen).
+//! Fused, the backward is two passes over each group instead of a dozen tensor ops.
+//! Sums are taken in f64.
+
+use rayon::prelude::*;
+
+use super::Element;
+
+/// NCHW data seen as `[images · groups, channels_per_group · pixels]`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct NormShape {
+    pub channels: usize,
+    pub groups: usize,
+    /// H · W.
+    pub pixels: usize,
+    pub eps: f64,
+}
+
+impl NormShape {
+    fn group_len(&self) -> usize {
+        self.channels / self.groups * self.pixels
+    }
+
+    /// The channel of element `i` of group chunk `chunk`.
+    fn channel(&self, chunk: usize, i: usize) -> usize {
+        (chunk % self.groups) * (self.channels / self.groups) + i / self.pixels
+    }
+}
+
+/// The group's mean and `1 / √(σ² + ε)` (two passes).
+fn stats<T: Element>(x: &[T], eps: f64) -> (f64, f64) {
+    let n = x.len() as f64;
+    let mean = x.iter().map(|v| v.to_f64()).sum::<f64>() / n;
+    let var = x.iter().map(|v| (v.to_f64() - mean).powi(2)).sum::<f64>() / n;
+    (mean, 1.0 / (var + eps).sqrt())
+}
+
+fn sigmoid(y: f64) -> f64 {
+    1.0 / (1.0 + (-y).exp())
+}
+
+/// `z` for a batch `x` (any number of images, NCHW, contiguous).
+pub fn forward<T: Element>(x: &[T], gamma: &[T], beta: &[T], s: &NormShape) -> Vec<T> {
+    assert_eq!(s.channels % s.groups, 0, "channels divisible by groups");
+    assert_eq!(x.len() % (s.channels * s.pixels), 0, "whole images");
+    let len = s.group_len();
+    let mut out = vec![T::ZERO; x.len()];
+    out.par_chunks_mut(len)
+        .zip(x.par_chunks(len))
+        .enumerate()
+        .for_each(|(chunk, (z, x))| {
+            let (mean, r) = stats(x, s.eps);
+            for (c_local, (z, x)) in z.chunks_mut(s.pixels).zip(x.chunks(s.pixels)).enumerate() {
+                let c = s.channel(chunk, c_local * s.pixels);
+                let a = gamma[c].to_f64() * r;
+                let b = beta[c].to_f64() - a * mean;
+                for (z, x) in z.iter_mut().zip(x) {
+                    let y = a * x.to_f64() + b;
+                    *z = T::from_f64(y * sigmoid(y));
+                }
+            }
+        });
+    out
+}
+
+/// `∂L/∂x` from `∂L/∂z`: with `g = γ · ∂L/∂y` and `x̂` the normalised input,
+/// `∂L/∂x = r (g − mean(g) − x̂ · mean(g x̂))` over each group, where
+/// `∂L/∂y = ∂L/∂z · s (1 + y (1 − s))`, `s = σ(y)`.
+pub fn input_grad<T: Element>(
+    x: &[T],
+    gamma: &[T],
+    beta: &[T],
+    grad: &[T],
+    s: &NormShape,
+) -> Vec<T> {
+    assert_eq!(x.len(), grad.len(), "gradient size");
+    let len = s.group_len();
+    let mut out = vec![T::ZERO; x.len()];
+    out.par_chunks_mut(len)
+        .zip(x.par_chunks(len).zip(grad.par_chunks(len)))
+        .enumerate()
+        .for_each(|(chunk, (dx, (x, dz)))| {
+            let (mean, r) = stats(x, s.eps);
+            // Pass 1: g into dx, and the two group sums.
+            let (mut sum_g, mut sum_gx) = (0.0, 0.0);
+            for (c_local, ((dx, x), dz)) in dx
+                .chunks_mut(s.pixels)
+                .zip(x.chunks(s.pixels))
+                .zip(dz.chunks(s.pixels))
+                .enumerate()
+            {
+                let c = s.channel(chunk, c_local * s.pixels);
+                let (gm, bt) = (gamma[c].to_f64(), beta[c].to_f64());
+                for ((dx, x), dz) in dx.iter_mut().zip(x).zip(dz) {
+                    let xh = (x.to_f64() - mean) * r;
+                    let y = gm * xh + bt;
+                    let sg = sigmoid(y);
+                    let g = gm * dz.to_f64() * sg * (1.0 + y * (1.0 - sg));
+                    sum_g += g;
+                    sum_gx += g * xh;
+                    *dx = T::from_f64(g);
+                }
+            }
+            // Pass 2: dx = r (g − mean(g) − x̂ mean(g x̂)).
+            let n = len as f64;
+            let (mean_g, mean_gx) = (sum_g / n, sum_gx / n);
+            for (dx, x) in dx.iter_mut().zip(x) {
+                let xh = (x.to_f64() - mean) * r;
+                *dx = T::from_f64(r * (dx.to_f64() - mean_g - xh * mean_gx));
+            }
+        });
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn values(n: usize, seed: u64) -> Vec<f64> {
+        let mut state = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+        (0..n)
+            .map(|_| {
+                state ^= state << 13;
+                state ^= state >> 7;
+                state ^= state << 17;
+                (state >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0
+            })
+            .collect()
+    }
+
+    const SHAPE: NormShape = NormShape {
+        channels: 6,
+        groups: 3,
+        pixels: 5,
+        eps: 1e-6,
+    };
+
+    /// Two images, written out from the definition.
+    #[test]
+    fn forward_matches_the_definition() {
+        let s = SHAPE;
+        let x: Vec<f64> = values(2 * s.channels * s.pixels, 1)
+            .iter()
+            .map(|v| 3.0 * v + 0.5)
+            .collect();
+        let (gamma, beta) = (values(s.channels, 2), values(s.channels, 3));
+        let z = forward(&x, &gamma, &beta, &s);
+        let cpg = s.channels / s.groups;
+        for img in 0..2 {
+            for g in 0..s.groups {
+                let idx: Vec<usize> = (0..cpg * s.pixels)
+                    .map(|i| (img * s.channels + g * cpg) * s.pixels + i)
+                    .collect();
+                let n = idx.len() as f64;
+                let mean = idx.iter().map(|&i| x[i]).sum::<f64>() / n;
+                let var = idx.iter().map(|&i| (x[i] - mean).powi(2)).sum::<f64>() / n;
+                for &i in &idx {
+                    let c = (i / s.pixels) % s.channels;
+                    let y = gamma[c] * (x[i] - mean) / (var + s.eps).sqrt() + beta[c];
+                    let want = y / (1.0 + (-y).exp());
+                    assert!((z[i] - want).abs() < 1e-14, "{i}: {} vs {want}", z[i]);
+                }
+            }
+        }
+    }
+
+    /// The input gradient against central finite differences of `Σ r ⊙ z`, float64.
+    #[test]
+    fn input_gradient_matches_finite_differences() {
+        let s = SHAPE;
+        let x: Vec<f64> = values(2 * s.channels * s.pixels, 4)
+            .iter()
+            .map(|v| 2.0 * v)
+            .collect();
+        let (gamma, beta) = (values(s.channels, 5), values(s.channels, 6));
+        let r = values(x.len(), 7);
+        let loss = |x: &[f64]| -> f64 {
+            forward(x, &gamma, &beta, &s)
+                .iter()
+                .zip(&r)
+                .map(|(a, b)| a * b)
+                .sum()
+        };
+        let grad = input_grad(&x, &gamma, &beta, &r, &s);
+        let scale = grad.iter().fold(0f64, |m, v| m.max(v.abs()));
+        let eps = 1e-6;
+        for i in 0..x.len() {
+            let (mut up, mut down) = (x.clone(), x.clone());
+            up[i] += eps;
+            down[i] -= eps;
+            let fd = (loss(&up) - loss(&down)) / (2.0 * eps);
+            assert!(
+                (fd - grad[i]).abs() <= 1e-7 * scale,
+                "{i}: fd {fd} vs {}",
+                grad[i]
+            );
+        }
+    }
+}

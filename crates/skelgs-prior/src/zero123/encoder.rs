@@ -1,0 +1,671 @@
+//! The VAE encoder, built here rather than taken from candle, for one reason: SDS sends
+//! its gradient back to the rendered image through the encoder, and candle's backward of
+//! a convolution always computes the kernel's gradient too (frozen weights here) and
+//! does the input's with a naive CPU transposed convolution. On the CPU every
+//! convolution of this encoder is a [`FrozenConv`]: our convolution kernel
+//! (`conv_cpu`), whose backward computes the input gradient only, as a convolution of
+//! the gradient with the flipped kernel.
+//!
+//! Architecture (diffusers' `Encoder` with `DownEncoderBlock2D`s, SD 1.x): `conv_in`;
+//! per level `layers_per_block` ResNet blocks, then a stride-2 convolution after
+//! padding right and bottom by one (all levels but the last); a mid block of ResNet,
+//! single-head self-attention, ResNet; GroupNorm, SiLU, `conv_out` to mean and
+//! log-variance; `quant_conv`. Only the mean is kept, so only the mean's rows of
+//! `quant_conv` are used. GroupNorm eps is 1e-6 throughout.
+
+use std::sync::Arc;
+
+use candle_core::{CpuStorage, CustomOp1, DType, Layout, Module, Shape, Tensor, WithDType};
+use candle_nn::{GroupNorm, VarBuilder};
+use candle_transformers::models::stable_diffusion::attention::{
+    AttentionBlock, AttentionBlockConfig,
+};
+
+use super::cpu::conv::{self as conv_cpu, ConvShape};
+use super::cpu::group_norm::{self, NormShape};
+use super::cpu::Element;
+
+const NORM_EPS: f64 = 1e-6;
+
+/// A convolution with frozen weights (square kernel, symmetric padding, no dilation or
+/// groups).
+pub struct FrozenConv {
+    kernel: Tensor,
+    bias: Option<Tensor>,
+    padding: usize,
+    stride: usize,
+    /// Our CPU kernels' copy of the weights (f32 or f64 on the CPU, when asked for): the
+    /// op's forward and its input-only backward.
+    cpu: Option<CpuConv>,
+}
+
+impl FrozenConv {
+    /// A convolution of `kernel` `[C_out, C_in, k, k]`; `input_grads_only` runs it with
+    /// our CPU kernels, whose backward skips the kernel gradient (f32 and f64 on the
+    /// CPU; otherwise candle's convolution and autograd).
+    pub fn new(
+        kernel: Tensor,
+        bias: Option<Tensor>,
+        padding: usize,
+        stride: usize,
+        input_grads_only: bool,
+    ) -> candle_core::Result<FrozenConv> {
+        let (c_out, c_in, k_h, k_w) = kernel.dims4()?;
+        if k_h != k_w || padding >= k_h || stride == 0 {
+            candle_core::bail!(
+                "FrozenConv takes a square kernel with padding below its size and stride ≥ 1, \
+                 got {k_h}x{k_w}, padding {padding}, stride {stride}"
+            );
+        }
+        let weights = match kernel.dtype() {
+            _ if !(input_grads_only && kernel.device().is_cpu()) => None,
+            DType::F32 => Some(CpuWeights::F32(Weights::new(&kernel, bias.as_ref())?)),
+            DType::F64 => Some(CpuWeights::F64(Weights::new(&kernel, bias.as_ref())?)),
+            _ => None,
+        };
+        let cpu = weights.map(|weights| CpuConv {
+            weights: Arc::new(weights),
+            c_out,
+            c_in,
+            k: k_h,
+            padding,
+            stride,
+        });
+        Ok(FrozenConv {
+            kernel,
+            bias,
+            padding,
+            stride,
+            cpu,
+        })
+    }
+
+    /// Loads `{vb}.weight` `[C_out, C_in, k, k]` and `{vb}.bias`.
+    fn load(
+        vb: &VarBuilder,
+        c_in: usize,
+        c_out: usize,
+        k: usize,
+        padding: usize,
+        stride: usize,
+        input_grads_only: bool,
+    ) -> candle_core::Result<FrozenConv> {
+        let kernel = vb.get((c_out, c_in, k, k), "weight")?;
+        let bias = vb.get(c_out, "bias")?;
+        FrozenConv::new(kernel, Some(bias), padding, stride, input_grads_only)
+    }
+}
+
+impl Module for FrozenConv {
+    fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        match &self.cpu {
+            Some(op) if x.device().is_cpu() && x.dtype() == self.kernel.dtype() => {
+                // Recorded for the backward only when `x` is tracked.
+                x.contiguous()?.apply_op1(op.clone())
+            }
+            _ => {
+                let y = x.conv2d(&self.kernel, self.padding, self.stride, 1, 1)?;
+                match &self.bias {
+                    Some(b) => y.broadcast_add(&b.reshape((1, (), 1, 1))?),
+                    None => Ok(y),
+                }
+            }
+        }
+    }
+}
+
+/// A kernel, its flip (the kernel of the input gradient) and the bias, as plain buffers.
+struct Weights<T> {
+    kernel: Vec<T>,
+    flipped: Vec<T>,
+    bias: Option<Vec<T>>,
+}
+
+impl<T: Element + WithDType> Weights<T> {
+    fn new(kernel: &Tensor, bias: Option<&Tensor>) -> candle_core::Result<Weights<T>> {
+        let (c_out, c_in, k, _) = kernel.dims4()?;
+        let kernel: Vec<T> = kernel.flatten_all()?.to_vec1()?;
+        Ok(Weights {
+            flipped: conv_cpu::flip_kernel(&kernel, c_out, c_in, k),
+            kernel,
+            bias: bias.map(|b| b.to_vec1()).transpose()?,
+        })
+    }
+}
+
+enum CpuWeights {
+    F32(Weights<f32>),
+    F64(Weights<f64>),
+}
+
+/// The op of a CPU [`FrozenConv`]: our convolution forward, and a backward that is the
+/// input gradient only (the weights are frozen).
+#[derive(Clone)]
+struct CpuConv {
+    weights: Arc<CpuWeights>,
+    c_out: usize,
+    c_in: usize,
+    k: usize,
+    padding: usize,
+    stride: usize,
+}
+
+impl CpuConv {
+    fn shape(&self, dims: &[usize]) -> candle_core::Result<(usize, ConvShape)> {
+        let &[b, c_in, h, w] = dims else {
+            candle_core::bail!("FrozenConv: input of shape {dims:?}, expected [B, C, H, W]");
+        };
+        if c_in != self.c_in || h + 2 * self.padding < self.k || w + 2 * self.padding < self.k {
+            candle_core::bail!(
+                "FrozenConv: input of shape {dims:?} for a kernel [{}, {}, {k}, {k}] with \
+                 padding {}",
+                self.c_out,
+                self.c_in,
+                self.padding,
+                k = self.k
+            );
+        }
+        Ok((
+            b,
+            ConvShape {
+                c_in,
+                h,
+                w,
+                c_out: self.c_out,
+                k: self.k,
+                padding: self.padding,
+                stride: self.stride,
+            },
+        ))
+    }
+
+    fn forward<T: Element>(
+        weights: &Weights<T>,
+        x: &[T],
+        b: usize,
+        s: &ConvShape,
+    ) -> (Vec<T>, Shape) {
+        let image = s.c_in * s.h * s.w;
+        let mut out = Vec::with_capacity(b * s.c_out * s.out_h() * s.out_w());
+        for i in 0..b {
+            out.extend(conv_cpu::conv2d(
+                &x[i * image..(i + 1) * image],
+                &weights.kernel,
+                weights.bias.as_deref(),
+                s,
+            ));
+        }
+        (out, Shape::from((b, s.c_out, s.out_h(), s.out_w())))
+    }
+
+    fn input_grad<T: Element + WithDType>(
+        weights: &Weights<T>,
+        grad: &Tensor,
+        b: usize,
+        s: &ConvShape,
+    ) -> candle_core::Result<Tensor> {
+        let g: Vec<T> = grad.flatten_all()?.to_vec1()?;
+        let image = s.c_out * s.out_h() * s.out_w();
+        let mut out = Vec::with_capacity(b * s.c_in * s.h * s.w);
+        for i in 0..b {
+            out.extend(conv_cpu::conv2d_input_grad(
+                &g[i * image..(i + 1) * image],
+                &weights.flipped,
+                s,
+            ));
+        }
+        Tensor::from_vec(out, (b, s.c_in, s.h, s.w), grad.device())
+    }
+}
+
+impl CustomOp1 for CpuConv {
+    fn name(&self) -> &'static str {
+        "frozen-conv2d"
+    }
+
+    fn cpu_fwd(
+        &self,
+        storage: &CpuStorage,
+        layout: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let (start, end) = layout
+            .contiguous_offsets()
+            .ok_or_else(|| candle_core::Error::Msg("FrozenConv: input is not contiguous".into()))?;
+        let (b, s) = self.shape(layout.dims())?;
+        match (storage, self.weights.as_ref()) {
+            (CpuStorage::F32(x), CpuWeights::F32(w)) => {
+                let (out, shape) = CpuConv::forward(w, &x[start..end], b, &s);
+                Ok((CpuStorage::F32(out), shape))
+            }
+            (CpuStorage::F64(x), CpuWeights::F64(w)) => {
+                let (out, shape) = CpuConv::forward(w, &x[start..end], b, &s);
+                Ok((CpuStorage::F64(out), shape))
+            }
+            _ => candle_core::bail!("FrozenConv: the input's dtype differs from the kernel's"),
+        }
+    }
+
+    fn bwd(
+        &self,
+        arg: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> candle_core::Result<Option<Tensor>> {
+        let (b, s) = self.shape(arg.dims())?;
+        let g = match self.weights.as_ref() {
+            CpuWeights::F32(w) => CpuConv::input_grad(w, grad, b, &s)?,
+            CpuWeights::F64(w) => CpuConv::input_grad(w, grad, b, &s)?,
+        };
+        Ok(Some(g))
+    }
+}
+
+/// GroupNorm then SiLU: on the CPU (when asked for) our fused op, whose backward is the
+/// input gradient only; otherwise candle's modules.
+struct NormSilu {
+    norm: GroupNorm,
+    cpu: Option<CpuNormSilu>,
+}
+
+impl NormSilu {
+    fn load(
+        vb: &VarBuilder,
+        groups: usize,
+        channels: usize,
+        cpu_kernels: bool,
+    ) -> candle_core::Result<NormSilu> {
+        let gamma = vb.get(channels, "weight")?;
+        let beta = vb.get(channels, "bias")?;
+        let params = match gamma.dtype() {
+            _ if !(cpu_kernels && gamma.device().is_cpu()) => None,
+            DType::F32 => Some(NormParams::F32(gamma.to_vec1()?, beta.to_vec1()?)),
+            DType::F64 => Some(NormParams::F64(gamma.to_vec1()?, beta.to_vec1()?)),
+            _ => None,
+        };
+        let cpu = params.map(|params| CpuNormSilu {
+            params: Arc::new(params),
+            channels,
+            groups,
+        });
+        Ok(NormSilu {
+            norm: GroupNorm::new(gamma, beta, channels, groups, NORM_EPS)?,
+            cpu,
+        })
+    }
+}
+
+impl Module for NormSilu {
+    fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        match &self.cpu {
+            Some(op) if x.device().is_cpu() && x.dtype() == op.dtype() => {
+                x.contiguous()?.apply_op1(op.clone())
+            }
+            _ => candle_nn::ops::silu(&self.norm.forward(x)?),
+        }
+    }
+}
+
+/// γ and β as plain buffers.
+enum NormParams {
+    F32(Vec<f32>, Vec<f32>),
+    F64(Vec<f64>, Vec<f64>),
+}
+
+/// The op of a CPU [`NormSilu`].
+#[derive(Clone)]
+struct CpuNormSilu {
+    params: Arc<NormParams>,
+    channels: usize,
+    groups: usize,
+}
+
+impl CpuNormSilu {
+    fn dtype(&self) -> DType {
+        match self.params.as_ref() {
+            NormParams::F32(..) => DType::F32,
+            NormParams::F64(..) => DType::F64,
+        }
+    }
+
+    fn shape(&self, dims: &[usize]) -> candle_core::Result<NormShape> {
+        match dims {
+            [_, c, h, w] if *c == self.channels => Ok(NormShape {
+                channels: self.channels,
+                groups: self.groups,
+                pixels: h * w,
+                eps: NORM_EPS,
+            }),
+            _ => candle_core::bail!(
+                "GroupNorm: input of shape {dims:?}, expected [B, {}, H, W]",
+                self.channels
+            ),
+        }
+    }
+}
+
+impl CustomOp1 for CpuNormSilu {
+    fn name(&self) -> &'static str {
+        "group-norm-silu"
+    }
+
+    fn cpu_fwd(
+        &self,
+        storage: &CpuStorage,
+        layout: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let (start, end) = layout
+            .contiguous_offsets()
+            .ok_or_else(|| candle_core::Error::Msg("GroupNorm: input is not contiguous".into()))?;
+        let s = self.shape(layout.dims())?;
+        let out = match (storage, self.params.as_ref()) {
+            (CpuStorage::F32(x), NormParams::F32(g, b)) => {
+                CpuStorage::F32(group_norm::forward(&x[start..end], g, b, &s))
+            }
+            (CpuStorage::F64(x), NormParams::F64(g, b)) => {
+                CpuStorage::F64(group_norm::forward(&x[start..end], g, b, &s))
+            }
+            _ => candle_core::bail!("GroupNorm: the input's dtype differs from the weights'"),
+        };
+        Ok((out, layout.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        arg: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> candle_core::Result<Option<Tensor>> {
+        let s = self.shape(arg.dims())?;
+        fn run<T: Element + WithDType>(
+            arg: &Tensor,
+            grad: &Tensor,
+            gamma: &[T],
+            beta: &[T],
+            s: &NormShape,
+        ) -> candle_core::Result<Tensor> {
+            let x: Vec<T> = arg.flatten_all()?.to_vec1()?;
+            let g: Vec<T> = grad.flatten_all()?.to_vec1()?;
+            let dx = group_norm::input_grad(&x, gamma, beta, &g, s);
+            Tensor::from_vec(dx, arg.shape(), arg.device())
+        }
+        Ok(Some(match self.params.as_ref() {
+            NormParams::F32(g, b) => run(arg, grad, g, b, &s)?,
+            NormParams::F64(g, b) => run(arg, grad, g, b, &s)?,
+        }))
+    }
+}
+
+/// A ResNet block without time embedding: `x + conv2(silu(norm2(conv1(silu(norm1(x))))))`,
+/// the skip through a 1×1 convolution when the channel count changes.
+struct ResnetBlock {
+    norm1: NormSilu,
+    conv1: FrozenConv,
+    norm2: NormSilu,
+    conv2: FrozenConv,
+    shortcut: Option<FrozenConv>,
+}
+
+impl ResnetBlock {
+    fn load(
+        vb: &VarBuilder,
+        c_in: usize,
+        c_out: usize,
+        groups: usize,
+        fast: bool,
+    ) -> candle_core::Result<ResnetBlock> {
+        Ok(ResnetBlock {
+            norm1: NormSilu::load(&vb.pp("norm1"), groups, c_in, fast)?,
+            conv1: FrozenConv::load(&vb.pp("conv1"), c_in, c_out, 3, 1, 1, fast)?,
+            norm2: NormSilu::load(&vb.pp("norm2"), groups, c_out, fast)?,
+            conv2: FrozenConv::load(&vb.pp("conv2"), c_out, c_out, 3, 1, 1, fast)?,
+            shortcut: if c_in != c_out {
+                Some(FrozenConv::load(
+                    &vb.pp("conv_shortcut"),
+                    c_in,
+                    c_out,
+                    1,
+                    0,
+                    1,
+                    fast,
+                )?)
+            } else {
+                None
+            },
+        })
+    }
+}
+
+impl Module for ResnetBlock {
+    fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        let h = self.norm1.forward(x)?.apply(&self.conv1)?;
+        let h = self.norm2.forward(&h)?.apply(&self.conv2)?;
+        let skip = match &self.shortcut {
+            Some(conv) => conv.forward(x)?,
+            None => x.clone(),
+        };
+        skip + h
+    }
+}
+
+/// One level: ResNet blocks, then (all but the last level) the stride-2 downsampler.
+struct Level {
+    resnets: Vec<ResnetBlock>,
+    downsample: Option<FrozenConv>,
+}
+
+/// The VAE encoder up to the latent mean.
+pub struct VaeEncoder {
+    conv_in: FrozenConv,
+    levels: Vec<Level>,
+    mid: (ResnetBlock, AttentionBlock, ResnetBlock),
+    norm_out: NormSilu,
+    conv_out: FrozenConv,
+    /// The mean's rows of `quant_conv`: `[latent, 2·latent, 1, 1]`.
+    quant_mean: FrozenConv,
+}
+
+/// The shape of an SD-style VAE encoder.
+pub struct EncoderShape<'a> {
+    pub in_channels: usize,
+    pub block_out_channels: &'a [usize],
+    pub layers_per_block: usize,
+    pub latent_channels: usize,
+    pub norm_num_groups: usize,
+}
+
+impl VaeEncoder {
+    /// Builds the encoder from the VAE's tensors (`vb` at the VAE's root: `encoder.*`,
+    /// `quant_conv.*`). `input_grads_only` selects the fast backward on the CPU.
+    pub fn load(
+        vb: &VarBuilder,
+        shape: &EncoderShape,
+        input_grads_only: bool,
+    ) -> candle_core::Result<VaeEncoder> {
+        let fast = input_grads_only;
+        let enc = vb.pp("encoder");
+        let channels = shape.block_out_channels;
+        let groups = shape.norm_num_groups;
+        let top = *channels
+            .last()
+            .ok_or_else(|| candle_core::Error::Msg("the VAE has no blocks".into()))?;
+        let conv_in = FrozenConv::load(
+            &enc.pp("conv_in"),
+            shape.in_channels,
+            channels[0],
+            3,
+            1,
+            1,
+            fast,
+        )?;
+        let mut levels = Vec::with_capacity(channels.len());
+        for (i, &c_out) in channels.iter().enumerate() {
+            let block = enc.pp("down_blocks").pp(i.to_string());
+            let mut c_in = if i == 0 { channels[0] } else { channels[i - 1] };
+            let mut resnets = Vec::with_capacity(shape.layers_per_block);
+            for j in 0..shape.layers_per_block {
+                let vb = block.pp("resnets").pp(j.to_string());
+                resnets.push(ResnetBlock::load(&vb, c_in, c_out, groups, fast)?);
+                c_in = c_out;
+            }
+            let downsample = if i + 1 < channels.len() {
+                let vb = block.pp("downsamplers").pp("0").pp("conv");
+                Some(FrozenConv::load(&vb, c_out, c_out, 3, 0, 2, fast)?)
+            } else {
+                None
+            };
+            levels.push(Level {
+                resnets,
+                downsample,
+            });
+        }
+        let mid_vb = enc.pp("mid_block");
+        let attention = AttentionBlock::new(
+            mid_vb.pp("attentions").pp("0"),
+            top,
+            AttentionBlockConfig {
+                num_head_channels: None,
+                num_groups: groups,
+                rescale_output_factor: 1.0,
+                eps: NORM_EPS,
+            },
+        )?;
+        let mid = (
+            ResnetBlock::load(&mid_vb.pp("resnets").pp("0"), top, top, groups, fast)?,
+            attention,
+            ResnetBlock::load(&mid_vb.pp("resnets").pp("1"), top, top, groups, fast)?,
+        );
+        let norm_out = NormSilu::load(&enc.pp("conv_norm_out"), groups, top, fast)?;
+        let l = shape.latent_channels;
+        let conv_out = FrozenConv::load(&enc.pp("conv_out"), top, 2 * l, 3, 1, 1, fast)?;
+        let quant = vb.pp("quant_conv");
+        let quant_mean = FrozenConv::new(
+            quant.get((2 * l, 2 * l, 1, 1), "weight")?.narrow(0, 0, l)?,
+            Some(quant.get(2 * l, "bias")?.narrow(0, 0, l)?),
+            0,
+            1,
+            fast,
+        )?;
+        Ok(VaeEncoder {
+            conv_in,
+            levels,
+            mid,
+            norm_out,
+            conv_out,
+            quant_mean,
+        })
+    }
+}
+
+impl Module for VaeEncoder {
+    /// The latent mean (unscaled) of `x` `[B, 3, H, W]` in the VAE's [−1, 1] range.
+    fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        let mut h = self.conv_in.forward(x)?;
+        for level in &self.levels {
+            for resnet in &level.resnets {
+                h = resnet.forward(&h)?;
+            }
+            if let Some(down) = &level.downsample {
+                // diffusers pads right and bottom by one, then convolves with padding 0.
+                h = h.pad_with_zeros(3, 0, 1)?.pad_with_zeros(2, 0, 1)?;
+                h = down.forward(&h)?;
+            }
+        }
+        let (first, attention, second) = &self.mid;
+        h = second.forward(&attention.forward(&first.forward(&h)?)?)?;
+        let h = self.norm_out.forward(&h)?;
+        self.quant_mean.forward(&self.conv_out.forward(&h)?)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{Device, Var};
+
+    fn normal(seed: u64, shape: &[usize]) -> Tensor {
+        super::super::seeded_normal(seed, shape, &Device::Cpu)
+            .unwrap()
+            .to_dtype(DType::F64)
+            .unwrap()
+    }
+
+    fn values(t: &Tensor) -> Vec<f64> {
+        t.flatten_all().unwrap().to_vec1().unwrap()
+    }
+
+    /// `L = Σ r ⊙ conv(x)` and its gradient with respect to `x`, by the given conv.
+    fn loss_and_grad(conv: &FrozenConv, x: &Tensor, r: &Tensor) -> (f64, Vec<f64>) {
+        let x = Var::from_tensor(x).unwrap();
+        let loss = (conv.forward(x.as_tensor()).unwrap() * r)
+            .unwrap()
+            .sum_all()
+            .unwrap();
+        let grads = loss.backward().unwrap();
+        let g = grads.get(x.as_tensor()).expect("a gradient");
+        (loss.to_scalar().unwrap(), values(g))
+    }
+
+    /// The input-only backward against central finite differences (float64) and against
+    /// candle's own convolution backward, for every kernel size, padding and stride the
+    /// encoder uses, on odd and even sides (where stride 2 skips the last row or not).
+    #[test]
+    fn input_gradient_matches_finite_differences_and_candle() {
+        for (k, p, s) in [(3, 1, 1), (3, 0, 2), (1, 0, 1), (3, 1, 2)] {
+            for (h, w) in [(7, 7), (6, 6), (7, 6), (6, 7)] {
+                let kernel = normal(10 + k as u64, &[4, 3, k, k]);
+                let bias = normal(20, &[4]);
+                let x = normal(30, &[1, 3, h, w]);
+                let fast = FrozenConv::new(kernel.clone(), Some(bias.clone()), p, s, true).unwrap();
+                let plain = FrozenConv::new(kernel, Some(bias), p, s, false).unwrap();
+                let out_shape = plain.forward(&x).unwrap().dims().to_vec();
+                let r = normal(40, &out_shape);
+
+                let (_, grad) = loss_and_grad(&fast, &x, &r);
+                let scale = grad.iter().fold(0f64, |m, v| m.max(v.abs()));
+                // candle's own backward takes the output padding of both axes from the
+                // height, so it is compared on square inputs only.
+                if h == w {
+                    let (_, grad_ref) = loss_and_grad(&plain, &x, &r);
+                    for (a, b) in grad.iter().zip(&grad_ref) {
+                        assert!(
+                            (a - b).abs() <= 1e-12 * scale,
+                            "k {k} p {p} s {s}: {a} vs {b}"
+                        );
+                    }
+                }
+
+                let eps = 1e-6;
+                let base = values(&x);
+                let loss_at = |v: &[f64]| -> f64 {
+                    let xt = Tensor::from_slice(v, (1, 3, h, w), &Device::Cpu).unwrap();
+                    (plain.forward(&xt).unwrap() * &r)
+                        .unwrap()
+                        .sum_all()
+                        .unwrap()
+                        .to_scalar()
+                        .unwrap()
+                };
+                for i in 0..base.len() {
+                    let (mut up, mut down) = (base.clone(), base.clone());
+                    up[i] += eps;
+                    down[i] -= eps;
+                    let fd = (loss_at(&up) - loss_at(&down)) / (2.0 * eps);
+                    assert!(
+                        (fd - grad[i]).abs() <= 1e-7 * scale,
+                        "k {k} p {p} s {s} {h}x{w} at {i}: fd {fd} vs {}",
+                        grad[i]
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn bad_shapes_are_refused() {
+        let kernel = normal(1, &[2, 2, 3, 2]);
+        assert!(FrozenConv::new(kernel, None, 1, 1, true).is_err());
+        let kernel = normal(1, &[2, 2, 3, 3]);
+        assert!(FrozenConv::new(kernel.clone(), None, 3, 1, true).is_err());
+        assert!(FrozenConv::new(kernel, None, 1, 0, true).is_err());
+    }
+}
