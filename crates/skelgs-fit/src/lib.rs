@@ -13,6 +13,7 @@ pub mod eval;
 pub mod model;
 pub mod optim;
 pub mod rigging;
+pub mod sds;
 pub mod stage_nonrigid;
 pub mod stage_rigid;
 pub mod stage_static;

@@ -37,6 +37,7 @@ use crate::FitError;
 
 const PURPOSE_NONRIGID: u64 = 21;
 const PURPOSE_FIELD_INIT: u64 = 22;
+const PURPOSE_NONRIGID_SDS: u64 = 23;
 
 /// The checkpoint file of the non-rigid stage inside the asset folder.
 pub const CHECKPOINT: &str = "checkpoint_nonrigid.safetensors";
@@ -174,6 +175,7 @@ pub fn run(
     rig: Option<Rig>,
     config: &FitConfig,
     checkpoints: &Checkpointing,
+    mut prior: Option<&mut (dyn skelgs_prior::Guidance + '_)>,
     progress: &mut dyn FnMut(&StepReport) -> ControlFlow<()>,
 ) -> Result<NonrigidResult, FitError> {
     let cfg = &config.nonrigid;
@@ -184,6 +186,7 @@ pub fn run(
     let per_step = (cfg.anchors_per_step as usize).min(anchors.len());
     let weight = 1.0 / (1 + per_step) as f32;
     let losses = cfg.losses();
+    let inputs = crate::sds::dataset_inputs(info);
     let n = canonical.len();
 
     // The poses are frozen: every frame's kinematics once.
@@ -282,6 +285,25 @@ pub fn run(
             &mut grads,
         )?;
 
+        if let Some(guidance) = prior.as_deref_mut() {
+            let mut sds = crate::sds::SdsStep {
+                guidance,
+                config: &config.prior,
+                frame,
+                reference: &info.views[reference].camera,
+                inputs: &inputs,
+                progress: step as f32 / cfg.steps.max(1) as f32,
+            };
+            loss += sds.add_views(
+                &mut |view| targets.get(view, frame),
+                &mut raster,
+                &work,
+                info.background,
+                &mut stream(config.seed, PURPOSE_NONRIGID_SDS, step),
+                &mut buf,
+                &mut grads,
+            )?;
+        }
         // Backward: field (planes, MLP, posed positions), then LBS to the canonical model.
         field_grad.clear();
         apply::apply_backward(

@@ -24,6 +24,7 @@ use crate::targets::{draw_step, render_views, TargetCache, DEFAULT_BUDGET};
 use crate::FitError;
 
 const PURPOSE_RIGID: u64 = 11;
+const PURPOSE_RIGID_SDS: u64 = 12;
 
 pub use skelgs_rig::motion::{frame_kinematics, Motion};
 
@@ -90,6 +91,7 @@ pub fn run(
     skin: &SkinWeights,
     config: &FitConfig,
     checkpoints: &Checkpointing,
+    mut prior: Option<&mut (dyn skelgs_prior::Guidance + '_)>,
     progress: &mut dyn FnMut(&StepReport) -> ControlFlow<()>,
 ) -> Result<RigidResult, FitError> {
     let cfg = &config.rigid;
@@ -101,6 +103,7 @@ pub fn run(
     let per_step = (cfg.anchors_per_step as usize).min(anchors.len());
     let weight = 1.0 / (1 + per_step) as f32;
     let losses = cfg.losses();
+    let inputs = crate::sds::dataset_inputs(info);
 
     let (theta0, root0) = identity_poses(frames, joints);
     let mut theta = ParamGroup::new(
@@ -150,7 +153,7 @@ pub fn run(
             &mut deformed.quats,
         );
         grads.reset(&deformed);
-        let (loss, ref_mse) = render_views(
+        let (mut loss, ref_mse) = render_views(
             &mut raster,
             &deformed,
             &views,
@@ -161,6 +164,25 @@ pub fn run(
             &mut buf,
             &mut grads,
         )?;
+        if let Some(guidance) = prior.as_deref_mut() {
+            let mut sds = crate::sds::SdsStep {
+                guidance,
+                config: &config.prior,
+                frame,
+                reference: &info.views[reference].camera,
+                inputs: &inputs,
+                progress: step as f32 / cfg.steps.max(1) as f32,
+            };
+            loss += sds.add_views(
+                &mut |view| targets.get(view, frame),
+                &mut raster,
+                &deformed,
+                info.background,
+                &mut stream(config.seed, PURPOSE_RIGID_SDS, step),
+                &mut buf,
+                &mut grads,
+            )?;
+        }
         let joint_grads = kinematics::deform_backward(
             &k,
             &canonical.means,

@@ -29,6 +29,8 @@ pub const CHECKPOINT: &str = "checkpoint_static.safetensors";
 
 /// A view with its camera and target image for the fitted frame.
 pub struct TrainView {
+    /// The dataset's view index.
+    pub view: usize,
     pub name: String,
     pub camera: Camera,
     pub target: Target,
@@ -87,6 +89,7 @@ pub fn training_views(dataset: &Dataset, frame: usize) -> Result<Vec<TrainView>,
         .into_iter()
         .map(|v| {
             Ok(TrainView {
+                view: v,
                 name: info.views[v].name.clone(),
                 camera: info.views[v].camera.clone(),
                 target: dataset.load(v, frame)?,
@@ -209,37 +212,6 @@ pub fn run(
     )
 }
 
-/// An SDS view of one step: a random azimuth and an elevation within the configured
-/// range of the reference view's, at the prior's image size, and where it looks from.
-fn sds_view(
-    rng: &mut impl rand::Rng,
-    reference: &Camera,
-    cfg: &crate::config::PriorConfig,
-    size: usize,
-) -> (Camera, skelgs_prior::ViewAngles) {
-    let r = cfg.elevation_range_deg;
-    let ref_orbit = reference.orbit_of_centre();
-    let d_az: f32 = rng.random_range(-180.0..180.0);
-    let d_el: f32 = rng.random_range(-r..=r);
-    let el = (ref_orbit.elevation_deg + d_el).clamp(-89.0, 89.0);
-    let camera = Camera::orbit(
-        skelgs_core::camera::Orbit {
-            azimuth_deg: ref_orbit.azimuth_deg + d_az,
-            elevation_deg: el,
-            radius: cfg.radius,
-        },
-        size as u32,
-        size as u32,
-        cfg.fov_deg,
-    );
-    let angles = skelgs_prior::ViewAngles {
-        azimuth_deg: ref_orbit.azimuth_deg + d_az,
-        elevation_deg: el,
-        radius: cfg.radius,
-    };
-    (camera, angles)
-}
-
 /// [`run`] with score distillation from `prior` (its SDS views per step as
 /// `config.prior` says).
 #[allow(clippy::too_many_arguments)]
@@ -316,6 +288,11 @@ pub fn run_with_prior(
     let mut last_good = resumed.then_some(state.step);
     let start = Instant::now();
     let seconds_before = state.seconds;
+    // The prior's input views: the ones fitted here.
+    let inputs: Vec<(usize, skelgs_prior::ViewAngles)> = views
+        .iter()
+        .map(|v| (v.view, crate::sds::view_angles(&v.camera)))
+        .collect();
 
     while state.step < cfg.steps {
         let step = state.step;
@@ -358,47 +335,30 @@ pub fn run_with_prior(
             );
         }
         if let Some(guidance) = prior.as_deref_mut() {
-            let p = &config.prior;
-            let size = guidance.image_size();
-            let mut rng = stream(config.seed, PURPOSE_SDS, step);
-            for _ in 0..p.views_per_step {
-                let (camera, angles) = sds_view(&mut rng, &views[0].camera, p, size);
-                let out = raster.forward(&gaussians, &camera, background);
-                // Interleaved [H, W, 3] ↔ the prior's planar [3, H, W].
-                let n = size * size;
-                let mut planar = vec![0.0f32; 3 * n];
-                for (i, px) in out.image.chunks_exact(3).enumerate() {
-                    for c in 0..3 {
-                        planar[c * n + i] = px[c];
-                    }
-                }
-                let seed = rand::Rng::random::<u64>(&mut rng);
-                let progress = step as f32 / cfg.steps.max(1) as f32;
-                let g = guidance
-                    .sds(
-                        &skelgs_prior::Image {
-                            width: size,
-                            height: size,
-                            data: planar,
-                        },
-                        angles,
-                        progress,
-                        seed,
-                    )
-                    .map_err(|e| FitError::Prior(e.to_string()))?;
-                let scale = p.lambda_sds / p.views_per_step as f32;
-                buf.d_image.clear();
-                buf.d_image.resize(3 * n, 0.0);
-                for i in 0..n {
-                    for c in 0..3 {
-                        buf.d_image[3 * i + c] = scale * g.image[c * n + i];
-                    }
-                }
-                buf.d_alpha.clear();
-                buf.d_alpha.resize(n, 0.0);
-                raster.backward(&gaussians, &buf.d_image, &buf.d_alpha, &mut grads);
-                loss += (scale as f64) * g.loss;
-            }
+            let mut sds = crate::sds::SdsStep {
+                guidance,
+                config: &config.prior,
+                frame,
+                reference: &views[0].camera,
+                inputs: &inputs,
+                progress: step as f32 / cfg.steps.max(1) as f32,
+            };
+            let mut target_of = |view: usize| {
+                let v = views
+                    .iter()
+                    .find(|v| v.view == view)
+                    .expect("an input view");
+                Ok(std::sync::Arc::new(v.target.clone()))
+            };
+            loss += sds.add_views(
+                &mut target_of,
+                &mut raster,
+                &gaussians,
+                background,
+                &mut stream(config.seed, PURPOSE_SDS, step),
+                &mut buf,
+                &mut grads,
+            )?;
         }
         state.model.accumulate(&grads);
         let bad = if !loss.is_finite() {

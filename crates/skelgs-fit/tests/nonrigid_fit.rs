@@ -4,6 +4,9 @@
 
 use std::ops::ControlFlow;
 
+mod common;
+use common::Darken;
+
 use glam::Vec3;
 use skelgs_core::dataset::Dataset;
 use skelgs_core::Gaussians;
@@ -74,6 +77,7 @@ fn rigid_fit(
             dir: &dir.join("a"),
             resume: false,
         },
+        None,
         &mut |_| ControlFlow::Continue(()),
     )
     .unwrap()
@@ -108,6 +112,7 @@ fn nonrigid(
         rig,
         config,
         &Checkpointing { dir, resume },
+        None,
         &mut |r| {
             if Some(r.step) == stop {
                 ControlFlow::Break(())
@@ -209,4 +214,101 @@ fn nonrigid_resume_equals_an_uninterrupted_run() {
         .unwrap()
         .to_string();
     assert!(err.contains("another configuration"), "{err}");
+}
+
+/// Score distillation guides the dynamic stages too: each step's SDS views are judged
+/// relative to the nearest input view (reference or anchor) of the step's frame, each
+/// input view is conditioned on once with its own image, and the gradient moves the fit.
+#[test]
+fn the_prior_guides_the_dynamic_stages() {
+    let tmp = tempfile::tempdir().unwrap();
+    let mut config = Preset::Quick.config();
+    let f = rigid_fit(tmp.path(), "worm", 4, 32, &config);
+    config.rigid.steps = 12;
+    config.nonrigid.steps = 12;
+    config.prior.views_per_step = 2;
+    let inputs = skelgs_fit::sds::dataset_inputs(&f.ds.info);
+    let check = |darken: &Darken, stage: &str| {
+        assert_eq!(darken.calls.len(), 2 * 12, "{stage}: 2 SDS views per step");
+        let mut frames = std::collections::BTreeSet::new();
+        for (angles, input) in &darken.calls {
+            let nearest = inputs
+                .iter()
+                .min_by(|a, b| angles.angle_to(&a.1).total_cmp(&angles.angle_to(&b.1)))
+                .unwrap();
+            assert_eq!(input.view, nearest.0, "{stage}: {angles:?}");
+            assert!(input.frame < 4, "{stage}");
+            frames.insert(input.frame);
+        }
+        assert!(
+            frames.len() > 1,
+            "{stage}: every step's own frame, not one frame"
+        );
+        for (i, (key, angles, width)) in darken.conditioned.iter().enumerate() {
+            assert!(
+                darken.conditioned[..i].iter().all(|c| c.0 != *key),
+                "{key:?} twice"
+            );
+            let (_, want) = inputs.iter().find(|v| v.0 == key.view).unwrap();
+            assert_eq!(angles, want, "{stage}");
+            assert_eq!(*width, 32, "{stage}: the input view's own image");
+        }
+    };
+    let dir = |name: &str| {
+        let d = tmp.path().join(name);
+        std::fs::create_dir_all(&d).unwrap();
+        d
+    };
+
+    let rigid = |out: &std::path::Path, prior: Option<&mut dyn skelgs_prior::Guidance>| {
+        stage_rigid::run(
+            &f.ds,
+            &f.canonical,
+            &f.skeleton,
+            &f.weights,
+            &config,
+            &Checkpointing {
+                dir: out,
+                resume: false,
+            },
+            prior,
+            &mut |_| ControlFlow::Continue(()),
+        )
+        .unwrap()
+    };
+    let mut darken = Darken::new(16);
+    let guided = rigid(&dir("r1"), Some(&mut darken));
+    let plain = rigid(&dir("r0"), None);
+    check(&darken, "rigid");
+    assert_ne!(
+        guided.motion.theta, plain.motion.theta,
+        "the prior moves the poses"
+    );
+
+    let mut darken = Darken::new(16);
+    let rig = Rig {
+        skeleton: &f.skeleton,
+        skin: &f.weights,
+        motion: &f.motion,
+    };
+    let guided = stage_nonrigid::run(
+        &f.ds,
+        &f.canonical,
+        0.5,
+        Some(rig),
+        &config,
+        &Checkpointing {
+            dir: &dir("n1"),
+            resume: false,
+        },
+        Some(&mut darken),
+        &mut |_| ControlFlow::Continue(()),
+    )
+    .unwrap();
+    let plain = nonrigid(&f, true, &config, &dir("n0"), false, None).unwrap();
+    check(&darken, "nonrigid");
+    assert_ne!(
+        guided.canonical, plain.canonical,
+        "the prior moves the model"
+    );
 }

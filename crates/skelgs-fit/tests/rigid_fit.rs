@@ -60,6 +60,7 @@ fn rigid_fit_beats_the_static_model_held_still() {
         &weights,
         &config,
         &checkpoints,
+        None,
         &mut |_| ControlFlow::Continue(()),
     )
     .unwrap();
@@ -131,6 +132,7 @@ fn rigid_resume_equals_an_uninterrupted_run() {
             &weights,
             &config,
             &c,
+            None,
             &mut |r| {
                 if Some(r.step) == stop {
                     ControlFlow::Break(())

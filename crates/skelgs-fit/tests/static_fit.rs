@@ -4,9 +4,13 @@
 use std::ops::ControlFlow;
 use std::path::Path;
 
+mod common;
+use common::Darken;
+
 use skelgs_core::dataset::Dataset;
 use skelgs_fit::config::{FitConfig, Preset};
 use skelgs_fit::eval::evaluate;
+use skelgs_fit::sds::view_angles;
 use skelgs_fit::stage_static::{self, training_views, StaticResult};
 use skelgs_fit::FitError;
 use skelgs_synth::dataset::{synthesize, SynthOptions};
@@ -187,39 +191,6 @@ fn a_non_finite_loss_stops_the_run_and_keeps_the_checkpoint() {
     assert!(out.join(stage_static::CHECKPOINT).exists());
 }
 
-/// A stand-in prior whose SDS gradient is the image itself (it pulls every SDS view
-/// towards black) and which records the views it was shown.
-struct Darken {
-    size: usize,
-    calls: Vec<skelgs_prior::ViewAngles>,
-    fail_at: Option<usize>,
-}
-
-impl skelgs_prior::Guidance for Darken {
-    fn image_size(&self) -> usize {
-        self.size
-    }
-
-    fn sds(
-        &mut self,
-        rendered: &skelgs_prior::Image,
-        camera: skelgs_prior::ViewAngles,
-        _progress: f32,
-        _seed: u64,
-    ) -> Result<skelgs_prior::SdsGradient, skelgs_prior::PriorError> {
-        assert_eq!((rendered.width, rendered.height), (self.size, self.size));
-        self.calls.push(camera);
-        if Some(self.calls.len()) == self.fail_at {
-            return Err(skelgs_prior::PriorError::Run("out of memory".into()));
-        }
-        Ok(skelgs_prior::SdsGradient {
-            image: rendered.data.iter().map(|v| 1e3 * v).collect(),
-            loss: 0.0,
-            timestep: 500,
-        })
-    }
-}
-
 #[test]
 fn the_prior_sees_its_views_and_moves_the_fit() {
     let tmp = tempfile::tempdir().unwrap();
@@ -243,19 +214,36 @@ fn the_prior_sees_its_views_and_moves_the_fit() {
         )
     };
     let plain = run("plain", None).unwrap();
-    let mut darken = Darken {
-        size: 32,
-        calls: Vec::new(),
-        fail_at: None,
-    };
+    let mut darken = Darken::new(32);
     let guided = run("guided", Some(&mut darken)).unwrap();
     assert_eq!(darken.calls.len(), 60, "2 SDS views per step");
     // The reference camera of the synthetic data is at elevation 0, azimuth 0.
-    for c in &darken.calls {
+    for (c, input) in &darken.calls {
         assert!(c.elevation_deg.abs() <= 30.0 + 1e-3, "{c:?}");
         assert!(c.azimuth_deg.abs() <= 180.0 + 1e-3, "{c:?}");
         assert_eq!(c.radius, 2.0);
+        // Judged relative to the nearest of the fitted views, of the fitted frame.
+        assert_eq!(input.frame, 2);
+        let nearest = views
+            .iter()
+            .min_by(|a, b| {
+                let (a, b) = (view_angles(&a.camera), view_angles(&b.camera));
+                c.angle_to(&a).total_cmp(&c.angle_to(&b))
+            })
+            .unwrap();
+        assert_eq!(input.view, nearest.view, "{c:?}");
     }
+    // Each input view is conditioned on once, with its own image and angles.
+    for (i, (key, angles, width)) in darken.conditioned.iter().enumerate() {
+        assert!(
+            darken.conditioned[..i].iter().all(|c| c.0 != *key),
+            "{key:?} twice"
+        );
+        let v = views.iter().find(|v| v.view == key.view).unwrap();
+        assert_eq!(*angles, view_angles(&v.camera));
+        assert_eq!(*width, v.target.width as usize);
+    }
+    assert!(!darken.conditioned.is_empty());
     // The pull towards black darkens the model.
     let mean_dc = |r: &StaticResult| {
         let v = &r.model.sh_dc.values;
@@ -269,9 +257,8 @@ fn the_prior_sees_its_views_and_moves_the_fit() {
     );
     // A failing prior stops the fit with its message.
     let mut failing = Darken {
-        size: 32,
-        calls: Vec::new(),
         fail_at: Some(5),
+        ..Darken::new(32)
     };
     let e = run("failing", Some(&mut failing))
         .err()

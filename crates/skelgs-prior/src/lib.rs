@@ -95,20 +95,43 @@ pub struct SdsGradient {
     pub timestep: usize,
 }
 
+/// An input view a prior is conditioned on: one view of the dataset at one frame.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub struct InputKey {
+    pub frame: usize,
+    /// The dataset's view index.
+    pub view: usize,
+}
+
 /// A source of score-distillation gradients for rendered views. The fit does not know
-/// which model is behind it.
+/// which model is behind it. It conditions the prior on input views (the reference and
+/// the anchors of a frame) as it first needs them, and asks for the gradient of a
+/// rendered view relative to one of them (the nearest).
 pub trait Guidance {
     /// The side of the square images it judges.
     fn image_size(&self) -> usize;
 
-    /// The SDS gradient of `rendered`, seen from `view`. The prior picks its
-    /// conditioning view (the reference, or the nearest anchor). `progress` in [0, 1]
-    /// anneals the timestep; `seed` makes the draw of the timestep and the noise
-    /// reproducible.
+    /// Whether `input` has been conditioned on.
+    fn is_conditioned(&self, input: InputKey) -> bool;
+
+    /// Conditions on `input`: an 8-bit HWC RGB image of any size, seen from `angles`.
+    fn condition(
+        &mut self,
+        input: InputKey,
+        angles: ViewAngles,
+        rgb_u8: &[u8],
+        width: usize,
+        height: usize,
+    ) -> Result<(), PriorError>;
+
+    /// The SDS gradient of `rendered`, seen from `view`, judged relative to the
+    /// conditioned `input`. `progress` in [0, 1] anneals the timestep; `seed` makes the
+    /// noise reproducible.
     fn sds(
         &mut self,
         rendered: &Image,
         view: ViewAngles,
+        input: InputKey,
         progress: f32,
         seed: u64,
     ) -> Result<SdsGradient, PriorError>;

@@ -94,6 +94,7 @@ pub fn run(args: &AblateArgs) -> Result<()> {
         config: &config,
         resume: args.resume,
         prior: None,
+        guidance: Default::default(),
     };
     let done = |mode: Mode, stage: &str| args.resume && has_stage(dir(mode), stage);
 

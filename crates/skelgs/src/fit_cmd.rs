@@ -1,5 +1,6 @@
 //! `skelgs fit`: fit an asset to a dataset, stage by stage.
 
+use std::cell::RefCell;
 use std::ops::ControlFlow;
 use std::path::{Path, PathBuf};
 
@@ -82,8 +83,8 @@ pub struct FitArgs {
     /// Continue each stage from its checkpoint in the asset (same configuration required).
     #[arg(long)]
     pub resume: bool,
-    /// Guide the static stage with a diffusion prior's score distillation (for real
-    /// videos without true side views): `zero123`, with --zero123 naming the weights.
+    /// Guide every stage with a diffusion prior's score distillation (for real videos
+    /// without true side views): `zero123`, with --zero123 naming the weights.
     #[arg(long, value_parser = ["zero123"], requires = "zero123")]
     pub prior: Option<String>,
     /// A diffusers-layout zero123 folder (e.g. zero123-xl), for --prior zero123.
@@ -172,6 +173,7 @@ pub fn run(args: &FitArgs) -> Result<()> {
             weights: w.clone(),
             device: args.device.clone(),
         }),
+        guidance: Default::default(),
     };
     for &stage in mode_stages {
         if args.stages.is_empty() || args.stages.iter().any(|s| s == stage) {
@@ -227,54 +229,28 @@ pub struct Pipeline<'a> {
     pub config: &'a FitConfig,
     pub resume: bool,
     pub prior: Option<PriorChoice>,
+    /// The prior, loaded by the first stage that needs it and kept (with what it has been
+    /// conditioned on) for the later ones.
+    pub guidance: RefCell<Option<Box<dyn skelgs_prior::Guidance>>>,
 }
 
-/// Zero-1-to-3 conditioned on the reference view of `frame`.
+/// Zero-1-to-3 from `choice`'s folder; the stages condition it on the input views they
+/// need.
 #[cfg(feature = "zero123")]
-fn make_guidance(
-    choice: &PriorChoice,
-    ds: &Dataset,
-    frame: usize,
-) -> Result<Box<dyn skelgs_prior::Guidance>> {
-    use skelgs_core::image_io::to_u8;
+fn make_guidance(choice: &PriorChoice) -> Result<Box<dyn skelgs_prior::Guidance>> {
     use skelgs_prior::zero123::{device, Zero123, Zero123Guidance};
     let model = Zero123::load(&choice.weights, &device(&choice.device)?)?;
-    // The reference view and every anchor of the canonical frame condition the prior.
-    let mut order = vec![ds.info.reference()];
-    order.extend(ds.info.views_with_role(skelgs_core::Role::Anchor));
-    let mut views = Vec::new();
-    for v in order {
-        let target = ds.load(v, frame)?;
-        let (w, h) = (target.width as usize, target.height as usize);
-        let rgb: Vec<u8> = target.rgb.iter().map(|&x| to_u8(x)).collect();
-        let o = ds.info.views[v].camera.orbit_of_centre();
-        let angles = skelgs_prior::ViewAngles {
-            azimuth_deg: o.azimuth_deg,
-            elevation_deg: o.elevation_deg,
-            radius: o.radius,
-        };
-        views.push((angles, model.condition_rgb8(&rgb, w, h)?));
-    }
     tracing::info!(
-        "zero123 prior from {} ({:?} layout), conditioned on {} view(s) of frame {frame}",
+        "zero123 prior from {} ({:?} layout) on {}",
         choice.weights.display(),
         model.layout,
-        views.len()
+        choice.device
     );
-    Ok(Box::new(Zero123Guidance {
-        model,
-        views,
-        guidance_scale: 5.0,
-        t_range: (0.02, 0.98),
-    }))
+    Ok(Box::new(Zero123Guidance::new(model)))
 }
 
 #[cfg(not(feature = "zero123"))]
-fn make_guidance(
-    choice: &PriorChoice,
-    _: &Dataset,
-    _: usize,
-) -> Result<Box<dyn skelgs_prior::Guidance>> {
+fn make_guidance(choice: &PriorChoice) -> Result<Box<dyn skelgs_prior::Guidance>> {
     bail!(
         "--prior zero123 --zero123 {} (on {}) needs a skelgs built with the zero123 feature: cargo build --release --features zero123",
         choice.weights.display(),
@@ -283,6 +259,21 @@ fn make_guidance(
 }
 
 impl Pipeline<'_> {
+    /// Runs `f` with the prior (loading it on first use), or with none.
+    fn with_guidance<R>(
+        &self,
+        f: impl FnOnce(Option<&mut (dyn skelgs_prior::Guidance + 'static)>) -> Result<R>,
+    ) -> Result<R> {
+        let Some(choice) = &self.prior else {
+            return f(None);
+        };
+        let mut slot = self.guidance.borrow_mut();
+        if slot.is_none() {
+            *slot = Some(make_guidance(choice)?);
+        }
+        f(slot.as_deref_mut())
+    }
+
     /// Runs `stage` of `mode` (`frame` is the canonical frame of the static stage).
     pub fn run_stage(&self, stage: &str, frame: usize, mode: Mode) -> Result<()> {
         match stage {
@@ -323,15 +314,18 @@ impl Pipeline<'_> {
         // The stage runs with the configuration of this call.
         asset.manifest.config.rigid = self.config.rigid.clone();
         let bar = progress_bar("rigid", self.config.rigid.steps);
-        let result = stage_rigid::run(
-            self.ds,
-            &asset.canonical,
-            &skeleton,
-            &skin,
-            &asset.manifest.config,
-            &self.checkpointing(),
-            &mut report_to(&bar),
-        )?;
+        let result = self.with_guidance(|prior| {
+            Ok(stage_rigid::run(
+                self.ds,
+                &asset.canonical,
+                &skeleton,
+                &skin,
+                &asset.manifest.config,
+                &self.checkpointing(),
+                prior,
+                &mut report_to(&bar),
+            )?)
+        })?;
         bar.finish_and_clear();
         stage_rigid::store(&mut asset, &result)?;
         let _ = std::fs::remove_file(self.out.join(asset::DEFORM));
@@ -408,15 +402,18 @@ impl Pipeline<'_> {
                 motion,
             });
         let bar = progress_bar("nonrigid", self.config.nonrigid.steps);
-        let result = stage_nonrigid::run(
-            self.ds,
-            &asset.canonical,
-            radius,
-            rig,
-            &asset.manifest.config,
-            &self.checkpointing(),
-            &mut report_to(&bar),
-        )?;
+        let result = self.with_guidance(|prior| {
+            Ok(stage_nonrigid::run(
+                self.ds,
+                &asset.canonical,
+                radius,
+                rig,
+                &asset.manifest.config,
+                &self.checkpointing(),
+                prior,
+                &mut report_to(&bar),
+            )?)
+        })?;
         bar.finish_and_clear();
         stage_nonrigid::store(&mut asset, &result)?;
         crate::plot::history(
@@ -448,20 +445,18 @@ impl Pipeline<'_> {
             views.len(),
             steps,
         );
-        let mut guidance = match &self.prior {
-            Some(choice) => Some(make_guidance(choice, ds, frame)?),
-            None => None,
-        };
-        let result = stage_static::run_with_prior(
-            &views,
-            ds.info.background,
-            frame,
-            config,
-            self.out,
-            self.resume,
-            guidance.as_deref_mut(),
-            &mut report_to(&bar),
-        )?;
+        let result = self.with_guidance(|prior| {
+            Ok(stage_static::run_with_prior(
+                &views,
+                ds.info.background,
+                frame,
+                config,
+                self.out,
+                self.resume,
+                prior,
+                &mut report_to(&bar),
+            )?)
+        })?;
         bar.finish_and_clear();
 
         stage_static::write_canonical(&result.model, &self.out.join(asset::CANONICAL))?;

@@ -1220,16 +1220,16 @@ fn fit_with_the_zero123_prior() {
     let config = tmp.path().join("short.toml");
     std::fs::write(
         &config,
-        "[static]\nsteps = 12\nnum_points = 400\n[prior]\nviews_per_step = 1\n",
+        "[static]\nsteps = 12\nnum_points = 400\n[rigid]\nsteps = 6\n[nonrigid]\nsteps = 5\n\
+         [prior]\nviews_per_step = 1\n",
     )
     .unwrap();
     let asset = tmp.path().join("asset");
     let mut cmd = skelgs();
+    // Every stage is guided: one SDS view per step of each.
     cmd.arg("fit")
         .arg(&data)
         .args([
-            "--stages",
-            "static",
             "--preset",
             "quick",
             "--prior",
@@ -1243,7 +1243,9 @@ fn fit_with_the_zero123_prior() {
         .arg(&asset);
     if cfg!(feature = "zero123") {
         let out = run_ok(&mut cmd);
-        assert!(out.contains("12 steps"), "{out}");
+        for steps in ["12 steps", "rigid: ", "6 steps", "nonrigid: ", "5 steps"] {
+            assert!(out.contains(steps), "{steps}: {out}");
+        }
         run_ok(skelgs().args(["asset", "check"]).arg(&asset));
     } else {
         let err = run_err(&mut cmd);

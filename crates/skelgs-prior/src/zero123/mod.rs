@@ -468,16 +468,28 @@ pub fn seeded_normal(seed: u64, shape: &[usize], device: &Device) -> Result<Tens
     Tensor::from_vec(v, shape, device).map_err(run_err)
 }
 
-/// The model as a [`crate::Guidance`]: conditioned on the reference view and, when a
-/// dataset has them, its anchors: an SDS view is judged relative to the nearest of them
-/// (STAG4D); timestep annealed from 0.98 to 0.02 of the schedule with progress
-/// (DreamGaussian), guidance scale 5.
+/// The model as a [`crate::Guidance`]: conditioned on each input view the fit asks for
+/// (a frame's reference and anchors: STAG4D judges an SDS view relative to the nearest),
+/// timestep annealed from 0.98 to 0.02 of the schedule with progress (DreamGaussian),
+/// guidance scale 5.
 pub struct Zero123Guidance {
     pub model: Zero123,
-    /// Conditioning views and where they look from; the first is the reference.
-    pub views: Vec<(crate::ViewAngles, Conditioning)>,
+    /// The conditioned input views and where they look from.
+    pub inputs: std::collections::HashMap<crate::InputKey, (crate::ViewAngles, Conditioning)>,
     pub guidance_scale: f64,
     pub t_range: (f32, f32),
+}
+
+impl Zero123Guidance {
+    /// DreamGaussian's settings: guidance scale 5, t in [0.02, 0.98].
+    pub fn new(model: Zero123) -> Zero123Guidance {
+        Zero123Guidance {
+            model,
+            inputs: Default::default(),
+            guidance_scale: 5.0,
+            t_range: (0.02, 0.98),
+        }
+    }
 }
 
 impl crate::Guidance for Zero123Guidance {
@@ -485,19 +497,46 @@ impl crate::Guidance for Zero123Guidance {
         self.model.image_size
     }
 
+    fn is_conditioned(&self, input: crate::InputKey) -> bool {
+        self.inputs.contains_key(&input)
+    }
+
+    fn condition(
+        &mut self,
+        input: crate::InputKey,
+        angles: crate::ViewAngles,
+        rgb_u8: &[u8],
+        width: usize,
+        height: usize,
+    ) -> Result<(), PriorError> {
+        if rgb_u8.len() != 3 * width * height {
+            return Err(PriorError::Run(format!(
+                "input view {} of frame {}: {} bytes for a {width}x{height} RGB image",
+                input.view,
+                input.frame,
+                rgb_u8.len()
+            )));
+        }
+        let cond = self.model.condition_rgb8(rgb_u8, width, height)?;
+        self.inputs.insert(input, (angles, cond));
+        Ok(())
+    }
+
     fn sds(
         &mut self,
         rendered: &Image,
         view: crate::ViewAngles,
+        input: crate::InputKey,
         progress: f32,
         seed: u64,
     ) -> Result<SdsGradient, PriorError> {
         let m = &self.model;
-        let (from, cond) = self
-            .views
-            .iter()
-            .min_by(|a, b| view.angle_to(&a.0).total_cmp(&view.angle_to(&b.0)))
-            .ok_or_else(|| PriorError::Run("no conditioning view".into()))?;
+        let (from, cond) = self.inputs.get(&input).ok_or_else(|| {
+            PriorError::Run(format!(
+                "input view {} of frame {} was not conditioned on",
+                input.view, input.frame
+            ))
+        })?;
         let camera = view.relative_to(from);
         if (rendered.width, rendered.height) != (m.image_size, m.image_size) {
             return Err(PriorError::Run(format!(
