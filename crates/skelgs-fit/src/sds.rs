@@ -16,6 +16,7 @@ use skelgs_render::{Gradients, Rasterizer};
 
 use crate::config::PriorConfig;
 use crate::stage_static::LossBuffers;
+use crate::targets::TargetCache;
 use crate::FitError;
 
 /// Where a camera looks from, as the prior's angles.
@@ -74,19 +75,61 @@ pub struct SdsStep<'a> {
     pub inputs: &'a [(usize, ViewAngles)],
     /// The stage's progress in [0, 1], which anneals the timestep.
     pub progress: f32,
+    pub background: Vec3,
 }
 
-impl SdsStep<'_> {
+impl<'a> SdsStep<'a> {
+    /// Step `step` of `steps` of a dynamic stage, at `frame`: SDS views about the
+    /// dataset's reference camera, judged against the frame's input views (`inputs`,
+    /// see [`dataset_inputs`]).
+    pub(crate) fn dynamic(
+        guidance: &'a mut dyn Guidance,
+        config: &'a PriorConfig,
+        info: &'a DatasetInfo,
+        inputs: &'a [(usize, ViewAngles)],
+        frame: usize,
+        (step, steps): (u32, u32),
+    ) -> SdsStep<'a> {
+        SdsStep {
+            guidance,
+            config,
+            frame,
+            reference: &info.views[info.reference()].camera,
+            inputs,
+            progress: step as f32 / steps.max(1) as f32,
+            background: info.background,
+        }
+    }
+
+    /// [`SdsStep::add_views`] with the input views' images from the dataset.
+    pub(crate) fn add_dataset_views(
+        &mut self,
+        targets: &mut TargetCache,
+        raster: &mut Rasterizer,
+        gaussians: &Gaussians,
+        rng: &mut impl rand::Rng,
+        buf: &mut LossBuffers,
+        grads: &mut Gradients,
+    ) -> Result<f64, FitError> {
+        let frame = self.frame;
+        self.add_views(
+            &mut |view| targets.get(view, frame),
+            raster,
+            gaussians,
+            rng,
+            buf,
+            grads,
+        )
+    }
+
     /// Renders the step's SDS views of `gaussians`, adds their gradient to `grads` and
     /// returns their weighted loss. `target_of(view)` gives an input view's image at the
     /// step's frame, for conditioning.
-    #[allow(clippy::too_many_arguments)]
     pub(crate) fn add_views(
         &mut self,
         target_of: &mut dyn FnMut(usize) -> Result<Arc<Target>, FitError>,
         raster: &mut Rasterizer,
         gaussians: &Gaussians,
-        background: Vec3,
         rng: &mut impl rand::Rng,
         buf: &mut LossBuffers,
         grads: &mut Gradients,
@@ -124,7 +167,7 @@ impl SdsStep<'_> {
                     )
                     .map_err(|e| FitError::Prior(e.to_string()))?;
             }
-            let out = raster.forward(gaussians, &camera, background);
+            let out = raster.forward(gaussians, &camera, self.background);
             // Interleaved [H, W, 3] ↔ the prior's planar [3, H, W].
             let mut planar = vec![0.0f32; 3 * n];
             for (i, px) in out.image.chunks_exact(3).enumerate() {

@@ -19,6 +19,7 @@ use crate::asset::HistoryEntry;
 use crate::checkpoint::{self, value, Checkpoint};
 use crate::config::FitConfig;
 use crate::optim::{Adam, ParamGroup, Schedule};
+use crate::sds::SdsStep;
 use crate::stage_static::{stream, LossBuffers, StepReport};
 use crate::targets::{draw_step, render_views, TargetCache, DEFAULT_BUDGET};
 use crate::FitError;
@@ -165,20 +166,21 @@ pub fn run(
             &mut grads,
         )?;
         if let Some(guidance) = prior.as_deref_mut() {
-            let mut sds = crate::sds::SdsStep {
+            let info = &dataset.info;
+            let mut sds = SdsStep::dynamic(
                 guidance,
-                config: &config.prior,
+                &config.prior,
+                info,
+                &inputs,
                 frame,
-                reference: &info.views[reference].camera,
-                inputs: &inputs,
-                progress: step as f32 / cfg.steps.max(1) as f32,
-            };
-            loss += sds.add_views(
-                &mut |view| targets.get(view, frame),
+                (step, cfg.steps),
+            );
+            let mut rng = stream(config.seed, PURPOSE_RIGID_SDS, step);
+            loss += sds.add_dataset_views(
+                &mut targets,
                 &mut raster,
                 &deformed,
-                info.background,
-                &mut stream(config.seed, PURPOSE_RIGID_SDS, step),
+                &mut rng,
                 &mut buf,
                 &mut grads,
             )?;

@@ -342,6 +342,7 @@ pub fn run_with_prior(
                 reference: &views[0].camera,
                 inputs: &inputs,
                 progress: step as f32 / cfg.steps.max(1) as f32,
+                background,
             };
             let mut target_of = |view: usize| {
                 let v = views
@@ -354,7 +355,6 @@ pub fn run_with_prior(
                 &mut target_of,
                 &mut raster,
                 &gaussians,
-                background,
                 &mut stream(config.seed, PURPOSE_SDS, step),
                 &mut buf,
                 &mut grads,

@@ -2,25 +2,13 @@
 //! models in both published layouts (`../shared/fixtures/zero123`), and bad folders.
 #![cfg(feature = "zero123")]
 
-use std::path::PathBuf;
+mod common;
+use common::fixture;
 
 use skelgs_prior::zero123::{
     clamp01, seeded_normal, verify::verify, Device, EncoderBackward, Layout, LoadOptions, Zero123,
 };
 use skelgs_prior::RelativeCamera;
-
-fn fixture(name: &str) -> Option<PathBuf> {
-    let shared = std::env::var("SKELGS_SHARED")
-        .map(PathBuf::from)
-        .unwrap_or_else(|_| PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../../shared")));
-    let dir = shared.join("fixtures/zero123").join(name);
-    if dir.is_dir() {
-        Some(dir)
-    } else {
-        eprintln!("skipping: {} is absent", dir.display());
-        None
-    }
-}
 
 #[test]
 fn every_output_matches_the_reference_in_both_layouts() {

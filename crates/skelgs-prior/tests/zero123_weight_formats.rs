@@ -3,25 +3,15 @@
 //! rewritten into each format here and must give the fixtures' outputs again.
 #![cfg(feature = "zero123")]
 
+mod common;
+use common::fixture;
+
 use std::collections::HashMap;
 use std::io::Write;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use skelgs_prior::zero123::verify::verify_model;
 use skelgs_prior::zero123::{DType, Device, Tensor, Zero123};
-
-fn fixture(name: &str) -> Option<PathBuf> {
-    let shared = std::env::var("SKELGS_SHARED")
-        .map(PathBuf::from)
-        .unwrap_or_else(|_| PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../../shared")));
-    let dir = shared.join("fixtures/zero123").join(name);
-    if dir.is_dir() {
-        Some(dir)
-    } else {
-        eprintln!("skipping: {} is absent", dir.display());
-        None
-    }
-}
 
 /// The weight files of a model folder: (part folder, file stem, pickle name).
 const PARTS: [(&str, &str, &str); 4] = [

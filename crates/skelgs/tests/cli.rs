@@ -1229,13 +1229,7 @@ fn fit_with_the_zero123_prior() {
     // Every stage is guided: one SDS view per step of each.
     cmd.arg("fit")
         .arg(&data)
-        .args([
-            "--preset",
-            "quick",
-            "--prior",
-            "zero123",
-            "--zero123",
-        ])
+        .args(["--preset", "quick", "--prior", "zero123", "--zero123"])
         .arg(shared.join("fixtures/zero123/tiny_ashawkey"))
         .arg("--config")
         .arg(&config)

@@ -114,6 +114,14 @@ impl Module for FrozenConv {
     }
 }
 
+/// Where a contiguous input of `op` lies in its storage.
+fn contiguous_range(layout: &Layout, op: &str) -> candle_core::Result<std::ops::Range<usize>> {
+    layout
+        .contiguous_offsets()
+        .map(|(start, end)| start..end)
+        .ok_or_else(|| candle_core::Error::Msg(format!("{op}: the input is not contiguous")))
+}
+
 /// A kernel, its flip (the kernel of the input gradient) and the bias, as plain buffers.
 struct Weights<T> {
     kernel: Vec<T>,
@@ -228,17 +236,15 @@ impl CustomOp1 for CpuConv {
         storage: &CpuStorage,
         layout: &Layout,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
-        let (start, end) = layout
-            .contiguous_offsets()
-            .ok_or_else(|| candle_core::Error::Msg("FrozenConv: input is not contiguous".into()))?;
+        let range = contiguous_range(layout, self.name())?;
         let (b, s) = self.shape(layout.dims())?;
         match (storage, self.weights.as_ref()) {
             (CpuStorage::F32(x), CpuWeights::F32(w)) => {
-                let (out, shape) = CpuConv::forward(w, &x[start..end], b, &s);
+                let (out, shape) = CpuConv::forward(w, &x[range], b, &s);
                 Ok((CpuStorage::F32(out), shape))
             }
             (CpuStorage::F64(x), CpuWeights::F64(w)) => {
-                let (out, shape) = CpuConv::forward(w, &x[start..end], b, &s);
+                let (out, shape) = CpuConv::forward(w, &x[range], b, &s);
                 Ok((CpuStorage::F64(out), shape))
             }
             _ => candle_core::bail!("FrozenConv: the input's dtype differs from the kernel's"),
@@ -353,16 +359,14 @@ impl CustomOp1 for CpuNormSilu {
         storage: &CpuStorage,
         layout: &Layout,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
-        let (start, end) = layout
-            .contiguous_offsets()
-            .ok_or_else(|| candle_core::Error::Msg("GroupNorm: input is not contiguous".into()))?;
+        let range = contiguous_range(layout, self.name())?;
         let s = self.shape(layout.dims())?;
         let out = match (storage, self.params.as_ref()) {
             (CpuStorage::F32(x), NormParams::F32(g, b)) => {
-                CpuStorage::F32(group_norm::forward(&x[start..end], g, b, &s))
+                CpuStorage::F32(group_norm::forward(&x[range], g, b, &s))
             }
             (CpuStorage::F64(x), NormParams::F64(g, b)) => {
-                CpuStorage::F64(group_norm::forward(&x[start..end], g, b, &s))
+                CpuStorage::F64(group_norm::forward(&x[range], g, b, &s))
             }
             _ => candle_core::bail!("GroupNorm: the input's dtype differs from the weights'"),
         };

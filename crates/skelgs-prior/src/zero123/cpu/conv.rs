@@ -220,18 +220,7 @@ pub fn conv2d_input_grad<T: Element>(grad: &[T], flipped: &[T], s: &ConvShape) -
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    fn values(n: usize, seed: u64) -> Vec<f64> {
-        let mut state = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-        (0..n)
-            .map(|_| {
-                state ^= state << 13;
-                state ^= state >> 7;
-                state ^= state << 17;
-                (state >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0
-            })
-            .collect()
-    }
+    use crate::zero123::cpu::test_values as values;
 
     /// The definition, summed directly.
     fn naive(input: &[f64], kernel: &[f64], bias: &[f64], s: &ConvShape) -> Vec<f64> {
