@@ -25,7 +25,7 @@ pub enum BenchCommand {
 
 #[derive(Args, Debug)]
 pub struct BenchSdsArgs {
-    /// A zero123 folder; without it, zero123-xl's shapes with zero weights.
+    /// A zero123 folder; without it, zero123-xl's shapes with random weights.
     #[arg(long, value_name = "FOLDER")]
     pub model: Option<std::path::PathBuf>,
     /// Timed steps (after one warm-up).
@@ -243,7 +243,7 @@ fn bench_sds(args: &BenchSdsArgs) -> Result<()> {
         "{}, {} threads",
         args.model
             .as_ref()
-            .map_or("zero123-xl shapes, zero weights".to_string(), |m| m
+            .map_or("zero123-xl shapes, random weights".to_string(), |m| m
                 .display()
                 .to_string()),
         rayon::current_num_threads()
@@ -272,7 +272,7 @@ fn bench_sds_with(
             };
             Zero123::load_with(f, &device, options)?
         }
-        None => Zero123::full_size_zeros(&device, encoder_backward)?,
+        None => Zero123::full_size_random(&device, encoder_backward)?,
     };
     let load_s = t0.elapsed().as_secs_f64();
     let s = model.image_size;

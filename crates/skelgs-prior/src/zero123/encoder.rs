@@ -280,7 +280,7 @@ impl NormSilu {
         channels: usize,
         cpu_kernels: bool,
     ) -> candle_core::Result<NormSilu> {
-        let gamma = vb.get(channels, "weight")?;
+        let gamma = vb.get_with_hints(channels, "weight", candle_nn::Init::Const(1.0))?;
         let beta = vb.get(channels, "bias")?;
         let params = match gamma.dtype() {
             _ if !(cpu_kernels && gamma.device().is_cpu()) => None,

@@ -360,13 +360,52 @@ pub fn load(folder: &Path, device: &Device, options: LoadOptions) -> Result<Zero
     })
 }
 
-/// zero123-xl's shapes with every weight zero (for timing without a download): UNet
+/// Weights drawn at random, for timing at full size without a download: matrices and
+/// kernels normal with variance 1/fan-in, vectors normal with σ 0.02, and ones where a
+/// module asks for ones (norm scales). Plain tensors, frozen like loaded weights. The
+/// draw is not seeded: a timing does not depend on the values.
+struct RandomWeights;
+
+impl candle_nn::var_builder::SimpleBackend for RandomWeights {
+    fn get(
+        &self,
+        s: candle_core::Shape,
+        _name: &str,
+        hint: candle_nn::Init,
+        dtype: DType,
+        dev: &Device,
+    ) -> candle_core::Result<Tensor> {
+        let t = match (hint, s.rank()) {
+            (candle_nn::Init::Const(c), _) if c != 0.0 => (Tensor::ones(&s, DType::F32, dev)? * c)?,
+            (_, 0 | 1) => Tensor::randn(0f32, 0.02, &s, dev)?,
+            _ => {
+                let fan_in = s.elem_count() / s.dims()[0];
+                Tensor::randn(0f32, (1.0 / fan_in as f32).sqrt(), &s, dev)?
+            }
+        };
+        t.to_dtype(dtype)
+    }
+
+    fn get_unchecked(&self, name: &str, _: DType, _: &Device) -> candle_core::Result<Tensor> {
+        candle_core::bail!("random weights have no shape for {name}")
+    }
+
+    fn contains_tensor(&self, _: &str) -> bool {
+        true
+    }
+}
+
+/// zero123-xl's shapes with random weights ([`RandomWeights`]; for timing without a
+/// download): UNet
 /// [320, 640, 1280, 1280] with three cross-attention levels, 2 layers, 8 heads, cross
 /// dim 768, latent 32²; VAE [128, 256, 512, 512], 2 layers; CLIP ViT-L/14 with a 768
 /// projection; camera projection 772 → 768.
-pub fn zero123_xl_zeros(device: &Device, backward: EncoderBackward) -> Result<Zero123, PriorError> {
+pub fn zero123_xl_random(
+    device: &Device,
+    backward: EncoderBackward,
+) -> Result<Zero123, PriorError> {
     let err = |e: candle_core::Error| PriorError::Run(e.to_string());
-    let vb = VarBuilder::zeros(DType::F32, device);
+    let vb = VarBuilder::from_backend(Box::new(RandomWeights), DType::F32, device.clone());
     let clip = ClipVisionTransformer::new(
         vb.pp("vision_model"),
         &ClipVisionConfig {

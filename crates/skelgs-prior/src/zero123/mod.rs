@@ -140,13 +140,13 @@ impl Zero123 {
             .map_err(run_err)
     }
 
-    /// zero123-xl's full shapes with zero weights, in f32: for timing without the real
+    /// zero123-xl's full shapes with random weights, in f32: for timing without the real
     /// weights.
-    pub fn full_size_zeros(
+    pub fn full_size_random(
         device: &Device,
         encoder_backward: EncoderBackward,
     ) -> Result<Zero123, PriorError> {
-        load::zero123_xl_zeros(device, encoder_backward)
+        load::zero123_xl_random(device, encoder_backward)
     }
 
     /// CLIP pixel values `[1, 3, S, S]` of an 8-bit HWC RGB image: Pillow's bicubic resize
