@@ -3,7 +3,7 @@
 #![cfg(feature = "zero123")]
 
 mod common;
-use common::fixture;
+use common::{copy_dir, fixture, worst};
 
 use skelgs_prior::zero123::{
     clamp01, seeded_normal, verify::verify, Device, EncoderBackward, Layout, LoadOptions, Zero123,
@@ -74,19 +74,6 @@ fn bad_folders_are_named() {
     );
 }
 
-fn copy_dir(from: &std::path::Path, to: &std::path::Path) {
-    std::fs::create_dir_all(to).unwrap();
-    for e in std::fs::read_dir(from).unwrap() {
-        let e = e.unwrap();
-        let target = to.join(e.file_name());
-        if e.file_type().unwrap().is_dir() {
-            copy_dir(&e.path(), &target);
-        } else {
-            std::fs::copy(e.path(), &target).unwrap();
-        }
-    }
-}
-
 /// The half-precision path (what CUDA runs) on the CPU: every output stays within a few
 /// f16 rounding steps of the f32 reference.
 #[test]
@@ -100,14 +87,7 @@ fn half_precision_runs_the_same_cases() {
     };
     let model = Zero123::load_with(&dir, &Device::Cpu, options).unwrap();
     let checks = skelgs_prior::zero123::verify::verify_model(&model, &dir, &Device::Cpu).unwrap();
-    let worst = checks
-        .iter()
-        .filter(|c| !c.name.contains("Pillow") && !c.name.contains("alphas"))
-        .map(|c| (c.rel, c.name.clone()))
-        .fold(
-            (0.0f64, String::new()),
-            |a, b| if b.0 > a.0 { b } else { a },
-        );
+    let worst = worst(&checks);
     eprintln!("f16 on the CPU: worst rel {:.2e} ({})", worst.0, worst.1);
     assert!(worst.0 < 2e-2, "{worst:?}");
 }

@@ -4,7 +4,7 @@
 #![cfg(feature = "zero123")]
 
 mod common;
-use common::fixture;
+use common::{copy_dir, fixture, worst};
 
 use std::collections::HashMap;
 use std::io::Write;
@@ -55,19 +55,6 @@ fn rewritten(
         rewrite(tensors, &dir, stem, pickle);
     }
     tmp
-}
-
-fn copy_dir(src: &Path, dst: &Path) {
-    for entry in std::fs::read_dir(src).unwrap() {
-        let entry = entry.unwrap();
-        let to = dst.join(entry.file_name());
-        if entry.file_type().unwrap().is_dir() {
-            std::fs::create_dir_all(&to).unwrap();
-            copy_dir(&entry.path(), &to);
-        } else {
-            std::fs::copy(entry.path(), &to).unwrap();
-        }
-    }
 }
 
 /// A state dict in PyTorch's zip format (what `torch.save` writes and the `.bin` files
@@ -158,20 +145,6 @@ fn write_torch_pickle(path: &Path, tensors: &HashMap<String, Tensor>) {
     zip.finish().unwrap();
 }
 
-fn worst(model: &Zero123, dir: &Path) -> (f64, String, bool) {
-    let checks = verify_model(model, dir, &Device::Cpu).unwrap();
-    let all_pass = checks.iter().all(|c| c.passed());
-    let worst = checks
-        .iter()
-        .filter(|c| !c.name.contains("Pillow") && !c.name.contains("alphas"))
-        .map(|c| (c.rel, c.name.clone()))
-        .fold(
-            (0.0f64, String::new()),
-            |a, b| if b.0 > a.0 { b } else { a },
-        );
-    (worst.0, worst.1, all_pass)
-}
-
 /// Every part as a `.bin` pickle of the same float32 weights: the same outputs, within
 /// the fixtures' tolerances.
 #[test]
@@ -183,7 +156,9 @@ fn pickled_weights_give_the_same_outputs() {
         write_torch_pickle(&dir.join(pickle), &tensors)
     });
     let model = Zero123::load(tmp.path(), &Device::Cpu).unwrap();
-    let (rel, name, all_pass) = worst(&model, tmp.path());
+    let checks = verify_model(&model, tmp.path(), &Device::Cpu).unwrap();
+    let all_pass = checks.iter().all(|c| c.passed());
+    let (rel, name) = worst(&checks);
     eprintln!(".bin weights: worst rel {rel:.2e} ({name})");
     assert!(
         all_pass,
@@ -220,7 +195,7 @@ fn fp16_variant_files_load() {
     });
     let model = Zero123::load(tmp.path(), &Device::Cpu).unwrap();
     assert_eq!(model.dtype, DType::F32);
-    let (rel, name, _) = worst(&model, tmp.path());
+    let (rel, name) = worst(&verify_model(&model, tmp.path(), &Device::Cpu).unwrap());
     eprintln!("fp16 weights, f32 compute: worst rel {rel:.2e} ({name})");
     assert!(rel < 2e-2, "worst rel {rel:.2e} ({name})");
 }
