@@ -9,6 +9,7 @@
 use std::sync::Arc;
 
 use glam::Vec3;
+use rand_pcg::Pcg64Mcg;
 use skelgs_core::dataset::{DatasetInfo, Target};
 use skelgs_core::{Camera, Gaussians, Role};
 use skelgs_prior::{Guidance, InputKey, ViewAngles};
@@ -76,6 +77,8 @@ pub struct SdsStep<'a> {
     /// The stage's progress in [0, 1], which anneals the timestep.
     pub progress: f32,
     pub background: Vec3,
+    /// The step's own stream: the SDS cameras and noise seeds.
+    pub rng: Pcg64Mcg,
 }
 
 impl<'a> SdsStep<'a> {
@@ -89,6 +92,7 @@ impl<'a> SdsStep<'a> {
         inputs: &'a [(usize, ViewAngles)],
         frame: usize,
         (step, steps): (u32, u32),
+        rng: Pcg64Mcg,
     ) -> SdsStep<'a> {
         SdsStep {
             guidance,
@@ -98,6 +102,7 @@ impl<'a> SdsStep<'a> {
             inputs,
             progress: step as f32 / steps.max(1) as f32,
             background: info.background,
+            rng,
         }
     }
 
@@ -107,7 +112,6 @@ impl<'a> SdsStep<'a> {
         targets: &mut TargetCache,
         raster: &mut Rasterizer,
         gaussians: &Gaussians,
-        rng: &mut impl rand::Rng,
         buf: &mut LossBuffers,
         grads: &mut Gradients,
     ) -> Result<f64, FitError> {
@@ -116,7 +120,6 @@ impl<'a> SdsStep<'a> {
             &mut |view| targets.get(view, frame),
             raster,
             gaussians,
-            rng,
             buf,
             grads,
         )
@@ -130,7 +133,6 @@ impl<'a> SdsStep<'a> {
         target_of: &mut dyn FnMut(usize) -> Result<Arc<Target>, FitError>,
         raster: &mut Rasterizer,
         gaussians: &Gaussians,
-        rng: &mut impl rand::Rng,
         buf: &mut LossBuffers,
         grads: &mut Gradients,
     ) -> Result<f64, FitError> {
@@ -140,7 +142,7 @@ impl<'a> SdsStep<'a> {
         let scale = p.lambda_sds / p.views_per_step.max(1) as f32;
         let mut loss = 0.0;
         for _ in 0..p.views_per_step {
-            let (camera, angles) = sds_view(rng, self.reference, p, size);
+            let (camera, angles) = sds_view(&mut self.rng, self.reference, p, size);
             let &(view, input_angles) = self
                 .inputs
                 .iter()
@@ -175,7 +177,7 @@ impl<'a> SdsStep<'a> {
                     planar[c * n + i] = px[c];
                 }
             }
-            let seed = rng.random::<u64>();
+            let seed = rand::Rng::random::<u64>(&mut self.rng);
             let image = skelgs_prior::Image {
                 width: size,
                 height: size,

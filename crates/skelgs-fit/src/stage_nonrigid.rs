@@ -274,6 +274,17 @@ pub fn run(
         );
 
         grads.reset(&work);
+        let sds = prior.as_deref_mut().map(|guidance| {
+            SdsStep::dynamic(
+                guidance,
+                &config.prior,
+                info,
+                &inputs,
+                frame,
+                (step, cfg.steps),
+                stream(config.seed, PURPOSE_NONRIGID_SDS, step),
+            )
+        });
         let (mut loss, ref_mse) = render_views(
             &mut raster,
             &work,
@@ -282,30 +293,11 @@ pub fn run(
             &mut targets,
             &losses,
             weight,
+            sds,
             &mut buf,
             &mut grads,
         )?;
 
-        if let Some(guidance) = prior.as_deref_mut() {
-            let info = &dataset.info;
-            let mut sds = SdsStep::dynamic(
-                guidance,
-                &config.prior,
-                info,
-                &inputs,
-                frame,
-                (step, cfg.steps),
-            );
-            let mut rng = stream(config.seed, PURPOSE_NONRIGID_SDS, step);
-            loss += sds.add_dataset_views(
-                &mut targets,
-                &mut raster,
-                &work,
-                &mut rng,
-                &mut buf,
-                &mut grads,
-            )?;
-        }
         // Backward: field (planes, MLP, posed positions), then LBS to the canonical model.
         field_grad.clear();
         apply::apply_backward(

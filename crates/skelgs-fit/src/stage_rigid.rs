@@ -154,7 +154,18 @@ pub fn run(
             &mut deformed.quats,
         );
         grads.reset(&deformed);
-        let (mut loss, ref_mse) = render_views(
+        let sds = prior.as_deref_mut().map(|guidance| {
+            SdsStep::dynamic(
+                guidance,
+                &config.prior,
+                info,
+                &inputs,
+                frame,
+                (step, cfg.steps),
+                stream(config.seed, PURPOSE_RIGID_SDS, step),
+            )
+        });
+        let (loss, ref_mse) = render_views(
             &mut raster,
             &deformed,
             &views,
@@ -162,29 +173,10 @@ pub fn run(
             &mut targets,
             &losses,
             weight,
+            sds,
             &mut buf,
             &mut grads,
         )?;
-        if let Some(guidance) = prior.as_deref_mut() {
-            let info = &dataset.info;
-            let mut sds = SdsStep::dynamic(
-                guidance,
-                &config.prior,
-                info,
-                &inputs,
-                frame,
-                (step, cfg.steps),
-            );
-            let mut rng = stream(config.seed, PURPOSE_RIGID_SDS, step);
-            loss += sds.add_dataset_views(
-                &mut targets,
-                &mut raster,
-                &deformed,
-                &mut rng,
-                &mut buf,
-                &mut grads,
-            )?;
-        }
         let joint_grads = kinematics::deform_backward(
             &k,
             &canonical.means,

@@ -343,6 +343,7 @@ pub fn run_with_prior(
                 inputs: &inputs,
                 progress: step as f32 / cfg.steps.max(1) as f32,
                 background,
+                rng: stream(config.seed, PURPOSE_SDS, step),
             };
             let mut target_of = |view: usize| {
                 let v = views
@@ -355,7 +356,6 @@ pub fn run_with_prior(
                 &mut target_of,
                 &mut raster,
                 &gaussians,
-                &mut stream(config.seed, PURPOSE_SDS, step),
                 &mut buf,
                 &mut grads,
             )?;

@@ -33,8 +33,8 @@ pub(crate) fn draw_step(
 }
 
 /// Renders `g` from `views` (the reference first, as [`draw_step`] gives them) at
-/// `frame`, adding each view's loss gradient into `grads`; returns the weighted loss and
-/// the reference view's RGB MSE.
+/// `frame`, adding each view's loss gradient into `grads`, then, with a prior, the
+/// step's SDS views; returns the weighted loss and the reference view's RGB MSE.
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn render_views(
     raster: &mut skelgs_render::Rasterizer,
@@ -44,6 +44,7 @@ pub(crate) fn render_views(
     targets: &mut TargetCache,
     losses: &crate::config::Losses,
     weight: f32,
+    sds: Option<crate::sds::SdsStep>,
     buf: &mut crate::stage_static::LossBuffers,
     grads: &mut skelgs_render::Gradients,
 ) -> Result<(f64, f64), FitError> {
@@ -59,6 +60,9 @@ pub(crate) fn render_views(
             ref_mse = rgb_mse;
         }
         raster.backward(g, &buf.d_image, &buf.d_alpha, grads);
+    }
+    if let Some(mut sds) = sds {
+        loss += sds.add_dataset_views(targets, raster, g, buf, grads)?;
     }
     Ok((loss, ref_mse))
 }
