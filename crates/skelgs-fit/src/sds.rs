@@ -187,6 +187,12 @@ impl<'a> SdsStep<'a> {
                 .guidance
                 .sds(&image, angles, input, self.progress, seed)
                 .map_err(|e| FitError::Prior(e.to_string()))?;
+            if g.image.len() != 3 * n {
+                return Err(FitError::Prior(format!(
+                    "the prior's gradient has {} values for a {size}x{size} RGB view",
+                    g.image.len()
+                )));
+            }
             buf.d_image.clear();
             buf.d_image.resize(3 * n, 0.0);
             for i in 0..n {

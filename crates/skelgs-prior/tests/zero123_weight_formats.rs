@@ -13,28 +13,9 @@ use std::path::Path;
 use skelgs_prior::zero123::verify::verify_model;
 use skelgs_prior::zero123::{DType, Device, Tensor, Zero123};
 
-/// The weight files of a model folder: (part folder, file stem, pickle name).
-const PARTS: [(&str, &str, &str); 4] = [
-    (
-        "unet",
-        "diffusion_pytorch_model",
-        "diffusion_pytorch_model.bin",
-    ),
-    (
-        "vae",
-        "diffusion_pytorch_model",
-        "diffusion_pytorch_model.bin",
-    ),
-    ("image_encoder", "model", "pytorch_model.bin"),
-    (
-        "PROJECTION",
-        "diffusion_pytorch_model",
-        "diffusion_pytorch_model.bin",
-    ),
-];
-
-/// A copy of a fixture folder whose every weight file is rewritten by `rewrite(tensors,
-/// part_dir, stem, pickle)` (the original safetensors file removed).
+/// A copy of a fixture folder (with its camera projection in `projection/`) whose every
+/// weight file is rewritten by `rewrite(tensors, part_dir, stem, pickle)`, the original
+/// safetensors file removed.
 fn rewritten(
     src: &Path,
     projection: &str,
@@ -42,11 +23,11 @@ fn rewritten(
 ) -> tempfile::TempDir {
     let tmp = tempfile::tempdir().unwrap();
     copy_dir(src, tmp.path());
-    for (part, stem, pickle) in PARTS {
-        let part = if part == "PROJECTION" {
-            projection
-        } else {
-            part
+    for part in ["unet", "vae", "image_encoder", projection] {
+        // transformers names CLIP's file `model`, diffusers the others'.
+        let (stem, pickle) = match part {
+            "image_encoder" => ("model", "pytorch_model.bin"),
+            _ => ("diffusion_pytorch_model", "diffusion_pytorch_model.bin"),
         };
         let dir = tmp.path().join(part);
         let file = dir.join(format!("{stem}.safetensors"));

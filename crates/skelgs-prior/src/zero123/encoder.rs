@@ -2,9 +2,10 @@
 //! its gradient back to the rendered image through the encoder, and candle's backward of
 //! a convolution always computes the kernel's gradient too (frozen weights here) and
 //! does the input's with a naive CPU transposed convolution. On the CPU every
-//! convolution of this encoder is a [`FrozenConv`]: our convolution kernel
-//! (`conv_cpu`), whose backward computes the input gradient only, as a convolution of
-//! the gradient with the flipped kernel.
+//! convolution of this encoder is a [`FrozenConv`] and every GroupNorm + SiLU a
+//! `NormSilu`, both our kernels (`super::cpu`) whose backward computes the input
+//! gradient only; the convolution's is a convolution of the gradient with the flipped
+//! kernel.
 //!
 //! Architecture (diffusers' `Encoder` with `DownEncoderBlock2D`s, SD 1.x): `conv_in`;
 //! per level `layers_per_block` ResNet blocks, then a stride-2 convolution after
@@ -40,7 +41,7 @@ pub struct FrozenConv {
 }
 
 impl FrozenConv {
-    /// A convolution of `kernel` `[C_out, C_in, k, k]`; `input_grads_only` runs it with
+    /// A convolution of `kernel` `[C_out, C_in, k, k]`; `cpu_kernels` runs it with
     /// our CPU kernels, whose backward skips the kernel gradient (f32 and f64 on the
     /// CPU; otherwise candle's convolution and autograd).
     pub fn new(
@@ -48,7 +49,7 @@ impl FrozenConv {
         bias: Option<Tensor>,
         padding: usize,
         stride: usize,
-        input_grads_only: bool,
+        cpu_kernels: bool,
     ) -> candle_core::Result<FrozenConv> {
         let (c_out, c_in, k_h, k_w) = kernel.dims4()?;
         if k_h != k_w || padding >= k_h || stride == 0 {
@@ -58,7 +59,7 @@ impl FrozenConv {
             );
         }
         let weights = match kernel.dtype() {
-            _ if !(input_grads_only && kernel.device().is_cpu()) => None,
+            _ if !(cpu_kernels && kernel.device().is_cpu()) => None,
             DType::F32 => Some(CpuWeights::F32(Weights::new(&kernel, bias.as_ref())?)),
             DType::F64 => Some(CpuWeights::F64(Weights::new(&kernel, bias.as_ref())?)),
             _ => None,
@@ -88,11 +89,11 @@ impl FrozenConv {
         k: usize,
         padding: usize,
         stride: usize,
-        input_grads_only: bool,
+        cpu_kernels: bool,
     ) -> candle_core::Result<FrozenConv> {
         let kernel = vb.get((c_out, c_in, k, k), "weight")?;
         let bias = vb.get(c_out, "bias")?;
-        FrozenConv::new(kernel, Some(bias), padding, stride, input_grads_only)
+        FrozenConv::new(kernel, Some(bias), padding, stride, cpu_kernels)
     }
 }
 
@@ -415,13 +416,13 @@ impl ResnetBlock {
         c_in: usize,
         c_out: usize,
         groups: usize,
-        fast: bool,
+        cpu_kernels: bool,
     ) -> candle_core::Result<ResnetBlock> {
         Ok(ResnetBlock {
-            norm1: NormSilu::load(&vb.pp("norm1"), groups, c_in, fast)?,
-            conv1: FrozenConv::load(&vb.pp("conv1"), c_in, c_out, 3, 1, 1, fast)?,
-            norm2: NormSilu::load(&vb.pp("norm2"), groups, c_out, fast)?,
-            conv2: FrozenConv::load(&vb.pp("conv2"), c_out, c_out, 3, 1, 1, fast)?,
+            norm1: NormSilu::load(&vb.pp("norm1"), groups, c_in, cpu_kernels)?,
+            conv1: FrozenConv::load(&vb.pp("conv1"), c_in, c_out, 3, 1, 1, cpu_kernels)?,
+            norm2: NormSilu::load(&vb.pp("norm2"), groups, c_out, cpu_kernels)?,
+            conv2: FrozenConv::load(&vb.pp("conv2"), c_out, c_out, 3, 1, 1, cpu_kernels)?,
             shortcut: if c_in != c_out {
                 Some(FrozenConv::load(
                     &vb.pp("conv_shortcut"),
@@ -430,7 +431,7 @@ impl ResnetBlock {
                     1,
                     0,
                     1,
-                    fast,
+                    cpu_kernels,
                 )?)
             } else {
                 None
@@ -479,13 +480,13 @@ pub struct EncoderShape<'a> {
 
 impl VaeEncoder {
     /// Builds the encoder from the VAE's tensors (`vb` at the VAE's root: `encoder.*`,
-    /// `quant_conv.*`). `input_grads_only` selects the fast backward on the CPU.
+    /// `quant_conv.*`). `cpu_kernels` selects our CPU kernels, whose backward is the
+    /// input gradient only.
     pub fn load(
         vb: &VarBuilder,
         shape: &EncoderShape,
-        input_grads_only: bool,
+        cpu_kernels: bool,
     ) -> candle_core::Result<VaeEncoder> {
-        let fast = input_grads_only;
         let enc = vb.pp("encoder");
         let channels = shape.block_out_channels;
         let groups = shape.norm_num_groups;
@@ -499,7 +500,7 @@ impl VaeEncoder {
             3,
             1,
             1,
-            fast,
+            cpu_kernels,
         )?;
         let mut levels = Vec::with_capacity(channels.len());
         for (i, &c_out) in channels.iter().enumerate() {
@@ -508,12 +509,12 @@ impl VaeEncoder {
             let mut resnets = Vec::with_capacity(shape.layers_per_block);
             for j in 0..shape.layers_per_block {
                 let vb = block.pp("resnets").pp(j.to_string());
-                resnets.push(ResnetBlock::load(&vb, c_in, c_out, groups, fast)?);
+                resnets.push(ResnetBlock::load(&vb, c_in, c_out, groups, cpu_kernels)?);
                 c_in = c_out;
             }
             let downsample = if i + 1 < channels.len() {
                 let vb = block.pp("downsamplers").pp("0").pp("conv");
-                Some(FrozenConv::load(&vb, c_out, c_out, 3, 0, 2, fast)?)
+                Some(FrozenConv::load(&vb, c_out, c_out, 3, 0, 2, cpu_kernels)?)
             } else {
                 None
             };
@@ -534,20 +535,20 @@ impl VaeEncoder {
             },
         )?;
         let mid = (
-            ResnetBlock::load(&mid_vb.pp("resnets").pp("0"), top, top, groups, fast)?,
+            ResnetBlock::load(&mid_vb.pp("resnets").pp("0"), top, top, groups, cpu_kernels)?,
             attention,
-            ResnetBlock::load(&mid_vb.pp("resnets").pp("1"), top, top, groups, fast)?,
+            ResnetBlock::load(&mid_vb.pp("resnets").pp("1"), top, top, groups, cpu_kernels)?,
         );
-        let norm_out = NormSilu::load(&enc.pp("conv_norm_out"), groups, top, fast)?;
+        let norm_out = NormSilu::load(&enc.pp("conv_norm_out"), groups, top, cpu_kernels)?;
         let l = shape.latent_channels;
-        let conv_out = FrozenConv::load(&enc.pp("conv_out"), top, 2 * l, 3, 1, 1, fast)?;
+        let conv_out = FrozenConv::load(&enc.pp("conv_out"), top, 2 * l, 3, 1, 1, cpu_kernels)?;
         let quant = vb.pp("quant_conv");
         let quant_mean = FrozenConv::new(
             quant.get((2 * l, 2 * l, 1, 1), "weight")?.narrow(0, 0, l)?,
             Some(quant.get(2 * l, "bias")?.narrow(0, 0, l)?),
             0,
             1,
-            fast,
+            cpu_kernels,
         )?;
         Ok(VaeEncoder {
             conv_in,
