@@ -1,4 +1,5 @@
-//! Pinhole cameras with OpenCV axes (x right, y down, z forward), SPEC.md "World and camera".
+//! Pinhole cameras with OpenCV axes (x right, y down, z forward): `docs/formats.md`,
+//! "World frame" and "Cameras".
 
 use std::path::Path;
 
@@ -17,7 +18,8 @@ pub struct Orbit {
 }
 
 /// A pinhole camera. `rotation` and `translation` map world to camera space:
-/// `p_cam = rotation * p_world + translation` (the SPEC.md `world_to_camera` matrix).
+/// `p_cam = rotation * p_world + translation` (the `world_to_camera` matrix of
+/// `docs/formats.md`, "Camera JSON").
 #[derive(Clone, Debug, PartialEq)]
 pub struct Camera {
     pub width: u32,
@@ -31,7 +33,7 @@ pub struct Camera {
     pub orbit: Option<Orbit>,
 }
 
-/// The camera JSON object exactly as SPEC.md writes it.
+/// The camera JSON object exactly as `docs/formats.md` ("Camera JSON") writes it.
 #[derive(Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 struct CameraJson {
@@ -50,9 +52,10 @@ struct CameraJson {
 const ORTHONORMAL_TOLERANCE: f32 = 1e-4;
 
 impl Camera {
-    /// The orbit camera of SPEC.md: centre `r (cos el sin az, sin el, cos el cos az)`,
-    /// looking at the origin with world +Y up; square pixels from a vertical field of view
-    /// and the principal point at the image centre.
+    /// The orbit camera of `docs/formats.md` ("Orbit cameras"): centre
+    /// `r (cos el sin az, sin el, cos el cos az)`, looking at the origin with world +Y up;
+    /// square pixels from a vertical field of view and the principal point at the image
+    /// centre.
     pub fn orbit(orbit: Orbit, width: u32, height: u32, fov_y_deg: f32) -> Camera {
         let (az, el) = (
             orbit.azimuth_deg.to_radians(),
@@ -95,7 +98,7 @@ impl Camera {
     }
 
     /// The azimuth, elevation (degrees) and distance of the camera centre about the
-    /// world origin, inverting SPEC.md's orbit formula.
+    /// world origin, inverting the orbit formula of `docs/formats.md`.
     pub fn orbit_of_centre(&self) -> Orbit {
         let c = self.centre();
         let radius = c.length();
@@ -167,7 +170,8 @@ impl Camera {
         Ok(())
     }
 
-    /// Parses and validates a SPEC.md camera JSON value; `context` names its origin in errors.
+    /// Parses and validates a camera JSON value (`docs/formats.md`); `context` names its
+    /// origin in errors.
     pub fn from_json_value(value: &serde_json::Value, context: &str) -> Result<Camera> {
         let err = |message: String| CoreError::Camera {
             context: context.to_string(),
@@ -203,7 +207,7 @@ impl Camera {
         Ok(camera)
     }
 
-    /// The SPEC.md camera JSON value.
+    /// The camera JSON value (`docs/formats.md`).
     pub fn to_json_value(&self) -> serde_json::Value {
         let r = self.rotation;
         let t = self.translation;

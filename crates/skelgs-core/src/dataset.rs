@@ -1,6 +1,6 @@
-//! Datasets (SPEC.md "Dataset"): a folder with `dataset.json` and one sub-folder of RGBA
-//! frames per view. Opening a dataset reads only the manifest; frames are decoded on
-//! demand, so a long many-view clip never has to fit in memory.
+//! Datasets (`docs/formats.md`, "Datasets"): a folder with `dataset.json` and one
+//! sub-folder of RGBA frames per view. Opening a dataset reads only the manifest; frames
+//! are decoded on demand, so a long many-view clip never has to fit in memory.
 
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -141,7 +141,7 @@ impl DatasetInfo {
         self.views.iter().position(|v| v.name == name)
     }
 
-    /// The manifest as SPEC.md writes it.
+    /// The manifest as `docs/formats.md` writes it.
     pub fn to_json(&self) -> Value {
         let views: Vec<Value> = self
             .views
@@ -338,8 +338,9 @@ fn parse_view(entry: &Value, index: usize, path: &Path, report: &mut Report) -> 
         }
         Some(c) => match Camera::from_json_value(c, &format!("view \"{name}\"")) {
             Ok(camera) => {
-                // Datasets are normalised around the world origin (SPEC.md), so a camera
-                // that has the origin behind it cannot see the object.
+                // Datasets are normalised around the world origin (`docs/formats.md`,
+                // "World frame"), so a camera that has the origin behind it cannot see
+                // the object.
                 let centre = camera.to_camera(Vec3::ZERO);
                 if centre.z <= 0.0 {
                     report.error(
@@ -506,9 +507,9 @@ struct Decoded {
     opaque: bool,
 }
 
-/// Decodes a PNG frame. 8-bit RGBA is the SPEC.md format; 16-bit RGBA is converted
-/// (nothing is lost in float); anything without an alpha channel is rejected because the
-/// alpha channel is the object mask.
+/// Decodes a PNG frame. 8-bit RGBA is the format of `docs/formats.md`; 16-bit RGBA is
+/// converted (nothing is lost in float); anything without an alpha channel is rejected
+/// because the alpha channel is the object mask.
 fn decode_frame(path: &Path) -> std::result::Result<Decoded, String> {
     let bytes = std::fs::read(path).map_err(|e| {
         if e.kind() == std::io::ErrorKind::NotFound {

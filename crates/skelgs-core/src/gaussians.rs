@@ -1,11 +1,12 @@
 //! The Gaussian cloud as a structure of arrays of raw (unconstrained) parameters,
-//! exactly as a 3DGS PLY stores them (SPEC.md "Gaussians: standard 3DGS PLY").
+//! exactly as a 3DGS PLY stores them (`docs/formats.md`, "Gaussians: the 3DGS PLY").
 
 use glam::{Quat, Vec3};
 
 use crate::error::{CoreError, Result};
 
-/// The degree-0 real SH basis constant, `1 / (2 sqrt(pi))` (SPEC.md).
+/// The degree-0 real SH basis constant, `1 / (2 sqrt(pi))` (`docs/formats.md`, "Colour
+/// from SH").
 pub const SH_C0: f32 = 0.282_094_79;
 
 /// Highest supported spherical-harmonics degree.

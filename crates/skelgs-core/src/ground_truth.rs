@@ -1,4 +1,4 @@
-//! `ground_truth.json` (SPEC.md "Ground truth of a synthetic dataset"): the true skeleton
+//! `ground_truth.json` (`docs/formats.md`, "Ground truth"): the true skeleton
 //! and its per-frame joint positions, for measuring how well a fit recovers them.
 
 use std::path::Path;

@@ -1,4 +1,4 @@
-//! Core types shared by every stage of skelgs: cameras (SPEC.md "World and camera"),
+//! Core types shared by every stage of skelgs: cameras (`docs/formats.md`, "Cameras"),
 //! the Gaussian cloud as a structure of arrays, standard 3DGS PLY files, images and
 //! atomic file output; datasets and their ground truth.
 

@@ -1,8 +1,9 @@
-//! Standard 3DGS PLY files (SPEC.md "Gaussians: standard 3DGS PLY").
+//! Standard 3DGS PLY files (`docs/formats.md`, "Gaussians: the 3DGS PLY").
 //!
 //! Reading accepts binary little-endian and ASCII files, any property order, unknown
 //! properties and elements (skipped), and infers the SH degree from the `f_rest` count.
-//! Writing always produces binary little-endian in the SPEC.md property order.
+//! Writing always produces binary little-endian in the property order of
+//! `docs/formats.md`.
 
 use std::path::Path;
 
@@ -441,7 +442,7 @@ pub fn parse_ply(path: &Path, bytes: &[u8]) -> Result<Gaussians> {
     Ok(g)
 }
 
-/// The SPEC.md property names, in order, for a degree.
+/// The property names of `docs/formats.md`, in order, for a degree.
 pub fn property_names(sh_degree: u32) -> Vec<String> {
     let k = sh_coeffs(sh_degree);
     let mut names: Vec<String> = [
@@ -457,7 +458,8 @@ pub fn property_names(sh_degree: u32) -> Vec<String> {
     names
 }
 
-/// Encodes Gaussians as binary little-endian PLY in the SPEC.md property order.
+/// Encodes Gaussians as binary little-endian PLY in the property order of
+/// `docs/formats.md`.
 pub fn encode_ply(g: &Gaussians) -> Result<Vec<u8>> {
     g.validate()?;
     let names = property_names(g.sh_degree);

@@ -75,8 +75,43 @@ pub fn write_with_metadata(
                 .map_err(|e| err(format!("tensor {}: {e}", t.name)))
         })
         .collect::<Result<Vec<_>>>()?;
-    let bytes = safetensors::serialize(views, metadata).map_err(|e| err(e.to_string()))?;
+    let mut bytes = safetensors::serialize(views, metadata).map_err(|e| err(e.to_string()))?;
+    sort_header(&mut bytes);
     io::write_atomic(path, &bytes)
+}
+
+/// The safetensors crate writes its header (and the metadata) from hash maps, in an
+/// order that changes from run to run. The same tensors must give the same bytes, so the
+/// header is rewritten with its keys sorted: the same JSON reordered, so the same length,
+/// padded with spaces to the same 8-byte boundary as before.
+fn sort_header(bytes: &mut [u8]) {
+    use std::collections::BTreeMap;
+    type Sorted = BTreeMap<String, serde_json::Value>;
+    let Some(n) = bytes
+        .get(..8)
+        .map(|b| u64::from_le_bytes(b.try_into().expect("8 bytes")) as usize)
+    else {
+        return;
+    };
+    let Some(header) = bytes.get(8..8 + n) else {
+        return;
+    };
+    let Ok(mut entries) = serde_json::from_slice::<Sorted>(header) else {
+        return;
+    };
+    for value in entries.values_mut() {
+        if let Ok(inner) = serde_json::from_value::<Sorted>(value.clone()) {
+            *value = serde_json::to_value(inner).expect("a map of JSON values");
+        }
+    }
+    let Ok(sorted) = serde_json::to_vec(&entries) else {
+        return;
+    };
+    if sorted.len() <= n {
+        let slot = &mut bytes[8..8 + n];
+        slot[..sorted.len()].copy_from_slice(&sorted);
+        slot[sorted.len()..].fill(b' ');
+    }
 }
 
 /// A safetensors file read into memory.

@@ -401,36 +401,33 @@ fn ground_truth_is_read_and_checked() {
     assert_error(&dir, "ground_truth.json", "joint 1 (\"tip\") has parent 1");
 }
 
+/// The cut-down copies of the Blender-rendered datasets in the repository's `testdata/`
+/// (every 4th frame of 32, all 11 views, ground truth included; see its README).
 #[test]
-fn shared_datasets_pass_the_check() {
-    let shared = std::env::var_os("SKELGS_SHARED")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared"));
-    let data = shared.join("data");
-    let Ok(entries) = std::fs::read_dir(&data) else {
-        eprintln!("skipping: {} is absent", data.display());
-        return;
-    };
-    let mut checked = 0;
-    for entry in entries.flatten() {
-        let dir = entry.path();
-        if !dir.join("dataset.json").is_file() {
-            continue;
-        }
+fn testdata_datasets_pass_the_check() {
+    let testdata = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .ancestors()
+        .nth(2)
+        .expect("crates/<name> is two levels below the repository root")
+        .join("testdata");
+    for name in ["rigged_simple", "cesium_man"] {
+        let dir = testdata.join(name);
+        assert!(
+            dir.join("dataset.json").is_file(),
+            "the test dataset {} is missing (it is part of the repository)",
+            dir.display()
+        );
         let report = dataset::check(&dir);
         let text: Vec<String> = report.problems.iter().map(|p| p.to_string()).collect();
         assert!(report.problems.is_empty(), "{}: {text:?}", dir.display());
         let ds = Dataset::open(&dir).unwrap();
+        assert_eq!(ds.info.frames, 8, "{name}");
+        assert_eq!(ds.info.views.len(), 11, "{name}");
+        assert_eq!(report.frames_checked, 8 * 11, "{name}");
         let gt = ds
             .ground_truth()
             .unwrap()
-            .expect("shared datasets have ground truth");
+            .expect("the test datasets have ground truth");
         assert_eq!(gt.frames, ds.info.frames);
-        checked += 1;
     }
-    assert!(
-        checked >= 2,
-        "expected the shared datasets in {}",
-        data.display()
-    );
 }

@@ -1,5 +1,9 @@
-//! The asset folder (DESIGN.md "Assets"): `asset.json`, `canonical.ply`, and the stage
-//! checkpoints. This is the static part; later stages add the rig and the field.
+//! The asset folder (`docs/formats.md`, "Asset folder"): the manifest `asset.json`
+//! (stages done, configuration, statistics, skeleton), `canonical.ply`, the rig's
+//! `rig.safetensors` (skinning weights, then the fitted poses), the field's
+//! `deform.safetensors`, and the stage checkpoints; which files each stage writes
+//! ([`StageId::files`]) and what a replaced stage makes stale ([`Asset::forget_later`]);
+//! and the [`Animator`], which poses the Gaussians at any frame.
 
 use std::path::{Path, PathBuf};
 
@@ -16,6 +20,66 @@ pub const CANONICAL: &str = "canonical.ply";
 pub const RIG_TENSORS: &str = "rig.safetensors";
 pub const SURFACE: &str = "surface.ply";
 pub const DEFORM: &str = "deform.safetensors";
+
+/// A stage of the pipeline, as `asset.json` lists the ones done.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash, clap::ValueEnum)]
+pub enum StageId {
+    /// The canonical Gaussians of one frame.
+    Static,
+    /// The skeleton and skinning weights.
+    Rig,
+    /// The joint poses of every frame.
+    Rigid,
+    /// The non-rigid field on top.
+    Nonrigid,
+}
+
+impl StageId {
+    /// Every stage, in pipeline order.
+    pub const ALL: [StageId; 4] = [
+        StageId::Static,
+        StageId::Rig,
+        StageId::Rigid,
+        StageId::Nonrigid,
+    ];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            StageId::Static => "static",
+            StageId::Rig => "rig",
+            StageId::Rigid => "rigid",
+            StageId::Nonrigid => "nonrigid",
+        }
+    }
+
+    /// The stage named `name` in `asset.json`.
+    pub fn parse(name: &str) -> Option<StageId> {
+        StageId::ALL.into_iter().find(|s| s.name() == name)
+    }
+
+    /// The files this stage alone writes into the asset folder (besides `asset.json`;
+    /// the rigid stage's motion joins the rig's weights in `rig.safetensors`).
+    pub fn files(self) -> Vec<String> {
+        let trained = |name: &str| {
+            vec![
+                crate::checkpoint::checkpoint_file(name),
+                format!("loss_{name}.png"),
+            ]
+        };
+        match self {
+            StageId::Static => [vec![CANONICAL.to_string()], trained("static")].concat(),
+            StageId::Rig => vec![RIG_TENSORS.into(), SURFACE.into()],
+            StageId::Rigid => trained("rigid"),
+            StageId::Nonrigid => [vec![DEFORM.to_string()], trained("nonrigid")].concat(),
+        }
+    }
+}
+
+impl std::fmt::Display for StageId {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
 
 /// Which dataset an asset was fitted to.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -50,6 +114,24 @@ pub struct StageStatistics {
     pub cloned: usize,
     pub split: usize,
     pub pruned: usize,
+}
+
+impl StageStatistics {
+    /// The statistics of a stage that neither initialises nor densifies the model.
+    pub fn of_history(history: &[HistoryEntry], seconds: f64, gaussians: usize) -> Self {
+        let last = history.last();
+        StageStatistics {
+            steps: history.len() as u32,
+            seconds,
+            gaussians,
+            final_loss: last.map_or(f64::NAN, |h| h.loss),
+            final_psnr_reference: last.map_or(f64::NAN, |h| h.psnr),
+            init_radius: 0.0,
+            cloned: 0,
+            split: 0,
+            pruned: 0,
+        }
+    }
 }
 
 /// One entry per stage that has run.
@@ -91,8 +173,8 @@ pub struct AssetManifest {
     pub config: FitConfig,
     pub statistics: PerStage<StageStatistics>,
     pub loss_history: PerStage<Vec<HistoryEntry>>,
-    /// The skeleton in the rig JSON schema of SPEC.md (`{"joints": [...]}`), world space,
-    /// rest pose = the canonical frame.
+    /// The skeleton in the rig JSON schema of `docs/formats.md` (`{"joints": [...]}`),
+    /// world space, rest pose = the canonical frame.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub skeleton: Option<serde_json::Value>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -158,6 +240,23 @@ pub struct RigInfo {
     pub timings: Vec<(String, f64)>,
 }
 
+/// Deletes the stale files `files` (see [`Asset::forget_later`]); absent ones are fine.
+pub fn remove_stale(files: &[PathBuf]) -> Result<(), FitError> {
+    for path in files {
+        match std::fs::remove_file(path) {
+            Ok(()) => {}
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+            Err(e) => {
+                return Err(FitError::Asset {
+                    path: path.clone(),
+                    message: format!("could not remove this stale file: {e}"),
+                })
+            }
+        }
+    }
+    Ok(())
+}
+
 /// An asset read back: its manifest and canonical Gaussians.
 #[derive(Clone, Debug)]
 pub struct Asset {
@@ -200,6 +299,17 @@ impl AssetManifest {
         }
     }
 
+    /// Whether `stage` has completed.
+    pub fn has(&self, stage: StageId) -> bool {
+        self.stages.iter().any(|s| s == stage.name())
+    }
+
+    /// Records `stage` as the last completed one.
+    pub fn push_stage(&mut self, stage: StageId) {
+        self.stages.retain(|s| s != stage.name());
+        self.stages.push(stage.name().into());
+    }
+
     pub fn save(&self, dir: &Path) -> Result<(), FitError> {
         let text = serde_json::to_string_pretty(self).expect("serialisable");
         io::write_atomic(&dir.join(MANIFEST), text.as_bytes())?;
@@ -208,6 +318,25 @@ impl AssetManifest {
 }
 
 impl Asset {
+    /// Forgets every stage after `stage` (they were made from the result that `stage`
+    /// is replacing) and returns the files only they wrote, for [`remove_stale`] once
+    /// the manifest with `stage`'s new result is saved.
+    pub fn forget_later(&mut self, stage: StageId) -> Vec<PathBuf> {
+        let mut files = Vec::new();
+        for later in StageId::ALL.into_iter().filter(|s| *s > stage) {
+            self.manifest.forget(later.name());
+            if later == StageId::Rig {
+                let m = &mut self.manifest;
+                m.skeleton = None;
+                m.skinning = None;
+                m.rig = None;
+                m.motion = None;
+            }
+            files.extend(later.files().iter().map(|f| self.dir.join(f)));
+        }
+        files
+    }
+
     /// The skinning weights, if the asset has been rigged.
     pub fn skin(&self) -> Result<Option<skelgs_rig::skinning::SkinWeights>, FitError> {
         let Some(info) = &self.manifest.skinning else {
@@ -225,7 +354,7 @@ impl Asset {
     }
 
     /// The fitted motion, if the rigid stage has run.
-    pub fn motion(&self) -> Result<Option<crate::stage_rigid::Motion>, FitError> {
+    pub fn motion(&self) -> Result<Option<skelgs_rig::motion::Motion>, FitError> {
         if !self.manifest.stages.iter().any(|s| s == "rigid") {
             return Ok(None);
         }
@@ -234,7 +363,7 @@ impl Asset {
         };
         let file = skelgs_core::tensors::TensorFile::open(&self.dir.join(&info.file))?;
         let t = self.manifest.frames;
-        Ok(Some(crate::stage_rigid::Motion {
+        Ok(Some(skelgs_rig::motion::Motion {
             frames: t,
             theta: file.f32("poses", &[t, skeleton.len(), 4])?,
             root: file.f32("root_translation", &[t, 3])?,
@@ -248,7 +377,7 @@ impl Asset {
 
     /// Writes `motion` with the skinning weights into `rig.safetensors` (poses
     /// `[T, B, 4]`, root translation `[T, 3]`); the manifest is the caller's.
-    pub fn write_motion(&self, motion: &crate::stage_rigid::Motion) -> Result<(), FitError> {
+    pub fn write_motion(&self, motion: &skelgs_rig::motion::Motion) -> Result<(), FitError> {
         use skelgs_core::tensors::{self, NamedTensor};
         let skin = self.skin()?.ok_or_else(|| FitError::Asset {
             path: self.dir.clone(),
@@ -361,6 +490,14 @@ impl Asset {
             }
             None => return Err(err("no \"format\": not a skelgs asset".into())),
         }
+        let mut value = value;
+        // The configuration goes through its own reader, which upgrades older layouts.
+        let config = value
+            .as_object_mut()
+            .and_then(|m| m.remove("config"))
+            .ok_or_else(|| err("has no \"config\"".into()))?;
+        let config = FitConfig::from_json(config).map_err(|e| err(format!("config: {e}")))?;
+        value["config"] = serde_json::to_value(&config).expect("serialisable");
         let manifest: AssetManifest =
             serde_json::from_value(value).map_err(|e| err(e.to_string()))?;
         let canonical = ply::read_ply(&dir.join(&manifest.canonical))?;
@@ -375,7 +512,7 @@ impl Asset {
 /// The Gaussians of an asset at any frame (the canonical model when it does not move).
 pub struct Animator<'a> {
     asset: &'a Asset,
-    pub motion: Option<crate::stage_rigid::Motion>,
+    pub motion: Option<skelgs_rig::motion::Motion>,
     rig: Option<(
         skelgs_rig::skeleton::Skeleton,
         skelgs_rig::skinning::SkinWeights,
@@ -393,7 +530,7 @@ impl Animator<'_> {
     /// asset's, then offset by the field at that frame's time.
     pub fn gaussians_with(
         &self,
-        motion: Option<&crate::stage_rigid::Motion>,
+        motion: Option<&skelgs_rig::motion::Motion>,
         frame: usize,
     ) -> Gaussians {
         let mut g = match (motion, &self.rig) {

@@ -5,6 +5,7 @@
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
+
 use serde::de::DeserializeOwned;
 use serde::Serialize;
 use skelgs_core::tensors::{self, NamedTensor, TensorFile};
@@ -12,7 +13,19 @@ use skelgs_core::tensors::{self, NamedTensor, TensorFile};
 use crate::config::FitConfig;
 use crate::FitError;
 
-const FORMAT: &str = "skelgs-checkpoint/1";
+/// Version 2: every group's step count by name (`group_steps`), the loss weights in
+/// their own table of the configuration.
+const FORMAT: &str = "skelgs-checkpoint/2";
+
+/// The checkpoint file of stage `name` inside the asset folder.
+pub fn checkpoint_file(name: &str) -> String {
+    format!("checkpoint_{name}.safetensors")
+}
+
+/// The checkpoint path of stage `name` in the asset folder `dir`.
+pub fn checkpoint_path(dir: &Path, name: &str) -> PathBuf {
+    dir.join(checkpoint_file(name))
+}
 
 /// Writes `tensors` and the metadata `fields` (each serialised as JSON) for `stage`.
 pub fn save(
@@ -57,7 +70,10 @@ impl Checkpoint {
             return Err(c.error(format!("not a {stage}-stage checkpoint of this version")));
         }
         let saved: FitConfig =
-            serde_json::from_str(&c.raw("config")?).map_err(|e| c.error(format!("config: {e}")))?;
+            serde_json::from_str::<serde_json::Value>(&c.raw("config")?)
+                .map_err(|e| e.to_string())
+                .and_then(|v| FitConfig::from_json(v).map_err(|e| e.to_string()))
+                .map_err(|e| c.error(format!("config: {e}")))?;
         if &saved != config {
             return Err(c.error(
                 "was written with another configuration; resume with the same --preset/--config, or start afresh without --resume".into(),
@@ -84,18 +100,6 @@ impl Checkpoint {
     /// The metadata field `key`, parsed from its JSON.
     pub fn field<T: DeserializeOwned>(&self, key: &str) -> Result<T, FitError> {
         serde_json::from_str(&self.raw(key)?).map_err(|e| self.error(format!("{key}: {e}")))
-    }
-}
-
-/// What a stopped stage leaves: its last good checkpoint, or `none` when it has written
-/// none yet (for the message of a stop).
-pub fn left_behind(last_good: Option<u32>, path: &Path, none: &str) -> String {
-    match last_good {
-        Some(s) => format!(
-            "The last good checkpoint (step {s}) is kept at {}.",
-            path.display()
-        ),
-        None => none.to_string(),
     }
 }
 

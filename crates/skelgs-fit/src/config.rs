@@ -2,6 +2,9 @@
 
 use serde::{Deserialize, Serialize};
 
+use skelgs_rig::extract::RigOptions;
+use skelgs_rig::skinning::SkinningMode;
+
 use crate::FitError;
 
 /// Which photometric loss the RGB term uses.
@@ -106,27 +109,33 @@ pub struct StaticConfig {
     pub sh_degree: u32,
     /// Anchor views rendered per step besides the reference view (0 … all).
     pub anchors_per_step: u32,
-    pub lambda_rgb: f32,
-    pub lambda_mask: f32,
-    pub rgb_loss: RgbLoss,
-    /// λ of D-SSIM in the `l1_dssim` loss.
-    pub lambda_dssim: f32,
+    pub loss: Losses,
     pub lr: GaussianLr,
     pub densify: DensifyConfig,
     /// Checkpoint interval in steps (a checkpoint is also written at the end).
     pub checkpoint_every: u32,
 }
 
-/// The photometric and mask loss terms of a stage.
-#[derive(Clone, Copy, Debug, PartialEq)]
+/// The photometric and mask loss terms of a stage (`[STAGE.loss]`).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct Losses {
     pub lambda_rgb: f32,
     pub lambda_mask: f32,
     pub rgb_loss: RgbLoss,
+    /// λ of D-SSIM in the `l1_dssim` loss.
     pub lambda_dssim: f32,
 }
 
 impl Losses {
+    /// The paper's weights: reconstruction 2e4, mask 1e3, squared error.
+    pub const PAPER: Losses = Losses {
+        lambda_rgb: 2e4,
+        lambda_mask: 1e3,
+        rgb_loss: RgbLoss::L2,
+        lambda_dssim: 0.2,
+    };
+
     /// Refuses negative or non-finite weights, an all-zero loss and a D-SSIM share outside
     /// [0, 1], naming the key under `section`.
     pub fn validate(&self, section: &str) -> Result<(), FitError> {
@@ -160,17 +169,6 @@ impl Losses {
     }
 }
 
-impl StaticConfig {
-    pub fn losses(&self) -> Losses {
-        Losses {
-            lambda_rgb: self.lambda_rgb,
-            lambda_mask: self.lambda_mask,
-            rgb_loss: self.rgb_loss,
-            lambda_dssim: self.lambda_dssim,
-        }
-    }
-}
-
 /// The rigid stage (paper §3.2): per-frame joint rotations and a root translation.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -186,23 +184,9 @@ pub struct RigidConfig {
     pub lr_pose_final: f32,
     pub lr_root_init: f32,
     pub lr_root_final: f32,
-    pub lambda_rgb: f32,
-    pub lambda_mask: f32,
-    pub rgb_loss: RgbLoss,
-    pub lambda_dssim: f32,
+    pub loss: Losses,
     /// Checkpoint interval in steps (a checkpoint is also written at the end).
     pub checkpoint_every: u32,
-}
-
-impl RigidConfig {
-    pub fn losses(&self) -> Losses {
-        Losses {
-            lambda_rgb: self.lambda_rgb,
-            lambda_mask: self.lambda_mask,
-            rgb_loss: self.rgb_loss,
-            lambda_dssim: self.lambda_dssim,
-        }
-    }
 }
 
 impl Default for RigidConfig {
@@ -240,10 +224,7 @@ pub struct NonrigidConfig {
     pub lr_mlp_final: f32,
     /// Rates of the canonical Gaussians (positions scale with the object radius).
     pub lr: GaussianLr,
-    pub lambda_rgb: f32,
-    pub lambda_mask: f32,
-    pub rgb_loss: RgbLoss,
-    pub lambda_dssim: f32,
+    pub loss: Losses,
     /// Regulariser weights: spatial plane TV, second difference along time, and the L1
     /// pull of the time planes towards the identity.
     pub lambda_plane_tv: f32,
@@ -254,15 +235,6 @@ pub struct NonrigidConfig {
 }
 
 impl NonrigidConfig {
-    pub fn losses(&self) -> Losses {
-        Losses {
-            lambda_rgb: self.lambda_rgb,
-            lambda_mask: self.lambda_mask,
-            rgb_loss: self.rgb_loss,
-            lambda_dssim: self.lambda_dssim,
-        }
-    }
-
     /// The field's shape for a clip of `frames` frames.
     pub fn field(&self, frames: usize) -> skelgs_deform::field::FieldConfig {
         skelgs_deform::field::FieldConfig {
@@ -312,6 +284,61 @@ impl Default for PriorConfig {
     }
 }
 
+/// Rigging after the static stage (paper §3.2's skeleton extraction): the skeleton
+/// extracted from the canonical Gaussians and the skinning weights of each Gaussian.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RigConfig {
+    /// At most this many joints (crowded medial balls are merged until it holds).
+    pub max_joints: usize,
+    /// Joints that skin each Gaussian (K).
+    pub k: usize,
+    /// How the distance to a joint is measured for the weights.
+    pub skinning: SkinningMode,
+    /// Grid cells along the longest side of the Gaussians' bounds.
+    pub resolution: usize,
+}
+
+impl Default for RigConfig {
+    fn default() -> Self {
+        let options = RigOptions::default();
+        RigConfig {
+            max_joints: options.max_joints,
+            k: 4,
+            skinning: SkinningMode::Idw,
+            resolution: options.resolution,
+        }
+    }
+}
+
+impl RigConfig {
+    /// The extraction options this configures (the rest at their defaults).
+    pub fn options(&self) -> RigOptions {
+        RigOptions {
+            resolution: self.resolution,
+            max_joints: self.max_joints,
+            ..RigOptions::default()
+        }
+    }
+
+    /// The limits `skelgs rig` also enforces on its flags.
+    fn validate(&self) -> Result<(), FitError> {
+        for (key, v, lo, hi) in [
+            ("max_joints", self.max_joints, 1, 256),
+            ("k", self.k, 1, 16),
+            ("resolution", self.resolution, 16, 512),
+        ] {
+            if !(lo..=hi).contains(&v) {
+                return Err(FitError::Config {
+                    key: format!("rig.{key}"),
+                    message: format!("{v} is outside {lo}..={hi}"),
+                });
+            }
+        }
+        Ok(())
+    }
+}
+
 /// Everything a fit is configured by.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -319,6 +346,8 @@ pub struct FitConfig {
     pub seed: u64,
     #[serde(rename = "static")]
     pub static_stage: StaticConfig,
+    #[serde(default)]
+    pub rig: RigConfig,
     #[serde(default)]
     pub rigid: RigidConfig,
     #[serde(default)]
@@ -328,7 +357,7 @@ pub struct FitConfig {
 }
 
 /// Named starting points for a configuration.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
 pub enum Preset {
     /// The paper's step counts.
     Paper,
@@ -337,11 +366,10 @@ pub enum Preset {
 }
 
 impl Preset {
-    pub fn parse(s: &str) -> Option<Preset> {
-        match s {
-            "paper" => Some(Preset::Paper),
-            "quick" => Some(Preset::Quick),
-            _ => None,
+    pub fn name(self) -> &'static str {
+        match self {
+            Preset::Paper => "paper",
+            Preset::Quick => "quick",
         }
     }
 
@@ -354,10 +382,7 @@ impl Preset {
                 init_radius: 0.0,
                 sh_degree: 0,
                 anchors_per_step: 2,
-                lambda_rgb: 2e4,
-                lambda_mask: 1e3,
-                rgb_loss: RgbLoss::L2,
-                lambda_dssim: 0.2,
+                loss: Losses::PAPER,
                 lr: GaussianLr {
                     position_init: 1e-3,
                     position_final: 2e-5,
@@ -390,12 +415,10 @@ impl Preset {
                 lr_pose_final: 5e-4,
                 lr_root_init: 2e-3,
                 lr_root_final: 2e-4,
-                lambda_rgb: 2e4,
-                lambda_mask: 1e3,
-                rgb_loss: RgbLoss::L2,
-                lambda_dssim: 0.2,
+                loss: Losses::PAPER,
                 checkpoint_every: 500,
             },
+            rig: RigConfig::default(),
             prior: PriorConfig::default(),
             nonrigid: NonrigidConfig {
                 steps: 7000,
@@ -420,10 +443,7 @@ impl Preset {
                     scaling: 0.005,
                     rotation: 0.001,
                 },
-                lambda_rgb: 2e4,
-                lambda_mask: 1e3,
-                rgb_loss: RgbLoss::L2,
-                lambda_dssim: 0.2,
+                loss: Losses::PAPER,
                 lambda_plane_tv: 0.04,
                 lambda_time_smoothness: 0.2,
                 lambda_time_l1: 0.02,
@@ -497,7 +517,7 @@ impl FitConfig {
         if s.sh_degree > skelgs_core::gaussians::MAX_SH_DEGREE {
             return bad("sh_degree", format!("{} is above 3", s.sh_degree));
         }
-        s.losses().validate("static")?;
+        s.loss.validate("static.loss")?;
         s.lr.validate("static")?;
         let d = &s.densify;
         if d.every == 0 {
@@ -539,13 +559,14 @@ impl FitConfig {
                 return bad_rigid(key, format!("{v} is outside (0, 1)"));
             }
         }
-        r.losses().validate("rigid")?;
+        r.loss.validate("rigid.loss")?;
         if r.checkpoint_every == 0 {
             return bad_rigid("checkpoint_every", "must be at least 1".into());
         }
         if r.window > 16 {
             return bad_rigid("window", format!("{} is above 16", r.window));
         }
+        self.rig.validate()?;
         self.validate_nonrigid()?;
         let p = &self.prior;
         let bad_prior = |key: &str, message: String| {
@@ -623,11 +644,41 @@ impl FitConfig {
             }
         }
         n.lr.validate("nonrigid")?;
-        n.losses().validate("nonrigid")?;
+        n.loss.validate("nonrigid.loss")?;
         if n.checkpoint_every == 0 {
             return bad("checkpoint_every", "must be at least 1".into());
         }
         Ok(())
+    }
+}
+
+impl FitConfig {
+    /// The configuration as TOML that [`FitConfig::from_toml`] reads back.
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).expect("the configuration serialises to TOML")
+    }
+
+    /// Reads a configuration stored as JSON (in `asset.json` or a checkpoint), moving
+    /// the loss weights of configurations written before they had their own `loss`
+    /// table into it.
+    pub fn from_json(mut value: serde_json::Value) -> Result<FitConfig, serde_json::Error> {
+        const LOSS_KEYS: [&str; 4] = ["lambda_rgb", "lambda_mask", "rgb_loss", "lambda_dssim"];
+        for stage in ["static", "rigid", "nonrigid"] {
+            let Some(table) = value.get_mut(stage).and_then(|s| s.as_object_mut()) else {
+                continue;
+            };
+            if table.contains_key("loss") || !LOSS_KEYS.iter().any(|k| table.contains_key(*k)) {
+                continue;
+            }
+            let mut loss = serde_json::Map::new();
+            for key in LOSS_KEYS {
+                if let Some(v) = table.remove(key) {
+                    loss.insert(key.to_string(), v);
+                }
+            }
+            table.insert("loss".into(), serde_json::Value::Object(loss));
+        }
+        serde_json::from_value(value)
     }
 }
 
@@ -646,6 +697,29 @@ fn merge(base: &mut toml::Table, over: toml::Table) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn printed_toml_reads_back_and_old_json_migrates() {
+        for preset in [Preset::Paper, Preset::Quick] {
+            let mut c = preset.config();
+            c.seed = 9;
+            c.rig.k = 3;
+            let back = FitConfig::from_toml(Preset::Paper, &c.to_toml(), "printed").unwrap();
+            assert_eq!(back, c);
+        }
+        // A configuration written before the loss weights had their own table.
+        let c = Preset::Quick.config();
+        let mut v = serde_json::to_value(&c).unwrap();
+        for stage in ["static", "rigid", "nonrigid"] {
+            let t = v[stage].as_object_mut().unwrap();
+            let loss = t.remove("loss").unwrap();
+            for (k, x) in loss.as_object().unwrap() {
+                t.insert(k.clone(), x.clone());
+            }
+        }
+        v.as_object_mut().unwrap().remove("rig");
+        assert_eq!(FitConfig::from_json(v).unwrap(), c);
+    }
 
     #[test]
     fn presets_are_valid_and_overrides_apply() {
@@ -681,7 +755,11 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("x.toml"), "{e}");
-        let e = FitConfig::from_toml(Preset::Paper, "[static]\nrgb_loss = \"l7\"\n", "x.toml")
+        let e = FitConfig::from_toml(Preset::Paper, "[rig]\nk = 0\n", "x.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("rig.k"), "{e}");
+        let e = FitConfig::from_toml(Preset::Paper, "[static.loss]\nrgb_loss = \"l7\"\n", "x.toml")
             .unwrap_err()
             .to_string();
         assert!(e.contains("l7"), "{e}");

@@ -1,7 +1,20 @@
-//! Training for skelgs: parameter groups and Adam ([`optim`]), the trainable Gaussian
-//! cloud ([`model`]), adaptive density control ([`densify`]), configuration
-//! ([`config`]), the stages (the static one in [`stage_static`]), checkpoints and the
-//! asset folder ([`asset`]), and evaluation ([`eval`]).
+//! Training for skelgs, in the order a fit uses it:
+//!
+//! - [`config`]: what a fit is configured by (presets, TOML, validation);
+//! - [`pipeline`]: the stages of each motion model, run in order on an asset folder,
+//!   with which stage makes which later ones stale;
+//! - [`trainer`]: the one loop every training stage runs in (resume, the non-finite
+//!   guard, history, checkpoints, progress, interruption), over a [`trainer::Stage`];
+//! - the stages: [`stage_static`] (the canonical Gaussians of one frame, with
+//!   [`densify`]), [`rigging`] (skeleton and skinning weights), [`stage_rigid`] (the
+//!   joint poses of every frame) and [`stage_nonrigid`] (the HexPlane field on top);
+//! - what the stages share: [`model`] (the trainable Gaussians), [`optim`] (parameter
+//!   groups, Adam, schedules), [`rng`] (the random streams), [`loss`] (a view's loss),
+//!   [`views`] (a dynamic step's views and their loss), [`targets`] (decoded frames),
+//!   [`sds`] (score distillation from a prior), [`checkpoint`] (the file format);
+//! - the result: [`asset`] (the asset folder, its manifest and its animator),
+//!   [`asset_check`], [`deformation`] (the stored field), [`plot`] (loss curves) and
+//!   [`eval`] (scores on held-out views).
 
 pub mod asset;
 pub mod asset_check;
@@ -10,14 +23,20 @@ pub mod config;
 pub mod deformation;
 pub mod densify;
 pub mod eval;
+pub mod loss;
 pub mod model;
 pub mod optim;
+pub mod pipeline;
+pub mod plot;
 pub mod rigging;
+pub mod rng;
 pub mod sds;
 pub mod stage_nonrigid;
 pub mod stage_rigid;
 pub mod stage_static;
 pub mod targets;
+pub mod trainer;
+pub mod views;
 
 use std::path::PathBuf;
 

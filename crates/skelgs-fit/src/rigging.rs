@@ -1,4 +1,4 @@
-//! Stage 1b: give an asset its skeleton (extracted from the canonical Gaussians, or
+//! The rig stage: give an asset its skeleton (extracted from the canonical Gaussians, or
 //! imported) and its skinning weights.
 
 use std::path::Path;
@@ -11,7 +11,7 @@ use skelgs_rig::skeleton::Skeleton;
 use skelgs_rig::skinning::{skin, SkinWeights, SkinningMode};
 use skelgs_rig::surface::TriMesh;
 
-use crate::asset::{Asset, RigInfo, SkinningInfo, RIG_TENSORS, SURFACE};
+use crate::asset::{remove_stale, Asset, RigInfo, SkinningInfo, StageId, RIG_TENSORS, SURFACE};
 use crate::FitError;
 
 /// Where the skeleton comes from.
@@ -119,12 +119,11 @@ pub fn rig_asset(
         surface: surface.as_ref().map(|_| SURFACE.to_string()),
         timings: timings.clone(),
     });
+    m.push_stage(StageId::Rig);
     // A new skeleton makes any fitted motion meaningless: the dynamic stages start over.
-    for stage in ["rig", "rigid", "nonrigid"] {
-        m.forget(stage);
-    }
-    m.stages.push("rig".into());
-    m.save(&asset.dir)?;
+    let stale = asset.forget_later(StageId::Rig);
+    asset.manifest.save(&asset.dir)?;
+    remove_stale(&stale)?;
     Ok(Rigged {
         skeleton,
         weights,

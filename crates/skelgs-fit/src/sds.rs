@@ -16,7 +16,7 @@ use skelgs_prior::{Guidance, InputKey, ViewAngles};
 use skelgs_render::{Gradients, Rasterizer};
 
 use crate::config::PriorConfig;
-use crate::stage_static::LossBuffers;
+use crate::loss::LossBuffers;
 use crate::targets::TargetCache;
 use crate::FitError;
 

@@ -1,4 +1,4 @@
-//! Stage 3 (paper §3.3): a HexPlane + MLP field adds the motion a few joints cannot
+//! The non-rigid stage (paper §3.3): a HexPlane + MLP field adds the motion a few joints cannot
 //! (cloth, tails, skin) on top of the skeletal motion, which stays frozen. The field and
 //! the canonical Gaussians are trained together:
 //!
@@ -9,39 +9,33 @@
 //! mode, the motion model of 4DGaussians-style methods) the field deforms the canonical
 //! Gaussians directly.
 
-use std::collections::HashMap;
-use std::ops::ControlFlow;
-use std::time::Instant;
+use std::collections::BTreeMap;
 
 use skelgs_core::dataset::Dataset;
 use skelgs_core::{Gaussians, Role};
 use skelgs_deform::apply::{self, time_coordinate, Bounds};
-use skelgs_deform::field::Field;
+use skelgs_deform::field::{Field, FieldGrad};
 use skelgs_deform::regularise;
-use skelgs_render::loss::psnr;
+use skelgs_prior::{Guidance, ViewAngles};
 use skelgs_render::{Gradients, Rasterizer};
 use skelgs_rig::kinematics::{self, FrameKinematics};
+use skelgs_rig::motion::Motion;
 use skelgs_rig::skeleton::Skeleton;
 use skelgs_rig::skinning::SkinWeights;
 
-use crate::asset::{Asset, DeformationInfo, HistoryEntry, StageStatistics, CANONICAL, DEFORM};
-use crate::checkpoint::{self, value, Checkpoint};
+use crate::asset::{Asset, DeformationInfo, StageId, HistoryEntry, StageStatistics, CANONICAL, DEFORM};
+use crate::checkpoint::{value, Checkpoint};
 use crate::config::FitConfig;
 use crate::deformation::{Deformation, FieldInput};
+use crate::loss::LossBuffers;
 use crate::model::GaussianModel;
 use crate::optim::{Adam, ParamGroup, Schedule};
+use crate::rng::{step_rng, Purpose};
 use crate::sds::SdsStep;
-use crate::stage_rigid::{Checkpointing, Motion};
-use crate::stage_static::{stream, LossBuffers, StepReport};
-use crate::targets::{draw_step, render_views, TargetCache, DEFAULT_BUDGET};
+use crate::targets::{TargetCache, DEFAULT_BUDGET};
+use crate::trainer::{self, restore_groups, RunOptions, Stage, StepLoss};
+use crate::views::{draw_step, render_views};
 use crate::FitError;
-
-const PURPOSE_NONRIGID: u64 = 21;
-const PURPOSE_FIELD_INIT: u64 = 22;
-const PURPOSE_NONRIGID_SDS: u64 = 23;
-
-/// The checkpoint file of the non-rigid stage inside the asset folder.
-pub const CHECKPOINT: &str = "checkpoint_nonrigid.safetensors";
 
 /// The frozen skeletal motion the field refines.
 pub struct Rig<'a> {
@@ -56,6 +50,8 @@ pub struct NonrigidResult {
     pub deformation: Deformation,
     pub history: Vec<HistoryEntry>,
     pub seconds: f64,
+    /// The step the run continued from, when it was resumed.
+    pub resumed_from: Option<u32>,
 }
 
 /// The field's box: the posed Gaussians of every frame (or the canonical ones without a
@@ -89,19 +85,133 @@ fn field_bounds(
     Bounds::of(&[lo, hi].concat(), padding)
 }
 
-/// The stage's trainable state: the canonical model and the field's two groups.
-struct State {
+/// Trains the field (and the canonical Gaussians) on every frame of `dataset`. With
+/// `rig` the field refines the skeletal motion (`full` mode); without, it is the whole
+/// motion (`nonrigid` mode). `object_radius` scales the position learning rate.
+pub fn fit(
+    dataset: &Dataset,
+    canonical: &Gaussians,
+    object_radius: f32,
+    rig: Option<Rig>,
+    prior: Option<&mut dyn Guidance>,
+    options: RunOptions,
+) -> Result<NonrigidResult, FitError> {
+    let prior = prior.map(|g| g as &mut dyn Guidance);
+    let mut stage = NonrigidStage::new(
+        dataset,
+        canonical,
+        object_radius,
+        rig,
+        options.config,
+        prior,
+    );
+    let trained = trainer::run(&mut stage, options)?;
+    let posed = stage.rig.is_some();
+    Ok(NonrigidResult {
+        canonical: stage.model.gaussians(),
+        deformation: Deformation {
+            config: stage.config.nonrigid.field(dataset.info.frames),
+            bounds: stage.bounds,
+            frames: dataset.info.frames,
+            input: if posed {
+                FieldInput::Posed
+            } else {
+                FieldInput::Canonical
+            },
+            field: stage.field,
+        },
+        history: trained.history,
+        seconds: trained.seconds,
+        resumed_from: trained.resumed_from,
+    })
+}
+
+/// The stage's trainable state (the canonical model and the field's two groups), the
+/// frozen motion, and the step's scratch buffers.
+struct NonrigidStage<'a> {
+    dataset: &'a Dataset,
+    config: &'a FitConfig,
+    prior: Option<&'a mut dyn Guidance>,
+    inputs: Vec<(usize, ViewAngles)>,
+    rig: Option<Rig<'a>>,
+    /// Every frame's kinematics of the frozen poses (empty without a rig).
+    kinematics: Vec<FrameKinematics>,
+    bounds: Bounds,
     model: GaussianModel,
     planes: ParamGroup,
     mlp: ParamGroup,
     field: Field,
+    targets: TargetCache<'a>,
+    raster: Rasterizer,
+    /// The canonical Gaussians, then the posed and offset ones that are rendered.
+    canon: Gaussians,
+    work: Gaussians,
+    /// Posed positions before the field's offset (the field's input).
+    before_field: Vec<f32>,
+    grads: Gradients,
+    buf: LossBuffers,
+    d_canon_means: Vec<f32>,
+    d_canon_quats: Vec<f32>,
+    field_grad: FieldGrad,
 }
 
-impl State {
-    fn groups(&self) -> Vec<&ParamGroup> {
-        let mut g = self.model.groups();
-        g.extend([&self.planes, &self.mlp]);
-        g
+impl<'a> NonrigidStage<'a> {
+    fn new(
+        dataset: &'a Dataset,
+        canonical: &Gaussians,
+        object_radius: f32,
+        rig: Option<Rig<'a>>,
+        config: &'a FitConfig,
+        prior: Option<&'a mut dyn Guidance>,
+    ) -> NonrigidStage<'a> {
+        let cfg = &config.nonrigid;
+        let frames = dataset.info.frames;
+        let n = canonical.len();
+        // The poses are frozen: every frame's kinematics once.
+        let kinematics: Vec<FrameKinematics> = match &rig {
+            Some(r) => (0..frames)
+                .map(|f| r.motion.kinematics(r.skeleton, f))
+                .collect(),
+            None => Vec::new(),
+        };
+        let rig_kin = rig.as_ref().map(|r| (r, kinematics.as_slice()));
+        let bounds = field_bounds(canonical, rig_kin, cfg.bounds_padding);
+        let field_seed =
+            rand::RngCore::next_u64(&mut step_rng(config.seed, Purpose::FieldInit, 0));
+        let field = Field::new(&cfg.field(frames), field_seed);
+        NonrigidStage {
+            dataset,
+            config,
+            prior,
+            inputs: crate::sds::dataset_inputs(&dataset.info),
+            rig,
+            kinematics,
+            bounds,
+            model: GaussianModel::from_gaussians(canonical, &cfg.lr, cfg.steps, object_radius),
+            planes: ParamGroup::new(
+                "field.planes",
+                1,
+                field.flat_planes(),
+                Schedule::exponential(cfg.lr_planes_init, cfg.lr_planes_final, cfg.steps),
+            ),
+            mlp: ParamGroup::new(
+                "field.mlp",
+                1,
+                field.flat_mlp(),
+                Schedule::exponential(cfg.lr_mlp_init, cfg.lr_mlp_final, cfg.steps),
+            ),
+            field_grad: field.zero_grad(),
+            field,
+            targets: TargetCache::new(dataset, DEFAULT_BUDGET),
+            raster: Rasterizer::new(),
+            canon: Gaussians::new(canonical.sh_degree),
+            work: Gaussians::new(canonical.sh_degree),
+            before_field: Vec::with_capacity(3 * n),
+            grads: Gradients::default(),
+            buf: LossBuffers::default(),
+            d_canon_means: vec![0.0; 3 * n],
+            d_canon_quats: vec![0.0; 4 * n],
+        }
     }
 
     fn groups_mut(&mut self) -> Vec<&mut ParamGroup> {
@@ -111,151 +221,41 @@ impl State {
     }
 }
 
-fn save_checkpoint(
-    path: &std::path::Path,
-    state: &State,
-    step: u32,
-    history: &[HistoryEntry],
-    seconds: f64,
-    bounds: &Bounds,
-    config: &FitConfig,
-) -> Result<(), FitError> {
-    let groups = state.groups();
-    let tensors: Vec<_> = groups.iter().flat_map(|g| g.to_tensors()).collect();
-    let steps: HashMap<&str, u32> = groups.iter().map(|g| (g.name.as_str(), g.steps)).collect();
-    checkpoint::save(
-        path,
-        "nonrigid",
-        config,
-        &tensors,
-        &[
-            ("step", value(step)),
-            ("group_steps", value(steps)),
-            ("seconds", value(seconds)),
-            ("history", value(history)),
-            ("bounds", value(bounds)),
-        ],
-    )
-}
+impl Stage for NonrigidStage<'_> {
+    const NAME: &'static str = "nonrigid";
 
-/// Restores the groups and returns (next step, history, seconds so far).
-fn load_checkpoint(
-    path: &std::path::Path,
-    state: &mut State,
-    bounds: &Bounds,
-    config: &FitConfig,
-) -> Result<(u32, Vec<HistoryEntry>, f64), FitError> {
-    let c = Checkpoint::open(path, "nonrigid", config)?;
-    let saved: Bounds = c.field("bounds")?;
-    if &saved != bounds {
-        return Err(c.error(
-            "was fitted in another box: the canonical model or the motion changed since; start afresh without --resume".into(),
-        ));
+    fn steps(&self) -> u32 {
+        self.config.nonrigid.steps
     }
-    let steps: HashMap<String, u32> = c.field("group_steps")?;
-    for g in state.groups_mut() {
-        let s = *steps
-            .get(&g.name)
-            .ok_or_else(|| c.error(format!("no step count for {}", g.name)))?;
-        let rows = g.rows();
-        g.restore(&c.file, rows, s)?;
+
+    fn checkpoint_every(&self) -> u32 {
+        self.config.nonrigid.checkpoint_every
     }
-    state.field.set_flat_planes(&state.planes.values);
-    state.field.set_flat_mlp(&state.mlp.values);
-    Ok((c.field("step")?, c.field("history")?, c.field("seconds")?))
-}
 
-/// Trains the field (and the canonical Gaussians) on every frame of `dataset`. With
-/// `rig` the field refines the skeletal motion (`full` mode); without, it is the whole
-/// motion (`nonrigid` mode). `object_radius` scales the position learning rate.
-#[allow(clippy::too_many_arguments)]
-pub fn run(
-    dataset: &Dataset,
-    canonical: &Gaussians,
-    object_radius: f32,
-    rig: Option<Rig>,
-    config: &FitConfig,
-    checkpoints: &Checkpointing,
-    mut prior: Option<&mut (dyn skelgs_prior::Guidance + '_)>,
-    progress: &mut dyn FnMut(&StepReport) -> ControlFlow<()>,
-) -> Result<NonrigidResult, FitError> {
-    let cfg = &config.nonrigid;
-    let info = &dataset.info;
-    let frames = info.frames;
-    let reference = info.reference();
-    let anchors = info.views_with_role(Role::Anchor);
-    let per_step = (cfg.anchors_per_step as usize).min(anchors.len());
-    let weight = 1.0 / (1 + per_step) as f32;
-    let losses = cfg.losses();
-    let inputs = crate::sds::dataset_inputs(info);
-    let n = canonical.len();
+    fn groups(&self) -> Vec<&ParamGroup> {
+        let mut g = self.model.groups();
+        g.extend([&self.planes, &self.mlp]);
+        g
+    }
 
-    // The poses are frozen: every frame's kinematics once.
-    let kin: Vec<FrameKinematics> = match &rig {
-        Some(r) => (0..frames)
-            .map(|f| r.motion.kinematics(r.skeleton, f))
-            .collect(),
-        None => Vec::new(),
-    };
-    let rig_kin = rig.as_ref().map(|r| (r, kin.as_slice()));
-    let bounds = field_bounds(canonical, rig_kin, cfg.bounds_padding);
-    let field_config = cfg.field(frames);
-    let field_seed = rand::RngCore::next_u64(&mut stream(config.seed, PURPOSE_FIELD_INIT, 0));
-    let field = Field::new(&field_config, field_seed);
-    let mut state = State {
-        model: GaussianModel::from_gaussians(canonical, &cfg.lr, cfg.steps, object_radius),
-        planes: ParamGroup::new(
-            "field.planes",
-            1,
-            field.flat_planes(),
-            Schedule::exponential(cfg.lr_planes_init, cfg.lr_planes_final, cfg.steps),
-        ),
-        mlp: ParamGroup::new(
-            "field.mlp",
-            1,
-            field.flat_mlp(),
-            Schedule::exponential(cfg.lr_mlp_init, cfg.lr_mlp_final, cfg.steps),
-        ),
-        field,
-    };
-    let checkpoint_path = checkpoints.dir.join(CHECKPOINT);
-    let resumed = checkpoints.resume && checkpoint_path.exists();
-    let (first, mut history, seconds_before) = if resumed {
-        let r = load_checkpoint(&checkpoint_path, &mut state, &bounds, config)?;
-        tracing::info!("resuming the non-rigid stage at step {}", r.0);
-        r
-    } else {
-        (0, Vec::with_capacity(cfg.steps as usize), 0.0)
-    };
-    let mut last_good = resumed.then_some(first);
-
-    let adam = Adam::default();
-    let mut raster = Rasterizer::new();
-    let mut targets = TargetCache::new(dataset, DEFAULT_BUDGET);
-    let mut canon = Gaussians::new(canonical.sh_degree);
-    let mut work = Gaussians::new(canonical.sh_degree);
-    let mut before_field = Vec::with_capacity(3 * n);
-    let mut grads = Gradients::default();
-    let mut buf = LossBuffers {
-        d_image: Vec::new(),
-        d_alpha: Vec::new(),
-    };
-    let (mut d_canon_means, mut d_canon_quats) = (vec![0.0f32; 3 * n], vec![0.0f32; 4 * n]);
-    // Gradients of the field, reused step after step.
-    let mut field_grad = state.field.zero_grad();
-    let start = Instant::now();
-
-    for step in first..cfg.steps {
-        let mut rng = stream(config.seed, PURPOSE_NONRIGID, step);
-        let (frame, views) = draw_step(&mut rng, frames, reference, &anchors, per_step);
+    fn step(&mut self, step: u32) -> Result<StepLoss, FitError> {
+        let cfg = &self.config.nonrigid;
+        let info = &self.dataset.info;
+        let frames = info.frames;
+        let anchors = info.views_with_role(Role::Anchor);
+        let per_step = (cfg.anchors_per_step as usize).min(anchors.len());
+        let weight = 1.0 / (1 + per_step) as f32;
+        let mut rng = step_rng(self.config.seed, Purpose::NonrigidViews, step);
+        let (frame, views) = draw_step(&mut rng, frames, info.reference(), &anchors, per_step);
         let t = time_coordinate(frame, frames);
+        let (canon, work) = (&mut self.canon, &mut self.work);
 
         // Forward: canonical → posed → offset by the field.
-        state.model.write_gaussians(&mut canon);
-        work.clone_from(&canon);
-        if let Some(r) = &rig {
+        self.model.write_gaussians(canon);
+        work.clone_from(canon);
+        if let Some(r) = &self.rig {
             kinematics::deform(
-                &kin[frame],
+                &self.kinematics[frame],
                 &canon.means,
                 &canon.quats,
                 r.skin,
@@ -263,71 +263,72 @@ pub fn run(
                 &mut work.quats,
             );
         }
-        before_field.clone_from(&work.means);
+        self.before_field.clone_from(&work.means);
         let caches = apply::apply(
-            &state.field,
-            &bounds,
+            &self.field,
+            &self.bounds,
             t,
             &mut work.means,
             &mut work.quats,
             &mut work.log_scales,
         );
 
-        grads.reset(&work);
-        let sds = prior.as_deref_mut().map(|guidance| {
+        self.grads.reset(work);
+        let sds = self.prior.as_deref_mut().map(|guidance| {
             SdsStep::dynamic(
                 guidance,
-                &config.prior,
+                &self.config.prior,
                 info,
-                &inputs,
+                &self.inputs,
                 frame,
                 (step, cfg.steps),
-                stream(config.seed, PURPOSE_NONRIGID_SDS, step),
+                step_rng(self.config.seed, Purpose::NonrigidSds, step),
             )
         });
-        let (mut loss, ref_mse) = render_views(
-            &mut raster,
-            &work,
+        let (mut loss, reference_mse) = render_views(
+            &mut self.raster,
+            work,
             &views,
             frame,
-            &mut targets,
-            &losses,
+            &mut self.targets,
+            &cfg.loss,
             weight,
             sds,
-            &mut buf,
-            &mut grads,
+            &mut self.buf,
+            &mut self.grads,
         )?;
 
         // Backward: field (planes, MLP, posed positions), then LBS to the canonical model.
+        let (grads, field_grad) = (&mut self.grads, &mut self.field_grad);
         field_grad.clear();
         apply::apply_backward(
-            &state.field,
-            &bounds,
+            &self.field,
+            &self.bounds,
             t,
-            &before_field,
+            &self.before_field,
             &caches,
             &mut grads.means,
             &grads.quats,
             &grads.log_scales,
-            &mut field_grad,
+            field_grad,
         );
-        if let Some(r) = &rig {
-            d_canon_means.iter_mut().for_each(|v| *v = 0.0);
-            d_canon_quats.iter_mut().for_each(|v| *v = 0.0);
+        if let Some(r) = &self.rig {
+            self.d_canon_means.iter_mut().for_each(|v| *v = 0.0);
+            self.d_canon_quats.iter_mut().for_each(|v| *v = 0.0);
             kinematics::deform_backward(
-                &kin[frame],
+                &self.kinematics[frame],
                 &canon.means,
                 &canon.quats,
                 r.skin,
                 &grads.means,
                 &grads.quats,
-                &mut d_canon_means,
-                &mut d_canon_quats,
+                &mut self.d_canon_means,
+                &mut self.d_canon_quats,
             );
-            grads.means.copy_from_slice(&d_canon_means);
-            grads.quats.copy_from_slice(&d_canon_quats);
+            grads.means.copy_from_slice(&self.d_canon_means);
+            grads.quats.copy_from_slice(&self.d_canon_quats);
         }
-        let hp = &state.field.planes;
+        let hp = &self.field.planes;
         let reg = regularise::plane_tv(hp, cfg.lambda_plane_tv, &mut field_grad.planes)
             * cfg.lambda_plane_tv as f64
             + regularise::time_smoothness(hp, cfg.lambda_time_smoothness, &mut field_grad.planes)
@@ -336,88 +337,58 @@ pub fn run(
                 * cfg.lambda_time_l1 as f64;
         loss += reg;
 
-        state.model.zero_grad();
-        state.model.accumulate(&grads);
-        field_grad.write_flat_planes(&mut state.planes.grad);
-        field_grad.write_flat_mlp(&mut state.mlp.grad);
-        let bad = if !loss.is_finite() {
-            Some(format!("the loss ({loss})"))
-        } else if let Some((name, i)) = state.model.first_non_finite_grad() {
-            Some(format!("the gradient of {name} of Gaussian {i}"))
-        } else {
-            [&state.planes, &state.mlp].into_iter().find_map(|g| {
-                g.first_non_finite_grad()
-                    .map(|i| format!("the gradient of {}[{i}]", g.name))
-            })
-        };
-        if let Some(what) = bad {
-            return Err(FitError::NonFinite {
-                step,
-                what,
-                checkpoint: checkpoint::left_behind(
-                    last_good,
-                    &checkpoint_path,
-                    "No non-rigid checkpoint was written yet; the rigid asset is untouched.",
-                ),
-            });
-        }
-        for g in state.groups_mut() {
-            g.adam_step(&adam, step);
-        }
-        state.field.set_flat_planes(&state.planes.values);
-        state.field.set_flat_mlp(&state.mlp.values);
-
-        let entry = HistoryEntry {
-            step,
+        self.model.zero_grad();
+        self.model.accumulate(grads);
+        field_grad.write_flat_planes(&mut self.planes.grad);
+        field_grad.write_flat_mlp(&mut self.mlp.grad);
+        Ok(StepLoss {
             loss,
-            psnr: psnr(ref_mse),
-            gaussians: n,
-        };
-        history.push(entry);
-        let done = step + 1;
-        if done % cfg.checkpoint_every == 0 || done == cfg.steps {
-            let seconds = seconds_before + start.elapsed().as_secs_f64();
-            save_checkpoint(
-                &checkpoint_path,
-                &state,
-                done,
-                &history,
-                seconds,
-                &bounds,
-                config,
-            )?;
-            last_good = Some(done);
-        }
-        let report = StepReport {
-            step: done,
-            steps: cfg.steps,
-            loss,
-            psnr_reference: entry.psnr,
-            gaussians: n,
-        };
-        if progress(&report).is_break() {
-            return Err(FitError::Interrupted {
-                step: done,
-                checkpoint: last_good,
-            });
-        }
+            reference_mse,
+        })
     }
-    Ok(NonrigidResult {
-        canonical: state.model.gaussians(),
-        deformation: Deformation {
-            config: field_config,
-            bounds,
-            frames,
-            input: if rig.is_some() {
-                FieldInput::Posed
-            } else {
-                FieldInput::Canonical
-            },
-            field: state.field,
-        },
-        history,
-        seconds: seconds_before + start.elapsed().as_secs_f64(),
-    })
+
+    fn first_non_finite_grad(&self) -> Option<String> {
+        if let Some((name, i)) = self.model.first_non_finite_grad() {
+            return Some(format!("the gradient of {name} of Gaussian {i}"));
+        }
+        [&self.planes, &self.mlp].into_iter().find_map(|g| {
+            g.first_non_finite_grad()
+                .map(|i| format!("the gradient of {}[{i}]", g.name))
+        })
+    }
+
+    fn update(&mut self, step: u32, adam: &Adam) {
+        for g in self.groups_mut() {
+            g.adam_step(adam, step);
+        }
+        self.field.set_flat_planes(&self.planes.values);
+        self.field.set_flat_mlp(&self.mlp.values);
+    }
+
+    fn gaussians(&self) -> usize {
+        self.model.len()
+    }
+
+    fn extra_state(&self) -> (Vec<skelgs_core::tensors::NamedTensor>, Vec<(&'static str, serde_json::Value)>) {
+        (Vec::new(), vec![("bounds", value(&self.bounds))])
+    }
+
+    fn restore(
+        &mut self,
+        c: &Checkpoint,
+        group_steps: &BTreeMap<String, u32>,
+    ) -> Result<(), FitError> {
+        let saved: Bounds = c.field("bounds")?;
+        if saved != self.bounds {
+            return Err(c.error(
+                "was fitted in another box: the canonical model or the motion changed since; start afresh without --resume".into(),
+            ));
+        }
+        restore_groups(c, self.groups_mut(), group_steps)?;
+        self.field.set_flat_planes(&self.planes.values);
+        self.field.set_flat_mlp(&self.mlp.values);
+        Ok(())
+    }
 }
 
 /// Stores the stage: the refined canonical model, `deform.safetensors`, and the stage in
@@ -428,19 +399,12 @@ pub fn store(asset: &mut Asset, result: &NonrigidResult) -> Result<(), FitError>
     d.save(&asset.dir.join(DEFORM))?;
     asset.canonical = result.canonical.clone();
     let n = result.canonical.len();
-    let last = result.history.last().copied();
     let man = &mut asset.manifest;
-    man.statistics.nonrigid = Some(StageStatistics {
-        steps: result.history.len() as u32,
-        seconds: result.seconds,
-        gaussians: n,
-        final_loss: last.map_or(f64::NAN, |h| h.loss),
-        final_psnr_reference: last.map_or(f64::NAN, |h| h.psnr),
-        init_radius: 0.0,
-        cloned: 0,
-        split: 0,
-        pruned: 0,
-    });
+    man.statistics.nonrigid = Some(StageStatistics::of_history(
+        &result.history,
+        result.seconds,
+        n,
+    ));
     man.loss_history.nonrigid = Some(result.history.clone());
     man.deformation = Some(DeformationInfo {
         file: DEFORM.into(),
@@ -449,7 +413,6 @@ pub fn store(asset: &mut Asset, result: &NonrigidResult) -> Result<(), FitError>
         memory_mib: d.field.memory_mib(),
         time_resolution: d.config.hexplane.time_resolution,
     });
-    man.stages.retain(|s| s != "nonrigid");
-    man.stages.push("nonrigid".into());
+    man.push_stage(StageId::Nonrigid);
     man.save(&asset.dir)
 }

@@ -1,31 +1,28 @@
-//! Stage 1 (paper §3.1): a canonical 3D Gaussian model fitted to one frame's reference
-//! view and anchor views, with densification, checkpoints and exact resume.
+//! The static stage (paper §3.1): a canonical 3D Gaussian model fitted to one frame's
+//! reference view and anchor views, with densification.
 
-use std::collections::HashMap;
-use std::ops::ControlFlow;
+use std::collections::BTreeMap;
 use std::path::Path;
-use std::time::Instant;
 
 use glam::Vec3;
 use rand::seq::index::sample;
-use rand::SeedableRng;
-use rand_pcg::Pcg64Mcg;
 use skelgs_core::dataset::{Dataset, Target};
 use skelgs_core::tensors::NamedTensor;
 use skelgs_core::{ply, Camera, Gaussians, Role};
-use skelgs_render::loss::{dssim, l1, mse, psnr};
+use skelgs_prior::{Guidance, ViewAngles};
 use skelgs_render::{Gradients, Rasterizer};
 
 use crate::asset::{HistoryEntry, StageStatistics};
-use crate::checkpoint::{self, value, Checkpoint};
-use crate::config::{FitConfig, Losses, RgbLoss};
+use crate::checkpoint::{value, Checkpoint};
+use crate::config::FitConfig;
 use crate::densify::{densify_and_prune, reset_opacity, DensifyReport, DensifyStats};
+use crate::loss::{view_loss, LossBuffers};
 use crate::model::GaussianModel;
-use crate::optim::Adam;
+use crate::optim::{Adam, ParamGroup};
+use crate::rng::{step_rng, Purpose};
+use crate::sds::SdsStep;
+use crate::trainer::{self, restore_groups, RunOptions, Stage, StepLoss};
 use crate::FitError;
-
-/// The checkpoint file of the static stage inside the asset folder.
-pub const CHECKPOINT: &str = "checkpoint_static.safetensors";
 
 /// A view with its camera and target image for the fitted frame.
 pub struct TrainView {
@@ -36,49 +33,14 @@ pub struct TrainView {
     pub target: Target,
 }
 
-/// Progress of one step, for the caller's progress bar.
-#[derive(Clone, Copy, Debug)]
-pub struct StepReport {
-    pub step: u32,
-    pub steps: u32,
-    pub loss: f64,
-    pub psnr_reference: f64,
-    pub gaussians: usize,
-}
-
 /// The result of the stage.
 pub struct StaticResult {
     pub model: GaussianModel,
     pub history: Vec<HistoryEntry>,
     pub statistics: StageStatistics,
+    /// The step the run continued from, when it was resumed.
+    pub resumed_from: Option<u32>,
 }
-
-/// Everything that evolves during the stage: what a checkpoint holds.
-struct State {
-    model: GaussianModel,
-    stats: DensifyStats,
-    /// The next step to run.
-    step: u32,
-    history: Vec<HistoryEntry>,
-    totals: DensifyReport,
-    seconds: f64,
-    init_radius: f32,
-}
-
-/// A fresh random stream for `(seed, purpose, step)`, so that a resumed run draws the
-/// same numbers as an uninterrupted one without saving generator state.
-pub(crate) fn stream(seed: u64, purpose: u64, step: u32) -> Pcg64Mcg {
-    let mixed = seed
-        .wrapping_mul(0x9E37_79B9_7F4A_7C15)
-        .wrapping_add(purpose.wrapping_mul(0xC2B2_AE3D_27D4_EB4F))
-        .wrapping_add(step as u64);
-    Pcg64Mcg::seed_from_u64(mixed)
-}
-
-const PURPOSE_INIT: u64 = 1;
-const PURPOSE_VIEWS: u64 = 2;
-const PURPOSE_DENSIFY: u64 = 3;
-const PURPOSE_SDS: u64 = 4;
 
 /// The reference view and the anchors of `frame`.
 pub fn training_views(dataset: &Dataset, frame: usize) -> Result<Vec<TrainView>, FitError> {
@@ -129,120 +91,69 @@ pub fn object_radius_from_masks(views: &[TrainView]) -> f32 {
     radius
 }
 
-/// Per-view loss value and its gradient buffers (reused across steps).
-pub(crate) struct LossBuffers {
-    pub(crate) d_image: Vec<f32>,
-    pub(crate) d_alpha: Vec<f32>,
-}
-
-/// `λ_rgb · L_rgb + λ_mask · L_mask` of one view, each term averaged over its pixels, with
-/// `weight` on the gradient. Returns (weighted loss, RGB MSE).
-pub(crate) fn view_loss(
-    cfg: &Losses,
-    image: &[f32],
-    alpha: &[f32],
-    target: &Target,
-    weight: f32,
-    buf: &mut LossBuffers,
-) -> (f64, f64) {
-    let (w, h) = (target.width as usize, target.height as usize);
-    buf.d_image.clear();
-    buf.d_image.resize(image.len(), 0.0);
-    buf.d_alpha.clear();
-    buf.d_alpha.resize(alpha.len(), 0.0);
-    let rgb_mse;
-    let rgb_term = match cfg.rgb_loss {
-        RgbLoss::L2 => {
-            rgb_mse = mse(
-                image,
-                &target.rgb,
-                weight * cfg.lambda_rgb,
-                Some(&mut buf.d_image),
-            );
-            rgb_mse
-        }
-        RgbLoss::L1Dssim => {
-            let k = cfg.lambda_dssim;
-            rgb_mse = mse(image, &target.rgb, 0.0, None);
-            (1.0 - k as f64)
-                * l1(
-                    image,
-                    &target.rgb,
-                    weight * cfg.lambda_rgb * (1.0 - k),
-                    Some(&mut buf.d_image),
-                )
-                + k as f64
-                    * dssim(
-                        image,
-                        &target.rgb,
-                        w,
-                        h,
-                        3,
-                        weight * cfg.lambda_rgb * k,
-                        Some(&mut buf.d_image),
-                    )
-        }
+/// Fits (or, with `options.resume`, continues fitting) the canonical model of `frame` to
+/// `views` (the reference first, then the anchors), guided by `prior` when given.
+pub fn fit(
+    views: &[TrainView],
+    background: Vec3,
+    frame: usize,
+    prior: Option<&mut dyn Guidance>,
+    options: RunOptions,
+) -> Result<StaticResult, FitError> {
+    let prior = prior.map(|g| g as &mut dyn Guidance);
+    let mut stage = StaticStage::new(views, background, frame, options.config, prior);
+    let trained = trainer::run(&mut stage, options)?;
+    let last = trained.history.last().copied();
+    let statistics = StageStatistics {
+        steps: stage.config.static_stage.steps,
+        seconds: trained.seconds,
+        gaussians: stage.model.len(),
+        final_loss: last.map_or(f64::NAN, |h| h.loss),
+        final_psnr_reference: last.map_or(f64::NAN, |h| h.psnr),
+        init_radius: stage.init_radius,
+        cloned: stage.totals.cloned,
+        split: stage.totals.split,
+        pruned: stage.totals.pruned,
     };
-    let mask_term = mse(
-        alpha,
-        &target.alpha,
-        weight * cfg.lambda_mask,
-        Some(&mut buf.d_alpha),
-    );
-    (
-        cfg.lambda_rgb as f64 * rgb_term + cfg.lambda_mask as f64 * mask_term,
-        rgb_mse,
-    )
+    Ok(StaticResult {
+        model: stage.model,
+        history: trained.history,
+        statistics,
+        resumed_from: trained.resumed_from,
+    })
 }
 
-/// Runs (or resumes) the static stage, checkpointing into `asset_dir`. `progress` sees
-/// every step; returning `ControlFlow::Break` stops the run (the last checkpoint stays
-/// valid for `--resume`).
-pub fn run(
-    views: &[TrainView],
+/// The static stage's state: the model and its densification statistics, with the
+/// step's scratch buffers.
+struct StaticStage<'a> {
+    views: &'a [TrainView],
     background: Vec3,
     frame: usize,
-    config: &FitConfig,
-    asset_dir: &Path,
-    resume: bool,
-    progress: &mut dyn FnMut(&StepReport) -> ControlFlow<()>,
-) -> Result<StaticResult, FitError> {
-    run_with_prior(
-        views, background, frame, config, asset_dir, resume, None, progress,
-    )
+    config: &'a FitConfig,
+    prior: Option<&'a mut dyn Guidance>,
+    /// The prior's input views: the ones fitted here.
+    inputs: Vec<(usize, ViewAngles)>,
+    model: GaussianModel,
+    stats: DensifyStats,
+    totals: DensifyReport,
+    init_radius: f32,
+    raster: Rasterizer,
+    gaussians: Gaussians,
+    grads: Gradients,
+    buf: LossBuffers,
 }
 
-/// [`run`] with score distillation from `prior` (its SDS views per step as
-/// `config.prior` says).
-#[allow(clippy::too_many_arguments)]
-pub fn run_with_prior(
-    views: &[TrainView],
-    background: Vec3,
-    frame: usize,
-    config: &FitConfig,
-    asset_dir: &Path,
-    resume: bool,
-    mut prior: Option<&mut (dyn skelgs_prior::Guidance + '_)>,
-    progress: &mut dyn FnMut(&StepReport) -> ControlFlow<()>,
-) -> Result<StaticResult, FitError> {
-    let cfg = &config.static_stage;
-    let checkpoint_path = asset_dir.join(CHECKPOINT);
-    let resumed = resume && checkpoint_path.exists();
-    let mut state = if resumed {
-        let s = load_checkpoint(&checkpoint_path, config, frame)?;
-        tracing::info!(
-            "resuming the static stage at step {} from {}",
-            s.step,
-            checkpoint_path.display()
-        );
-        s
-    } else {
-        if resume {
-            tracing::warn!(
-                "--resume: no checkpoint at {}; starting afresh",
-                checkpoint_path.display()
-            );
-        }
+impl<'a> StaticStage<'a> {
+    /// A fresh model: random Gaussians in a sphere of the configured radius, or of the
+    /// object's radius estimated from the masks.
+    fn new(
+        views: &'a [TrainView],
+        background: Vec3,
+        frame: usize,
+        config: &'a FitConfig,
+        prior: Option<&'a mut dyn Guidance>,
+    ) -> StaticStage<'a> {
+        let cfg = &config.static_stage;
         let init_radius = if cfg.init_radius > 0.0 {
             cfg.init_radius
         } else {
@@ -253,7 +164,7 @@ pub fn run_with_prior(
                 0.5
             }
         };
-        let mut rng = stream(config.seed, PURPOSE_INIT, 0);
+        let mut rng = step_rng(config.seed, Purpose::StaticInit, 0);
         let model = GaussianModel::in_sphere(
             cfg.num_points as usize,
             init_radius,
@@ -262,41 +173,50 @@ pub fn run_with_prior(
             &cfg.lr,
             cfg.steps,
         );
-        State {
+        StaticStage {
+            views,
+            background,
+            frame,
+            config,
+            prior,
+            inputs: views
+                .iter()
+                .map(|v| (v.view, crate::sds::view_angles(&v.camera)))
+                .collect(),
             stats: DensifyStats::new(model.len()),
             model,
-            step: 0,
-            history: Vec::new(),
             totals: DensifyReport::default(),
-            seconds: 0.0,
             init_radius,
+            raster: Rasterizer::new(),
+            gaussians: Gaussians::new(cfg.sh_degree),
+            grads: Gradients::default(),
+            buf: LossBuffers::default(),
         }
-    };
+    }
+}
 
-    let anchors = views.len() - 1;
-    let per_step = (cfg.anchors_per_step as usize).min(anchors);
-    let weight = 1.0 / (1 + per_step) as f32;
-    let extent = cfg.densify.extent_radii * state.init_radius;
-    let adam = Adam::default();
-    let mut raster = Rasterizer::new();
-    let mut gaussians = Gaussians::new(cfg.sh_degree);
-    let mut grads = Gradients::default();
-    let mut buf = LossBuffers {
-        d_image: Vec::new(),
-        d_alpha: Vec::new(),
-    };
-    let mut last_good = resumed.then_some(state.step);
-    let start = Instant::now();
-    let seconds_before = state.seconds;
-    // The prior's input views: the ones fitted here.
-    let inputs: Vec<(usize, skelgs_prior::ViewAngles)> = views
-        .iter()
-        .map(|v| (v.view, crate::sds::view_angles(&v.camera)))
-        .collect();
+impl Stage for StaticStage<'_> {
+    const NAME: &'static str = "static";
 
-    while state.step < cfg.steps {
-        let step = state.step;
-        let mut rng = stream(config.seed, PURPOSE_VIEWS, step);
+    fn steps(&self) -> u32 {
+        self.config.static_stage.steps
+    }
+
+    fn checkpoint_every(&self) -> u32 {
+        self.config.static_stage.checkpoint_every
+    }
+
+    fn groups(&self) -> Vec<&ParamGroup> {
+        self.model.groups()
+    }
+
+    fn step(&mut self, step: u32) -> Result<StepLoss, FitError> {
+        let cfg = &self.config.static_stage;
+        let views = self.views;
+        let anchors = views.len() - 1;
+        let per_step = (cfg.anchors_per_step as usize).min(anchors);
+        let weight = 1.0 / (1 + per_step) as f32;
+        let mut rng = step_rng(self.config.seed, Purpose::StaticViews, step);
         let mut chosen = vec![0];
         chosen.extend(
             sample(&mut rng, anchors, per_step)
@@ -304,255 +224,184 @@ pub fn run_with_prior(
                 .map(|i| i + 1),
         );
 
-        state.model.write_gaussians(&mut gaussians);
-        state.model.zero_grad();
-        grads.reset(&gaussians);
+        self.model.write_gaussians(&mut self.gaussians);
+        self.model.zero_grad();
+        self.grads.reset(&self.gaussians);
         let (mut loss, mut ref_mse) = (0.0f64, 0.0f64);
         for &v in &chosen {
             let view = &views[v];
-            let frame_out = raster.forward(&gaussians, &view.camera, background);
+            let out = self
+                .raster
+                .forward(&self.gaussians, &view.camera, self.background);
             let (l, rgb_mse) = view_loss(
-                &cfg.losses(),
-                &frame_out.image,
-                &frame_out.alpha,
+                &cfg.loss,
+                &out.image,
+                &out.alpha,
                 &view.target,
                 weight,
-                &mut buf,
+                &mut self.buf,
             );
             loss += weight as f64 * l;
             if v == 0 {
                 ref_mse = rgb_mse;
             }
-            raster.backward(&gaussians, &buf.d_image, &buf.d_alpha, &mut grads);
+            self.raster.backward(
+                &self.gaussians,
+                &self.buf.d_image,
+                &self.buf.d_alpha,
+                &mut self.grads,
+            );
             // Densification looks at the per-view gradient of the loss normalised by its
             // weights, so its threshold does not depend on them.
-            let normalise = 1.0 / (weight * (cfg.lambda_rgb + cfg.lambda_mask));
-            state.stats.observe(
-                &raster.projected,
-                raster.screen_gradients(),
+            let normalise = 1.0 / (weight * (cfg.loss.lambda_rgb + cfg.loss.lambda_mask));
+            self.stats.observe(
+                &self.raster.projected,
+                self.raster.screen_gradients(),
                 view.camera.width,
                 normalise,
             );
         }
-        if let Some(guidance) = prior.as_deref_mut() {
-            let mut sds = crate::sds::SdsStep {
+        if let Some(guidance) = self.prior.as_deref_mut() {
+            let mut sds = SdsStep {
                 guidance,
-                config: &config.prior,
-                frame,
+                config: &self.config.prior,
+                frame: self.frame,
                 reference: &views[0].camera,
-                inputs: &inputs,
+                inputs: &self.inputs,
                 progress: step as f32 / cfg.steps.max(1) as f32,
-                background,
-                rng: stream(config.seed, PURPOSE_SDS, step),
+                background: self.background,
+                rng: step_rng(self.config.seed, Purpose::StaticSds, step),
             };
             let mut target_of = |view: usize| {
-                let v = views
+                views
                     .iter()
                     .find(|v| v.view == view)
-                    .expect("an input view");
-                Ok(std::sync::Arc::new(v.target.clone()))
+                    .map(|v| std::sync::Arc::new(v.target.clone()))
+                    .ok_or_else(|| FitError::Prior(format!("view {view} is not an input view")))
             };
             loss += sds.add_views(
                 &mut target_of,
-                &mut raster,
-                &gaussians,
-                &mut buf,
-                &mut grads,
+                &mut self.raster,
+                &self.gaussians,
+                &mut self.buf,
+                &mut self.grads,
             )?;
         }
-        state.model.accumulate(&grads);
-        let bad = if !loss.is_finite() {
-            Some(format!("the loss ({loss})"))
-        } else {
-            state
-                .model
-                .first_non_finite_grad()
-                .map(|(name, i)| format!("the gradient of {name} of Gaussian {i}"))
-        };
-        if let Some(what) = bad {
-            return Err(FitError::NonFinite {
-                step,
-                what,
-                checkpoint: checkpoint::left_behind(
-                    last_good,
-                    &checkpoint_path,
-                    "No checkpoint was written yet.",
-                ),
-            });
-        }
-        state.model.adam_step(&adam, step);
+        self.model.accumulate(&self.grads);
+        Ok(StepLoss {
+            loss,
+            reference_mse: ref_mse,
+        })
+    }
 
-        let d = &cfg.densify;
+    fn first_non_finite_grad(&self) -> Option<String> {
+        self.model
+            .first_non_finite_grad()
+            .map(|(name, i)| format!("the gradient of {name} of Gaussian {i}"))
+    }
+
+    fn update(&mut self, step: u32, adam: &Adam) {
+        self.model.adam_step(adam, step);
+        let d = &self.config.static_stage.densify;
         let done = step + 1;
         if done >= d.from && done <= d.until && done % d.every == 0 {
             let prune_large = d.opacity_reset_every > 0 && done > d.opacity_reset_every;
-            let mut rng = stream(config.seed, PURPOSE_DENSIFY, step);
+            let mut rng = step_rng(self.config.seed, Purpose::Densify, step);
+            let extent = d.extent_radii * self.init_radius;
             let (fresh, report) = densify_and_prune(
-                &mut state.model,
-                &state.stats,
+                &mut self.model,
+                &self.stats,
                 d,
                 extent,
                 prune_large,
                 &mut rng,
             );
-            state.stats = fresh;
-            state.totals.cloned += report.cloned;
-            state.totals.split += report.split;
-            state.totals.pruned += report.pruned;
+            self.stats = fresh;
+            self.totals.cloned += report.cloned;
+            self.totals.split += report.split;
+            self.totals.pruned += report.pruned;
             tracing::debug!(
                 "step {done}: cloned {}, split {}, pruned {} → {}",
                 report.cloned,
                 report.split,
                 report.pruned,
-                state.model.len()
+                self.model.len()
             );
         }
         if d.opacity_reset_every > 0 && done % d.opacity_reset_every == 0 && done <= d.until {
-            reset_opacity(&mut state.model);
+            reset_opacity(&mut self.model);
         }
+    }
 
-        let entry = HistoryEntry {
-            step,
-            loss,
-            psnr: psnr(ref_mse),
-            gaussians: state.model.len(),
+    fn gaussians(&self) -> usize {
+        self.model.len()
+    }
+
+    fn extra_state(&self) -> (Vec<NamedTensor>, Vec<(&'static str, serde_json::Value)>) {
+        let n = self.model.len();
+        let s = &self.stats;
+        let t = &self.totals;
+        (
+            vec![
+                NamedTensor::f32("densify.grad_accum", &[n], &s.grad_accum),
+                NamedTensor::f32("densify.visible", &[n], &s.visible),
+                NamedTensor::f32("densify.max_radius", &[n], &s.max_radius),
+            ],
+            vec![
+                ("frame", value(self.frame)),
+                ("sh_degree", value(self.model.sh_degree)),
+                ("init_radius", value(self.init_radius)),
+                ("totals", value([t.cloned, t.split, t.pruned])),
+            ],
+        )
+    }
+
+    fn restore(
+        &mut self,
+        c: &Checkpoint,
+        group_steps: &BTreeMap<String, u32>,
+    ) -> Result<(), FitError> {
+        let saved_frame: usize = c.field("frame")?;
+        if saved_frame != self.frame {
+            return Err(c.error(format!(
+                "was fitted to frame {saved_frame}, not {}",
+                self.frame
+            )));
+        }
+        let sh_degree: u32 = c.field("sh_degree")?;
+        if sh_degree > skelgs_core::gaussians::MAX_SH_DEGREE {
+            return Err(c.error(format!("sh_degree {sh_degree} is above 3")));
+        }
+        let init_radius: f32 = c.field("init_radius")?;
+        let totals: [usize; 3] = c.field("totals")?;
+        let n = c
+            .file
+            .shape("opacity_logits.values")
+            .ok_or_else(|| c.error("tensor opacity_logits.values is missing".into()))?[0];
+        // Rebuild the groups (and so their schedules) from the configuration, then restore.
+        let cfg = &self.config.static_stage;
+        let mut model = GaussianModel::from_gaussians(
+            &placeholder(n, sh_degree),
+            &cfg.lr,
+            cfg.steps,
+            init_radius,
+        );
+        restore_groups(c, model.groups_mut(), group_steps)?;
+        self.stats = DensifyStats {
+            grad_accum: c.file.f32("densify.grad_accum", &[n])?,
+            visible: c.file.f32("densify.visible", &[n])?,
+            max_radius: c.file.f32("densify.max_radius", &[n])?,
         };
-        state.history.push(entry);
-        state.step = done;
-        if done % cfg.checkpoint_every == 0 || done == cfg.steps {
-            state.seconds = seconds_before + start.elapsed().as_secs_f64();
-            save_checkpoint(&checkpoint_path, &state, config, frame)?;
-            last_good = Some(done);
-        }
-        let report = StepReport {
-            step: done,
-            steps: cfg.steps,
-            loss,
-            psnr_reference: entry.psnr,
-            gaussians: entry.gaussians,
-        };
-        if progress(&report).is_break() {
-            return Err(FitError::Interrupted {
-                step: done,
-                checkpoint: last_good,
-            });
-        }
-    }
-    state.seconds = seconds_before + start.elapsed().as_secs_f64();
-    let last = state.history.last().copied().unwrap_or(HistoryEntry {
-        step: 0,
-        loss: f64::NAN,
-        psnr: f64::NAN,
-        gaussians: state.model.len(),
-    });
-    let statistics = StageStatistics {
-        steps: cfg.steps,
-        seconds: state.seconds,
-        gaussians: state.model.len(),
-        final_loss: last.loss,
-        final_psnr_reference: last.psnr,
-        init_radius: state.init_radius,
-        cloned: state.totals.cloned,
-        split: state.totals.split,
-        pruned: state.totals.pruned,
-    };
-    Ok(StaticResult {
-        model: state.model,
-        history: state.history,
-        statistics,
-    })
-}
-
-fn save_checkpoint(
-    path: &Path,
-    s: &State,
-    config: &FitConfig,
-    frame: usize,
-) -> Result<(), FitError> {
-    let mut t = Vec::new();
-    let mut group_steps = HashMap::new();
-    for g in s.model.groups() {
-        t.extend(g.to_tensors());
-        group_steps.insert(g.name.clone(), g.steps);
-    }
-    let n = s.model.len();
-    t.push(NamedTensor::f32(
-        "densify.grad_accum",
-        &[n],
-        &s.stats.grad_accum,
-    ));
-    t.push(NamedTensor::f32("densify.visible", &[n], &s.stats.visible));
-    t.push(NamedTensor::f32(
-        "densify.max_radius",
-        &[n],
-        &s.stats.max_radius,
-    ));
-    checkpoint::save(
-        path,
-        "static",
-        config,
-        &t,
-        &[
-            ("step", value(s.step)),
-            ("frame", value(frame)),
-            ("sh_degree", value(s.model.sh_degree)),
-            ("init_radius", value(s.init_radius)),
-            ("seconds", value(s.seconds)),
-            ("group_steps", value(&group_steps)),
-            ("history", value(&s.history)),
-            (
-                "totals",
-                value([s.totals.cloned, s.totals.split, s.totals.pruned]),
-            ),
-        ],
-    )
-}
-
-fn load_checkpoint(path: &Path, config: &FitConfig, frame: usize) -> Result<State, FitError> {
-    let c = Checkpoint::open(path, "static", config)?;
-    let saved_frame: usize = c.field("frame")?;
-    if saved_frame != frame {
-        return Err(c.error(format!("was fitted to frame {saved_frame}, not {frame}")));
-    }
-    let step: u32 = c.field("step")?;
-    let sh_degree: u32 = c.field("sh_degree")?;
-    let init_radius: f32 = c.field("init_radius")?;
-    let seconds: f64 = c.field("seconds")?;
-    let group_steps: HashMap<String, u32> = c.field("group_steps")?;
-    let history: Vec<HistoryEntry> = c.field("history")?;
-    let totals: [usize; 3] = c.field("totals")?;
-    let n = c
-        .file
-        .shape("opacity_logits.values")
-        .ok_or_else(|| c.error("tensor opacity_logits.values is missing".into()))?[0];
-    // Rebuild the groups (and so their schedules) from the configuration, then restore.
-    let cfg = &config.static_stage;
-    let mut model =
-        GaussianModel::from_gaussians(&placeholder(n, sh_degree), &cfg.lr, cfg.steps, init_radius);
-    for g in model.groups_mut() {
-        let steps = *group_steps
-            .get(&g.name)
-            .ok_or_else(|| c.error(format!("no step count for {}", g.name)))?;
-        g.restore(&c.file, n, steps)?;
-    }
-    let stats = DensifyStats {
-        grad_accum: c.file.f32("densify.grad_accum", &[n])?,
-        visible: c.file.f32("densify.visible", &[n])?,
-        max_radius: c.file.f32("densify.max_radius", &[n])?,
-    };
-    Ok(State {
-        model,
-        stats,
-        step,
-        history,
-        totals: DensifyReport {
+        self.model = model;
+        self.init_radius = init_radius;
+        self.totals = DensifyReport {
             cloned: totals[0],
             split: totals[1],
             pruned: totals[2],
-        },
-        seconds,
-        init_radius,
-    })
+        };
+        self.gaussians = Gaussians::new(sh_degree);
+        Ok(())
+    }
 }
 
 /// `n` zero Gaussians of `degree`, only to shape the groups before restoring them.

@@ -5,19 +5,18 @@
 use std::ops::ControlFlow;
 
 mod common;
-use common::Darken;
+use common::{fit_asset, Darken, StopAt};
 
-use glam::Vec3;
 use skelgs_core::dataset::Dataset;
 use skelgs_core::Gaussians;
 use skelgs_fit::config::{FitConfig, Preset};
 use skelgs_fit::eval::evaluate;
 use skelgs_fit::stage_nonrigid::{self, Rig};
-use skelgs_fit::stage_rigid::{self, Checkpointing, Motion};
-use skelgs_fit::stage_static::{self, training_views};
-use skelgs_rig::extract::{extract, RigOptions};
+use skelgs_fit::pipeline::Mode;
+use skelgs_fit::stage_rigid::{self, Motion};
+use skelgs_fit::trainer::RunOptions;
 use skelgs_rig::skeleton::Skeleton;
-use skelgs_rig::skinning::{skin, SkinWeights, SkinningMode};
+use skelgs_rig::skinning::SkinWeights;
 use skelgs_synth::dataset::{synthesize, SynthOptions};
 use skelgs_synth::subjects::Subject;
 
@@ -29,7 +28,7 @@ struct Fitted {
     motion: Motion,
 }
 
-/// Static, rig and rigid stages on `subject` at `size`² over `frames` frames.
+/// Static, rig and rigid stages (the pipeline in `rigid` mode) on `subject` at `size`² over `frames` frames.
 fn rigid_fit(
     dir: &std::path::Path,
     subject: &str,
@@ -49,43 +48,25 @@ fn rigid_fit(
         &|| {},
     )
     .unwrap();
-    let frame = frames / 2;
-    let views = training_views(&ds, frame).unwrap();
-    std::fs::create_dir_all(dir.join("a")).unwrap();
-    let canonical = stage_static::run(
-        &views,
-        ds.info.background,
-        frame,
-        config,
-        &dir.join("a"),
-        false,
-        &mut |_| ControlFlow::Continue(()),
-    )
-    .unwrap()
-    .model
-    .gaussians();
-    let rig = extract(&canonical, &RigOptions::default()).unwrap();
-    let points: Vec<Vec3> = (0..canonical.len()).map(|i| canonical.mean(i)).collect();
-    let weights = skin(&points, &rig.skeleton, 4, SkinningMode::Idw);
-    let motion = stage_rigid::run(
+    let asset = fit_asset(
+        &dir.join("d"),
         &ds,
-        &canonical,
-        &rig.skeleton,
-        &weights,
+        &dir.join("a"),
         config,
-        &Checkpointing {
-            dir: &dir.join("a"),
-            resume: false,
-        },
-        None,
-        &mut |_| ControlFlow::Continue(()),
+        Mode::Rigid,
+        frames / 2,
+        false,
+        &mut StopAt::new(None, 0),
     )
-    .unwrap()
-    .motion;
+    .unwrap();
+    let canonical = asset.canonical.clone();
+    let skeleton = asset.skeleton().unwrap().unwrap();
+    let weights = asset.skin().unwrap().unwrap();
+    let motion = asset.motion().unwrap().unwrap();
     Fitted {
         ds,
         canonical,
-        skeleton: rig.skeleton,
+        skeleton,
         weights,
         motion,
     }
@@ -105,20 +86,23 @@ fn nonrigid(
         skin: &f.weights,
         motion: &f.motion,
     });
-    stage_nonrigid::run(
+    stage_nonrigid::fit(
         &f.ds,
         &f.canonical,
         0.5,
         rig,
-        config,
-        &Checkpointing { dir, resume },
         None,
-        &mut |r| {
-            if Some(r.step) == stop {
-                ControlFlow::Break(())
-            } else {
-                ControlFlow::Continue(())
-            }
+        RunOptions {
+            dir,
+            resume,
+            config,
+            progress: &mut |r| {
+                if Some(r.step) == stop {
+                    ControlFlow::Break(())
+                } else {
+                    ControlFlow::Continue(())
+                }
+            },
         },
     )
 }
@@ -261,18 +245,18 @@ fn the_prior_guides_the_dynamic_stages() {
     };
 
     let rigid = |out: &std::path::Path, prior: Option<&mut dyn skelgs_prior::Guidance>| {
-        stage_rigid::run(
+        stage_rigid::fit(
             &f.ds,
             &f.canonical,
             &f.skeleton,
             &f.weights,
-            &config,
-            &Checkpointing {
+            prior,
+            RunOptions {
                 dir: out,
                 resume: false,
+                config: &config,
+                progress: &mut |_| ControlFlow::Continue(()),
             },
-            prior,
-            &mut |_| ControlFlow::Continue(()),
         )
         .unwrap()
     };
@@ -291,18 +275,18 @@ fn the_prior_guides_the_dynamic_stages() {
         skin: &f.weights,
         motion: &f.motion,
     };
-    let guided = stage_nonrigid::run(
+    let guided = stage_nonrigid::fit(
         &f.ds,
         &f.canonical,
         0.5,
         Some(rig),
-        &config,
-        &Checkpointing {
+        Some(&mut darken),
+        RunOptions {
             dir: &dir("n1"),
             resume: false,
+            config: &config,
+            progress: &mut |_| ControlFlow::Continue(()),
         },
-        Some(&mut darken),
-        &mut |_| ControlFlow::Continue(()),
     )
     .unwrap();
     let plain = nonrigid(&f, true, &config, &dir("n0"), false, None).unwrap();

@@ -1,15 +1,14 @@
-//! The rigid stage on a small synthetic clip: posing the skeleton beats holding the
-//! static model still.
+//! The rigid stage on a small synthetic clip, through the pipeline: posing the skeleton
+//! beats holding the static model still, and a stopped fit resumes to the same asset,
+//! keeping its finished stages.
 
-use std::ops::ControlFlow;
+mod common;
+use common::{fit_asset, StopAt};
 
-use glam::Vec3;
+use skelgs_fit::asset::StageId;
 use skelgs_fit::config::Preset;
 use skelgs_fit::eval::evaluate;
-use skelgs_fit::stage_rigid::{self, Checkpointing};
-use skelgs_fit::stage_static::{self, training_views};
-use skelgs_rig::extract::{extract, RigOptions};
-use skelgs_rig::skinning::{skin, SkinningMode};
+use skelgs_fit::pipeline::Mode;
 use skelgs_synth::dataset::{synthesize, SynthOptions};
 use skelgs_synth::subjects::Subject;
 
@@ -29,48 +28,30 @@ fn rigid_fit_beats_the_static_model_held_still() {
     )
     .unwrap();
     let config = Preset::Quick.config();
-    let frame = 4;
-    let views = training_views(&ds, frame).unwrap();
-    std::fs::create_dir_all(tmp.path().join("a")).unwrap();
-    let static_fit = stage_static::run(
-        &views,
-        ds.info.background,
-        frame,
-        &config,
+    let asset = fit_asset(
+        &tmp.path().join("d"),
+        &ds,
         &tmp.path().join("a"),
+        &config,
+        Mode::Rigid,
+        4,
         false,
-        &mut |_| ControlFlow::Continue(()),
+        &mut StopAt::new(None, 0),
     )
     .unwrap();
-    let canonical = static_fit.model.gaussians();
-    let rig = extract(&canonical, &RigOptions::default()).unwrap();
-    let points: Vec<Vec3> = (0..canonical.len()).map(|i| canonical.mean(i)).collect();
-    let weights = skin(&points, &rig.skeleton, 4, SkinningMode::Idw);
+    let canonical = asset.canonical.clone();
+    let skeleton = asset.skeleton().unwrap().unwrap();
+    let weights = asset.skin().unwrap().unwrap();
+    let motion = asset.motion().unwrap().unwrap();
+    let seconds = asset.manifest.statistics.rigid.as_ref().unwrap().seconds;
 
     let frames: Vec<usize> = (0..8).collect();
     let still = evaluate(&ds, &frames, |_| canonical.clone()).unwrap();
-    let checkpoints = Checkpointing {
-        dir: &tmp.path().join("a"),
-        resume: false,
-    };
-    let motion = stage_rigid::run(
-        &ds,
-        &canonical,
-        &rig.skeleton,
-        &weights,
-        &config,
-        &checkpoints,
-        None,
-        &mut |_| ControlFlow::Continue(()),
-    )
-    .unwrap();
-    let rigid = evaluate(&ds, &frames, |t| {
-        motion.motion.posed(&canonical, &rig.skeleton, &weights, t)
-    })
-    .unwrap();
+    let rigid = evaluate(&ds, &frames, |t| motion.posed(&canonical, &skeleton, &weights, t))
+        .unwrap();
     eprintln!(
         "worm@64, 8 frames: static held still {:.2} dB / IoU {:.3}; rigid {:.2} dB / IoU {:.3} ({} joints, {:.1} s)",
-        still.psnr, still.mask_iou, rigid.psnr, rigid.mask_iou, rig.skeleton.len(), motion.seconds
+        still.psnr, still.mask_iou, rigid.psnr, rigid.mask_iou, skeleton.len(), seconds
     );
     // Stated margin: at least 2 dB over all frames and eval views.
     assert!(
@@ -101,45 +82,16 @@ fn rigid_resume_equals_an_uninterrupted_run() {
     config.static_stage.steps = 60;
     config.rigid.steps = 30;
     config.rigid.checkpoint_every = 10;
-    let views = training_views(&ds, 2).unwrap();
-    for d in ["s", "a", "b"] {
-        std::fs::create_dir_all(tmp.path().join(d)).unwrap();
-    }
-    let canonical = stage_static::run(
-        &views,
-        ds.info.background,
-        2,
-        &config,
-        &tmp.path().join("s"),
-        false,
-        &mut |_| ControlFlow::Continue(()),
-    )
-    .unwrap()
-    .model
-    .gaussians();
-    let rig = extract(&canonical, &RigOptions::default()).unwrap();
-    let points: Vec<Vec3> = (0..canonical.len()).map(|i| canonical.mean(i)).collect();
-    let weights = skin(&points, &rig.skeleton, 4, SkinningMode::Idw);
     let fit = |dir: &str, resume: bool, stop: Option<u32>| {
-        let c = Checkpointing {
-            dir: &tmp.path().join(dir),
-            resume,
-        };
-        stage_rigid::run(
+        fit_asset(
+            &tmp.path().join("d"),
             &ds,
-            &canonical,
-            &rig.skeleton,
-            &weights,
+            &tmp.path().join(dir),
             &config,
-            &c,
-            None,
-            &mut |r| {
-                if Some(r.step) == stop {
-                    ControlFlow::Break(())
-                } else {
-                    ControlFlow::Continue(())
-                }
-            },
+            Mode::Rigid,
+            2,
+            resume,
+            &mut StopAt::new(Some(StageId::Rigid), stop.unwrap_or(0)),
         )
     };
     let whole = fit("a", false, None).unwrap();
@@ -154,7 +106,22 @@ fn rigid_resume_equals_an_uninterrupted_run() {
         ),
         "{err}"
     );
+    // The finished static stage and rig are kept byte for byte; the rigid stage
+    // continues from its checkpoint.
+    let kept = |f: &str| std::fs::read(tmp.path().join("b").join(f)).unwrap();
+    let before = [kept("canonical.ply"), kept("surface.ply")];
     let resumed = fit("b", true, None).unwrap();
-    assert_eq!(resumed.motion, whole.motion, "poses are bitwise equal");
-    assert_eq!(resumed.history, whole.history);
+    assert_eq!(before, [kept("canonical.ply"), kept("surface.ply")]);
+    let stats = resumed.manifest.statistics.rigid.as_ref().unwrap();
+    assert_eq!(stats.steps, 30);
+    assert_eq!(
+        resumed.motion().unwrap(),
+        whole.motion().unwrap(),
+        "poses are bitwise equal"
+    );
+    assert_eq!(resumed.manifest.loss_history, whole.manifest.loss_history);
+    for f in ["canonical.ply", "rig.safetensors", "surface.ply"] {
+        let read = |d: &str| std::fs::read(tmp.path().join(d).join(f)).unwrap();
+        assert_eq!(read("a"), read("b"), "{f}");
+    }
 }

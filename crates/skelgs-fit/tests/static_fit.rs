@@ -12,6 +12,8 @@ use skelgs_fit::config::{FitConfig, Preset};
 use skelgs_fit::eval::evaluate;
 use skelgs_fit::sds::view_angles;
 use skelgs_fit::stage_static::{self, training_views, StaticResult};
+use skelgs_fit::checkpoint::checkpoint_file;
+use skelgs_fit::trainer::RunOptions;
 use skelgs_fit::FitError;
 use skelgs_synth::dataset::{synthesize, SynthOptions};
 use skelgs_synth::subjects::Subject;
@@ -40,19 +42,22 @@ fn fit(
 ) -> Result<StaticResult, FitError> {
     std::fs::create_dir_all(out).unwrap();
     let views = training_views(ds, 2)?;
-    stage_static::run(
+    stage_static::fit(
         &views,
         ds.info.background,
         2,
-        config,
-        out,
-        resume,
-        &mut |r| {
-            if Some(r.step) == stop_at {
-                ControlFlow::Break(())
-            } else {
-                ControlFlow::Continue(())
-            }
+        None,
+        RunOptions {
+            dir: out,
+            resume,
+            config,
+            progress: &mut |r| {
+                if Some(r.step) == stop_at {
+                    ControlFlow::Break(())
+                } else {
+                    ControlFlow::Continue(())
+                }
+            },
         },
     )
 }
@@ -153,32 +158,38 @@ fn a_non_finite_loss_stops_the_run_and_keeps_the_checkpoint() {
     let out = tmp.path().join("asset");
     std::fs::create_dir_all(&out).unwrap();
     let mut views = training_views(&ds, 2).unwrap();
-    let ok = stage_static::run(
+    let ok = stage_static::fit(
         &views,
         ds.info.background,
         2,
-        &config,
-        &out,
-        false,
-        &mut |r| {
-            if r.step == 15 {
-                ControlFlow::Break(())
-            } else {
-                ControlFlow::Continue(())
-            }
+        None,
+        RunOptions {
+            dir: &out,
+            resume: false,
+            config: &config,
+            progress: &mut |r| {
+                if r.step == 15 {
+                    ControlFlow::Break(())
+                } else {
+                    ControlFlow::Continue(())
+                }
+            },
         },
     );
     assert!(ok.is_err());
     // Poison the reference target: the resumed run meets a NaN loss at step 10.
     views[0].target.rgb[5] = f32::NAN;
-    let e = stage_static::run(
+    let e = stage_static::fit(
         &views,
         ds.info.background,
         2,
-        &config,
-        &out,
-        true,
-        &mut |_| ControlFlow::Continue(()),
+        None,
+        RunOptions {
+            dir: &out,
+            resume: true,
+            config: &config,
+            progress: &mut |_| ControlFlow::Continue(()),
+        },
     )
     .err()
     .unwrap();
@@ -188,7 +199,7 @@ fn a_non_finite_loss_stops_the_run_and_keeps_the_checkpoint() {
         text.contains("the loss (NaN)") && text.contains("last good checkpoint (step 10)"),
         "{text}"
     );
-    assert!(out.join(stage_static::CHECKPOINT).exists());
+    assert!(out.join(checkpoint_file("static")).exists());
 }
 
 #[test]
@@ -202,15 +213,17 @@ fn the_prior_sees_its_views_and_moves_the_fit() {
     let run = |dir: &str, prior: Option<&mut dyn skelgs_prior::Guidance>| {
         let out = tmp.path().join(dir);
         std::fs::create_dir_all(&out).unwrap();
-        stage_static::run_with_prior(
+        stage_static::fit(
             &views,
             ds.info.background,
             2,
-            &config,
-            &out,
-            false,
             prior,
-            &mut |_| ControlFlow::Continue(()),
+            RunOptions {
+                dir: &out,
+                resume: false,
+                config: &config,
+                progress: &mut |_| ControlFlow::Continue(()),
+            },
         )
     };
     let plain = run("plain", None).unwrap();

@@ -22,7 +22,8 @@ pub struct RelativeCamera {
     pub d_radius: f32,
 }
 
-/// Where a camera looks from, about the object at the origin (SPEC.md's orbit).
+/// Where a camera looks from, about the object at the origin (the orbit of
+/// `docs/formats.md`, "Orbit cameras").
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct ViewAngles {
     pub azimuth_deg: f32,

@@ -118,15 +118,17 @@ mod tests {
     /// Bit-exact against Pillow on the fixture's 256² → 224² image.
     #[test]
     fn matches_pillow_on_the_fixture() {
-        let dir = std::env::var("SKELGS_SHARED").unwrap_or_else(|_| {
-            concat!(env!("CARGO_MANIFEST_DIR"), "/../../../shared").to_string()
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .ancestors()
+            .nth(2)
+            .expect("crates/<name> is two levels below the repository root")
+            .join("testdata/zero123/tiny_ashawkey/expected.safetensors");
+        let bytes = std::fs::read(&path).unwrap_or_else(|e| {
+            panic!(
+                "the test fixture {} is missing or unreadable (it is part of the repository): {e}",
+                path.display()
+            )
         });
-        let path =
-            std::path::Path::new(&dir).join("fixtures/zero123/tiny_ashawkey/expected.safetensors");
-        let Ok(bytes) = std::fs::read(&path) else {
-            eprintln!("skipping: {} is absent", path.display());
-            return;
-        };
         let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
         let src = st.tensor("clip_b.image_u8_hwc").unwrap();
         let want = st.tensor("clip_b.resized_u8_hwc").unwrap();

@@ -1,5 +1,5 @@
 //! Zero-1-to-3 against the reference implementation's outputs on tiny random-weight
-//! models in both published layouts (`../shared/fixtures/zero123`), and bad folders.
+//! models in both published layouts (`testdata/zero123`), and bad folders.
 #![cfg(feature = "zero123")]
 
 mod common;
@@ -16,7 +16,7 @@ fn every_output_matches_the_reference_in_both_layouts() {
         ("tiny_ashawkey", Layout::ClipCameraProjection),
         ("tiny_kxic", Layout::CcProjection),
     ] {
-        let Some(dir) = fixture(name) else { return };
+        let dir = fixture(name);
         let model = Zero123::load(&dir, &Device::Cpu).unwrap();
         assert_eq!(model.layout, layout);
         let checks = verify(&dir, &Device::Cpu).unwrap();
@@ -43,9 +43,7 @@ fn bad_folders_are_named() {
         e.contains("neither clip_camera_projection/ nor cc_projection/"),
         "{e}"
     );
-    let Some(src) = fixture("tiny_ashawkey") else {
-        return;
-    };
+    let src = fixture("tiny_ashawkey");
     // A copy without the UNet's weights, then with a truncated projection.
     let copy = tmp.path().join("m");
     copy_dir(&src, &copy);
@@ -78,9 +76,7 @@ fn bad_folders_are_named() {
 /// f16 rounding steps of the f32 reference.
 #[test]
 fn half_precision_runs_the_same_cases() {
-    let Some(dir) = fixture("tiny_ashawkey") else {
-        return;
-    };
+    let dir = fixture("tiny_ashawkey");
     let options = LoadOptions {
         dtype: skelgs_prior::zero123::DType::F16,
         ..LoadOptions::for_device(&Device::Cpu)
@@ -94,9 +90,7 @@ fn half_precision_runs_the_same_cases() {
 
 #[test]
 fn a_projection_of_the_wrong_shape_names_the_expected_one() {
-    let Some(src) = fixture("tiny_ashawkey") else {
-        return;
-    };
+    let src = fixture("tiny_ashawkey");
     let tmp = tempfile::tempdir().unwrap();
     let copy = tmp.path().join("m");
     copy_dir(&src, &copy);
@@ -133,7 +127,7 @@ fn a_projection_of_the_wrong_shape_names_the_expected_one() {
 #[test]
 fn the_input_only_encoder_backward_equals_candle_autograd() {
     for name in ["tiny_ashawkey", "tiny_kxic"] {
-        let Some(dir) = fixture(name) else { return };
+        let dir = fixture(name);
         let cpu = &Device::Cpu;
         let load = |encoder_backward| {
             let options = LoadOptions {

@@ -130,9 +130,7 @@ fn write_torch_pickle(path: &Path, tensors: &HashMap<String, Tensor>) {
 /// the fixtures' tolerances.
 #[test]
 fn pickled_weights_give_the_same_outputs() {
-    let Some(src) = fixture("tiny_kxic") else {
-        return;
-    };
+    let src = fixture("tiny_kxic");
     let tmp = rewritten(&src, "cc_projection", |tensors, dir, _, pickle| {
         write_torch_pickle(&dir.join(pickle), &tensors)
     });
@@ -163,9 +161,7 @@ fn pickled_weights_give_the_same_outputs() {
 /// the reference.
 #[test]
 fn fp16_variant_files_load() {
-    let Some(src) = fixture("tiny_ashawkey") else {
-        return;
-    };
+    let src = fixture("tiny_ashawkey");
     let tmp = rewritten(&src, "clip_camera_projection", |tensors, dir, stem, _| {
         let half: HashMap<String, Tensor> = tensors
             .into_iter()

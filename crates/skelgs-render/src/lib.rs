@@ -3,9 +3,9 @@
 //! The forward pass is three named stages, each in its own module:
 //! [`project`] (EWA projection, conics, opacity-aware extents, SH colour),
 //! [`tiles`] (16×16 binning and per-tile depth order) and [`composite`] (front-to-back
-//! compositing with the SPEC.md rule). The backward runs them in reverse and returns
-//! gradients with respect to the raw stored parameters. [`reference`] holds the slow,
-//! obvious float64 version of the same maths, used by tests and benchmarks only.
+//! compositing with the rule of `docs/formats.md`). The backward runs them in reverse and
+//! returns gradients with respect to the raw stored parameters. [`reference`] holds the
+//! slow, obvious float64 version of the same maths, used by tests and benchmarks only.
 
 // `!(x > y)` is deliberate in the culling tests: it is true for NaN, which must be culled.
 #![allow(clippy::neg_cmp_op_on_partial_ord)]

@@ -1,6 +1,6 @@
 //! The slow, obvious rasterizer: every Gaussian at every pixel centre, in float64, written
-//! line by line from SPEC.md "Rasterization semantics". It documents the maths and is the
-//! oracle that tests (and finite differences) check the fast tiled path against.
+//! line by line from `docs/formats.md`, "Rasterization rule". It documents the maths and
+//! is the oracle that tests (and finite differences) check the fast tiled path against.
 
 use skelgs_core::gaussians::{sh_coeffs, SH_C0};
 use skelgs_core::{Camera, Gaussians};
@@ -180,7 +180,8 @@ fn project(p: &Params64, cam: &Camera, i: usize) -> Option<Splat> {
     })
 }
 
-/// Renders every Gaussian at every pixel centre with the SPEC.md rule, in float64.
+/// Renders every Gaussian at every pixel centre with the rule of `docs/formats.md`, in
+/// float64.
 pub fn render(p: &Params64, cam: &Camera, background: [f64; 3]) -> Dense {
     let n = p.opacity_logits.len();
     let mut splats: Vec<(usize, Splat)> = (0..n)

@@ -1,5 +1,6 @@
 //! Real spherical harmonics up to degree 3 in the basis of the original 3DGS code and
-//! gsplat (SPEC.md: index `k = l² + l + m`, degree-1 basis `(-C1 y, C1 z, -C1 x)`).
+//! gsplat (`docs/formats.md`, "Colour from SH": index `k = l² + l + m`, degree-1 basis
+//! `(-C1 y, C1 z, -C1 x)`).
 
 use glam::Vec3;
 use skelgs_core::gaussians::SH_C0;

@@ -1,4 +1,4 @@
-//! The rasterizer against the oracle fixtures in `../shared/fixtures/raster/` (gsplat's
+//! The rasterizer against the oracle fixtures in `testdata/raster/` (gsplat's
 //! reference maths in float64 plus a dense compositor; see that folder's README).
 //!
 //! Tolerances (from the issue): image and alpha max abs error ≤ 1e-4 outside the
@@ -12,20 +12,21 @@ use safetensors::SafeTensors;
 use skelgs_core::{ply, Camera};
 use skelgs_render::{Gradients, Rasterizer};
 
-fn fixtures_dir() -> Option<PathBuf> {
-    let root = std::env::var_os("SKELGS_SHARED")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared"));
-    let dir = root.join("fixtures/raster");
-    if dir.is_dir() {
-        Some(dir)
-    } else {
-        eprintln!(
-            "skipping: {} is absent (set SKELGS_SHARED to the shared folder)",
-            dir.display()
-        );
-        None
-    }
+/// A case folder of the repository's `testdata/raster/`; panics, naming the path, when it
+/// is missing.
+fn case_dir(name: &str) -> PathBuf {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .ancestors()
+        .nth(2)
+        .expect("crates/<name> is two levels below the repository root")
+        .join("testdata/raster")
+        .join(name);
+    assert!(
+        dir.is_dir(),
+        "the rasterizer test fixture {} is missing (it is part of the repository)",
+        dir.display()
+    );
+    dir
 }
 
 fn tensor(st: &SafeTensors, name: &str) -> Vec<f32> {
@@ -170,9 +171,7 @@ macro_rules! fixture_tests {
     ($($case:ident),*) => {$(
         #[test]
         fn $case() {
-            if let Some(dir) = fixtures_dir() {
-                check_case(&dir.join(stringify!($case)));
-            }
+            check_case(&case_dir(stringify!($case)));
         }
     )*};
 }

@@ -199,7 +199,8 @@ pub fn glb(json: &[u8], bin: &[u8]) -> Vec<u8> {
     out
 }
 
-/// Imports a rig by extension: `.glb`/`.gltf` skins, or the SPEC.md rig `.json`.
+/// Imports a rig by extension: `.glb`/`.gltf` skins, or the rig `.json` of
+/// `docs/formats.md`.
 pub fn import_rig(path: &Path) -> Result<Skeleton, RigError> {
     match path
         .extension()

@@ -360,7 +360,7 @@ pub fn deform_backward(
 
 /// Back-propagates joint gradients of one frame to `d_theta [T, B, 4]` and
 /// `d_root [T, 3]` (added), through FK, normalisation and the smoothing window.
-pub fn forward_backward(
+pub fn fk_backward(
     skeleton: &Skeleton,
     k: &FrameKinematics,
     grads: &JointGrads,
@@ -585,7 +585,7 @@ mod tests {
         let jg = deform_backward(&k, &mf, &qf, &skinw, &dm, &dq, &mut gm, &mut gq);
         let mut g_theta = vec![0.0; theta.len()];
         let mut g_root = vec![0.0; root.len()];
-        forward_backward(&s, &k, &jg, frames, w, &mut g_theta, &mut g_root);
+        fk_backward(&s, &k, &jg, frames, w, &mut g_theta, &mut g_root);
 
         let h = 1e-6;
         let check = |name: &str, analytic: f64, plus: f64, minus: f64| {

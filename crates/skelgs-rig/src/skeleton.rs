@@ -1,5 +1,6 @@
-//! The skeleton type and the rig JSON of SPEC.md: joints listed parents first, exactly
-//! one root, positions in world space in the rest (canonical) pose.
+//! The skeleton type and the rig JSON of `docs/formats.md` ("Rig JSON"): joints listed
+//! parents first, exactly one root, positions in world space in the rest (canonical)
+//! pose.
 
 use std::path::Path;
 
@@ -151,7 +152,7 @@ impl Skeleton {
         })
     }
 
-    /// The SPEC.md rig JSON value.
+    /// The rig JSON value (`docs/formats.md`).
     pub fn to_json(&self) -> serde_json::Value {
         let joints: Vec<JointJson> = (0..self.len())
             .map(|j| JointJson {
@@ -163,7 +164,7 @@ impl Skeleton {
         serde_json::to_value(RigJson { joints }).expect("serialisable")
     }
 
-    /// Parses a SPEC.md rig JSON value (`origin` names it in errors).
+    /// Parses a rig JSON value (`docs/formats.md`; `origin` names it in errors).
     pub fn from_json(value: &serde_json::Value, origin: &str) -> Result<Skeleton, RigError> {
         let rig: RigJson =
             serde_json::from_value(value.clone()).map_err(|e| RigError::Invalid {

@@ -8,7 +8,7 @@ use serde::{Deserialize, Serialize};
 use crate::skeleton::Skeleton;
 
 /// How the distance to a joint is measured.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "snake_case")]
 pub enum SkinningMode {
     /// Distance to the joint position (the paper).

@@ -1,4 +1,4 @@
-//! A subject rendered into a SPEC.md dataset with its ground truth.
+//! A subject rendered into a dataset (`docs/formats.md`, "Datasets") with its ground truth.
 
 use std::path::Path;
 

@@ -3,8 +3,8 @@
 //!
 //! A subject is a [`Skeleton`], a [`SkinnedMesh`] of capsules and ellipsoids around its
 //! bones with a colourful solid-texture pattern, and a procedural animation.
-//! [`dataset::synthesize`] renders it from the dataset views of SPEC.md with [`raster`]
-//! and writes the images and `ground_truth.json`.
+//! [`dataset::synthesize`] renders it with [`raster`] from the dataset views of
+//! `docs/formats.md` ("Datasets") and writes the images and `ground_truth.json`.
 
 pub mod dataset;
 pub mod mesh;

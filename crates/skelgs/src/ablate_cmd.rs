@@ -12,7 +12,10 @@ use skelgs_core::io;
 use skelgs_fit::asset::Asset;
 use skelgs_fit::eval::evaluate;
 
-use crate::fit_cmd::{self, Mode, Pipeline};
+use skelgs_fit::asset::StageId;
+use skelgs_fit::pipeline::{Mode, Pipeline};
+
+use crate::fit_cmd::{self, Bars, ConfigArgs};
 
 #[derive(Args, Debug)]
 pub struct AblateArgs {
@@ -22,14 +25,8 @@ pub struct AblateArgs {
     /// (`ablation.md`, `ablation.json`) go.
     #[arg(long, value_name = "DIR")]
     pub out: PathBuf,
-    /// Starting configuration: `paper` or `quick`.
-    #[arg(long, default_value = "paper", value_parser = clap::builder::PossibleValuesParser::new(["paper", "quick"]))]
-    pub preset: String,
-    /// A TOML file whose keys override the preset.
-    #[arg(long, value_name = "FILE.toml")]
-    pub config: Option<PathBuf>,
-    #[arg(long)]
-    pub seed: Option<u64>,
+    #[command(flatten)]
+    pub config: ConfigArgs,
     /// The frame of the canonical model (default: the middle frame).
     #[arg(long, value_name = "K")]
     pub frame: Option<usize>,
@@ -67,70 +64,42 @@ pub struct Ablation {
     pub rows: Vec<Row>,
 }
 
-fn has_stage(dir: &Path, stage: &str) -> bool {
-    Asset::load(dir).is_ok_and(|a| a.manifest.stages.iter().any(|s| s == stage))
-}
-
 pub fn run(args: &AblateArgs) -> Result<()> {
     let ds = fit_cmd::open_dataset(&args.dataset)?;
-    let frame = args.frame.unwrap_or(ds.info.frames / 2);
-    anyhow::ensure!(
-        frame < ds.info.frames,
-        "--frame {frame} is out of range: {} has frames 0..{}",
-        args.dataset.display(),
-        ds.info.frames - 1
-    );
-    let config = fit_cmd::load_config(&args.preset, args.config.as_deref(), args.seed)?;
-    // Indexed by `Mode as usize`.
-    let dirs = [Mode::Full, Mode::Rigid, Mode::Nonrigid].map(|m| args.out.join(m.name()));
-    let dir = |mode: Mode| -> &Path { &dirs[mode as usize] };
-    for d in &dirs {
-        fit_cmd::prepare_out(d)?;
-    }
-    let pipeline = |mode: Mode| Pipeline {
-        dataset_path: &args.dataset,
-        ds: &ds,
-        out: dir(mode),
-        config: &config,
-        resume: args.resume,
-        prior: None,
-        guidance: Default::default(),
-    };
-    let done = |mode: Mode, stage: &str| args.resume && has_stage(dir(mode), stage);
+    let config = args.config.load()?;
+    let dir = |mode: Mode| args.out.join(mode.name());
+    let dirs = [Mode::Full, Mode::Rigid, Mode::Nonrigid].map(dir);
+    let (full, rigid, nonrigid) = (&dirs[0], &dirs[1], &dirs[2]);
+    let mut bars = Bars::default();
 
-    // The shared static stage, then each mode's own stages.
-    if !done(Mode::Rigid, "static") {
-        println!("== static (shared)");
-        pipeline(Mode::Rigid).run_stage("static", frame, Mode::Rigid)?;
-    }
-    if !done(Mode::Nonrigid, "static") {
-        crate::edit_cmd::copy_asset(dir(Mode::Rigid), dir(Mode::Nonrigid))?;
-    }
-    for stage in ["rig", "rigid"] {
-        if !done(Mode::Rigid, stage) {
-            println!("== rigid: {stage}");
-            pipeline(Mode::Rigid).run_stage(stage, frame, Mode::Rigid)?;
+    // The shared static stage and the skeleton, then each mode's own stages; with
+    // --resume the pipeline keeps what an earlier run finished.
+    println!("== static (shared), rig and rigid");
+    Pipeline::new(&args.dataset, &ds, rigid, &config, Mode::Rigid, args.frame, args.resume)?
+        .run(&[], &mut bars)?;
+    for (mode, out) in [(Mode::Nonrigid, nonrigid), (Mode::Full, full)] {
+        let shared = match mode {
+            Mode::Nonrigid => StageId::Static,
+            _ => StageId::Rigid,
+        };
+        let mut p =
+            Pipeline::new(&args.dataset, &ds, out, &config, mode, args.frame, args.resume)?;
+        if !(args.resume && Asset::load(out).is_ok_and(|a| a.manifest.has(shared))) {
+            crate::edit_cmd::copy_asset(rigid, out)?;
         }
-    }
-    if !done(Mode::Full, "rigid") {
-        crate::edit_cmd::copy_asset(dir(Mode::Rigid), dir(Mode::Full))?;
-    }
-    for mode in [Mode::Full, Mode::Nonrigid] {
-        if !done(mode, "nonrigid") {
-            println!("== {}: nonrigid", mode.name());
-            pipeline(mode).run_stage("nonrigid", frame, mode)?;
-        }
+        println!("== {}: nonrigid", mode.name());
+        p.run(&[StageId::Nonrigid], &mut bars)?;
     }
 
     let mut rows = Vec::new();
     for mode in [Mode::Rigid, Mode::Nonrigid, Mode::Full] {
         println!("== evaluating {}", mode.name());
-        rows.push(row(mode, dir(mode), &ds)?);
+        rows.push(row(mode, &dir(mode), &ds)?);
     }
     let table = Ablation {
         dataset: ds.info.name.clone(),
         frames: ds.info.frames,
-        preset: args.preset.clone(),
+        preset: args.config.preset.name().to_string(),
         rows,
     };
     let md = markdown(&table);

@@ -203,7 +203,7 @@ pub fn copy_asset(from: &Path, to: &Path) -> Result<()> {
     if to.exists() && std::fs::canonicalize(from)? == std::fs::canonicalize(to)? {
         return Ok(());
     }
-    crate::fit_cmd::prepare_out(to)?;
+    skelgs_fit::pipeline::prepare_dir(to)?;
     for entry in std::fs::read_dir(from).with_context(|| format!("reading {}", from.display()))? {
         let entry = entry?;
         if entry.file_type()?.is_file() {

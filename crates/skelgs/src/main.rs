@@ -2,7 +2,7 @@
 
 mod ablate_cmd;
 mod asset_cmd;
-mod bench;
+mod bench_cmd;
 mod dataset_cmd;
 mod demo_cmd;
 mod edit_cmd;
@@ -10,10 +10,9 @@ mod eval_cmd;
 mod export_cmd;
 mod fit_cmd;
 mod overlay;
-mod plot;
 mod prepare_cmd;
 mod prior_cmd;
-mod render;
+mod render_cmd;
 mod rig_cmd;
 mod scene_args;
 mod synth_cmd;
@@ -67,7 +66,7 @@ enum Command {
     Eval(eval_cmd::EvalArgs),
     /// Render an asset (at any frame, optionally with its skeleton), a 3DGS PLY or a generated
     /// scene: a PNG (optionally with gradients), a turntable or the whole clip as GIF/MP4.
-    Render(render::RenderArgs),
+    Render(render_cmd::RenderArgs),
     /// Render a procedural rigged subject (worm, quadruped, biped) into a dataset with its
     /// ground-truth skeleton and motion.
     Synth(synth_cmd::SynthArgs),
@@ -76,7 +75,7 @@ enum Command {
     Dataset(dataset_cmd::DatasetCommand),
     /// Measure the speed of the system's parts.
     #[command(subcommand)]
-    Bench(bench::BenchCommand),
+    Bench(bench_cmd::BenchCommand),
 }
 
 fn main() {
@@ -113,9 +112,9 @@ fn dispatch(command: Command) -> anyhow::Result<()> {
         Command::Prepare(args) => prepare_cmd::run(&args),
         Command::Eval(args) => eval_cmd::run(&args),
         Command::Rig(args) => rig_cmd::run(&args),
-        Command::Render(args) => render::run(&args),
+        Command::Render(args) => render_cmd::run(&args),
         Command::Synth(args) => synth_cmd::run(&args),
         Command::Dataset(cmd) => dataset_cmd::run(&cmd),
-        Command::Bench(cmd) => bench::run(&cmd),
+        Command::Bench(cmd) => bench_cmd::run(&cmd),
     }
 }

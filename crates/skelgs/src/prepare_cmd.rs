@@ -40,8 +40,8 @@ pub struct PrepareArgs {
     #[arg(long, default_value_t = 3.0)]
     pub guidance: f64,
     /// Where the prior runs: cpu, or cuda (a build with the `cuda` feature).
-    #[arg(long, default_value = "cpu", value_parser = ["cpu", "cuda"])]
-    pub device: String,
+    #[arg(long, value_enum, default_value = "cpu")]
+    pub device: crate::fit_cmd::Device,
 }
 
 /// Zero-1-to-3's field of view (degrees) and camera distance.
@@ -217,7 +217,7 @@ fn anchors(
 ) -> Result<()> {
     use skelgs_prior::zero123::{device, Zero123};
     use skelgs_prior::RelativeCamera;
-    let model = Zero123::load(weights, &device(&args.device)?)?;
+    let model = Zero123::load(weights, &device(args.device.name())?)?;
     let bar = indicatif::ProgressBar::new((6 * frames.len()) as u64);
     for (k, f) in frames.iter().enumerate() {
         // Zero-1-to-3 is conditioned on the view composited over white.

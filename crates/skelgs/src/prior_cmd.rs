@@ -18,8 +18,8 @@ pub struct VerifyArgs {
     /// The folder.
     pub folder: PathBuf,
     /// Where to run: cpu, or cuda (a build with the `cuda` feature).
-    #[arg(long, default_value = "cpu", value_parser = ["cpu", "cuda"])]
-    pub device: String,
+    #[arg(long, value_enum, default_value = "cpu")]
+    pub device: crate::fit_cmd::Device,
 }
 
 pub fn run(cmd: &PriorCommand) -> Result<()> {
@@ -31,7 +31,7 @@ pub fn run(cmd: &PriorCommand) -> Result<()> {
 #[cfg(feature = "zero123")]
 fn verify(args: &VerifyArgs) -> Result<()> {
     use skelgs_prior::zero123::{device, verify::verify};
-    let device = device(&args.device)?;
+    let device = device(args.device.name())?;
     let checks = verify(&args.folder, &device)?;
     println!("{:<42} {:>10} {:>10}", "output", "rel error", "tolerance");
     for c in &checks {

@@ -15,24 +15,27 @@ pub struct RigArgs {
     /// The asset folder (after `skelgs fit`).
     pub asset: PathBuf,
     /// Import this rig instead of extracting one: a glTF/GLB with a skin (UniRig's
-    /// output, a Blender export) or a SPEC.md rig JSON.
+    /// output, a Blender export) or a rig JSON (docs/formats.md).
     #[arg(long, value_name = "FILE")]
     pub import: Option<PathBuf>,
     /// Map the imported rig: `S,TX,TY,TZ[,RX,RY,RZ]` (p ↦ S·R p + T, degrees).
     #[arg(long, value_name = "S,TX,TY,TZ[,RX,RY,RZ]", requires = "import", value_parser = RigTransform::parse)]
     pub rig_transform: Option<RigTransform>,
-    /// At most this many extracted joints.
-    #[arg(long, default_value_t = 40, value_parser = clap::value_parser!(u32).range(1..=256))]
-    pub max_joints: u32,
-    /// Skinning distance: to the joint (`idw`, the paper) or to the bone segment (`bone`).
-    #[arg(long, default_value = "idw", value_parser = ["idw", "bone"])]
-    pub skinning: String,
-    /// Joints per Gaussian.
-    #[arg(long, default_value_t = 4, value_parser = clap::value_parser!(u32).range(1..=16))]
-    pub k: u32,
-    /// Density grid cells along the longest side.
-    #[arg(long, default_value_t = 128, value_parser = clap::value_parser!(u32).range(16..=512))]
-    pub resolution: u32,
+    /// At most this many extracted joints [default: the asset's `[rig]` configuration,
+    /// 40 unless configured].
+    #[arg(long, value_parser = clap::value_parser!(u32).range(1..=256))]
+    pub max_joints: Option<u32>,
+    /// Skinning distance: to the joint (`idw`, the paper) or to the bone segment (`bone`)
+    /// [default: the asset's configuration].
+    #[arg(long, value_enum)]
+    pub skinning: Option<SkinningMode>,
+    /// Joints per Gaussian [default: the asset's configuration, 4 unless configured].
+    #[arg(long, value_parser = clap::value_parser!(u32).range(1..=16))]
+    pub k: Option<u32>,
+    /// Density grid cells along the longest side [default: the asset's configuration,
+    /// 128 unless configured].
+    #[arg(long, value_parser = clap::value_parser!(u32).range(16..=512))]
+    pub resolution: Option<u32>,
     /// Density iso-level of the surface.
     #[arg(long, default_value_t = 0.5)]
     pub iso: f32,
@@ -45,16 +48,50 @@ pub struct RigArgs {
     pub mesh_out: Option<PathBuf>,
 }
 
+/// The surface mesh formats `--mesh-out` writes.
+#[derive(Clone, Copy)]
+enum MeshFormat {
+    Obj,
+    Ply,
+}
+
 pub fn run(args: &RigArgs) -> Result<()> {
     if !(args.iso.is_finite() && args.iso > 0.0) {
         bail!("--iso must be a positive number, got {}", args.iso);
     }
+    // Refuse a bad mesh path before the asset is touched.
+    let mesh_format = match &args.mesh_out {
+        None => None,
+        Some(path) => match path
+            .extension()
+            .and_then(|e| e.to_str())
+            .map(str::to_ascii_lowercase)
+            .as_deref()
+        {
+            Some("obj") => Some(MeshFormat::Obj),
+            Some("ply") => Some(MeshFormat::Ply),
+            _ => bail!("--mesh-out {}: write a .ply or .obj", path.display()),
+        },
+    };
     let mut asset = Asset::load(&args.asset)?;
+    // The flags override the asset's `[rig]` configuration, which records what was used.
+    let rig = &mut asset.manifest.config.rig;
+    if let Some(v) = args.max_joints {
+        rig.max_joints = v as usize;
+    }
+    if let Some(v) = args.k {
+        rig.k = v as usize;
+    }
+    if let Some(v) = args.resolution {
+        rig.resolution = v as usize;
+    }
+    if let Some(v) = args.skinning {
+        rig.skinning = v;
+    }
+    let rig = rig.clone();
     let opts = RigOptions {
-        resolution: args.resolution as usize,
         iso: args.iso,
-        max_joints: args.max_joints as usize,
-        ..RigOptions::default()
+        ..rig.options()
     };
     let source = match &args.import {
         Some(path) => RigSource::Import {
@@ -64,22 +101,12 @@ pub fn run(args: &RigArgs) -> Result<()> {
         },
         None => RigSource::Extract(&opts),
     };
-    let mode = if args.skinning == "bone" {
-        SkinningMode::Bone
-    } else {
-        SkinningMode::Idw
-    };
-    let rigged = rig_asset(&mut asset, source, args.k as usize, mode)?;
-    if let (Some(path), Some(mesh)) = (&args.mesh_out, &rigged.surface) {
-        match path
-            .extension()
-            .and_then(|e| e.to_str())
-            .map(str::to_ascii_lowercase)
-            .as_deref()
-        {
-            Some("obj") => mesh.write_obj(path)?,
-            Some("ply") => mesh.write_ply(path)?,
-            _ => bail!("--mesh-out {}: write a .ply or .obj", path.display()),
+    let rigged = rig_asset(&mut asset, source, rig.k, rig.skinning)?;
+    if let (Some(path), Some(format), Some(mesh)) = (&args.mesh_out, mesh_format, &rigged.surface)
+    {
+        match format {
+            MeshFormat::Obj => mesh.write_obj(path)?,
+            MeshFormat::Ply => mesh.write_ply(path)?,
         }
         println!(
             "wrote the surface ({} vertices, {} triangles) to {}",
@@ -99,7 +126,10 @@ pub fn run(args: &RigArgs) -> Result<()> {
         rigged.skeleton.len(),
         rigged.weights.indices.len() / rigged.weights.k.max(1),
         rigged.weights.k,
-        args.skinning,
+        match rig.skinning {
+            SkinningMode::Idw => "idw",
+            SkinningMode::Bone => "bone",
+        },
         steps.join(", ")
     );
     if let Some(dir) = &args.compare {

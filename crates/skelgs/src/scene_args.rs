@@ -64,10 +64,10 @@ impl SceneSource {
     }
 }
 
-/// The camera: a SPEC.md camera JSON, or an orbit around the origin.
+/// The camera: a camera JSON (`docs/formats.md`), or an orbit around the origin.
 #[derive(Args, Debug, Clone)]
 pub struct CameraArgs {
-    /// A SPEC.md camera JSON file (overrides the orbit options).
+    /// A camera JSON file, as in docs/formats.md (overrides the orbit options).
     #[arg(long, value_name = "CAM.json")]
     pub camera: Option<PathBuf>,
     /// Orbit camera `AZIMUTH,ELEVATION,RADIUS` (degrees, degrees, world units).

@@ -23,16 +23,24 @@ fn run_err(cmd: &mut Command) -> String {
     String::from_utf8_lossy(&out.stderr).to_string()
 }
 
-fn shared() -> Option<PathBuf> {
-    let dir = std::env::var_os("SKELGS_SHARED")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared"));
-    if dir.join("fixtures/raster").is_dir() {
-        Some(dir)
-    } else {
-        eprintln!("skipping: {} is absent", dir.display());
-        None
-    }
+/// The repository's `testdata/` folder.
+fn testdata_dir() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .ancestors()
+        .nth(2)
+        .expect("crates/<name> is two levels below the repository root")
+        .join("testdata")
+}
+
+/// `testdata/<rel>` of the repository; panics, naming the path, when it is missing.
+fn testdata(rel: &str) -> PathBuf {
+    let path = testdata_dir().join(rel);
+    assert!(
+        path.exists(),
+        "the test data {} is missing (it is part of the repository)",
+        path.display()
+    );
+    path
 }
 
 #[test]
@@ -86,8 +94,7 @@ fn renders_a_generated_scene_to_png() {
 
 #[test]
 fn gradients_of_a_fixture_match_its_oracle() {
-    let Some(shared) = shared() else { return };
-    let case = shared.join("fixtures/raster/random200_sh1");
+    let case = testdata("raster/random200_sh1");
     let dir = tempfile::tempdir().unwrap();
     let grads = dir.path().join("g.safetensors");
     run_ok(
@@ -281,17 +288,13 @@ fn synth_refuses_to_overwrite_a_folder_that_is_not_a_dataset() {
 }
 
 #[test]
-fn shared_datasets_pass_the_check() {
-    let Some(shared) = shared() else { return };
+fn testdata_datasets_pass_the_check() {
+    // The cut-down copies of the Blender-rendered datasets: 8 frames × 11 views.
     for name in ["rigged_simple", "cesium_man"] {
-        let dir = shared.join("data").join(name);
-        if !dir.is_dir() {
-            eprintln!("skipping {name}: {} is absent", dir.display());
-            continue;
-        }
+        let dir = testdata(name);
         let out = run_ok(skelgs().args(["dataset", "check"]).arg(&dir));
         assert!(
-            out.contains("352 frame files decoded") && out.trim_end().ends_with("valid"),
+            out.contains("88 frame files decoded") && out.trim_end().ends_with("valid"),
             "{out}"
         );
     }
@@ -457,7 +460,7 @@ fn fit_refuses_bad_datasets_and_bad_configs() {
             .args(["--frame", "5", "--out"])
             .arg(tmp.path().join("a")),
     );
-    assert!(err.contains("--frame 5 is out of range"), "{err}");
+    assert!(err.contains("canonical frame 5 is out of range"), "{err}");
 
     std::fs::remove_file(data.join("anchor_2/0001.png")).unwrap();
     let err = run_err(
@@ -823,9 +826,10 @@ fn ablate_fits_three_modes_from_one_static_stage() {
     assert_eq!(manifest("nonrigid")["deformation"]["input"], "canonical");
     assert!(std::path::Path::new(&out_dir.join("ablation.md")).is_file());
 
-    // Resuming a finished ablation runs no stage again.
+    // Resuming a finished ablation runs no stage again: the five stages are kept.
     let again = run_ok(ablate().arg("--resume"));
-    assert!(!again.contains("== static"), "{again}");
+    assert_eq!(again.matches(": kept (the asset has it").count(), 5, "{again}");
+    assert!(!again.contains("Gaussians (cloned"), "{again}");
 
     // A field-only asset renders at any frame.
     let png = tmp.path().join("n.png");
@@ -837,6 +841,20 @@ fn ablate_fits_three_modes_from_one_static_stage() {
             .arg(&png),
     );
     assert!(image::open(&png).is_ok());
+}
+
+#[test]
+fn print_config_reads_back_through_config() {
+    let tmp = tempfile::tempdir().unwrap();
+    let printed = run_ok(skelgs().args(["fit", "--print-config", "--preset", "quick", "--seed", "5"]));
+    assert!(printed.contains("[rig]") && printed.contains("[static.loss]"), "{printed}");
+    let file = tmp.path().join("c.toml");
+    std::fs::write(&file, &printed).unwrap();
+    // Over the other preset, the printed file gives back the same configuration.
+    let again = run_ok(skelgs().args(["fit", "--print-config", "--preset", "paper", "--config"]).arg(&file));
+    assert_eq!(again, printed);
+    let err = run_err(skelgs().args(["fit", "--preset", "fast", "--print-config"]));
+    assert!(err.contains("possible values: paper, quick"), "{err}");
 }
 
 #[test]
@@ -1188,8 +1206,7 @@ fn blender_imports_the_export_and_its_edit_comes_back() {
 
 #[test]
 fn prior_verify_checks_a_fixture_folder() {
-    let Some(shared) = shared() else { return };
-    let folder = shared.join("fixtures/zero123/tiny_ashawkey");
+    let folder = testdata("zero123/tiny_ashawkey");
     let mut cmd = skelgs();
     cmd.args(["prior", "verify"]).arg(&folder);
     if cfg!(feature = "zero123") {
@@ -1199,7 +1216,7 @@ fn prior_verify_checks_a_fixture_folder() {
             "{out}"
         );
         // A folder that is not a model is named.
-        let err = run_err(skelgs().args(["prior", "verify"]).arg(&shared));
+        let err = run_err(skelgs().args(["prior", "verify"]).arg(testdata_dir()));
         assert!(err.contains("not a zero123 folder"), "{err}");
     } else {
         let err = run_err(&mut cmd);
@@ -1209,7 +1226,6 @@ fn prior_verify_checks_a_fixture_folder() {
 
 #[test]
 fn fit_with_the_zero123_prior() {
-    let Some(shared) = shared() else { return };
     let tmp = tempfile::tempdir().unwrap();
     let data = tmp.path().join("worm");
     run_ok(
@@ -1230,7 +1246,7 @@ fn fit_with_the_zero123_prior() {
     cmd.arg("fit")
         .arg(&data)
         .args(["--preset", "quick", "--prior", "zero123", "--zero123"])
-        .arg(shared.join("fixtures/zero123/tiny_ashawkey"))
+        .arg(testdata("zero123/tiny_ashawkey"))
         .arg("--config")
         .arg(&config)
         .arg("--out")
@@ -1316,12 +1332,11 @@ fn prepare_a_video_into_a_dataset() {
     std::fs::rename(video.join("7.png"), video.join("1.png")).unwrap();
 
     // Six Zero-1-to-3 anchors per frame (the tiny model: the plumbing, not the pictures).
-    let Some(shared) = shared() else { return };
     let mut cmd = skelgs();
     cmd.arg("prepare")
         .arg(&video)
         .args(["--size", "32", "--steps", "3", "--anchors-zero123"])
-        .arg(shared.join("fixtures/zero123/tiny_ashawkey"))
+        .arg(testdata("zero123/tiny_ashawkey"))
         .arg("--out")
         .arg(tmp.path().join("anchored"));
     if cfg!(feature = "zero123") {

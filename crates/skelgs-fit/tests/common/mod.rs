@@ -1,3 +1,4 @@
+#![allow(dead_code)]
 //! What the fit tests share.
 
 /// A stand-in prior whose SDS gradient is the image itself (it pulls every SDS view
@@ -65,4 +66,53 @@ impl skelgs_prior::Guidance for Darken {
             timestep: 500,
         })
     }
+}
+
+/// Stops a fit at `step` of `stage`; otherwise watches quietly.
+pub struct StopAt {
+    pub stage: Option<skelgs_fit::asset::StageId>,
+    pub step: u32,
+    current: Option<skelgs_fit::asset::StageId>,
+}
+
+impl StopAt {
+    pub fn new(stage: Option<skelgs_fit::asset::StageId>, step: u32) -> StopAt {
+        StopAt {
+            stage,
+            step,
+            current: None,
+        }
+    }
+}
+
+impl skelgs_fit::pipeline::Observer for StopAt {
+    fn stage_started(&mut self, stage: skelgs_fit::asset::StageId, _steps: u32) {
+        self.current = Some(stage);
+    }
+
+    fn step(&mut self, r: &skelgs_fit::trainer::StepReport) -> std::ops::ControlFlow<()> {
+        if self.current.is_some() && self.current == self.stage && r.step == self.step {
+            std::ops::ControlFlow::Break(())
+        } else {
+            std::ops::ControlFlow::Continue(())
+        }
+    }
+}
+
+/// Fits `dataset` (at `data`) into `dir` with `mode`'s stages through the library
+/// pipeline, canonical frame `frame`, stopping where `stop` says.
+#[allow(dead_code)]
+pub fn fit_asset(
+    data: &std::path::Path,
+    dataset: &skelgs_core::dataset::Dataset,
+    dir: &std::path::Path,
+    config: &skelgs_fit::config::FitConfig,
+    mode: skelgs_fit::pipeline::Mode,
+    frame: usize,
+    resume: bool,
+    stop: &mut StopAt,
+) -> Result<skelgs_fit::asset::Asset, skelgs_fit::FitError> {
+    skelgs_fit::pipeline::Pipeline::new(data, dataset, dir, config, mode, Some(frame), resume)?
+        .run(&[], stop)?;
+    skelgs_fit::asset::Asset::load(dir)
 }

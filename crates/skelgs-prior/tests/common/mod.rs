@@ -4,19 +4,21 @@ use std::path::{Path, PathBuf};
 
 use skelgs_prior::zero123::verify::Check;
 
-/// A zero123 fixture folder of `../shared` (or `$SKELGS_SHARED`), or `None`, saying so,
-/// when it is absent.
-pub fn fixture(name: &str) -> Option<PathBuf> {
-    let shared = std::env::var("SKELGS_SHARED")
-        .map(PathBuf::from)
-        .unwrap_or_else(|_| PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../../shared")));
-    let dir = shared.join("fixtures/zero123").join(name);
-    if dir.is_dir() {
-        Some(dir)
-    } else {
-        eprintln!("skipping: {} is absent", dir.display());
-        None
-    }
+/// A zero123 fixture folder of the repository's `testdata/zero123/`; panics, naming the
+/// path, when it is missing.
+pub fn fixture(name: &str) -> PathBuf {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .ancestors()
+        .nth(2)
+        .expect("crates/<name> is two levels below the repository root")
+        .join("testdata/zero123")
+        .join(name);
+    assert!(
+        dir.is_dir(),
+        "the zero123 test fixture {} is missing (it is part of the repository)",
+        dir.display()
+    );
+    dir
 }
 
 /// A copy of folder `from` at `to`.

@@ -2,8 +2,11 @@
 
 use std::path::Path;
 
-use anyhow::Result;
 use skelgs_core::canvas::{Canvas, GLYPH};
+
+use crate::FitError;
+
+type Result<T> = std::result::Result<T, FitError>;
 
 /// One curve: a label, a colour and `(x, y)` points.
 pub struct Series<'a> {
@@ -99,7 +102,7 @@ pub fn history(
     path: &Path,
     stage: &str,
     dataset: &str,
-    history: &[skelgs_fit::asset::HistoryEntry],
+    history: &[crate::asset::HistoryEntry],
 ) -> Result<()> {
     if history.is_empty() {
         return Ok(());

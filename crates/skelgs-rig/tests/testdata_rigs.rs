@@ -1,4 +1,5 @@
-//! The rigs of the shared assets import with the joints of their ground truth.
+//! The rigs of the test assets (`testdata/assets/`) import with the joints of their
+//! datasets' ground truth (`testdata/{rigged_simple,cesium_man}/ground_truth.json`).
 
 use std::path::{Path, PathBuf};
 
@@ -6,28 +7,30 @@ use glam::Vec3;
 use skelgs_core::ground_truth::GroundTruth;
 use skelgs_rig::gltf_io::import_rig;
 
-fn shared() -> Option<PathBuf> {
-    let dir = std::env::var_os("SKELGS_SHARED")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared"));
-    if dir.join("data/assets").is_dir() {
-        Some(dir)
-    } else {
-        eprintln!("skipping: {} is absent", dir.display());
-        None
-    }
+/// `testdata/<rel>` of the repository; panics, naming the path, when it is missing.
+fn testdata(rel: &str) -> PathBuf {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .ancestors()
+        .nth(2)
+        .expect("crates/<name> is two levels below the repository root")
+        .join("testdata")
+        .join(rel);
+    assert!(
+        path.exists(),
+        "the test data {} is missing (it is part of the repository)",
+        path.display()
+    );
+    path
 }
 
 #[test]
-fn shared_glb_rigs_match_their_ground_truth() {
-    let Some(shared) = shared() else { return };
+fn testdata_glb_rigs_match_their_ground_truth() {
     for (glb, dataset) in [
         ("RiggedSimple.glb", "rigged_simple"),
         ("CesiumMan.glb", "cesium_man"),
     ] {
-        let rig = import_rig(&shared.join("data/assets").join(glb)).unwrap();
-        let gt = GroundTruth::load(&shared.join("data").join(dataset).join("ground_truth.json"))
-            .unwrap();
+        let rig = import_rig(&testdata(&format!("assets/{glb}"))).unwrap();
+        let gt = GroundTruth::load(&testdata(&format!("{dataset}/ground_truth.json"))).unwrap();
         assert_eq!(rig.len(), gt.joints.names.len(), "{glb}");
         // The datasets are normalised in Blender's frame: ours = s (p − (cx, cz, −cy)).
         let n = &gt.extra["normalisation"];

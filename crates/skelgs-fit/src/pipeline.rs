@@ -1,0 +1,458 @@
+//! The pipeline: the stages of each motion model, run in order on one asset folder.
+//! Each stage reads what the earlier ones stored in the asset, stores its own result
+//! (manifest, files, loss curve) and makes the later stages stale. With `resume`, a
+//! stage the asset already has, fitted with the same configuration, is kept as it is,
+//! and a stage that was stopped continues from its checkpoint.
+
+use std::ops::ControlFlow;
+use std::path::Path;
+
+use skelgs_core::dataset::Dataset;
+use skelgs_prior::Guidance;
+
+use crate::asset::{
+    self, remove_stale, Asset, AssetManifest, DatasetRef, PerStage, StageId, CANONICAL,
+    RIG_TENSORS, SURFACE,
+};
+use crate::config::FitConfig;
+use crate::rigging::{rig_asset, RigSource};
+use crate::checkpoint::checkpoint_path;
+use crate::trainer::{RunOptions, StepReport};
+use crate::{plot, stage_nonrigid, stage_rigid, stage_static, FitError};
+
+/// The motion model of a fit (paper Table 3's rows).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum Mode {
+    /// Skeleton (LBS of fitted joint rotations) plus the non-rigid field on top.
+    Full,
+    /// Skeleton only.
+    Rigid,
+    /// The field alone deforms the canonical Gaussians; no skeleton.
+    Nonrigid,
+}
+
+impl Mode {
+    pub fn name(self) -> &'static str {
+        match self {
+            Mode::Full => "full",
+            Mode::Rigid => "rigid",
+            Mode::Nonrigid => "nonrigid",
+        }
+    }
+
+    /// The stages this mode runs, in order.
+    pub fn stages(self) -> &'static [StageId] {
+        match self {
+            Mode::Full => &StageId::ALL,
+            Mode::Rigid => &[StageId::Static, StageId::Rig, StageId::Rigid],
+            Mode::Nonrigid => &[StageId::Static, StageId::Nonrigid],
+        }
+    }
+}
+
+/// Who watches a fit: told when each stage starts, of every training step (and may stop
+/// the fit there), and given each stage's one-line summary.
+pub trait Observer {
+    fn stage_started(&mut self, _stage: StageId, _steps: u32) {}
+    fn step(&mut self, _report: &StepReport) -> ControlFlow<()> {
+        ControlFlow::Continue(())
+    }
+    fn stage_finished(&mut self, _stage: StageId, _summary: &str) {}
+}
+
+/// An observer that watches nothing.
+pub struct Quiet;
+impl Observer for Quiet {}
+
+/// Loads the diffusion prior when the first stage needs it.
+pub type PriorLoader<'a> = Box<dyn FnMut() -> Result<Box<dyn Guidance>, FitError> + 'a>;
+
+/// One fit: a dataset, an asset folder, a configuration and a motion model.
+pub struct Pipeline<'a> {
+    /// The dataset's folder, as recorded in the asset.
+    pub dataset_path: &'a Path,
+    pub dataset: &'a Dataset,
+    pub dir: &'a Path,
+    pub config: &'a FitConfig,
+    pub mode: Mode,
+    /// The frame of the canonical model.
+    pub frame: usize,
+    pub resume: bool,
+    prior: Option<PriorLoader<'a>>,
+    /// The prior once loaded, kept (with what it has been conditioned on) for the later
+    /// stages.
+    guidance: Option<Box<dyn Guidance>>,
+}
+
+impl<'a> Pipeline<'a> {
+    /// A fit of `dataset` into the asset folder `dir` (created if needed; an existing
+    /// folder must be empty or an asset). `frame` is the canonical frame (default: the
+    /// middle one).
+    pub fn new(
+        dataset_path: &'a Path,
+        dataset: &'a Dataset,
+        dir: &'a Path,
+        config: &'a FitConfig,
+        mode: Mode,
+        frame: Option<usize>,
+        resume: bool,
+    ) -> Result<Pipeline<'a>, FitError> {
+        let frames = dataset.info.frames;
+        let frame = frame.unwrap_or(frames / 2);
+        if frame >= frames {
+            return Err(FitError::Asset {
+                path: dataset_path.to_path_buf(),
+                message: format!(
+                    "the canonical frame {frame} is out of range: the dataset has frames 0..{}",
+                    frames - 1
+                ),
+            });
+        }
+        prepare_dir(dir)?;
+        Ok(Pipeline {
+            dataset_path,
+            dataset,
+            dir,
+            config,
+            mode,
+            frame,
+            resume,
+            prior: None,
+            guidance: None,
+        })
+    }
+
+    /// Guides every stage with the prior `load` gives (loaded on first use).
+    pub fn with_prior(mut self, load: PriorLoader<'a>) -> Self {
+        self.prior = Some(load);
+        self
+    }
+
+    /// Runs the mode's stages, or only those of them in `only` when it is not empty.
+    pub fn run(&mut self, only: &[StageId], observer: &mut dyn Observer) -> Result<(), FitError> {
+        if let Some(s) = only.iter().find(|s| !self.mode.stages().contains(s)) {
+            let names: Vec<&str> = self.mode.stages().iter().map(|s| s.name()).collect();
+            return Err(FitError::Config {
+                key: "stages".into(),
+                message: format!(
+                    "{s} is not a stage of mode {} (its stages: {})",
+                    self.mode.name(),
+                    names.join(",")
+                ),
+            });
+        }
+        for &stage in self.mode.stages() {
+            if only.is_empty() || only.contains(&stage) {
+                self.run_stage(stage, observer)?;
+            }
+        }
+        Ok(())
+    }
+
+    /// Runs one stage (one of the mode's), or, with `resume`, keeps it when the asset
+    /// already has it from the same configuration.
+    pub fn run_stage(&mut self, stage: StageId, observer: &mut dyn Observer) -> Result<(), FitError> {
+        if self.resume && self.is_current(stage) {
+            observer.stage_finished(
+                stage,
+                &format!("{stage}: kept (the asset has it, fitted with this configuration)"),
+            );
+            return Ok(());
+        }
+        let summary = match stage {
+            StageId::Static => self.static_stage(observer)?,
+            StageId::Rig => self.rig()?,
+            StageId::Rigid => self.rigid(observer)?,
+            StageId::Nonrigid => self.nonrigid(observer)?,
+        };
+        observer.stage_finished(stage, &summary);
+        Ok(())
+    }
+
+    /// Whether the asset has `stage` already, made with this configuration (the seed,
+    /// the stage's own section and the prior's), on the same canonical frame.
+    fn is_current(&self, stage: StageId) -> bool {
+        let Ok(asset) = Asset::load(self.dir) else {
+            return false;
+        };
+        let (m, c) = (&asset.manifest, self.config);
+        if !m.has(stage) || m.canonical_frame != self.frame || m.config.seed != c.seed {
+            return false;
+        }
+        let prior = self.prior.is_none() || m.config.prior == c.prior;
+        prior
+            && match stage {
+                StageId::Static => m.config.static_stage == c.static_stage,
+                StageId::Rig => m.config.rig == c.rig,
+                StageId::Rigid => m.config.rigid == c.rigid,
+                StageId::Nonrigid => m.config.nonrigid == c.nonrigid,
+            }
+    }
+
+    fn load(&self, stage: StageId) -> Result<Asset, FitError> {
+        Asset::load(self.dir).map_err(|e| FitError::Asset {
+            path: self.dir.to_path_buf(),
+            message: format!("the {stage} stage needs the asset of the earlier stages: {e}"),
+        })
+    }
+
+    /// The prior, loaded on first use, or none.
+    fn guidance(&mut self) -> Result<Option<&mut dyn Guidance>, FitError> {
+        let Some(load) = self.prior.as_mut() else {
+            return Ok(None);
+        };
+        if self.guidance.is_none() {
+            self.guidance = Some(load()?);
+        }
+        Ok(self.guidance.as_deref_mut().map(|g| g as &mut dyn Guidance))
+    }
+
+    fn options<'o>(
+        dir: &'o Path,
+        resume: bool,
+        config: &'o FitConfig,
+        progress: &'o mut dyn FnMut(&StepReport) -> ControlFlow<()>,
+    ) -> RunOptions<'o> {
+        RunOptions {
+            dir,
+            resume,
+            config,
+            progress,
+        }
+    }
+
+    fn static_stage(&mut self, observer: &mut dyn Observer) -> Result<String, FitError> {
+        let (ds, config, frame, dir, resume) =
+            (self.dataset, self.config, self.frame, self.dir, self.resume);
+        let views = stage_static::training_views(ds, frame)?;
+        tracing::info!(
+            "static stage: frame {frame}, {} training views, {} steps",
+            views.len(),
+            config.static_stage.steps,
+        );
+        observer.stage_started(StageId::Static, config.static_stage.steps);
+        let prior = self.guidance()?;
+        let mut progress = |r: &StepReport| observer.step(r);
+        let result = stage_static::fit(
+            &views,
+            ds.info.background,
+            frame,
+            prior,
+            Self::options(dir, resume, config, &mut progress),
+        )?;
+        stage_static::write_canonical(&result.model, &dir.join(CANONICAL))?;
+        let manifest = AssetManifest {
+            format: asset::ASSET_FORMAT.into(),
+            dataset: DatasetRef {
+                path: self.dataset_path.display().to_string(),
+                name: ds.info.name.clone(),
+            },
+            frames: ds.info.frames,
+            fps: ds.info.fps,
+            canonical_frame: frame,
+            stages: vec![StageId::Static.name().into()],
+            canonical: CANONICAL.into(),
+            config: config.clone(),
+            statistics: PerStage {
+                static_stage: Some(result.statistics.clone()),
+                rigid: None,
+                nonrigid: None,
+            },
+            loss_history: PerStage {
+                static_stage: Some(result.history.clone()),
+                rigid: None,
+                nonrigid: None,
+            },
+            // A new canonical model invalidates any later stage: they are made anew.
+            skeleton: None,
+            skinning: None,
+            rig: None,
+            deformation: None,
+            motion: None,
+        };
+        manifest.save(dir)?;
+        let stale: Vec<_> = StageId::ALL[1..]
+            .iter()
+            .flat_map(|s| s.files())
+            .map(|f| dir.join(f))
+            .collect();
+        remove_stale(&stale)?;
+        plot::history(
+            &dir.join("loss_static.png"),
+            "static",
+            &ds.info.name,
+            &result.history,
+        )?;
+        let s = &result.statistics;
+        Ok(format!(
+            "wrote {}: {} Gaussians (cloned {}, split {}, pruned {}), reference-view PSNR {:.2} dB, {} steps in {:.1} s",
+            dir.display(),
+            s.gaussians,
+            s.cloned,
+            s.split,
+            s.pruned,
+            s.final_psnr_reference,
+            s.steps,
+            s.seconds
+        ))
+    }
+
+    fn rig(&mut self) -> Result<String, FitError> {
+        let mut asset = self.load(StageId::Rig)?;
+        let rig = &self.config.rig;
+        asset.manifest.config.rig = rig.clone();
+        let rigged = rig_asset(
+            &mut asset,
+            RigSource::Extract(&rig.options()),
+            rig.k,
+            rig.skinning,
+        )?;
+        Ok(format!("rigged: {} joints", rigged.skeleton.len()))
+    }
+
+    fn rigid(&mut self, observer: &mut dyn Observer) -> Result<String, FitError> {
+        let mut asset = self.load(StageId::Rigid)?;
+        let no_rig = || FitError::Asset {
+            path: self.dir.to_path_buf(),
+            message: "has no skeleton and skinning weights: run the rig stage first".into(),
+        };
+        let skeleton = asset.skeleton()?.ok_or_else(no_rig)?;
+        let skin = asset.skin()?.ok_or_else(no_rig)?;
+        // The stage runs with the configuration of this call.
+        asset.manifest.config.rigid = self.config.rigid.clone();
+        observer.stage_started(StageId::Rigid, self.config.rigid.steps);
+        let (ds, dir, resume) = (self.dataset, self.dir, self.resume);
+        let prior = self.guidance()?;
+        let mut progress = |r: &StepReport| observer.step(r);
+        let result = stage_rigid::fit(
+            ds,
+            &asset.canonical,
+            &skeleton,
+            &skin,
+            prior,
+            Self::options(dir, resume, &asset.manifest.config, &mut progress),
+        )?;
+        stage_rigid::store(&mut asset, &result)?;
+        plot::history(
+            &dir.join("loss_rigid.png"),
+            "rigid",
+            &ds.info.name,
+            &result.history,
+        )?;
+        let params = result.motion.theta.len() + result.motion.root.len();
+        Ok(format!(
+            "rigid: {} frames x {} joints ({} pose parameters), reference-view PSNR {:.2} dB at the last step, {} steps in {:.1} s",
+            result.motion.frames,
+            skeleton.len(),
+            params,
+            result.history.last().map_or(f64::NAN, |h| h.psnr),
+            result.history.len(),
+            result.seconds
+        ))
+    }
+
+    fn nonrigid(&mut self, observer: &mut dyn Observer) -> Result<String, FitError> {
+        let mut asset = self.load(StageId::Nonrigid)?;
+        asset.manifest.config.nonrigid = self.config.nonrigid.clone();
+        let radius = asset
+            .manifest
+            .statistics
+            .static_stage
+            .as_ref()
+            .map_or(0.5, |s| s.init_radius);
+        let dir = self.dir;
+        let rigged = match self.mode {
+            Mode::Full => {
+                let no_motion = || FitError::Asset {
+                    path: dir.to_path_buf(),
+                    message:
+                        "has no fitted motion: run the rigid stage first (or use mode nonrigid)"
+                            .into(),
+                };
+                let motion = asset.motion()?.ok_or_else(no_motion)?;
+                let skeleton = asset.skeleton()?.ok_or_else(no_motion)?;
+                let skin = asset.skin()?.ok_or_else(no_motion)?;
+                Some((skeleton, skin, motion))
+            }
+            Mode::Rigid | Mode::Nonrigid => {
+                // The field is the whole motion: a skeleton would pose the Gaussians twice.
+                if asset.manifest.skeleton.is_some() {
+                    tracing::info!("nonrigid mode: dropping the asset's skeleton and motion");
+                }
+                let m = &mut asset.manifest;
+                for stage in ["rig", "rigid"] {
+                    m.forget(stage);
+                }
+                m.skeleton = None;
+                m.skinning = None;
+                m.rig = None;
+                m.motion = None;
+                m.save(dir)?;
+                remove_stale(&[
+                    dir.join(RIG_TENSORS),
+                    dir.join(SURFACE),
+                    checkpoint_path(dir, "rigid"),
+                    dir.join("loss_rigid.png"),
+                ])?;
+                None
+            }
+        };
+        let rig = rigged
+            .as_ref()
+            .map(|(skeleton, skin, motion)| stage_nonrigid::Rig {
+                skeleton,
+                skin,
+                motion,
+            });
+        observer.stage_started(StageId::Nonrigid, self.config.nonrigid.steps);
+        let (ds, resume) = (self.dataset, self.resume);
+        let prior = self.guidance()?;
+        let mut progress = |r: &StepReport| observer.step(r);
+        let result = stage_nonrigid::fit(
+            ds,
+            &asset.canonical,
+            radius,
+            rig,
+            prior,
+            Self::options(dir, resume, &asset.manifest.config, &mut progress),
+        )?;
+        stage_nonrigid::store(&mut asset, &result)?;
+        plot::history(
+            &dir.join("loss_nonrigid.png"),
+            "nonrigid",
+            &ds.info.name,
+            &result.history,
+        )?;
+        let d = &result.deformation;
+        Ok(format!(
+            "nonrigid: field of {} parameters ({:.2} MiB, time resolution {}), reference-view PSNR {:.2} dB at the last step, {} steps in {:.1} s",
+            d.field.parameter_count(),
+            d.field.memory_mib(),
+            d.config.hexplane.time_resolution,
+            result.history.last().map_or(f64::NAN, |h| h.psnr),
+            result.history.len(),
+            result.seconds
+        ))
+    }
+}
+
+/// An asset folder to write into: created if absent; an existing one is used only when
+/// it is empty or already an asset.
+pub fn prepare_dir(dir: &Path) -> Result<(), FitError> {
+    let io_err = |e: std::io::Error| FitError::Asset {
+        path: dir.to_path_buf(),
+        message: e.to_string(),
+    };
+    if dir.exists() {
+        let empty = std::fs::read_dir(dir).map_err(io_err)?.next().is_none();
+        let is_asset = dir.join(asset::MANIFEST).is_file()
+            || checkpoint_path(dir, StageId::Static.name()).is_file();
+        if !empty && !is_asset {
+            return Err(FitError::Asset {
+                path: dir.to_path_buf(),
+                message: "refusing to write an asset into a folder that is neither empty nor an asset".into(),
+            });
+        }
+    }
+    std::fs::create_dir_all(dir).map_err(io_err)
+}
