@@ -17,6 +17,10 @@ use crate::FitError;
 pub const ASSET_FORMAT: &str = "skelgs-asset/1";
 pub const MANIFEST: &str = "asset.json";
 pub const CANONICAL: &str = "canonical.ply";
+/// The canonical model as the non-rigid stage refined it; `canonical.ply` keeps the
+/// static stage's, which the rigid and non-rigid stages start from, so either can be
+/// rerun or resumed on the same input.
+pub const CANONICAL_REFINED: &str = "canonical_nonrigid.ply";
 pub const RIG_TENSORS: &str = "rig.safetensors";
 pub const SURFACE: &str = "surface.ply";
 pub const DEFORM: &str = "deform.safetensors";
@@ -70,7 +74,11 @@ impl StageId {
             StageId::Static => [vec![CANONICAL.to_string()], trained("static")].concat(),
             StageId::Rig => vec![RIG_TENSORS.into(), SURFACE.into()],
             StageId::Rigid => trained("rigid"),
-            StageId::Nonrigid => [vec![DEFORM.to_string()], trained("nonrigid")].concat(),
+            StageId::Nonrigid => [
+                vec![DEFORM.to_string(), CANONICAL_REFINED.to_string()],
+                trained("nonrigid"),
+            ]
+            .concat(),
         }
     }
 }
@@ -294,6 +302,7 @@ impl AssetManifest {
                 self.statistics.nonrigid = None;
                 self.loss_history.nonrigid = None;
                 self.deformation = None;
+                self.canonical = CANONICAL.into();
             }
             _ => {}
         }
@@ -335,6 +344,16 @@ impl Asset {
             files.extend(later.files().iter().map(|f| self.dir.join(f)));
         }
         files
+    }
+
+    /// The static stage's canonical model (`canonical.ply`), which the dynamic stages
+    /// start from; [`Asset::canonical`] is the asset's current one (refined by the
+    /// non-rigid stage once it has run).
+    pub fn static_canonical(&self) -> Result<Gaussians, FitError> {
+        if self.manifest.canonical == CANONICAL {
+            return Ok(self.canonical.clone());
+        }
+        Ok(ply::read_ply(&self.dir.join(CANONICAL))?)
     }
 
     /// The skinning weights, if the asset has been rigged.

@@ -4,6 +4,7 @@
 use std::path::Path;
 
 use crate::asset::{Asset, MANIFEST};
+use crate::FitError;
 
 /// What a valid asset holds.
 #[derive(Clone, Debug, PartialEq)]
@@ -23,11 +24,39 @@ const ORDER: [&str; 4] = ["static", "rig", "rigid", "nonrigid"];
 /// shapes, ranges and finiteness of every tensor, and that the stages agree with the
 /// files. Returns the problems (empty when valid) and, when it could be read, a summary.
 pub fn check(dir: &Path) -> (Vec<String>, Option<Summary>) {
+    match Asset::load(dir) {
+        Ok(asset) => {
+            let (problems, summary) = check_loaded(&asset);
+            (problems, Some(summary))
+        }
+        Err(e) => (vec![e.to_string()], None),
+    }
+}
+
+impl Asset {
+    /// Reads the asset at `dir` and checks it as [`check`] does; every command that
+    /// reads an asset opens it this way, so none works on (or copies) a corrupt one.
+    pub fn open(dir: &Path) -> Result<Asset, FitError> {
+        let asset = Asset::load(dir)?;
+        let (problems, _) = check_loaded(&asset);
+        if problems.is_empty() {
+            Ok(asset)
+        } else {
+            Err(FitError::Asset {
+                path: dir.to_path_buf(),
+                message: format!(
+                    "is not a valid asset (see `skelgs asset check`):\n{}",
+                    problems.join("\n")
+                ),
+            })
+        }
+    }
+}
+
+/// The problems of a loaded asset and its summary.
+fn check_loaded(asset: &Asset) -> (Vec<String>, Summary) {
     let mut problems = Vec::new();
-    let asset = match Asset::load(dir) {
-        Ok(a) => a,
-        Err(e) => return (vec![e.to_string()], None),
-    };
+    let dir = asset.dir.as_path();
     let m = &asset.manifest;
     let manifest = dir.join(MANIFEST).display().to_string();
     let mut say = |what: String| problems.push(what);
@@ -187,5 +216,5 @@ pub fn check(dir: &Path) -> (Vec<String>, Option<Summary>) {
         stages: m.stages.clone(),
         field_parameters,
     };
-    (problems, Some(summary))
+    (problems, summary)
 }

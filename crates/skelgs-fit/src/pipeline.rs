@@ -190,7 +190,7 @@ impl<'a> Pipeline<'a> {
     }
 
     fn load(&self, stage: StageId) -> Result<Asset, FitError> {
-        Asset::load(self.dir).map_err(|e| FitError::Asset {
+        Asset::open(self.dir).map_err(|e| FitError::Asset {
             path: self.dir.to_path_buf(),
             message: format!("the {stage} stage needs the asset of the earlier stages: {e}"),
         })
@@ -324,9 +324,10 @@ impl<'a> Pipeline<'a> {
         let (ds, dir, resume) = (self.dataset, self.dir, self.resume);
         let prior = self.guidance()?;
         let mut progress = |r: &StepReport| observer.step(r);
+        let canonical = asset.static_canonical()?;
         let result = stage_rigid::fit(
             ds,
-            &asset.canonical,
+            &canonical,
             &skeleton,
             &skin,
             prior,
@@ -408,9 +409,10 @@ impl<'a> Pipeline<'a> {
         let (ds, resume) = (self.dataset, self.resume);
         let prior = self.guidance()?;
         let mut progress = |r: &StepReport| observer.step(r);
+        let canonical = asset.static_canonical()?;
         let result = stage_nonrigid::fit(
             ds,
-            &asset.canonical,
+            &canonical,
             radius,
             rig,
             prior,
@@ -439,20 +441,33 @@ impl<'a> Pipeline<'a> {
 /// An asset folder to write into: created if absent; an existing one is used only when
 /// it is empty or already an asset.
 pub fn prepare_dir(dir: &Path) -> Result<(), FitError> {
+    check_dir(dir)?;
+    std::fs::create_dir_all(dir).map_err(|e| FitError::Asset {
+        path: dir.to_path_buf(),
+        message: e.to_string(),
+    })
+}
+
+/// Refuses `dir` as an asset folder to write when it exists and is neither empty nor an
+/// asset; creates nothing.
+pub fn check_dir(dir: &Path) -> Result<(), FitError> {
+    if !dir.exists() {
+        return Ok(());
+    }
     let io_err = |e: std::io::Error| FitError::Asset {
         path: dir.to_path_buf(),
         message: e.to_string(),
     };
-    if dir.exists() {
-        let empty = std::fs::read_dir(dir).map_err(io_err)?.next().is_none();
-        let is_asset = dir.join(asset::MANIFEST).is_file()
-            || checkpoint_path(dir, StageId::Static.name()).is_file();
-        if !empty && !is_asset {
-            return Err(FitError::Asset {
-                path: dir.to_path_buf(),
-                message: "refusing to write an asset into a folder that is neither empty nor an asset".into(),
-            });
-        }
+    let empty = std::fs::read_dir(dir).map_err(io_err)?.next().is_none();
+    let is_asset = dir.join(asset::MANIFEST).is_file()
+        || checkpoint_path(dir, StageId::Static.name()).is_file();
+    if !empty && !is_asset {
+        return Err(FitError::Asset {
+            path: dir.to_path_buf(),
+            message:
+                "refusing to write an asset into a folder that is neither empty nor an asset"
+                    .into(),
+        });
     }
-    std::fs::create_dir_all(dir).map_err(io_err)
+    Ok(())
 }

@@ -23,7 +23,7 @@ use skelgs_rig::motion::Motion;
 use skelgs_rig::skeleton::Skeleton;
 use skelgs_rig::skinning::SkinWeights;
 
-use crate::asset::{Asset, DeformationInfo, StageId, HistoryEntry, StageStatistics, CANONICAL, DEFORM};
+use crate::asset::{Asset, DeformationInfo, StageId, HistoryEntry, StageStatistics, CANONICAL_REFINED, DEFORM};
 use crate::checkpoint::{value, Checkpoint};
 use crate::config::FitConfig;
 use crate::deformation::{Deformation, FieldInput};
@@ -395,7 +395,7 @@ impl Stage for NonrigidStage<'_> {
 /// `asset.json`.
 pub fn store(asset: &mut Asset, result: &NonrigidResult) -> Result<(), FitError> {
     let d = &result.deformation;
-    skelgs_core::ply::write_ply(&asset.dir.join(CANONICAL), &result.canonical)?;
+    skelgs_core::ply::write_ply(&asset.dir.join(CANONICAL_REFINED), &result.canonical)?;
     d.save(&asset.dir.join(DEFORM))?;
     asset.canonical = result.canonical.clone();
     let n = result.canonical.len();
@@ -413,6 +413,7 @@ pub fn store(asset: &mut Asset, result: &NonrigidResult) -> Result<(), FitError>
         memory_mib: d.field.memory_mib(),
         time_resolution: d.config.hexplane.time_resolution,
     });
+    man.canonical = CANONICAL_REFINED.into();
     man.push_stage(StageId::Nonrigid);
     man.save(&asset.dir)
 }

@@ -114,7 +114,7 @@ pub fn run(args: &AblateArgs) -> Result<()> {
 }
 
 fn row(mode: Mode, dir: &Path, ds: &skelgs_core::dataset::Dataset) -> Result<Row> {
-    let asset = Asset::load(dir)?;
+    let asset = Asset::open(dir)?;
     let frames: Vec<usize> = (0..ds.info.frames).collect();
     let animator = asset.animator()?;
     let report = evaluate(ds, &frames, |t| animator.gaussians_at(t))?;

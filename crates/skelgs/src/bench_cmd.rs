@@ -166,7 +166,7 @@ fn bench_render(args: &BenchRenderArgs) -> Result<()> {
 }
 
 fn bench_edit(args: &BenchEditArgs) -> Result<()> {
-    let asset = skelgs_fit::asset::Asset::load(&args.asset)?;
+    let asset = skelgs_fit::asset::Asset::open(&args.asset)?;
     let (Some(skeleton), Some(motion)) = (asset.skeleton()?, asset.motion()?) else {
         anyhow::bail!("{} has no skeletal motion to edit", args.asset.display());
     };

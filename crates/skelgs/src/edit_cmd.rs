@@ -217,7 +217,51 @@ pub fn copy_asset(from: &Path, to: &Path) -> Result<()> {
 
 /// Writes `motion` into the asset at `out` (a copy of `asset`), composing the source
 /// times with any earlier retime.
+///
+/// The new asset is made in a staging folder beside `out` and moved into place only
+/// when complete, so a failure leaves no half-made asset (and `out` as it was).
 pub fn write_edited(
+    asset: &Asset,
+    out: &Path,
+    motion: &Motion,
+    edits: Vec<String>,
+    times: Option<Vec<f32>>,
+) -> Result<()> {
+    skelgs_fit::pipeline::check_dir(out)?;
+    let name = out
+        .file_name()
+        .ok_or_else(|| anyhow::anyhow!("{}: not a folder name", out.display()))?;
+    let staging = out.with_file_name(format!(".{}.partial", name.to_string_lossy()));
+    if staging.exists() {
+        std::fs::remove_dir_all(&staging)
+            .with_context(|| format!("removing the stale {}", staging.display()))?;
+    }
+    let made = write_edited_into(asset, &staging, motion, edits, times)
+        .and_then(|()| publish(&staging, out));
+    if made.is_err() {
+        let _ = std::fs::remove_dir_all(&staging);
+    }
+    made
+}
+
+/// Moves the finished `staging` folder to `out`: renamed whole when `out` is absent,
+/// else file by file (each move atomic), then `staging` is removed.
+fn publish(staging: &Path, out: &Path) -> Result<()> {
+    if !out.exists() {
+        std::fs::rename(staging, out)
+            .with_context(|| format!("moving {} to {}", staging.display(), out.display()))?;
+        return Ok(());
+    }
+    for entry in std::fs::read_dir(staging)? {
+        let entry = entry?;
+        std::fs::rename(entry.path(), out.join(entry.file_name()))
+            .with_context(|| format!("moving {} into {}", entry.path().display(), out.display()))?;
+    }
+    std::fs::remove_dir(staging).with_context(|| format!("removing {}", staging.display()))?;
+    Ok(())
+}
+
+fn write_edited_into(
     asset: &Asset,
     out: &Path,
     motion: &Motion,
@@ -262,11 +306,13 @@ pub fn write_edited(
     }
     edited.write_motion(motion)?;
     edited.manifest.save(out)?;
+    // What is written must pass the check every reader applies.
+    Asset::open(out)?;
     Ok(())
 }
 
 pub fn run(args: &EditArgs) -> Result<()> {
-    let asset = Asset::load(&args.asset)?;
+    let asset = Asset::open(&args.asset)?;
     let (Some(skeleton), Some(motion)) = (asset.skeleton()?, asset.motion()?) else {
         bail!(
             "{} has no skeletal motion to edit (fit it with --mode full or rigid)",

@@ -29,7 +29,7 @@ pub struct EvalArgs {
 }
 
 pub fn run(args: &EvalArgs) -> Result<()> {
-    let asset = Asset::load(&args.asset)?;
+    let asset = Asset::open(&args.asset)?;
     let ds = Dataset::open(&args.dataset)?;
     if asset.manifest.frames != ds.info.frames {
         bail!(

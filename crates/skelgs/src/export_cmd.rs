@@ -39,7 +39,7 @@ pub fn run(args: &ExportArgs) -> Result<()> {
     if args.glb.is_none() && args.bvh.is_none() && args.ply_frames.is_none() {
         bail!("nothing to export: give --glb, --bvh and/or --ply-frames");
     }
-    let asset = Asset::load(&args.asset)?;
+    let asset = Asset::open(&args.asset)?;
     let fps = asset.manifest.fps;
     let skeleton = asset.skeleton()?;
     let motion = match (&skeleton, asset.motion()?) {
@@ -127,7 +127,7 @@ pub struct ImportMotionArgs {
 }
 
 pub fn import_motion(args: &ImportMotionArgs) -> Result<()> {
-    let asset = Asset::load(&args.asset)?;
+    let asset = Asset::open(&args.asset)?;
     let Some(skeleton) = asset.skeleton()? else {
         bail!(
             "{} has no skeleton to put a motion on",

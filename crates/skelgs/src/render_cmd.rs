@@ -164,14 +164,40 @@ fn clip(args: &RenderArgs, asset: &Asset, skeleton: Option<&Skeleton>) -> Result
     Ok(())
 }
 
+/// The output's format from its extension: refused before any work when it is not one
+/// that `args` can write (a still is a PNG; a turntable or clip a GIF or MP4).
+fn check_output(args: &RenderArgs) -> Result<()> {
+    let ext = args
+        .out
+        .extension()
+        .and_then(|e| e.to_str())
+        .map(str::to_ascii_lowercase);
+    let animated = args.turntable.is_some() || args.frames.is_some();
+    let ok = match ext.as_deref() {
+        Some("gif" | "mp4") => animated,
+        Some("png") => !animated,
+        _ => false,
+    };
+    if !ok {
+        anyhow::bail!(
+            "--out {}: {} written as {}",
+            args.out.display(),
+            if animated { "animations are" } else { "a still is" },
+            if animated { ".gif or .mp4" } else { ".png" }
+        );
+    }
+    Ok(())
+}
+
 pub fn run(args: &RenderArgs) -> Result<()> {
+    check_output(args)?;
     // An asset is read once, whatever is drawn from it.
     let asset = args
         .scene
         .source
         .asset
         .as_ref()
-        .map(|d| Asset::load(d))
+        .map(|d| Asset::open(d))
         .transpose()?;
     let skeleton = skeleton(args, asset.as_ref())?;
     if args.frames.is_some() {
@@ -201,6 +227,16 @@ pub fn run(args: &RenderArgs) -> Result<()> {
     }
     let cam = args.scene.camera.camera(0.0)?;
     let (w, h) = (cam.width as usize, cam.height as usize);
+    // The loss weights are read before anything is written, so bad ones leave nothing.
+    let weights = match &args.loss_weights {
+        Some(path) => {
+            let file = TensorFile::open(path)?;
+            let w_image = file.f32("w_image", &[h, w, 3]).context("loss weights")?;
+            let w_alpha = file.f32("w_alpha", &[h, w]).context("loss weights")?;
+            Some((w_image, w_alpha))
+        }
+        None => None,
+    };
     let mut r = Rasterizer::new();
     r.forward(&g, &cam, args.background);
     if args.rgba {
@@ -228,12 +264,9 @@ pub fn run(args: &RenderArgs) -> Result<()> {
         args.out.display()
     );
 
-    if let (Some(weights), Some(out)) = (&args.loss_weights, &args.grads_out) {
-        let file = TensorFile::open(weights)?;
-        let w_image = file.f32("w_image", &[h, w, 3]).context("loss weights")?;
-        let w_alpha = file.f32("w_alpha", &[h, w]).context("loss weights")?;
+    if let (Some((w_image, w_alpha)), Some(out)) = (&weights, &args.grads_out) {
         let mut grads = Gradients::zeros_like(&g);
-        r.backward(&g, &w_image, &w_alpha, &mut grads);
+        r.backward(&g, w_image, w_alpha, &mut grads);
         let n = g.len();
         let k = g.sh_coeffs();
         let p = &r.projected;

@@ -73,7 +73,7 @@ pub fn run(args: &RigArgs) -> Result<()> {
             _ => bail!("--mesh-out {}: write a .ply or .obj", path.display()),
         },
     };
-    let mut asset = Asset::load(&args.asset)?;
+    let mut asset = Asset::open(&args.asset)?;
     // The flags override the asset's `[rig]` configuration, which records what was used.
     let rig = &mut asset.manifest.config.rig;
     if let Some(v) = args.max_joints {

@@ -54,7 +54,7 @@ pub struct RandomOptions {
 impl SceneSource {
     pub fn load(&self, options: &RandomOptions) -> Result<Gaussians> {
         if let Some(dir) = &self.asset {
-            return Ok(skelgs_fit::asset::Asset::load(dir)?.canonical);
+            return Ok(skelgs_fit::asset::Asset::open(dir)?.canonical);
         }
         match (&self.ply, self.random) {
             (Some(path), _) => Ok(ply::read_ply(path)?),

@@ -1352,3 +1352,118 @@ fn prepare_a_video_into_a_dataset() {
         assert!(err.contains("zero123 feature"), "{err}");
     }
 }
+
+/// The files a fit computes, by name, for comparing two assets (the manifest's times
+/// differ from run to run and are left out).
+fn computed_files(dir: &Path) -> Vec<(String, Vec<u8>)> {
+    let mut files: Vec<(String, Vec<u8>)> = std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| {
+            let name = p.file_name().unwrap().to_string_lossy().to_string();
+            name.ends_with(".ply") || (name.ends_with(".safetensors") && !name.starts_with("checkpoint_"))
+        })
+        .map(|p| (p.file_name().unwrap().to_string_lossy().to_string(), std::fs::read(&p).unwrap()))
+        .collect();
+    files.sort();
+    files
+}
+
+/// A fit killed (SIGKILL) at many points, inside every stage and during its writes,
+/// leaves a folder that either fails `asset check` or passes it with the stages its files
+/// hold; `--resume` then completes, keeps the finished stages' files byte for byte, and
+/// ends equal to an uninterrupted run.
+#[test]
+fn a_fit_killed_anywhere_resumes_to_the_uninterrupted_result() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("worm");
+    run_ok(
+        skelgs()
+            .args(["synth", "worm", "--frames", "4", "--size", "40", "--out"])
+            .arg(&data),
+    );
+    let config = tmp.path().join("c.toml");
+    std::fs::write(
+        &config,
+        "[static]\nsteps = 60\nnum_points = 500\ncheckpoint_every = 7\n\
+         [rig]\nresolution = 48\n\
+         [rigid]\nsteps = 40\ncheckpoint_every = 7\n[nonrigid]\nsteps = 40\ncheckpoint_every = 7\n",
+    )
+    .unwrap();
+    let fit = |out: &Path| {
+        let mut c = skelgs();
+        c.arg("fit")
+            .arg(&data)
+            .args(["--preset", "quick", "--config"])
+            .arg(&config)
+            .arg("--out")
+            .arg(out);
+        c
+    };
+    let whole = tmp.path().join("whole");
+    let start = std::time::Instant::now();
+    run_ok(&mut fit(&whole));
+    let seconds = start.elapsed().as_secs_f64();
+    let reference = computed_files(&whole);
+
+    let mut stages_seen = std::collections::BTreeSet::new();
+    for (i, fraction) in [0.05, 0.2, 0.35, 0.5, 0.62, 0.75, 0.88, 0.97].iter().enumerate() {
+        let out = tmp.path().join(format!("killed{i}"));
+        let mut child = fit(&out)
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .unwrap();
+        std::thread::sleep(std::time::Duration::from_secs_f64(fraction * seconds));
+        let _ = child.kill();
+        child.wait().unwrap();
+        // What survived is either refused by the check or whole for its stages.
+        let check = skelgs().args(["asset", "check"]).arg(&out).output().unwrap();
+        let finished: Vec<String> = if check.status.success() {
+            let m: serde_json::Value =
+                serde_json::from_slice(&std::fs::read(out.join("asset.json")).unwrap()).unwrap();
+            let stages: Vec<String> = m["stages"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|s| s.as_str().unwrap().to_string())
+                .collect();
+            for (stage, file) in [
+                ("static", "canonical.ply"),
+                ("rig", "surface.ply"),
+                ("nonrigid", "deform.safetensors"),
+            ] {
+                if stages.iter().any(|s| s == stage) {
+                    assert!(out.join(file).is_file(), "killed{i}: {stage} without {file}");
+                }
+            }
+            stages
+        } else {
+            Vec::new()
+        };
+        stages_seen.insert(finished.len());
+        let kept: Vec<(String, Vec<u8>)> = computed_files(&out)
+            .into_iter()
+            .filter(|(name, _)| {
+                (name == "canonical.ply" && finished.iter().any(|s| s == "static"))
+                    || (name == "surface.ply" && finished.iter().any(|s| s == "rig"))
+            })
+            .collect();
+        run_ok(fit(&out).arg("--resume"));
+        let resumed = computed_files(&out);
+        for (name, bytes) in &kept {
+            let now = resumed.iter().find(|(n, _)| n == name).unwrap();
+            assert_eq!(&now.1, bytes, "killed{i}: the finished {name} changed on resume");
+        }
+        assert_eq!(
+            resumed.iter().map(|f| &f.0).collect::<Vec<_>>(),
+            reference.iter().map(|f| &f.0).collect::<Vec<_>>(),
+            "killed{i}"
+        );
+        for ((name, a), (_, b)) in resumed.iter().zip(&reference) {
+            assert!(a == b, "killed{i} at {:.0}%: {name} differs from the uninterrupted run", 100.0 * fraction);
+        }
+        run_ok(skelgs().args(["asset", "check"]).arg(&out));
+    }
+    eprintln!("kill points left assets with these numbers of finished stages: {stages_seen:?}");
+}
