@@ -40,8 +40,14 @@ def without_times(value):
 
 def main():
     a, b = Path(sys.argv[1]), Path(sys.argv[2])
+    # The asset's canonical model is the PLY its manifest names (canonical.ply, or
+    # canonical_nonrigid.ply once the non-rigid stage refined it in a newer layout).
+    ca = json.loads((a / "asset.json").read_text())["canonical"]
+    cb = json.loads((b / "asset.json").read_text())["canonical"]
+    same = (a / ca).read_bytes() == (b / cb).read_bytes()
+    print(f"canonical model ({ca} / {cb}): {'identical' if same else 'DIFFERENT'}")
     names = sorted({p.name for p in a.iterdir()} | {p.name for p in b.iterdir()})
-    same = True
+    names = [n for n in names if n not in (ca, cb)]
     for name in names:
         pa, pb = a / name, b / name
         if not (pa.is_file() and pb.is_file()):
@@ -56,6 +62,8 @@ def main():
         elif name == "asset.json":
             ja, jb = json.loads(pa.read_text()), json.loads(pb.read_text())
             ja.pop("config", None)
+            ja.pop("canonical", None)
+            jb.pop("canonical", None)
             jb.pop("config", None)
             ok = without_times(ja) == without_times(jb)
         else:

@@ -127,32 +127,91 @@ impl Camera {
         self.width as usize * self.height as usize
     }
 
-    /// Checks sizes, focal lengths and that the rotation is a proper rotation.
+    /// Checks sizes, focal lengths, the principal point and that the rotation is a proper
+    /// rotation, against the limits of [`crate::limits`]; the message names the field.
     pub fn validate(&self) -> std::result::Result<(), String> {
+        use crate::limits::{
+            MAX_FOCAL_RATIO, MAX_IMAGE_PIXELS, MAX_IMAGE_SIDE, MAX_WORLD_COORDINATE,
+            MIN_FOCAL_RATIO, PRINCIPAL_POINT_MARGIN,
+        };
         if self.width == 0 || self.height == 0 {
             return Err(format!(
                 "image size {}x{} is empty",
                 self.width, self.height
             ));
         }
-        if self.width > 1 << 15 || self.height > 1 << 15 {
+        if self.width > MAX_IMAGE_SIDE || self.height > MAX_IMAGE_SIDE {
             return Err(format!(
-                "image size {}x{} is larger than 32768",
-                self.width, self.height
+                "image size {}x{} is larger than {MAX_IMAGE_SIDE} on a side ({})",
+                self.width,
+                self.height,
+                crate::limit_text!(MAX_IMAGE_SIDE)
             ));
         }
-        for (name, v) in [("fx", self.fx), ("fy", self.fy)] {
+        let pixels = self.width as u64 * self.height as u64;
+        if pixels > MAX_IMAGE_PIXELS {
+            return Err(format!(
+                "image size {}x{} has {pixels} pixels, above {}",
+                self.width,
+                self.height,
+                crate::limit_text!(MAX_IMAGE_PIXELS)
+            ));
+        }
+        for (name, v, size, axis) in [
+            ("fx", self.fx, self.width, "width"),
+            ("fy", self.fy, self.height, "height"),
+        ] {
             if !(v.is_finite() && v > 0.0) {
                 return Err(format!("{name} = {v} must be positive and finite"));
             }
+            let (lo, hi) = (MIN_FOCAL_RATIO * size as f32, MAX_FOCAL_RATIO * size as f32);
+            if !(lo..=hi).contains(&v) {
+                return Err(format!(
+                    "{name} = {v:e} is outside [{lo:e}, {hi:e}] pixels, {MIN_FOCAL_RATIO:e} to \
+                     {MAX_FOCAL_RATIO:e} times the image {axis} {size} (limits MIN_FOCAL_RATIO, \
+                     MAX_FOCAL_RATIO in skelgs_core::limits)"
+                ));
+            }
         }
-        for (name, v) in [("cx", self.cx), ("cy", self.cy)] {
+        for (name, v, size, axis) in [
+            ("cx", self.cx, self.width, "width"),
+            ("cy", self.cy, self.height, "height"),
+        ] {
             if !v.is_finite() {
                 return Err(format!("{name} = {v} is not finite"));
+            }
+            let s = size as f32;
+            let (lo, hi) = (-PRINCIPAL_POINT_MARGIN * s, (1.0 + PRINCIPAL_POINT_MARGIN) * s);
+            if !(lo..=hi).contains(&v) {
+                return Err(format!(
+                    "{name} = {v:e} is outside [{lo}, {hi}]: more than {PRINCIPAL_POINT_MARGIN} \
+                     image {axis}s outside the image (limit PRINCIPAL_POINT_MARGIN in \
+                     skelgs_core::limits)"
+                ));
             }
         }
         if !self.translation.is_finite() || !self.rotation.is_finite() {
             return Err("world_to_camera has non-finite entries".into());
+        }
+        if let Some(t) = self.translation.to_array().iter().find(|t| t.abs() > MAX_WORLD_COORDINATE) {
+            return Err(format!(
+                "world_to_camera translation {t:e} is farther than {}",
+                crate::limit_text!(MAX_WORLD_COORDINATE)
+            ));
+        }
+        if let Some(o) = &self.orbit {
+            for (name, v) in [
+                ("azimuth_deg", o.azimuth_deg),
+                ("elevation_deg", o.elevation_deg),
+                ("radius", o.radius),
+            ] {
+                if !v.is_finite() || v.abs() > MAX_WORLD_COORDINATE {
+                    return Err(format!(
+                        "orbit.{name} = {v} is not finite or above {}",
+                        crate::limit_text!(MAX_WORLD_COORDINATE)
+                    ));
+                }
+            }
         }
         let gram = self.rotation.transpose() * self.rotation;
         let off = (gram - Mat3::IDENTITY)
@@ -227,12 +286,11 @@ impl Camera {
 
     /// Reads a camera JSON file.
     pub fn load(path: &Path) -> Result<Camera> {
-        let bytes = io::read_file(path)?;
-        let value: serde_json::Value =
-            serde_json::from_slice(&bytes).map_err(|source| CoreError::Json {
-                path: path.into(),
-                source,
-            })?;
+        let bytes = io::read_file_limited(path, crate::limits::MAX_JSON_BYTES)?;
+        let value = crate::json::parse(&bytes).map_err(|source| CoreError::Json {
+            path: path.into(),
+            source,
+        })?;
         Camera::from_json_value(&value, &path.display().to_string())
     }
 

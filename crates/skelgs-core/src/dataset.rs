@@ -12,6 +12,7 @@ use serde_json::{json, Value};
 use crate::camera::Camera;
 use crate::error::{CoreError, Result};
 use crate::ground_truth::GroundTruth;
+use crate::limits::{MAX_DATASET_IMAGES, MAX_FRAMES, MAX_NAME_LEN, MAX_VIEWS};
 use crate::{image_io, io};
 
 /// The `format` string of the dataset manifest.
@@ -199,6 +200,16 @@ impl DatasetInfo {
             }
         };
         let frames = match obj.get("frames").and_then(Value::as_u64) {
+            Some(n) if n > MAX_FRAMES as u64 => {
+                report.error(
+                    path,
+                    format!(
+                        "\"frames\" = {n} is above {}",
+                        crate::limit_text!(MAX_FRAMES)
+                    ),
+                );
+                0
+            }
             Some(n) if n > 0 => n as usize,
             _ => {
                 report.error(path, "\"frames\" is missing or not a positive integer");
@@ -206,7 +217,7 @@ impl DatasetInfo {
             }
         };
         let fps = match obj.get("fps").and_then(Value::as_f64) {
-            Some(f) if f.is_finite() && f > 0.0 => f as f32,
+            Some(f) if (f as f32).is_finite() && f as f32 > 0.0 => f as f32,
             _ => {
                 report.error(path, "\"fps\" is missing or not a positive number");
                 0.0
@@ -233,6 +244,23 @@ impl DatasetInfo {
         match obj.get("views").and_then(Value::as_array) {
             None => report.error(path, "\"views\" is missing or not an array"),
             Some(list) if list.is_empty() => report.error(path, "\"views\" is empty"),
+            Some(list) if list.len() > MAX_VIEWS => report.error(
+                path,
+                format!(
+                    "\"views\" has {} entries, more than {}",
+                    list.len(),
+                    crate::limit_text!(MAX_VIEWS)
+                ),
+            ),
+            Some(list) if frames.saturating_mul(list.len()) > MAX_DATASET_IMAGES => report.error(
+                path,
+                format!(
+                    "{frames} frames of {} views are {} frame images, more than {}",
+                    list.len(),
+                    frames.saturating_mul(list.len()),
+                    crate::limit_text!(MAX_DATASET_IMAGES)
+                ),
+            ),
             Some(list) => {
                 for (i, entry) in list.iter().enumerate() {
                     if let Some(view) = parse_view(entry, i, path, report) {
@@ -286,7 +314,7 @@ fn parse_colour(v: &Value) -> Option<Vec3> {
     let mut c = [0.0f32; 3];
     for (ci, x) in c.iter_mut().zip(a) {
         let f = x.as_f64()?;
-        if !(0.0..=1.0).contains(&f) {
+        if !(0.0..=1.0).contains(&f) || !(f as f32).is_finite() {
             return None;
         }
         *ci = f as f32;
@@ -300,6 +328,17 @@ fn parse_view(entry: &Value, index: usize, path: &Path, report: &mut Report) -> 
         return None;
     };
     let name = match obj.get("name").and_then(Value::as_str) {
+        Some(n) if n.len() > MAX_NAME_LEN => {
+            report.error(
+                path,
+                format!(
+                    "views[{index}] name is {} bytes long, more than {}",
+                    n.len(),
+                    crate::limit_text!(MAX_NAME_LEN)
+                ),
+            );
+            return None;
+        }
         Some(n) if is_safe_view_name(n) => n.to_string(),
         Some(n) => {
             report.error(
@@ -399,13 +438,21 @@ fn read_manifest(dir: &Path, report: &mut Report) -> Option<DatasetInfo> {
         report.error(dir, "is not a folder");
         return None;
     }
-    let bytes = match std::fs::read(&path) {
+    if !path.exists() {
+        report.error(
+            &path,
+            "missing: a dataset folder needs a dataset.json manifest",
+        );
+        return None;
+    }
+    if !path.is_file() {
+        report.error(&path, "is not a file (a dataset.json manifest must be a file)");
+        return None;
+    }
+    let bytes = match io::read_file_limited(&path, crate::limits::MAX_JSON_BYTES) {
         Ok(b) => b,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
-            report.error(
-                &path,
-                "missing: a dataset folder needs a dataset.json manifest",
-            );
+        Err(CoreError::Io { source, .. }) => {
+            report.error(&path, format!("unreadable: {source}"));
             return None;
         }
         Err(e) => {
@@ -413,7 +460,7 @@ fn read_manifest(dir: &Path, report: &mut Report) -> Option<DatasetInfo> {
             return None;
         }
     };
-    let value: Value = match serde_json::from_slice(&bytes) {
+    let value: Value = match crate::json::parse(&bytes) {
         Ok(v) => v,
         Err(e) => {
             report.error(&path, format!("invalid JSON: {e}"));
@@ -463,17 +510,11 @@ impl Dataset {
                 ),
             });
         }
-        let decoded = decode_frame(&path).map_err(|message| CoreError::Dataset {
-            path: path.clone(),
-            message,
-        })?;
-        let camera = &self.info.views[view].camera;
-        if (decoded.image.width, decoded.image.height) != (camera.width, camera.height) {
-            return Err(CoreError::Dataset {
-                message: size_mismatch(&decoded.image, &self.info.views[view]),
-                path,
-            });
-        }
+        let decoded =
+            decode_frame(&path, &self.info.views[view]).map_err(|message| CoreError::Dataset {
+                path: path.clone(),
+                message,
+            })?;
         Ok(decoded.image)
     }
 
@@ -492,10 +533,10 @@ impl Dataset {
     }
 }
 
-fn size_mismatch(image: &RgbaImage, view: &View) -> String {
+fn size_mismatch(width: u32, height: u32, view: &View) -> String {
     format!(
-        "the frame is {}x{}, but the camera of view \"{}\" is {}x{}",
-        image.width, image.height, view.name, view.camera.width, view.camera.height
+        "the frame is {width}x{height}, but the camera of view \"{}\" is {}x{}",
+        view.name, view.camera.width, view.camera.height
     )
 }
 
@@ -510,7 +551,14 @@ struct Decoded {
 /// Decodes a PNG frame. 8-bit RGBA is the format of `docs/formats.md`; 16-bit RGBA is
 /// converted (nothing is lost in float); anything without an alpha channel is rejected
 /// because the alpha channel is the object mask.
-fn decode_frame(path: &Path) -> std::result::Result<Decoded, String> {
+///
+/// The size in the PNG header is compared with the view's camera before anything is
+/// decoded, so a header that claims a huge image never sizes an allocation.
+fn decode_frame(path: &Path, view: &View) -> std::result::Result<Decoded, String> {
+    use image::ImageDecoder;
+    if path.is_dir() {
+        return Err("is a folder, not a frame file (PNG)".into());
+    }
     let bytes = std::fs::read(path).map_err(|e| {
         if e.kind() == std::io::ErrorKind::NotFound {
             "missing frame".to_string()
@@ -518,9 +566,19 @@ fn decode_frame(path: &Path) -> std::result::Result<Decoded, String> {
             format!("unreadable: {e}")
         }
     })?;
-    let image = image::load_from_memory_with_format(&bytes, image::ImageFormat::Png)
+    // Every allocation of the decoder is bounded by the camera's image: 16-bit RGBA,
+    // the widest accepted layout, twice (image and conversion), plus a margin.
+    let mut limits = image::Limits::default();
+    limits.max_alloc = Some(16 * view.camera.pixel_count() as u64 + (1 << 20));
+    let decoder =
+        image::codecs::png::PngDecoder::with_limits(std::io::Cursor::new(&bytes[..]), limits)
+            .map_err(|e| format!("not a readable PNG: {e}"))?;
+    let (width, height) = decoder.dimensions();
+    if (width, height) != (view.camera.width, view.camera.height) {
+        return Err(size_mismatch(width, height, view));
+    }
+    let image = image::DynamicImage::from_decoder(decoder)
         .map_err(|e| format!("not a readable PNG: {e}"))?;
-    let (width, height) = (image.width(), image.height());
     let (rgba, converted_from) = match image {
         image::DynamicImage::ImageRgba8(img) => (
             img.into_raw()
@@ -659,18 +717,14 @@ pub fn check(dir: &Path) -> Report {
     let Some(info) = read_manifest(dir, &mut report) else {
         return report;
     };
-    for view in &info.views {
-        check_view_folder(dir, view, info.frames, &mut report);
+    // Decode every present frame file (found by listing the folders, so the work is
+    // sized by the files present, not by the manifest); each task holds one image.
+    let mut tasks: Vec<(usize, usize)> = Vec::new();
+    for (v, view) in info.views.iter().enumerate() {
+        for f in check_view_folder(dir, view, info.frames, &mut report) {
+            tasks.push((v, f));
+        }
     }
-    // Decode every present frame; each task holds one image at a time.
-    let tasks: Vec<(usize, usize)> = (0..info.views.len())
-        .flat_map(|v| (0..info.frames).map(move |f| (v, f)))
-        .filter(|&(v, f)| {
-            dir.join(&info.views[v].name)
-                .join(frame_file_name(f))
-                .is_file()
-        })
-        .collect();
     let findings: Vec<Vec<Problem>> = tasks
         .par_iter()
         .map(|&(v, f)| {
@@ -684,13 +738,9 @@ pub fn check(dir: &Path) -> Report {
                     message,
                 })
             };
-            match decode_frame(&path) {
+            match decode_frame(&path, view) {
                 Err(message) => note(Severity::Error, message),
                 Ok(d) => {
-                    if (d.image.width, d.image.height) != (view.camera.width, view.camera.height)
-                    {
-                        note(Severity::Error, size_mismatch(&d.image, view));
-                    }
                     if let Some(kind) = d.converted_from {
                         note(
                             Severity::Warning,
@@ -729,8 +779,9 @@ pub fn check(dir: &Path) -> Report {
     report
 }
 
-/// Missing and extra frame files of one view folder.
-fn check_view_folder(dir: &Path, view: &View, frames: usize, report: &mut Report) {
+/// Missing and extra frame files of one view folder, and entries named like frame files
+/// that are not files; returns the frames present as files, in order.
+fn check_view_folder(dir: &Path, view: &View, frames: usize, report: &mut Report) -> Vec<usize> {
     let folder = dir.join(&view.name);
     let entries = match std::fs::read_dir(&folder) {
         Ok(e) => e,
@@ -744,7 +795,7 @@ fn check_view_folder(dir: &Path, view: &View, frames: usize, report: &mut Report
                 &folder,
                 format!("the folder of view \"{}\" is {why}", view.name),
             );
-            return;
+            return Vec::new();
         }
     };
     let mut present = vec![false; frames];
@@ -758,6 +809,14 @@ fn check_view_folder(dir: &Path, view: &View, frames: usize, report: &mut Report
             continue;
         }
         let index: usize = stem.parse().expect("four digits");
+        // Follows symbolic links: a link to a frame file is a frame file.
+        if !entry.path().is_file() {
+            report.error(
+                &entry.path(),
+                "is named like a frame file but is not a file (a folder or another kind of entry)",
+            );
+            continue;
+        }
         if index < frames {
             present[index] = true;
         } else {
@@ -786,6 +845,7 @@ fn check_view_folder(dir: &Path, view: &View, frames: usize, report: &mut Report
             ),
         );
     }
+    (0..frames).filter(|&f| present[f]).collect()
 }
 
 /// `[1, 2, 3, 7]` → `"0001.png–0003.png, 0007.png"`.

@@ -45,10 +45,24 @@ impl GroundTruth {
                 self.format
             ));
         }
+        use crate::limits::{MAX_FRAMES, MAX_JOINTS};
+        if self.frames > MAX_FRAMES {
+            return Err(format!(
+                "frames = {} is above {}",
+                self.frames,
+                crate::limit_text!(MAX_FRAMES)
+            ));
+        }
         let j = &self.joints;
         let n = j.names.len();
         if n == 0 {
             return Err("joints.names is empty".into());
+        }
+        if n > MAX_JOINTS {
+            return Err(format!(
+                "joints.names has {n} joints, more than {}",
+                crate::limit_text!(MAX_JOINTS)
+            ));
         }
         if j.parents.len() != n || j.rest_positions.len() != n {
             return Err(format!(
@@ -92,11 +106,13 @@ impl GroundTruth {
 
     /// Reads and validates a ground-truth file.
     pub fn load(path: &Path) -> Result<GroundTruth> {
-        let bytes = io::read_file(path)?;
-        let gt: GroundTruth = serde_json::from_slice(&bytes).map_err(|source| CoreError::Json {
+        let bytes = io::read_file_limited(path, crate::limits::MAX_JSON_BYTES)?;
+        let json = |source| CoreError::Json {
             path: path.into(),
             source,
-        })?;
+        };
+        let value = crate::json::parse(&bytes).map_err(json)?;
+        let gt: GroundTruth = serde_json::from_value(value).map_err(json)?;
         gt.validate().map_err(|message| CoreError::Dataset {
             path: path.into(),
             message,

@@ -38,3 +38,30 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
 pub fn read_file(path: &Path) -> Result<Vec<u8>> {
     fs::read(path).map_err(|e| CoreError::io(path, e))
 }
+
+/// Reads a whole file of at most `max` bytes; a larger file is refused before it is read,
+/// naming the limit.
+pub fn read_file_limited(path: &Path, max: u64) -> Result<Vec<u8>> {
+    use std::io::Read;
+    let file = fs::File::open(path).map_err(|e| CoreError::io(path, e))?;
+    let len = file.metadata().map_err(|e| CoreError::io(path, e))?.len();
+    let too_large = |len: u64| {
+        CoreError::io(
+            path,
+            std::io::Error::other(format!(
+                "the file has {len} bytes, more than the limit of {max} bytes (skelgs_core::limits)"
+            )),
+        )
+    };
+    if len > max {
+        return Err(too_large(len));
+    }
+    let mut bytes = Vec::with_capacity(len as usize);
+    file.take(max + 1)
+        .read_to_end(&mut bytes)
+        .map_err(|e| CoreError::io(path, e))?;
+    if bytes.len() as u64 > max {
+        return Err(too_large(bytes.len() as u64));
+    }
+    Ok(bytes)
+}

@@ -10,6 +10,8 @@ pub mod gaussians;
 pub mod ground_truth;
 pub mod image_io;
 pub mod io;
+pub mod json;
+pub mod limits;
 pub mod ply;
 pub mod scene;
 pub mod tensors;

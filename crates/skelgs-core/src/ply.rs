@@ -87,6 +87,49 @@ struct Element {
     properties: Vec<Property>,
 }
 
+impl Element {
+    /// The fewest bytes one binary row can take (a list at least its count).
+    fn min_row_bytes(&self) -> usize {
+        self.properties
+            .iter()
+            .map(|p| match p.kind {
+                PropertyKind::Scalar(s) => s.size(),
+                PropertyKind::List { count, .. } => count.size(),
+            })
+            .sum()
+    }
+
+    /// The size of every binary row when the element has no list property.
+    fn fixed_row_bytes(&self) -> Option<usize> {
+        self.properties
+            .iter()
+            .map(|p| match p.kind {
+                PropertyKind::Scalar(s) => Some(s.size()),
+                PropertyKind::List { .. } => None,
+            })
+            .sum()
+    }
+}
+
+impl Scalar {
+    fn is_integer(self) -> bool {
+        !matches!(self, Scalar::F32 | Scalar::F64)
+    }
+
+    fn name(self) -> &'static str {
+        match self {
+            Scalar::I8 => "char",
+            Scalar::U8 => "uchar",
+            Scalar::I16 => "short",
+            Scalar::U16 => "ushort",
+            Scalar::I32 => "int",
+            Scalar::U32 => "uint",
+            Scalar::F32 => "float",
+            Scalar::F64 => "double",
+        }
+    }
+}
+
 struct Header {
     format: Format,
     elements: Vec<Element>,
@@ -95,6 +138,7 @@ struct Header {
 }
 
 fn parse_header(path: &Path, bytes: &[u8]) -> Result<Header> {
+    use crate::limits::{MAX_PLY_ELEMENT_ROWS, MAX_PLY_HEADER_BYTES};
     let err = |message: String| CoreError::Ply {
         path: path.into(),
         message,
@@ -102,12 +146,23 @@ fn parse_header(path: &Path, bytes: &[u8]) -> Result<Header> {
     if !bytes.starts_with(b"ply\n") && !bytes.starts_with(b"ply\r\n") {
         return Err(err("not a PLY file (it does not start with 'ply')".into()));
     }
-    let end_marker = b"end_header";
-    let end = bytes
+    let end_marker = b"\nend_header";
+    let window = &bytes[..bytes.len().min(MAX_PLY_HEADER_BYTES + end_marker.len() + 2)];
+    let end = window
         .windows(end_marker.len())
         .position(|w| w == end_marker)
-        .ok_or_else(|| err("PLY header has no 'end_header' line".into()))?;
-    let mut body_start = end + end_marker.len();
+        .map(|p| p + 1)
+        .ok_or_else(|| {
+            if bytes.len() > window.len() {
+                err(format!(
+                    "PLY header has no 'end_header' line within its first {MAX_PLY_HEADER_BYTES} bytes ({})",
+                    crate::limit_text!(MAX_PLY_HEADER_BYTES)
+                ))
+            } else {
+                err("PLY header has no 'end_header' line".into())
+            }
+        })?;
+    let mut body_start = end + b"end_header".len();
     if bytes.get(body_start) == Some(&b'\r') {
         body_start += 1;
     }
@@ -123,10 +178,32 @@ fn parse_header(path: &Path, bytes: &[u8]) -> Result<Header> {
     for (n, line) in text.lines().enumerate().skip(1) {
         let words: Vec<&str> = line.split_whitespace().collect();
         let at = |m: String| err(format!("header line {}: {m}", n + 1));
+        let new_property = |elements: &mut Vec<Element>, name: &str, kind: PropertyKind| {
+            let element = elements
+                .last_mut()
+                .ok_or_else(|| at("property before any element".into()))?;
+            if element.properties.iter().any(|p| p.name == name) {
+                return Err(at(format!(
+                    "property '{name}' of element '{}' is declared twice",
+                    element.name
+                )));
+            }
+            element.properties.push(Property {
+                name: name.to_string(),
+                kind,
+            });
+            Ok(())
+        };
         match words.as_slice() {
             [] => {}
             ["comment", ..] | ["obj_info", ..] => {}
-            ["format", kind, _version] => {
+            ["format", kind, version] => {
+                if format.is_some() {
+                    return Err(at("a second 'format' line".into()));
+                }
+                if *version != "1.0" {
+                    return Err(at(format!("PLY version '{version}', expected 1.0")));
+                }
                 format =
                     Some(match *kind {
                         "binary_little_endian" => Format::BinaryLittleEndian,
@@ -139,37 +216,42 @@ fn parse_header(path: &Path, bytes: &[u8]) -> Result<Header> {
                     });
             }
             ["element", name, count] => {
-                let count = count
-                    .parse()
-                    .map_err(|_| at(format!("element count '{count}' is not a number")))?;
+                let count: u64 = count.parse().map_err(|_| {
+                    at(format!(
+                        "element '{name}' count '{count}' is not a non-negative integer"
+                    ))
+                })?;
+                if count > MAX_PLY_ELEMENT_ROWS {
+                    return Err(at(format!(
+                        "element '{name}' count {count} is above {}",
+                        crate::limit_text!(MAX_PLY_ELEMENT_ROWS)
+                    )));
+                }
+                if elements.iter().any(|e| e.name == *name) {
+                    return Err(at(format!("element '{name}' is declared twice")));
+                }
                 elements.push(Element {
                     name: name.to_string(),
-                    count,
+                    count: count as usize,
                     properties: Vec::new(),
                 });
             }
             ["property", "list", count, item, name] => {
-                let element = elements
-                    .last_mut()
-                    .ok_or_else(|| at("property before any element".into()))?;
                 let count =
                     Scalar::parse(count).ok_or_else(|| at(format!("unknown type '{count}'")))?;
+                if !count.is_integer() {
+                    return Err(at(format!(
+                        "list property '{name}' has count type {}, expected an integer type",
+                        count.name()
+                    )));
+                }
                 let item =
                     Scalar::parse(item).ok_or_else(|| at(format!("unknown type '{item}'")))?;
-                element.properties.push(Property {
-                    name: name.to_string(),
-                    kind: PropertyKind::List { count, item },
-                });
+                new_property(&mut elements, name, PropertyKind::List { count, item })?;
             }
             ["property", ty, name] => {
-                let element = elements
-                    .last_mut()
-                    .ok_or_else(|| at("property before any element".into()))?;
                 let ty = Scalar::parse(ty).ok_or_else(|| at(format!("unknown type '{ty}'")))?;
-                element.properties.push(Property {
-                    name: name.to_string(),
-                    kind: PropertyKind::Scalar(ty),
-                });
+                new_property(&mut elements, name, PropertyKind::Scalar(ty))?;
             }
             _ => return Err(at(format!("cannot parse '{line}'"))),
         }
@@ -207,7 +289,12 @@ fn vertex_layout(path: &Path, element: &Element) -> Result<Layout> {
             .position(|p| p.name == name)
             .ok_or_else(|| err(format!("vertex property '{name}' is missing")))?;
         match element.properties[i].kind {
-            PropertyKind::Scalar(_) => Ok(i),
+            PropertyKind::Scalar(Scalar::F32 | Scalar::F64) => Ok(i),
+            PropertyKind::Scalar(s) => Err(err(format!(
+                "vertex property '{name}' has type {}, expected float or double (the Gaussian \
+                 properties are raw float parameters)",
+                s.name()
+            ))),
             PropertyKind::List { .. } => Err(err(format!(
                 "vertex property '{name}' is a list, expected a float"
             ))),
@@ -248,25 +335,37 @@ fn vertex_layout(path: &Path, element: &Element) -> Result<Layout> {
     })
 }
 
-/// Reads one vertex's property values as f64; returns the bytes consumed (binary).
-struct VertexReader<'a> {
+/// Reads rows of one element of a binary body.
+struct BinaryReader<'a> {
     path: &'a Path,
     element: &'a Element,
 }
 
-impl VertexReader<'_> {
-    fn binary(&self, body: &[u8], mut offset: usize, values: &mut [f64]) -> Result<usize> {
+impl BinaryReader<'_> {
+    fn err(&self, message: String) -> CoreError {
+        CoreError::Ply {
+            path: self.path.into(),
+            message,
+        }
+    }
+
+    /// Reads row `row` at `offset` into `values` (NaN for lists); returns the new offset.
+    fn row(&self, body: &[u8], mut offset: usize, row: usize, values: &mut [f64]) -> Result<usize> {
         for (slot, p) in values.iter_mut().zip(&self.element.properties) {
             match p.kind {
                 PropertyKind::Scalar(s) => {
-                    let b = self.take(body, offset, s.size())?;
-                    *slot = s.read_le(b);
+                    *slot = s.read_le(self.take(body, offset, s.size())?);
                     offset += s.size();
                 }
                 PropertyKind::List { count, item } => {
                     let n = count.read_le(self.take(body, offset, count.size())?);
                     offset += count.size();
-                    let len = (n.max(0.0) as usize) * item.size();
+                    let len = list_len(n).map_err(|m| {
+                        self.err(format!(
+                            "element '{}' row {row}: list property '{}' {m}",
+                            self.element.name, p.name
+                        ))
+                    })? * item.size();
                     self.take(body, offset, len)?;
                     offset += len;
                     *slot = f64::NAN;
@@ -277,24 +376,32 @@ impl VertexReader<'_> {
     }
 
     fn take<'b>(&self, body: &'b [u8], offset: usize, len: usize) -> Result<&'b [u8]> {
-        body.get(offset..offset + len).ok_or_else(|| CoreError::Ply {
-            path: self.path.into(),
-            message: format!(
-                "file is truncated: element '{}' needs more data than the {} bytes after the header",
-                self.element.name,
-                body.len()
-            ),
-        })
+        offset
+            .checked_add(len)
+            .and_then(|end| body.get(offset..end))
+            .ok_or_else(|| {
+                self.err(format!(
+                    "file is truncated: element '{}' needs more data than the {} bytes after the header",
+                    self.element.name,
+                    body.len()
+                ))
+            })
     }
 }
 
-/// Skips an element of a binary body, returning the new offset.
-fn skip_binary_element(reader: &VertexReader, body: &[u8], mut offset: usize) -> Result<usize> {
-    let mut scratch = vec![0.0; reader.element.properties.len()];
-    for _ in 0..reader.element.count {
-        offset = reader.binary(body, offset, &mut scratch)?;
+/// A list length read from a file: a non-negative integer up to the limit.
+fn list_len(n: f64) -> std::result::Result<usize, String> {
+    use crate::limits::MAX_PLY_LIST_LEN;
+    if !(n >= 0.0 && n.fract() == 0.0) {
+        return Err(format!("has length {n}, expected a non-negative integer"));
     }
-    Ok(offset)
+    if n > MAX_PLY_LIST_LEN as f64 {
+        return Err(format!(
+            "has length {n}, above {}",
+            crate::limit_text!(MAX_PLY_LIST_LEN)
+        ));
+    }
+    Ok(n as usize)
 }
 
 /// Reads a 3DGS PLY file.
@@ -303,7 +410,81 @@ pub fn read_ply(path: &Path) -> Result<Gaussians> {
     parse_ply(path, &bytes)
 }
 
+/// Collects the Gaussians row by row.
+struct Builder<'a> {
+    path: &'a Path,
+    vertex: &'a Element,
+    layout: Layout,
+    k: usize,
+    g: Gaussians,
+}
+
+impl Builder<'_> {
+    fn reserve(&mut self, n: usize) {
+        let g = &mut self.g;
+        g.means.reserve(3 * n);
+        g.quats.reserve(4 * n);
+        g.log_scales.reserve(3 * n);
+        g.opacity_logits.reserve(n);
+        g.sh.reserve(3 * self.k * n);
+    }
+
+    /// Adds vertex `i` from its property values.
+    fn push(&mut self, i: usize, v: &[f64]) -> Result<()> {
+        use crate::limits::OPACITY_LOGIT_INFINITY;
+        let layout = &self.layout;
+        let get = |p: usize| -> Result<f32> {
+            let x = v[p];
+            let name = &self.vertex.properties[p].name;
+            let err = |m: String| CoreError::Ply {
+                path: self.path.into(),
+                message: format!("vertex {i}: property '{name}' {m}"),
+            };
+            if x.is_infinite() && p == layout.opacity {
+                // An opacity of exactly 1 or 0 (a logit of ±inf).
+                return Ok(OPACITY_LOGIT_INFINITY.copysign(x as f32));
+            }
+            if !x.is_finite() {
+                return Err(err(format!("is not finite ({x})")));
+            }
+            let y = x as f32;
+            if !y.is_finite() {
+                return Err(err(format!("= {x:e} is out of the float32 range")));
+            }
+            Ok(y)
+        };
+        let g = &mut self.g;
+        for &p in &layout.xyz {
+            g.means.push(get(p)?);
+        }
+        for &p in &layout.rot {
+            g.quats.push(get(p)?);
+        }
+        for &p in &layout.scale {
+            g.log_scales.push(get(p)?);
+        }
+        g.opacity_logits.push(get(layout.opacity)?);
+        for c in 0..3 {
+            g.sh.push(get(layout.dc[c])?);
+        }
+        // sh is [K,3] coefficient-major; f_rest is channel-major: f_rest[c*(K-1) + k-1].
+        let k = self.k;
+        for kk in 1..k {
+            for c in 0..3 {
+                g.sh.push(get(layout.rest[c * (k - 1) + kk - 1])?);
+            }
+        }
+        Ok(())
+    }
+}
+
 /// Parses 3DGS PLY bytes; `path` names the source in errors.
+///
+/// Every element count is checked against the data present before anything is sized
+/// from it (binary: the bytes after the header; ASCII: the rows present, and
+/// [`crate::limits::MAX_PLY_ELEMENT_ROWS`] for both), and data after the last element
+/// is refused. An opacity logit of ±inf is read as ±[`crate::limits::OPACITY_LOGIT_INFINITY`];
+/// every other value must be finite.
 pub fn parse_ply(path: &Path, bytes: &[u8]) -> Result<Gaussians> {
     let err = |message: String| CoreError::Ply {
         path: path.into(),
@@ -320,126 +501,142 @@ pub fn parse_ply(path: &Path, bytes: &[u8]) -> Result<Gaussians> {
     let n = vertex.count;
     let k = sh_coeffs(layout.sh_degree);
     let body = &bytes[header.body_start..];
-
-    // Every value of every vertex, as f64, property-major within a vertex.
     let np = vertex.properties.len();
-    let mut values = vec![
-        0.0f64;
-        n.checked_mul(np)
-            .ok_or_else(|| err("vertex count is too large".into()))?
-    ];
+    let mut builder = Builder {
+        path,
+        vertex,
+        g: Gaussians::new(layout.sh_degree),
+        layout,
+        k,
+    };
+    let mut row = vec![0.0f64; np];
+
     match header.format {
         Format::BinaryLittleEndian => {
-            let mut offset = 0;
-            for element in &header.elements[..vertex_index] {
-                offset = skip_binary_element(&VertexReader { path, element }, body, offset)?;
-            }
-            let reader = VertexReader {
-                path,
-                element: vertex,
-            };
-            let fixed: Option<usize> = vertex
-                .properties
-                .iter()
-                .map(|p| match p.kind {
-                    PropertyKind::Scalar(s) => Some(s.size()),
-                    PropertyKind::List { .. } => None,
-                })
-                .sum();
-            if let Some(stride) = fixed {
-                let need = stride * n;
-                if body.len() < offset + need {
+            let mut offset = 0usize;
+            for (ei, element) in header.elements.iter().enumerate() {
+                let reader = BinaryReader { path, element };
+                let left = body.len() - offset;
+                let min_row = element.min_row_bytes();
+                let need = element.count.checked_mul(min_row).unwrap_or(usize::MAX);
+                if need > left {
                     return Err(err(format!(
-                        "file is truncated: {n} vertices need {need} bytes, {} are there",
-                        body.len().saturating_sub(offset)
+                        "file is truncated: element '{}' declares {} rows of at least {min_row} bytes ({need} bytes), {left} bytes are left after the header{}",
+                        element.name,
+                        element.count,
+                        if ei > 0 { " and the elements before it" } else { "" }
                     )));
                 }
+                if ei == vertex_index {
+                    // The count is now bounded by the bytes present.
+                    builder.reserve(n);
+                    for i in 0..n {
+                        offset = reader.row(body, offset, i, &mut row)?;
+                        builder.push(i, &row)?;
+                    }
+                } else if let Some(stride) = element.fixed_row_bytes() {
+                    offset += stride * element.count;
+                } else {
+                    let mut scratch = vec![0.0; element.properties.len()];
+                    for r in 0..element.count {
+                        offset = reader.row(body, offset, r, &mut scratch)?;
+                    }
+                }
             }
-            for v in values.chunks_mut(np.max(1)).take(n) {
-                offset = reader.binary(body, offset, v)?;
+            if offset != body.len() {
+                let last = header.elements.last().map_or("", |e| e.name.as_str());
+                return Err(err(format!(
+                    "{} trailing bytes after the last element '{last}': the header's counts describe {offset} bytes of data, the file holds {} (is an element count too low?)",
+                    body.len() - offset,
+                    body.len()
+                )));
             }
         }
         Format::Ascii => {
             let text = std::str::from_utf8(body)
                 .map_err(|_| err("ASCII PLY body is not valid text".into()))?;
             let mut lines = text.lines().filter(|l| !l.trim().is_empty());
-            for element in &header.elements[..vertex_index] {
-                for _ in 0..element.count {
-                    lines.next().ok_or_else(|| {
-                        err(format!(
-                            "file is truncated inside element '{}'",
-                            element.name
-                        ))
-                    })?;
+            // At most one row per line present.
+            builder.reserve(n.min(text.len() / (2 * np.max(1))));
+            for (ei, element) in header.elements.iter().enumerate() {
+                if element.properties.is_empty() {
+                    continue;
                 }
-            }
-            for (i, v) in values.chunks_mut(np.max(1)).take(n).enumerate() {
-                let line = lines.next().ok_or_else(|| {
-                    err(format!("file is truncated: vertex {i} of {n} is missing"))
-                })?;
-                let mut words = line.split_whitespace();
-                for (slot, p) in v.iter_mut().zip(&vertex.properties) {
-                    let mut next = || -> Result<f64> {
-                        let w = words
-                            .next()
-                            .ok_or_else(|| err(format!("vertex {i}: too few values")))?;
-                        w.parse::<f64>()
-                            .map_err(|_| err(format!("vertex {i}: '{w}' is not a number")))
-                    };
-                    match p.kind {
-                        PropertyKind::Scalar(_) => *slot = next()?,
-                        PropertyKind::List { .. } => {
-                            let count = next()?;
-                            for _ in 0..count.max(0.0) as usize {
-                                next()?;
-                            }
-                            *slot = f64::NAN;
+                let is_vertex = ei == vertex_index;
+                let mut scratch = vec![0.0; element.properties.len()];
+                for r in 0..element.count {
+                    let line = lines.next().ok_or_else(|| {
+                        if is_vertex {
+                            err(format!("file is truncated: vertex {r} of {n} is missing"))
+                        } else {
+                            err(format!(
+                                "file is truncated inside element '{}': row {r} of {} is missing",
+                                element.name, element.count
+                            ))
                         }
+                    })?;
+                    let what = if is_vertex {
+                        format!("vertex {r}")
+                    } else {
+                        format!("element '{}' row {r}", element.name)
+                    };
+                    let values = if is_vertex { &mut row } else { &mut scratch };
+                    ascii_row(path, element, &what, line, values)?;
+                    if is_vertex {
+                        builder.push(r, &row)?;
                     }
                 }
             }
+            if let Some(extra) = lines.next() {
+                let more = 1 + lines.count();
+                let last = header.elements.last().map_or("", |e| e.name.as_str());
+                let mut shown: String = extra.chars().take(40).collect();
+                if shown.len() < extra.len() {
+                    shown.push('…');
+                }
+                return Err(err(format!(
+                    "{more} trailing line{} after the last element '{last}' (first: '{shown}'; is an element count too low?)",
+                    if more == 1 { "" } else { "s" }
+                )));
+            }
         }
     }
+    Ok(builder.g)
+}
 
-    let mut g = Gaussians::new(layout.sh_degree);
-    g.means.reserve(3 * n);
-    g.quats.reserve(4 * n);
-    g.log_scales.reserve(3 * n);
-    g.opacity_logits.reserve(n);
-    g.sh.reserve(3 * k * n);
-    for (i, v) in values.chunks(np.max(1)).take(n).enumerate() {
-        let get = |p: usize| -> Result<f32> {
-            let x = v[p] as f32;
-            if x.is_finite() {
-                Ok(x)
-            } else {
-                Err(err(format!(
-                    "vertex {i}: property '{}' is not finite ({})",
-                    vertex.properties[p].name, v[p]
-                )))
-            }
-        };
-        for &p in &layout.xyz {
-            g.means.push(get(p)?);
-        }
-        for &p in &layout.rot {
-            g.quats.push(get(p)?);
-        }
-        for &p in &layout.scale {
-            g.log_scales.push(get(p)?);
-        }
-        g.opacity_logits.push(get(layout.opacity)?);
-        for c in 0..3 {
-            g.sh.push(get(layout.dc[c])?);
-        }
-        // sh is [K,3] coefficient-major; f_rest is channel-major: f_rest[c*(K-1) + k-1].
-        for kk in 1..k {
-            for c in 0..3 {
-                g.sh.push(get(layout.rest[c * (k - 1) + kk - 1])?);
+/// Parses one ASCII row of `element` into `values` (NaN for lists).
+fn ascii_row(path: &Path, element: &Element, what: &str, line: &str, values: &mut [f64]) -> Result<()> {
+    let err = |message: String| CoreError::Ply {
+        path: path.into(),
+        message: format!("{what}: {message}"),
+    };
+    let mut words = line.split_whitespace();
+    let mut next = || -> Result<f64> {
+        let w = words.next().ok_or_else(|| err("too few values".into()))?;
+        w.parse::<f64>()
+            .map_err(|_| err(format!("'{w}' is not a number")))
+    };
+    for (slot, p) in values.iter_mut().zip(&element.properties) {
+        match p.kind {
+            PropertyKind::Scalar(_) => *slot = next()?,
+            PropertyKind::List { .. } => {
+                let count = list_len(next()?)
+                    .map_err(|m| err(format!("list property '{}' {m}", p.name)))?;
+                for _ in 0..count {
+                    next()?;
+                }
+                *slot = f64::NAN;
             }
         }
     }
-    Ok(g)
+    if words.next().is_some() {
+        return Err(err(format!(
+            "more values than the {} properties of element '{}'",
+            element.properties.len(),
+            element.name
+        )));
+    }
+    Ok(())
 }
 
 /// The property names of `docs/formats.md`, in order, for a degree.

@@ -114,6 +114,153 @@ fn sort_header(bytes: &mut [u8]) {
     }
 }
 
+/// The size in bytes of one element of a safetensors dtype.
+fn dtype_size(name: &str) -> Option<u64> {
+    Some(match name {
+        "BOOL" | "U8" | "I8" | "F8_E5M2" | "F8_E4M3" => 1,
+        "I16" | "U16" | "F16" | "BF16" => 2,
+        "I32" | "U32" | "F32" => 4,
+        "I64" | "U64" | "F64" => 8,
+        _ => return None,
+    })
+}
+
+/// Checks the header and the byte layout of safetensors bytes (see [`TensorFile::open`]).
+fn check_layout(bytes: &[u8]) -> std::result::Result<(), String> {
+    use crate::limits::{MAX_SAFETENSORS_HEADER_BYTES, MAX_TENSORS, MAX_TENSOR_RANK};
+    use serde_json::Value;
+    let len = bytes.len() as u64;
+    let Some(head) = bytes.get(..8) else {
+        return Err(format!(
+            "the file has {len} bytes, fewer than the 8 of the header length"
+        ));
+    };
+    let n = u64::from_le_bytes(head.try_into().expect("8 bytes"));
+    if n > MAX_SAFETENSORS_HEADER_BYTES {
+        return Err(format!(
+            "header length {n} is above {}",
+            crate::limit_text!(MAX_SAFETENSORS_HEADER_BYTES)
+        ));
+    }
+    if n > len - 8 {
+        return Err(format!(
+            "header length {n} is larger than the {} bytes after it",
+            len - 8
+        ));
+    }
+    let data_len = len - 8 - n;
+    let header = crate::json::parse(&bytes[8..8 + n as usize])
+        .map_err(|e| format!("the header is not valid JSON: {e}"))?;
+    let Value::Object(entries) = header else {
+        return Err("the header is not a JSON object".into());
+    };
+    if entries.len() > MAX_TENSORS {
+        return Err(format!(
+            "the header lists {} tensors, more than {}",
+            entries.len(),
+            crate::limit_text!(MAX_TENSORS)
+        ));
+    }
+    let mut ranges: Vec<(u64, u64, &str)> = Vec::with_capacity(entries.len());
+    for (name, entry) in &entries {
+        if name == "__metadata__" {
+            match entry {
+                Value::Null => {}
+                Value::Object(m) => {
+                    if let Some((k, _)) = m.iter().find(|(_, v)| !v.is_string()) {
+                        return Err(format!(
+                            "__metadata__ key \"{k}\" is not a string (metadata maps strings to strings)"
+                        ));
+                    }
+                }
+                _ => return Err("__metadata__ is not an object of strings".into()),
+            }
+            continue;
+        }
+        let t = |m: String| format!("tensor '{name}': {m}");
+        let Value::Object(fields) = entry else {
+            return Err(t("the entry is not an object".into()));
+        };
+        if let Some(k) = fields
+            .keys()
+            .find(|k| !matches!(k.as_str(), "dtype" | "shape" | "data_offsets"))
+        {
+            return Err(t(format!(
+                "unknown key \"{k}\" (expected dtype, shape, data_offsets)"
+            )));
+        }
+        let dtype = match fields.get("dtype") {
+            Some(Value::String(d)) => d.as_str(),
+            Some(_) => return Err(t("dtype is not a string".into())),
+            None => return Err(t("dtype is missing".into())),
+        };
+        let size = dtype_size(dtype)
+            .ok_or_else(|| t(format!("dtype \"{dtype}\" is not a safetensors dtype")))?;
+        let shape = match fields.get("shape") {
+            Some(Value::Array(dims)) => dims,
+            Some(_) => return Err(t("shape is not an array".into())),
+            None => return Err(t("shape is missing".into())),
+        };
+        if shape.len() > MAX_TENSOR_RANK {
+            return Err(t(format!(
+                "shape has {} dimensions, more than {}",
+                shape.len(),
+                crate::limit_text!(MAX_TENSOR_RANK)
+            )));
+        }
+        let mut count: u64 = 1;
+        for d in shape {
+            let d = d
+                .as_u64()
+                .ok_or_else(|| t(format!("shape entry {d} is not a non-negative integer")))?;
+            count = count.checked_mul(d).ok_or_else(|| {
+                t(format!("shape {shape:?} has more elements than a 64-bit count holds"))
+            })?;
+        }
+        let nbytes = count.checked_mul(size).ok_or_else(|| {
+            t(format!("shape {shape:?} of {dtype} needs more bytes than a 64-bit size holds"))
+        })?;
+        let offsets = match fields.get("data_offsets") {
+            Some(Value::Array(o)) if o.len() == 2 => o,
+            Some(_) => return Err(t("data_offsets is not a pair [begin, end]".into())),
+            None => return Err(t("data_offsets is missing".into())),
+        };
+        let (Some(begin), Some(end)) = (offsets[0].as_u64(), offsets[1].as_u64()) else {
+            return Err(t("data_offsets are not non-negative integers".into()));
+        };
+        if begin > end || end > data_len {
+            return Err(t(format!(
+                "data_offsets [{begin}, {end}] are not a range inside the {data_len} data bytes"
+            )));
+        }
+        if end - begin != nbytes {
+            return Err(t(format!(
+                "shape {shape:?} of {dtype} needs {nbytes} bytes, but data_offsets [{begin}, {end}] hold {}",
+                end - begin
+            )));
+        }
+        ranges.push((begin, end, name.as_str()));
+    }
+    ranges.sort_unstable();
+    let mut at = 0u64;
+    for (begin, end, name) in ranges {
+        if begin != at {
+            return Err(format!(
+                "tensor '{name}' starts at data byte {begin}, expected {at} ({})",
+                if begin < at { "it overlaps the tensor before it" } else { "a gap of unused bytes" }
+            ));
+        }
+        at = end;
+    }
+    if at != data_len {
+        return Err(format!(
+            "{} trailing bytes after the last tensor (the data has {data_len} bytes, the tensors cover {at})",
+            data_len - at
+        ));
+    }
+    Ok(())
+}
+
 /// A safetensors file read into memory.
 pub struct TensorFile {
     path: std::path::PathBuf,
@@ -121,8 +268,16 @@ pub struct TensorFile {
 }
 
 impl TensorFile {
+    /// Reads a safetensors file and checks its layout: the header length against the file,
+    /// then every tensor's dtype, shape (the product must not overflow and must agree
+    /// with the byte range) and data offsets (inside the data, no gaps, no overlaps, no
+    /// trailing bytes), naming the tensor and the field that is wrong.
     pub fn open(path: &Path) -> Result<TensorFile> {
         let bytes = io::read_file(path)?;
+        check_layout(&bytes).map_err(|message| CoreError::Tensors {
+            path: path.into(),
+            message: format!("not a valid safetensors file: {message}"),
+        })?;
         SafeTensors::deserialize(&bytes).map_err(|e| CoreError::Tensors {
             path: path.into(),
             message: format!("not a safetensors file: {e}"),

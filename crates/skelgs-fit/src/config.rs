@@ -7,6 +7,13 @@ use skelgs_rig::skinning::SkinningMode;
 
 use crate::FitError;
 
+/// At most this many steps in a stage (a stage's history is kept in memory).
+pub const MAX_STEPS: u32 = 1_000_000;
+/// At most this many Gaussians, initial or densified.
+pub const MAX_GAUSSIANS: u32 = 20_000_000;
+/// At most this many values in the non-rigid field's spatial planes (1 GiB of f32).
+pub const MAX_FIELD_PARAMETERS: u64 = 1 << 28;
+
 /// Which photometric loss the RGB term uses.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -502,11 +509,42 @@ impl FitConfig {
                 message,
             })
         };
+        for (section, steps) in [
+            ("static", s.steps),
+            ("rigid", self.rigid.steps),
+            ("nonrigid", self.nonrigid.steps),
+        ] {
+            if steps > MAX_STEPS {
+                return Err(FitError::Config {
+                    key: format!("{section}.steps"),
+                    message: format!("{steps} is above the limit of {MAX_STEPS} steps"),
+                });
+            }
+        }
         if s.steps == 0 {
             return bad("steps", "must be at least 1".into());
         }
-        if s.num_points == 0 {
-            return bad("num_points", "must be at least 1".into());
+        if s.num_points == 0 || s.num_points > MAX_GAUSSIANS {
+            return bad(
+                "num_points",
+                format!("{} is outside 1..={MAX_GAUSSIANS}", s.num_points),
+            );
+        }
+        let d = &s.densify;
+        if d.max_gaussians == 0 || d.max_gaussians > MAX_GAUSSIANS {
+            return bad(
+                "densify.max_gaussians",
+                format!("{} is outside 1..={MAX_GAUSSIANS}", d.max_gaussians),
+            );
+        }
+        if d.from > d.until {
+            return bad(
+                "densify.from",
+                format!(
+                    "{} is after densify.until ({}): densification would never run",
+                    d.from, d.until
+                ),
+            );
         }
         if !(s.init_radius >= 0.0 && s.init_radius.is_finite()) {
             return bad(
@@ -601,6 +639,22 @@ impl FitConfig {
                 message,
             })
         };
+        // The three spatial planes of every scale, before anything is allocated (the
+        // space-time planes grow with the clip, and are far smaller).
+        let spatial: u64 = n
+            .multires
+            .iter()
+            .map(|&m| 3 * (n.resolution as u64 * m as u64).pow(2) * n.features as u64)
+            .sum();
+        if spatial > MAX_FIELD_PARAMETERS {
+            return bad(
+                "resolution",
+                format!(
+                    "the field's spatial planes (resolution {} × multires {:?} × {} features) would hold {spatial} values, above the limit of {MAX_FIELD_PARAMETERS}",
+                    n.resolution, n.multires, n.features
+                ),
+            );
+        }
         for (key, v, max) in [
             ("features", n.features, 256),
             ("resolution", n.resolution, 512),
@@ -755,6 +809,18 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("x.toml"), "{e}");
+        for (toml, key) in [
+            ("[static]\nnum_points = 4000000000\n", "static.num_points"),
+            ("[static]\nsteps = 4000000000\n", "static.steps"),
+            ("[static.densify]\nmax_gaussians = 0\n", "static.densify.max_gaussians"),
+            ("[static.densify]\nfrom = 900\nuntil = 800\n", "static.densify.from"),
+            ("[nonrigid]\nresolution = 512\nfeatures = 256\nmultires = [16]\n", "nonrigid.resolution"),
+        ] {
+            let e = FitConfig::from_toml(Preset::Paper, toml, "x.toml")
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains(key), "{toml}: {e}");
+        }
         let e = FitConfig::from_toml(Preset::Paper, "[rig]\nk = 0\n", "x.toml")
             .unwrap_err()
             .to_string();

@@ -108,6 +108,19 @@ impl<'a> Pipeline<'a> {
                 ),
             });
         }
+        let anchors = dataset.info.views_with_role(skelgs_core::Role::Anchor).len();
+        for (stage, per_step) in [
+            ("static", config.static_stage.anchors_per_step),
+            ("rigid", config.rigid.anchors_per_step),
+            ("nonrigid", config.nonrigid.anchors_per_step),
+        ] {
+            if per_step as usize > anchors {
+                tracing::warn!(
+                    "{stage}.anchors_per_step is {per_step}, but {} has {anchors} anchor views: each step renders all of them",
+                    dataset_path.display()
+                );
+            }
+        }
         prepare_dir(dir)?;
         Ok(Pipeline {
             dataset_path,

@@ -148,7 +148,7 @@ pub fn run<S: Stage>(stage: &mut S, options: RunOptions) -> Result<Trained, FitE
                 S::NAME
             );
         }
-        (0, Vec::with_capacity(steps as usize), 0.0)
+        (0, Vec::new(), 0.0)
     };
     let mut last_good = resumed.then_some(first);
     let adam = Adam::default();

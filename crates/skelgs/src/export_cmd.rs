@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use glam::Vec3;
-use skelgs_core::ply;
+use skelgs_core::{ply, Gaussians};
 use skelgs_fit::asset::Asset;
 use skelgs_rig::extract::{surface_of, RigOptions};
 use skelgs_rig::gltf_export::{write_glb, Export};
@@ -27,6 +27,16 @@ pub struct ExportArgs {
     /// PLY files, `DIR/frame_0000.ply` …
     #[arg(long, value_name = "DIR")]
     pub ply_frames: Option<PathBuf>,
+    /// The axes of the exported PLY frames: `3dgs` (the usual 3DGS PLY frame, y down,
+    /// which SuperSplat, PlayCanvas and other splat viewers open upright: ours turned
+    /// 180° about Z) or `skelgs` (the asset's own, +Y up, as `canonical.ply`).
+    #[arg(long, value_enum, default_value = "3dgs")]
+    pub ply_axes: PlyAxes,
+    /// Frames per second of the GLB animation and the BVH (default: the clip's). The
+    /// motion is resampled (slerp) to this rate, so every key lands on a frame of an
+    /// animation tool set to it (Blender: Output Properties → Frame Rate).
+    #[arg(long, value_name = "FPS", value_parser = parse_fps)]
+    pub fps: Option<f32>,
     /// Leave the proxy mesh out of the GLB.
     #[arg(long)]
     pub no_mesh: bool,
@@ -35,15 +45,74 @@ pub struct ExportArgs {
     pub no_gaussians: bool,
 }
 
+/// The axes of exported PLY files.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum PlyAxes {
+    /// The common 3DGS PLY frame (y down): ours turned 180° about Z.
+    #[value(name = "3dgs")]
+    Gaussian,
+    /// The asset's own frame (+Y up).
+    Skelgs,
+}
+
+fn parse_fps(s: &str) -> Result<f32, String> {
+    let fps: f32 = s.parse().map_err(|e| format!("{s}: {e}"))?;
+    if (1.0..=240.0).contains(&fps) {
+        Ok(fps)
+    } else {
+        Err(format!("{s} is outside 1..=240 frames per second"))
+    }
+}
+
+/// `g` turned 180° about Z (x, y → −x, −y): positions, rotations (q ↦ r q with r the
+/// half turn) and the view-dependent colour (the SH coefficient of degree l, order m
+/// changes sign with m, as `(−1)^|m|`).
+fn turned_about_z(g: &Gaussians) -> Gaussians {
+    let mut out = g.clone();
+    for p in out.means.chunks_exact_mut(3) {
+        p[0] = -p[0];
+        p[1] = -p[1];
+    }
+    for q in out.quats.chunks_exact_mut(4) {
+        let [w, x, y, z] = [q[0], q[1], q[2], q[3]];
+        q.copy_from_slice(&[-z, -y, x, w]);
+    }
+    let k = g.sh_coeffs();
+    for coeffs in out.sh.chunks_exact_mut(3 * k) {
+        for (c, rgb) in coeffs.chunks_exact_mut(3).enumerate() {
+            let l = (c as f64).sqrt() as usize;
+            let m = c as i64 - (l * l + l) as i64;
+            if m.abs() % 2 == 1 {
+                rgb.iter_mut().for_each(|v| *v = -*v);
+            }
+        }
+    }
+    out
+}
+
 pub fn run(args: &ExportArgs) -> Result<()> {
     if args.glb.is_none() && args.bvh.is_none() && args.ply_frames.is_none() {
         bail!("nothing to export: give --glb, --bvh and/or --ply-frames");
     }
     let asset = Asset::open(&args.asset)?;
-    let fps = asset.manifest.fps;
+    let clip_fps = asset.manifest.fps;
+    let fps = args.fps.unwrap_or(clip_fps);
     let skeleton = asset.skeleton()?;
     let motion = match (&skeleton, asset.motion()?) {
-        (Some(s), Some(m)) => Some(m.baked(s)),
+        (Some(s), Some(m)) => {
+            let baked = m.baked(s);
+            Some(if fps == clip_fps || baked.frames < 2 {
+                baked
+            } else {
+                // The same duration at the new rate: frame i shows clip time i / fps.
+                let last = (baked.frames - 1) as f64 / clip_fps as f64;
+                let n = (last * fps as f64 + 1e-6).floor() as usize + 1;
+                let times: Vec<f32> = (0..n)
+                    .map(|i| (i as f64 * clip_fps as f64 / fps as f64) as f32)
+                    .collect();
+                baked.resample(&times)
+            })
+        }
         _ => None,
     };
     if args.glb.is_some() || args.bvh.is_some() {
@@ -74,7 +143,7 @@ pub fn run(args: &ExportArgs) -> Result<()> {
             };
             write_glb(&export, path)?;
             println!(
-                "wrote {}: {} joints, {} frames of animation, {} mesh triangles, {} Gaussians",
+                "wrote {}: {} joints, {} frames of animation at {fps} fps, {} mesh triangles, {} Gaussians",
                 path.display(),
                 skeleton.len(),
                 motion.as_ref().map_or(0, |m| m.frames),
@@ -92,7 +161,7 @@ pub fn run(args: &ExportArgs) -> Result<()> {
             };
             skelgs_rig::bvh::write(skeleton, m, fps, path)?;
             println!(
-                "wrote {}: {} joints, {} frames",
+                "wrote {}: {} joints, {} frames at {fps} fps",
                 path.display(),
                 skeleton.len(),
                 m.frames
@@ -104,12 +173,22 @@ pub fn run(args: &ExportArgs) -> Result<()> {
         let animator = asset.animator()?;
         let frames = asset.frames()?;
         for &f in &frames {
-            ply::write_ply(
-                &dir.join(format!("frame_{f:04}.ply")),
-                &animator.gaussians_at(f),
-            )?;
+            let g = animator.gaussians_at(f);
+            let g = match args.ply_axes {
+                PlyAxes::Gaussian => turned_about_z(&g),
+                PlyAxes::Skelgs => g,
+            };
+            ply::write_ply(&dir.join(format!("frame_{f:04}.ply")), &g)?;
         }
-        println!("wrote {} PLY frames into {}", frames.len(), dir.display());
+        println!(
+            "wrote {} PLY frames into {} ({} axes)",
+            frames.len(),
+            dir.display(),
+            match args.ply_axes {
+                PlyAxes::Gaussian => "3DGS, y down",
+                PlyAxes::Skelgs => "skelgs, +Y up",
+            }
+        );
     }
     Ok(())
 }
@@ -161,4 +240,36 @@ pub fn import_motion(args: &ImportMotionArgs) -> Result<()> {
         root_offset.max_element()
     );
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The half turn about Z keeps every rendered colour: the SH of a turned Gaussian,
+    /// seen from the turned direction, is the original seen from the original.
+    #[test]
+    fn the_half_turn_keeps_colours_and_turns_twice_to_identity() {
+        let mut g = Gaussians::new(3);
+        let k = g.sh_coeffs();
+        g.means = vec![0.3, -0.2, 0.1];
+        g.quats = vec![0.9, 0.1, -0.3, 0.2];
+        g.log_scales = vec![-3.0, -2.5, -2.0];
+        g.opacity_logits = vec![0.5];
+        g.sh = (0..3 * k).map(|i| ((i * 37 % 11) as f32 - 5.0) * 0.1).collect();
+        let t = turned_about_z(&g);
+        for dir in [glam::Vec3::new(0.3, -0.5, 0.8), glam::Vec3::new(-0.7, 0.2, 0.1)] {
+            let dir = dir.normalize();
+            let turned = glam::Vec3::new(-dir.x, -dir.y, dir.z);
+            let a = skelgs_render::sh::colour(3, dir, &g.sh);
+            let b = skelgs_render::sh::colour(3, turned, &t.sh);
+            assert!((a - b).abs().max_element() < 1e-6, "{a} vs {b}");
+        }
+        let back = turned_about_z(&t);
+        assert_eq!(back.means, g.means);
+        assert_eq!(back.sh, g.sh);
+        // Two half turns are a full turn: the quaternion comes back negated.
+        let q: Vec<f32> = back.quats.iter().map(|v| -v).collect();
+        assert_eq!(q, g.quats);
+    }
 }

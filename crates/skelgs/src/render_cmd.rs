@@ -108,6 +108,17 @@ fn clip(args: &RenderArgs, asset: &Asset, skeleton: Option<&Skeleton>) -> Result
     let animator = asset.animator()?;
     let frames = asset.manifest.frames;
     let beside = args.beside.as_ref().map(|d| Dataset::open(d)).transpose()?;
+    if let Some(ds) = &beside {
+        let fitted = asset.manifest.source_frames();
+        if ds.info.frames != fitted {
+            anyhow::bail!(
+                "--beside {}: the dataset has {} frames, the asset was fitted on {fitted}; give the dataset it was fitted to ({})",
+                ds.dir.display(),
+                ds.info.frames,
+                asset.manifest.dataset.path
+            );
+        }
+    }
     let mut r = Rasterizer::new();
     let mut out = Vec::with_capacity(frames);
     for t in 0..frames {

@@ -36,8 +36,8 @@ pub struct SceneSource {
     #[arg(long, value_name = "FILE")]
     pub ply: Option<PathBuf>,
     /// N seeded random Gaussians in a ball of radius 0.5 (scales 0.005–0.03, opacity 0.3–0.9).
-    #[arg(long, value_name = "N")]
-    pub random: Option<usize>,
+    #[arg(long, value_name = "N", value_parser = clap::value_parser!(u32).range(1..=20_000_000))]
+    pub random: Option<u32>,
 }
 
 /// Options of the generated scene.
@@ -58,7 +58,7 @@ impl SceneSource {
         }
         match (&self.ply, self.random) {
             (Some(path), _) => Ok(ply::read_ply(path)?),
-            (None, Some(n)) => Ok(scene::random_ball(n, options.sh_degree, options.seed)),
+            (None, Some(n)) => Ok(scene::random_ball(n as usize, options.sh_degree, options.seed)),
             (None, None) => bail!("give an ASSET folder, --ply FILE or --random N"),
         }
     }

@@ -892,6 +892,30 @@ fn edit_export_import_and_check_an_asset() {
         .unwrap()
         .to_string();
 
+    // The export resampled to another rate: the same duration, a key on every frame.
+    let bvh = tmp.path().join("m.bvh");
+    run_ok(skelgs().arg("export").arg(&asset).args(["--fps", "24", "--bvh"]).arg(&bvh));
+    let text = std::fs::read_to_string(&bvh).unwrap();
+    let fps = manifest(&asset)["fps"].as_f64().unwrap();
+    let frames = (5.0 / fps * 24.0 + 1e-6).floor() as usize + 1;
+    assert!(text.contains(&format!("Frames: {frames}")), "{frames} frames expected");
+    assert!(text.contains("Frame Time: 0.041666"), "1/24 s per frame");
+    // Bad outputs and inputs are refused before anything is written.
+    let jpg = tmp.path().join("still.jpg");
+    let err = run_err(skelgs().arg("render").arg(&asset).arg("--out").arg(&jpg));
+    assert!(err.contains("a still is written as .png"), "{err}");
+    assert!(!jpg.exists());
+    let failed = tmp.path().join("failed_edit");
+    let err = run_err(
+        skelgs()
+            .arg("edit")
+            .arg(&asset)
+            .args(["--rotate", "no_such_joint@3=40,0,0", "--out"])
+            .arg(&failed),
+    );
+    assert!(err.contains("no_such_joint"), "{err}");
+    assert!(!failed.exists(), "a failed edit leaves no folder");
+
     // An edit: exact at the key, written as a new asset that checks and renders.
     let edited = tmp.path().join("edited");
     let out = run_ok(
