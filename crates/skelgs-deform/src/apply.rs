@@ -20,9 +20,14 @@ pub struct Bounds {
 
 impl Bounds {
     /// The bounds of `means` (`[N, 3]`), padded by `pad` of their size on every side.
+    /// Positions with a non-finite coordinate are left out: one infinite position would
+    /// make the box infinite and every Gaussian's normalised coordinate NaN.
     pub fn of(means: &[f32], pad: f32) -> Bounds {
         let (mut lo, mut hi) = ([f32::INFINITY; 3], [f32::NEG_INFINITY; 3]);
-        for p in means.chunks_exact(3) {
+        for p in means
+            .chunks_exact(3)
+            .filter(|p| p.iter().all(|v| v.is_finite()))
+        {
             for a in 0..3 {
                 lo[a] = lo[a].min(p[a]);
                 hi[a] = hi[a].max(p[a]);

@@ -1,5 +1,6 @@
-//! Stage 3 of rasterization: per tile, front-to-back alpha compositing with exactly the
-//! SPEC.md rule, and its backward, which replays each pixel back to front.
+//! Rasterizer pass 3 of 3: per tile, front-to-back alpha compositing with exactly the
+//! rule of `docs/formats.md` ("Rasterization rule"), and its backward, which replays
+//! each pixel back to front.
 //!
 //! Within a tile the loop runs Gaussian by Gaussian over whole 16-pixel rows (the rows
 //! that the Gaussian's footprint reaches), so the per-pixel arithmetic vectorises; each
@@ -17,59 +18,160 @@ pub const ALPHA_MAX: f32 = 0.99;
 /// A pixel stops before the Gaussian that would take its transmittance to this or below.
 pub const T_STOP: f32 = 1e-4;
 
+/// The arithmetic of the per-pixel alpha, on one pixel (`f32`, the backward) or on eight
+/// (`f32x8`, the forward). [`exp_nonpositive_lanes`] and [`pixel_alpha`] are written once
+/// over it, so both passes run the same IEEE operations in the same order (no fused
+/// multiply-adds: Rust never contracts `a * b + c`) and the backward sees bit for bit the
+/// alphas, and the set of contributing Gaussians, that the forward composited.
+pub trait Lanes:
+    Copy + std::ops::Add<Output = Self> + std::ops::Sub<Output = Self> + std::ops::Mul<Output = Self>
+{
+    /// Per-lane truth values.
+    type Mask: Copy + std::ops::BitAnd<Output = Self::Mask>;
+    fn splat(v: f32) -> Self;
+    /// The larger of `self` and `bound`, and `bound` where `self` is NaN (`bound` never is).
+    fn max_bound(self, bound: Self) -> Self;
+    /// The smaller of `self` and `bound`, and `bound` where `self` is NaN (`bound` never is).
+    fn min_bound(self, bound: Self) -> Self;
+    fn ge(self, rhs: Self) -> Self::Mask;
+    /// `2^n` from `shifted = x log2(e) + 1.5·2^23`, whose low mantissa bits hold the
+    /// integer n in two's complement, with integer arithmetic only (no float-to-int
+    /// conversion, which would not vectorise).
+    fn pow2_from_shifted(shifted: Self) -> Self;
+}
+
+/// 1.5 · 2^23: adding it rounds an f32 of magnitude below 2^22 to an integer.
+const EXP_MAGIC: f32 = 12_582_912.0;
+
+impl Lanes for f32 {
+    type Mask = bool;
+    #[inline(always)]
+    fn splat(v: f32) -> f32 {
+        v
+    }
+    // Written as selects, which compile to one `maxss` / `minss` (whose NaN rule is
+    // `maxps`' / `minps`'); `f32::max` / `f32::min` agree on every value but cost a NaN
+    // fix-up each.
+    #[inline(always)]
+    fn max_bound(self, bound: f32) -> f32 {
+        if self > bound {
+            self
+        } else {
+            bound
+        }
+    }
+    #[inline(always)]
+    fn min_bound(self, bound: f32) -> f32 {
+        if self < bound {
+            self
+        } else {
+            bound
+        }
+    }
+    #[inline(always)]
+    fn ge(self, rhs: f32) -> bool {
+        self >= rhs
+    }
+    #[inline(always)]
+    fn pow2_from_shifted(shifted: f32) -> f32 {
+        f32::from_bits(
+            (shifted
+                .to_bits()
+                .wrapping_sub(EXP_MAGIC.to_bits())
+                .wrapping_add(127))
+                << 23,
+        )
+    }
+}
+
+impl Lanes for f32x8 {
+    type Mask = f32x8;
+    #[inline(always)]
+    fn splat(v: f32) -> f32x8 {
+        f32x8::splat(v)
+    }
+    #[inline(always)]
+    fn max_bound(self, bound: f32x8) -> f32x8 {
+        // `wide`'s max is `maxps`, `self > bound ? self : bound` (so `bound` in NaN lanes
+        // of `self`), plus a NaN test of `bound` that folds away for constants.
+        self.max(bound)
+    }
+    #[inline(always)]
+    fn min_bound(self, bound: f32x8) -> f32x8 {
+        self.min(bound)
+    }
+    #[inline(always)]
+    fn ge(self, rhs: f32x8) -> f32x8 {
+        self.simd_ge(rhs)
+    }
+    #[inline(always)]
+    fn pow2_from_shifted(shifted: f32x8) -> f32x8 {
+        let bits: u32x8 = bytemuck::cast(shifted);
+        let two_n = (bits - u32x8::splat(EXP_MAGIC.to_bits()) + u32x8::splat(127)) << 23;
+        bytemuck::cast(two_n)
+    }
+}
+
 /// `e^x` for `x ≤ 0`, accurate to about 1 ulp (Cody–Waite range reduction and the Cephes
-/// minimax polynomial); branch-free so that the compositing loops vectorise.
+/// minimax polynomial), branch-free so that it vectorises; on one or eight lanes with the
+/// same bits. Arguments above 0 give 1, below −87 (and NaN) give `e^−87`.
+#[inline(always)]
+pub fn exp_nonpositive_lanes<T: Lanes>(x: T) -> T {
+    let s = T::splat;
+    let x = x.max_bound(s(-87.0)).min_bound(s(0.0));
+    let shifted = x * s(std::f32::consts::LOG2_E) + s(EXP_MAGIC);
+    let n = shifted - s(EXP_MAGIC);
+    let r = x - n * s(0.693_359_4) + n * s(2.121_944_4e-4);
+    let mut p = s(1.987_569_1e-4);
+    p = p * r + s(1.398_199_9e-3);
+    p = p * r + s(8.333_452e-3);
+    p = p * r + s(4.166_579_6e-2);
+    p = p * r + s(1.666_666_5e-1);
+    p = p * r + s(0.5);
+    let e = p * r * r + r + s(1.0);
+    e * T::pow2_from_shifted(shifted)
+}
+
+/// [`exp_nonpositive_lanes`] on one float.
 #[inline(always)]
 pub fn exp_nonpositive(x: f32) -> f32 {
-    const MAGIC: f32 = 12_582_912.0; // 1.5 · 2^23: adding it rounds to an integer
-    let x = x.clamp(-87.0, 0.0);
-    let shifted = x * std::f32::consts::LOG2_E + MAGIC;
-    let n = shifted - MAGIC;
-    let r = x - n * 0.693_359_4 + n * 2.121_944_4e-4;
-    let mut p = 1.987_569_1e-4f32;
-    p = p * r + 1.398_199_9e-3;
-    p = p * r + 8.333_452e-3;
-    p = p * r + 4.166_579_6e-2;
-    p = p * r + 1.666_666_5e-1;
-    p = p * r + 0.5;
-    let e = p * r * r + r + 1.0;
-    // The low mantissa bits of `shifted` hold n in two's complement; build 2^n from them
-    // with integer arithmetic only (no float-to-int conversion, which would not vectorise).
-    let two_n = (shifted
-        .to_bits()
-        .wrapping_sub(MAGIC.to_bits())
-        .wrapping_add(127))
-        << 23;
-    e * f32::from_bits(two_n)
+    exp_nonpositive_lanes(x)
 }
 
-/// [`exp_nonpositive`] on eight lanes, with the same operations in the same order, so
-/// that it returns bit for bit what the scalar version returns (the backward relies on it).
-#[inline(always)]
-fn exp_nonpositive_x8(x: f32x8) -> f32x8 {
-    const MAGIC: f32 = 12_582_912.0;
-    let x = x.max(f32x8::splat(-87.0)).min(f32x8::ZERO);
-    let shifted = x * f32x8::splat(std::f32::consts::LOG2_E) + f32x8::splat(MAGIC);
-    let n = shifted - f32x8::splat(MAGIC);
-    let r = x - n * f32x8::splat(0.693_359_4) + n * f32x8::splat(2.121_944_4e-4);
-    let mut p = f32x8::splat(1.987_569_1e-4);
-    p = p * r + f32x8::splat(1.398_199_9e-3);
-    p = p * r + f32x8::splat(8.333_452e-3);
-    p = p * r + f32x8::splat(4.166_579_6e-2);
-    p = p * r + f32x8::splat(1.666_666_5e-1);
-    p = p * r + f32x8::splat(0.5);
-    let e = p * r * r + r + f32x8::ONE;
-    let bits: u32x8 = bytemuck::cast(shifted);
-    let two_n = (bits - u32x8::splat(MAGIC.to_bits()) + u32x8::splat(127)) << 23;
-    e * bytemuck::cast::<u32x8, f32x8>(two_n)
+/// One Gaussian at one pixel (or eight): the alpha of the rule of `docs/formats.md`.
+#[derive(Clone, Copy, Debug)]
+pub struct PixelAlpha<T: Lanes> {
+    /// Falloff `σ = ½ (a dx² + c dy²) + b dx dy`.
+    pub sigma: T,
+    /// `e^{−σ}`.
+    pub falloff: T,
+    /// `o e^{−σ}`, before the clamp.
+    pub raw: T,
+    /// `min(raw, ALPHA_MAX)`, the alpha composited.
+    pub alpha: T,
+    /// Whether the Gaussian is composited here: `σ ≥ 0` and `alpha ≥ ALPHA_MIN` (false
+    /// for a NaN σ). Whether the pixel's transmittance has already stopped is the
+    /// caller's part (the forward's `T_STOP` test, the backward's `Rendered::last`).
+    pub passes: T::Mask,
 }
 
-/// The Gaussian's falloff σ at offset (dx, dy) and its raw alpha `o e^{−σ}` (before the clamp).
+/// The alpha of a Gaussian with `conic` `(a, b, c)` and `opacity` at offset `(dx, dy)`
+/// from its mean, the one implementation both compositing passes use.
 #[inline(always)]
-fn falloff(dx: f32, dy: f32, conic: [f32; 3], opacity: f32) -> (f32, f32, f32) {
-    let sigma = 0.5 * (conic[0] * dx * dx + conic[2] * dy * dy) + conic[1] * dx * dy;
-    let g = exp_nonpositive(-sigma);
-    (sigma, g, opacity * g)
+pub fn pixel_alpha<T: Lanes>(dx: T, dy: T, conic: [T; 3], opacity: T) -> PixelAlpha<T> {
+    let [ca, cb, cc] = conic;
+    let sigma = T::splat(0.5) * (ca * dx * dx + cc * dy * dy) + cb * dx * dy;
+    let falloff = exp_nonpositive_lanes(T::splat(0.0) - sigma);
+    let raw = opacity * falloff;
+    let alpha = raw.min_bound(T::splat(ALPHA_MAX));
+    let passes = sigma.ge(T::splat(0.0)) & alpha.ge(T::splat(ALPHA_MIN));
+    PixelAlpha {
+        sigma,
+        falloff,
+        raw,
+        alpha,
+        passes,
+    }
 }
 
 /// What one Gaussian contributes, gathered once per tile.
@@ -103,7 +205,7 @@ impl Splat {
 
 /// Output buffers of one forward pass and the state its backward needs.
 #[derive(Clone, Debug, Default)]
-pub struct Frame {
+pub struct Rendered {
     /// `[H,W,3]` colour composited over the background.
     pub image: Vec<f32>,
     /// `[H,W]` `1 − T`.
@@ -121,20 +223,20 @@ pub fn forward(
     width: usize,
     height: usize,
     background: Vec3,
-    frame: &mut Frame,
+    rendered: &mut Rendered,
 ) {
     let n = width * height;
-    frame.image.resize(3 * n, 0.0);
-    frame.alpha.resize(n, 0.0);
-    frame.transmittance.resize(n, 0.0);
-    frame.last.resize(n, 0);
+    rendered.image.resize(3 * n, 0.0);
+    rendered.alpha.resize(n, 0.0);
+    rendered.transmittance.resize(n, 0.0);
+    rendered.last.resize(n, 0);
     let band = TILE * width;
-    frame
+    rendered
         .image
         .par_chunks_mut(3 * band)
-        .zip(frame.alpha.par_chunks_mut(band))
-        .zip(frame.transmittance.par_chunks_mut(band))
-        .zip(frame.last.par_chunks_mut(band))
+        .zip(rendered.alpha.par_chunks_mut(band))
+        .zip(rendered.transmittance.par_chunks_mut(band))
+        .zip(rendered.last.par_chunks_mut(band))
         .enumerate()
         .for_each(|(row, (((image, alpha), trans_out), last_out))| {
             let y0 = row * TILE;
@@ -158,22 +260,14 @@ pub fn forward(
                     }
                 }
                 let mut remaining = rows * cols;
-                let (alpha_max, alpha_min, t_stop) = (
-                    f32x8::splat(ALPHA_MAX),
-                    f32x8::splat(ALPHA_MIN),
-                    f32x8::splat(T_STOP),
-                );
+                let t_stop = f32x8::splat(T_STOP);
                 for (k, &id) in bins.tile(row * bins.tiles_x + tx).iter().enumerate() {
                     if remaining == 0 {
                         break;
                     }
                     let s = Splat::new(proj, id as usize, y0, rows);
                     let k1 = f32x8::splat((k + 1) as f32);
-                    let (ca, cb, cc) = (
-                        f32x8::splat(s.conic[0]),
-                        f32x8::splat(s.conic[1]),
-                        f32x8::splat(s.conic[2]),
-                    );
+                    let conic = s.conic.map(f32x8::splat);
                     let opacity = f32x8::splat(s.opacity);
                     let col = [
                         f32x8::splat(s.colour.x),
@@ -185,15 +279,11 @@ pub fn forward(
                         let dy = f32x8::splat((y0 + r) as f32 + 0.5 - s.mean[1]);
                         for h in 0..2 {
                             let dx = dx0 + lanes[h];
-                            // Same operations as `falloff`, so the backward sees the same alphas.
-                            let sigma =
-                                f32x8::splat(0.5) * (ca * dx * dx + cc * dy * dy) + cb * dx * dy;
-                            let a =
-                                (opacity * exp_nonpositive_x8(f32x8::ZERO - sigma)).min(alpha_max);
+                            let px = pixel_alpha(dx, dy, conic, opacity);
+                            let a = px.alpha;
                             let t = trans[r][h];
                             let t_next = t * (f32x8::ONE - a);
-                            let ok =
-                                alive[r][h] & sigma.simd_ge(f32x8::ZERO) & a.simd_ge(alpha_min);
+                            let ok = alive[r][h] & px.passes;
                             let stop = ok & t_next.simd_le(t_stop);
                             let comp = ok & t_next.simd_gt(t_stop);
                             let w = comp.select(a * t, f32x8::ZERO);
@@ -241,7 +331,7 @@ pub fn backward(
     width: usize,
     height: usize,
     background: Vec3,
-    frame: &Frame,
+    rendered: &Rendered,
     d_image: &[f32],
     d_alpha: &[f32],
     pair_grads: &mut Vec<f32>,
@@ -273,7 +363,7 @@ pub fn backward(
                 for r in 0..rows {
                     for lane in 0..cols {
                         let q = (y0 + r) * width + x0 + lane;
-                        let t = frame.transmittance[q];
+                        let t = rendered.transmittance[q];
                         trans[r][lane] = t;
                         let g = Vec3::from_slice(&d_image[3 * q..3 * q + 3]);
                         for c in 0..3 {
@@ -281,7 +371,7 @@ pub fn backward(
                         }
                         // image = C + T bg and alpha = 1 − T give dL/dT = g·bg − dL/dalpha.
                         d_trans_final[r][lane] = t * (g.dot(background) - d_alpha[q]);
-                        last[r][lane] = frame.last[q];
+                        last[r][lane] = rendered.last[q];
                     }
                 }
                 let ids = bins.tile(tile);
@@ -300,9 +390,9 @@ pub fn backward(
                         let (g0, g1, g2) = (&d_col[0][r], &d_col[1][r], &d_col[2][r]);
                         for lane in 0..TILE {
                             let dx = dx0 + lane as f32;
-                            let (sigma, g, raw) = falloff(dx, dy, s.conic, s.opacity);
-                            let a = raw.min(ALPHA_MAX);
-                            let valid = (k32 < la[lane]) & (sigma >= 0.0) & (a >= ALPHA_MIN);
+                            let px = pixel_alpha(dx, dy, s.conic, s.opacity);
+                            let (g, raw, a) = (px.falloff, px.raw, px.alpha);
+                            let valid = (k32 < la[lane]) & px.passes;
                             let one_minus = 1.0 - a;
                             // Transmittance in front of this Gaussian.
                             let t = tr[lane] / one_minus;
@@ -386,7 +476,7 @@ mod tests {
         for i in 0..100_000 {
             let base = -90.0 * i as f32 / 100_000.0;
             let x: [f32; 8] = std::array::from_fn(|j| base - j as f32 * 1.7e-4);
-            let v = exp_nonpositive_x8(f32x8::from(x)).to_array();
+            let v = exp_nonpositive_lanes(f32x8::from(x)).to_array();
             for j in 0..8 {
                 assert_eq!(
                     v[j].to_bits(),

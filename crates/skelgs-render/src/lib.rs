@@ -1,6 +1,6 @@
 //! A differentiable tile-based CPU rasterizer for 3D Gaussians.
 //!
-//! The forward pass is three named stages, each in its own module:
+//! The forward is three passes, each in its own module:
 //! [`project`] (EWA projection, conics, opacity-aware extents, SH colour),
 //! [`tiles`] (16×16 binning and per-tile depth order) and [`composite`] (front-to-back
 //! compositing with the rule of `docs/formats.md`). The backward runs them in reverse and
@@ -23,7 +23,7 @@ pub mod tiles;
 use glam::Vec3;
 use skelgs_core::{Camera, Gaussians};
 
-pub use composite::Frame;
+pub use composite::Rendered;
 pub use project::Projected;
 pub use tiles::TileBins;
 
@@ -86,7 +86,7 @@ impl Gradients {
 pub struct Rasterizer {
     pub projected: Projected,
     pub bins: TileBins,
-    pub frame: Frame,
+    pub rendered: Rendered,
     camera: Option<Camera>,
     background: Vec3,
     pair_grads: Vec<f32>,
@@ -98,10 +98,10 @@ impl Rasterizer {
         Rasterizer::default()
     }
 
-    /// Renders `g` from `camera` over `background`; the result is in `self.frame`
+    /// Renders `g` from `camera` over `background`; the result is in `self.rendered`
     /// (`image` `[H,W,3]`, `alpha` `[H,W]`) and the per-Gaussian 2D quantities in
     /// `self.projected`.
-    pub fn forward(&mut self, g: &Gaussians, camera: &Camera, background: Vec3) -> &Frame {
+    pub fn forward(&mut self, g: &Gaussians, camera: &Camera, background: Vec3) -> &Rendered {
         project::project(g, camera, &mut self.projected);
         self.bins
             .build(&self.projected, camera.width, camera.height);
@@ -112,11 +112,11 @@ impl Rasterizer {
             w,
             h,
             background,
-            &mut self.frame,
+            &mut self.rendered,
         );
         self.camera = Some(camera.clone());
         self.background = background;
-        &self.frame
+        &self.rendered
     }
 
     /// Back-propagates `d_image` (`[H,W,3]`) and `d_alpha` (`[H,W]`) of the last forward
@@ -149,7 +149,7 @@ impl Rasterizer {
             w,
             h,
             self.background,
-            &self.frame,
+            &self.rendered,
             d_image,
             d_alpha,
             &mut self.pair_grads,

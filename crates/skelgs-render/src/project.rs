@@ -1,5 +1,6 @@
-//! Stage 1 of rasterization: each 3D Gaussian to its screen-space footprint (EWA splatting,
-//! SPEC.md "Rasterization semantics"), its colour and opacity; and the backward of it.
+//! Rasterizer pass 1 of 3: each 3D Gaussian to its screen-space footprint (EWA splatting,
+//! `docs/formats.md`, "Rasterization rule"), its colour and opacity; and the backward
+//! of it.
 
 use glam::{Mat3, Vec2, Vec3};
 use rayon::prelude::*;
@@ -241,8 +242,14 @@ pub fn project(g: &Gaussians, cam: &Camera, out: &mut Projected) {
                 let o = sigmoid(g.opacity_logits[i]);
                 *opacity = o;
                 let (dir, _) = intr.view_dir(mean);
-                let c = sh::colour(g.sh_degree, dir, &g.sh[k3 * i..k3 * (i + 1)]).max(Vec3::ZERO);
-                colour.copy_from_slice(&c.to_array());
+                let raw_colour = sh::colour(g.sh_degree, dir, &g.sh[k3 * i..k3 * (i + 1)]);
+                colour.copy_from_slice(&raw_colour.max(Vec3::ZERO).to_array());
+                // A NaN or infinite colour (non-finite SH, or SH that overflow) has no
+                // meaning, and compositing an infinite one turns the `0 · colour` of the
+                // pixels it does not cover into NaN along every row of its box: cull it.
+                if !raw_colour.is_finite() {
+                    return;
+                }
                 let Some(f) = intr.footprint(g, i) else {
                     return;
                 };
@@ -348,7 +355,7 @@ pub fn project_backward(
                 let sg = ScreenGrad::from_slice(
                     &screen[ScreenGrad::FLOATS * i..ScreenGrad::FLOATS * (i + 1)],
                 );
-                *d_abs += sg.mean2d.length();
+                *d_abs += length_without_overflow(sg.mean2d);
                 let Some(f) = intr.footprint(g, i) else {
                     return;
                 };
@@ -448,6 +455,18 @@ pub fn project_backward(
                 }
             },
         );
+}
+
+/// `|v|`, also where `|v|²` overflows f32 although `|v|` does not (huge but finite
+/// gradients, e.g. behind a Gaussian with a huge colour, would otherwise give an infinite
+/// densification statistic); bit for bit `v.length()` wherever that is finite.
+fn length_without_overflow(v: Vec2) -> f32 {
+    let plain = v.length();
+    if plain.is_finite() || !v.is_finite() {
+        return plain;
+    }
+    let m = v.x.abs().max(v.y.abs());
+    m * (v / m).length()
 }
 
 /// `a bᵀ`.

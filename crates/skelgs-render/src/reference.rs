@@ -164,13 +164,16 @@ fn project(p: &Params64, cam: &Camera, i: usize) -> Option<Splat> {
     let basis = sh_basis(dv.map(|v| v / len));
     let k = sh_coeffs(p.sh_degree);
     let coeffs = &p.sh[3 * k * i..3 * k * (i + 1)];
-    let colour = [0, 1, 2].map(|ch| {
-        ((0..k)
+    let raw = [0, 1, 2].map(|ch| {
+        (0..k)
             .map(|kk| coeffs[3 * kk + ch] * basis[kk])
             .sum::<f64>()
-            + 0.5)
-            .max(0.0)
+            + 0.5
     });
+    if !raw.iter().all(|c| c.is_finite()) {
+        return None;
+    }
+    let colour = raw.map(|c| c.max(0.0));
     Some(Splat {
         depth: z,
         mean: [fx * x / z + cx, fy * y / z + cy],

@@ -1,4 +1,4 @@
-//! Stage 2 of rasterization: bin the visible Gaussians into 16×16 pixel tiles and sort
+//! Rasterizer pass 2 of 3: bin the visible Gaussians into 16×16 pixel tiles and sort
 //! each tile's list front to back (camera z, ties by index).
 
 use rayon::prelude::*;

@@ -92,9 +92,9 @@ fn check_case(dir: &Path) {
             continue;
         }
         for c in 0..3 {
-            err_img = err_img.max((r.frame.image[3 * p + c] - image[3 * p + c]).abs());
+            err_img = err_img.max((r.rendered.image[3 * p + c] - image[3 * p + c]).abs());
         }
-        err_alpha = err_alpha.max((r.frame.alpha[p] - alpha[p]).abs());
+        err_alpha = err_alpha.max((r.rendered.alpha[p] - alpha[p]).abs());
     }
 
     // Projection of every Gaussian that the oracle keeps.

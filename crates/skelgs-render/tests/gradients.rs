@@ -169,14 +169,14 @@ fn max_error_vs_reference(g: &Gaussians, cam: &Camera, bg: Vec3) -> f64 {
     r.forward(g, cam, bg);
     let d = reference::render(&Params64::from(g), cam, bg.to_array().map(|v| v as f64));
     let e1 = r
-        .frame
+        .rendered
         .image
         .iter()
         .zip(&d.image)
         .map(|(a, b)| (*a as f64 - b).abs())
         .fold(0.0, f64::max);
     let e2 = r
-        .frame
+        .rendered
         .alpha
         .iter()
         .zip(&d.alpha)
@@ -256,7 +256,7 @@ fn one_gaussian_covering_the_whole_image() {
     r.forward(&g, &cam, Vec3::ZERO);
     let tiles = r.bins.tiles_x * r.bins.tiles_y;
     assert_eq!(r.bins.intersections(), tiles);
-    let min_alpha = r.frame.alpha.iter().fold(1.0f32, |m, &a| m.min(a));
+    let min_alpha = r.rendered.alpha.iter().fold(1.0f32, |m, &a| m.min(a));
     assert!(min_alpha > 0.3, "min alpha {min_alpha}");
     assert!(max_error_vs_reference(&g, &cam, Vec3::ZERO) < 1e-5);
     check_gradients(&g, &cam, Vec3::ZERO);
@@ -291,10 +291,10 @@ fn tiny_and_huge_scales_stay_finite() {
     let mut r = Rasterizer::new();
     r.forward(&g, &cam, Vec3::ONE);
     assert!(r
-        .frame
+        .rendered
         .image
         .iter()
-        .chain(&r.frame.alpha)
+        .chain(&r.rendered.alpha)
         .all(|v| v.is_finite()));
     let mut grads = Gradients::zeros_like(&g);
     r.backward(&g, &vec![1.0; 3 * 32 * 32], &vec![1.0; 32 * 32], &mut grads);
@@ -344,8 +344,8 @@ fn empty_and_fully_culled_scenes() {
     let mut r = Rasterizer::new();
     let empty = Gaussians::new(0);
     r.forward(&empty, &cam, bg);
-    assert!(r.frame.image.chunks(3).all(|c| c == [0.2, 0.5, 0.7]));
-    assert!(r.frame.alpha.iter().all(|&a| a == 0.0));
+    assert!(r.rendered.image.chunks(3).all(|c| c == [0.2, 0.5, 0.7]));
+    assert!(r.rendered.alpha.iter().all(|&a| a == 0.0));
     let mut grads = Gradients::zeros_like(&empty);
     r.backward(&empty, &vec![1.0; 3 * 240], &vec![1.0; 240], &mut grads);
     assert!(grads.means.is_empty());
@@ -372,7 +372,7 @@ fn empty_and_fully_culled_scenes() {
     }
     r.forward(&g, &cam, bg);
     assert_eq!(r.bins.intersections(), 0);
-    assert!(r.frame.image.chunks(3).all(|c| c == [0.2, 0.5, 0.7]));
+    assert!(r.rendered.image.chunks(3).all(|c| c == [0.2, 0.5, 0.7]));
     let mut grads = Gradients::zeros_like(&g);
     r.backward(&g, &vec![1.0; 3 * 240], &vec![1.0; 240], &mut grads);
     assert!(grads
@@ -402,7 +402,7 @@ fn results_do_not_depend_on_the_thread_count() {
                 &weights(96 * 80, 2),
                 &mut grads,
             );
-            (r.frame.image.clone(), grads)
+            (r.rendered.image.clone(), grads)
         })
     };
     assert_eq!(run(1), run(3));

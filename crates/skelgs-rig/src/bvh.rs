@@ -12,6 +12,10 @@ use std::path::Path;
 use glam::{EulerRot, Quat, Vec3};
 use skelgs_core::io;
 
+use crate::limits::{
+    MAX_ANGLE_DEGREES, MAX_BVH_CHANNELS, MAX_COORDINATE, MAX_FRAMES, MAX_FRAME_JOINTS, MAX_JOINTS,
+    MAX_TEXT_BYTES,
+};
 use crate::motion::Motion;
 use crate::skeleton::Skeleton;
 use crate::RigError;
@@ -147,9 +151,10 @@ impl Bvh {
 
 /// Reads a BVH file, naming the line of any problem.
 pub fn read(path: &Path) -> Result<Bvh, RigError> {
-    let text = std::fs::read_to_string(path).map_err(|e| RigError::Invalid {
+    let bytes = crate::read_limited(path, MAX_TEXT_BYTES, "MAX_TEXT_BYTES")?;
+    let text = String::from_utf8(bytes).map_err(|e| RigError::Invalid {
         origin: path.display().to_string(),
-        message: format!("unreadable: {e}"),
+        message: format!("is not UTF-8 text: {e}"),
     })?;
     parse(&text).map_err(|message| RigError::Invalid {
         origin: path.display().to_string(),
@@ -157,7 +162,18 @@ pub fn read(path: &Path) -> Result<Bvh, RigError> {
     })
 }
 
-/// Parses BVH text.
+const CHANNEL_NAMES: [&str; 6] = [
+    "Xposition",
+    "Yposition",
+    "Zposition",
+    "Xrotation",
+    "Yrotation",
+    "Zrotation",
+];
+
+/// Parses BVH text. The hierarchy is read as tokens; the motion line by line: after
+/// `Frame Time:` every non-empty line is one frame with exactly one value per channel,
+/// and there are exactly `Frames:` of them. Limits: [`crate::limits`].
 pub fn parse(text: &str) -> Result<Bvh, String> {
     // Tokens with their line numbers.
     let tokens: Vec<(usize, &str)> = text
@@ -186,14 +202,39 @@ pub fn parse(text: &str) -> Result<Bvh, String> {
         frame_time: 0.0,
         values: Vec::new(),
     };
-    let number = |(line, t): (usize, &str)| -> Result<f32, String> {
+    let number = |(line, t): (usize, &str), what: &str| -> Result<f32, String> {
         t.parse::<f32>()
             .ok()
             .filter(|v| v.is_finite())
-            .ok_or_else(|| format!("line {line}: \"{t}\" is not a number"))
+            .ok_or_else(|| format!("line {line}: {what} \"{t}\" is not a finite number"))
+    };
+    let coordinate = |tok: (usize, &str), what: &str| -> Result<f32, String> {
+        let v = number(tok, what)?;
+        if v.abs() > MAX_COORDINATE {
+            return Err(format!(
+                "line {}: {what} {v} is beyond {}",
+                tok.0,
+                crate::limit!(MAX_COORDINATE)
+            ));
+        }
+        Ok(v)
+    };
+    let count = |(line, t): (usize, &str),
+                 what: &str,
+                 max: usize,
+                 limit: String|
+     -> Result<usize, String> {
+        let n: usize = t
+            .parse()
+            .map_err(|_| format!("line {line}: {what} \"{t}\" is not a whole number"))?;
+        if n > max {
+            return Err(format!("line {line}: {what} {n} is more than {limit}"));
+        }
+        Ok(n)
     };
     // Stack of open blocks: Some(joint) or None for an end site.
     let mut stack: Vec<Option<usize>> = Vec::new();
+    let mut names = std::collections::HashMap::new();
     loop {
         let (line, t) = next("a joint or MOTION")?;
         match t {
@@ -201,7 +242,26 @@ pub fn parse(text: &str) -> Result<Bvh, String> {
                 if (t == "ROOT") != stack.is_empty() {
                     return Err(format!("line {line}: {t} in the wrong place"));
                 }
+                if t == "ROOT" && !bvh.names.is_empty() {
+                    return Err(format!(
+                        "line {line}: a second ROOT; a BVH hierarchy has one root"
+                    ));
+                }
+                if stack.last() == Some(&None) {
+                    return Err(format!("line {line}: JOINT inside an End Site"));
+                }
                 let (_, name) = next("a joint name")?;
+                if let Some(first) = names.insert(name.to_string(), line) {
+                    return Err(format!(
+                        "line {line}: joint name \"{name}\" is already used on line {first}"
+                    ));
+                }
+                if bvh.names.len() >= MAX_JOINTS {
+                    return Err(format!(
+                        "line {line}: more joints than {}",
+                        crate::limit!(MAX_JOINTS)
+                    ));
+                }
                 let parent = stack.iter().rev().find_map(|s| *s).map_or(-1, |p| p as i32);
                 bvh.names.push(name.to_string());
                 bvh.parents.push(parent);
@@ -216,16 +276,16 @@ pub fn parse(text: &str) -> Result<Bvh, String> {
             "End" => {
                 let (line, site) = next("Site")?;
                 let (_, brace) = next("{")?;
-                if site != "Site" || brace != "{" {
-                    return Err(format!("line {line}: expected End Site {{"));
+                if site != "Site" || brace != "{" || !matches!(stack.last(), Some(Some(_))) {
+                    return Err(format!("line {line}: expected End Site {{ inside a joint"));
                 }
                 stack.push(None);
             }
             "OFFSET" => {
                 let v = Vec3::new(
-                    number(next("x")?)?,
-                    number(next("y")?)?,
-                    number(next("z")?)?,
+                    coordinate(next("x")?, "OFFSET x")?,
+                    coordinate(next("y")?, "OFFSET y")?,
+                    coordinate(next("z")?, "OFFSET z")?,
                 );
                 match stack.last() {
                     Some(Some(j)) => bvh.offsets[*j] = v,
@@ -237,20 +297,32 @@ pub fn parse(text: &str) -> Result<Bvh, String> {
                 let Some(Some(j)) = stack.last().copied() else {
                     return Err(format!("line {line}: CHANNELS outside a joint"));
                 };
-                let n = number(next("a channel count")?)? as usize;
+                if !bvh.channels[j].is_empty() {
+                    return Err(format!(
+                        "line {line}: joint {} has a second CHANNELS line",
+                        bvh.names[j]
+                    ));
+                }
+                let n = count(
+                    next("a channel count")?,
+                    "the channel count",
+                    MAX_BVH_CHANNELS,
+                    crate::limit!(MAX_BVH_CHANNELS),
+                )?;
                 for _ in 0..n {
                     let (line, c) = next("a channel name")?;
-                    if ![
-                        "Xposition",
-                        "Yposition",
-                        "Zposition",
-                        "Xrotation",
-                        "Yrotation",
-                        "Zrotation",
-                    ]
-                    .contains(&c)
-                    {
-                        return Err(format!("line {line}: unknown channel \"{c}\""));
+                    if !CHANNEL_NAMES.contains(&c) {
+                        return Err(format!(
+                            "line {line}: unknown channel \"{c}\" of joint {} (expected one of {})",
+                            bvh.names[j],
+                            CHANNEL_NAMES.join(", ")
+                        ));
+                    }
+                    if bvh.channels[j].iter().any(|x| x == c) {
+                        return Err(format!(
+                            "line {line}: joint {} lists channel {c} twice",
+                            bvh.names[j]
+                        ));
                     }
                     bvh.channels[j].push(c.to_string());
                 }
@@ -274,24 +346,103 @@ pub fn parse(text: &str) -> Result<Bvh, String> {
     if bvh.names.is_empty() {
         return Err("the hierarchy has no joint".into());
     }
-    let (line, t) = next("Frames:")?;
+    let (frames_line, t) = next("Frames:")?;
     if t != "Frames:" {
-        return Err(format!("line {line}: expected \"Frames:\", found \"{t}\""));
+        return Err(format!(
+            "line {frames_line}: expected \"Frames:\", found \"{t}\""
+        ));
     }
-    let frames = number(next("the frame count")?)? as usize;
+    let frames = count(
+        next("the frame count")?,
+        "the frame count",
+        MAX_FRAMES,
+        crate::limit!(MAX_FRAMES),
+    )?;
+    let joints = bvh.names.len();
+    if frames.saturating_mul(joints) > MAX_FRAME_JOINTS {
+        return Err(format!(
+            "line {frames_line}: {frames} frames of {joints} joints are more than {}",
+            crate::limit!(MAX_FRAME_JOINTS)
+        ));
+    }
     let (l1, a) = next("Frame")?;
     let (_, b) = next("Time:")?;
     if a != "Frame" || b != "Time:" {
         return Err(format!("line {l1}: expected \"Frame Time:\""));
     }
-    bvh.frame_time = number(next("the frame time")?)?;
-    let per_frame: usize = bvh.channels.iter().map(|c| c.len()).sum();
-    for f in 0..frames {
+    let (time_line, time) = next("the frame time")?;
+    bvh.frame_time = number((time_line, time), "the frame time")?;
+    if bvh.frame_time <= 0.0 {
+        return Err(format!(
+            "line {time_line}: the frame time {} s must be positive",
+            bvh.frame_time
+        ));
+    }
+    if let Some((line, t)) = tokens.get(at) {
+        if *line == time_line {
+            return Err(format!(
+                "line {line}: \"{t}\" after the frame time; frames start on the next line"
+            ));
+        }
+    }
+    // Which joint and channel each value of a frame line is.
+    let slots: Vec<(usize, &str)> = bvh
+        .channels
+        .iter()
+        .enumerate()
+        .flat_map(|(j, c)| c.iter().map(move |c| (j, c.as_str())))
+        .collect();
+    let per_frame = slots.len();
+    bvh.values.reserve_exact(frames);
+    for (i, l) in text.lines().enumerate().skip(time_line) {
+        let line = i + 1;
         let mut row = Vec::with_capacity(per_frame);
-        for _ in 0..per_frame {
-            row.push(number(next(&format!("a value of frame {f}"))?)?);
+        for (k, t) in l.split_whitespace().enumerate() {
+            let f = bvh.values.len();
+            if f >= frames {
+                return Err(format!(
+                    "line {line}: more frame lines than the {frames} of \"Frames:\" (line {frames_line})"
+                ));
+            }
+            let Some(&(j, channel)) = slots.get(k) else {
+                return Err(format!(
+                    "line {line}: frame {f} has more than the {per_frame} values of the hierarchy's channels"
+                ));
+            };
+            let what = format!("frame {f}, joint {} {channel}", bvh.names[j]);
+            let v = if channel.ends_with("position") {
+                coordinate((line, t), &what)?
+            } else {
+                let v = number((line, t), &what)?;
+                if v.abs() > MAX_ANGLE_DEGREES {
+                    return Err(format!(
+                        "line {line}: {what} {v}° is beyond {}",
+                        crate::limit!(MAX_ANGLE_DEGREES)
+                    ));
+                }
+                v
+            };
+            row.push(v);
+        }
+        if row.is_empty() {
+            continue;
+        }
+        if row.len() < per_frame {
+            let (j, channel) = slots[row.len()];
+            return Err(format!(
+                "line {line}: frame {} has {} values, not {per_frame}: joint {} {channel} and after are missing",
+                bvh.values.len(),
+                row.len(),
+                bvh.names[j]
+            ));
         }
         bvh.values.push(row);
+    }
+    if bvh.values.len() != frames {
+        return Err(format!(
+            "line {frames_line}: \"Frames: {frames}\", but {} frame lines follow",
+            bvh.values.len()
+        ));
     }
     Ok(bvh)
 }

@@ -8,92 +8,72 @@ use glam::{Mat4, Vec3};
 use serde_json::json;
 use skelgs_core::io;
 
+use crate::gltf_read::Doc;
+use crate::limits::{MAX_BUFFER_BYTES, MAX_COORDINATE};
 use crate::skeleton::Skeleton;
 use crate::RigError;
 
 /// Reads the first skin of a `.glb` or `.gltf` file (external `.bin` buffers are read
-/// from beside it; base64 `data:` buffers are not supported).
+/// from beside it; base64 `data:` buffers are not supported). Every index, accessor and
+/// transform used is checked first (`gltf_read`), so a broken file is a named error.
 pub fn import_gltf(path: &Path) -> Result<Skeleton, RigError> {
     let origin = path.display().to_string();
-    let bad = |message: String| RigError::Invalid {
-        origin: origin.clone(),
-        message,
+    let (gltf, buffers) = load_checked(path)?;
+    let doc = Doc {
+        root: gltf.document.as_json(),
+        buffers: &buffers,
+        origin: &origin,
     };
-    let (gltf, buffers) = load(path)?;
-    let doc = &gltf.document;
-    let mut skins = doc.skins();
-    let skin = skins
-        .next()
-        .ok_or_else(|| bad("has no skin (no armature to import)".into()))?;
-    if skins.next().is_some() {
+    if doc.root.skins.is_empty() {
+        return Err(doc.err("has no skin (no armature to import)".into()));
+    }
+    if doc.root.skins.len() > 1 {
         tracing::warn!("{origin}: several skins; importing the first");
     }
-
-    // World transforms of every node, and parents.
-    let n = doc.nodes().count();
-    let mut parent = vec![usize::MAX; n];
-    for node in doc.nodes() {
-        for child in node.children() {
-            parent[child.index()] = node.index();
-        }
-    }
-    let local: Vec<Mat4> = doc
-        .nodes()
-        .map(|node| Mat4::from_cols_array_2d(&node.transform().matrix()))
-        .collect();
-    let world = |mut i: usize| {
+    let parent = doc.parents()?;
+    let joints = doc.skin_joints(0)?;
+    let ibms = doc.inverse_bind_matrices(0, joints.len())?;
+    // World transforms (only needed without inverse bind matrices); every node on a
+    // joint's chain must have a usable rest transform.
+    let world = |mut i: usize| -> Result<Mat4, RigError> {
         let mut m = Mat4::IDENTITY;
-        while i != usize::MAX {
-            m = local[i] * m;
-            i = parent[i];
+        loop {
+            m = doc.rest(i)?.matrix() * m;
+            match parent[i] {
+                Some(p) => i = p,
+                None => return Ok(m),
+            }
         }
-        m
     };
-
-    let joints: Vec<gltf::Node> = skin.joints().collect();
-    if joints.is_empty() {
-        return Err(bad("the skin has no joints".into()));
-    }
-    let reader = skin.reader(|b| buffers.get(b.index()).and_then(|d| d.as_deref()));
-    let ibms: Option<Vec<Mat4>> = reader
-        .read_inverse_bind_matrices()
-        .map(|it| it.map(|m| Mat4::from_cols_array_2d(&m)).collect());
-    if let Some(m) = &ibms {
-        if m.len() != joints.len() {
-            return Err(bad(format!(
-                "the skin has {} joints but {} inverse bind matrices",
-                joints.len(),
-                m.len()
-            )));
-        }
-    }
     let joint_of_node: std::collections::HashMap<usize, usize> = joints
         .iter()
         .enumerate()
-        .map(|(j, node)| (node.index(), j))
+        .map(|(j, &node)| (node, j))
         .collect();
     let mut names = Vec::new();
     let mut parents = Vec::new();
     let mut positions = Vec::new();
-    for (j, node) in joints.iter().enumerate() {
-        names.push(
-            node.name()
-                .map(str::to_string)
-                .unwrap_or_else(|| format!("joint_{j}")),
-        );
-        let mut up = parent[node.index()];
-        while up != usize::MAX && !joint_of_node.contains_key(&up) {
-            up = parent[up];
+    for (j, &node) in joints.iter().enumerate() {
+        names.push(doc.node_name(node, format!("joint_{j}")));
+        let mut up = parent[node];
+        while let Some(u) = up {
+            if joint_of_node.contains_key(&u) {
+                break;
+            }
+            up = parent[u];
         }
-        parents.push(if up == usize::MAX {
-            -1
-        } else {
-            joint_of_node[&up] as i32
-        });
+        parents.push(up.map_or(-1, |u| joint_of_node[&u] as i32));
         let rest = match &ibms {
             Some(m) => m[j].inverse().transform_point3(Vec3::ZERO),
-            None => world(node.index()).transform_point3(Vec3::ZERO),
+            None => world(node)?.transform_point3(Vec3::ZERO),
         };
+        if !rest.is_finite() || rest.abs().max_element() > MAX_COORDINATE {
+            return Err(doc.err(format!(
+                "joint {j} ({}) has its rest position at {rest}, not finite or beyond {}",
+                doc.node_label(node),
+                crate::limit!(MAX_COORDINATE)
+            )));
+        }
         positions.push(rest);
     }
     Skeleton::from_unordered(names, parents, positions, &origin)
@@ -147,31 +127,58 @@ pub fn write_skeleton_glb(skeleton: &Skeleton, path: &Path) -> Result<(), RigErr
 pub type Buffers = Vec<Option<Vec<u8>>>;
 
 /// Reads a `.glb` or `.gltf` and its buffers (external `.bin` files from beside it;
-/// base64 `data:` buffers are refused).
+/// base64 `data:` buffers are refused). Every buffer is present and at least its
+/// declared `byteLength`.
 pub fn load(path: &Path) -> Result<(gltf::Gltf, Buffers), RigError> {
+    let (gltf, buffers) = load_checked(path)?;
+    Ok((gltf, buffers.into_iter().map(Some).collect()))
+}
+
+/// [`load`] with each buffer cut to its declared `byteLength`.
+pub(crate) fn load_checked(path: &Path) -> Result<(gltf::Gltf, Vec<Vec<u8>>), RigError> {
     let bad = |message: String| RigError::Invalid {
         origin: path.display().to_string(),
         message,
     };
-    let bytes = io::read_file(path)?;
+    let bytes = crate::read_limited(path, MAX_BUFFER_BYTES, "MAX_BUFFER_BYTES")?;
     // Structure only: files may carry attributes of extensions the gltf crate's
-    // validation does not know (KHR_gaussian_splatting's among them).
+    // validation does not know (KHR_gaussian_splatting's among them); what the
+    // importers use is checked by `gltf_read`.
     let gltf = gltf::Gltf::from_slice_without_validation(&bytes)
         .map_err(|e| bad(format!("not a readable glTF: {e}")))?;
     let mut buffers = Vec::new();
-    for buffer in gltf.document.buffers() {
-        buffers.push(match buffer.source() {
-            gltf::buffer::Source::Bin => gltf.blob.clone(),
-            gltf::buffer::Source::Uri(uri) if uri.starts_with("data:") => {
-                return Err(bad(
-                    "base64 data: buffers are not supported; export a .glb instead".into(),
+    for (b, buffer) in gltf.document.as_json().buffers.iter().enumerate() {
+        let declared = buffer.byte_length.0;
+        let mut data = match buffer.uri.as_deref() {
+            None => gltf.blob.clone().ok_or_else(|| {
+                bad(format!(
+                    "buffers[{b}] has no uri, so it is the GLB's BIN chunk, but the file has none"
                 ))
+            })?,
+            Some(uri) if uri.starts_with("data:") => {
+                return Err(bad(format!(
+                "buffers[{b}].uri: base64 data: buffers are not supported; export a .glb instead"
+            )))
             }
-            gltf::buffer::Source::Uri(uri) => {
+            Some(uri) if uri.contains("://") || Path::new(uri).is_absolute() => {
+                return Err(bad(format!(
+                    "buffers[{b}].uri \"{uri}\": expected a file name relative to the glTF"
+                )))
+            }
+            Some(uri) => {
                 let file = path.parent().unwrap_or(Path::new(".")).join(uri);
-                Some(io::read_file(&file)?)
+                crate::read_limited(&file, MAX_BUFFER_BYTES, "MAX_BUFFER_BYTES")
+                    .map_err(|e| bad(format!("buffers[{b}].uri \"{uri}\": {e}")))?
             }
-        });
+        };
+        if (data.len() as u64) < declared {
+            return Err(bad(format!(
+                "buffers[{b}].byteLength is {declared}, but its data has only {} bytes",
+                data.len()
+            )));
+        }
+        data.truncate(declared as usize);
+        buffers.push(data);
     }
     Ok((gltf, buffers))
 }

@@ -10,6 +10,7 @@ use glam::{DQuat, DVec3, Quat, Vec3};
 use skelgs_core::Gaussians;
 
 use crate::kinematics::{self, FrameKinematics};
+use crate::limits::{MAX_ANGLE_DEGREES, MAX_COORDINATE, MAX_FRAMES, MAX_FRAME_JOINTS};
 use crate::skeleton::Skeleton;
 use crate::skinning::SkinWeights;
 use crate::RigError;
@@ -156,6 +157,9 @@ impl Motion {
         if self.window != 0 {
             return bad("edits need a baked motion (window 0)".into());
         }
+        if self.frames == 0 {
+            return bad("the motion has no frames".into());
+        }
         if keys.start() > keys.end() || *keys.end() >= self.frames {
             return bad(format!(
                 "frames {}..={} are not inside the clip's 0..={}",
@@ -179,6 +183,12 @@ impl Motion {
         window: usize,
     ) -> Result<(), RigError> {
         self.check_edit(&keys)?;
+        if !rotation.is_finite() || rotation.length() < 1e-6 {
+            return Err(RigError::Invalid {
+                origin: "motion edit".into(),
+                message: format!("rotation {rotation} is not a rotation (expected a finite, non-zero quaternion)"),
+            });
+        }
         let b = self.joints();
         if joint >= b {
             return Err(RigError::Invalid {
@@ -216,6 +226,15 @@ impl Motion {
         window: usize,
     ) -> Result<(), RigError> {
         self.check_edit(&keys)?;
+        if !translation.is_finite() || translation.abs().max_element() > MAX_COORDINATE {
+            return Err(RigError::Invalid {
+                origin: "motion edit".into(),
+                message: format!(
+                    "root translation {translation} is not finite or beyond {}",
+                    crate::limit!(MAX_COORDINATE)
+                ),
+            });
+        }
         let (first, last) = (*keys.start(), *keys.end());
         let delta_first = translation - self.root_translation(first);
         let delta_last = translation - self.root_translation(last);
@@ -232,9 +251,43 @@ impl Motion {
         Ok(())
     }
 
+    /// [`Motion::resample`], refusing (before allocating) a result of more than
+    /// `MAX_FRAMES` frames or `MAX_FRAME_JOINTS` frames × joints, an empty one, and
+    /// times that are not finite.
+    pub fn try_resample(&self, times: &[f32]) -> Result<Motion, RigError> {
+        let bad = |message: String| {
+            Err(RigError::Invalid {
+                origin: "retime".into(),
+                message,
+            })
+        };
+        if self.frames == 0 || times.is_empty() {
+            return bad("no frames to resample".into());
+        }
+        if times.len() > MAX_FRAMES || times.len().saturating_mul(self.joints()) > MAX_FRAME_JOINTS
+        {
+            return bad(format!(
+                "{} frames of {} joints are more than {} or {}",
+                times.len(),
+                self.joints(),
+                crate::limit!(MAX_FRAMES),
+                crate::limit!(MAX_FRAME_JOINTS)
+            ));
+        }
+        if let Some(t) = times.iter().find(|t| !t.is_finite()) {
+            return bad(format!("source time {t} is not finite"));
+        }
+        Ok(self.resample(times))
+    }
+
     /// The motion sampled at fractional source frames (`times`, in `0..=frames − 1`):
-    /// rotations by slerp, translations linearly. Retiming builds on this.
+    /// rotations by slerp, translations linearly. Retiming builds on this. `times`
+    /// should come from [`Retime::apply`] (which bounds it by `MAX_FRAMES`); see
+    /// [`Motion::try_resample`] for the checked form.
     pub fn resample(&self, times: &[f32]) -> Motion {
+        if self.frames == 0 {
+            return self.clone();
+        }
         let b = self.joints();
         let mut theta = Vec::with_capacity(times.len() * b * 4);
         let mut root = Vec::with_capacity(times.len() * 3);
@@ -284,6 +337,18 @@ impl Retime {
             })
         };
         let n = times.len();
+        if n == 0 {
+            return bad("the clip has no frames".into());
+        }
+        if let Some(t) = times.iter().find(|t| !t.is_finite()) {
+            return bad(format!("source time {t} is not finite"));
+        }
+        let too_long = |what: String, frames: f64| {
+            bad(format!(
+                "{what} makes {frames} frames, more than {}",
+                crate::limit!(MAX_FRAMES)
+            ))
+        };
         Ok(match self {
             Retime::Trim(a, b) => {
                 if a > b || b >= n {
@@ -296,7 +361,11 @@ impl Retime {
                     return bad(format!("speed {factor} must be positive"));
                 }
                 // Whole source frames only: no sample past the last one.
-                let count = ((n - 1) as f32 / factor + 1e-4).floor() as usize + 1;
+                let count = ((n - 1) as f64 / factor as f64 + 1e-4).floor() + 1.0;
+                if count > MAX_FRAMES as f64 {
+                    return too_long(format!("speed {factor} on {n} frames"), count);
+                }
+                let count = count as usize;
                 (0..count)
                     .map(|f| {
                         let s = (f as f32 * factor).min((n - 1) as f32);
@@ -310,6 +379,9 @@ impl Retime {
             Retime::Loop(k) => {
                 if k == 0 {
                     return bad("loop 0 leaves no frame".into());
+                }
+                if n.saturating_mul(k) > MAX_FRAMES {
+                    return too_long(format!("loop {k} of {n} frames"), n as f64 * k as f64);
                 }
                 times.repeat(k)
             }
@@ -328,6 +400,28 @@ pub fn euler_degrees(order: &str, angles: Vec3) -> Result<Quat, RigError> {
         _ => None,
     };
     let chars: Vec<char> = order.chars().collect();
+    let upper: Vec<char> = chars.iter().map(|c| c.to_ascii_uppercase()).collect();
+    if upper.len() == 3 && (upper[0] == upper[1] || upper[1] == upper[2] || upper[0] == upper[2]) {
+        return Err(RigError::Invalid {
+            origin: "euler order".into(),
+            message: format!(
+                "\"{order}\" repeats an axis; expected each of X, Y, Z once (e.g. XYZ)"
+            ),
+        });
+    }
+    if let Some(a) = angles
+        .to_array()
+        .iter()
+        .find(|a| !a.is_finite() || a.abs() > MAX_ANGLE_DEGREES)
+    {
+        return Err(RigError::Invalid {
+            origin: "euler angles".into(),
+            message: format!(
+                "angle {a}° is not finite or beyond {}",
+                crate::limit!(MAX_ANGLE_DEGREES)
+            ),
+        });
+    }
     let axes: Option<Vec<Vec3>> = chars.iter().map(|&c| axis(c)).collect();
     match axes {
         Some(axes) if axes.len() == 3 => {
@@ -347,7 +441,12 @@ pub fn euler_degrees(order: &str, angles: Vec3) -> Result<Quat, RigError> {
 
 /// Rotation of `angle_deg` about `axis` (need not be unit length).
 pub fn axis_angle(axis: Vec3, angle_deg: f32) -> Result<Quat, RigError> {
-    if axis.length().is_nan() || axis.length() <= 1e-8 || !angle_deg.is_finite() {
+    if !axis.is_finite()
+        || !axis.length().is_finite()
+        || axis.length() <= 1e-8
+        || !angle_deg.is_finite()
+        || angle_deg.abs() > MAX_ANGLE_DEGREES
+    {
         return Err(RigError::Invalid {
             origin: "axis-angle".into(),
             message: format!("axis {axis} with angle {angle_deg}° is not a rotation"),

@@ -14,9 +14,12 @@ use std::path::Path;
 use glam::{Mat3, Mat4, Quat, Vec3};
 
 use crate::bvh;
+use crate::gltf_read::{Doc, Expect, Trs};
+use crate::limits::{MAX_COORDINATE, MAX_FRAMES, MAX_FRAME_JOINTS};
 use crate::motion::Motion;
 use crate::skeleton::Skeleton;
 use crate::RigError;
+use gltf::json::accessor::Type;
 
 fn bad(path: &Path, message: String) -> RigError {
     RigError::Invalid {
@@ -101,6 +104,16 @@ fn import_bvh(path: &Path, skeleton: &Skeleton) -> Result<Motion, RigError> {
         return Err(bad(path, "has no frames".into()));
     }
     let joints = skeleton.len();
+    if b.frames().saturating_mul(joints) > MAX_FRAME_JOINTS {
+        return Err(bad(
+            path,
+            format!(
+                "{} frames of {joints} joints are more than {}",
+                b.frames(),
+                crate::limit!(MAX_FRAME_JOINTS)
+            ),
+        ));
+    }
     let root = skeleton.parents.iter().position(|&p| p < 0).unwrap_or(0);
     let mut m = Motion::rest(b.frames(), joints);
     for t in 0..b.frames() {
@@ -147,90 +160,211 @@ impl Track {
 }
 
 fn import_gltf_motion(path: &Path, skeleton: &Skeleton, fps: f32) -> Result<Motion, RigError> {
-    let (gltf, buffers) = crate::gltf_io::load(path)?;
-    let doc = &gltf.document;
-    let skin = doc
-        .skins()
-        .next()
-        .ok_or_else(|| bad(path, "has no skin (no armature)".into()))?;
-    let nodes: Vec<gltf::Node> = skin.joints().collect();
+    use gltf::animation::{Interpolation, Property};
+    use gltf::json::validation::Checked;
+
+    if !(fps.is_finite() && fps > 0.0) {
+        return Err(bad(
+            path,
+            format!("the frame rate {fps} must be a positive number"),
+        ));
+    }
+    let origin = path.display().to_string();
+    let (gltf, buffers) = crate::gltf_io::load_checked(path)?;
+    let doc = Doc {
+        root: gltf.document.as_json(),
+        buffers: &buffers,
+        origin: &origin,
+    };
+    if doc.root.skins.is_empty() {
+        return Err(doc.err("has no skin (no armature)".into()));
+    }
+    let parent = doc.parents()?;
+    let nodes = doc.skin_joints(0)?;
     let names: Vec<String> = nodes
         .iter()
         .enumerate()
-        .map(|(i, n)| {
-            n.name()
-                .map_or_else(|| format!("joint_{i}"), str::to_string)
-        })
+        .map(|(i, &n)| doc.node_name(n, format!("joint_{i}")))
         .collect();
+    let mut seen = HashMap::new();
+    for (i, n) in names.iter().enumerate() {
+        if let Some(first) = seen.insert(n.as_str(), i) {
+            return Err(doc.err(format!(
+                "skins[0]: joints {first} and {i} are both named \"{n}\"; joints are matched by name"
+            )));
+        }
+    }
     let map = match_names(path, skeleton, &names)?;
-    let reader = skin.reader(|b| buffers.get(b.index()).and_then(|d| d.as_deref()));
-    let ibm: Option<Vec<Mat4>> = reader
-        .read_inverse_bind_matrices()
-        .map(|it| it.map(|m| Mat4::from_cols_array_2d(&m)).collect());
+    let ibm = doc.inverse_bind_matrices(0, nodes.len())?;
 
-    let animation = doc
-        .animations()
-        .next()
-        .ok_or_else(|| bad(path, "has no animation".into()))?;
+    let Some(animation) = doc.root.animations.first() else {
+        return Err(doc.err("has no animation".into()));
+    };
     // (node, property) → track; property 0 translation, 1 rotation, 2 scale.
     let mut tracks: HashMap<(usize, u8), Track> = HashMap::new();
     let mut end = 0.0f32;
-    for channel in animation.channels() {
-        let r = channel.reader(|b| buffers.get(b.index()).and_then(|d| d.as_deref()));
-        let Some(times) = r.read_inputs().map(|i| i.collect::<Vec<f32>>()) else {
-            continue;
-        };
-        let step = channel.sampler().interpolation() == gltf::animation::Interpolation::Step;
-        let cubic =
-            channel.sampler().interpolation() == gltf::animation::Interpolation::CubicSpline;
-        use gltf::animation::util::ReadOutputs;
-        let (kind, mut values): (u8, Vec<[f32; 4]>) = match r.read_outputs() {
-            Some(ReadOutputs::Translations(it)) => {
-                (0, it.map(|v| [v[0], v[1], v[2], 0.0]).collect())
+    for (c, channel) in animation.channels.iter().enumerate() {
+        let at = format!("animations[0].channels[{c}]");
+        let s = doc.index(
+            &format!("{at}.sampler"),
+            channel.sampler.value(),
+            "samplers of animations[0]",
+            animation.samplers.len(),
+        )?;
+        let node = doc.index(
+            &format!("{at}.target.node"),
+            channel.target.node.value(),
+            "nodes",
+            doc.root.nodes.len(),
+        )?;
+        let (kind, property, expect) = match channel.target.path {
+            Checked::Valid(Property::Translation) => (0u8, "translation", Type::Vec3),
+            Checked::Valid(Property::Rotation) => (1, "rotation", Type::Vec4),
+            Checked::Valid(Property::Scale) => (2, "scale", Type::Vec3),
+            // Morph target weights do not move joints.
+            Checked::Valid(Property::MorphTargetWeights) => continue,
+            Checked::Invalid => {
+                return Err(doc.err(format!(
+                    "{at}.target.path is not one of translation, rotation, scale, weights"
+                )))
             }
-            Some(ReadOutputs::Rotations(it)) => (1, it.into_f32().collect()),
-            Some(ReadOutputs::Scales(it)) => (2, it.map(|v| [v[0], v[1], v[2], 0.0]).collect()),
-            _ => continue,
         };
-        if cubic {
-            // Keep the value of each (in-tangent, value, out-tangent) triple.
-            values = values.chunks(3).map(|c| c[1]).collect();
+        let channel_label = format!("{at} ({} {property})", doc.node_label(node));
+        let sampler = &animation.samplers[s];
+        let interpolation = match sampler.interpolation {
+            Checked::Valid(i) => i,
+            Checked::Invalid => {
+                return Err(doc.err(format!(
+                    "animations[0].samplers[{s}].interpolation is not LINEAR, STEP or CUBICSPLINE"
+                )))
+            }
+        };
+        let input = doc.index(
+            &format!("animations[0].samplers[{s}].input"),
+            sampler.input.value(),
+            "accessors",
+            doc.root.accessors.len(),
+        )?;
+        let output = doc.index(
+            &format!("animations[0].samplers[{s}].output"),
+            sampler.output.value(),
+            "accessors",
+            doc.root.accessors.len(),
+        )?;
+        let times = doc.floats(
+            input,
+            &Expect {
+                what: &format!(
+                    "animations[0].samplers[{s}].input, the key times of {channel_label}"
+                ),
+                kind: Type::Scalar,
+                normalized_ints: false,
+            },
+        )?;
+        for (k, &t) in times.iter().enumerate() {
+            if !(t.is_finite() && t >= 0.0) {
+                return Err(doc.err(format!(
+                    "{channel_label}: key time {k} is {t} s; expected a finite time ≥ 0"
+                )));
+            }
+            if k > 0 && t <= times[k - 1] {
+                return Err(doc.err(format!(
+                    "{channel_label}: key time {k} ({t} s) is not after key time {} ({} s); key times must increase",
+                    k - 1,
+                    times[k - 1]
+                )));
+            }
         }
-        if values.len() != times.len() || times.is_empty() {
-            return Err(bad(
-                path,
-                "an animation sampler's input and output counts differ".into(),
-            ));
+        let raw = doc.floats(
+            output,
+            &Expect {
+                what: &format!("animations[0].samplers[{s}].output, the values of {channel_label}"),
+                kind: expect,
+                normalized_ints: kind == 1,
+            },
+        )?;
+        let width = if kind == 1 { 4 } else { 3 };
+        let per_key = if interpolation == Interpolation::CubicSpline {
+            3
+        } else {
+            1
+        };
+        let elements = raw.len() / width;
+        if elements != per_key * times.len() {
+            return Err(doc.err(format!(
+                "{channel_label}: animations[0].samplers[{s}] has {} key times and {elements} output values; {} expects {}",
+                times.len(),
+                match interpolation {
+                    Interpolation::CubicSpline => "CUBICSPLINE (in-tangent, value, out-tangent per key)",
+                    Interpolation::Step => "STEP",
+                    Interpolation::Linear => "LINEAR",
+                },
+                per_key * times.len()
+            )));
         }
-        end = end.max(*times.last().expect("non-empty"));
+        let mut values = Vec::with_capacity(times.len());
+        for k in 0..times.len() {
+            // CUBICSPLINE: keep the value of each (in-tangent, value, out-tangent).
+            let e = per_key * k + per_key / 2;
+            let v = &raw[e * width..e * width + width];
+            let what = format!("{channel_label}: key {k} {property}");
+            values.push(match kind {
+                1 => doc.unit_quat([v[0], v[1], v[2], v[3]], &what)?.to_array(),
+                0 => {
+                    let t = Vec3::new(v[0], v[1], v[2]);
+                    if !t.is_finite() || t.abs().max_element() > MAX_COORDINATE {
+                        return Err(doc.err(format!(
+                            "{what} {t} is not finite or beyond {}",
+                            crate::limit!(MAX_COORDINATE)
+                        )));
+                    }
+                    [v[0], v[1], v[2], 0.0]
+                }
+                _ => {
+                    doc.check_scale(Vec3::new(v[0], v[1], v[2]), &what)?;
+                    [v[0], v[1], v[2], 0.0]
+                }
+            });
+        }
+        end = end.max(*times.last().expect("count ≥ 1"));
         tracks.insert(
-            (channel.target().node().index(), kind),
+            (node, kind),
             Track {
                 times,
                 values,
-                step,
+                step: interpolation == Interpolation::Step,
             },
         );
     }
-    let frames = (end * fps).round() as usize + 1;
+    let joints = skeleton.len();
+    let frames_f = (end as f64 * fps as f64).round() + 1.0;
+    if frames_f > MAX_FRAMES as f64 || frames_f * joints as f64 > MAX_FRAME_JOINTS as f64 {
+        return Err(doc.err(format!(
+            "animations[0] is {end} s long: {frames_f} frames at {fps} fps on {joints} joints, more than {} (or {})",
+            crate::limit!(MAX_FRAMES),
+            crate::limit!(MAX_FRAME_JOINTS)
+        )));
+    }
+    let frames = frames_f as usize;
 
-    // Node parents and rest transforms.
-    let count = doc.nodes().count();
-    let mut parent = vec![usize::MAX; count];
-    for node in doc.nodes() {
-        for child in node.children() {
-            parent[child.index()] = node.index();
+    // Rest transforms of every node on a joint's chain.
+    let mut rest: Vec<Option<Trs>> = vec![None; doc.root.nodes.len()];
+    for &n in &nodes {
+        let mut at = Some(n);
+        while let Some(i) = at {
+            if rest[i].is_none() {
+                rest[i] = Some(doc.rest(i)?);
+            }
+            at = parent[i];
         }
     }
-    let rest: Vec<(Vec3, Quat, Vec3)> = doc
-        .nodes()
-        .map(|n| {
-            let (t, r, s) = n.transform().decomposed();
-            (Vec3::from(t), Quat::from_array(r), Vec3::from(s))
-        })
-        .collect();
+    let rest_of = |i: usize| rest[i].expect("every node on a joint chain");
     let local_at = |node: usize, t: f32| -> Mat4 {
-        let (mut tr, mut rot, mut sc) = rest[node];
+        let Trs {
+            t: mut tr,
+            r: mut rot,
+            s: mut sc,
+        } = rest_of(node);
         if let Some(k) = tracks.get(&(node, 0)) {
             let v = k.sample(t, false);
             tr = Vec3::new(v[0], v[1], v[2]);
@@ -246,32 +380,28 @@ fn import_gltf_motion(path: &Path, skeleton: &Skeleton, fps: f32) -> Result<Moti
     };
     let world_at = |node: usize, t: Option<f32>| -> Mat4 {
         let mut m = Mat4::IDENTITY;
-        let mut i = node;
-        while i != usize::MAX {
+        let mut at = Some(node);
+        while let Some(i) = at {
             let l = match t {
                 Some(t) => local_at(i, t),
-                None => {
-                    let (tr, rot, sc) = rest[i];
-                    Mat4::from_scale_rotation_translation(sc, rot, tr)
-                }
+                None => rest_of(i).matrix(),
             };
             m = l * m;
-            i = parent[i];
+            at = parent[i];
         }
         m
     };
     let ibm_of = |f: usize| match &ibm {
         Some(m) => m[f],
-        None => world_at(nodes[f].index(), None).inverse(),
+        None => world_at(nodes[f], None).inverse(),
     };
 
-    let joints = skeleton.len();
     let root = skeleton.parents.iter().position(|&p| p < 0).unwrap_or(0);
     let mut motion = Motion::rest(frames, joints);
     for frame in 0..frames {
         let t = frame as f32 / fps;
         let g: Vec<Mat4> = (0..joints)
-            .map(|j| world_at(nodes[map[j]].index(), Some(t)) * ibm_of(map[j]))
+            .map(|j| world_at(nodes[map[j]], Some(t)) * ibm_of(map[j]))
             .collect();
         for j in 0..joints {
             let relative = match skeleton.parents[j] {
@@ -279,11 +409,23 @@ fn import_gltf_motion(path: &Path, skeleton: &Skeleton, fps: f32) -> Result<Moti
                 _ => g[j],
             };
             let q = Quat::from_mat3(&Mat3::from_mat4(relative)).normalize();
+            if !q.is_finite() {
+                return Err(doc.err(format!(
+                    "joint \"{}\" at frame {frame} ({t} s): its animated transform is singular or not finite",
+                    skeleton.names[j]
+                )));
+            }
             let at = 4 * (frame * joints + j);
             motion.theta[at..at + 4].copy_from_slice(&[q.w, q.x, q.y, q.z]);
         }
         let jr = skeleton.positions[root];
         let t_o = g[root].transform_point3(jr) - jr;
+        if !t_o.is_finite() || t_o.abs().max_element() > MAX_COORDINATE {
+            return Err(doc.err(format!(
+                "the root translation at frame {frame} ({t} s) is {t_o}, not finite or beyond {}",
+                crate::limit!(MAX_COORDINATE)
+            )));
+        }
         motion.root[3 * frame..3 * frame + 3].copy_from_slice(&t_o.to_array());
     }
     Ok(motion)

@@ -8,6 +8,7 @@ use glam::Vec3;
 use serde::{Deserialize, Serialize};
 use skelgs_core::io;
 
+use crate::limits::{MAX_COORDINATE, MAX_JOINTS, MAX_TEXT_BYTES};
 use crate::RigError;
 
 /// A kinematic tree in its rest pose.
@@ -75,6 +76,12 @@ impl Skeleton {
                 positions.len()
             )));
         }
+        if n > MAX_JOINTS {
+            return Err(bad(format!(
+                "the rig has {n} joints, more than {}",
+                crate::limit!(MAX_JOINTS)
+            )));
+        }
         for (j, p) in positions.iter().enumerate() {
             if !p.is_finite() {
                 return Err(bad(format!(
@@ -82,17 +89,34 @@ impl Skeleton {
                     names[j]
                 )));
             }
+            if p.abs().max_element() > MAX_COORDINATE {
+                return Err(bad(format!(
+                    "joint \"{}\" has the position {p}, beyond {}",
+                    names[j],
+                    crate::limit!(MAX_COORDINATE)
+                )));
+            }
         }
         let mut seen = std::collections::HashSet::new();
         for name in &names {
+            if name.is_empty() {
+                return Err(bad("a joint has an empty name".into()));
+            }
             if !seen.insert(name.as_str()) {
                 return Err(bad(format!("joint name \"{name}\" is used twice")));
             }
         }
         for (j, &p) in parents.iter().enumerate() {
-            if p < -1 || p >= n as i32 {
+            if p < -1 {
                 return Err(bad(format!(
-                    "joint \"{}\" has parent {p}, which does not exist (joints 0..{})",
+                    "joint \"{}\" has parent {p}: a parent is a joint index 0..={} or -1 for the root, never below -1",
+                    names[j],
+                    n - 1
+                )));
+            }
+            if p >= n as i32 {
+                return Err(bad(format!(
+                    "joint \"{}\" has parent {p}, which does not exist (joints 0..={})",
                     names[j],
                     n - 1
                 )));
@@ -131,6 +155,17 @@ impl Skeleton {
                 "the parents of {} form a cycle",
                 stuck.join(", ")
             )));
+        }
+        for (j, &p) in parents.iter().enumerate() {
+            if p >= 0 {
+                let (a, b) = (positions[j], positions[p as usize]);
+                if (a - b).length() <= 1e-7 * a.abs().max_element().max(1.0) {
+                    return Err(bad(format!(
+                        "joint \"{}\" is at the same position as its parent \"{}\" ({a}): a bone needs a length",
+                        names[j], names[p as usize]
+                    )));
+                }
+            }
         }
         let mut new_index = vec![0usize; n];
         for (new, &old) in order.iter().enumerate() {
@@ -177,7 +212,10 @@ impl Skeleton {
             .map(|j| {
                 i32::try_from(j.parent).map_err(|_| RigError::Invalid {
                     origin: origin.to_string(),
-                    message: format!("joint \"{}\" has parent {}", j.name, j.parent),
+                    message: format!(
+                        "joint \"{}\" has parent {}, which does not exist (a parent is a joint index or -1)",
+                        j.name, j.parent
+                    ),
                 })
             })
             .collect();
@@ -193,7 +231,7 @@ impl Skeleton {
     }
 
     pub fn load_json(path: &Path) -> Result<Skeleton, RigError> {
-        let bytes = io::read_file(path)?;
+        let bytes = crate::read_limited(path, MAX_TEXT_BYTES, "MAX_TEXT_BYTES")?;
         let value: serde_json::Value =
             serde_json::from_slice(&bytes).map_err(|e| RigError::Invalid {
                 origin: path.display().to_string(),

@@ -195,7 +195,7 @@ pub fn apply_edits(
         times = r.apply(&times)?;
         done.push(text);
     }
-    Ok((m.resample(&times), done, Some(times)))
+    Ok((m.try_resample(&times)?, done, Some(times)))
 }
 
 /// Copies the asset's files into `to` (unless it is the same folder).

@@ -110,7 +110,7 @@ pub fn run(args: &ExportArgs) -> Result<()> {
                 let times: Vec<f32> = (0..n)
                     .map(|i| (i as f64 * clip_fps as f64 / fps as f64) as f32)
                     .collect();
-                baked.resample(&times)
+                baked.try_resample(&times)?
             })
         }
         _ => None,

@@ -80,7 +80,7 @@ fn skeleton(args: &RenderArgs, asset: Option<&Asset>) -> Result<Option<Skeleton>
 
 /// The last render as RGB8, with the skeleton drawn over it when given.
 fn picture(r: &Rasterizer, cam: &Camera, skeleton: Option<&Skeleton>) -> Vec<u8> {
-    let rgb: Vec<u8> = r.frame.image.iter().map(|&v| image_io::to_u8(v)).collect();
+    let rgb: Vec<u8> = r.rendered.image.iter().map(|&v| image_io::to_u8(v)).collect();
     match skeleton {
         None => rgb,
         Some(s) => {
@@ -255,8 +255,8 @@ pub fn run(args: &RenderArgs) -> Result<()> {
             &args.out,
             cam.width,
             cam.height,
-            &r.frame.image,
-            Some(&r.frame.alpha),
+            &r.rendered.image,
+            Some(&r.rendered.alpha),
         )?;
     } else {
         io::write_atomic(
@@ -289,8 +289,8 @@ pub fn run(args: &RenderArgs) -> Result<()> {
                 NamedTensor::f32("grad_log_scales", &[n, 3], &grads.log_scales),
                 NamedTensor::f32("grad_opacity_logits", &[n], &grads.opacity_logits),
                 NamedTensor::f32("grad_sh", &[n, k, 3], &grads.sh),
-                NamedTensor::f32("image", &[h, w, 3], &r.frame.image),
-                NamedTensor::f32("alpha", &[h, w], &r.frame.alpha),
+                NamedTensor::f32("image", &[h, w, 3], &r.rendered.image),
+                NamedTensor::f32("alpha", &[h, w], &r.rendered.alpha),
                 NamedTensor::f32("means2d", &[n, 2], &p.means2d),
                 NamedTensor::f32("conics", &[n, 3], &p.conics),
                 NamedTensor::f32("depths", &[n], &p.depths),
