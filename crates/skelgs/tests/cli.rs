@@ -519,6 +519,34 @@ fn rig_an_asset_extracted_and_imported() {
     );
     assert!(err.contains("has no skeleton yet"), "{err}");
 
+    // Bad output paths and inputs are refused before the asset or any file is touched.
+    let before = std::fs::read(asset.join("asset.json")).unwrap();
+    let err = run_err(
+        skelgs()
+            .arg("rig")
+            .arg(&asset)
+            .arg("--mesh-out")
+            .arg(tmp.path().join("surface.stl")),
+    );
+    assert!(err.contains("write a .ply or .obj"), "{err}");
+    assert_eq!(std::fs::read(asset.join("asset.json")).unwrap(), before, "not re-rigged");
+    let weights = tmp.path().join("w.safetensors");
+    std::fs::write(&weights, b"not safetensors").unwrap();
+    let still = tmp.path().join("still.png");
+    let err = run_err(
+        skelgs()
+            .arg("render")
+            .arg(&asset)
+            .args(["--size", "32x32", "--loss-weights"])
+            .arg(&weights)
+            .arg("--grads-out")
+            .arg(tmp.path().join("g.safetensors"))
+            .arg("--out")
+            .arg(&still),
+    );
+    assert!(err.contains("w.safetensors"), "{err}");
+    assert!(!still.exists(), "no picture before the loss weights are read");
+
     let obj = tmp.path().join("surface.obj");
     let out = run_ok(
         skelgs()
