@@ -496,7 +496,14 @@ impl FitConfig {
                     key: origin.to_string(),
                     message: e.message().to_string(),
                 })?;
-        config.validate()?;
+        // A value out of range names the file as well as the key.
+        config.validate().map_err(|e| match e {
+            FitError::Config { key, message } => FitError::Config {
+                key: format!("{origin}: {key}"),
+                message,
+            },
+            other => other,
+        })?;
         Ok(config)
     }
 

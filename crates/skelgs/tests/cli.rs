@@ -326,6 +326,21 @@ fn fit_then_eval_then_render_an_asset() {
             .arg(&asset),
     );
     assert!(out.contains("40 steps"), "{out}");
+    // A video of another length is refused beside the asset; so is a huge --random.
+    let gif = tmp.path().join("beside.gif");
+    let err = run_err(
+        skelgs()
+            .arg("render")
+            .arg(&asset)
+            .args(["--frames", "all", "--beside"])
+            .arg(testdata_dir().join("rigged_simple"))
+            .arg("--out")
+            .arg(&gif),
+    );
+    assert!(err.contains("the dataset has 8 frames"), "{err}");
+    assert!(!gif.exists());
+    let err = run_err(skelgs().args(["render", "--random", "4000000000", "--out"]).arg(tmp.path().join("r.png")));
+    assert!(err.contains("4000000000"), "{err}");
     let manifest: serde_json::Value =
         serde_json::from_slice(&std::fs::read(asset.join("asset.json")).unwrap()).unwrap();
     assert_eq!(manifest["format"], "skelgs-asset/1");
