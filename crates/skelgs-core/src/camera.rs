@@ -181,7 +181,10 @@ impl Camera {
                 return Err(format!("{name} = {v} is not finite"));
             }
             let s = size as f32;
-            let (lo, hi) = (-PRINCIPAL_POINT_MARGIN * s, (1.0 + PRINCIPAL_POINT_MARGIN) * s);
+            let (lo, hi) = (
+                -PRINCIPAL_POINT_MARGIN * s,
+                (1.0 + PRINCIPAL_POINT_MARGIN) * s,
+            );
             if !(lo..=hi).contains(&v) {
                 return Err(format!(
                     "{name} = {v:e} is outside [{lo}, {hi}]: more than {PRINCIPAL_POINT_MARGIN} \
@@ -193,7 +196,12 @@ impl Camera {
         if !self.translation.is_finite() || !self.rotation.is_finite() {
             return Err("world_to_camera has non-finite entries".into());
         }
-        if let Some(t) = self.translation.to_array().iter().find(|t| t.abs() > MAX_WORLD_COORDINATE) {
+        if let Some(t) = self
+            .translation
+            .to_array()
+            .iter()
+            .find(|t| t.abs() > MAX_WORLD_COORDINATE)
+        {
             return Err(format!(
                 "world_to_camera translation {t:e} is farther than {}",
                 crate::limit_text!(MAX_WORLD_COORDINATE)

@@ -446,7 +446,10 @@ fn read_manifest(dir: &Path, report: &mut Report) -> Option<DatasetInfo> {
         return None;
     }
     if !path.is_file() {
-        report.error(&path, "is not a file (a dataset.json manifest must be a file)");
+        report.error(
+            &path,
+            "is not a file (a dataset.json manifest must be a file)",
+        );
         return None;
     }
     let bytes = match io::read_file_limited(&path, crate::limits::MAX_JSON_BYTES) {

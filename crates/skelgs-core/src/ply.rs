@@ -605,7 +605,13 @@ pub fn parse_ply(path: &Path, bytes: &[u8]) -> Result<Gaussians> {
 }
 
 /// Parses one ASCII row of `element` into `values` (NaN for lists).
-fn ascii_row(path: &Path, element: &Element, what: &str, line: &str, values: &mut [f64]) -> Result<()> {
+fn ascii_row(
+    path: &Path,
+    element: &Element,
+    what: &str,
+    line: &str,
+    values: &mut [f64],
+) -> Result<()> {
     let err = |message: String| CoreError::Ply {
         path: path.into(),
         message: format!("{what}: {message}"),

@@ -214,11 +214,15 @@ fn check_layout(bytes: &[u8]) -> std::result::Result<(), String> {
                 .as_u64()
                 .ok_or_else(|| t(format!("shape entry {d} is not a non-negative integer")))?;
             count = count.checked_mul(d).ok_or_else(|| {
-                t(format!("shape {shape:?} has more elements than a 64-bit count holds"))
+                t(format!(
+                    "shape {shape:?} has more elements than a 64-bit count holds"
+                ))
             })?;
         }
         let nbytes = count.checked_mul(size).ok_or_else(|| {
-            t(format!("shape {shape:?} of {dtype} needs more bytes than a 64-bit size holds"))
+            t(format!(
+                "shape {shape:?} of {dtype} needs more bytes than a 64-bit size holds"
+            ))
         })?;
         let offsets = match fields.get("data_offsets") {
             Some(Value::Array(o)) if o.len() == 2 => o,
@@ -247,7 +251,11 @@ fn check_layout(bytes: &[u8]) -> std::result::Result<(), String> {
         if begin != at {
             return Err(format!(
                 "tensor '{name}' starts at data byte {begin}, expected {at} ({})",
-                if begin < at { "it overlaps the tensor before it" } else { "a gap of unused bytes" }
+                if begin < at {
+                    "it overlaps the tensor before it"
+                } else {
+                    "a gap of unused bytes"
+                }
             ));
         }
         at = end;

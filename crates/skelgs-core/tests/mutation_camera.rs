@@ -45,7 +45,11 @@ fn cases() -> Vec<Case<Vec<u8>>> {
         for special in common::JSON_NUMBER_SPECIALS {
             let mutated = format!("{}{special}{}", &text[..s], &text[e..]);
             let must = matches!(special, "NaN" | "Infinity" | "-Infinity" | "1e400" | "null");
-            cases.push(Case::new(format!("number {k} ({}) = {special}", &text[s..e]), mutated.into_bytes(), must));
+            cases.push(Case::new(
+                format!("number {k} ({}) = {special}", &text[s..e]),
+                mutated.into_bytes(),
+                must,
+            ));
         }
     }
     // Out-of-range sizes and intrinsics.
@@ -57,10 +61,38 @@ fn cases() -> Vec<Case<Vec<u8>>> {
         serde_json::to_vec_pretty(&v).unwrap()
     };
     for (label, pairs, must) in [
-        ("20000x20000", vec![("width", json!(20000)), ("height", json!(20000)), ("cx", json!(10000)), ("cy", json!(10000))], true),
-        ("32768x32768", vec![("width", json!(32768)), ("height", json!(32768))], true),
-        ("65536x1", vec![("width", json!(65536)), ("height", json!(1))], true),
-        ("1x1", vec![("width", json!(1)), ("height", json!(1)), ("cx", json!(0.5)), ("cy", json!(0.5)), ("fx", json!(1.0)), ("fy", json!(1.0))], false),
+        (
+            "20000x20000",
+            vec![
+                ("width", json!(20000)),
+                ("height", json!(20000)),
+                ("cx", json!(10000)),
+                ("cy", json!(10000)),
+            ],
+            true,
+        ),
+        (
+            "32768x32768",
+            vec![("width", json!(32768)), ("height", json!(32768))],
+            true,
+        ),
+        (
+            "65536x1",
+            vec![("width", json!(65536)), ("height", json!(1))],
+            true,
+        ),
+        (
+            "1x1",
+            vec![
+                ("width", json!(1)),
+                ("height", json!(1)),
+                ("cx", json!(0.5)),
+                ("cy", json!(0.5)),
+                ("fx", json!(1.0)),
+                ("fy", json!(1.0)),
+            ],
+            false,
+        ),
         ("0x48", vec![("width", json!(0))], true),
         ("width -64", vec![("width", json!(-64))], true),
         ("width 64.5", vec![("width", json!(64.5))], true),
@@ -74,14 +106,74 @@ fn cases() -> Vec<Case<Vec<u8>>> {
         ("cx 1e30", vec![("cx", json!(1e30))], true),
         ("cy -1e30", vec![("cy", json!(-1e30))], true),
         ("cx 1e39 (inf as f32)", vec![("cx", json!(1e39))], true),
-        ("orbit radius 1e39", vec![("orbit", json!({"azimuth_deg": 0, "elevation_deg": 0, "radius": 1e39}))], true),
+        (
+            "orbit radius 1e39",
+            vec![(
+                "orbit",
+                json!({"azimuth_deg": 0, "elevation_deg": 0, "radius": 1e39}),
+            )],
+            true,
+        ),
         ("orbit null", vec![("orbit", Value::Null)], false),
-        ("world_to_camera 3 rows", vec![("world_to_camera", json!([[1,0,0,0],[0,1,0,0],[0,0,1,2]]))], true),
-        ("world_to_camera 5 rows", vec![("world_to_camera", json!([[1,0,0,0],[0,1,0,0],[0,0,1,2],[0,0,0,1],[0,0,0,1]]))], true),
-        ("world_to_camera row of 3", vec![("world_to_camera", json!([[1,0,0],[0,1,0,0],[0,0,1,2],[0,0,0,1]]))], true),
-        ("world_to_camera translation 1e30", vec![("world_to_camera", json!([[1,0,0,0],[0,1,0,0],[0,0,1,1e30],[0,0,0,1]]))], true),
-        ("world_to_camera scaled", vec![("world_to_camera", json!([[1e-3,0,0,0],[0,1e-3,0,0],[0,0,1e-3,2],[0,0,0,1]]))], true),
-        ("world_to_camera zero", vec![("world_to_camera", json!([[0,0,0,0],[0,0,0,0],[0,0,0,2],[0,0,0,1]]))], true),
+        (
+            "world_to_camera 3 rows",
+            vec![(
+                "world_to_camera",
+                json!([[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 2]]),
+            )],
+            true,
+        ),
+        (
+            "world_to_camera 5 rows",
+            vec![(
+                "world_to_camera",
+                json!([
+                    [1, 0, 0, 0],
+                    [0, 1, 0, 0],
+                    [0, 0, 1, 2],
+                    [0, 0, 0, 1],
+                    [0, 0, 0, 1]
+                ]),
+            )],
+            true,
+        ),
+        (
+            "world_to_camera row of 3",
+            vec![(
+                "world_to_camera",
+                json!([[1, 0, 0], [0, 1, 0, 0], [0, 0, 1, 2], [0, 0, 0, 1]]),
+            )],
+            true,
+        ),
+        (
+            "world_to_camera translation 1e30",
+            vec![(
+                "world_to_camera",
+                json!([[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 1e30], [0, 0, 0, 1]]),
+            )],
+            true,
+        ),
+        (
+            "world_to_camera scaled",
+            vec![(
+                "world_to_camera",
+                json!([
+                    [1e-3, 0, 0, 0],
+                    [0, 1e-3, 0, 0],
+                    [0, 0, 1e-3, 2],
+                    [0, 0, 0, 1]
+                ]),
+            )],
+            true,
+        ),
+        (
+            "world_to_camera zero",
+            vec![(
+                "world_to_camera",
+                json!([[0, 0, 0, 0], [0, 0, 0, 0], [0, 0, 0, 2], [0, 0, 0, 1]]),
+            )],
+            true,
+        ),
     ] {
         cases.push(Case::new(label, set(&pairs), must));
     }
@@ -106,9 +198,26 @@ fn cases() -> Vec<Case<Vec<u8>>> {
     }
     let mut extra = value.clone();
     extra["focal"] = json!(1.0);
-    cases.push(Case::new("unknown key", serde_json::to_vec(&extra).unwrap(), true));
-    for top in ["[]", "null", "1", "\"camera\"", "{}", "", "{\"width\": 64", "\u{feff}{}"] {
-        cases.push(Case::new(format!("top level {top:?}"), top.as_bytes().to_vec(), true));
+    cases.push(Case::new(
+        "unknown key",
+        serde_json::to_vec(&extra).unwrap(),
+        true,
+    ));
+    for top in [
+        "[]",
+        "null",
+        "1",
+        "\"camera\"",
+        "{}",
+        "",
+        "{\"width\": 64",
+        "\u{feff}{}",
+    ] {
+        cases.push(Case::new(
+            format!("top level {top:?}"),
+            top.as_bytes().to_vec(),
+            true,
+        ));
     }
     let mut deep = String::new();
     for _ in 0..100_000 {
@@ -134,7 +243,13 @@ fn run(bytes: &Vec<u8>) -> Verdict {
 fn camera_reader_survives_mutations() {
     let _guard = common::serial();
     let cases = cases();
-    let tally = common::run_cases("camera JSON", "camera_reader_survives_mutations", NAME, &cases, &run);
+    let tally = common::run_cases(
+        "camera JSON",
+        "camera_reader_survives_mutations",
+        NAME,
+        &cases,
+        &run,
+    );
     assert!(tally.cases >= 300, "only {} cases", tally.cases);
     common::assert_clean(&tally);
 }

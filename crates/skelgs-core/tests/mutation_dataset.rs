@@ -40,7 +40,10 @@ fn info() -> DatasetInfo {
         frames: FRAMES,
         fps: 12.0,
         background: Vec3::new(1.0, 0.5, 0.0),
-        views: vec![view("ref", Role::Reference, 0.0), view("eval_0", Role::Eval, -75.0)],
+        views: vec![
+            view("ref", Role::Reference, 0.0),
+            view("eval_0", Role::Eval, -75.0),
+        ],
         source: "made by a test".into(),
     }
 }
@@ -108,7 +111,11 @@ fn crc32(data: &[u8]) -> u32 {
     for &byte in data {
         c ^= byte as u32;
         for _ in 0..8 {
-            c = if c & 1 != 0 { 0xedb8_8320 ^ (c >> 1) } else { c >> 1 };
+            c = if c & 1 != 0 {
+                0xedb8_8320 ^ (c >> 1)
+            } else {
+                c >> 1
+            };
         }
     }
     !c
@@ -123,7 +130,11 @@ fn cases(base: &Path) -> Vec<Case<Mutation>> {
     let body_len = text.trim_end().len();
     for (cut, b) in common::truncations(text.as_bytes(), 23) {
         let t = String::from_utf8_lossy(&b).into_owned();
-        cases.push(Case::new(format!("manifest truncated at {cut}"), manifest_text(t), cut < body_len));
+        cases.push(Case::new(
+            format!("manifest truncated at {cut}"),
+            manifest_text(t),
+            cut < body_len,
+        ));
     }
     for (label, b) in common::flips(text.as_bytes(), 17) {
         cases.push(Case::new(
@@ -141,8 +152,15 @@ fn cases(base: &Path) -> Vec<Case<Mutation>> {
                 continue;
             }
             let mutated = format!("{}{special}{}", &text[..s], &text[e..]);
-            let must = matches!(*special, "NaN" | "Infinity" | "-Infinity" | "1e400" | "null");
-            cases.push(Case::new(format!("manifest number {k} ({}) = {special}", &text[s..e]), manifest_text(mutated), must));
+            let must = matches!(
+                *special,
+                "NaN" | "Infinity" | "-Infinity" | "1e400" | "null"
+            );
+            cases.push(Case::new(
+                format!("manifest number {k} ({}) = {special}", &text[s..e]),
+                manifest_text(mutated),
+                must,
+            ));
         }
     }
     let with = |key: &str, x: Value| {
@@ -150,13 +168,35 @@ fn cases(base: &Path) -> Vec<Case<Mutation>> {
         v[key] = x;
         serde_json::to_string_pretty(&v).unwrap()
     };
-    for frames in [json!(0), json!(-1), json!(2), json!(4), json!(99999), json!(100001), json!(4000000000u64), json!(1e9), json!(18446744073709551615u64), json!(1.5), json!(3.0), json!("3"), json!(null)] {
+    for frames in [
+        json!(0),
+        json!(-1),
+        json!(2),
+        json!(4),
+        json!(99999),
+        json!(100001),
+        json!(4000000000u64),
+        json!(1e9),
+        json!(18446744073709551615u64),
+        json!(1.5),
+        json!(3.0),
+        json!("3"),
+        json!(null),
+    ] {
         let must = frames != json!(3.0);
-        cases.push(Case::new(format!("frames = {frames}"), manifest_text(with("frames", frames)), must));
+        cases.push(Case::new(
+            format!("frames = {frames}"),
+            manifest_text(with("frames", frames)),
+            must,
+        ));
     }
     for fps in [json!(0), json!(-12), json!(1e30), json!(1e-30), json!("12")] {
         let must = fps != json!(1e30) && fps != json!(1e-30);
-        cases.push(Case::new(format!("fps = {fps}"), manifest_text(with("fps", fps)), must));
+        cases.push(Case::new(
+            format!("fps = {fps}"),
+            manifest_text(with("fps", fps)),
+            must,
+        ));
     }
     {
         let views = value["views"].as_array().unwrap().clone();
@@ -167,55 +207,151 @@ fn cases(base: &Path) -> Vec<Case<Mutation>> {
             many.push(v);
         }
         many.insert(0, views[0].clone());
-        cases.push(Case::new("5001 views", manifest_text(with("views", json!(many))), true));
-        let dup: Vec<Value> = std::iter::repeat_n(views[1].clone(), 3000).chain([views[0].clone()]).collect();
-        cases.push(Case::new("3000 copies of a view", manifest_text(with("views", json!(dup))), true));
-        cases.push(Case::new("views empty", manifest_text(with("views", json!([]))), true));
-        cases.push(Case::new("views an object", manifest_text(with("views", json!({}))), true));
+        cases.push(Case::new(
+            "5001 views",
+            manifest_text(with("views", json!(many))),
+            true,
+        ));
+        let dup: Vec<Value> = std::iter::repeat_n(views[1].clone(), 3000)
+            .chain([views[0].clone()])
+            .collect();
+        cases.push(Case::new(
+            "3000 copies of a view",
+            manifest_text(with("views", json!(dup))),
+            true,
+        ));
+        cases.push(Case::new(
+            "views empty",
+            manifest_text(with("views", json!([]))),
+            true,
+        ));
+        cases.push(Case::new(
+            "views an object",
+            manifest_text(with("views", json!({}))),
+            true,
+        ));
         let mut big = views.clone();
         big[1]["camera"]["width"] = json!(20000);
         big[1]["camera"]["height"] = json!(20000);
         big[1]["camera"]["cx"] = json!(10000);
         big[1]["camera"]["cy"] = json!(10000);
-        cases.push(Case::new("view camera 20000x20000", manifest_text(with("views", json!(big))), true));
+        cases.push(Case::new(
+            "view camera 20000x20000",
+            manifest_text(with("views", json!(big))),
+            true,
+        ));
         let mut nul = views.clone();
         nul[1]["name"] = json!("eval\u{0}x");
-        cases.push(Case::new("view name with NUL", manifest_text(with("views", json!(nul))), true));
+        cases.push(Case::new(
+            "view name with NUL",
+            manifest_text(with("views", json!(nul))),
+            true,
+        ));
         let mut up = views.clone();
         up[1]["name"] = json!("../ref");
-        cases.push(Case::new("view name ../ref", manifest_text(with("views", json!(up))), true));
+        cases.push(Case::new(
+            "view name ../ref",
+            manifest_text(with("views", json!(up))),
+            true,
+        ));
         let mut long = views.clone();
         long[1]["name"] = json!("e".repeat(5000));
-        cases.push(Case::new("view name of 5000 chars", manifest_text(with("views", json!(long))), true));
+        cases.push(Case::new(
+            "view name of 5000 chars",
+            manifest_text(with("views", json!(long))),
+            true,
+        ));
     }
     for path in common::json_key_paths(&value) {
         let last = path.last().unwrap().as_str();
         let optional = path.len() == 1 && matches!(last, "name" | "source" | "background")
             || path.len() == 4 && last == "orbit";
         let dropped = serde_json::to_string_pretty(&common::json_drop(&value, &path)).unwrap();
-        cases.push(Case::new(format!("drop {}", path.join(".")), manifest_text(dropped), !optional));
+        cases.push(Case::new(
+            format!("drop {}", path.join(".")),
+            manifest_text(dropped),
+            !optional,
+        ));
         let dup = common::json_duplicate_text(&value, &path, "0");
-        cases.push(Case::new(format!("duplicate {}", path.join(".")), manifest_text(dup), true));
+        cases.push(Case::new(
+            format!("duplicate {}", path.join(".")),
+            manifest_text(dup),
+            true,
+        ));
     }
     for top in ["[]", "null", "", "{}", "\"dataset\""] {
-        cases.push(Case::new(format!("manifest {top:?}"), manifest_text(top.into()), true));
+        cases.push(Case::new(
+            format!("manifest {top:?}"),
+            manifest_text(top.into()),
+            true,
+        ));
     }
     // Files.
-    cases.push(Case::new("manifest removed", Box::new(|d: &Path| std::fs::remove_file(d.join("dataset.json")).unwrap()), true));
-    cases.push(Case::new("manifest is a folder", replace_with_dir("dataset.json"), true));
-    cases.push(Case::new("frame removed", Box::new(|d: &Path| std::fs::remove_file(d.join("ref/0001.png")).unwrap()), true));
-    cases.push(Case::new("frame is a folder", replace_with_dir("ref/0001.png"), true));
-    cases.push(Case::new("folder named like the next frame", replace_with_dir("eval_0/0003.png"), true));
-    cases.push(Case::new("folder named like a far frame", replace_with_dir("eval_0/9999.png"), true));
-    cases.push(Case::new("extra frame file", Box::new(|d: &Path| std::fs::copy(d.join("ref/0000.png"), d.join("ref/0003.png")).map(|_| ()).unwrap()), true));
-    cases.push(Case::new("view folder is a file", Box::new(|d: &Path| {
-        std::fs::remove_dir_all(d.join("eval_0")).unwrap();
-        std::fs::write(d.join("eval_0"), b"x").unwrap();
-    }), true));
-    cases.push(Case::new("view folder removed", Box::new(|d: &Path| std::fs::remove_dir_all(d.join("eval_0")).unwrap()), true));
-    cases.push(Case::new("ground_truth.json garbage", Box::new(|d: &Path| std::fs::write(d.join("ground_truth.json"), b"{\"format\": 1").unwrap()), true));
+    cases.push(Case::new(
+        "manifest removed",
+        Box::new(|d: &Path| std::fs::remove_file(d.join("dataset.json")).unwrap()),
+        true,
+    ));
+    cases.push(Case::new(
+        "manifest is a folder",
+        replace_with_dir("dataset.json"),
+        true,
+    ));
+    cases.push(Case::new(
+        "frame removed",
+        Box::new(|d: &Path| std::fs::remove_file(d.join("ref/0001.png")).unwrap()),
+        true,
+    ));
+    cases.push(Case::new(
+        "frame is a folder",
+        replace_with_dir("ref/0001.png"),
+        true,
+    ));
+    cases.push(Case::new(
+        "folder named like the next frame",
+        replace_with_dir("eval_0/0003.png"),
+        true,
+    ));
+    cases.push(Case::new(
+        "folder named like a far frame",
+        replace_with_dir("eval_0/9999.png"),
+        true,
+    ));
+    cases.push(Case::new(
+        "extra frame file",
+        Box::new(|d: &Path| {
+            std::fs::copy(d.join("ref/0000.png"), d.join("ref/0003.png"))
+                .map(|_| ())
+                .unwrap()
+        }),
+        true,
+    ));
+    cases.push(Case::new(
+        "view folder is a file",
+        Box::new(|d: &Path| {
+            std::fs::remove_dir_all(d.join("eval_0")).unwrap();
+            std::fs::write(d.join("eval_0"), b"x").unwrap();
+        }),
+        true,
+    ));
+    cases.push(Case::new(
+        "view folder removed",
+        Box::new(|d: &Path| std::fs::remove_dir_all(d.join("eval_0")).unwrap()),
+        true,
+    ));
+    cases.push(Case::new(
+        "ground_truth.json garbage",
+        Box::new(|d: &Path| {
+            std::fs::write(d.join("ground_truth.json"), b"{\"format\": 1").unwrap()
+        }),
+        true,
+    ));
     cases.push(Case::new("ground_truth.json huge frames", Box::new(|d: &Path| std::fs::write(d.join("ground_truth.json"), br#"{"format": "skelgs-groundtruth/1", "frames": 4000000000, "joints": {"names": ["a"], "parents": [-1], "rest_positions": [[0,0,0]]}, "positions": []}"#).unwrap()), true));
-    cases.push(Case::new("ground_truth.json is a folder", replace_with_dir("ground_truth.json"), true));
+    cases.push(Case::new(
+        "ground_truth.json is a folder",
+        replace_with_dir("ground_truth.json"),
+        true,
+    ));
     for (cut, b) in common::truncations(&png, 11) {
         // Decoders stop at the image data: a cut inside the final 12-byte IEND chunk
         // leaves a complete image.
@@ -232,7 +368,14 @@ fn cases(base: &Path) -> Vec<Case<Mutation>> {
             false,
         ));
     }
-    for (w, h) in [(9, 6), (8, 7), (30000, 30000), (1 << 31, 1 << 31), (0, 6), (100000, 1)] {
+    for (w, h) in [
+        (9, 6),
+        (8, 7),
+        (30000, 30000),
+        (1 << 31, 1 << 31),
+        (0, 6),
+        (100000, 1),
+    ] {
         let b = png_with_size(&png, w, h);
         cases.push(Case::new(
             format!("frame header says {w}x{h}"),
@@ -285,7 +428,9 @@ fn run(m: &Mutation, base: &Path) -> Verdict {
         .chain(opened.as_ref().err().map(|e| e.to_string()).as_ref())
         .find(|m| !m.contains(DIR))
     {
-        return Verdict::Error(format!("does not name the dataset: {unnamed}").replace(DIR, "<dir>"));
+        return Verdict::Error(
+            format!("does not name the dataset: {unnamed}").replace(DIR, "<dir>"),
+        );
     }
     if errors.is_empty() {
         if opened.is_err() || !loads_ok {
@@ -306,7 +451,13 @@ fn dataset_reader_survives_mutations() {
     write_base(&base);
     let cases = cases(&base);
     let run = |m: &Mutation| run(m, &base);
-    let tally = common::run_cases("dataset folder", "dataset_reader_survives_mutations", DIR, &cases, &run);
+    let tally = common::run_cases(
+        "dataset folder",
+        "dataset_reader_survives_mutations",
+        DIR,
+        &cases,
+        &run,
+    );
     assert!(tally.cases >= 300, "only {} cases", tally.cases);
     common::assert_clean(&tally);
 }

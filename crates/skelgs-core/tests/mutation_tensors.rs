@@ -70,7 +70,21 @@ fn cases() -> Vec<Case<Vec<u8>>> {
         cases.push(Case::new(label, b, false));
     }
     let file_len = bytes.len() as u64;
-    for len in [0, 1, 2, n - 8, n - 1, n + 1, n + 8, file_len - 8, file_len, file_len + 1, 100_000_000, 1 << 40, u64::MAX] {
+    for len in [
+        0,
+        1,
+        2,
+        n - 8,
+        n - 1,
+        n + 1,
+        n + 8,
+        file_len - 8,
+        file_len,
+        file_len + 1,
+        100_000_000,
+        1 << 40,
+        u64::MAX,
+    ] {
         let mut b = bytes.clone();
         b[..8].copy_from_slice(&len.to_le_bytes());
         cases.push(Case::new(format!("header length {len}"), b, len != n));
@@ -96,13 +110,21 @@ fn cases() -> Vec<Case<Vec<u8>>> {
             h[t]["shape"] = shape.clone();
             // Same element count with another shape is a valid file, refused by the
             // reader's shape check; everything else is broken.
-            cases.push(Case::new(format!("{t} shape {shape}"), assemble(&h, &data), true));
+            cases.push(Case::new(
+                format!("{t} shape {shape}"),
+                assemble(&h, &data),
+                true,
+            ));
         }
         for dtype in ["I32", "F32", "F64", "F16", "U8", "BOGUS", "", "f32"] {
             let mut h = header.clone();
             let same = h[t]["dtype"] == dtype;
             h[t]["dtype"] = json!(dtype);
-            cases.push(Case::new(format!("{t} dtype {dtype}"), assemble(&h, &data), !same));
+            cases.push(Case::new(
+                format!("{t} dtype {dtype}"),
+                assemble(&h, &data),
+                !same,
+            ));
         }
         let [s, e] = [0, 1].map(|i| h_off(&header, t, i));
         for offsets in [
@@ -118,7 +140,11 @@ fn cases() -> Vec<Case<Vec<u8>>> {
         ] {
             let mut h = header.clone();
             h[t]["data_offsets"] = offsets.clone();
-            cases.push(Case::new(format!("{t} data_offsets {offsets}"), assemble(&h, &data), true));
+            cases.push(Case::new(
+                format!("{t} data_offsets {offsets}"),
+                assemble(&h, &data),
+                true,
+            ));
         }
     }
     for path in common::json_key_paths(&header) {
@@ -132,7 +158,11 @@ fn cases() -> Vec<Case<Vec<u8>>> {
         let text = serde_json::to_string(&header).unwrap();
         let _ = text;
         let dup = common::json_duplicate_text(&header, &path, "\"x\"");
-        cases.push(Case::new(format!("duplicate {}", path.join(".")), assemble_text(&dup, &data), true));
+        cases.push(Case::new(
+            format!("duplicate {}", path.join(".")),
+            assemble_text(&dup, &data),
+            true,
+        ));
     }
     for (label, meta) in [
         ("metadata number", json!({"format": 1})),
@@ -142,7 +172,11 @@ fn cases() -> Vec<Case<Vec<u8>>> {
     ] {
         let mut h = header.clone();
         h["__metadata__"] = meta;
-        cases.push(Case::new(label, assemble(&h, &data), label != "metadata null"));
+        cases.push(Case::new(
+            label,
+            assemble(&h, &data),
+            label != "metadata null",
+        ));
     }
     for (label, text) in [
         ("header not JSON", "{\"a\": ".to_string()),
@@ -189,7 +223,13 @@ fn run(bytes: &Vec<u8>) -> Verdict {
 fn safetensors_reader_survives_mutations() {
     let _guard = common::serial();
     let cases = cases();
-    let tally = common::run_cases("safetensors", "safetensors_reader_survives_mutations", NAME, &cases, &run);
+    let tally = common::run_cases(
+        "safetensors",
+        "safetensors_reader_survives_mutations",
+        NAME,
+        &cases,
+        &run,
+    );
     assert!(tally.cases >= 300, "only {} cases", tally.cases);
     common::assert_clean(&tally);
 }

@@ -21,7 +21,6 @@ fn base() -> Gaussians {
     scene::random_ball(6, 1, 3)
 }
 
-
 fn property_names(lines: &[String]) -> Vec<String> {
     lines
         .iter()
@@ -30,9 +29,10 @@ fn property_names(lines: &[String]) -> Vec<String> {
         .collect()
 }
 
-
 fn expect_error(bytes: &[u8], needles: &[&str]) {
-    let e = ply::parse_ply(Path::new(NAME), bytes).unwrap_err().to_string();
+    let e = ply::parse_ply(Path::new(NAME), bytes)
+        .unwrap_err()
+        .to_string();
     assert!(e.contains(NAME), "{e}");
     for needle in needles {
         assert!(e.contains(needle), "expected {needle:?} in: {e}");
@@ -43,19 +43,30 @@ fn expect_error(bytes: &[u8], needles: &[&str]) {
 fn ply_huge_vertex_count_is_refused_before_allocating() {
     let _guard = common::serial();
     let (mut lines, body) = split(&ply::encode_ply(&base()).unwrap());
-    let at = lines.iter().position(|l| l.starts_with("element vertex")).unwrap();
+    let at = lines
+        .iter()
+        .position(|l| l.starts_with("element vertex"))
+        .unwrap();
     lines[at] = "element vertex 4000000000".into();
     common::largest_reset();
-    let e = ply::parse_ply(Path::new(NAME), &join(&lines, &body)).unwrap_err().to_string();
+    let e = ply::parse_ply(Path::new(NAME), &join(&lines, &body))
+        .unwrap_err()
+        .to_string();
     let largest = common::largest_reset();
     assert!(largest < 1 << 20, "allocated {largest} bytes");
-    assert!(e.contains(NAME) && e.contains("4000000000") && e.contains("vertex"), "{e}");
+    assert!(
+        e.contains(NAME) && e.contains("4000000000") && e.contains("vertex"),
+        "{e}"
+    );
 }
 
 #[test]
 fn ply_trailing_bytes_are_refused() {
     let (mut lines, body) = split(&ply::encode_ply(&base()).unwrap());
-    let at = lines.iter().position(|l| l.starts_with("element vertex")).unwrap();
+    let at = lines
+        .iter()
+        .position(|l| l.starts_with("element vertex"))
+        .unwrap();
     lines[at] = "element vertex 5".into();
     expect_error(&join(&lines, &body), &["trailing", "bytes"]);
 }
@@ -86,7 +97,10 @@ fn ply_infinite_opacity_logits_are_accepted_as_large_finite_logits() {
     back.validate().unwrap();
     // Other non-finite values stay errors, NaN opacity included.
     body[4 * op..4 * op + 4].copy_from_slice(&f32::NAN.to_le_bytes());
-    expect_error(&join(&lines, &body), &["vertex 0", "'opacity'", "not finite"]);
+    expect_error(
+        &join(&lines, &body),
+        &["vertex 0", "'opacity'", "not finite"],
+    );
     let mut body2 = split(&bytes).1;
     body2[0..4].copy_from_slice(&f32::INFINITY.to_le_bytes());
     expect_error(&join(&lines, &body2), &["vertex 0", "'x'", "not finite"]);
@@ -95,7 +109,10 @@ fn ply_infinite_opacity_logits_are_accepted_as_large_finite_logits() {
 #[test]
 fn ply_double_out_of_float32_range_is_named() {
     let (mut lines, body) = split(&ply::encode_ply(&base()).unwrap());
-    for l in lines.iter_mut().filter(|l| l.starts_with("property float ")) {
+    for l in lines
+        .iter_mut()
+        .filter(|l| l.starts_with("property float "))
+    {
         *l = l.replace("float", "double");
     }
     let mut values: Vec<u8> = body
@@ -103,7 +120,10 @@ fn ply_double_out_of_float32_range_is_named() {
         .flat_map(|b| (f32::from_le_bytes(b.try_into().unwrap()) as f64).to_le_bytes())
         .collect();
     values[..8].copy_from_slice(&1e300f64.to_le_bytes());
-    expect_error(&join(&lines, &values), &["vertex 0", "'x'", "float32 range"]);
+    expect_error(
+        &join(&lines, &values),
+        &["vertex 0", "'x'", "float32 range"],
+    );
 }
 
 // ---- camera JSON ----
@@ -144,11 +164,23 @@ fn camera_pixel_count_is_limited_not_only_each_side() {
         v["fx"] = json!(20000);
         v["fy"] = json!(20000);
     });
-    assert!(e.contains("20000x20000") && e.contains("MAX_IMAGE_PIXELS"), "{e}");
+    assert!(
+        e.contains("20000x20000") && e.contains("MAX_IMAGE_PIXELS"),
+        "{e}"
+    );
     // The largest allowed image still passes.
     let side = 1u32 << 12;
-    let cam = Camera::from_fov_y(side, side, 50.0, glam::Mat3::IDENTITY, glam::Vec3::new(0.0, 0.0, 2.0));
-    assert_eq!(cam.pixel_count() as u64, skelgs_core::limits::MAX_IMAGE_PIXELS / 2);
+    let cam = Camera::from_fov_y(
+        side,
+        side,
+        50.0,
+        glam::Mat3::IDENTITY,
+        glam::Vec3::new(0.0, 0.0, 2.0),
+    );
+    assert_eq!(
+        cam.pixel_count() as u64,
+        skelgs_core::limits::MAX_IMAGE_PIXELS / 2
+    );
     cam.validate().unwrap();
 }
 
@@ -156,13 +188,19 @@ fn camera_pixel_count_is_limited_not_only_each_side() {
 fn camera_focal_length_must_be_sane_for_the_image() {
     for (key, value) in [("fx", 1e-30), ("fy", 1e-30), ("fx", 1e30), ("fy", 1e-2)] {
         let e = camera_error(|v| v[key] = json!(value));
-        assert!(e.contains(key) && e.contains("MIN_FOCAL_RATIO"), "{key} = {value}: {e}");
+        assert!(
+            e.contains(key) && e.contains("MIN_FOCAL_RATIO"),
+            "{key} = {value}: {e}"
+        );
     }
     // 1e39 overflows float32 to +inf.
     let e = camera_error(|v| v["fx"] = json!(1e39));
     assert!(e.contains("fx = inf") && e.contains("finite"), "{e}");
     let e = camera_error(|v| v["cx"] = json!(1e30));
-    assert!(e.contains("cx") && e.contains("PRINCIPAL_POINT_MARGIN"), "{e}");
+    assert!(
+        e.contains("cx") && e.contains("PRINCIPAL_POINT_MARGIN"),
+        "{e}"
+    );
 }
 
 #[test]
@@ -173,7 +211,10 @@ fn camera_duplicate_key_is_refused() {
     let text = text.replacen("\"fx\":", "\"fx\":1e-30,\"fx\":", 1);
     std::fs::write(&path, text).unwrap();
     let e = Camera::load(&path).unwrap_err().to_string();
-    assert!(e.contains("cam.json") && e.contains("\"fx\" appears twice"), "{e}");
+    assert!(
+        e.contains("cam.json") && e.contains("\"fx\" appears twice"),
+        "{e}"
+    );
 }
 
 // ---- dataset folder ----
@@ -227,7 +268,11 @@ fn assert_check_error(dir: &Path, path_end: &str, needles: &[&str]) {
     assert!(
         found,
         "no error at {path_end} with {needles:?}: {:?}",
-        report.problems.iter().map(|p| p.to_string()).collect::<Vec<_>>()
+        report
+            .problems
+            .iter()
+            .map(|p| p.to_string())
+            .collect::<Vec<_>>()
     );
 }
 
@@ -239,9 +284,16 @@ fn dataset_huge_frames_is_refused_without_allocating() {
     write_dataset(&dir);
     edit_manifest(&dir, |v| v["frames"] = json!(4_000_000_000u64));
     common::largest_reset();
-    assert_check_error(&dir, "dataset.json", &["\"frames\" = 4000000000", "MAX_FRAMES"]);
+    assert_check_error(
+        &dir,
+        "dataset.json",
+        &["\"frames\" = 4000000000", "MAX_FRAMES"],
+    );
     let e = Dataset::open(&dir).unwrap_err().to_string();
-    assert!(e.contains("dataset.json") && e.contains("MAX_FRAMES"), "{e}");
+    assert!(
+        e.contains("dataset.json") && e.contains("MAX_FRAMES"),
+        "{e}"
+    );
     assert!(common::largest_reset() < 1 << 20);
 }
 
@@ -253,7 +305,11 @@ fn dataset_folder_named_like_a_frame_is_reported() {
     std::fs::remove_file(dir.join("ref/0001.png")).unwrap();
     std::fs::create_dir(dir.join("ref/0001.png")).unwrap();
     assert_check_error(&dir, "ref/0001.png", &["not a file"]);
-    let e = Dataset::open(&dir).unwrap().load(0, 1).unwrap_err().to_string();
+    let e = Dataset::open(&dir)
+        .unwrap()
+        .load(0, 1)
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("ref/0001.png") && e.contains("folder"), "{e}");
     // Beyond the last frame too.
     let tmp2 = tempfile::tempdir().unwrap();
@@ -310,7 +366,11 @@ fn dataset_frame_header_size_is_checked_before_decoding() {
         for &b in &png[12..29] {
             c ^= b as u32;
             for _ in 0..8 {
-                c = if c & 1 != 0 { 0xedb8_8320 ^ (c >> 1) } else { c >> 1 };
+                c = if c & 1 != 0 {
+                    0xedb8_8320 ^ (c >> 1)
+                } else {
+                    c >> 1
+                };
             }
         }
         !c
@@ -329,7 +389,11 @@ fn dataset_duplicate_key_is_refused() {
     write_dataset(&dir);
     let path = dir.join("dataset.json");
     let text = std::fs::read_to_string(&path).unwrap();
-    std::fs::write(&path, text.replacen("\"frames\":", "\"frames\": 9, \"frames\":", 1)).unwrap();
+    std::fs::write(
+        &path,
+        text.replacen("\"frames\":", "\"frames\": 9, \"frames\":", 1),
+    )
+    .unwrap();
     assert_check_error(&dir, "dataset.json", &["\"frames\" appears twice"]);
 }
 
@@ -381,11 +445,17 @@ fn safetensors_shape_overflow_and_byte_length_are_named() {
     }));
     assert!(e.contains("tensor 'a'") && e.contains("64-bit"), "{e}");
     let e = tensor_error(&with_header(&bytes, |h| h["a"]["shape"] = json!([3, 3])));
-    assert!(e.contains("tensor 'a'") && e.contains("needs 36 bytes") && e.contains("hold 24"), "{e}");
+    assert!(
+        e.contains("tensor 'a'") && e.contains("needs 36 bytes") && e.contains("hold 24"),
+        "{e}"
+    );
     let e = tensor_error(&with_header(&bytes, |h| h["a"]["dtype"] = json!("F64")));
     assert!(e.contains("tensor 'a'") && e.contains("F64"), "{e}");
     let e = tensor_error(&with_header(&bytes, |h| h["a"]["dtype"] = json!("Q7")));
-    assert!(e.contains("tensor 'a'") && e.contains("\"Q7\" is not a safetensors dtype"), "{e}");
+    assert!(
+        e.contains("tensor 'a'") && e.contains("\"Q7\" is not a safetensors dtype"),
+        "{e}"
+    );
 }
 
 #[test]
@@ -393,10 +463,17 @@ fn safetensors_dtype_mismatch_is_named() {
     let dir = tempfile::tempdir().unwrap();
     let (path, bytes) = tensor_file(dir.path());
     // Same byte size, other dtype: the file is valid, the read asks for f32.
-    std::fs::write(&path, with_header(&bytes, |h| h["a"]["dtype"] = json!("I32"))).unwrap();
+    std::fs::write(
+        &path,
+        with_header(&bytes, |h| h["a"]["dtype"] = json!("I32")),
+    )
+    .unwrap();
     let f = TensorFile::open(&path).unwrap();
     let e = f.f32("a", &[2, 3]).unwrap_err().to_string();
-    assert!(e.contains("r.safetensors") && e.contains("'a'") && e.contains("dtype I32, expected F32"), "{e}");
+    assert!(
+        e.contains("r.safetensors") && e.contains("'a'") && e.contains("dtype I32, expected F32"),
+        "{e}"
+    );
 }
 
 #[test]
@@ -406,7 +483,10 @@ fn safetensors_header_length_larger_than_the_file_is_named() {
     let len = bytes.len() as u64;
     bytes[..8].copy_from_slice(&(len + 100).to_le_bytes());
     let e = tensor_error(&bytes);
-    assert!(e.contains("header length") && e.contains("larger than"), "{e}");
+    assert!(
+        e.contains("header length") && e.contains("larger than"),
+        "{e}"
+    );
     bytes[..8].copy_from_slice(&u64::MAX.to_le_bytes());
     let e = tensor_error(&bytes);
     assert!(e.contains("MAX_SAFETENSORS_HEADER_BYTES"), "{e}");
@@ -423,8 +503,15 @@ fn safetensors_trailing_bytes_and_duplicate_keys_are_named() {
     let e = tensor_error(&longer);
     assert!(e.contains("4 trailing bytes"), "{e}");
     let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
-    let header = std::str::from_utf8(&bytes[8..8 + n]).unwrap().trim_end().to_string();
-    let dup = header.replacen("{", "{\"b\":{\"dtype\":\"I32\",\"shape\":[2],\"data_offsets\":[0,8]},", 1);
+    let header = std::str::from_utf8(&bytes[8..8 + n])
+        .unwrap()
+        .trim_end()
+        .to_string();
+    let dup = header.replacen(
+        "{",
+        "{\"b\":{\"dtype\":\"I32\",\"shape\":[2],\"data_offsets\":[0,8]},",
+        1,
+    );
     let mut text = dup.into_bytes();
     while text.len() % 8 != 0 {
         text.push(b' ');

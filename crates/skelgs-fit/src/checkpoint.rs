@@ -5,7 +5,6 @@
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
-
 use serde::de::DeserializeOwned;
 use serde::Serialize;
 use skelgs_core::tensors::{self, NamedTensor, TensorFile};
@@ -69,11 +68,10 @@ impl Checkpoint {
         if c.raw("format")? != FORMAT || c.raw("stage")? != stage {
             return Err(c.error(format!("not a {stage}-stage checkpoint of this version")));
         }
-        let saved: FitConfig =
-            serde_json::from_str::<serde_json::Value>(&c.raw("config")?)
-                .map_err(|e| e.to_string())
-                .and_then(|v| FitConfig::from_json(v).map_err(|e| e.to_string()))
-                .map_err(|e| c.error(format!("config: {e}")))?;
+        let saved: FitConfig = serde_json::from_str::<serde_json::Value>(&c.raw("config")?)
+            .map_err(|e| e.to_string())
+            .and_then(|v| FitConfig::from_json(v).map_err(|e| e.to_string()))
+            .map_err(|e| c.error(format!("config: {e}")))?;
         if &saved != config {
             return Err(c.error(
                 "was written with another configuration; resume with the same --preset/--config, or start afresh without --resume".into(),

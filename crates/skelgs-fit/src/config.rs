@@ -819,9 +819,18 @@ mod tests {
         for (toml, key) in [
             ("[static]\nnum_points = 4000000000\n", "static.num_points"),
             ("[static]\nsteps = 4000000000\n", "static.steps"),
-            ("[static.densify]\nmax_gaussians = 0\n", "static.densify.max_gaussians"),
-            ("[static.densify]\nfrom = 900\nuntil = 800\n", "static.densify.from"),
-            ("[nonrigid]\nresolution = 512\nfeatures = 256\nmultires = [16]\n", "nonrigid.resolution"),
+            (
+                "[static.densify]\nmax_gaussians = 0\n",
+                "static.densify.max_gaussians",
+            ),
+            (
+                "[static.densify]\nfrom = 900\nuntil = 800\n",
+                "static.densify.from",
+            ),
+            (
+                "[nonrigid]\nresolution = 512\nfeatures = 256\nmultires = [16]\n",
+                "nonrigid.resolution",
+            ),
         ] {
             let e = FitConfig::from_toml(Preset::Paper, toml, "x.toml")
                 .unwrap_err()
@@ -832,9 +841,13 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("rig.k"), "{e}");
-        let e = FitConfig::from_toml(Preset::Paper, "[static.loss]\nrgb_loss = \"l7\"\n", "x.toml")
-            .unwrap_err()
-            .to_string();
+        let e = FitConfig::from_toml(
+            Preset::Paper,
+            "[static.loss]\nrgb_loss = \"l7\"\n",
+            "x.toml",
+        )
+        .unwrap_err()
+        .to_string();
         assert!(e.contains("l7"), "{e}");
     }
 }

@@ -14,9 +14,9 @@ use crate::asset::{
     self, remove_stale, Asset, AssetManifest, DatasetRef, PerStage, StageId, CANONICAL,
     RIG_TENSORS, SURFACE,
 };
+use crate::checkpoint::checkpoint_path;
 use crate::config::FitConfig;
 use crate::rigging::{rig_asset, RigSource};
-use crate::checkpoint::checkpoint_path;
 use crate::trainer::{RunOptions, StepReport};
 use crate::{plot, stage_nonrigid, stage_rigid, stage_static, FitError};
 
@@ -108,7 +108,10 @@ impl<'a> Pipeline<'a> {
                 ),
             });
         }
-        let anchors = dataset.info.views_with_role(skelgs_core::Role::Anchor).len();
+        let anchors = dataset
+            .info
+            .views_with_role(skelgs_core::Role::Anchor)
+            .len();
         for (stage, per_step) in [
             ("static", config.static_stage.anchors_per_step),
             ("rigid", config.rigid.anchors_per_step),
@@ -164,7 +167,11 @@ impl<'a> Pipeline<'a> {
 
     /// Runs one stage (one of the mode's), or, with `resume`, keeps it when the asset
     /// already has it from the same configuration.
-    pub fn run_stage(&mut self, stage: StageId, observer: &mut dyn Observer) -> Result<(), FitError> {
+    pub fn run_stage(
+        &mut self,
+        stage: StageId,
+        observer: &mut dyn Observer,
+    ) -> Result<(), FitError> {
         if self.resume && self.is_current(stage) {
             observer.stage_finished(
                 stage,
@@ -477,9 +484,8 @@ pub fn check_dir(dir: &Path) -> Result<(), FitError> {
     if !empty && !is_asset {
         return Err(FitError::Asset {
             path: dir.to_path_buf(),
-            message:
-                "refusing to write an asset into a folder that is neither empty nor an asset"
-                    .into(),
+            message: "refusing to write an asset into a folder that is neither empty nor an asset"
+                .into(),
         });
     }
     Ok(())

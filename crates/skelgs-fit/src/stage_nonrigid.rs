@@ -23,7 +23,9 @@ use skelgs_rig::motion::Motion;
 use skelgs_rig::skeleton::Skeleton;
 use skelgs_rig::skinning::SkinWeights;
 
-use crate::asset::{Asset, DeformationInfo, StageId, HistoryEntry, StageStatistics, CANONICAL_REFINED, DEFORM};
+use crate::asset::{
+    Asset, DeformationInfo, HistoryEntry, StageId, StageStatistics, CANONICAL_REFINED, DEFORM,
+};
 use crate::checkpoint::{value, Checkpoint};
 use crate::config::FitConfig;
 use crate::deformation::{Deformation, FieldInput};
@@ -176,8 +178,7 @@ impl<'a> NonrigidStage<'a> {
         };
         let rig_kin = rig.as_ref().map(|r| (r, kinematics.as_slice()));
         let bounds = field_bounds(canonical, rig_kin, cfg.bounds_padding);
-        let field_seed =
-            rand::RngCore::next_u64(&mut step_rng(config.seed, Purpose::FieldInit, 0));
+        let field_seed = rand::RngCore::next_u64(&mut step_rng(config.seed, Purpose::FieldInit, 0));
         let field = Field::new(&cfg.field(frames), field_seed);
         NonrigidStage {
             dataset,
@@ -369,7 +370,12 @@ impl Stage for NonrigidStage<'_> {
         self.model.len()
     }
 
-    fn extra_state(&self) -> (Vec<skelgs_core::tensors::NamedTensor>, Vec<(&'static str, serde_json::Value)>) {
+    fn extra_state(
+        &self,
+    ) -> (
+        Vec<skelgs_core::tensors::NamedTensor>,
+        Vec<(&'static str, serde_json::Value)>,
+    ) {
         (Vec::new(), vec![("bounds", value(&self.bounds))])
     }
 

@@ -70,8 +70,11 @@ pub trait Stage {
     }
 
     /// Restores the groups (see [`restore_groups`]) and any extra state from `c`.
-    fn restore(&mut self, c: &Checkpoint, group_steps: &BTreeMap<String, u32>)
-        -> Result<(), FitError>;
+    fn restore(
+        &mut self,
+        c: &Checkpoint,
+        group_steps: &BTreeMap<String, u32>,
+    ) -> Result<(), FitError>;
 }
 
 /// Restores each group of `groups` (values, moments, step count) from `c`; each must

@@ -29,12 +29,25 @@ fn config_cases() -> Vec<Case<String>> {
         cases.push(Case::new(format!("truncated at {cut}"), s, false));
     }
     for (label, b) in common::flips(text.as_bytes(), 5) {
-        cases.push(Case::new(label, String::from_utf8_lossy(&b).to_string(), false));
+        cases.push(Case::new(
+            label,
+            String::from_utf8_lossy(&b).to_string(),
+            false,
+        ));
     }
     // Every number of the file set to values that must be refused or are harmless.
     let spans = common::json_number_spans(&text);
     for &(a, b) in &spans {
-        for v in ["nan", "inf", "-inf", "0", "-1", "1e30", "4000000000", "18446744073709551615"] {
+        for v in [
+            "nan",
+            "inf",
+            "-inf",
+            "0",
+            "-1",
+            "1e30",
+            "4000000000",
+            "18446744073709551615",
+        ] {
             let s = format!("{}{v}{}", &text[..a], &text[b..]);
             cases.push(Case::new(format!("{} = {v}", &text[a..b]), s, false));
         }
@@ -42,15 +55,32 @@ fn config_cases() -> Vec<Case<String>> {
     // Each line dropped and duplicated.
     let lines: Vec<&str> = text.lines().collect();
     for i in 0..lines.len() {
-        let dropped: Vec<&str> = lines.iter().enumerate().filter(|(j, _)| *j != i).map(|(_, l)| *l).collect();
-        cases.push(Case::new(format!("line {i} dropped"), dropped.join("\n"), false));
+        let dropped: Vec<&str> = lines
+            .iter()
+            .enumerate()
+            .filter(|(j, _)| *j != i)
+            .map(|(_, l)| *l)
+            .collect();
+        cases.push(Case::new(
+            format!("line {i} dropped"),
+            dropped.join("\n"),
+            false,
+        ));
         if lines[i].contains('=') {
             let mut dup = lines.clone();
             dup.insert(i, lines[i]);
-            cases.push(Case::new(format!("line {i} duplicated"), dup.join("\n"), true));
+            cases.push(Case::new(
+                format!("line {i} duplicated"),
+                dup.join("\n"),
+                true,
+            ));
         }
     }
-    cases.push(Case::new("unknown key", format!("{text}\n[static]\nstesp = 3\n"), true));
+    cases.push(Case::new(
+        "unknown key",
+        format!("{text}\n[static]\nstesp = 3\n"),
+        true,
+    ));
     cases
 }
 
@@ -132,18 +162,35 @@ fn asset_reader_survives_mutations() {
     let _serial = common::serial();
     let tmp = tempfile::tempdir().unwrap();
     let good = asset(tmp.path());
-    let files = ["asset.json", "rig.safetensors", "deform.safetensors", "canonical_nonrigid.ply"];
+    let files = [
+        "asset.json",
+        "rig.safetensors",
+        "deform.safetensors",
+        "canonical_nonrigid.ply",
+    ];
     // Each case is one file of the asset replaced by a mutated version.
     let mut cases: Vec<Case<(String, Vec<u8>)>> = Vec::new();
     for file in files {
         let bytes = std::fs::read(good.join(file)).unwrap();
-        cases.push(Case::new(format!("{file} as written"), (file.to_string(), bytes.clone()), false));
+        cases.push(Case::new(
+            format!("{file} as written"),
+            (file.to_string(), bytes.clone()),
+            false,
+        ));
         let step = (bytes.len() / 40).max(1);
         for (cut, b) in common::truncations(&bytes, step) {
-            cases.push(Case::new(format!("{file} truncated at {cut}"), (file.to_string(), b), true));
+            cases.push(Case::new(
+                format!("{file} truncated at {cut}"),
+                (file.to_string(), b),
+                true,
+            ));
         }
         for (label, b) in common::flips(&bytes, step) {
-            cases.push(Case::new(format!("{file} {label}"), (file.to_string(), b), false));
+            cases.push(Case::new(
+                format!("{file} {label}"),
+                (file.to_string(), b),
+                false,
+            ));
         }
     }
     let manifest: serde_json::Value =
@@ -163,7 +210,10 @@ fn asset_reader_survives_mutations() {
         let dropped = common::json_drop(&manifest, &path);
         cases.push(Case::new(
             format!("asset.json without {}", path.join(".")),
-            ("asset.json".to_string(), serde_json::to_vec(&dropped).unwrap()),
+            (
+                "asset.json".to_string(),
+                serde_json::to_vec(&dropped).unwrap(),
+            ),
             false,
         ));
     }

@@ -47,8 +47,10 @@ fn rigid_fit_beats_the_static_model_held_still() {
 
     let frames: Vec<usize> = (0..8).collect();
     let still = evaluate(&ds, &frames, |_| canonical.clone()).unwrap();
-    let rigid = evaluate(&ds, &frames, |t| motion.posed(&canonical, &skeleton, &weights, t))
-        .unwrap();
+    let rigid = evaluate(&ds, &frames, |t| {
+        motion.posed(&canonical, &skeleton, &weights, t)
+    })
+    .unwrap();
     eprintln!(
         "worm@64, 8 frames: static held still {:.2} dB / IoU {:.3}; rigid {:.2} dB / IoU {:.3} ({} joints, {:.1} s)",
         still.psnr, still.mask_iou, rigid.psnr, rigid.mask_iou, skeleton.len(), seconds

@@ -8,11 +8,11 @@ mod common;
 use common::Darken;
 
 use skelgs_core::dataset::Dataset;
+use skelgs_fit::checkpoint::checkpoint_file;
 use skelgs_fit::config::{FitConfig, Preset};
 use skelgs_fit::eval::evaluate;
 use skelgs_fit::sds::view_angles;
 use skelgs_fit::stage_static::{self, training_views, StaticResult};
-use skelgs_fit::checkpoint::checkpoint_file;
 use skelgs_fit::trainer::RunOptions;
 use skelgs_fit::FitError;
 use skelgs_synth::dataset::{synthesize, SynthOptions};

@@ -294,8 +294,15 @@ fn the_forward_composites_exactly_the_pairs_the_scalar_rule_does() {
             r.forward(&g, &cam, bg);
             let (image, trans, last) = scalar_replay(&r, &cam, bg);
             let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
-            assert_eq!(last, r.rendered.last, "seed {seed} {w}x{h}: last composited");
-            assert_eq!(bits(&trans), bits(&r.rendered.transmittance), "seed {seed}: T");
+            assert_eq!(
+                last, r.rendered.last,
+                "seed {seed} {w}x{h}: last composited"
+            );
+            assert_eq!(
+                bits(&trans),
+                bits(&r.rendered.transmittance),
+                "seed {seed}: T"
+            );
             assert_eq!(bits(&image), bits(&r.rendered.image), "seed {seed}: image");
             stops += trans.iter().filter(|&&t| t < 0.01).count();
         }

@@ -75,15 +75,30 @@ pub fn run(args: &AblateArgs) -> Result<()> {
     // The shared static stage and the skeleton, then each mode's own stages; with
     // --resume the pipeline keeps what an earlier run finished.
     println!("== static (shared), rig and rigid");
-    Pipeline::new(&args.dataset, &ds, rigid, &config, Mode::Rigid, args.frame, args.resume)?
-        .run(&[], &mut bars)?;
+    Pipeline::new(
+        &args.dataset,
+        &ds,
+        rigid,
+        &config,
+        Mode::Rigid,
+        args.frame,
+        args.resume,
+    )?
+    .run(&[], &mut bars)?;
     for (mode, out) in [(Mode::Nonrigid, nonrigid), (Mode::Full, full)] {
         let shared = match mode {
             Mode::Nonrigid => StageId::Static,
             _ => StageId::Rigid,
         };
-        let mut p =
-            Pipeline::new(&args.dataset, &ds, out, &config, mode, args.frame, args.resume)?;
+        let mut p = Pipeline::new(
+            &args.dataset,
+            &ds,
+            out,
+            &config,
+            mode,
+            args.frame,
+            args.resume,
+        )?;
         if !(args.resume && Asset::load(out).is_ok_and(|a| a.manifest.has(shared))) {
             crate::edit_cmd::copy_asset(rigid, out)?;
         }

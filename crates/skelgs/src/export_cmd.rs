@@ -256,9 +256,14 @@ mod tests {
         g.quats = vec![0.9, 0.1, -0.3, 0.2];
         g.log_scales = vec![-3.0, -2.5, -2.0];
         g.opacity_logits = vec![0.5];
-        g.sh = (0..3 * k).map(|i| ((i * 37 % 11) as f32 - 5.0) * 0.1).collect();
+        g.sh = (0..3 * k)
+            .map(|i| ((i * 37 % 11) as f32 - 5.0) * 0.1)
+            .collect();
         let t = turned_about_z(&g);
-        for dir in [glam::Vec3::new(0.3, -0.5, 0.8), glam::Vec3::new(-0.7, 0.2, 0.1)] {
+        for dir in [
+            glam::Vec3::new(0.3, -0.5, 0.8),
+            glam::Vec3::new(-0.7, 0.2, 0.1),
+        ] {
             let dir = dir.normalize();
             let turned = glam::Vec3::new(-dir.x, -dir.y, dir.z);
             let a = skelgs_render::sh::colour(3, dir, &g.sh);

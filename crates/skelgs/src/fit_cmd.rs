@@ -121,11 +121,20 @@ pub fn run(args: &FitArgs) -> Result<()> {
         bail!("give the dataset folder and --out ASSET");
     };
     let ds = open_dataset(dataset)?;
-    let mut pipeline = Pipeline::new(dataset, &ds, out, &config, args.mode, args.frame, args.resume)?;
+    let mut pipeline = Pipeline::new(
+        dataset,
+        &ds,
+        out,
+        &config,
+        args.mode,
+        args.frame,
+        args.resume,
+    )?;
     if let (Some(PriorKind::Zero123), Some(weights)) = (args.prior, &args.zero123) {
         let (weights, device) = (weights.clone(), args.device);
         pipeline = pipeline.with_prior(Box::new(move || {
-            make_guidance(&weights, device).map_err(|e| skelgs_fit::FitError::Prior(format!("{e:#}")))
+            make_guidance(&weights, device)
+                .map_err(|e| skelgs_fit::FitError::Prior(format!("{e:#}")))
         }));
     }
     pipeline.run(&args.stages, &mut Bars::default())?;

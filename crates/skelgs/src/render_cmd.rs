@@ -80,7 +80,12 @@ fn skeleton(args: &RenderArgs, asset: Option<&Asset>) -> Result<Option<Skeleton>
 
 /// The last render as RGB8, with the skeleton drawn over it when given.
 fn picture(r: &Rasterizer, cam: &Camera, skeleton: Option<&Skeleton>) -> Vec<u8> {
-    let rgb: Vec<u8> = r.rendered.image.iter().map(|&v| image_io::to_u8(v)).collect();
+    let rgb: Vec<u8> = r
+        .rendered
+        .image
+        .iter()
+        .map(|&v| image_io::to_u8(v))
+        .collect();
     match skeleton {
         None => rgb,
         Some(s) => {
@@ -193,7 +198,11 @@ fn check_output(args: &RenderArgs) -> Result<()> {
         anyhow::bail!(
             "--out {}: {} written as {}",
             args.out.display(),
-            if animated { "animations are" } else { "a still is" },
+            if animated {
+                "animations are"
+            } else {
+                "a still is"
+            },
             if animated { ".gif or .mp4" } else { ".png" }
         );
     }

@@ -102,8 +102,7 @@ pub fn run(args: &RigArgs) -> Result<()> {
         None => RigSource::Extract(&opts),
     };
     let rigged = rig_asset(&mut asset, source, rig.k, rig.skinning)?;
-    if let (Some(path), Some(format), Some(mesh)) = (&args.mesh_out, mesh_format, &rigged.surface)
-    {
+    if let (Some(path), Some(format), Some(mesh)) = (&args.mesh_out, mesh_format, &rigged.surface) {
         match format {
             MeshFormat::Obj => mesh.write_obj(path)?,
             MeshFormat::Ply => mesh.write_ply(path)?,

@@ -58,7 +58,11 @@ impl SceneSource {
         }
         match (&self.ply, self.random) {
             (Some(path), _) => Ok(ply::read_ply(path)?),
-            (None, Some(n)) => Ok(scene::random_ball(n as usize, options.sh_degree, options.seed)),
+            (None, Some(n)) => Ok(scene::random_ball(
+                n as usize,
+                options.sh_degree,
+                options.seed,
+            )),
             (None, None) => bail!("give an ASSET folder, --ply FILE or --random N"),
         }
     }

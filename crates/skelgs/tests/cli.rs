@@ -339,7 +339,11 @@ fn fit_then_eval_then_render_an_asset() {
     );
     assert!(err.contains("the dataset has 8 frames"), "{err}");
     assert!(!gif.exists());
-    let err = run_err(skelgs().args(["render", "--random", "4000000000", "--out"]).arg(tmp.path().join("r.png")));
+    let err = run_err(
+        skelgs()
+            .args(["render", "--random", "4000000000", "--out"])
+            .arg(tmp.path().join("r.png")),
+    );
     assert!(err.contains("4000000000"), "{err}");
     let manifest: serde_json::Value =
         serde_json::from_slice(&std::fs::read(asset.join("asset.json")).unwrap()).unwrap();
@@ -544,7 +548,11 @@ fn rig_an_asset_extracted_and_imported() {
             .arg(tmp.path().join("surface.stl")),
     );
     assert!(err.contains("write a .ply or .obj"), "{err}");
-    assert_eq!(std::fs::read(asset.join("asset.json")).unwrap(), before, "not re-rigged");
+    assert_eq!(
+        std::fs::read(asset.join("asset.json")).unwrap(),
+        before,
+        "not re-rigged"
+    );
     let weights = tmp.path().join("w.safetensors");
     std::fs::write(&weights, b"not safetensors").unwrap();
     let still = tmp.path().join("still.png");
@@ -560,7 +568,10 @@ fn rig_an_asset_extracted_and_imported() {
             .arg(&still),
     );
     assert!(err.contains("w.safetensors"), "{err}");
-    assert!(!still.exists(), "no picture before the loss weights are read");
+    assert!(
+        !still.exists(),
+        "no picture before the loss weights are read"
+    );
 
     let obj = tmp.path().join("surface.obj");
     let out = run_ok(
@@ -871,7 +882,11 @@ fn ablate_fits_three_modes_from_one_static_stage() {
 
     // Resuming a finished ablation runs no stage again: the five stages are kept.
     let again = run_ok(ablate().arg("--resume"));
-    assert_eq!(again.matches(": kept (the asset has it").count(), 5, "{again}");
+    assert_eq!(
+        again.matches(": kept (the asset has it").count(),
+        5,
+        "{again}"
+    );
     assert!(!again.contains("Gaussians (cloned"), "{again}");
 
     // A field-only asset renders at any frame.
@@ -889,12 +904,20 @@ fn ablate_fits_three_modes_from_one_static_stage() {
 #[test]
 fn print_config_reads_back_through_config() {
     let tmp = tempfile::tempdir().unwrap();
-    let printed = run_ok(skelgs().args(["fit", "--print-config", "--preset", "quick", "--seed", "5"]));
-    assert!(printed.contains("[rig]") && printed.contains("[static.loss]"), "{printed}");
+    let printed =
+        run_ok(skelgs().args(["fit", "--print-config", "--preset", "quick", "--seed", "5"]));
+    assert!(
+        printed.contains("[rig]") && printed.contains("[static.loss]"),
+        "{printed}"
+    );
     let file = tmp.path().join("c.toml");
     std::fs::write(&file, &printed).unwrap();
     // Over the other preset, the printed file gives back the same configuration.
-    let again = run_ok(skelgs().args(["fit", "--print-config", "--preset", "paper", "--config"]).arg(&file));
+    let again = run_ok(
+        skelgs()
+            .args(["fit", "--print-config", "--preset", "paper", "--config"])
+            .arg(&file),
+    );
     assert_eq!(again, printed);
     let err = run_err(skelgs().args(["fit", "--preset", "fast", "--print-config"]));
     assert!(err.contains("possible values: paper, quick"), "{err}");
@@ -937,11 +960,20 @@ fn edit_export_import_and_check_an_asset() {
 
     // The export resampled to another rate: the same duration, a key on every frame.
     let bvh = tmp.path().join("m.bvh");
-    run_ok(skelgs().arg("export").arg(&asset).args(["--fps", "24", "--bvh"]).arg(&bvh));
+    run_ok(
+        skelgs()
+            .arg("export")
+            .arg(&asset)
+            .args(["--fps", "24", "--bvh"])
+            .arg(&bvh),
+    );
     let text = std::fs::read_to_string(&bvh).unwrap();
     let fps = manifest(&asset)["fps"].as_f64().unwrap();
     let frames = (5.0 / fps * 24.0 + 1e-6).floor() as usize + 1;
-    assert!(text.contains(&format!("Frames: {frames}")), "{frames} frames expected");
+    assert!(
+        text.contains(&format!("Frames: {frames}")),
+        "{frames} frames expected"
+    );
     assert!(text.contains("Frame Time: 0.041666"), "1/24 s per frame");
     // Bad outputs and inputs are refused before anything is written.
     let jpg = tmp.path().join("still.jpg");
@@ -1428,9 +1460,15 @@ fn computed_files(dir: &Path) -> Vec<(String, Vec<u8>)> {
         .map(|e| e.unwrap().path())
         .filter(|p| {
             let name = p.file_name().unwrap().to_string_lossy().to_string();
-            name.ends_with(".ply") || (name.ends_with(".safetensors") && !name.starts_with("checkpoint_"))
+            name.ends_with(".ply")
+                || (name.ends_with(".safetensors") && !name.starts_with("checkpoint_"))
         })
-        .map(|p| (p.file_name().unwrap().to_string_lossy().to_string(), std::fs::read(&p).unwrap()))
+        .map(|p| {
+            (
+                p.file_name().unwrap().to_string_lossy().to_string(),
+                std::fs::read(&p).unwrap(),
+            )
+        })
         .collect();
     files.sort();
     files
@@ -1474,7 +1512,10 @@ fn a_fit_killed_anywhere_resumes_to_the_uninterrupted_result() {
     let reference = computed_files(&whole);
 
     let mut stages_seen = std::collections::BTreeSet::new();
-    for (i, fraction) in [0.05, 0.2, 0.35, 0.5, 0.62, 0.75, 0.88, 0.97].iter().enumerate() {
+    for (i, fraction) in [0.05, 0.2, 0.35, 0.5, 0.62, 0.75, 0.88, 0.97]
+        .iter()
+        .enumerate()
+    {
         let out = tmp.path().join(format!("killed{i}"));
         let mut child = fit(&out)
             .stdout(std::process::Stdio::null())
@@ -1485,7 +1526,11 @@ fn a_fit_killed_anywhere_resumes_to_the_uninterrupted_result() {
         let _ = child.kill();
         child.wait().unwrap();
         // What survived is either refused by the check or whole for its stages.
-        let check = skelgs().args(["asset", "check"]).arg(&out).output().unwrap();
+        let check = skelgs()
+            .args(["asset", "check"])
+            .arg(&out)
+            .output()
+            .unwrap();
         let finished: Vec<String> = if check.status.success() {
             let m: serde_json::Value =
                 serde_json::from_slice(&std::fs::read(out.join("asset.json")).unwrap()).unwrap();
@@ -1501,7 +1546,10 @@ fn a_fit_killed_anywhere_resumes_to_the_uninterrupted_result() {
                 ("nonrigid", "deform.safetensors"),
             ] {
                 if stages.iter().any(|s| s == stage) {
-                    assert!(out.join(file).is_file(), "killed{i}: {stage} without {file}");
+                    assert!(
+                        out.join(file).is_file(),
+                        "killed{i}: {stage} without {file}"
+                    );
                 }
             }
             stages
@@ -1520,7 +1568,10 @@ fn a_fit_killed_anywhere_resumes_to_the_uninterrupted_result() {
         let resumed = computed_files(&out);
         for (name, bytes) in &kept {
             let now = resumed.iter().find(|(n, _)| n == name).unwrap();
-            assert_eq!(&now.1, bytes, "killed{i}: the finished {name} changed on resume");
+            assert_eq!(
+                &now.1, bytes,
+                "killed{i}: the finished {name} changed on resume"
+            );
         }
         assert_eq!(
             resumed.iter().map(|f| &f.0).collect::<Vec<_>>(),
@@ -1528,7 +1579,11 @@ fn a_fit_killed_anywhere_resumes_to_the_uninterrupted_result() {
             "killed{i}"
         );
         for ((name, a), (_, b)) in resumed.iter().zip(&reference) {
-            assert!(a == b, "killed{i} at {:.0}%: {name} differs from the uninterrupted run", 100.0 * fraction);
+            assert!(
+                a == b,
+                "killed{i} at {:.0}%: {name} differs from the uninterrupted run",
+                100.0 * fraction
+            );
         }
         run_ok(skelgs().args(["asset", "check"]).arg(&out));
     }

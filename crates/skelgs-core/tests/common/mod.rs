@@ -328,8 +328,18 @@ pub fn flips(bytes: &[u8], step: usize) -> Vec<(String, Vec<u8>)> {
 
 /// Replacement texts for a JSON number.
 pub const JSON_NUMBER_SPECIALS: [&str; 12] = [
-    "NaN", "Infinity", "-Infinity", "0", "-1", "1e30", "-1e30", "1e-30", "1e400", "4000000000",
-    "18446744073709551616", "null",
+    "NaN",
+    "Infinity",
+    "-Infinity",
+    "0",
+    "-1",
+    "1e30",
+    "-1e30",
+    "1e-30",
+    "1e400",
+    "4000000000",
+    "18446744073709551616",
+    "null",
 ];
 
 /// Byte ranges of every JSON number token in `text` (outside strings).
@@ -418,7 +428,11 @@ pub fn json_drop(v: &serde_json::Value, path: &[String]) -> serde_json::Value {
 }
 
 /// `v` with the value at `path` replaced.
-pub fn json_set(v: &serde_json::Value, path: &[String], value: serde_json::Value) -> serde_json::Value {
+pub fn json_set(
+    v: &serde_json::Value,
+    path: &[String],
+    value: serde_json::Value,
+) -> serde_json::Value {
     let mut out = v.clone();
     if let Some(m) = parent_mut(&mut out, path) {
         m.insert(path.last().unwrap().clone(), value);
@@ -434,7 +448,10 @@ pub fn json_duplicate_text(v: &serde_json::Value, path: &[String], value: &str) 
     if let Some(m) = parent_mut(&mut out, path) {
         // Insert a marker key just before the original (preserve_order is not assumed:
         // the marker is replaced textually, wherever it lands in the object).
-        m.insert("__skelgs_duplicate_marker__".into(), serde_json::Value::Null);
+        m.insert(
+            "__skelgs_duplicate_marker__".into(),
+            serde_json::Value::Null,
+        );
     }
     let text = serde_json::to_string_pretty(&out).unwrap();
     text.replacen(
@@ -453,7 +470,11 @@ pub fn largest_reset() -> usize {
 #[allow(dead_code)]
 pub fn ply_split(bytes: &[u8]) -> (Vec<String>, Vec<u8>) {
     let marker = b"end_header\n";
-    let end = bytes.windows(marker.len()).position(|w| w == marker).unwrap() + marker.len();
+    let end = bytes
+        .windows(marker.len())
+        .position(|w| w == marker)
+        .unwrap()
+        + marker.len();
     let header = std::str::from_utf8(&bytes[..end]).unwrap();
     (
         header.lines().map(str::to_string).collect(),
