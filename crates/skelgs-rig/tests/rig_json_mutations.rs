@@ -8,34 +8,8 @@
 mod common;
 
 use common::*;
-use serde_json::{json, Value};
+use serde_json::json;
 use skelgs_rig::gltf_io::import_rig;
-
-/// Paths of every leaf (numbers and strings).
-fn leaf_paths(v: &Value) -> Vec<Vec<Step>> {
-    let mut out = Vec::new();
-    fn walk(v: &Value, path: &mut Vec<Step>, out: &mut Vec<Vec<Step>>) {
-        match v {
-            Value::Array(a) => {
-                for (i, x) in a.iter().enumerate() {
-                    path.push(Step::Index(i));
-                    walk(x, path, out);
-                    path.pop();
-                }
-            }
-            Value::Object(o) => {
-                for (k, x) in o {
-                    path.push(Step::Key(k.clone()));
-                    walk(x, path, out);
-                    path.pop();
-                }
-            }
-            _ => out.push(path.clone()),
-        }
-    }
-    walk(v, &mut Vec::new(), &mut out);
-    out
-}
 
 #[test]
 fn rig_json_mutations() {

@@ -301,57 +301,55 @@ pub enum Step {
     Index(usize),
 }
 
-pub fn number_paths(v: &Value) -> Vec<Vec<Step>> {
-    let mut out = Vec::new();
-    fn walk(v: &Value, path: &mut Vec<Step>, out: &mut Vec<Vec<Step>>) {
-        match v {
-            Value::Number(_) => out.push(path.clone()),
-            Value::Array(a) => {
-                for (i, x) in a.iter().enumerate() {
-                    path.push(Step::Index(i));
-                    walk(x, path, out);
-                    path.pop();
-                }
-            }
-            Value::Object(o) => {
-                for (k, x) in o {
-                    path.push(Step::Key(k.clone()));
-                    walk(x, path, out);
-                    path.pop();
-                }
-            }
-            _ => {}
+/// Every value of `v` with its path, depth first, each before its children.
+fn walk(v: &Value) -> Vec<(Vec<Step>, &Value)> {
+    fn go<'v>(v: &'v Value, path: &mut Vec<Step>, out: &mut Vec<(Vec<Step>, &'v Value)>) {
+        out.push((path.clone(), v));
+        let children: Vec<(Step, &Value)> = match v {
+            Value::Array(a) => a
+                .iter()
+                .enumerate()
+                .map(|(i, x)| (Step::Index(i), x))
+                .collect(),
+            Value::Object(o) => o.iter().map(|(k, x)| (Step::Key(k.clone()), x)).collect(),
+            _ => Vec::new(),
+        };
+        for (step, x) in children {
+            path.push(step);
+            go(x, path, out);
+            path.pop();
         }
     }
-    walk(v, &mut Vec::new(), &mut out);
+    let mut out = Vec::new();
+    go(v, &mut Vec::new(), &mut out);
     out
+}
+
+/// Paths of every number.
+pub fn number_paths(v: &Value) -> Vec<Vec<Step>> {
+    walk(v)
+        .into_iter()
+        .filter(|(_, x)| x.is_number())
+        .map(|(p, _)| p)
+        .collect()
 }
 
 /// Paths of every object key (for dropping and duplicating keys).
 pub fn key_paths(v: &Value) -> Vec<Vec<Step>> {
-    let mut out = Vec::new();
-    fn walk(v: &Value, path: &mut Vec<Step>, out: &mut Vec<Vec<Step>>) {
-        match v {
-            Value::Array(a) => {
-                for (i, x) in a.iter().enumerate() {
-                    path.push(Step::Index(i));
-                    walk(x, path, out);
-                    path.pop();
-                }
-            }
-            Value::Object(o) => {
-                for (k, x) in o {
-                    path.push(Step::Key(k.clone()));
-                    out.push(path.clone());
-                    walk(x, path, out);
-                    path.pop();
-                }
-            }
-            _ => {}
-        }
-    }
-    walk(v, &mut Vec::new(), &mut out);
-    out
+    walk(v)
+        .into_iter()
+        .filter(|(p, _)| matches!(p.last(), Some(Step::Key(_))))
+        .map(|(p, _)| p)
+        .collect()
+}
+
+/// Paths of every leaf (anything but an array or object).
+pub fn leaf_paths(v: &Value) -> Vec<Vec<Step>> {
+    walk(v)
+        .into_iter()
+        .filter(|(_, x)| !x.is_array() && !x.is_object())
+        .map(|(p, _)| p)
+        .collect()
 }
 
 pub fn path_text(path: &[Step]) -> String {
