@@ -552,6 +552,19 @@ impl Animator<'_> {
         motion: Option<&skelgs_rig::motion::Motion>,
         frame: usize,
     ) -> Gaussians {
+        let time = self.asset.manifest.source_time(frame);
+        self.posed(motion, frame, Some(time))
+    }
+
+    /// The Gaussians at `frame` posed by `motion`, then offset by the field at the
+    /// fitted clip's (fractional) frame `field_time`, or without the field when `None`
+    /// (to see what the skeleton alone does).
+    pub fn posed(
+        &self,
+        motion: Option<&skelgs_rig::motion::Motion>,
+        frame: usize,
+        field_time: Option<f32>,
+    ) -> Gaussians {
         let mut g = match (motion, &self.rig) {
             (Some(m), Some((skeleton, skin))) => m.posed(
                 &self.asset.canonical,
@@ -561,8 +574,8 @@ impl Animator<'_> {
             ),
             _ => self.asset.canonical.clone(),
         };
-        if let Some(d) = &self.deformation {
-            d.apply_at(&mut g, self.asset.manifest.source_time(frame));
+        if let (Some(d), Some(time)) = (&self.deformation, field_time) {
+            d.apply_at(&mut g, time);
         }
         g
     }

@@ -6,6 +6,7 @@
 
 pub mod align;
 pub mod bvh;
+pub mod edit;
 pub mod extract;
 pub mod gltf_export;
 pub mod gltf_io;

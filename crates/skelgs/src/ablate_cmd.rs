@@ -100,7 +100,7 @@ pub fn run(args: &AblateArgs) -> Result<()> {
             args.resume,
         )?;
         if !(args.resume && Asset::load(out).is_ok_and(|a| a.manifest.has(shared))) {
-            crate::edit_cmd::copy_asset(rigid, out)?;
+            skelgs_fit::edited::copy_asset(rigid, out)?;
         }
         println!("== {}: nonrigid", mode.name());
         p.run(&[StageId::Nonrigid], &mut bars)?;

@@ -21,6 +21,21 @@ pub enum BenchCommand {
     /// backward to the image): a model folder, or zero123-xl's full shapes with zero
     /// weights (no download needed). Needs the `zero123` feature.
     Sds(BenchSdsArgs),
+    /// The studio as the page sees it: a studio on loopback driven over its WebSocket;
+    /// latency from an orbit or a joint rotation to its frame, playback rate, bytes.
+    Studio(BenchStudioArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct BenchStudioArgs {
+    /// An asset (with a skeletal motion, for the rotation figures).
+    pub asset: std::path::PathBuf,
+    /// Frame size.
+    #[arg(long, value_name = "WxH", default_value = "512x512", value_parser = crate::scene_args::parse_size)]
+    pub size: (u32, u32),
+    /// Timed messages of each kind (after two warm-up ones).
+    #[arg(long, default_value_t = 40)]
+    pub iters: usize,
 }
 
 #[derive(Args, Debug)]
@@ -70,7 +85,41 @@ pub fn run(cmd: &BenchCommand) -> Result<()> {
         BenchCommand::Render(args) => bench_render(args),
         BenchCommand::Edit(args) => bench_edit(args),
         BenchCommand::Sds(args) => bench_sds(args),
+        BenchCommand::Studio(args) => bench_studio(args),
     }
+}
+
+fn bench_studio(args: &BenchStudioArgs) -> Result<()> {
+    anyhow::ensure!(args.iters >= 1, "--iters must be at least 1");
+    let r = skelgs_studio::bench::run(&args.asset, args.size.0, args.size.1, args.iters)?;
+    let pct = |v: &[f64], p: usize| v.get(v.len() * p / 100).copied().unwrap_or(f64::NAN);
+    println!(
+        "studio: {} Gaussians at {}x{}",
+        r.gaussians, r.width, r.height
+    );
+    println!(
+        "orbit  → frame: median {:7.1} ms, p90 {:7.1} ms",
+        skelgs_studio::bench::median(&r.orbit_ms),
+        pct(&r.orbit_ms, 90)
+    );
+    if r.rotate_ms.is_empty() {
+        println!("rotate → frame: (the asset has no skeletal motion)");
+    } else {
+        println!(
+            "rotate → frame: median {:7.1} ms, p90 {:7.1} ms",
+            skelgs_studio::bench::median(&r.rotate_ms),
+            pct(&r.rotate_ms, 90)
+        );
+    }
+    println!(
+        "playback: {:.1} frames/s received (clip {:.0} fps)",
+        r.playback_fps, r.clip_fps
+    );
+    println!(
+        "per frame: {:.0} bytes of JPEG; server pose {:.1} + render {:.1} + encode {:.1} ms (medians)",
+        r.mean_bytes, r.server_ms[0], r.server_ms[1], r.server_ms[2]
+    );
+    Ok(())
 }
 
 fn bench_render(args: &BenchRenderArgs) -> Result<()> {

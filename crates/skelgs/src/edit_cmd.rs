@@ -1,15 +1,17 @@
 //! `skelgs edit`: pose joints, move the root and retime an asset's motion, without any
 //! optimisation; the edited asset renders at once.
 
-use std::path::{Path, PathBuf};
+use std::ops::RangeInclusive;
+use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use glam::{Quat, Vec3};
-use skelgs_core::io;
-use skelgs_fit::asset::{Asset, MotionInfo};
-use skelgs_rig::motion::{axis_angle, euler_degrees, Motion, Retime};
+use skelgs_fit::asset::Asset;
+use skelgs_fit::edited::write_edited;
+use skelgs_rig::edit::{self, joint_index, parse_frames, Edit, Rotation};
+use skelgs_rig::motion::Retime;
 use skelgs_rig::skeleton::Skeleton;
 
 #[derive(Args, Debug)]
@@ -60,22 +62,6 @@ pub struct EditArgs {
     pub r#loop: Option<usize>,
 }
 
-/// `K` or `A:B` → an inclusive range.
-pub fn parse_frames(s: &str) -> Result<std::ops::RangeInclusive<usize>> {
-    let num = |t: &str| {
-        t.trim()
-            .parse::<usize>()
-            .with_context(|| format!("\"{t}\" is not a frame number"))
-    };
-    Ok(match s.split_once(':') {
-        Some((a, b)) => num(a)?..=num(b)?,
-        None => {
-            let k = num(s)?;
-            k..=k
-        }
-    })
-}
-
 fn parse_numbers(s: &str, n: usize, what: &str) -> Result<Vec<f32>> {
     let v: Vec<f32> = s
         .split(',')
@@ -88,27 +74,12 @@ fn parse_numbers(s: &str, n: usize, what: &str) -> Result<Vec<f32>> {
     Ok(v)
 }
 
-/// A joint by name or index.
-pub fn joint_index(skeleton: &Skeleton, s: &str) -> Result<usize> {
-    if let Some(j) = skeleton.names.iter().position(|n| n == s) {
-        return Ok(j);
-    }
-    match s.parse::<usize>() {
-        Ok(j) if j < skeleton.len() => Ok(j),
-        _ => bail!(
-            "no joint \"{s}\": the skeleton's joints are {} (or an index below {})",
-            skeleton.names.join(", "),
-            skeleton.len()
-        ),
-    }
-}
-
 /// `JOINT[@FRAMES]=VALUES` → (joint, frames, values).
 fn parse_spec<'a>(
     spec: &'a str,
     flag: &str,
-    range: &Option<std::ops::RangeInclusive<usize>>,
-) -> Result<(&'a str, std::ops::RangeInclusive<usize>, &'a str)> {
+    range: &Option<RangeInclusive<usize>>,
+) -> Result<(&'a str, RangeInclusive<usize>, &'a str)> {
     let (target, values) = spec
         .split_once('=')
         .with_context(|| format!("--{flag} {spec}: expected TARGET=VALUES"))?;
@@ -122,15 +93,11 @@ fn parse_spec<'a>(
     Ok((who, frames, values))
 }
 
-/// The edits of `args` applied to `motion` (baked first), and their descriptions.
-pub fn apply_edits(
-    args: &EditArgs,
-    skeleton: &Skeleton,
-    motion: &Motion,
-) -> Result<(Motion, Vec<String>, Option<Vec<f32>>)> {
-    let mut m = motion.baked(skeleton);
+/// The edits `args` ask for, in the order they apply: rotations, the root translation,
+/// then the retimes (trim, speed, reverse, loop).
+pub fn edits_of(args: &EditArgs, skeleton: &Skeleton) -> Result<Vec<Edit>> {
     let range = args.range.as_deref().map(parse_frames).transpose()?;
-    let mut done = Vec::new();
+    let mut edits = Vec::new();
     let rotations = [
         ("rotate", &args.rotate, 3),
         ("rotate-axis", &args.rotate_axis, 4),
@@ -140,24 +107,27 @@ pub fn apply_edits(
         for spec in specs {
             let (who, frames, values) = parse_spec(spec, flag, &range)?;
             let v = parse_numbers(values, n, &format!("--{flag} {spec}"))?;
-            let q = match flag {
-                "rotate" => euler_degrees(&args.order, Vec3::new(v[0], v[1], v[2]))?,
-                "rotate-axis" => axis_angle(Vec3::new(v[0], v[1], v[2]), v[3])?,
-                _ => {
-                    let q = Quat::from_xyzw(v[1], v[2], v[3], v[0]);
-                    if q.length() < 1e-6 {
-                        bail!("--rotate-quat {spec}: the quaternion is zero");
-                    }
-                    q.normalize()
-                }
+            let rotation = match flag {
+                "rotate" => Rotation::Euler {
+                    order: args.order.clone(),
+                    degrees: Vec3::new(v[0], v[1], v[2]),
+                },
+                "rotate-axis" => Rotation::AxisAngle {
+                    axis: Vec3::new(v[0], v[1], v[2]),
+                    degrees: v[3],
+                },
+                _ => Rotation::Quat(Quat::from_xyzw(v[1], v[2], v[3], v[0])),
             };
-            let joint = joint_index(skeleton, who)?;
-            m.set_rotation(joint, frames, q, args.window)
+            // Refuse a bad rotation here, naming the flag, rather than when applied.
+            rotation
+                .quat()
                 .with_context(|| format!("--{flag} {spec}"))?;
-            done.push(format!(
-                "--{flag} {spec} (order {}, window {})",
-                args.order, args.window
-            ));
+            edits.push(Edit::Rotate {
+                joint: joint_index(skeleton, who)?,
+                frames,
+                rotation,
+                window: args.window,
+            });
         }
     }
     for spec in &args.translate {
@@ -169,146 +139,26 @@ pub fn apply_edits(
             },
         };
         let v = parse_numbers(values, 3, &format!("--translate {spec}"))?;
-        m.set_root_translation(frames, Vec3::new(v[0], v[1], v[2]), args.window)
-            .with_context(|| format!("--translate {spec}"))?;
-        done.push(format!("--translate {spec} (window {})", args.window));
+        edits.push(Edit::Translate {
+            frames,
+            offset: Vec3::new(v[0], v[1], v[2]),
+            window: args.window,
+        });
     }
-    let mut retimes = Vec::new();
     if let Some(t) = &args.trim {
         let r = parse_frames(t)?;
-        retimes.push((Retime::Trim(*r.start(), *r.end()), format!("--trim {t}")));
+        edits.push(Edit::Retime(Retime::Trim(*r.start(), *r.end())));
     }
     if let Some(f) = args.speed {
-        retimes.push((Retime::Speed(f), format!("--speed {f}")));
+        edits.push(Edit::Retime(Retime::Speed(f)));
     }
     if args.reverse {
-        retimes.push((Retime::Reverse, "--reverse".into()));
+        edits.push(Edit::Retime(Retime::Reverse));
     }
     if let Some(n) = args.r#loop {
-        retimes.push((Retime::Loop(n), format!("--loop {n}")));
+        edits.push(Edit::Retime(Retime::Loop(n)));
     }
-    if retimes.is_empty() {
-        return Ok((m, done, None));
-    }
-    let mut times: Vec<f32> = (0..m.frames).map(|f| f as f32).collect();
-    for (r, text) in retimes {
-        times = r.apply(&times)?;
-        done.push(text);
-    }
-    Ok((m.try_resample(&times)?, done, Some(times)))
-}
-
-/// Copies the asset's files into `to` (unless it is the same folder).
-pub fn copy_asset(from: &Path, to: &Path) -> Result<()> {
-    if to.exists() && std::fs::canonicalize(from)? == std::fs::canonicalize(to)? {
-        return Ok(());
-    }
-    skelgs_fit::pipeline::prepare_dir(to)?;
-    for entry in std::fs::read_dir(from).with_context(|| format!("reading {}", from.display()))? {
-        let entry = entry?;
-        if entry.file_type()?.is_file() {
-            let bytes = std::fs::read(entry.path())
-                .with_context(|| format!("reading {}", entry.path().display()))?;
-            io::write_atomic(&to.join(entry.file_name()), &bytes)?;
-        }
-    }
-    Ok(())
-}
-
-/// Writes `motion` into the asset at `out` (a copy of `asset`), composing the source
-/// times with any earlier retime.
-///
-/// The new asset is made in a staging folder beside `out` and moved into place only
-/// when complete, so a failure leaves no half-made asset (and `out` as it was).
-pub fn write_edited(
-    asset: &Asset,
-    out: &Path,
-    motion: &Motion,
-    edits: Vec<String>,
-    times: Option<Vec<f32>>,
-) -> Result<()> {
-    skelgs_fit::pipeline::check_dir(out)?;
-    let name = out
-        .file_name()
-        .ok_or_else(|| anyhow::anyhow!("{}: not a folder name", out.display()))?;
-    let staging = out.with_file_name(format!(".{}.partial", name.to_string_lossy()));
-    if staging.exists() {
-        std::fs::remove_dir_all(&staging)
-            .with_context(|| format!("removing the stale {}", staging.display()))?;
-    }
-    let made = write_edited_into(asset, &staging, motion, edits, times)
-        .and_then(|()| publish(&staging, out));
-    if made.is_err() {
-        let _ = std::fs::remove_dir_all(&staging);
-    }
-    made
-}
-
-/// Moves the finished `staging` folder to `out`: renamed whole when `out` is absent,
-/// else file by file (each move atomic), then `staging` is removed.
-fn publish(staging: &Path, out: &Path) -> Result<()> {
-    if !out.exists() {
-        std::fs::rename(staging, out)
-            .with_context(|| format!("moving {} to {}", staging.display(), out.display()))?;
-        return Ok(());
-    }
-    for entry in std::fs::read_dir(staging)? {
-        let entry = entry?;
-        std::fs::rename(entry.path(), out.join(entry.file_name()))
-            .with_context(|| format!("moving {} into {}", entry.path().display(), out.display()))?;
-    }
-    std::fs::remove_dir(staging).with_context(|| format!("removing {}", staging.display()))?;
-    Ok(())
-}
-
-fn write_edited_into(
-    asset: &Asset,
-    out: &Path,
-    motion: &Motion,
-    edits: Vec<String>,
-    times: Option<Vec<f32>>,
-) -> Result<()> {
-    copy_asset(&asset.dir, out)?;
-    let mut edited = Asset::load(out)?;
-    let m = &mut edited.manifest;
-    let previous = m.motion.clone();
-    let source_time = match (times, previous.as_ref().and_then(|p| p.source_time.clone())) {
-        (Some(t), Some(before)) => Some(
-            t.iter()
-                .map(|&s| {
-                    // Interpolate the earlier map at the new (fractional) frame.
-                    let i = (s.floor() as usize).min(before.len() - 1);
-                    let j = (i + 1).min(before.len() - 1);
-                    before[i] + s.fract() * (before[j] - before[i])
-                })
-                .collect(),
-        ),
-        (Some(t), None) => Some(t),
-        (None, before) => before,
-    };
-    let mut all = previous.map(|p| p.edits).unwrap_or_default();
-    all.extend(edits);
-    m.motion = Some(MotionInfo {
-        window: 0,
-        source_frames: asset.manifest.source_frames(),
-        source_time,
-        edits: all,
-    });
-    m.frames = motion.frames;
-    // An imported motion gives a rigged asset its rigid stage.
-    if !m.stages.iter().any(|s| s == "rigid") {
-        let at = m
-            .stages
-            .iter()
-            .position(|s| s == "rig")
-            .map_or(m.stages.len(), |i| i + 1);
-        m.stages.insert(at, "rigid".into());
-    }
-    edited.write_motion(motion)?;
-    edited.manifest.save(out)?;
-    // What is written must pass the check every reader applies.
-    Asset::open(out)?;
-    Ok(())
+    Ok(edits)
 }
 
 pub fn run(args: &EditArgs) -> Result<()> {
@@ -319,17 +169,25 @@ pub fn run(args: &EditArgs) -> Result<()> {
             args.asset.display()
         );
     };
-    let start = Instant::now();
-    let (edited, edits, times) = apply_edits(args, &skeleton, &motion)?;
-    let seconds = start.elapsed().as_secs_f64();
+    let edits = edits_of(args, &skeleton)?;
     if edits.is_empty() {
         bail!("no edit given: see `skelgs edit --help`");
     }
-    write_edited(&asset, &args.out, &edited, edits.clone(), times)?;
+    let start = Instant::now();
+    let edited = edit::apply(&skeleton, &motion, &edits)?;
+    let seconds = start.elapsed().as_secs_f64();
+    let edits: Vec<String> = edits.iter().map(|e| e.describe(&skeleton)).collect();
+    write_edited(
+        &asset,
+        &args.out,
+        &edited.motion,
+        edits.clone(),
+        edited.times,
+    )?;
     println!(
         "wrote {}: {} frames, {} edit(s) in {:.2} ms: {}",
         args.out.display(),
-        edited.frames,
+        edited.motion.frames,
         edits.len(),
         1e3 * seconds,
         edits.join("; ")

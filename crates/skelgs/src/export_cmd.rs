@@ -8,9 +8,6 @@ use clap::Args;
 use glam::Vec3;
 use skelgs_core::{ply, Gaussians};
 use skelgs_fit::asset::Asset;
-use skelgs_rig::extract::{surface_of, RigOptions};
-use skelgs_rig::gltf_export::{write_glb, Export};
-use skelgs_rig::skinning::{skin, SkinningMode};
 
 #[derive(Args, Debug)]
 pub struct ExportArgs {
@@ -123,36 +120,21 @@ pub fn run(args: &ExportArgs) -> Result<()> {
             );
         };
         if let Some(path) = &args.glb {
-            let gaussian_skin = asset.skin()?;
-            let mesh = if args.no_mesh {
-                None
-            } else {
-                let mut surface = surface_of(&asset.canonical, &RigOptions::default())?
-                    .mesh
-                    .largest_component();
-                surface.colour_from(&asset.canonical);
-                let weights = skin(&surface.positions, skeleton, 4, SkinningMode::Idw);
-                Some((surface, weights))
-            };
-            let export = Export {
+            let (bytes, made) = skelgs_fit::export::glb(
+                &asset,
                 skeleton,
-                motion: motion.as_ref().map(|m| (m, fps)),
-                mesh: mesh.as_ref().map(|(m, w)| (m, w)),
-                gaussians: (!args.no_gaussians)
-                    .then_some((&asset.canonical, gaussian_skin.as_ref())),
-            };
-            write_glb(&export, path)?;
+                motion.as_ref().map(|m| (m, fps)),
+                !args.no_mesh,
+                !args.no_gaussians,
+            )?;
+            skelgs_core::io::write_atomic(path, &bytes)?;
             println!(
                 "wrote {}: {} joints, {} frames of animation at {fps} fps, {} mesh triangles, {} Gaussians",
                 path.display(),
-                skeleton.len(),
-                motion.as_ref().map_or(0, |m| m.frames),
-                mesh.as_ref().map_or(0, |(m, _)| m.triangles.len()),
-                if args.no_gaussians {
-                    0
-                } else {
-                    asset.canonical.len()
-                }
+                made.joints,
+                made.frames,
+                made.triangles,
+                made.gaussians
             );
         }
         if let Some(path) = &args.bvh {
@@ -224,7 +206,7 @@ pub fn import_motion(args: &ImportMotionArgs) -> Result<()> {
     let root_offset: Vec3 = (0..motion.frames)
         .map(|t| motion.root_translation(t))
         .fold(Vec3::ZERO, |a, b| a.max(b.abs()));
-    crate::edit_cmd::write_edited(
+    skelgs_fit::edited::write_edited(
         &asset,
         &args.out,
         &motion,

@@ -15,6 +15,7 @@ mod prior_cmd;
 mod render_cmd;
 mod rig_cmd;
 mod scene_args;
+mod studio_cmd;
 mod synth_cmd;
 mod video;
 
@@ -46,6 +47,9 @@ enum Command {
     /// Edit an asset's motion: pose joints at key frames (with a smooth falloff), move
     /// the root, retime; no optimisation.
     Edit(edit_cmd::EditArgs),
+    /// Edit an asset's motion in the browser: pose joints with a gizmo or sliders, retime,
+    /// undo, save and export; rendered live on this machine (open it over SSH with -L).
+    Studio(studio_cmd::StudioArgs),
     /// Export an asset: GLB (armature, skin, animation, proxy mesh, Gaussians), BVH, or
     /// the deformed Gaussians of every frame as PLY.
     Export(export_cmd::ExportArgs),
@@ -105,6 +109,7 @@ fn dispatch(command: Command) -> anyhow::Result<()> {
         Command::Fit(args) => fit_cmd::run(&args),
         Command::Ablate(args) => ablate_cmd::run(&args),
         Command::Edit(args) => edit_cmd::run(&args),
+        Command::Studio(args) => studio_cmd::run(&args),
         Command::Export(args) => export_cmd::run(&args),
         Command::ImportMotion(args) => export_cmd::import_motion(&args),
         Command::Asset(cmd) => asset_cmd::run(&cmd),

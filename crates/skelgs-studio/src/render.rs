@@ -1,0 +1,163 @@
+//! One frame of the studio: the Gaussians posed by the session's motion (and the field),
+//! rasterised from the page's orbit camera, JPEG-encoded, with the skeleton projected.
+
+use std::time::Instant;
+
+use anyhow::{bail, Result};
+use glam::Vec3;
+use skelgs_core::{image_io, Camera, Gaussians};
+use skelgs_fit::asset::{Animator, Asset};
+use skelgs_render::Rasterizer;
+use skelgs_rig::kinematics::joint_positions;
+use skelgs_rig::skeleton::Skeleton;
+
+use crate::protocol::{FrameHeader, JointPixel, OrbitView, View, MAX_SIDE, MIN_SIDE};
+use crate::session::Current;
+
+/// JPEG quality of the frames: sharp enough for editing, about 10× smaller than RGB.
+pub const JPEG_QUALITY: u8 = 85;
+
+/// What every render reads and nothing changes: the asset and its rig.
+pub struct Scene {
+    pub asset: &'static Asset,
+    pub animator: Animator<'static>,
+    pub skeleton: Option<Skeleton>,
+    pub background: Vec3,
+}
+
+/// The camera of an orbit view: `Camera::orbit` about the origin, moved to `target`.
+pub fn camera_of(v: &OrbitView, width: u32, height: u32) -> Result<Camera> {
+    if !(MIN_SIDE..=MAX_SIDE).contains(&width) || !(MIN_SIDE..=MAX_SIDE).contains(&height) {
+        bail!("picture {width}×{height} is not between {MIN_SIDE} and {MAX_SIDE} pixels a side");
+    }
+    let finite = [v.azimuth, v.elevation, v.distance, v.fov]
+        .iter()
+        .chain(&v.target)
+        .all(|x| x.is_finite());
+    if !finite || v.distance <= 0.0 || !(1.0..=170.0).contains(&v.fov) {
+        bail!("camera {v:?}: needs finite values, a positive distance and a field of view in 1..=170°");
+    }
+    let orbit = skelgs_core::camera::Orbit {
+        azimuth_deg: v.azimuth,
+        elevation_deg: v.elevation.clamp(-89.9, 89.9),
+        radius: v.distance,
+    };
+    let mut cam = Camera::orbit(orbit, width, height, v.fov);
+    cam.translation -= cam.rotation * Vec3::from_array(v.target);
+    cam.orbit = None;
+    Ok(cam)
+}
+
+/// Renders frames for one connection, keeping the rasteriser's buffers and the last
+/// posed Gaussians (orbiting re-renders without re-posing).
+pub struct FrameRenderer {
+    rasterizer: Rasterizer,
+    posed: Option<((u64, usize, bool), Gaussians)>,
+}
+
+impl Default for FrameRenderer {
+    fn default() -> Self {
+        FrameRenderer {
+            rasterizer: Rasterizer::new(),
+            posed: None,
+        }
+    }
+}
+
+impl FrameRenderer {
+    pub fn render(
+        &mut self,
+        scene: &Scene,
+        current: &Current,
+        view: &View,
+        seq: u64,
+        playing: bool,
+    ) -> Result<(FrameHeader, Vec<u8>)> {
+        let cam = camera_of(&view.camera, view.width, view.height)?;
+        let frames = current.motion.frames;
+        let frame = view.frame.min(frames - 1);
+        let t0 = Instant::now();
+        let key = (current.version, frame, view.nonrigid);
+        if self.posed.as_ref().map(|p| p.0) != Some(key) {
+            let field_time = view.nonrigid.then(|| current.field_time[frame]);
+            let g = scene
+                .animator
+                .posed(Some(&current.motion), frame, field_time);
+            self.posed = Some((key, g));
+        }
+        let g = &self.posed.as_ref().expect("posed above").1;
+        let t1 = Instant::now();
+        let rendered = self.rasterizer.forward(g, &cam, scene.background);
+        let rgb: Vec<u8> = rendered.image.iter().map(|&v| image_io::to_u8(v)).collect();
+        let t2 = Instant::now();
+        let mut jpeg = Vec::new();
+        image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpeg, JPEG_QUALITY).encode(
+            &rgb,
+            cam.width,
+            cam.height,
+            image::ExtendedColorType::Rgb8,
+        )?;
+        let t3 = Instant::now();
+        let (joints, rotation) = match &scene.skeleton {
+            Some(s) if current.motion.joints() == s.len() => {
+                let k = current.motion.kinematics(s, frame);
+                let joints = joint_positions(s, &k)
+                    .iter()
+                    .map(|p| {
+                        let c = cam.to_camera(p.as_vec3());
+                        let z = c.z.max(1e-6);
+                        JointPixel {
+                            x: cam.fx * c.x / z + cam.cx,
+                            y: cam.fy * c.y / z + cam.cy,
+                            depth: c.z,
+                        }
+                    })
+                    .collect();
+                let rotation = view.joint.filter(|&j| j < s.len()).map(|j| {
+                    skelgs_rig::edit::xyz_degrees(current.motion.rotation(frame, j)).to_array()
+                });
+                (joints, rotation)
+            }
+            _ => (Vec::new(), None),
+        };
+        let header = FrameHeader {
+            seq,
+            frame,
+            frames,
+            width: cam.width,
+            height: cam.height,
+            playing,
+            joints,
+            rotation,
+            root: current.motion.root_translation(frame).to_array(),
+            pose_ms: ms(t1 - t0),
+            render_ms: ms(t2 - t1),
+            encode_ms: ms(t3 - t2),
+            jpeg_bytes: jpeg.len(),
+        };
+        Ok((header, jpeg))
+    }
+}
+
+fn ms(d: std::time::Duration) -> f64 {
+    d.as_secs_f64() * 1e3
+}
+
+/// Centre and radius (the 95th percentile of distances) of the Gaussians, for framing.
+pub fn bounds(g: &Gaussians) -> ([f32; 3], f32) {
+    let n = g.len().max(1);
+    let centre = g
+        .means
+        .chunks_exact(3)
+        .fold(Vec3::ZERO, |a, p| a + Vec3::from_slice(p))
+        / n as f32;
+    let mut d: Vec<f32> = g
+        .means
+        .chunks_exact(3)
+        .map(|p| (Vec3::from_slice(p) - centre).length())
+        .filter(|d| d.is_finite())
+        .collect();
+    d.sort_by(f32::total_cmp);
+    let radius = d.get(d.len() * 95 / 100).copied().unwrap_or(1.0).max(1e-3);
+    (centre.to_array(), radius)
+}
