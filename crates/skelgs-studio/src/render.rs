@@ -65,17 +65,16 @@ impl Default for FrameRenderer {
 }
 
 impl FrameRenderer {
-    pub fn render(
+    /// Poses and rasterises `view`: the camera, the frame shown, and the pose and
+    /// render times (ms). The picture is in `self.rendered()`.
+    pub fn draw(
         &mut self,
         scene: &Scene,
         current: &Current,
         view: &View,
-        seq: u64,
-        playing: bool,
-    ) -> Result<(FrameHeader, Vec<u8>)> {
+    ) -> Result<(Camera, usize, f64, f64)> {
         let cam = camera_of(&view.camera, view.width, view.height)?;
-        let frames = current.motion.frames;
-        let frame = view.frame.min(frames - 1);
+        let frame = view.frame.min(current.motion.frames - 1);
         let t0 = Instant::now();
         let key = (current.version, frame, view.nonrigid);
         if self.posed.as_ref().map(|p| p.0) != Some(key) {
@@ -87,9 +86,31 @@ impl FrameRenderer {
         }
         let g = &self.posed.as_ref().expect("posed above").1;
         let t1 = Instant::now();
-        let rendered = self.rasterizer.forward(g, &cam, scene.background);
-        let rgb: Vec<u8> = rendered.image.iter().map(|&v| image_io::to_u8(v)).collect();
+        self.rasterizer.forward(g, &cam, scene.background);
+        Ok((cam, frame, ms(t1 - t0), ms(t1.elapsed())))
+    }
+
+    /// The last picture drawn, `[H,W,3]` in [0, 1].
+    pub fn rendered(&self) -> &[f32] {
+        &self.rasterizer.rendered.image
+    }
+
+    /// [`FrameRenderer::draw`], JPEG-encoded, with the header the page reads.
+    pub fn render(
+        &mut self,
+        scene: &Scene,
+        current: &Current,
+        view: &View,
+        seq: u64,
+        playing: bool,
+    ) -> Result<(FrameHeader, Vec<u8>)> {
+        let (cam, frame, pose_ms, render_ms) = self.draw(scene, current, view)?;
         let t2 = Instant::now();
+        let rgb: Vec<u8> = self
+            .rendered()
+            .iter()
+            .map(|&v| image_io::to_u8(v))
+            .collect();
         let mut jpeg = Vec::new();
         image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpeg, JPEG_QUALITY).encode(
             &rgb,
@@ -97,7 +118,8 @@ impl FrameRenderer {
             cam.height,
             image::ExtendedColorType::Rgb8,
         )?;
-        let t3 = Instant::now();
+        let encode_ms = ms(t2.elapsed());
+        let frames = current.motion.frames;
         let (joints, rotation) = match &scene.skeleton {
             Some(s) if current.motion.joints() == s.len() => {
                 let k = current.motion.kinematics(s, frame);
@@ -130,9 +152,9 @@ impl FrameRenderer {
             joints,
             rotation,
             root: current.motion.root_translation(frame).to_array(),
-            pose_ms: ms(t1 - t0),
-            render_ms: ms(t2 - t1),
-            encode_ms: ms(t3 - t2),
+            pose_ms,
+            render_ms,
+            encode_ms,
             jpeg_bytes: jpeg.len(),
         };
         Ok((header, jpeg))

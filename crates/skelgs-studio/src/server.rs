@@ -336,10 +336,19 @@ async fn export(State(s): State<Shared>, Query(q): Q, UrlPath(name): UrlPath<Str
     }
 }
 
-async fn websocket(State(s): State<Shared>, Query(q): Q, ws: WebSocketUpgrade) -> Response {
+async fn websocket(
+    State(s): State<Shared>,
+    Query(q): Q,
+    ws: Result<WebSocketUpgrade, axum::extract::ws::rejection::WebSocketUpgradeRejection>,
+) -> Response {
+    // The token first: a stranger learns nothing, not even whether the upgrade was valid.
     if !authorised(&s, &q) {
         return forbidden();
     }
+    let ws = match ws {
+        Ok(ws) => ws,
+        Err(e) => return e.into_response(),
+    };
     // Frames above this are refused by the WebSocket layer itself (and close the
     // connection); smaller ones above MAX_MESSAGE_BYTES get an error reply.
     ws.max_message_size(64 * MAX_MESSAGE_BYTES)
