@@ -113,6 +113,7 @@ function onReply(r) {
     buildTree(r.joints);
     onState(r.state);
     frameObject();
+    loadReference();
     status(r.editable ? `ready · saves to ${r.out}` : "this asset has no skeletal motion: view only");
   } else if (r.type === "state") {
     onState(r.state);
