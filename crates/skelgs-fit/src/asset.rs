@@ -166,6 +166,44 @@ fn none<T>() -> Option<T> {
     None
 }
 
+/// What constrains an asset's model away from the reference camera (`constraints` in
+/// `asset.json`): the strongest of the fit's inputs about the unseen sides.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Constraints {
+    /// The reference view alone: the unseen sides are whatever fitted it.
+    ReferenceOnly,
+    /// The dataset's anchor views (true renders or a multi-view model's samples).
+    Anchors,
+    /// Score distillation from the diffusion prior.
+    Prior,
+    /// The inflated reference silhouette's pseudo views (a guess, not a measurement).
+    ShapePrior,
+}
+
+impl Constraints {
+    pub fn name(self) -> &'static str {
+        match self {
+            Constraints::ReferenceOnly => "reference-only",
+            Constraints::Anchors => "anchors",
+            Constraints::Prior => "prior",
+            Constraints::ShapePrior => "shape-prior",
+        }
+    }
+
+    /// One line for people, of `c` as an asset records it (`None`: an asset written
+    /// before the field existed).
+    pub fn describe(c: Option<Constraints>) -> String {
+        match c {
+            Some(Constraints::ReferenceOnly) => "reference-only: constrained only from the reference camera; other views are not to be trusted".into(),
+            Some(Constraints::Anchors) => "anchors: the dataset's anchor views".into(),
+            Some(Constraints::Prior) => "prior: score distillation from the diffusion prior".into(),
+            Some(Constraints::ShapePrior) => "shape-prior: the reference view, and the inflated reference silhouette (a guess) from the other sides".into(),
+            None => "unknown (the asset was written before skelgs recorded its constraints)".into(),
+        }
+    }
+}
+
 /// `asset.json`.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct AssetManifest {
@@ -177,6 +215,10 @@ pub struct AssetManifest {
     pub canonical_frame: usize,
     /// The stages that have completed, in order.
     pub stages: Vec<String>,
+    /// What constrains the model away from the reference camera (written by the static
+    /// stage; absent in assets written before it was recorded: unknown).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub constraints: Option<Constraints>,
     pub canonical: String,
     pub config: FitConfig,
     pub statistics: PerStage<StageStatistics>,

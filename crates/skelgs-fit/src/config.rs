@@ -291,6 +291,92 @@ impl Default for PriorConfig {
     }
 }
 
+/// Whether a fit uses the single-view shape prior ([`crate::shape_prior`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum ShapePriorKind {
+    /// Inflate when the dataset has no anchor views and no diffusion prior is given.
+    Auto,
+    /// Always inflate the reference silhouette (even with anchors or a prior).
+    Inflate,
+    /// Never.
+    None,
+}
+
+/// Which frames the shape prior's pseudo-anchor views supervise.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ShapePriorFrames {
+    /// The canonical frame in the static stage (masks and colours), and every frame's
+    /// inflated silhouette as a mask in the rigid and non-rigid stages.
+    All,
+    /// The static stage only.
+    Canonical,
+}
+
+/// The weights-free single-view shape prior: the reference silhouette inflated into a
+/// closed volume, seen from the six anchor cameras as pseudo views with lower weights.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ShapePriorConfig {
+    pub kind: ShapePriorKind,
+    pub frames: ShapePriorFrames,
+    /// Pseudo views rendered per step (of the six).
+    pub views_per_step: u32,
+    /// The pseudo views' mask and RGB weights, together per step, as fractions of the
+    /// reference view's (so at most 1: the reference keeps the authority).
+    pub mask_weight: f32,
+    pub rgb_weight: f32,
+    /// Multiplies the depth scale (the half-depth of the thickest part, from the
+    /// silhouette's own widths).
+    pub depth_scale: f32,
+}
+
+impl Default for ShapePriorConfig {
+    fn default() -> Self {
+        ShapePriorConfig {
+            kind: ShapePriorKind::Auto,
+            frames: ShapePriorFrames::All,
+            views_per_step: 2,
+            mask_weight: 0.5,
+            rgb_weight: 0.1,
+            depth_scale: 1.0,
+        }
+    }
+}
+
+impl ShapePriorConfig {
+    fn validate(&self) -> Result<(), FitError> {
+        let bad = |key: &str, message: String| {
+            Err(FitError::Config {
+                key: format!("shape_prior.{key}"),
+                message,
+            })
+        };
+        if !(1..=6).contains(&self.views_per_step) {
+            return bad(
+                "views_per_step",
+                format!("{} is outside 1..=6", self.views_per_step),
+            );
+        }
+        for (key, v) in [
+            ("mask_weight", self.mask_weight),
+            ("rgb_weight", self.rgb_weight),
+        ] {
+            if !(0.0..=1.0).contains(&v) {
+                return bad(key, format!("{v} is outside [0, 1]"));
+            }
+        }
+        if !(self.depth_scale > 0.0 && self.depth_scale <= 10.0) {
+            return bad(
+                "depth_scale",
+                format!("{} is outside (0, 10]", self.depth_scale),
+            );
+        }
+        Ok(())
+    }
+}
+
 /// Rigging after the static stage (paper §3.2's skeleton extraction): the skeleton
 /// extracted from the canonical Gaussians and the skinning weights of each Gaussian.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -361,6 +447,8 @@ pub struct FitConfig {
     pub nonrigid: NonrigidConfig,
     #[serde(default)]
     pub prior: PriorConfig,
+    #[serde(default)]
+    pub shape_prior: ShapePriorConfig,
 }
 
 /// Named starting points for a configuration.
@@ -427,6 +515,7 @@ impl Preset {
             },
             rig: RigConfig::default(),
             prior: PriorConfig::default(),
+            shape_prior: ShapePriorConfig::default(),
             nonrigid: NonrigidConfig {
                 steps: 7000,
                 anchors_per_step: 2,
@@ -635,7 +724,7 @@ impl FitConfig {
         if !(p.radius > 0.0 && p.radius.is_finite()) {
             return bad_prior("radius", format!("{} must be positive", p.radius));
         }
-        Ok(())
+        self.shape_prior.validate()
     }
 
     fn validate_nonrigid(&self) -> Result<(), FitError> {
@@ -836,6 +925,25 @@ mod tests {
                 .unwrap_err()
                 .to_string();
             assert!(e.contains(key), "{toml}: {e}");
+        }
+        for (toml, key) in [
+            (
+                "[shape_prior]\nmask_weight = 1.5\n",
+                "shape_prior.mask_weight",
+            ),
+            (
+                "[shape_prior]\nviews_per_step = 0\n",
+                "shape_prior.views_per_step",
+            ),
+            (
+                "[shape_prior]\ndepth_scale = -1.0\n",
+                "shape_prior.depth_scale",
+            ),
+        ] {
+            let e = FitConfig::from_toml(Preset::Paper, toml, "x.toml")
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains(key) && e.contains("x.toml"), "{toml}: {e}");
         }
         let e = FitConfig::from_toml(Preset::Paper, "[rig]\nk = 0\n", "x.toml")
             .unwrap_err()

@@ -11,7 +11,9 @@
 //! - what the stages share: [`model`] (the trainable Gaussians), [`optim`] (parameter
 //!   groups, Adam, schedules), [`rng`] (the random streams), [`loss`] (a view's loss),
 //!   [`views`] (a dynamic step's views and their loss), [`targets`] (decoded frames),
-//!   [`sds`] (score distillation from a prior), [`checkpoint`] (the file format);
+//!   [`sds`] (score distillation from a prior), [`shape_prior`] (the inflated
+//!   silhouette's pseudo views, for a reference view alone), [`checkpoint`] (the file
+//!   format);
 //! - the result: [`asset`] (the asset folder, its manifest and its animator),
 //!   [`asset_check`], [`deformation`] (the stored field), [`plot`] (loss curves) and
 //!   [`eval`] (scores on held-out views).
@@ -31,6 +33,7 @@ pub mod plot;
 pub mod rigging;
 pub mod rng;
 pub mod sds;
+pub mod shape_prior;
 pub mod stage_nonrigid;
 pub mod stage_rigid;
 pub mod stage_static;

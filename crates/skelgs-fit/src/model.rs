@@ -69,6 +69,35 @@ impl GaussianModel {
         GaussianModel::from_gaussians(&g, lr, steps, radius)
     }
 
+    /// Gaussians at `points` with the colours `rgb` (the shape prior's initial model,
+    /// inside its inflated volume), sized like [`GaussianModel::in_sphere`]'s.
+    pub fn at_points(
+        points: &[Vec3],
+        rgb: &[Vec3],
+        sh_degree: u32,
+        object_radius: f32,
+        lr: &GaussianLr,
+        steps: u32,
+    ) -> GaussianModel {
+        let mut g = Gaussians::new(sh_degree);
+        let k = sh_coeffs(sh_degree);
+        let scales = nearest_neighbour_scales(points);
+        for ((p, c), s) in points.iter().zip(rgb).zip(scales) {
+            let mut sh = vec![0.0; 3 * k];
+            for (v, x) in sh.iter_mut().zip(c.to_array()) {
+                *v = rgb_to_sh0(x);
+            }
+            g.push(
+                *p,
+                [1.0, 0.0, 0.0, 0.0],
+                Vec3::splat(s.ln()),
+                logit(INITIAL_OPACITY),
+                &sh,
+            );
+        }
+        GaussianModel::from_gaussians(&g, lr, steps, object_radius)
+    }
+
     /// Parameter groups holding `g`, with the learning rates of `lr` (positions scaled
     /// by `object_radius / 0.5`, the radius DreamGaussian's rates are tuned for).
     pub fn from_gaussians(

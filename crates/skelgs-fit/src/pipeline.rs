@@ -11,12 +11,13 @@ use skelgs_core::dataset::Dataset;
 use skelgs_prior::Guidance;
 
 use crate::asset::{
-    self, remove_stale, Asset, AssetManifest, DatasetRef, PerStage, StageId, CANONICAL,
-    RIG_TENSORS, SURFACE,
+    self, remove_stale, Asset, AssetManifest, Constraints, DatasetRef, PerStage, StageId,
+    CANONICAL, RIG_TENSORS, SURFACE,
 };
 use crate::checkpoint::checkpoint_path;
-use crate::config::FitConfig;
+use crate::config::{FitConfig, ShapePriorFrames, ShapePriorKind};
 use crate::rigging::{rig_asset, RigSource};
+use crate::shape_prior::ShapePrior;
 use crate::trainer::{RunOptions, StepReport};
 use crate::{plot, stage_nonrigid, stage_rigid, stage_static, FitError};
 
@@ -82,6 +83,8 @@ pub struct Pipeline<'a> {
     /// The prior once loaded, kept (with what it has been conditioned on) for the later
     /// stages.
     guidance: Option<Box<dyn Guidance>>,
+    /// The shape prior once made, when the fit uses it.
+    shape: Option<ShapePrior>,
 }
 
 impl<'a> Pipeline<'a> {
@@ -135,7 +138,58 @@ impl<'a> Pipeline<'a> {
             resume,
             prior: None,
             guidance: None,
+            shape: None,
         })
+    }
+
+    /// Whether the fit uses the shape prior: when asked to, or by default when the
+    /// dataset has no anchor views and no diffusion prior is given.
+    pub fn uses_shape_prior(&self) -> bool {
+        match self.config.shape_prior.kind {
+            ShapePriorKind::Inflate => true,
+            ShapePriorKind::None => false,
+            ShapePriorKind::Auto => self.anchors() == 0 && self.prior.is_none(),
+        }
+    }
+
+    fn anchors(&self) -> usize {
+        self.dataset
+            .info
+            .views_with_role(skelgs_core::Role::Anchor)
+            .len()
+    }
+
+    /// What constrains the model away from the reference camera: the strongest input
+    /// the fit has about the unseen sides.
+    pub fn constraints(&self) -> Constraints {
+        if self.anchors() > 0 {
+            Constraints::Anchors
+        } else if self.prior.is_some() {
+            Constraints::Prior
+        } else if self.uses_shape_prior() {
+            Constraints::ShapePrior
+        } else {
+            Constraints::ReferenceOnly
+        }
+    }
+
+    /// The shape prior (made on first use, with every frame's pseudo masks once a
+    /// dynamic stage needs them), taken out of the pipeline for a stage to borrow; the
+    /// stage's caller puts it back.
+    fn take_shape(&mut self, dynamic: bool) -> Result<Option<ShapePrior>, FitError> {
+        if !self.uses_shape_prior()
+            || (dynamic && self.config.shape_prior.frames == ShapePriorFrames::Canonical)
+        {
+            return Ok(None);
+        }
+        let mut shape = match self.shape.take() {
+            Some(s) => s,
+            None => ShapePrior::new(self.dataset, self.frame, &self.config.shape_prior)?,
+        };
+        if dynamic {
+            shape.add_frame_masks(self.dataset)?;
+        }
+        Ok(Some(shape))
     }
 
     /// Guides every stage with the prior `load` gives (loaded on first use).
@@ -156,6 +210,17 @@ impl<'a> Pipeline<'a> {
                     names.join(",")
                 ),
             });
+        }
+        match self.constraints() {
+            Constraints::ReferenceOnly => tracing::warn!(
+                "{} has no anchor views and the fit has no prior: the model is constrained only from the reference camera, and will not look right from other views (the shape prior, --shape-prior inflate, makes a plausible guess)",
+                self.dataset_path.display()
+            ),
+            Constraints::ShapePrior => tracing::warn!(
+                "{} has no anchor views and the fit has no prior: the sides the reference camera does not see come from the shape prior (the inflated reference silhouette), a guess",
+                self.dataset_path.display()
+            ),
+            Constraints::Anchors | Constraints::Prior => {}
         }
         for &stage in self.mode.stages() {
             if only.is_empty() || only.contains(&stage) {
@@ -200,7 +265,12 @@ impl<'a> Pipeline<'a> {
             return false;
         }
         let prior = self.prior.is_none() || m.config.prior == c.prior;
+        let constraints = match m.constraints {
+            Some(k) => k == self.constraints() && m.config.shape_prior == c.shape_prior,
+            None => !self.uses_shape_prior(),
+        };
         prior
+            && constraints
             && match stage {
                 StageId::Static => m.config.static_stage == c.static_stage,
                 StageId::Rig => m.config.rig == c.rig,
@@ -250,16 +320,21 @@ impl<'a> Pipeline<'a> {
             views.len(),
             config.static_stage.steps,
         );
+        let shape = self.take_shape(false)?;
+        let constraints = self.constraints();
         observer.stage_started(StageId::Static, config.static_stage.steps);
         let prior = self.guidance()?;
         let mut progress = |r: &StepReport| observer.step(r);
-        let result = stage_static::fit(
+        let result = stage_static::fit_with_shape(
             &views,
             ds.info.background,
             frame,
             prior,
+            shape.as_ref(),
             Self::options(dir, resume, config, &mut progress),
-        )?;
+        );
+        self.shape = shape;
+        let result = result?;
         stage_static::write_canonical(&result.model, &dir.join(CANONICAL))?;
         let manifest = AssetManifest {
             format: asset::ASSET_FORMAT.into(),
@@ -271,6 +346,7 @@ impl<'a> Pipeline<'a> {
             fps: ds.info.fps,
             canonical_frame: frame,
             stages: vec![StageId::Static.name().into()],
+            constraints: Some(constraints),
             canonical: CANONICAL.into(),
             config: config.clone(),
             statistics: PerStage {
@@ -305,7 +381,7 @@ impl<'a> Pipeline<'a> {
         )?;
         let s = &result.statistics;
         Ok(format!(
-            "wrote {}: {} Gaussians (cloned {}, split {}, pruned {}), reference-view PSNR {:.2} dB, {} steps in {:.1} s",
+            "wrote {}: {} Gaussians (cloned {}, split {}, pruned {}), reference-view PSNR {:.2} dB, {} steps in {:.1} s; constraints: {}",
             dir.display(),
             s.gaussians,
             s.cloned,
@@ -313,7 +389,8 @@ impl<'a> Pipeline<'a> {
             s.pruned,
             s.final_psnr_reference,
             s.steps,
-            s.seconds
+            s.seconds,
+            Constraints::describe(Some(constraints))
         ))
     }
 
@@ -342,17 +419,21 @@ impl<'a> Pipeline<'a> {
         asset.manifest.config.rigid = self.config.rigid.clone();
         observer.stage_started(StageId::Rigid, self.config.rigid.steps);
         let (ds, dir, resume) = (self.dataset, self.dir, self.resume);
+        let shape = self.take_shape(true)?;
         let prior = self.guidance()?;
         let mut progress = |r: &StepReport| observer.step(r);
         let canonical = asset.static_canonical()?;
-        let result = stage_rigid::fit(
+        let result = stage_rigid::fit_with_shape(
             ds,
             &canonical,
             &skeleton,
             &skin,
             prior,
+            shape.as_ref(),
             Self::options(dir, resume, &asset.manifest.config, &mut progress),
-        )?;
+        );
+        self.shape = shape;
+        let result = result?;
         stage_rigid::store(&mut asset, &result)?;
         plot::history(
             &dir.join("loss_rigid.png"),
@@ -427,17 +508,21 @@ impl<'a> Pipeline<'a> {
             });
         observer.stage_started(StageId::Nonrigid, self.config.nonrigid.steps);
         let (ds, resume) = (self.dataset, self.resume);
+        let shape = self.take_shape(true)?;
         let prior = self.guidance()?;
         let mut progress = |r: &StepReport| observer.step(r);
         let canonical = asset.static_canonical()?;
-        let result = stage_nonrigid::fit(
+        let result = stage_nonrigid::fit_with_shape(
             ds,
             &canonical,
             radius,
             rig,
             prior,
+            shape.as_ref(),
             Self::options(dir, resume, &asset.manifest.config, &mut progress),
-        )?;
+        );
+        self.shape = shape;
+        let result = result?;
         stage_nonrigid::store(&mut asset, &result)?;
         plot::history(
             &dir.join("loss_nonrigid.png"),

@@ -26,6 +26,12 @@ pub enum Purpose {
     /// The field's initial weights.
     FieldInit = 22,
     NonrigidSds = 23,
+    /// The shape prior's initial Gaussians inside the inflated volume.
+    ShapePriorInit = 31,
+    /// The pseudo views of a static, rigid and non-rigid step.
+    ShapePriorStatic = 32,
+    ShapePriorRigid = 33,
+    ShapePriorNonrigid = 34,
 }
 
 /// The stream of `purpose` at `step` of a fit seeded with `seed`.

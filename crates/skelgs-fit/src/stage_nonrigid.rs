@@ -34,6 +34,7 @@ use crate::model::GaussianModel;
 use crate::optim::{Adam, ParamGroup, Schedule};
 use crate::rng::{step_rng, Purpose};
 use crate::sds::SdsStep;
+use crate::shape_prior::ShapePrior;
 use crate::targets::{TargetCache, DEFAULT_BUDGET};
 use crate::trainer::{self, restore_groups, RunOptions, Stage, StepLoss};
 use crate::views::{draw_step, render_views};
@@ -98,6 +99,19 @@ pub fn fit(
     prior: Option<&mut dyn Guidance>,
     options: RunOptions,
 ) -> Result<NonrigidResult, FitError> {
+    fit_with_shape(dataset, canonical, object_radius, rig, prior, None, options)
+}
+
+/// [`fit`], with the shape prior's per-frame pseudo masks as weak targets when given.
+pub fn fit_with_shape(
+    dataset: &Dataset,
+    canonical: &Gaussians,
+    object_radius: f32,
+    rig: Option<Rig>,
+    prior: Option<&mut dyn Guidance>,
+    shape: Option<&ShapePrior>,
+    options: RunOptions,
+) -> Result<NonrigidResult, FitError> {
     let prior = prior.map(|g| g as &mut dyn Guidance);
     let mut stage = NonrigidStage::new(
         dataset,
@@ -106,6 +120,7 @@ pub fn fit(
         rig,
         options.config,
         prior,
+        shape,
     );
     let trained = trainer::run(&mut stage, options)?;
     let posed = stage.rig.is_some();
@@ -134,6 +149,8 @@ struct NonrigidStage<'a> {
     dataset: &'a Dataset,
     config: &'a FitConfig,
     prior: Option<&'a mut dyn Guidance>,
+    /// The shape prior's per-frame pseudo masks, when the fit uses it.
+    shape: Option<&'a ShapePrior>,
     inputs: Vec<(usize, ViewAngles)>,
     rig: Option<Rig<'a>>,
     /// Every frame's kinematics of the frozen poses (empty without a rig).
@@ -165,6 +182,7 @@ impl<'a> NonrigidStage<'a> {
         rig: Option<Rig<'a>>,
         config: &'a FitConfig,
         prior: Option<&'a mut dyn Guidance>,
+        shape: Option<&'a ShapePrior>,
     ) -> NonrigidStage<'a> {
         let cfg = &config.nonrigid;
         let frames = dataset.info.frames;
@@ -184,6 +202,7 @@ impl<'a> NonrigidStage<'a> {
             dataset,
             config,
             prior,
+            shape,
             inputs: crate::sds::dataset_inputs(&dataset.info),
             rig,
             kinematics,
@@ -298,6 +317,19 @@ impl Stage for NonrigidStage<'_> {
             &mut self.buf,
             &mut self.grads,
         )?;
+        if let Some(shape) = self.shape {
+            let mut rng = step_rng(self.config.seed, Purpose::ShapePriorNonrigid, step);
+            loss += shape.add_frame_views(
+                &mut rng,
+                frame,
+                &mut self.raster,
+                work,
+                &cfg.loss,
+                weight,
+                &mut self.buf,
+                &mut self.grads,
+            );
+        }
 
         // Backward: field (planes, MLP, posed positions), then LBS to the canonical model.
         let (grads, field_grad) = (&mut self.grads, &mut self.field_grad);

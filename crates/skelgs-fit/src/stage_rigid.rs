@@ -19,6 +19,7 @@ use crate::loss::LossBuffers;
 use crate::optim::{Adam, ParamGroup, Schedule};
 use crate::rng::{step_rng, Purpose};
 use crate::sds::SdsStep;
+use crate::shape_prior::ShapePrior;
 use crate::targets::{TargetCache, DEFAULT_BUDGET};
 use crate::trainer::{self, restore_groups, RunOptions, Stage, StepLoss};
 use crate::views::{draw_step, render_views};
@@ -45,8 +46,29 @@ pub fn fit(
     prior: Option<&mut dyn Guidance>,
     options: RunOptions,
 ) -> Result<RigidResult, FitError> {
+    fit_with_shape(dataset, canonical, skeleton, skin, prior, None, options)
+}
+
+/// [`fit`], with the shape prior's per-frame pseudo masks as weak targets when given.
+pub fn fit_with_shape(
+    dataset: &Dataset,
+    canonical: &Gaussians,
+    skeleton: &Skeleton,
+    skin: &SkinWeights,
+    prior: Option<&mut dyn Guidance>,
+    shape: Option<&ShapePrior>,
+    options: RunOptions,
+) -> Result<RigidResult, FitError> {
     let prior = prior.map(|g| g as &mut dyn Guidance);
-    let mut stage = RigidStage::new(dataset, canonical, skeleton, skin, options.config, prior);
+    let mut stage = RigidStage::new(
+        dataset,
+        canonical,
+        skeleton,
+        skin,
+        options.config,
+        prior,
+        shape,
+    );
     let trained = trainer::run(&mut stage, options)?;
     Ok(RigidResult {
         motion: Motion {
@@ -69,6 +91,8 @@ struct RigidStage<'a> {
     skin: &'a SkinWeights,
     config: &'a FitConfig,
     prior: Option<&'a mut dyn Guidance>,
+    /// The shape prior's per-frame pseudo masks, when the fit uses it.
+    shape: Option<&'a ShapePrior>,
     inputs: Vec<(usize, ViewAngles)>,
     theta: ParamGroup,
     root: ParamGroup,
@@ -91,6 +115,7 @@ impl<'a> RigidStage<'a> {
         skin: &'a SkinWeights,
         config: &'a FitConfig,
         prior: Option<&'a mut dyn Guidance>,
+        shape: Option<&'a ShapePrior>,
     ) -> RigidStage<'a> {
         let cfg = &config.rigid;
         let (theta0, root0) = identity_poses(dataset.info.frames, skeleton.len());
@@ -102,6 +127,7 @@ impl<'a> RigidStage<'a> {
             skin,
             config,
             prior,
+            shape,
             inputs: crate::sds::dataset_inputs(&dataset.info),
             theta: ParamGroup::new(
                 "poses",
@@ -181,7 +207,7 @@ impl Stage for RigidStage<'_> {
                 step_rng(self.config.seed, Purpose::RigidSds, step),
             )
         });
-        let (loss, reference_mse) = render_views(
+        let (mut loss, reference_mse) = render_views(
             &mut self.raster,
             &self.deformed,
             &views,
@@ -193,6 +219,19 @@ impl Stage for RigidStage<'_> {
             &mut self.buf,
             &mut self.grads,
         )?;
+        if let Some(shape) = self.shape {
+            let mut rng = step_rng(self.config.seed, Purpose::ShapePriorRigid, step);
+            loss += shape.add_frame_views(
+                &mut rng,
+                frame,
+                &mut self.raster,
+                &self.deformed,
+                &cfg.loss,
+                weight,
+                &mut self.buf,
+                &mut self.grads,
+            );
+        }
         self.scratch_means.iter_mut().for_each(|v| *v = 0.0);
         self.scratch_quats.iter_mut().for_each(|v| *v = 0.0);
         let joint_grads = kinematics::deform_backward(

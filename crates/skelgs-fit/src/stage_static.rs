@@ -21,6 +21,7 @@ use crate::model::GaussianModel;
 use crate::optim::{Adam, ParamGroup};
 use crate::rng::{step_rng, Purpose};
 use crate::sds::SdsStep;
+use crate::shape_prior::ShapePrior;
 use crate::trainer::{self, restore_groups, RunOptions, Stage, StepLoss};
 use crate::FitError;
 
@@ -100,8 +101,21 @@ pub fn fit(
     prior: Option<&mut dyn Guidance>,
     options: RunOptions,
 ) -> Result<StaticResult, FitError> {
+    fit_with_shape(views, background, frame, prior, None, options)
+}
+
+/// [`fit`], starting inside the shape prior's inflated volume and training on its
+/// pseudo views too when it is given.
+pub fn fit_with_shape(
+    views: &[TrainView],
+    background: Vec3,
+    frame: usize,
+    prior: Option<&mut dyn Guidance>,
+    shape: Option<&ShapePrior>,
+    options: RunOptions,
+) -> Result<StaticResult, FitError> {
     let prior = prior.map(|g| g as &mut dyn Guidance);
-    let mut stage = StaticStage::new(views, background, frame, options.config, prior);
+    let mut stage = StaticStage::new(views, background, frame, options.config, prior, shape);
     let trained = trainer::run(&mut stage, options)?;
     let last = trained.history.last().copied();
     let statistics = StageStatistics {
@@ -131,6 +145,7 @@ struct StaticStage<'a> {
     frame: usize,
     config: &'a FitConfig,
     prior: Option<&'a mut dyn Guidance>,
+    shape: Option<&'a ShapePrior>,
     /// The prior's input views: the ones fitted here.
     inputs: Vec<(usize, ViewAngles)>,
     model: GaussianModel,
@@ -152,6 +167,7 @@ impl<'a> StaticStage<'a> {
         frame: usize,
         config: &'a FitConfig,
         prior: Option<&'a mut dyn Guidance>,
+        shape: Option<&'a ShapePrior>,
     ) -> StaticStage<'a> {
         let cfg = &config.static_stage;
         let init_radius = if cfg.init_radius > 0.0 {
@@ -164,21 +180,32 @@ impl<'a> StaticStage<'a> {
                 0.5
             }
         };
-        let mut rng = step_rng(config.seed, Purpose::StaticInit, 0);
-        let model = GaussianModel::in_sphere(
-            cfg.num_points as usize,
-            init_radius,
-            cfg.sh_degree,
-            &mut rng,
-            &cfg.lr,
-            cfg.steps,
-        );
+        let model = match shape {
+            // Inside the inflated silhouette rather than a ball.
+            Some(shape) => shape.initial_model(
+                cfg.num_points as usize,
+                cfg.sh_degree,
+                init_radius,
+                &cfg.lr,
+                cfg.steps,
+                &mut step_rng(config.seed, Purpose::ShapePriorInit, 0),
+            ),
+            None => GaussianModel::in_sphere(
+                cfg.num_points as usize,
+                init_radius,
+                cfg.sh_degree,
+                &mut step_rng(config.seed, Purpose::StaticInit, 0),
+                &cfg.lr,
+                cfg.steps,
+            ),
+        };
         StaticStage {
             views,
             background,
             frame,
             config,
             prior,
+            shape,
             inputs: views
                 .iter()
                 .map(|v| (v.view, crate::sds::view_angles(&v.camera)))
@@ -192,6 +219,47 @@ impl<'a> StaticStage<'a> {
             grads: Gradients::default(),
             buf: LossBuffers::default(),
         }
+    }
+}
+
+impl StaticStage<'_> {
+    /// The step's pseudo views of the shape prior: masks and colours of the canonical
+    /// frame's inflated silhouette, together weighted by the configured fractions of the
+    /// reference view's `weight`; returns their weighted loss.
+    fn pseudo_views(&mut self, shape: &ShapePrior, step: u32, weight: f32) -> f64 {
+        let cfg = &self.config.static_stage;
+        let losses = shape.losses(&cfg.loss, true);
+        let total = losses.lambda_rgb + losses.lambda_mask;
+        if total <= 0.0 {
+            return 0.0;
+        }
+        let mut rng = step_rng(self.config.seed, Purpose::ShapePriorStatic, step);
+        let chosen = shape.draw(&mut rng);
+        let w = weight / chosen.len() as f32;
+        let mut loss = 0.0;
+        for v in chosen {
+            let (camera, target) = (&shape.cameras[v], &shape.canonical_views()[v]);
+            let out = self
+                .raster
+                .forward(&self.gaussians, camera, self.background);
+            let (l, _) = view_loss(&losses, &out.image, &out.alpha, target, w, &mut self.buf);
+            loss += w as f64 * l;
+            self.raster.backward(
+                &self.gaussians,
+                &self.buf.d_image,
+                &self.buf.d_alpha,
+                &mut self.grads,
+            );
+            // The back needs Gaussians too: its views count towards densification, with
+            // their gradient normalised by their own weights.
+            self.stats.observe(
+                &self.raster.projected,
+                self.raster.screen_gradients(),
+                camera.width,
+                1.0 / (w * total),
+            );
+        }
+        loss
     }
 }
 
@@ -260,6 +328,9 @@ impl Stage for StaticStage<'_> {
                 view.camera.width,
                 normalise,
             );
+        }
+        if let Some(shape) = self.shape {
+            loss += self.pseudo_views(shape, step, weight);
         }
         if let Some(guidance) = self.prior.as_deref_mut() {
             let mut sds = SdsStep {

@@ -282,3 +282,87 @@ fn the_prior_sees_its_views_and_moves_the_fit() {
         "{e}"
     );
 }
+
+/// The static stage through the pipeline (quick preset, `steps` steps) into `out`, with
+/// the shape prior `kind`; returns the asset's recorded constraints and its eval mask IoU and
+/// PSNR at the canonical frame.
+fn pipeline_static(
+    data: &Path,
+    ds: &Dataset,
+    out: &Path,
+    kind: skelgs_fit::config::ShapePriorKind,
+    steps: u32,
+) -> (Option<skelgs_fit::asset::Constraints>, f64, f64) {
+    use skelgs_fit::asset::{Asset, StageId};
+    use skelgs_fit::pipeline::{Mode, Pipeline, Quiet};
+    let mut config = Preset::Quick.config();
+    config.shape_prior.kind = kind;
+    config.static_stage.steps = steps;
+    let mut p = Pipeline::new(data, ds, out, &config, Mode::Full, Some(2), false).unwrap();
+    p.run(&[StageId::Static], &mut Quiet).unwrap();
+    let asset = Asset::open(out).unwrap();
+    let g = asset.canonical.clone();
+    let report = evaluate(ds, &[2], |_| g.clone()).unwrap();
+    (asset.manifest.constraints, report.mask_iou, report.psnr)
+}
+
+#[test]
+fn the_shape_prior_fills_the_unseen_sides_of_a_reference_only_fit() {
+    use skelgs_core::Role;
+    use skelgs_fit::asset::Constraints;
+    use skelgs_fit::config::ShapePriorKind;
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    let with_anchors = dataset(&data);
+    // The same subject seen by its reference camera alone.
+    let mut reference_only = Dataset::open(&data).unwrap();
+    reference_only.info.views.retain(|v| v.role != Role::Anchor);
+
+    let (c0, iou0, psnr0) = pipeline_static(
+        &data,
+        &reference_only,
+        &tmp.path().join("none"),
+        ShapePriorKind::None,
+        300,
+    );
+    let (c1, iou1, psnr1) = pipeline_static(
+        &data,
+        &reference_only,
+        &tmp.path().join("auto"),
+        ShapePriorKind::Auto,
+        300,
+    );
+    eprintln!(
+        "quadruped@64, reference view only: eval mask IoU {iou0:.4} → {iou1:.4}, PSNR {psnr0:.2} → {psnr1:.2} dB with the shape prior"
+    );
+    assert_eq!(c0, Some(Constraints::ReferenceOnly));
+    assert_eq!(
+        c1,
+        Some(Constraints::ShapePrior),
+        "auto inflates without anchors"
+    );
+    // Stated margin: at least 0.2 of mask IoU and 3 dB on the held-out views (seed 0).
+    assert!(iou1 >= iou0 + 0.2, "IoU {iou0:.4} → {iou1:.4}");
+    assert!(psnr1 >= psnr0 + 3.0, "PSNR {psnr0:.2} → {psnr1:.2}");
+
+    // With anchors, auto leaves the fit exactly as it was without the shape prior (a
+    // short run, through the first densification, is enough to see it).
+    let (c2, iou2, _) = pipeline_static(
+        &data,
+        &with_anchors,
+        &tmp.path().join("anchors_auto"),
+        ShapePriorKind::Auto,
+        60,
+    );
+    let (_, iou3, _) = pipeline_static(
+        &data,
+        &with_anchors,
+        &tmp.path().join("anchors_none"),
+        ShapePriorKind::None,
+        60,
+    );
+    assert_eq!(c2, Some(Constraints::Anchors));
+    assert_eq!(iou2, iou3);
+    let ply = |d: &str| std::fs::read(tmp.path().join(d).join("canonical.ply")).unwrap();
+    assert_eq!(ply("anchors_auto"), ply("anchors_none"), "bit-identical");
+}

@@ -9,7 +9,7 @@ use skelgs_core::dataset::Dataset;
 use skelgs_core::image_io::to_u8;
 use skelgs_core::io;
 use skelgs_core::Role;
-use skelgs_fit::asset::Asset;
+use skelgs_fit::asset::{Asset, Constraints};
 use skelgs_fit::eval::{evaluate, EvalReport};
 use skelgs_render::Rasterizer;
 
@@ -43,6 +43,10 @@ pub fn run(args: &EvalArgs) -> Result<()> {
     let animator = asset.animator()?;
     let report = evaluate(&ds, &frames, |t| animator.gaussians_at(t))?;
     let frame = asset.manifest.canonical_frame;
+    println!(
+        "constraints: {}",
+        Constraints::describe(asset.manifest.constraints)
+    );
     println!(
         "{:<12} {:>8} {:>8} {:>9}",
         "view", "PSNR", "SSIM", "mask IoU"

@@ -8,8 +8,9 @@ use anyhow::{bail, Context, Result};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use skelgs_core::dataset::{self, Dataset};
+use skelgs_fit::asset::Constraints;
 use skelgs_fit::asset::StageId;
-use skelgs_fit::config::{FitConfig, Preset};
+use skelgs_fit::config::{FitConfig, Preset, ShapePriorKind};
 use skelgs_fit::pipeline::{Mode, Observer, Pipeline};
 use skelgs_fit::trainer::StepReport;
 
@@ -91,6 +92,12 @@ pub struct ConfigArgs {
     /// Override the configuration's seed.
     #[arg(long)]
     pub seed: Option<u64>,
+    /// The single-view shape prior (the reference silhouette inflated into a closed
+    /// volume, seen from six anchor cameras as weak pseudo views): `inflate`, `none`, or
+    /// `auto` (the configuration's `shape_prior.kind`, auto by default: inflate when the
+    /// dataset has no anchor views and no --prior is given).
+    #[arg(long, value_enum, value_name = "KIND")]
+    pub shape_prior: Option<ShapePriorKind>,
 }
 
 impl ConfigArgs {
@@ -106,6 +113,9 @@ impl ConfigArgs {
         };
         if let Some(seed) = self.seed {
             config.seed = seed;
+        }
+        if let Some(kind) = self.shape_prior {
+            config.shape_prior.kind = kind;
         }
         Ok(config)
     }
@@ -138,6 +148,17 @@ pub fn run(args: &FitArgs) -> Result<()> {
         }));
     }
     pipeline.run(&args.stages, &mut Bars::default())?;
+    let constraints = pipeline.constraints();
+    match constraints {
+        Constraints::ReferenceOnly | Constraints::ShapePrior => println!(
+            "warning: {} has no anchor views and no prior was given; constraints: {}",
+            dataset.display(),
+            Constraints::describe(Some(constraints))
+        ),
+        Constraints::Anchors | Constraints::Prior => {
+            println!("constraints: {}", Constraints::describe(Some(constraints)))
+        }
+    }
     Ok(())
 }
 

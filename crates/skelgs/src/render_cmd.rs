@@ -11,7 +11,7 @@ use skelgs_core::canvas::Canvas;
 use skelgs_core::tensors::{self, NamedTensor, TensorFile};
 use skelgs_core::Dataset;
 use skelgs_core::{image_io, io, Camera};
-use skelgs_fit::asset::{Animator, Asset};
+use skelgs_fit::asset::{Animator, Asset, Constraints};
 use skelgs_render::{Gradients, Rasterizer};
 use skelgs_rig::skeleton::Skeleton;
 
@@ -219,6 +219,14 @@ pub fn run(args: &RenderArgs) -> Result<()> {
         .as_ref()
         .map(|d| Asset::open(d))
         .transpose()?;
+    if let Some(asset) = &asset {
+        let c = asset.manifest.constraints;
+        let line = Constraints::describe(c);
+        match c {
+            Some(Constraints::ReferenceOnly) => tracing::warn!("the asset's constraints: {line}"),
+            _ => tracing::info!("the asset's constraints: {line}"),
+        }
+    }
     let skeleton = skeleton(args, asset.as_ref())?;
     if args.frames.is_some() {
         return clip(
