@@ -20,6 +20,9 @@ pub struct BenchReport {
     pub rotate_ms: Vec<f64>,
     pub playback_fps: f64,
     pub clip_fps: f32,
+    /// Frames per second when every message asks for the next frame of the clip (what
+    /// playback could reach at a faster clip rate, or scrubbing the timeline).
+    pub scrub_fps: f64,
     pub mean_bytes: f64,
     /// Server-side times of the last frames: pose, render, encode (ms, medians).
     pub server_ms: [f64; 3],
@@ -79,6 +82,7 @@ pub fn run(asset: &std::path::Path, width: u32, height: u32, rounds: usize) -> R
         let joints = studio.scene.skeleton.as_ref().map_or(0, |s| s.len());
         let gaussians = studio.scene.asset.canonical.len();
         let clip_fps = studio.scene.asset.manifest.fps;
+        let frames = studio.scene.asset.manifest.frames.max(1);
         let (centre, radius) = crate::render::bounds(&studio.scene.asset.canonical);
         tokio::spawn(serve(listener, studio));
         let (mut ws, _) =
@@ -110,6 +114,14 @@ pub fn run(asset: &std::path::Path, width: u32, height: u32, rounds: usize) -> R
                 orbit_ms.push(t.elapsed().as_secs_f64() * 1e3);
             }
         }
+        // Scrub: each message the next frame (posing and the field every time).
+        let t = Instant::now();
+        for i in 0..rounds {
+            view.frame = (i + 1) % frames;
+            send(&mut ws, serde_json::json!({"type": "view", "view": view})).await?;
+            headers.push(next_frame(&mut ws).await?);
+        }
+        let scrub_fps = rounds as f64 / t.elapsed().as_secs_f64();
         // Rotate a joint with the gizmo's draft edits.
         let mut rotate_ms = Vec::new();
         if editable && joints > 1 {
@@ -163,6 +175,7 @@ pub fn run(asset: &std::path::Path, width: u32, height: u32, rounds: usize) -> R
             rotate_ms,
             playback_fps,
             clip_fps,
+            scrub_fps,
             mean_bytes,
             server_ms: [median(&server[0]), median(&server[1]), median(&server[2])],
         })

@@ -165,7 +165,8 @@ fn ms(d: std::time::Duration) -> f64 {
     d.as_secs_f64() * 1e3
 }
 
-/// Centre and radius (the 95th percentile of distances) of the Gaussians, for framing.
+/// Centre and radius (the 99th percentile of distances: stray Gaussians aside) of the
+/// Gaussians, for framing.
 pub fn bounds(g: &Gaussians) -> ([f32; 3], f32) {
     let n = g.len().max(1);
     let centre = g
@@ -180,6 +181,6 @@ pub fn bounds(g: &Gaussians) -> ([f32; 3], f32) {
         .filter(|d| d.is_finite())
         .collect();
     d.sort_by(f32::total_cmp);
-    let radius = d.get(d.len() * 95 / 100).copied().unwrap_or(1.0).max(1e-3);
+    let radius = d.get(d.len() * 99 / 100).copied().unwrap_or(1.0).max(1e-3);
     (centre.to_array(), radius)
 }

@@ -112,8 +112,8 @@ fn bench_studio(args: &BenchStudioArgs) -> Result<()> {
         );
     }
     println!(
-        "playback: {:.1} frames/s received (clip {:.0} fps)",
-        r.playback_fps, r.clip_fps
+        "playback: {:.1} frames/s received (clip {:.0} fps); scrubbing {:.1} frames/s (a new frame per message)",
+        r.playback_fps, r.clip_fps, r.scrub_fps
     );
     println!(
         "per frame: {:.0} bytes of JPEG; server pose {:.1} + render {:.1} + encode {:.1} ms (medians)",
