@@ -492,3 +492,78 @@ fn off_loopback_every_request_needs_the_token() {
     assert!(local.studio.token.is_none());
     assert_eq!(http_status(local.addr, "/"), 200);
 }
+
+/// A whole HTTP/1.1 GET: (status, body).
+fn http_get(addr: std::net::SocketAddr, path: &str) -> (u16, Vec<u8>) {
+    let mut s = TcpStream::connect(addr).unwrap();
+    write!(
+        s,
+        "GET {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n\r\n"
+    )
+    .unwrap();
+    let mut reply = Vec::new();
+    s.read_to_end(&mut reply).unwrap();
+    let split = reply.windows(4).position(|w| w == b"\r\n\r\n").unwrap();
+    let head = String::from_utf8_lossy(&reply[..split]).to_string();
+    let status = head.split_whitespace().nth(1).unwrap().parse().unwrap();
+    let mut body = reply[split + 4..].to_vec();
+    if head
+        .to_ascii_lowercase()
+        .contains("transfer-encoding: chunked")
+    {
+        // Undo the chunking: size line, data, CRLF, until the zero chunk.
+        let (mut out, mut rest) = (Vec::new(), &body[..]);
+        loop {
+            let line = rest.windows(2).position(|w| w == b"\r\n").unwrap();
+            let n = usize::from_str_radix(std::str::from_utf8(&rest[..line]).unwrap().trim(), 16)
+                .unwrap();
+            if n == 0 {
+                break;
+            }
+            out.extend_from_slice(&rest[line + 2..line + 2 + n]);
+            rest = &rest[line + 4 + n..];
+        }
+        body = out;
+    }
+    (status, body)
+}
+
+#[test]
+fn the_downloads_carry_the_edited_motion() {
+    let tmp = tempfile::tempdir().unwrap();
+    let asset = common::asset_copy(tmp.path());
+    let served = common::serve(common::options(&asset, &tmp.path().join("o")));
+    let skeleton = served.studio.scene.skeleton.clone().unwrap();
+    let (status, original) = http_get(served.addr, "/export/motion.bvh");
+    assert_eq!(status, 200);
+    served.runtime.block_on(async {
+        let mut c = Client::connect(&served.ws_url()).await;
+        c.send(serde_json::json!({"type": "edit", "edit": {
+            "kind": "rotate", "joint": 1, "frames": [2, 2], "degrees": [0.0, 60.0, 0.0], "window": 0}}))
+            .await;
+        match c.reply().await {
+            Reply::State { state } => assert_eq!(state.edits.len(), 1),
+            other => panic!("{other:?}"),
+        }
+    });
+    let (status, edited) = http_get(served.addr, "/export/motion.bvh");
+    assert_eq!(status, 200);
+    let (a, b) = (
+        skelgs_rig::bvh::parse(std::str::from_utf8(&original).unwrap()).unwrap(),
+        skelgs_rig::bvh::parse(std::str::from_utf8(&edited).unwrap()).unwrap(),
+    );
+    assert_eq!((a.frames(), b.frames()), (common::FRAMES, common::FRAMES));
+    let joint = b
+        .names
+        .iter()
+        .position(|n| *n == skeleton.names[1])
+        .unwrap();
+    for t in 0..common::FRAMES {
+        let same = a.rotation(t, joint).dot(b.rotation(t, joint)).abs() > 1.0 - 1e-5;
+        assert_eq!(same, t != 2, "frame {t}");
+    }
+    let (status, glb) = http_get(served.addr, "/export/motion.glb");
+    assert_eq!(status, 200);
+    assert_eq!(&glb[..4], b"glTF");
+    assert_eq!(http_get(served.addr, "/export/other.txt").0, 404);
+}
