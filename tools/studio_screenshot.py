@@ -36,7 +36,7 @@ def main():
     options.binary_location = "/usr/bin/chromium"
     for flag in ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic",
                  "--disable-background-networking", "--disable-component-update",
-                 "--disable-sync", "--no-first-run", f"--window-size={args.size}",
+                 "--disable-sync", "--no-first-run", "--disable-dev-shm-usage", f"--window-size={args.size}",
                  "--force-device-scale-factor=1",
                  f"--user-data-dir={tempfile.mkdtemp(prefix='studio-shot-')}"]:
         options.add_argument(flag)

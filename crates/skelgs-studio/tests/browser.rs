@@ -175,6 +175,8 @@ fn the_page_edits_a_joint_in_a_real_browser() {
                     "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic",
                     "--disable-background-networking", "--disable-component-update",
                     "--disable-sync", "--no-first-run", "--window-size=1400,850",
+                    // Containers often have a small /dev/shm.
+                    "--disable-dev-shm-usage",
                     "--force-device-scale-factor=1",
                     format!("--user-data-dir={}", profile.display()),
                 ],
