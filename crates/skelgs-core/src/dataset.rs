@@ -20,6 +20,18 @@ pub const DATASET_FORMAT: &str = "skelgs-dataset/1";
 /// The manifest's file name.
 pub const MANIFEST: &str = "dataset.json";
 
+/// The anchor views' layout, Zero123++ v1.2's six views: (azimuth, elevation) in degrees
+/// relative to the reference view (`docs/formats.md`, "View roles"). The synthetic
+/// datasets, `skelgs prepare` and the shape prior's pseudo views all use it.
+pub const ANCHOR_VIEWS: [(f32, f32); 6] = [
+    (30.0, 20.0),
+    (90.0, -10.0),
+    (150.0, 20.0),
+    (210.0, -10.0),
+    (270.0, 20.0),
+    (330.0, -10.0),
+];
+
 /// What a view is for.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum Role {

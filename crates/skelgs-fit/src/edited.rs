@@ -20,12 +20,17 @@ fn io_error(path: &Path, what: &str) -> impl Fn(std::io::Error) -> FitError {
     }
 }
 
+/// Whether two paths name the same existing folder.
+pub fn same_folder(a: &Path, b: &Path) -> bool {
+    match (std::fs::canonicalize(a), std::fs::canonicalize(b)) {
+        (Ok(a), Ok(b)) => a == b,
+        _ => false,
+    }
+}
+
 /// Copies the asset's files into `to` (unless it is the same folder).
 pub fn copy_asset(from: &Path, to: &Path) -> Result<(), FitError> {
-    let same = to.exists()
-        && std::fs::canonicalize(from).map_err(io_error(from, "resolving"))?
-            == std::fs::canonicalize(to).map_err(io_error(to, "resolving"))?;
-    if same {
+    if same_folder(from, to) {
         return Ok(());
     }
     prepare_dir(to)?;

@@ -8,7 +8,7 @@
 //!
 //! - the static stage starts from Gaussians inside the inflated volume;
 //! - the inflated volume is rendered from the six anchor cameras of the synthetic
-//!   datasets ([`PSEUDO_ANCHORS`]) as pseudo views: masks, and colours (each point of
+//!   datasets ([`ANCHOR_VIEWS`]) as pseudo views: masks, and colours (each point of
 //!   the volume takes the reference colour of the pixel it lies behind, so the back
 //!   mirrors the front);
 //! - the stages train on a few of them per step with their own, lower weights (a
@@ -18,7 +18,7 @@
 use glam::Vec3;
 use rand::Rng;
 use rayon::prelude::*;
-use skelgs_core::dataset::{Dataset, Target};
+use skelgs_core::dataset::{Dataset, Target, ANCHOR_VIEWS};
 use skelgs_core::{Camera, Gaussians, Orbit};
 use skelgs_render::{Gradients, Rasterizer};
 
@@ -26,18 +26,6 @@ use crate::config::{GaussianLr, Losses, ShapePriorConfig, ShapePriorFrames};
 use crate::loss::{view_loss, LossBuffers};
 use crate::model::GaussianModel;
 use crate::FitError;
-
-/// The pseudo anchor cameras, (azimuth, elevation) in degrees relative to the reference
-/// camera: Zero123++ v1.2's six views, the anchors of the synthetic datasets
-/// (`docs/formats.md`, "View roles").
-pub const PSEUDO_ANCHORS: [(f32, f32); 6] = [
-    (30.0, 20.0),
-    (90.0, -10.0),
-    (150.0, 20.0),
-    (210.0, -10.0),
-    (270.0, 20.0),
-    (330.0, -10.0),
-];
 
 /// A pixel is inside the silhouette when its alpha is above this.
 const INSIDE: f32 = 0.5;
@@ -188,14 +176,14 @@ fn box_blur_inside(v: &[f32], inside: &[bool], width: usize, height: usize) -> V
 }
 
 /// The six pseudo anchor cameras about `reference`: its distance to the origin, its
-/// intrinsics and size, at [`PSEUDO_ANCHORS`] relative to where it looks from.
+/// intrinsics and size, at [`ANCHOR_VIEWS`] relative to where it looks from.
 pub fn anchor_cameras(reference: &Camera) -> Vec<Camera> {
     let o = reference.orbit_of_centre();
     let fov = 2.0
         * (0.5 * reference.height as f32 / reference.fy)
             .atan()
             .to_degrees();
-    PSEUDO_ANCHORS
+    ANCHOR_VIEWS
         .iter()
         .map(|&(az, el)| {
             let mut c = Camera::orbit(
@@ -844,7 +832,7 @@ mod tests {
         let r = reference(64);
         let cams = anchor_cameras(&r);
         assert_eq!(cams.len(), 6);
-        for (c, &(az, el)) in cams.iter().zip(&PSEUDO_ANCHORS) {
+        for (c, &(az, el)) in cams.iter().zip(&ANCHOR_VIEWS) {
             let o = c.orbit_of_centre();
             let daz = (o.azimuth_deg - az).rem_euclid(360.0);
             assert!(daz < 1e-2 || daz > 360.0 - 1e-2, "{o:?}");

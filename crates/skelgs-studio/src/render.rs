@@ -106,18 +106,7 @@ impl FrameRenderer {
     ) -> Result<(FrameHeader, Vec<u8>)> {
         let (cam, frame, pose_ms, render_ms) = self.draw(scene, current, view)?;
         let t2 = Instant::now();
-        let rgb: Vec<u8> = self
-            .rendered()
-            .iter()
-            .map(|&v| image_io::to_u8(v))
-            .collect();
-        let mut jpeg = Vec::new();
-        image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpeg, JPEG_QUALITY).encode(
-            &rgb,
-            cam.width,
-            cam.height,
-            image::ExtendedColorType::Rgb8,
-        )?;
+        let jpeg = jpeg(self.rendered(), cam.width, cam.height)?;
         let encode_ms = ms(t2.elapsed());
         let frames = current.motion.frames;
         let (joints, rotation) = match &scene.skeleton {
@@ -159,6 +148,19 @@ impl FrameRenderer {
         };
         Ok((header, jpeg))
     }
+}
+
+/// An `[H,W,3]` picture in [0, 1] as JPEG.
+pub fn jpeg(rgb: &[f32], width: u32, height: u32) -> Result<Vec<u8>> {
+    let rgb: Vec<u8> = rgb.iter().map(|&v| image_io::to_u8(v)).collect();
+    let mut out = Vec::new();
+    image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, JPEG_QUALITY).encode(
+        &rgb,
+        width,
+        height,
+        image::ExtendedColorType::Rgb8,
+    )?;
+    Ok(out)
 }
 
 fn ms(d: std::time::Duration) -> f64 {

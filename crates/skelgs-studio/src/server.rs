@@ -3,7 +3,7 @@
 
 use std::collections::HashMap;
 use std::net::{IpAddr, SocketAddr};
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
@@ -16,7 +16,7 @@ use axum::routing::get;
 use axum::Router;
 use futures_util::{SinkExt, StreamExt};
 use glam::Vec3;
-use skelgs_core::{image_io, Dataset};
+use skelgs_core::Dataset;
 use skelgs_fit::asset::Asset;
 use tokio::net::TcpListener;
 use tokio::time::Instant;
@@ -26,7 +26,7 @@ use crate::protocol::{
     MAX_MESSAGE_BYTES,
 };
 use crate::render::{bounds, FrameRenderer, Scene};
-use crate::session::Session;
+use crate::session::{Current, Session};
 
 const INDEX_HTML: &str = include_str!("page/index.html");
 const STUDIO_JS: &str = include_str!("page/studio.js");
@@ -48,6 +48,9 @@ pub struct Studio {
     pub scene: Scene,
     /// `None` when the asset has no skeletal motion to edit (it can still be viewed).
     pub session: Option<Mutex<Session>>,
+    /// Without a session, what renders show: the asset's frames in the rest pose, for
+    /// viewing the field (or the static model).
+    still: Arc<Current>,
     pub dataset: Option<Dataset>,
     pub out: PathBuf,
     /// Required in every request's `token` query parameter when serving off loopback.
@@ -99,6 +102,14 @@ pub fn open(options: &Options) -> Result<Studio> {
         Some(random_token()?)
     };
     let background = dataset.as_ref().map_or(Vec3::ONE, |d| d.info.background);
+    let frames = asset.manifest.frames.max(1);
+    let still = Arc::new(Current {
+        version: 0,
+        motion: skelgs_rig::motion::Motion::rest(frames, 0),
+        field_time: (0..frames).map(|f| asset.manifest.source_time(f)).collect(),
+        times: None,
+        keys: Vec::new(),
+    });
     Ok(Studio {
         scene: Scene {
             asset,
@@ -107,6 +118,7 @@ pub fn open(options: &Options) -> Result<Studio> {
             background,
         },
         session,
+        still,
         dataset,
         out,
         token,
@@ -173,11 +185,12 @@ impl Studio {
         }
     }
 
-    /// The motion as the session has it now, or the asset's.
-    fn current(&self) -> Option<Arc<crate::session::Current>> {
-        self.session
-            .as_ref()
-            .map(|s| s.lock().expect("session lock").current())
+    /// The motion as the session has it now, or the asset's still frames.
+    fn current(&self) -> Arc<Current> {
+        match &self.session {
+            Some(s) => s.lock().expect("session lock").current(),
+            None => self.still.clone(),
+        }
     }
 
     fn save(&self, overwrite: bool) -> Result<Reply> {
@@ -185,7 +198,7 @@ impl Studio {
             bail!("this asset has no skeletal motion to edit or save");
         };
         let input = &self.scene.asset.dir;
-        if same_folder(&self.out, input) && !overwrite {
+        if skelgs_fit::edited::same_folder(&self.out, input) && !overwrite {
             return Ok(Reply::Confirm {
                 message: format!(
                     "saving overwrites the input asset {}; save again to confirm",
@@ -271,19 +284,13 @@ async fn reference(
         let Some(ds) = &s.dataset else {
             bail!("the studio was started without --dataset");
         };
-        let source = match s.current() {
-            Some(c) => c.field_time[frame.min(c.field_time.len() - 1)],
-            None => frame as f32,
-        };
+        let c = s.current();
+        let source = c.field_time[frame.min(c.field_time.len() - 1)];
         let f = (source.round().max(0.0) as usize).min(ds.info.frames - 1);
         let reference = ds.info.reference();
         let target = ds.load(reference, f)?;
         let cam = &ds.info.views[reference].camera;
-        let rgb: Vec<u8> = target.rgb.iter().map(|&v| image_io::to_u8(v)).collect();
-        let mut jpeg = Vec::new();
-        image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpeg, crate::render::JPEG_QUALITY)
-            .encode(&rgb, cam.width, cam.height, image::ExtendedColorType::Rgb8)?;
-        Ok(jpeg)
+        crate::render::jpeg(&target.rgb, cam.width, cam.height)
     })
     .await;
     match made {
@@ -307,7 +314,7 @@ async fn export(State(s): State<Shared>, Query(q): Q, UrlPath(name): UrlPath<Str
         let (Some(session), Some(skeleton)) = (&s.session, &s.scene.skeleton) else {
             bail!("this asset has no skeletal motion to export");
         };
-        let edited = session.lock().expect("session lock").committed()?;
+        let edited = session.lock().expect("session lock").committed().clone();
         let fps = s.scene.asset.manifest.fps;
         Ok(if glb {
             skelgs_fit::export::glb(s.scene.asset, skeleton, Some((&edited, fps)), true, true)?.0
@@ -470,11 +477,17 @@ fn handle(studio: &Studio, c: &mut Connection, text: &str) -> Vec<Message> {
         }
         Request::Commit => {
             c.dirty = true;
-            edits(&|s| s.commit())
+            edits(&|s| {
+                s.commit();
+                Ok(())
+            })
         }
         Request::Cancel => {
             c.dirty = true;
-            edits(&|s| s.cancel())
+            edits(&|s| {
+                s.cancel();
+                Ok(())
+            })
         }
         Request::Undo => {
             c.dirty = true;
@@ -568,7 +581,7 @@ async fn connection(socket: WebSocket, studio: Shared) {
                 if next_tick < Instant::now() {
                     next_tick = Instant::now() + period;
                 }
-                let frames = studio.current().map_or(studio.scene.asset.manifest.frames, |c| c.motion.frames);
+                let frames = studio.current().motion.frames;
                 if let Some(v) = &mut c.view {
                     v.frame = (v.frame + 1) % frames.max(1);
                 }
@@ -582,37 +595,10 @@ async fn connection(socket: WebSocket, studio: Shared) {
                 let (s, seq, playing) = (studio.clone(), c.seq, c.playing);
                 let mut r = renderer.take().unwrap_or_default();
                 in_flight = Some(tokio::task::spawn_blocking(move || {
-                    let current = s.current();
-                    let made = match &current {
-                        Some(cur) => r.render(&s.scene, cur, &view, seq, playing),
-                        None => r.render(&s.scene, &still(&s.scene), &view, seq, playing),
-                    };
+                    let made = r.render(&s.scene, &s.current(), &view, seq, playing);
                     (r, made)
                 }));
             }
         }
-    }
-}
-
-/// The "motion" of an asset without a skeletal one: its frames with the rest pose, for
-/// viewing the field (or the static model).
-fn still(scene: &Scene) -> crate::session::Current {
-    let frames = scene.asset.manifest.frames.max(1);
-    crate::session::Current {
-        version: 0,
-        motion: skelgs_rig::motion::Motion::rest(frames, 0),
-        field_time: (0..frames)
-            .map(|f| scene.asset.manifest.source_time(f))
-            .collect(),
-        times: None,
-        keys: Vec::new(),
-    }
-}
-
-/// Whether two paths name the same existing folder.
-fn same_folder(a: &Path, b: &Path) -> bool {
-    match (std::fs::canonicalize(a), std::fs::canonicalize(b)) {
-        (Ok(a), Ok(b)) => a == b,
-        _ => false,
     }
 }

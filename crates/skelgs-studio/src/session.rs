@@ -39,7 +39,11 @@ pub struct Session {
     edits: Vec<Edit>,
     redo: Vec<Edit>,
     draft: Option<Edit>,
+    /// The motion of the committed edits, and what renders show (it, or with the draft).
+    committed: Arc<Current>,
     current: Arc<Current>,
+    /// The last [`Current::version`] given out.
+    versions: u64,
 }
 
 impl Session {
@@ -48,22 +52,25 @@ impl Session {
         let base_field_time = (0..base.frames)
             .map(|f| asset.manifest.source_time(f))
             .collect();
+        let empty = Arc::new(Current {
+            version: 0,
+            motion: base.clone(),
+            field_time: Vec::new(),
+            times: None,
+            keys: Vec::new(),
+        });
         let mut s = Session {
             skeleton,
-            current: Arc::new(Current {
-                version: 0,
-                motion: base.clone(),
-                field_time: Vec::new(),
-                times: None,
-                keys: Vec::new(),
-            }),
+            committed: empty.clone(),
+            current: empty,
+            versions: 0,
             base,
             base_field_time,
             edits: Vec::new(),
             redo: Vec::new(),
             draft: None,
         };
-        s.replay().expect("the asset's own motion replays");
+        s.replay(true).expect("the asset's own motion replays");
         s
     }
 
@@ -95,19 +102,18 @@ impl Session {
         self.draft.as_ref().map(|e| e.describe(&self.skeleton))
     }
 
-    /// Recomputes the current motion from the base and the edits (and the draft).
-    fn replay(&mut self) -> Result<()> {
-        let all: Vec<Edit> = self.edits.iter().chain(&self.draft).cloned().collect();
-        let edited = edit::apply(&self.skeleton, &self.base, &all)?;
+    /// The motion made by `edits` on the base, with its field times and key frames.
+    fn state_of(&mut self, edits: &[Edit]) -> Result<Current> {
+        let edited = edit::apply(&self.skeleton, &self.base, edits)?;
         let field_time = match &edited.times {
             Some(t) => edit::compose(Some(&self.base_field_time), t),
             None => self.base_field_time.clone(),
         };
-        let last_retime = all
+        let last_retime = edits
             .iter()
             .rposition(|e| matches!(e, Edit::Retime(_)))
             .map_or(0, |i| i + 1);
-        let mut keys: Vec<usize> = all[last_retime..]
+        let mut keys: Vec<usize> = edits[last_retime..]
             .iter()
             .filter_map(|e| match e {
                 Edit::Rotate { frames, .. } | Edit::Translate { frames, .. } => {
@@ -120,19 +126,37 @@ impl Session {
             .collect();
         keys.sort_unstable();
         keys.dedup();
-        self.current = Arc::new(Current {
-            version: self.current.version + 1,
+        self.versions += 1;
+        Ok(Current {
+            version: self.versions,
             motion: edited.motion,
             field_time,
             times: edited.times,
             keys,
-        });
+        })
+    }
+
+    /// Recomputes the committed motion (when the edits changed) and the current one
+    /// (the committed one, or it with the draft), so a drag replays the list once.
+    fn replay(&mut self, edits_changed: bool) -> Result<()> {
+        if edits_changed {
+            let edits = self.edits.clone();
+            self.committed = Arc::new(self.state_of(&edits)?);
+        }
+        self.current = match self.draft.clone() {
+            None => self.committed.clone(),
+            Some(d) => {
+                let all: Vec<Edit> = self.edits.iter().cloned().chain([d]).collect();
+                Arc::new(self.state_of(&all)?)
+            }
+        };
         Ok(())
     }
 
-    /// The committed motion (without the draft): what a gizmo drag turns from.
-    pub fn committed(&self) -> Result<Motion> {
-        Ok(edit::apply(&self.skeleton, &self.base, &self.edits)?.motion)
+    /// The committed motion (without the draft): what a gizmo drag turns from, what
+    /// exports and saves write.
+    pub fn committed(&self) -> &Motion {
+        &self.committed.motion
     }
 
     /// The edit a request asks for, checked against the clip as it is now.
@@ -189,7 +213,7 @@ impl Session {
                 }
                 // The new local rotation: the committed one at frame `at`, turned about the
                 // world axis, expressed in the parent's frame.
-                let m = self.committed()?;
+                let m = self.committed();
                 let k = m.kinematics(&self.skeleton, at);
                 let parent = match self.skeleton.parents[joint] {
                     p if p >= 0 => k.world_q[p as usize],
@@ -242,10 +266,10 @@ impl Session {
         } else {
             self.edits.push(e);
         }
-        if let Err(err) = self.replay() {
+        // A failed replay leaves the motions as they were: put the lists back too.
+        if let Err(err) = self.replay(!draft) {
             self.draft = before.0;
             self.edits.truncate(before.1);
-            self.replay().expect("the previous edits replayed before");
             return Err(err);
         }
         if !draft {
@@ -254,19 +278,20 @@ impl Session {
         Ok(())
     }
 
-    /// Makes the draft an edit (nothing when there is none).
-    pub fn commit(&mut self) -> Result<()> {
+    /// Makes the draft an edit (nothing when there is none): the draft's motion is the
+    /// committed one now.
+    pub fn commit(&mut self) {
         if let Some(e) = self.draft.take() {
             self.edits.push(e);
             self.redo.clear();
+            self.committed = self.current.clone();
         }
-        self.replay()
     }
 
     /// Drops the draft.
-    pub fn cancel(&mut self) -> Result<()> {
+    pub fn cancel(&mut self) {
         self.draft = None;
-        self.replay()
+        self.current = self.committed.clone();
     }
 
     pub fn undo(&mut self) -> Result<bool> {
@@ -275,7 +300,7 @@ impl Session {
             return Ok(false);
         };
         self.redo.push(e);
-        self.replay()?;
+        self.replay(true)?;
         Ok(true)
     }
 
@@ -285,7 +310,7 @@ impl Session {
             return Ok(false);
         };
         self.edits.push(e);
-        self.replay()?;
+        self.replay(true)?;
         Ok(true)
     }
 
@@ -295,13 +320,12 @@ impl Session {
         if self.edits.is_empty() {
             bail!("no edit to save");
         }
-        let edited = edit::apply(&self.skeleton, &self.base, &self.edits)?;
         skelgs_fit::edited::write_edited(
             asset,
             out,
-            &edited.motion,
+            &self.committed.motion,
             self.edit_lines(),
-            edited.times,
+            self.committed.times.clone(),
         )
         .with_context(|| format!("saving {}", out.display()))?;
         Ok(out.to_path_buf())

@@ -20,15 +20,6 @@ use crate::subjects::Subject;
 pub const CAMERA_RADIUS: f32 = 2.0;
 /// Focal length in pixels at 256 px (49.1° field of view), scaled with the image size.
 pub const FOCAL_AT_256: f32 = 280.0;
-/// Anchor views of Zero123++ v1.2: (azimuth, elevation) in degrees relative to the input.
-pub const ANCHORS: [(f32, f32); 6] = [
-    (30.0, 20.0),
-    (90.0, -10.0),
-    (150.0, 20.0),
-    (210.0, -10.0),
-    (270.0, 20.0),
-    (330.0, -10.0),
-];
 /// Held-out views of the Consistent4D protocol: elevation 0.
 pub const EVAL_AZIMUTHS: [f32; 4] = [-75.0, 15.0, 105.0, 195.0];
 
@@ -81,7 +72,7 @@ pub fn dataset_views(size: u32) -> Vec<View> {
         role: Role::Reference,
         camera: orbit_camera(0.0, 0.0, size),
     }];
-    for (i, &(az, el)) in ANCHORS.iter().enumerate() {
+    for (i, &(az, el)) in skelgs_core::dataset::ANCHOR_VIEWS.iter().enumerate() {
         views.push(View {
             name: format!("anchor_{i}"),
             role: Role::Anchor,

@@ -153,7 +153,7 @@ pub fn run(args: &PrepareArgs) -> Result<()> {
         camera: camera(0.0, 0.0, size),
     }];
     if args.anchors_zero123.is_some() {
-        for (i, &(az, el)) in skelgs_synth::dataset::ANCHORS.iter().enumerate() {
+        for (i, &(az, el)) in skelgs_core::dataset::ANCHOR_VIEWS.iter().enumerate() {
             views.push(View {
                 name: format!("anchor_{i}"),
                 role: Role::Anchor,
@@ -230,7 +230,7 @@ fn anchors(
             .collect();
         let size = f.width() as usize;
         let cond = model.condition_rgb8(&rgb, size, size)?;
-        for (i, &(az, el)) in skelgs_synth::dataset::ANCHORS.iter().enumerate() {
+        for (i, &(az, el)) in skelgs_core::dataset::ANCHOR_VIEWS.iter().enumerate() {
             let camera = RelativeCamera {
                 d_polar_deg: -el,
                 d_azimuth_deg: az,
