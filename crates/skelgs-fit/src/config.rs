@@ -5,6 +5,7 @@ use serde::{Deserialize, Serialize};
 use skelgs_rig::extract::RigOptions;
 use skelgs_rig::skinning::SkinningMode;
 
+use crate::asset::StageId;
 use crate::FitError;
 
 /// At most this many steps in a stage (a stage's history is kept in memory).
@@ -270,6 +271,9 @@ impl Default for NonrigidConfig {
 pub struct PriorConfig {
     /// SDS views rendered per step.
     pub views_per_step: u32,
+    /// The rigid and non-rigid stages render SDS views on every `dynamic_every`-th step
+    /// (1: every step; 0: never). The static stage always does.
+    pub dynamic_every: u32,
     /// Weight of the SDS gradient (the paper: 1, with reconstruction 2e4 and mask 1e3).
     pub lambda_sds: f32,
     /// SDS views' elevations are within ± this of the reference view's (degrees).
@@ -279,10 +283,18 @@ pub struct PriorConfig {
     pub radius: f32,
 }
 
+impl PriorConfig {
+    /// Whether step `step` (from 0) of a rigid or non-rigid stage renders SDS views.
+    pub fn sds_on_dynamic_step(&self, step: u32) -> bool {
+        self.dynamic_every > 0 && step % self.dynamic_every == 0
+    }
+}
+
 impl Default for PriorConfig {
     fn default() -> Self {
         PriorConfig {
             views_per_step: 1,
+            dynamic_every: 1,
             lambda_sds: 1.0,
             elevation_range_deg: 30.0,
             fov_deg: 49.1,
@@ -458,6 +470,10 @@ pub enum Preset {
     Paper,
     /// Short, for demos and tests.
     Quick,
+    /// With the diffusion prior on a CPU, in the spirit of DreamGaussian: 500 static
+    /// steps, each with an SDS view, then the quick preset's dynamic stages with SDS on
+    /// every 10th step (600 SDS evaluations in a full fit).
+    CpuPrior,
 }
 
 impl Preset {
@@ -465,6 +481,7 @@ impl Preset {
         match self {
             Preset::Paper => "paper",
             Preset::Quick => "quick",
+            Preset::CpuPrior => "cpu-prior",
         }
     }
 
@@ -548,6 +565,20 @@ impl Preset {
         };
         match self {
             Preset::Paper => paper,
+            Preset::CpuPrior => {
+                // DreamGaussian's image-to-3D schedule: 500 steps with one SDS view each,
+                // densifying every 100 from step 100 (here until 400, to settle).
+                let mut c = Preset::Quick.config();
+                let s = &mut c.static_stage;
+                s.steps = 500;
+                s.densify.from = 100;
+                s.densify.until = 400;
+                s.densify.every = 100;
+                // An SDS step costs seconds on a CPU: the motion mostly comes from the
+                // video, the prior keeps the sides plausible on a tenth of the steps.
+                c.prior.dynamic_every = 10;
+                c
+            }
             Preset::Quick => {
                 let mut c = paper;
                 let s = &mut c.static_stage;
@@ -568,6 +599,27 @@ impl Preset {
 }
 
 impl FitConfig {
+    /// The SDS evaluations (prior calls) of `stages` of a fit with this configuration: the static
+    /// stage on every step, the dynamic ones on every `dynamic_every`-th, each
+    /// `views_per_step` times. The rig step has none.
+    pub fn sds_evaluations(&self, stages: &[StageId]) -> u64 {
+        let p = &self.prior;
+        let dynamic = |steps: u32| match p.dynamic_every {
+            0 => 0,
+            n => steps.div_ceil(n) as u64,
+        };
+        let steps: u64 = stages
+            .iter()
+            .map(|s| match s {
+                StageId::Static => self.static_stage.steps as u64,
+                StageId::Rig => 0,
+                StageId::Rigid => dynamic(self.rigid.steps),
+                StageId::Nonrigid => dynamic(self.nonrigid.steps),
+            })
+            .sum();
+        steps * p.views_per_step as u64
+    }
+
     /// `preset` with the keys of a TOML document laid over it. Unknown keys are refused.
     pub fn from_toml(preset: Preset, text: &str, origin: &str) -> Result<FitConfig, FitError> {
         let overrides: toml::Table =
@@ -850,7 +902,7 @@ mod tests {
 
     #[test]
     fn printed_toml_reads_back_and_old_json_migrates() {
-        for preset in [Preset::Paper, Preset::Quick] {
+        for preset in [Preset::Paper, Preset::Quick, Preset::CpuPrior] {
             let mut c = preset.config();
             c.seed = 9;
             c.rig.k = 3;
@@ -869,6 +921,37 @@ mod tests {
         }
         v.as_object_mut().unwrap().remove("rig");
         assert_eq!(FitConfig::from_json(v).unwrap(), c);
+    }
+
+    #[test]
+    fn cpu_prior_preset_is_the_documented_schedule() {
+        let c = Preset::CpuPrior.config();
+        c.validate().unwrap();
+        assert_eq!(Preset::CpuPrior.name(), "cpu-prior");
+        assert_eq!(
+            (c.static_stage.steps, c.rigid.steps, c.nonrigid.steps),
+            (500, 400, 600)
+        );
+        assert_eq!((c.prior.views_per_step, c.prior.dynamic_every), (1, 10));
+        let d = &c.static_stage.densify;
+        assert_eq!((d.from, d.until, d.every), (100, 400, 100));
+        // Steps 0, 10, …, 390 of the rigid stage; 0, …, 590 of the non-rigid one.
+        let on: Vec<u32> = (0..c.rigid.steps)
+            .filter(|&s| c.prior.sds_on_dynamic_step(s))
+            .collect();
+        assert_eq!((on.len(), on[1], *on.last().unwrap()), (40, 10, 390));
+        assert_eq!(c.sds_evaluations(&StageId::ALL), 500 + 40 + 60);
+        assert_eq!(
+            c.sds_evaluations(&[StageId::Static, StageId::Nonrigid]),
+            560
+        );
+        // The paper's preset guides every step of every stage; 0 turns the dynamic off.
+        let mut p = Preset::Paper.config();
+        assert_eq!(p.sds_evaluations(&StageId::ALL), 1500 + 2500 + 7000);
+        p.prior.dynamic_every = 0;
+        p.prior.views_per_step = 2;
+        assert!(!p.prior.sds_on_dynamic_step(0));
+        assert_eq!(p.sds_evaluations(&StageId::ALL), 3000);
     }
 
     #[test]

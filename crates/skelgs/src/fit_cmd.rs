@@ -77,12 +77,46 @@ pub struct FitArgs {
     /// Where the prior runs.
     #[arg(long, value_enum, default_value = "cpu")]
     pub device: Device,
+    /// Seconds one SDS step takes here (`skelgs bench sds` prints it), for the expected
+    /// wall time printed before a fit with a prior; by default a stated CPU estimate.
+    #[arg(long, value_name = "S", requires = "prior")]
+    pub sds_seconds: Option<f64>,
+}
+
+/// The per-step estimate of one SDS step on a CPU when --sds-seconds is not given:
+/// `skelgs bench sds` (zero123-xl shapes, 2 threads) on a shared 2-core Xeon with
+/// AVX-512 (AVX2-only machines are slower; give your own with --sds-seconds).
+pub const CPU_SDS_STEP_SECONDS: f64 = 17.7;
+
+/// The line printed before a fit with a prior: how many SDS evaluations the stages to run
+/// make and what they cost at `per_step` seconds each (None: no estimate, e.g. CUDA).
+pub fn expected_time_line(
+    config: &FitConfig,
+    stages: &[StageId],
+    per_step: Option<(f64, &str)>,
+) -> String {
+    let n = config.sds_evaluations(stages);
+    match per_step {
+        Some((s, source)) => {
+            let total = n as f64 * s;
+            format!(
+                "expected wall time of the prior: {n} SDS evaluations × {s:.1} s ({source}) ≈ {:.0} min ({:.1} h); rendering and the rest of the fit come on top",
+                total / 60.0,
+                total / 3600.0
+            )
+        }
+        None => format!(
+            "the prior makes {n} SDS evaluations; time one with `skelgs bench sds` and pass --sds-seconds for the expected wall time"
+        ),
+    }
 }
 
 /// The configuration flags `fit` and `ablate` share.
 #[derive(Args, Debug)]
 pub struct ConfigArgs {
-    /// Starting configuration: `paper` (the paper's step counts) or `quick` (demos, tests).
+    /// Starting configuration: `paper` (the paper's step counts), `quick` (demos, tests)
+    /// or `cpu-prior` (with --prior on a CPU: 500 static steps with SDS, the dynamic
+    /// stages' SDS on every 10th step).
     #[arg(long, value_enum, default_value = "paper")]
     pub preset: Preset,
     /// A TOML file whose keys override the preset (unknown keys are refused; see
@@ -141,6 +175,18 @@ pub fn run(args: &FitArgs) -> Result<()> {
         args.resume,
     )?;
     if let (Some(PriorKind::Zero123), Some(weights)) = (args.prior, &args.zero123) {
+        let stages: Vec<StageId> = (args.mode.stages().iter().copied())
+            .filter(|s| args.stages.is_empty() || args.stages.contains(s))
+            .collect();
+        let per_step = match (args.sds_seconds, args.device) {
+            (Some(s), _) => Some((s, "--sds-seconds, as measured")),
+            (None, Device::Cpu) => Some((
+                CPU_SDS_STEP_SECONDS,
+                "a stated per-step estimate from `skelgs bench sds` on a 2-core CPU",
+            )),
+            (None, Device::Cuda) => None,
+        };
+        println!("{}", expected_time_line(&config, &stages, per_step));
         let (weights, device) = (weights.clone(), args.device);
         pipeline = pipeline.with_prior(Box::new(move || {
             make_guidance(&weights, device)

@@ -924,6 +924,46 @@ fn print_config_reads_back_through_config() {
 }
 
 #[test]
+fn cpu_prior_preset_prints_its_schedule_and_expected_time() {
+    let printed = run_ok(skelgs().args(["fit", "--print-config", "--preset", "cpu-prior"]));
+    assert!(printed.contains("dynamic_every = 10"), "{printed}");
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("worm");
+    run_ok(
+        skelgs()
+            .args(["synth", "worm", "--frames", "4", "--size", "32", "--out"])
+            .arg(&data),
+    );
+    // The estimate comes before the fit; the weights (missing here) load only when the
+    // first stage needs them, so the fit then fails.
+    let fit = |extra: &[&str]| {
+        skelgs()
+            .arg("fit")
+            .arg(&data)
+            .arg("--out")
+            .arg(tmp.path().join("asset"))
+            .args(["--preset", "cpu-prior", "--prior", "zero123", "--zero123"])
+            .arg(tmp.path().join("no_weights"))
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+    let out = fit(&["--mode", "full"]);
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(!out.status.success());
+    assert!(
+        stdout.contains("expected wall time of the prior: 600 SDS evaluations × 17.7 s (a stated per-step estimate"),
+        "{stdout}"
+    );
+    let out = fit(&["--stages", "static", "--sds-seconds", "6"]);
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        stdout.contains("500 SDS evaluations × 6.0 s (--sds-seconds, as measured) ≈ 50 min"),
+        "{stdout}"
+    );
+}
+
+#[test]
 fn edit_export_import_and_check_an_asset() {
     let tmp = tempfile::tempdir().unwrap();
     let data = tmp.path().join("worm");
