@@ -6,7 +6,8 @@ mod common;
 use common::{copy_dir, fixture, worst};
 
 use skelgs_prior::zero123::{
-    clamp01, seeded_normal, verify::verify, Device, EncoderBackward, Layout, LoadOptions, Zero123,
+    clamp01, seeded_normal, verify::verify, Device, EncoderBackward, Layout, LoadOptions,
+    UnetKernels, Zero123,
 };
 use skelgs_prior::RelativeCamera;
 
@@ -170,6 +171,51 @@ fn the_input_only_encoder_backward_equals_candle_autograd() {
             .fold(0f32, |m, (a, b)| m.max((a - b).abs()));
         eprintln!("{name}: max |Δ| / max |g| = {:.2e}", worst / scale);
         assert!(scale > 0.0, "{name}: the gradient is zero");
+        assert!(worst <= 1e-5 * scale, "{name}: {worst} vs scale {scale}");
+    }
+}
+
+/// Our UNet (our CPU convolutions and GroupNorm + SiLU, the one-token cross-attention
+/// without its softmax) and candle-transformers' predict the same noise, with and
+/// without the conditioning, on both models.
+#[test]
+fn our_unet_equals_candles() {
+    for name in ["tiny_ashawkey", "tiny_kxic"] {
+        let dir = fixture(name);
+        let cpu = &Device::Cpu;
+        let load = |unet| {
+            let options = LoadOptions {
+                unet,
+                ..LoadOptions::for_device(cpu)
+            };
+            Zero123::load_with(&dir, cpu, options).unwrap()
+        };
+        let (ours, candle) = (load(UnetKernels::Ours), load(UnetKernels::Candle));
+        let s = ours.image_size;
+        let view: Vec<u8> = (0..3 * s * s).map(|i| (i * 53 % 247) as u8).collect();
+        let cond = ours.condition_rgb8(&view, s, s).unwrap();
+        let camera = RelativeCamera {
+            d_polar_deg: 15.0,
+            d_azimuth_deg: -120.0,
+            d_radius: 0.0,
+        };
+        let latent = seeded_normal(5, &[1, 4, ours.latent_size, ours.latent_size], cpu).unwrap();
+        let eps = |m: &Zero123| -> Vec<f32> {
+            let projected = m.project(&cond.image_embeds, &[camera]).unwrap();
+            let (c, u) = m.eps(&latent, &cond, &projected, 700).unwrap();
+            [c, u]
+                .iter()
+                .flat_map(|t| t.flatten_all().unwrap().to_vec1::<f32>().unwrap())
+                .collect()
+        };
+        let (e, e_ref) = (eps(&ours), eps(&candle));
+        let scale = e_ref.iter().fold(0f32, |m, v| m.max(v.abs()));
+        let worst = e
+            .iter()
+            .zip(&e_ref)
+            .fold(0f32, |m, (a, b)| m.max((a - b).abs()));
+        eprintln!("{name}: UNet max |Δ| / max |eps| = {:.2e}", worst / scale);
+        assert!(scale > 0.0, "{name}: the prediction is zero");
         assert!(worst <= 1e-5 * scale, "{name}: {worst} vs scale {scale}");
     }
 }

@@ -46,8 +46,9 @@ pub struct BenchSdsArgs {
     /// Timed steps (after one warm-up).
     #[arg(long, default_value_t = 3)]
     pub iters: usize,
-    /// Also time the step with candle's autograd through the VAE encoder (which computes
-    /// every frozen kernel's gradient too): the before of the input-only backward.
+    /// Also time the step with candle-transformers' UNet (the before of ours), and with
+    /// it and candle's autograd through the VAE encoder (which computes every frozen
+    /// kernel's gradient too): the before of the input-only backward.
     #[arg(long)]
     pub baseline: bool,
 }
@@ -283,10 +284,11 @@ fn bench_edit(args: &BenchEditArgs) -> Result<()> {
 
 #[cfg(feature = "zero123")]
 fn bench_sds(args: &BenchSdsArgs) -> Result<()> {
-    use skelgs_prior::zero123::EncoderBackward;
-    let mut kinds = vec![EncoderBackward::InputOnly];
+    use skelgs_prior::zero123::{EncoderBackward, UnetKernels};
+    let mut kinds = vec![(EncoderBackward::InputOnly, UnetKernels::Ours)];
     if args.baseline {
-        kinds.push(EncoderBackward::Autograd);
+        kinds.push((EncoderBackward::InputOnly, UnetKernels::Candle));
+        kinds.push((EncoderBackward::Autograd, UnetKernels::Candle));
     }
     println!(
         "{}, {} threads",
@@ -297,8 +299,23 @@ fn bench_sds(args: &BenchSdsArgs) -> Result<()> {
                 .to_string()),
         rayon::current_num_threads()
     );
-    for kind in kinds {
-        bench_sds_with(args, kind)?;
+    for (backward, unet) in kinds {
+        bench_sds_with(args, backward, unet)?;
+    }
+    // The high-water mark of the process (every configuration above, loaded one at a
+    // time); Linux only.
+    if let Some(kb) = std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find_map(|l| l.strip_prefix("VmHWM:"))
+                .and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<f64>().ok())
+        })
+    {
+        println!(
+            "peak memory (resident)          {:8.2} GB",
+            kb * 1024.0 / 1e9
+        );
     }
     Ok(())
 }
@@ -308,6 +325,7 @@ fn bench_sds(args: &BenchSdsArgs) -> Result<()> {
 fn bench_sds_with(
     args: &BenchSdsArgs,
     encoder_backward: skelgs_prior::zero123::EncoderBackward,
+    unet: skelgs_prior::zero123::UnetKernels,
 ) -> Result<()> {
     use skelgs_prior::zero123::{seeded_normal, Device, LoadOptions, Zero123};
     use skelgs_prior::RelativeCamera;
@@ -317,11 +335,12 @@ fn bench_sds_with(
         Some(f) => {
             let options = LoadOptions {
                 encoder_backward,
+                unet,
                 ..LoadOptions::for_device(&device)
             };
             Zero123::load_with(f, &device, options)?
         }
-        None => Zero123::full_size_random(&device, encoder_backward)?,
+        None => Zero123::full_size_random(&device, encoder_backward, unet)?,
     };
     let load_s = t0.elapsed().as_secs_f64();
     let s = model.image_size;
@@ -358,7 +377,7 @@ fn bench_sds_with(
     model.encode_mean(&image)?;
     let encode_s = t.elapsed().as_secs_f64();
     println!(
-        "encoder backward: {encoder_backward:?}; image {s}², latent {}²",
+        "UNet: {unet:?}; encoder backward: {encoder_backward:?}; image {s}², latent {}²",
         model.latent_size
     );
     println!("  load                          {load_s:8.2} s");

@@ -31,8 +31,9 @@ const NORM_EPS: f64 = 1e-6;
 /// A convolution with frozen weights (square kernel, symmetric padding, no dilation or
 /// groups).
 pub struct FrozenConv {
-    kernel: Tensor,
-    bias: Option<Tensor>,
+    /// candle's kernel and bias, kept only where our kernels do not run (they hold their
+    /// own copy: the UNet's weights are gigabytes).
+    candle: Option<(Tensor, Option<Tensor>)>,
     padding: usize,
     stride: usize,
     /// Our CPU kernels' copy of the weights (f32 or f64 on the CPU, when asked for): the
@@ -73,8 +74,11 @@ impl FrozenConv {
             stride,
         });
         Ok(FrozenConv {
-            kernel,
-            bias,
+            candle: if cpu.is_some() {
+                None
+            } else {
+                Some((kernel, bias))
+            },
             padding,
             stride,
             cpu,
@@ -82,7 +86,7 @@ impl FrozenConv {
     }
 
     /// Loads `{vb}.weight` `[C_out, C_in, k, k]` and `{vb}.bias`.
-    fn load(
+    pub(super) fn load(
         vb: &VarBuilder,
         c_in: usize,
         c_out: usize,
@@ -99,18 +103,18 @@ impl FrozenConv {
 
 impl Module for FrozenConv {
     fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        match &self.cpu {
-            Some(op) if x.device().is_cpu() && x.dtype() == self.kernel.dtype() => {
-                // Recorded for the backward only when `x` is tracked.
-                x.contiguous()?.apply_op1(op.clone())
-            }
-            _ => {
-                let y = x.conv2d(&self.kernel, self.padding, self.stride, 1, 1)?;
-                match &self.bias {
+        match (&self.cpu, &self.candle) {
+            // Recorded for the backward only when `x` is tracked; a dtype other than the
+            // kernel's is refused by the op.
+            (Some(op), _) => x.contiguous()?.apply_op1(op.clone()),
+            (None, Some((kernel, bias))) => {
+                let y = x.conv2d(kernel, self.padding, self.stride, 1, 1)?;
+                match bias {
                     Some(b) => y.broadcast_add(&b.reshape((1, (), 1, 1))?),
                     None => Ok(y),
                 }
             }
+            (None, None) => unreachable!("a FrozenConv keeps candle's weights without ours"),
         }
     }
 }
@@ -123,19 +127,19 @@ fn contiguous_range(layout: &Layout, op: &str) -> candle_core::Result<std::ops::
         .ok_or_else(|| candle_core::Error::Msg(format!("{op}: the input is not contiguous")))
 }
 
-/// A kernel, its flip (the kernel of the input gradient) and the bias, as plain buffers.
+/// A kernel, its flip (the kernel of the input gradient, made at the first backward:
+/// the UNet never needs it) and the bias, as plain buffers.
 struct Weights<T> {
     kernel: Vec<T>,
-    flipped: Vec<T>,
+    flipped: std::sync::OnceLock<Vec<T>>,
     bias: Option<Vec<T>>,
 }
 
 impl<T: Element + WithDType> Weights<T> {
     fn new(kernel: &Tensor, bias: Option<&Tensor>) -> candle_core::Result<Weights<T>> {
-        let (c_out, c_in, k, _) = kernel.dims4()?;
         let kernel: Vec<T> = kernel.flatten_all()?.to_vec1()?;
         Ok(Weights {
-            flipped: conv_cpu::flip_kernel(&kernel, c_out, c_in, k),
+            flipped: std::sync::OnceLock::new(),
             kernel,
             bias: bias.map(|b| b.to_vec1()).transpose()?,
         })
@@ -195,14 +199,16 @@ impl CpuConv {
         s: &ConvShape,
     ) -> (Vec<T>, Shape) {
         let image = s.c_in * s.h * s.w;
-        let mut out = Vec::with_capacity(b * s.c_out * s.out_h() * s.out_w());
-        for i in 0..b {
-            out.extend(conv_cpu::conv2d(
+        let out_image = s.c_out * s.out_h() * s.out_w();
+        let mut out = vec![T::ZERO; b * out_image];
+        for (i, out) in out.chunks_exact_mut(out_image).enumerate() {
+            conv_cpu::conv2d_into(
                 &x[i * image..(i + 1) * image],
                 &weights.kernel,
                 weights.bias.as_deref(),
                 s,
-            ));
+                out,
+            );
         }
         (out, Shape::from((b, s.c_out, s.out_h(), s.out_w())))
     }
@@ -219,7 +225,9 @@ impl CpuConv {
         for i in 0..b {
             out.extend(conv_cpu::conv2d_input_grad(
                 &g[i * image..(i + 1) * image],
-                &weights.flipped,
+                weights
+                    .flipped
+                    .get_or_init(|| conv_cpu::flip_kernel(&weights.kernel, s.c_out, s.c_in, s.k)),
                 s,
             ));
         }
@@ -269,16 +277,17 @@ impl CustomOp1 for CpuConv {
 
 /// GroupNorm then SiLU: on the CPU (when asked for) our fused op, whose backward is the
 /// input gradient only; otherwise candle's modules.
-struct NormSilu {
+pub(super) struct NormSilu {
     norm: GroupNorm,
     cpu: Option<CpuNormSilu>,
 }
 
 impl NormSilu {
-    fn load(
+    pub(super) fn load(
         vb: &VarBuilder,
         groups: usize,
         channels: usize,
+        eps: f64,
         cpu_kernels: bool,
     ) -> candle_core::Result<NormSilu> {
         let gamma = vb.get_with_hints(channels, "weight", candle_nn::Init::Const(1.0))?;
@@ -293,9 +302,10 @@ impl NormSilu {
             params: Arc::new(params),
             channels,
             groups,
+            eps,
         });
         Ok(NormSilu {
-            norm: GroupNorm::new(gamma, beta, channels, groups, NORM_EPS)?,
+            norm: GroupNorm::new(gamma, beta, channels, groups, eps)?,
             cpu,
         })
     }
@@ -324,6 +334,7 @@ struct CpuNormSilu {
     params: Arc<NormParams>,
     channels: usize,
     groups: usize,
+    eps: f64,
 }
 
 impl CpuNormSilu {
@@ -340,7 +351,7 @@ impl CpuNormSilu {
                 channels: self.channels,
                 groups: self.groups,
                 pixels: h * w,
-                eps: NORM_EPS,
+                eps: self.eps,
             }),
             _ => candle_core::bail!(
                 "GroupNorm: input of shape {dims:?}, expected [B, {}, H, W]",
@@ -419,9 +430,9 @@ impl ResnetBlock {
         cpu_kernels: bool,
     ) -> candle_core::Result<ResnetBlock> {
         Ok(ResnetBlock {
-            norm1: NormSilu::load(&vb.pp("norm1"), groups, c_in, cpu_kernels)?,
+            norm1: NormSilu::load(&vb.pp("norm1"), groups, c_in, NORM_EPS, cpu_kernels)?,
             conv1: FrozenConv::load(&vb.pp("conv1"), c_in, c_out, 3, 1, 1, cpu_kernels)?,
-            norm2: NormSilu::load(&vb.pp("norm2"), groups, c_out, cpu_kernels)?,
+            norm2: NormSilu::load(&vb.pp("norm2"), groups, c_out, NORM_EPS, cpu_kernels)?,
             conv2: FrozenConv::load(&vb.pp("conv2"), c_out, c_out, 3, 1, 1, cpu_kernels)?,
             shortcut: if c_in != c_out {
                 Some(FrozenConv::load(
@@ -539,7 +550,8 @@ impl VaeEncoder {
             attention,
             ResnetBlock::load(&mid_vb.pp("resnets").pp("1"), top, top, groups, cpu_kernels)?,
         );
-        let norm_out = NormSilu::load(&enc.pp("conv_norm_out"), groups, top, cpu_kernels)?;
+        let norm_out =
+            NormSilu::load(&enc.pp("conv_norm_out"), groups, top, NORM_EPS, cpu_kernels)?;
         let l = shape.latent_channels;
         let conv_out = FrozenConv::load(&enc.pp("conv_out"), top, 2 * l, 3, 1, 1, cpu_kernels)?;
         let quant = vb.pp("quant_conv");

@@ -18,7 +18,8 @@ use super::config::{
     AttentionHeads, ClipConfig, LayersPerBlock, Layout, SchedulerConfig, UNetConfig, VaeConfig,
 };
 use super::encoder::{EncoderShape, VaeEncoder};
-use super::{EncoderBackward, LoadOptions, Zero123};
+use super::unet::{LevelConfig, Unet, UnetConfig};
+use super::{EncoderBackward, LoadOptions, UnetKernels, UnetModel, Zero123};
 use crate::PriorError;
 
 fn load_err(path: &Path, message: impl std::fmt::Display) -> PriorError {
@@ -152,6 +153,50 @@ fn unet_config(cfg: &UNetConfig) -> UNet2DConditionModelConfig {
     }
 }
 
+/// The UNet of `kind` (ours runs our CPU kernels on the CPU in f32 and f64).
+fn build_unet(
+    vb: VarBuilder,
+    cfg: &UNetConfig,
+    kind: UnetKernels,
+) -> candle_core::Result<UnetModel> {
+    Ok(match kind {
+        UnetKernels::Candle => UnetModel::Candle(UNet2DConditionModel::new(
+            vb,
+            cfg.in_channels,
+            cfg.out_channels,
+            false,
+            unet_config(cfg),
+        )?),
+        UnetKernels::Ours => {
+            let c = unet_config(cfg);
+            let ours = UnetConfig {
+                in_channels: cfg.in_channels,
+                out_channels: cfg.out_channels,
+                levels: c
+                    .blocks
+                    .iter()
+                    .map(|b| LevelConfig {
+                        channels: b.out_channels,
+                        transformer_layers: b.use_cross_attn,
+                        heads: b.attention_head_dim,
+                    })
+                    .collect(),
+                layers_per_block: c.layers_per_block,
+                cross_attention_dim: c.cross_attention_dim,
+                flip_sin_to_cos: c.flip_sin_to_cos,
+                freq_shift: c.freq_shift,
+                norm_num_groups: c.norm_num_groups,
+                norm_eps: c.norm_eps,
+                downsample_padding: c.downsample_padding,
+                mid_block_scale_factor: c.mid_block_scale_factor,
+                use_linear_projection: c.use_linear_projection,
+                center_input_sample: c.center_input_sample,
+            };
+            UnetModel::Ours(Unet::load(&vb, ours, true)?)
+        }
+    })
+}
+
 /// `ᾱ_t` of the scheduler, recomputed in float64.
 fn alphas_cumprod(cfg: &SchedulerConfig, path: &Path) -> Result<Vec<f64>, PriorError> {
     let n = cfg.num_train_timesteps;
@@ -196,6 +241,9 @@ fn alphas_cumprod(cfg: &SchedulerConfig, path: &Path) -> Result<Vec<f64>, PriorE
 }
 
 pub fn load(folder: &Path, device: &Device, options: LoadOptions) -> Result<Zero123, PriorError> {
+    if device.is_cpu() {
+        super::keep_freed_memory();
+    }
     let dtype = options.dtype;
     if !folder.is_dir() {
         return Err(load_err(folder, "is not a folder"));
@@ -312,14 +360,7 @@ pub fn load(folder: &Path, device: &Device, options: LoadOptions) -> Result<Zero
         "diffusion_pytorch_model.bin",
     )?;
     let vb = VarBuilder::from_tensors(read_tensors(&path, device, dtype)?, dtype, device);
-    let unet = UNet2DConditionModel::new(
-        vb,
-        unet_cfg.in_channels,
-        unet_cfg.out_channels,
-        false,
-        unet_config(&unet_cfg),
-    )
-    .map_err(|e| load_err(&path, e))?;
+    let unet = build_unet(vb, &unet_cfg, options.unet).map_err(|e| load_err(&path, e))?;
 
     // VAE.
     let dir = folder.join("vae");
@@ -403,7 +444,11 @@ impl candle_nn::var_builder::SimpleBackend for RandomWeights {
 pub fn zero123_xl_random(
     device: &Device,
     backward: EncoderBackward,
+    unet: UnetKernels,
 ) -> Result<Zero123, PriorError> {
+    if device.is_cpu() {
+        super::keep_freed_memory();
+    }
     let err = |e: candle_core::Error| PriorError::Run(e.to_string());
     let vb = VarBuilder::from_backend(Box::new(RandomWeights), DType::F32, device.clone());
     let clip = ClipVisionTransformer::new(
@@ -431,8 +476,7 @@ pub fn zero123_xl_random(
         "in_channels": 8, "sample_size": 32
     }))
     .expect("a valid config");
-    let unet = UNet2DConditionModel::new(vb.pp("unet"), 8, 4, false, unet_config(&unet_cfg))
-        .map_err(err)?;
+    let unet = build_unet(vb.pp("unet"), &unet_cfg, unet).map_err(err)?;
     let vae_cfg: VaeConfig = serde_json::from_value(serde_json::json!({
         "block_out_channels": [128, 256, 512, 512], "layers_per_block": 2,
         "latent_channels": 4, "norm_num_groups": 32

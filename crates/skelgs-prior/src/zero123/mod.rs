@@ -14,6 +14,7 @@ mod config;
 mod cpu;
 pub mod encoder;
 mod load;
+mod unet;
 pub mod verify;
 
 use candle_core::{Module, Var, D};
@@ -35,6 +36,23 @@ pub const LATENT_SCALE: f64 = 0.18215;
 pub const CLIP_MEAN: [f32; 3] = [0.481_454_66, 0.457_827_5, 0.408_210_73];
 #[allow(clippy::excessive_precision)]
 pub const CLIP_STD: [f32; 3] = [0.268_629_54, 0.261_302_58, 0.275_777_11];
+
+/// glibc serves every allocation above its mmap threshold (32 MB at most) with fresh
+/// pages and unmaps them on free, so each op's output at the VAE's first level (33 MB)
+/// is faulted in and zeroed by the kernel page by page: about a tenth of an SDS step.
+/// Taken from the heap, and with freed memory kept, they are reused instead. Called
+/// once per process when a model is loaded on the CPU.
+pub(crate) fn keep_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    {
+        static ONCE: std::sync::Once = std::sync::Once::new();
+        // SAFETY: mallopt only changes glibc's allocation thresholds.
+        ONCE.call_once(|| unsafe {
+            libc::mallopt(libc::M_MMAP_MAX, 0);
+            libc::mallopt(libc::M_TRIM_THRESHOLD, i32::MAX);
+        });
+    }
+}
 
 fn run_err(e: candle_core::Error) -> PriorError {
     PriorError::Run(e.to_string())
@@ -58,7 +76,7 @@ pub struct Zero123 {
     clip: ClipVisionTransformer,
     visual_projection: Linear,
     projection: Linear,
-    unet: UNet2DConditionModel,
+    unet: UnetModel,
     /// The VAE encoder to the latent mean (ours, for its input-only backward).
     encoder: VaeEncoder,
     /// candle's VAE, for its decoder.
@@ -74,12 +92,38 @@ pub enum EncoderBackward {
     Autograd,
 }
 
+/// Which UNet runs the noise prediction.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum UnetKernels {
+    /// Ours (`unet.rs`): our CPU convolutions and fused GroupNorm + SiLU, the one-token
+    /// cross-attention without its softmax.
+    Ours,
+    /// candle-transformers' `UNet2DConditionModel`.
+    Candle,
+}
+
+/// A loaded UNet of either kind.
+enum UnetModel {
+    Ours(unet::Unet),
+    Candle(UNet2DConditionModel),
+}
+
+impl UnetModel {
+    fn forward(&self, x: &Tensor, t: f64, context: &Tensor) -> candle_core::Result<Tensor> {
+        match self {
+            UnetModel::Ours(u) => u.forward(x, t, context),
+            UnetModel::Candle(u) => u.forward(x, t, context),
+        }
+    }
+}
+
 /// How a model is loaded.
 #[derive(Clone, Copy, Debug)]
 pub struct LoadOptions {
     /// The weights' and activations' precision (F32, F16 or BF16).
     pub dtype: DType,
     pub encoder_backward: EncoderBackward,
+    pub unet: UnetKernels,
 }
 
 impl LoadOptions {
@@ -92,6 +136,12 @@ impl LoadOptions {
                 DType::F32
             },
             encoder_backward: EncoderBackward::InputOnly,
+            // candle's on CUDA (ours would run candle's kernels there anyway).
+            unet: if device.is_cuda() {
+                UnetKernels::Candle
+            } else {
+                UnetKernels::Ours
+            },
         }
     }
 }
@@ -145,8 +195,9 @@ impl Zero123 {
     pub fn full_size_random(
         device: &Device,
         encoder_backward: EncoderBackward,
+        unet: UnetKernels,
     ) -> Result<Zero123, PriorError> {
-        load::zero123_xl_random(device, encoder_backward)
+        load::zero123_xl_random(device, encoder_backward, unet)
     }
 
     /// CLIP pixel values `[1, 3, S, S]` of an 8-bit HWC RGB image: Pillow's bicubic resize

@@ -95,12 +95,26 @@ fn fill_columns<T: Element>(input: &[T], s: &ConvShape, y0: usize, y1: usize, co
 
 /// `conv(input, kernel) + bias` for one image: `[c_in, h, w]` → `[c_out, h_out, w_out]`.
 pub fn conv2d<T: Element>(input: &[T], kernel: &[T], bias: Option<&[T]>, s: &ConvShape) -> Vec<T> {
+    let mut out = vec![T::ZERO; s.c_out * s.out_h() * s.out_w()];
+    conv2d_into(input, kernel, bias, s, &mut out);
+    out
+}
+
+/// [`conv2d`] written into `out` (`[c_out, h_out, w_out]`; overwritten), so that a batch
+/// goes straight into one buffer.
+pub fn conv2d_into<T: Element>(
+    input: &[T],
+    kernel: &[T],
+    bias: Option<&[T]>,
+    s: &ConvShape,
+    out: &mut [T],
+) {
     assert_eq!(input.len(), s.c_in * s.h * s.w, "input size");
     assert_eq!(kernel.len(), s.c_out * s.c_in * s.k * s.k, "kernel size");
     let (h_out, w_out) = (s.out_h(), s.out_w());
     let pixels = h_out * w_out;
     let depth = s.c_in * s.k * s.k;
-    let mut out = vec![T::ZERO; s.c_out * pixels];
+    assert_eq!(out.len(), s.c_out * pixels, "output size");
     if let Some(bias) = bias {
         for (row, &b) in out.chunks_exact_mut(pixels).zip(bias) {
             row.fill(b);
@@ -152,7 +166,6 @@ pub fn conv2d<T: Element>(input: &[T], kernel: &[T], bias: Option<&[T]>, s: &Con
                 );
             }
         });
-    out
 }
 
 /// `kernel` `[c_out, c_in, k, k]` as the kernel of its input gradient: channels swapped
