@@ -241,9 +241,6 @@ fn alphas_cumprod(cfg: &SchedulerConfig, path: &Path) -> Result<Vec<f64>, PriorE
 }
 
 pub fn load(folder: &Path, device: &Device, options: LoadOptions) -> Result<Zero123, PriorError> {
-    if device.is_cpu() {
-        super::keep_freed_memory();
-    }
     let dtype = options.dtype;
     if !folder.is_dir() {
         return Err(load_err(folder, "is not a folder"));
@@ -446,9 +443,6 @@ pub fn zero123_xl_random(
     backward: EncoderBackward,
     unet: UnetKernels,
 ) -> Result<Zero123, PriorError> {
-    if device.is_cpu() {
-        super::keep_freed_memory();
-    }
     let err = |e: candle_core::Error| PriorError::Run(e.to_string());
     let vb = VarBuilder::from_backend(Box::new(RandomWeights), DType::F32, device.clone());
     let clip = ClipVisionTransformer::new(

@@ -37,23 +37,6 @@ pub const CLIP_MEAN: [f32; 3] = [0.481_454_66, 0.457_827_5, 0.408_210_73];
 #[allow(clippy::excessive_precision)]
 pub const CLIP_STD: [f32; 3] = [0.268_629_54, 0.261_302_58, 0.275_777_11];
 
-/// glibc serves every allocation above its mmap threshold (32 MB at most) with fresh
-/// pages and unmaps them on free, so each op's output at the VAE's first level (33 MB)
-/// is faulted in and zeroed by the kernel page by page: about a tenth of an SDS step.
-/// Taken from the heap, and with freed memory kept, they are reused instead. Called
-/// once per process when a model is loaded on the CPU.
-pub(crate) fn keep_freed_memory() {
-    #[cfg(all(target_os = "linux", target_env = "gnu"))]
-    {
-        static ONCE: std::sync::Once = std::sync::Once::new();
-        // SAFETY: mallopt only changes glibc's allocation thresholds.
-        ONCE.call_once(|| unsafe {
-            libc::mallopt(libc::M_MMAP_MAX, 0);
-            libc::mallopt(libc::M_TRIM_THRESHOLD, i32::MAX);
-        });
-    }
-}
-
 fn run_err(e: candle_core::Error) -> PriorError {
     PriorError::Run(e.to_string())
 }
