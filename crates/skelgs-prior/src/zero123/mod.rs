@@ -14,6 +14,7 @@ mod config;
 mod cpu;
 pub mod encoder;
 mod load;
+mod unet;
 pub mod verify;
 
 use candle_core::{Module, Var, D};
@@ -58,7 +59,7 @@ pub struct Zero123 {
     clip: ClipVisionTransformer,
     visual_projection: Linear,
     projection: Linear,
-    unet: UNet2DConditionModel,
+    unet: UnetModel,
     /// The VAE encoder to the latent mean (ours, for its input-only backward).
     encoder: VaeEncoder,
     /// candle's VAE, for its decoder.
@@ -74,12 +75,38 @@ pub enum EncoderBackward {
     Autograd,
 }
 
+/// Which UNet runs the noise prediction.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum UnetKernels {
+    /// Ours (`unet.rs`): our CPU convolutions and fused GroupNorm + SiLU, the one-token
+    /// cross-attention without its softmax.
+    Ours,
+    /// candle-transformers' `UNet2DConditionModel`.
+    Candle,
+}
+
+/// A loaded UNet of either kind.
+enum UnetModel {
+    Ours(unet::Unet),
+    Candle(UNet2DConditionModel),
+}
+
+impl UnetModel {
+    fn forward(&self, x: &Tensor, t: f64, context: &Tensor) -> candle_core::Result<Tensor> {
+        match self {
+            UnetModel::Ours(u) => u.forward(x, t, context),
+            UnetModel::Candle(u) => u.forward(x, t, context),
+        }
+    }
+}
+
 /// How a model is loaded.
 #[derive(Clone, Copy, Debug)]
 pub struct LoadOptions {
     /// The weights' and activations' precision (F32, F16 or BF16).
     pub dtype: DType,
     pub encoder_backward: EncoderBackward,
+    pub unet: UnetKernels,
 }
 
 impl LoadOptions {
@@ -92,6 +119,12 @@ impl LoadOptions {
                 DType::F32
             },
             encoder_backward: EncoderBackward::InputOnly,
+            // candle's on CUDA (ours would run candle's kernels there anyway).
+            unet: if device.is_cuda() {
+                UnetKernels::Candle
+            } else {
+                UnetKernels::Ours
+            },
         }
     }
 }
@@ -145,8 +178,9 @@ impl Zero123 {
     pub fn full_size_random(
         device: &Device,
         encoder_backward: EncoderBackward,
+        unet: UnetKernels,
     ) -> Result<Zero123, PriorError> {
-        load::zero123_xl_random(device, encoder_backward)
+        load::zero123_xl_random(device, encoder_backward, unet)
     }
 
     /// CLIP pixel values `[1, 3, S, S]` of an 8-bit HWC RGB image: Pillow's bicubic resize
