@@ -10,6 +10,7 @@ use glam::Vec3;
 use rayon::prelude::*;
 use wide::{f32x8, u32x8};
 
+use crate::ellipse::Chord;
 use crate::project::{Projected, ScreenGrad, ALPHA_MIN};
 use crate::tiles::{split_by_offsets, TileBins, TILE};
 
@@ -180,15 +181,22 @@ struct Splat {
     conic: [f32; 3],
     opacity: f32,
     colour: Vec3,
+    sigma_limit: f32,
+    /// Tile rows its bounding box reaches (inclusive).
     rows: (usize, usize),
+    /// Pixel columns of the tile its bounding box reaches (inclusive).
+    columns: (usize, usize),
 }
 
 impl Splat {
-    /// The Gaussian `id` as seen from the tile whose first pixel row is `y0`.
-    fn new(proj: &Projected, id: usize, y0: usize, rows_in_tile: usize) -> Splat {
+    /// The Gaussian `id` as seen from the tile whose first pixel is `(x0, y0)`, with
+    /// `rows_in_tile` pixel rows.
+    fn new(proj: &Projected, id: usize, x0: usize, y0: usize, rows_in_tile: usize) -> Splat {
         let b = &proj.bounds[4 * id..4 * id + 4];
         let r0 = (b[1] as usize).max(y0) - y0;
         let r1 = (b[3] as usize).min(y0 + rows_in_tile - 1) - y0;
+        let c0 = (b[0] as usize).max(x0) - x0;
+        let c1 = (b[2] as usize).min(x0 + TILE - 1) - x0;
         Splat {
             mean: [proj.means2d[2 * id], proj.means2d[2 * id + 1]],
             conic: [
@@ -198,9 +206,44 @@ impl Splat {
             ],
             opacity: proj.opacities[id],
             colour: Vec3::from_slice(&proj.colours[3 * id..3 * id + 3]),
+            sigma_limit: proj.sigma_limits[id],
             rows: (r0, r1),
+            columns: (c0, c1),
         }
     }
+
+    /// The 8-lane halves (inclusive) of the tile row at offset `dy` whose pixels can pass
+    /// the rule, when lane `l`'s pixel centre is at offset `dx0 + l`: those of the
+    /// ellipse's chord within the bounding box. A pixel outside cannot pass, so skipping
+    /// it changes nothing. The backward tests each row (its per-pixel work is several
+    /// times the forward's, so the test pays: −24 % backward on the donut at 512²); the
+    /// forward only skips the halves that the bounding box misses (the per-row test cost
+    /// it as much as it saved).
+    #[inline(always)]
+    fn row_halves(&self, chord: &Chord, dx0: f32, dy: f32) -> Option<(usize, usize)> {
+        let (lo, hi) = chord.span(dy)?;
+        // A thousandth of a pixel covers the rounding of `dx0 + l` and of the span.
+        let first = (lo - dx0 - 1e-3).ceil().max(self.columns.0 as f32);
+        let last = (hi - dx0 + 1e-3).floor().min(self.columns.1 as f32);
+        (first <= last).then(|| (first as usize / HALF, last as usize / HALF))
+    }
+}
+
+/// Lanes of one vector: a tile row is two of them.
+const HALF: usize = 8;
+
+/// The pixel offsets of a tile row's two halves.
+const LANES: [f32x8; 2] = [
+    f32x8::new([0., 1., 2., 3., 4., 5., 6., 7.]),
+    f32x8::new([8., 9., 10., 11., 12., 13., 14., 15.]),
+];
+
+/// 16 floats as a row of two 8-lane vectors.
+fn join_lanes(row: &[f32; TILE]) -> [f32x8; 2] {
+    [
+        f32x8::from(<[f32; HALF]>::try_from(&row[..HALF]).unwrap()),
+        f32x8::from(<[f32; HALF]>::try_from(&row[HALF..]).unwrap()),
+    ]
 }
 
 /// Output buffers of one forward pass and the state its backward needs.
@@ -246,10 +289,7 @@ pub fn forward(
                 let cols = TILE.min(width - x0);
                 // Tile state as rows of two 8-lane vectors. `last` holds list positions as
                 // floats (exact below 2^24) and `alive` is a lane mask.
-                let lanes = [
-                    f32x8::from([0., 1., 2., 3., 4., 5., 6., 7.]),
-                    f32x8::from([8., 9., 10., 11., 12., 13., 14., 15.]),
-                ];
+                let lanes = LANES;
                 let mut trans = [[f32x8::ONE; 2]; TILE];
                 let mut colour = [[[f32x8::ZERO; 2]; TILE]; 3];
                 let mut last = [[f32x8::ZERO; 2]; TILE];
@@ -265,7 +305,7 @@ pub fn forward(
                     if remaining == 0 {
                         break;
                     }
-                    let s = Splat::new(proj, id as usize, y0, rows);
+                    let s = Splat::new(proj, id as usize, x0, y0, rows);
                     let k1 = f32x8::splat((k + 1) as f32);
                     let conic = s.conic.map(f32x8::splat);
                     let opacity = f32x8::splat(s.opacity);
@@ -275,9 +315,14 @@ pub fn forward(
                         f32x8::splat(s.colour.z),
                     ];
                     let dx0 = f32x8::splat(x0 as f32 + 0.5 - s.mean[0]);
+                    let (h0, h1) = (s.columns.0 / HALF, s.columns.1 / HALF);
                     for r in s.rows.0..=s.rows.1 {
                         let dy = f32x8::splat((y0 + r) as f32 + 0.5 - s.mean[1]);
+                        // A constant-bound loop, unrolled; a half the box misses is skipped.
                         for h in 0..2 {
+                            if h < h0 || h > h1 {
+                                continue;
+                            }
                             let dx = dx0 + lanes[h];
                             let px = pixel_alpha(dx, dy, conic, opacity);
                             let a = px.alpha;
@@ -353,13 +398,15 @@ pub fn backward(
                 let x0 = tx * TILE;
                 let cols = TILE.min(width - x0);
                 let tile = row * bins.tiles_x + tx;
-                // Per pixel: transmittance in front of the current Gaussian, the colour
-                // composited behind it (normalised by that transmittance), dL/dC and dL/dT_final.
+                // Per pixel, as rows of two 8-lane vectors: transmittance in front of the
+                // current Gaussian, the colour composited behind it (normalised by that
+                // transmittance), dL/dC, dL/dT_final, and one past the last list position
+                // composited (as a float, exact below 2^24; 0 outside the image).
                 let mut trans = [[0.0f32; TILE]; TILE];
-                let mut behind = [[[0.0f32; TILE]; TILE]; 3];
                 let mut d_col = [[[0.0f32; TILE]; TILE]; 3];
                 let mut d_trans_final = [[0.0f32; TILE]; TILE];
-                let mut last = [[0u32; TILE]; TILE];
+                let mut last = [[0.0f32; TILE]; TILE];
+                let mut k_end = 0;
                 for r in 0..rows {
                     for lane in 0..cols {
                         let q = (y0 + r) * width + x0 + lane;
@@ -371,69 +418,73 @@ pub fn backward(
                         }
                         // image = C + T bg and alpha = 1 − T give dL/dT = g·bg − dL/dalpha.
                         d_trans_final[r][lane] = t * (g.dot(background) - d_alpha[q]);
-                        last[r][lane] = rendered.last[q];
+                        last[r][lane] = rendered.last[q] as f32;
+                        k_end = k_end.max(rendered.last[q] as usize);
                     }
                 }
+                let mut trans = trans.map(|row| join_lanes(&row));
+                let d_col = d_col.map(|plane| plane.map(|row| join_lanes(&row)));
+                let d_trans_final = d_trans_final.map(|row| join_lanes(&row));
+                let last = last.map(|row| join_lanes(&row));
+                let mut behind = [[[f32x8::ZERO; 2]; TILE]; 3];
                 let ids = bins.tile(tile);
-                let k_end = last.iter().flatten().copied().max().unwrap_or(0) as usize;
+                let alpha_max = f32x8::splat(ALPHA_MAX);
                 for k in (0..k_end).rev() {
-                    let s = Splat::new(proj, ids[k] as usize, y0, rows);
-                    let mut acc = [[0.0f32; TILE]; F];
-                    let dx0 = x0 as f32 + 0.5 - s.mean[0];
-                    let (ca, cb, cc) = (s.conic[0], s.conic[1], s.conic[2]);
-                    let k32 = k as u32;
+                    let s = Splat::new(proj, ids[k] as usize, x0, y0, rows);
+                    let mut acc = [[f32x8::ZERO; 2]; F];
+                    let chord = Chord::new(s.conic, s.sigma_limit);
+                    let dx_lane0 = x0 as f32 + 0.5 - s.mean[0];
+                    let dx0 = f32x8::splat(dx_lane0);
+                    let conic = s.conic.map(f32x8::splat);
+                    let [ca, cb, cc] = conic;
+                    let opacity = f32x8::splat(s.opacity);
+                    let col = s.colour.to_array().map(f32x8::splat);
+                    let half = f32x8::splat(0.5);
+                    let k32 = f32x8::splat(k as f32);
                     for r in s.rows.0..=s.rows.1 {
-                        let dy = (y0 + r) as f32 + 0.5 - s.mean[1];
-                        let (tr, la, dtf) = (&mut trans[r], &last[r], &d_trans_final[r]);
-                        let [b0, b1, b2] = &mut behind;
-                        let (b0, b1, b2) = (&mut b0[r], &mut b1[r], &mut b2[r]);
-                        let (g0, g1, g2) = (&d_col[0][r], &d_col[1][r], &d_col[2][r]);
-                        for lane in 0..TILE {
-                            let dx = dx0 + lane as f32;
-                            let px = pixel_alpha(dx, dy, s.conic, s.opacity);
+                        let dy_row = (y0 + r) as f32 + 0.5 - s.mean[1];
+                        let Some((h0, h1)) = s.row_halves(&chord, dx_lane0, dy_row) else {
+                            continue;
+                        };
+                        let dy = f32x8::splat(dy_row);
+                        for h in 0..2 {
+                            if h < h0 || h > h1 {
+                                continue;
+                            }
+                            let dx = dx0 + LANES[h];
+                            let px = pixel_alpha(dx, dy, conic, opacity);
                             let (g, raw, a) = (px.falloff, px.raw, px.alpha);
-                            let valid = (k32 < la[lane]) & px.passes;
-                            let one_minus = 1.0 - a;
+                            let valid = k32.simd_lt(last[r][h]) & px.passes;
+                            let one_minus = f32x8::ONE - a;
                             // Transmittance in front of this Gaussian.
-                            let t = tr[lane] / one_minus;
-                            let dot = (s.colour.x - b0[lane]) * g0[lane]
-                                + (s.colour.y - b1[lane]) * g1[lane]
-                                + (s.colour.z - b2[lane]) * g2[lane];
-                            let d_a = t * dot - dtf[lane] / one_minus;
-                            let w = if valid { a * t } else { 0.0 };
+                            let t = trans[r][h] / one_minus;
+                            let [b0, b1, b2] = [behind[0][r][h], behind[1][r][h], behind[2][r][h]];
+                            let [g0, g1, g2] = [d_col[0][r][h], d_col[1][r][h], d_col[2][r][h]];
+                            let dot = (col[0] - b0) * g0 + (col[1] - b1) * g1 + (col[2] - b2) * g2;
+                            let d_a = t * dot - d_trans_final[r][h] / one_minus;
+                            let w = valid.select(a * t, f32x8::ZERO);
                             // The clamp at 0.99 passes no gradient where it is active.
-                            let d_raw = if valid & (raw < ALPHA_MAX) { d_a } else { 0.0 };
+                            let d_raw = (valid & raw.simd_lt(alpha_max)).select(d_a, f32x8::ZERO);
                             let d_sigma = -raw * d_raw;
-                            acc[0][lane] -= d_sigma * (ca * dx + cb * dy);
-                            acc[1][lane] -= d_sigma * (cb * dx + cc * dy);
-                            acc[2][lane] += d_sigma * 0.5 * dx * dx;
-                            acc[3][lane] += d_sigma * dx * dy;
-                            acc[4][lane] += d_sigma * 0.5 * dy * dy;
-                            acc[5][lane] += w * g0[lane];
-                            acc[6][lane] += w * g1[lane];
-                            acc[7][lane] += w * g2[lane];
-                            acc[8][lane] += g * d_raw;
-                            b0[lane] = if valid {
-                                a * s.colour.x + one_minus * b0[lane]
-                            } else {
-                                b0[lane]
-                            };
-                            b1[lane] = if valid {
-                                a * s.colour.y + one_minus * b1[lane]
-                            } else {
-                                b1[lane]
-                            };
-                            b2[lane] = if valid {
-                                a * s.colour.z + one_minus * b2[lane]
-                            } else {
-                                b2[lane]
-                            };
-                            tr[lane] = if valid { t } else { tr[lane] };
+                            acc[0][h] -= d_sigma * (ca * dx + cb * dy);
+                            acc[1][h] -= d_sigma * (cb * dx + cc * dy);
+                            acc[2][h] += d_sigma * half * dx * dx;
+                            acc[3][h] += d_sigma * dx * dy;
+                            acc[4][h] += d_sigma * half * dy * dy;
+                            acc[5][h] += w * g0;
+                            acc[6][h] += w * g1;
+                            acc[7][h] += w * g2;
+                            acc[8][h] += g * d_raw;
+                            behind[0][r][h] = valid.select(a * col[0] + one_minus * b0, b0);
+                            behind[1][r][h] = valid.select(a * col[1] + one_minus * b1, b1);
+                            behind[2][r][h] = valid.select(a * col[2] + one_minus * b2, b2);
+                            trans[r][h] = valid.select(t, trans[r][h]);
                         }
                     }
+                    // Lane sums in pixel order, so the result does not depend on the halves.
                     let slot = F * (bins.offsets[tile] + k - row_start);
-                    for (j, lanes) in acc.iter().enumerate() {
-                        out[slot + j] = lanes.iter().sum();
+                    for (j, halves) in acc.iter().enumerate() {
+                        out[slot + j] = split_lanes(*halves).iter().sum();
                     }
                 }
             }

@@ -13,6 +13,7 @@
 #![allow(clippy::needless_range_loop)]
 
 pub mod composite;
+pub mod ellipse;
 pub mod loss;
 pub mod project;
 pub mod reference;

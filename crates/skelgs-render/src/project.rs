@@ -37,6 +37,10 @@ pub struct Projected {
     /// `[N,4]` inclusive pixel bounding box `x0, y0, x1, y1` of the pixels whose alpha can
     /// reach 1/255; `x0 > x1` for Gaussians that touch no pixel.
     pub bounds: Vec<i32>,
+    /// `[N]` the falloff σ above which no pixel can pass `alpha ≥ 1/255`, with slack for
+    /// float rounding: the tiles and the pixel rows skip what lies outside the ellipse
+    /// `σ ≤ sigma_limit` (the box `bounds` is its bounding box).
+    pub sigma_limits: Vec<f32>,
 }
 
 impl Projected {
@@ -61,6 +65,7 @@ impl Projected {
         self.colours.resize(3 * n, 0.0);
         self.opacities.resize(n, 0.0);
         self.bounds.resize(4 * n, 0);
+        self.sigma_limits.resize(n, 0.0);
     }
 }
 
@@ -221,6 +226,7 @@ pub fn project(g: &Gaussians, cam: &Camera, out: &mut Projected) {
         colours,
         opacities,
         bounds,
+        sigma_limits,
     } = out;
     means2d
         .par_chunks_mut(2)
@@ -230,15 +236,17 @@ pub fn project(g: &Gaussians, cam: &Camera, out: &mut Projected) {
         .zip(colours.par_chunks_mut(3))
         .zip(opacities.par_iter_mut())
         .zip(bounds.par_chunks_mut(4))
+        .zip(sigma_limits.par_iter_mut())
         .enumerate()
         .for_each(
-            |(i, ((((((mean2d, conic), depth), radius), colour), opacity), bound))| {
+            |(i, (((((((mean2d, conic), depth), radius), colour), opacity), bound), limit))| {
                 let mean = g.mean(i);
                 *depth = (intr.rot * mean + intr.trans).z;
                 mean2d.fill(0.0);
                 conic.fill(0.0);
                 radius.fill(0);
                 bound.copy_from_slice(&[0, 0, -1, -1]);
+                *limit = 0.0;
                 let o = sigmoid(g.opacity_logits[i]);
                 *opacity = o;
                 let (dir, _) = intr.view_dir(mean);
@@ -290,6 +298,10 @@ pub fn project(g: &Gaussians, cam: &Camera, out: &mut Projected) {
                 if x0 <= x1 && y0 <= y1 {
                     bound.copy_from_slice(&[x0, y0, x1, y1]);
                 }
+                // The same extent as a falloff, plus the rounding of σ's terms in f32: on
+                // that ellipse they reach 2 e² s00 s11 / det, and a few roundings of 2^-24
+                // each are far below the 1e-5 of it allowed.
+                *limit = 0.5 * e * e * (1.0 + 4e-5 * f.s00 * f.s11 / det);
             },
         );
 }

@@ -3,6 +3,7 @@
 
 use rayon::prelude::*;
 
+use crate::ellipse;
 use crate::project::Projected;
 
 /// Tile edge in pixels.
@@ -18,7 +19,12 @@ pub struct TileBins {
     pub ids: Vec<u32>,
     keys: Vec<u64>,
     cursor: Vec<usize>,
+    /// Per chunk of Gaussians, its (tile, Gaussian) pairs in index order.
+    chunks: Vec<Vec<(u32, u32)>>,
 }
+
+/// Gaussians per binning chunk: enough work per task, few tasks.
+const CHUNK: usize = 2048;
 
 impl TileBins {
     /// Number of (tile, Gaussian) pairs.
@@ -43,23 +49,23 @@ impl TileBins {
         let tiles = self.tiles_x * self.tiles_y;
         self.offsets.clear();
         self.offsets.resize(tiles + 1, 0);
-        let tile_rect = |i: usize| {
-            let b = &proj.bounds[4 * i..4 * i + 4];
-            (
-                b[0] as usize / TILE,
-                b[1] as usize / TILE,
-                b[2] as usize / TILE,
-                b[3] as usize / TILE,
-            )
-        };
-        // Count, prefix-sum, fill in index order, then sort each tile by (depth, index).
-        for i in (0..proj.len()).filter(|&i| proj.is_visible(i)) {
-            let (tx0, ty0, tx1, ty1) = tile_rect(i);
-            for ty in ty0..=ty1 {
-                for tx in tx0..=tx1 {
-                    self.offsets[ty * self.tiles_x + tx + 1] += 1;
+        // The tiles each Gaussian's ellipse reaches, found in parallel (chunks of
+        // Gaussians, in index order); then a count per tile, a prefix sum, a fill in index
+        // order, and a sort of each tile by (depth, index).
+        let n = proj.len();
+        self.chunks.resize_with(n.div_ceil(CHUNK), Vec::new);
+        let tiles_x = self.tiles_x;
+        self.chunks
+            .par_iter_mut()
+            .enumerate()
+            .for_each(|(c, hits)| {
+                hits.clear();
+                for i in (c * CHUNK..n.min((c + 1) * CHUNK)).filter(|&i| proj.is_visible(i)) {
+                    for_each_tile(proj, i, tiles_x, |t| hits.push((t as u32, i as u32)));
                 }
-            }
+            });
+        for &(t, _) in self.chunks.iter().flatten() {
+            self.offsets[t as usize + 1] += 1;
         }
         for t in 0..tiles {
             self.offsets[t + 1] += self.offsets[t];
@@ -69,23 +75,50 @@ impl TileBins {
         self.keys.resize(total, 0);
         self.cursor.clear();
         self.cursor.extend_from_slice(&self.offsets[..tiles]);
-        for i in (0..proj.len()).filter(|&i| proj.is_visible(i)) {
-            let (tx0, ty0, tx1, ty1) = tile_rect(i);
+        for &(t, i) in self.chunks.iter().flatten() {
             // Depths of visible Gaussians are > 0, so their bit patterns sort like the values.
-            let key = ((proj.depths[i].to_bits() as u64) << 32) | i as u64;
-            for ty in ty0..=ty1 {
-                for tx in tx0..=tx1 {
-                    let t = ty * self.tiles_x + tx;
-                    self.keys[self.cursor[t]] = key;
-                    self.cursor[t] += 1;
-                }
-            }
+            let key = ((proj.depths[i as usize].to_bits() as u64) << 32) | i as u64;
+            let t = t as usize;
+            self.keys[self.cursor[t]] = key;
+            self.cursor[t] += 1;
         }
         split_by_offsets(&mut self.keys, &self.offsets)
             .into_par_iter()
             .for_each(|s| s.sort_unstable());
         self.ids.clear();
         self.ids.extend(self.keys.iter().map(|&k| k as u32));
+    }
+}
+
+/// Calls `f` with every tile (row-major index) of the visible Gaussian `i` that its
+/// ellipse reaches: the tiles of its bounding box, less those whose pixel centres inside
+/// the box all lie outside the ellipse.
+fn for_each_tile(proj: &Projected, i: usize, tiles_x: usize, mut f: impl FnMut(usize)) {
+    let b = &proj.bounds[4 * i..4 * i + 4];
+    let (bx0, by0, bx1, by1) = (b[0] as usize, b[1] as usize, b[2] as usize, b[3] as usize);
+    let (tx0, ty0, tx1, ty1) = (bx0 / TILE, by0 / TILE, bx1 / TILE, by1 / TILE);
+    let conic = [
+        proj.conics[3 * i],
+        proj.conics[3 * i + 1],
+        proj.conics[3 * i + 2],
+    ];
+    let (mx, my) = (proj.means2d[2 * i] as f64, proj.means2d[2 * i + 1] as f64);
+    let limit = proj.sigma_limits[i];
+    // The pixel centres `lo..=hi` of the box inside tile `t`, as offsets from the mean.
+    let span = |t: usize, lo: usize, hi: usize, m: f64| {
+        let (p0, p1) = ((t * TILE).max(lo), (t * TILE + TILE - 1).min(hi));
+        (p0 as f64 + 0.5 - m, p1 as f64 + 0.5 - m)
+    };
+    let single = (tx0 == tx1) as usize + (ty0 == ty1) as usize;
+    for ty in ty0..=ty1 {
+        let y = span(ty, by0, by1, my);
+        for tx in tx0..=tx1 {
+            // A box within one tile row or column: every tile of it holds part of the
+            // ellipse's own bounding box's span, so the test matters only with more.
+            if single > 0 || ellipse::reaches_rect(conic, limit, span(tx, bx0, bx1, mx), y) {
+                f(ty * tiles_x + tx);
+            }
+        }
     }
 }
 
