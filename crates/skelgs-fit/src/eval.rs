@@ -28,7 +28,8 @@ pub struct ViewScores {
     pub frames: Vec<FrameScore>,
 }
 
-/// The report of `skelgs eval`: means over eval views and frames, then the details.
+/// The report of `skelgs eval`: means over eval views and frames, then the details, and
+/// where the dataset's true motion is known, the skeleton's error against it.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct EvalReport {
     pub psnr: f64,
@@ -36,6 +37,8 @@ pub struct EvalReport {
     pub mask_iou: f64,
     pub frames: Vec<usize>,
     pub views: Vec<ViewScores>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub motion: Option<crate::motion_accuracy::MotionAccuracy>,
 }
 
 /// Scores one rendered image against its target.
@@ -106,5 +109,6 @@ pub fn evaluate(
         mask_iou: mean(&mut all().map(|f| f.mask_iou)),
         frames: frames.to_vec(),
         views,
+        motion: None,
     })
 }

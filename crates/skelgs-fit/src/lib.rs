@@ -29,6 +29,7 @@ pub mod eval;
 pub mod export;
 pub mod loss;
 pub mod model;
+pub mod motion_accuracy;
 pub mod optim;
 pub mod pipeline;
 pub mod plot;

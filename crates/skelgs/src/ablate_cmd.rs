@@ -43,6 +43,9 @@ pub struct Row {
     pub psnr: f64,
     pub ssim: f64,
     pub mask_iou: f64,
+    /// Mean and largest joint error against the dataset's true motion, in object radii
+    /// (`skelgs eval`'s `motion`), where the dataset has it and the mode a skeleton.
+    pub joint_error: Option<(f64, f64)>,
     /// Parameters of the deformation module: poses and root translations, skinning
     /// weights (with their indices), and the field.
     pub motion_parameters: usize,
@@ -133,6 +136,7 @@ fn row(mode: Mode, dir: &Path, ds: &skelgs_core::dataset::Dataset) -> Result<Row
     let frames: Vec<usize> = (0..ds.info.frames).collect();
     let animator = asset.animator()?;
     let report = evaluate(ds, &frames, |t| animator.gaussians_at(t))?;
+    let motion = skelgs_fit::motion_accuracy::of_asset(&asset, &animator, ds, &frames)?;
     let m = &asset.manifest;
     let motion_parameters = animator
         .motion
@@ -162,6 +166,7 @@ fn row(mode: Mode, dir: &Path, ds: &skelgs_core::dataset::Dataset) -> Result<Row
         psnr: report.psnr,
         ssim: report.ssim,
         mask_iou: report.mask_iou,
+        joint_error: motion.map(|m| (m.mean_error, m.max_error)),
         motion_parameters,
         skin_parameters,
         field_parameters,
@@ -178,8 +183,8 @@ fn markdown(t: &Ablation) -> String {
         "# Ablation on {} ({} frames, preset {})\n\nEval views, all frames. Deformation module: poses + root translations, skinning weights and indices, field; 4 bytes per parameter.\n\n",
         t.dataset, t.frames, t.preset
     );
-    s += "| mode | PSNR (dB) | SSIM | mask IoU | deformation (MiB) | motion params | skin params | field params | Gaussians | seconds per stage | total (s) |\n";
-    s += "|---|---|---|---|---|---|---|---|---|---|---|\n";
+    s += "| mode | PSNR (dB) | SSIM | mask IoU | joint error mean / max (radii) | deformation (MiB) | motion params | skin params | field params | Gaussians | seconds per stage | total (s) |\n";
+    s += "|---|---|---|---|---|---|---|---|---|---|---|---|\n";
     for r in &t.rows {
         let stages: Vec<String> = r
             .seconds
@@ -187,11 +192,14 @@ fn markdown(t: &Ablation) -> String {
             .map(|(k, v)| format!("{k} {v:.1}"))
             .collect();
         s += &format!(
-            "| {} | {:.2} | {:.4} | {:.4} | {:.2} | {} | {} | {} | {} | {} | {:.1} |\n",
+            "| {} | {:.2} | {:.4} | {:.4} | {} | {:.2} | {} | {} | {} | {} | {} | {:.1} |\n",
             r.mode,
             r.psnr,
             r.ssim,
             r.mask_iou,
+            r.joint_error.map_or("—".to_string(), |(mean, max)| format!(
+                "{mean:.3} / {max:.3}"
+            )),
             r.deformation_mib,
             r.motion_parameters,
             r.skin_parameters,

@@ -11,6 +11,7 @@ use skelgs_core::io;
 use skelgs_core::Role;
 use skelgs_fit::asset::{Asset, Constraints};
 use skelgs_fit::eval::{evaluate, EvalReport};
+use skelgs_fit::motion_accuracy::{self, MotionAccuracy};
 use skelgs_render::Rasterizer;
 
 #[derive(Args, Debug)]
@@ -41,7 +42,8 @@ pub fn run(args: &EvalArgs) -> Result<()> {
     }
     let frames = asset.frames()?;
     let animator = asset.animator()?;
-    let report = evaluate(&ds, &frames, |t| animator.gaussians_at(t))?;
+    let mut report = evaluate(&ds, &frames, |t| animator.gaussians_at(t))?;
+    report.motion = motion_accuracy::of_asset(&asset, &animator, &ds, &frames)?;
     let frame = asset.manifest.canonical_frame;
     println!(
         "constraints: {}",
@@ -61,6 +63,9 @@ pub fn run(args: &EvalArgs) -> Result<()> {
         "{:<12} {:>8.2} {:>8.4} {:>9.4}   (frames {:?})",
         "mean", report.psnr, report.ssim, report.mask_iou, report.frames
     );
+    if let Some(m) = &report.motion {
+        println!("{}", motion_line(m));
+    }
     if let Some(path) = &args.json {
         io::write_atomic(path, serde_json::to_string_pretty(&report)?.as_bytes())?;
     }
@@ -69,6 +74,14 @@ pub fn run(args: &EvalArgs) -> Result<()> {
         println!("wrote {}", path.display());
     }
     Ok(())
+}
+
+/// One line on the skeleton against the true motion.
+fn motion_line(m: &MotionAccuracy) -> String {
+    format!(
+        "motion vs ground truth: {} of {} joints paired (by {}) with {} true joints; joint error mean {:.3}, max {:.3} object radii (radius {:.3})",
+        m.matched, m.joints, m.matched_by, m.true_joints, m.mean_error, m.max_error, m.object_radius
+    )
 }
 
 /// Ground truth | render | 4 × |difference| for every eval view at `frame`.
@@ -89,7 +102,14 @@ fn comparison_sheet(
     let (pad, line) = (6u32, GLYPH * 2);
     let label_w = 12 * GLYPH * 2;
     let width = label_w + 3 * (tw + pad) + pad;
-    let height = line + 2 * pad + eval.len() as u32 * (th + line + 2 * pad) + pad;
+    let rows_height = line + 2 * pad + eval.len() as u32 * (th + line + 2 * pad);
+    let height = rows_height
+        + pad
+        + if report.motion.is_some() {
+            line + pad
+        } else {
+            0
+        };
     let mut sheet = Canvas::new(width, height, [214, 214, 214]);
     for (c, title) in ["ground truth", "render", "|diff| x4"].iter().enumerate() {
         sheet.text(
@@ -139,6 +159,13 @@ fn comparison_sheet(
             2,
             [90, 90, 90],
         );
+    }
+    if let Some(m) = &report.motion {
+        let text = format!(
+            "joints vs truth: {} paired, error mean {:.3} max {:.3} radii",
+            m.matched, m.mean_error, m.max_error
+        );
+        sheet.text(pad as i64, rows_height as i64, &text, 2, [30, 30, 30]);
     }
     sheet.save_png(path)?;
     Ok(())

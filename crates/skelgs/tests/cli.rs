@@ -879,6 +879,36 @@ fn ablate_fits_three_modes_from_one_static_stage() {
     assert!(manifest("nonrigid").get("skeleton").is_none());
     assert_eq!(manifest("nonrigid")["deformation"]["input"], "canonical");
     assert!(std::path::Path::new(&out_dir.join("ablation.md")).is_file());
+    // The synth dataset's true motion scores the modes with a skeleton, and only those.
+    for mode in ["rigid", "full"] {
+        let e = row(mode)["joint_error"].as_array().unwrap();
+        let (mean, max) = (e[0].as_f64().unwrap(), e[1].as_f64().unwrap());
+        assert!(mean.is_finite() && mean <= max, "{mode}: {e:?}");
+    }
+    assert!(row("nonrigid")["joint_error"].is_null());
+    let json = tmp.path().join("eval.json");
+    let sheet = tmp.path().join("eval.png");
+    let out = run_ok(
+        skelgs()
+            .arg("eval")
+            .arg(out_dir.join("rigid"))
+            .arg(&data)
+            .arg("--json")
+            .arg(&json)
+            .arg("--sheet")
+            .arg(&sheet),
+    );
+    assert!(out.contains("motion vs ground truth"), "{out}");
+    let report: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    let motion = &report["motion"];
+    assert_eq!(motion["matched_by"], "distance");
+    assert!(motion["matched"].as_u64().unwrap() >= 1, "{motion}");
+    assert_eq!(motion["frames"].as_array().unwrap().len(), 4);
+    assert_eq!(
+        motion["mean_error"].as_f64().unwrap(),
+        row("rigid")["joint_error"][0].as_f64().unwrap()
+    );
+    assert!(image::open(&sheet).is_ok());
 
     // Resuming a finished ablation runs no stage again: the five stages are kept.
     let again = run_ok(ablate().arg("--resume"));
