@@ -101,7 +101,22 @@ fn comparison_sheet(
     let th = cams.iter().map(|c| c.height).max().unwrap_or(0);
     let (pad, line) = (6u32, GLYPH * 2);
     let label_w = 12 * GLYPH * 2;
-    let width = label_w + 3 * (tw + pad) + pad;
+    let motion_text = report.motion.as_ref().map(|m| {
+        format!(
+            "joints vs truth: {} paired, error mean {:.3} max {:.3} radii",
+            m.matched, m.mean_error, m.max_error
+        )
+    });
+    let text_w = motion_text
+        .as_ref()
+        .map_or(0, |t| Canvas::text_width(t, 2) + 2 * pad);
+    let width = (label_w + 3 * (tw + pad) + pad).max(text_w);
+    // Column titles at half size where the images are narrower than them.
+    let title_scale = if tw > Canvas::text_width("ground truth", 2) {
+        2
+    } else {
+        1
+    };
     let rows_height = line + 2 * pad + eval.len() as u32 * (th + line + 2 * pad);
     let height = rows_height
         + pad
@@ -116,7 +131,7 @@ fn comparison_sheet(
             (label_w + c as u32 * (tw + pad)) as i64,
             pad as i64,
             title,
-            2,
+            title_scale,
             [30, 30, 30],
         );
     }
@@ -160,12 +175,8 @@ fn comparison_sheet(
             [90, 90, 90],
         );
     }
-    if let Some(m) = &report.motion {
-        let text = format!(
-            "joints vs truth: {} paired, error mean {:.3} max {:.3} radii",
-            m.matched, m.mean_error, m.max_error
-        );
-        sheet.text(pad as i64, rows_height as i64, &text, 2, [30, 30, 30]);
+    if let Some(text) = &motion_text {
+        sheet.text(pad as i64, rows_height as i64, text, 2, [30, 30, 30]);
     }
     sheet.save_png(path)?;
     Ok(())
