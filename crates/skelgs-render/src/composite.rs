@@ -2,9 +2,10 @@
 //! rule of `docs/formats.md` ("Rasterization rule"), and its backward, which replays
 //! each pixel back to front.
 //!
-//! Within a tile the loop runs Gaussian by Gaussian over whole 16-pixel rows (the rows
-//! that the Gaussian's footprint reaches), so the per-pixel arithmetic vectorises; each
-//! pixel still sees its Gaussians in depth order, so the result is the per-pixel rule.
+//! Within a tile the loop runs Gaussian by Gaussian over the rows its footprint reaches,
+//! each row two 8-lane vectors (a half that the footprint misses is skipped), so the
+//! per-pixel arithmetic vectorises in both passes; each pixel still sees its Gaussians in
+//! depth order, so the result is the per-pixel rule.
 
 use glam::Vec3;
 use rayon::prelude::*;
@@ -19,11 +20,12 @@ pub const ALPHA_MAX: f32 = 0.99;
 /// A pixel stops before the Gaussian that would take its transmittance to this or below.
 pub const T_STOP: f32 = 1e-4;
 
-/// The arithmetic of the per-pixel alpha, on one pixel (`f32`, the backward) or on eight
-/// (`f32x8`, the forward). [`exp_nonpositive_lanes`] and [`pixel_alpha`] are written once
-/// over it, so both passes run the same IEEE operations in the same order (no fused
-/// multiply-adds: Rust never contracts `a * b + c`) and the backward sees bit for bit the
-/// alphas, and the set of contributing Gaussians, that the forward composited.
+/// The arithmetic of the per-pixel alpha, on eight pixels (`f32x8`, both compositing
+/// passes) or on one (`f32`, the scalar form the lanes are tested against bit for bit).
+/// [`exp_nonpositive_lanes`] and [`pixel_alpha`] are written once over it, so every user
+/// runs the same IEEE operations in the same order (no fused multiply-adds: Rust never
+/// contracts `a * b + c`) and the backward sees bit for bit the alphas, and the set of
+/// contributing Gaussians, that the forward composited.
 pub trait Lanes:
     Copy + std::ops::Add<Output = Self> + std::ops::Sub<Output = Self> + std::ops::Mul<Output = Self>
 {
@@ -289,14 +291,13 @@ pub fn forward(
                 let cols = TILE.min(width - x0);
                 // Tile state as rows of two 8-lane vectors. `last` holds list positions as
                 // floats (exact below 2^24) and `alive` is a lane mask.
-                let lanes = LANES;
                 let mut trans = [[f32x8::ONE; 2]; TILE];
                 let mut colour = [[[f32x8::ZERO; 2]; TILE]; 3];
                 let mut last = [[f32x8::ZERO; 2]; TILE];
                 let mut alive = [[f32x8::ZERO; 2]; TILE];
                 for row in alive.iter_mut().take(rows) {
                     for (h, mask) in row.iter_mut().enumerate() {
-                        *mask = f32x8::splat(cols as f32).simd_gt(lanes[h]);
+                        *mask = f32x8::splat(cols as f32).simd_gt(LANES[h]);
                     }
                 }
                 let mut remaining = rows * cols;
@@ -323,7 +324,7 @@ pub fn forward(
                             if h < h0 || h > h1 {
                                 continue;
                             }
-                            let dx = dx0 + lanes[h];
+                            let dx = dx0 + LANES[h];
                             let px = pixel_alpha(dx, dy, conic, opacity);
                             let a = px.alpha;
                             let t = trans[r][h];
