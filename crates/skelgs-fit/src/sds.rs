@@ -84,7 +84,7 @@ pub struct SdsStep<'a> {
 impl<'a> SdsStep<'a> {
     /// Step `step` of `steps` of a dynamic stage, at `frame`: SDS views about the
     /// dataset's reference camera, judged against the frame's input views (`inputs`,
-    /// see [`dataset_inputs`]).
+    /// see [`dataset_inputs`]); None on the steps without SDS (`prior.dynamic_every`).
     pub(crate) fn dynamic(
         guidance: &'a mut dyn Guidance,
         config: &'a PriorConfig,
@@ -93,8 +93,8 @@ impl<'a> SdsStep<'a> {
         frame: usize,
         (step, steps): (u32, u32),
         rng: Pcg64Mcg,
-    ) -> SdsStep<'a> {
-        SdsStep {
+    ) -> Option<SdsStep<'a>> {
+        config.sds_on_dynamic_step(step).then(|| SdsStep {
             guidance,
             config,
             frame,
@@ -103,7 +103,7 @@ impl<'a> SdsStep<'a> {
             progress: step as f32 / steps.max(1) as f32,
             background: info.background,
             rng,
-        }
+        })
     }
 
     /// [`SdsStep::add_views`] with the input views' images from the dataset.

@@ -294,23 +294,17 @@ impl Stage for NonrigidStage<'_> {
         );
 
         self.grads.reset(work);
-        // SDS on every `dynamic_every`-th step only (the cpu-prior preset: a tenth).
-        let sds_step = self.config.prior.sds_on_dynamic_step(step);
-        let sds = self
-            .prior
-            .as_deref_mut()
-            .filter(|_| sds_step)
-            .map(|guidance| {
-                SdsStep::dynamic(
-                    guidance,
-                    &self.config.prior,
-                    info,
-                    &self.inputs,
-                    frame,
-                    (step, cfg.steps),
-                    step_rng(self.config.seed, Purpose::NonrigidSds, step),
-                )
-            });
+        let sds = self.prior.as_deref_mut().and_then(|guidance| {
+            SdsStep::dynamic(
+                guidance,
+                &self.config.prior,
+                info,
+                &self.inputs,
+                frame,
+                (step, cfg.steps),
+                step_rng(self.config.seed, Purpose::NonrigidSds, step),
+            )
+        });
         let (mut loss, reference_mse) = render_views(
             &mut self.raster,
             work,

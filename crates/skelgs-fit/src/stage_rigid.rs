@@ -196,23 +196,17 @@ impl Stage for RigidStage<'_> {
             &mut self.deformed.quats,
         );
         self.grads.reset(&self.deformed);
-        // SDS on every `dynamic_every`-th step only (the cpu-prior preset: a tenth).
-        let sds_step = self.config.prior.sds_on_dynamic_step(step);
-        let sds = self
-            .prior
-            .as_deref_mut()
-            .filter(|_| sds_step)
-            .map(|guidance| {
-                SdsStep::dynamic(
-                    guidance,
-                    &self.config.prior,
-                    info,
-                    &self.inputs,
-                    frame,
-                    (step, cfg.steps),
-                    step_rng(self.config.seed, Purpose::RigidSds, step),
-                )
-            });
+        let sds = self.prior.as_deref_mut().and_then(|guidance| {
+            SdsStep::dynamic(
+                guidance,
+                &self.config.prior,
+                info,
+                &self.inputs,
+                frame,
+                (step, cfg.steps),
+                step_rng(self.config.seed, Purpose::RigidSds, step),
+            )
+        });
         let (mut loss, reference_mse) = render_views(
             &mut self.raster,
             &self.deformed,

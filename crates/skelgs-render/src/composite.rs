@@ -217,10 +217,10 @@ impl Splat {
     /// The 8-lane halves (inclusive) of the tile row at offset `dy` whose pixels can pass
     /// the rule, when lane `l`'s pixel centre is at offset `dx0 + l`: those of the
     /// ellipse's chord within the bounding box. A pixel outside cannot pass, so skipping
-    /// it changes nothing. The backward tests each row (its per-pixel work is several
-    /// times the forward's, so the test pays: −24 % backward on the donut at 512²); the
-    /// forward only skips the halves that the bounding box misses (the per-row test cost
-    /// it as much as it saved).
+    /// it changes nothing. Only the backward tests each row: its per-pixel work is several
+    /// times the forward's, so the test pays there (measured on the donut at 512²), while
+    /// in the forward it cost as much as it saved; the forward skips only the halves that
+    /// the bounding box misses.
     #[inline(always)]
     fn row_halves(&self, chord: &Chord, dx0: f32, dy: f32) -> Option<(usize, usize)> {
         let (lo, hi) = chord.span(dy)?;
