@@ -11,6 +11,9 @@ pub mod zero123;
 
 pub mod pil;
 
+#[cfg(feature = "kernels")]
+pub mod kernels;
+
 #[cfg(feature = "zero123")]
 pub mod weights;
 

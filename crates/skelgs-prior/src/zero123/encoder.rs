@@ -22,9 +22,9 @@ use candle_transformers::models::stable_diffusion::attention::{
     AttentionBlock, AttentionBlockConfig,
 };
 
-use super::cpu::conv::{self as conv_cpu, ConvShape};
-use super::cpu::group_norm::{self, NormShape};
-use super::cpu::Element;
+use crate::kernels::conv::{self as conv_cpu, ConvShape};
+use crate::kernels::group_norm::{self, NormShape};
+use crate::kernels::Element;
 
 const NORM_EPS: f64 = 1e-6;
 
@@ -188,6 +188,7 @@ impl CpuConv {
                 k: self.k,
                 padding: self.padding,
                 stride: self.stride,
+                dilation: 1,
             },
         ))
     }

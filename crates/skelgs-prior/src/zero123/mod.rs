@@ -11,7 +11,6 @@
 //! batches are `[cond, uncond]`.
 
 mod config;
-mod cpu;
 pub mod encoder;
 mod load;
 mod unet;

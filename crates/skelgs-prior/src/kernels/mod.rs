@@ -1,6 +1,7 @@
 //! The CPU kernels of the VAE encoder's SDS path, forward and input gradient, on plain
 //! buffers: the convolution ([`conv`]) and GroupNorm fused with SiLU ([`group_norm`]).
-//! candle runs them as custom ops (`super::encoder`).
+//! candle runs them as custom ops (`crate::zero123::encoder`); the ONNX graph runner of
+//! skelgs-input runs the convolution directly.
 
 pub mod conv;
 pub mod group_norm;

@@ -14,7 +14,7 @@ use super::Element;
 const TILE_PIXELS: usize = 1024;
 
 /// One image's convolution: `[c_in, h, w]` by a square `[c_out, c_in, k, k]` kernel with
-/// symmetric zero padding and a stride.
+/// symmetric zero padding, a stride and a dilation (taps `dilation` pixels apart).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct ConvShape {
     pub c_in: usize,
@@ -24,15 +24,21 @@ pub struct ConvShape {
     pub k: usize,
     pub padding: usize,
     pub stride: usize,
+    pub dilation: usize,
 }
 
 impl ConvShape {
+    /// The input pixels one output pixel sees along an axis.
+    pub fn span(&self) -> usize {
+        self.dilation * (self.k - 1) + 1
+    }
+
     pub fn out_h(&self) -> usize {
-        (self.h + 2 * self.padding - self.k) / self.stride + 1
+        (self.h + 2 * self.padding - self.span()) / self.stride + 1
     }
 
     pub fn out_w(&self) -> usize {
-        (self.w + 2 * self.padding - self.k) / self.stride + 1
+        (self.w + 2 * self.padding - self.span()) / self.stride + 1
     }
 }
 
@@ -61,13 +67,13 @@ fn fill_columns<T: Element>(input: &[T], s: &ConvShape, y0: usize, y1: usize, co
                 let row = &mut col[r * n..(r + 1) * n];
                 for (j, y) in (y0..y1).enumerate() {
                     let dst = &mut row[j * w_out..(j + 1) * w_out];
-                    let iy = (y * s.stride + ky) as isize - p;
+                    let iy = (y * s.stride + ky * s.dilation) as isize - p;
                     if iy < 0 || iy >= s.h as isize {
                         dst.fill(T::ZERO);
                         continue;
                     }
                     let src = &plane[iy as usize * s.w..(iy as usize + 1) * s.w];
-                    let shift = kx as isize - p;
+                    let shift = (kx * s.dilation) as isize - p;
                     if s.stride == 1 {
                         // Output x reads input x + shift: one contiguous run, zeros outside.
                         let lo = (-shift).clamp(0, w_out as isize) as usize;
@@ -192,6 +198,10 @@ pub fn flip_kernel<T: Element>(kernel: &[T], c_out: usize, c_in: usize, k: usize
 pub fn conv2d_input_grad<T: Element>(grad: &[T], flipped: &[T], s: &ConvShape) -> Vec<T> {
     let (h_out, w_out) = (s.out_h(), s.out_w());
     assert_eq!(grad.len(), s.c_out * h_out * w_out, "gradient size");
+    assert_eq!(
+        s.dilation, 1,
+        "the input gradient is for undilated kernels only"
+    );
     let edge = s.k - 1 - s.padding;
     if s.stride == 1 {
         let back = ConvShape {
@@ -202,6 +212,7 @@ pub fn conv2d_input_grad<T: Element>(grad: &[T], flipped: &[T], s: &ConvShape) -
             k: s.k,
             padding: edge,
             stride: 1,
+            dilation: 1,
         };
         return conv2d(grad, flipped, None, &back);
     }
@@ -226,6 +237,7 @@ pub fn conv2d_input_grad<T: Element>(grad: &[T], flipped: &[T], s: &ConvShape) -
         k: s.k,
         padding: 0,
         stride: 1,
+        dilation: 1,
     };
     conv2d(&dilated, flipped, None, &back)
 }
@@ -233,7 +245,7 @@ pub fn conv2d_input_grad<T: Element>(grad: &[T], flipped: &[T], s: &ConvShape) -
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::zero123::cpu::test_values as values;
+    use crate::kernels::test_values as values;
 
     /// The definition, summed directly.
     fn naive(input: &[f64], kernel: &[f64], bias: &[f64], s: &ConvShape) -> Vec<f64> {
@@ -246,8 +258,10 @@ mod tests {
                     for ci in 0..s.c_in {
                         for ky in 0..s.k {
                             for kx in 0..s.k {
-                                let iy = (y * s.stride + ky) as isize - s.padding as isize;
-                                let ix = (x * s.stride + kx) as isize - s.padding as isize;
+                                let iy =
+                                    (y * s.stride + ky * s.dilation) as isize - s.padding as isize;
+                                let ix =
+                                    (x * s.stride + kx * s.dilation) as isize - s.padding as isize;
                                 if iy >= 0 && ix >= 0 && (iy as usize) < s.h && (ix as usize) < s.w
                                 {
                                     acc += kernel[((co * s.c_in + ci) * s.k + ky) * s.k + kx]
@@ -264,8 +278,19 @@ mod tests {
     }
 
     fn shapes() -> Vec<ConvShape> {
+        shapes_with(&[(3, 1, 1), (3, 0, 2), (1, 0, 1), (3, 1, 2), (1, 0, 2)], 1)
+    }
+
+    /// ISNet's dilated 3×3 convolutions ("same" padding = dilation), and one unpadded.
+    fn dilated_shapes() -> Vec<ConvShape> {
+        let mut v = shapes_with(&[(3, 2, 1), (3, 0, 1), (3, 2, 2)], 2);
+        v.extend(shapes_with(&[(3, 4, 1)], 4));
+        v
+    }
+
+    fn shapes_with(cases: &[(usize, usize, usize)], dilation: usize) -> Vec<ConvShape> {
         let mut v = Vec::new();
-        for (k, padding, stride) in [(3, 1, 1), (3, 0, 2), (1, 0, 1), (3, 1, 2), (1, 0, 2)] {
+        for &(k, padding, stride) in cases {
             // Sizes around the tile width, so some tiles are partial; odd and even sides.
             for (h, w) in [(7, 6), (6, 7), (40, 33), (3, 1100)] {
                 v.push(ConvShape {
@@ -276,15 +301,18 @@ mod tests {
                     k,
                     padding,
                     stride,
+                    dilation,
                 });
             }
         }
+        // Only shapes with at least one output pixel.
+        v.retain(|s| s.h + 2 * s.padding >= s.span() && s.w + 2 * s.padding >= s.span());
         v
     }
 
     #[test]
     fn forward_matches_the_definition() {
-        for s in shapes() {
+        for s in shapes().into_iter().chain(dilated_shapes()) {
             let input = values(s.c_in * s.h * s.w, 1);
             let kernel = values(s.c_out * s.c_in * s.k * s.k, 2);
             let bias = values(s.c_out, 3);

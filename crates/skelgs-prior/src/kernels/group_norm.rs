@@ -117,7 +117,7 @@ pub fn input_grad<T: Element>(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::zero123::cpu::test_values as values;
+    use crate::kernels::test_values as values;
 
     const SHAPE: NormShape = NormShape {
         channels: 6,

@@ -1,0 +1,591 @@
+//! A clip as a user has it: a folder of PNG/JPEG frames (in natural order: `frame2`
+//! before `frame10`), an animated GIF, or a video file decoded by the `ffmpeg` program.
+//! The frames are selected by time (`start`, `end`, a sampling rate) and count before
+//! they are kept in memory, and the clip's size is checked before anything is decoded.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+
+use image::RgbaImage;
+
+use crate::InputError;
+
+type Result<T> = std::result::Result<T, InputError>;
+
+/// The most pixels (all selected frames together) a clip may hold in memory: 2³² RGBA
+/// pixels is 16 GiB. Select fewer frames (`frames`, `fps`, `start`/`end`) for more.
+pub const MAX_CLIP_PIXELS: u64 = 1 << 32;
+
+/// Which frames of a clip to keep.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Selection {
+    /// From this time (seconds).
+    pub start: Option<f32>,
+    /// Up to this time (seconds, exclusive).
+    pub end: Option<f32>,
+    /// Sample at this rate (frames per second); the source's own rate when `None`.
+    pub fps: Option<f32>,
+    /// Then keep this many frames, spread evenly over the selected span.
+    pub frames: Option<usize>,
+    /// The rate of a folder of frames (a folder says nothing of its own).
+    pub folder_fps: Option<f32>,
+}
+
+/// One frame and where it came from.
+#[derive(Clone, Debug)]
+pub struct Frame {
+    pub image: RgbaImage,
+    /// For messages: the file, or the video and the frame's time.
+    pub name: String,
+    /// The file of a folder's frame (to match a mask file by name).
+    pub file: Option<PathBuf>,
+}
+
+/// The selected frames of a clip, all of one size.
+#[derive(Clone, Debug)]
+pub struct Clip {
+    pub frames: Vec<Frame>,
+    /// Frames per second of the selected frames.
+    pub fps: f32,
+    /// What the clip was read from, for the dataset's `source`.
+    pub source: String,
+    /// Whether any frame's alpha channel is below opaque somewhere: the alpha is a mask.
+    pub has_alpha: bool,
+}
+
+/// The default rate of a folder of frames.
+pub const FOLDER_FPS: f32 = 16.0;
+
+const IMAGE_EXTENSIONS: &[&str] = &["png", "jpg", "jpeg"];
+const VIDEO_EXTENSIONS: &[&str] = &[
+    "mp4", "m4v", "mov", "webm", "mkv", "avi", "mpg", "mpeg", "ogv", "wmv", "flv",
+];
+
+/// Reads the selected frames of a folder, GIF or video.
+pub fn open(path: &Path, selection: &Selection) -> Result<Clip> {
+    check_selection(path, selection)?;
+    let ext = extension(path);
+    let clip = if path.is_dir() {
+        read_folder(path, selection)?
+    } else if !path.exists() {
+        return Err(InputError::new(path, "no such file or folder"));
+    } else if ext == "gif" {
+        read_gif(path, selection)?
+    } else if VIDEO_EXTENSIONS.contains(&ext.as_str()) {
+        read_video(path, selection)?
+    } else if IMAGE_EXTENSIONS.contains(&ext.as_str()) {
+        return Err(InputError::new(
+            path,
+            "one image is not a clip: give the folder that holds the frames",
+        ));
+    } else {
+        return Err(InputError::new(
+            path,
+            format!(
+                "not a folder of frames, a GIF or a video file ({})",
+                VIDEO_EXTENSIONS.join(", ")
+            ),
+        ));
+    };
+    if clip.frames.is_empty() {
+        return Err(InputError::new(path, "the selection holds no frames"));
+    }
+    let (w, h) = clip.frames[0].image.dimensions();
+    if let Some(f) = clip.frames.iter().find(|f| f.image.dimensions() != (w, h)) {
+        return Err(InputError::new(
+            path,
+            format!(
+                "{} is {}x{}, but {} is {w}x{h}: every frame must have the same size",
+                f.name,
+                f.image.width(),
+                f.image.height(),
+                clip.frames[0].name
+            ),
+        ));
+    }
+    Ok(clip)
+}
+
+fn extension(path: &Path) -> String {
+    path.extension()
+        .and_then(|e| e.to_str())
+        .map(str::to_ascii_lowercase)
+        .unwrap_or_default()
+}
+
+fn check_selection(path: &Path, s: &Selection) -> Result<()> {
+    let positive = |v: Option<f32>, what: &str| match v {
+        Some(v) if !(v.is_finite() && v > 0.0) => Err(InputError::new(
+            path,
+            format!("{what} must be a positive number, got {v}"),
+        )),
+        _ => Ok(()),
+    };
+    positive(s.fps, "--fps")?;
+    positive(s.folder_fps, "--folder-fps")?;
+    if let Some(t) = s.start.filter(|t| !(t.is_finite() && *t >= 0.0)) {
+        return Err(InputError::new(
+            path,
+            format!("--start must be a time ≥ 0 s, got {t}"),
+        ));
+    }
+    if let (Some(a), Some(b)) = (s.start, s.end) {
+        if b <= a {
+            return Err(InputError::new(
+                path,
+                format!("--end {b} s is not after --start {a} s"),
+            ));
+        }
+    }
+    if s.frames == Some(0) {
+        return Err(InputError::new(path, "--frames must be at least 1"));
+    }
+    if s.frames
+        .is_some_and(|n| n > skelgs_core::limits::MAX_FRAMES)
+    {
+        return Err(InputError::new(
+            path,
+            format!(
+                "--frames is above the limit MAX_FRAMES = {}",
+                skelgs_core::limits::MAX_FRAMES
+            ),
+        ));
+    }
+    Ok(())
+}
+
+/// The indices of the source frames (at times `times`, seconds) that the selection
+/// keeps, in order.
+pub fn select(times: &[f32], s: &Selection) -> Vec<usize> {
+    let start = s.start.unwrap_or(0.0);
+    let end = s.end.unwrap_or(f32::INFINITY);
+    let span: Vec<usize> = (0..times.len())
+        .filter(|&i| times[i] >= start - 1e-4 && times[i] < end - 1e-4)
+        .collect();
+    let sampled: Vec<usize> = match s.fps {
+        None => span,
+        Some(fps) => {
+            // The frame showing at each sample time start + k/fps (the last one at or
+            // before it).
+            let mut out = Vec::new();
+            let Some(&first) = span.first() else {
+                return out;
+            };
+            let last_time = times[*span.last().unwrap()];
+            let t0 = times[first];
+            let mut k = 0usize;
+            loop {
+                let t = t0 + k as f32 / fps;
+                if t > last_time + 1e-4 {
+                    break;
+                }
+                let i = span
+                    .iter()
+                    .rev()
+                    .find(|&&i| times[i] <= t + 1e-4)
+                    .copied()
+                    .unwrap_or(first);
+                if out.last() != Some(&i) {
+                    out.push(i);
+                }
+                k += 1;
+            }
+            out
+        }
+    };
+    match s.frames {
+        Some(n) if n < sampled.len() => (0..n)
+            .map(|k| {
+                let at = if n == 1 {
+                    0
+                } else {
+                    (k * (sampled.len() - 1) + (n - 1) / 2) / (n - 1)
+                };
+                sampled[at]
+            })
+            .collect(),
+        _ => sampled,
+    }
+}
+
+/// The rate of the kept frames: the mean of their spacing, or the given `fallback`.
+fn kept_rate(times: &[f32], kept: &[usize], fallback: f32) -> f32 {
+    if kept.len() < 2 {
+        return fallback;
+    }
+    let span = times[*kept.last().unwrap()] - times[kept[0]];
+    if span > 0.0 {
+        (kept.len() - 1) as f32 / span
+    } else {
+        fallback
+    }
+}
+
+fn check_pixels(path: &Path, count: usize, w: u32, h: u32) -> Result<()> {
+    let total = count as u64 * w as u64 * h as u64;
+    if total > MAX_CLIP_PIXELS {
+        return Err(InputError::new(
+            path,
+            format!(
+                "{count} frames of {w}x{h} are {total} pixels, above the limit MAX_CLIP_PIXELS = \
+                 {MAX_CLIP_PIXELS}: select fewer with --frames, --fps or --start/--end"
+            ),
+        ));
+    }
+    Ok(())
+}
+
+/// Natural order of names: digit runs compare as numbers (`f2` < `f10`).
+pub fn natural_cmp(a: &str, b: &str) -> std::cmp::Ordering {
+    fn chunks(s: &str) -> Vec<(bool, String)> {
+        let mut out: Vec<(bool, String)> = Vec::new();
+        for c in s.chars() {
+            let digit = c.is_ascii_digit();
+            match out.last_mut() {
+                Some((d, text)) if *d == digit => text.push(c),
+                _ => out.push((digit, c.to_string())),
+            }
+        }
+        out
+    }
+    let (ca, cb) = (chunks(a), chunks(b));
+    for (x, y) in ca.iter().zip(&cb) {
+        let ord = match (x.0, y.0) {
+            (true, true) => {
+                let (tx, ty) = (x.1.trim_start_matches('0'), y.1.trim_start_matches('0'));
+                tx.len().cmp(&ty.len()).then_with(|| tx.cmp(ty))
+            }
+            _ => x.1.to_lowercase().cmp(&y.1.to_lowercase()),
+        };
+        if ord != std::cmp::Ordering::Equal {
+            return ord;
+        }
+    }
+    ca.len().cmp(&cb.len()).then_with(|| a.cmp(b))
+}
+
+/// The image files of a folder (PNG, JPEG), in natural order.
+pub fn image_files(dir: &Path) -> Result<Vec<PathBuf>> {
+    let entries = std::fs::read_dir(dir).map_err(|e| InputError::io(dir, e))?;
+    let mut files: Vec<PathBuf> = entries
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.is_file() && IMAGE_EXTENSIONS.contains(&extension(p).as_str()))
+        .collect();
+    files.sort_by(|a, b| {
+        natural_cmp(
+            &a.file_name().unwrap_or_default().to_string_lossy(),
+            &b.file_name().unwrap_or_default().to_string_lossy(),
+        )
+    });
+    Ok(files)
+}
+
+fn decode_file(path: &Path) -> Result<RgbaImage> {
+    let reader = image::ImageReader::open(path)
+        .map_err(|e| InputError::io(path, e))?
+        .with_guessed_format()
+        .map_err(|e| InputError::io(path, e))?;
+    reader
+        .decode()
+        .map(|i| i.to_rgba8())
+        .map_err(|e| InputError::new(path, format!("not a readable image: {e}")))
+}
+
+fn read_folder(dir: &Path, s: &Selection) -> Result<Clip> {
+    let files = image_files(dir)?;
+    if files.is_empty() {
+        return Err(InputError::new(dir, "no PNG or JPEG frames in this folder"));
+    }
+    let rate = s.folder_fps.unwrap_or(FOLDER_FPS);
+    let times: Vec<f32> = (0..files.len()).map(|i| i as f32 / rate).collect();
+    let kept = select(&times, s);
+    // Headers only, before any pixel is decoded: sizes must agree and fit the limit.
+    let dims = |p: &Path| {
+        image::image_dimensions(p)
+            .map_err(|e| InputError::new(p, format!("not a readable image: {e}")))
+    };
+    if let Some(&i) = kept.first() {
+        let (w, h) = dims(&files[i])?;
+        check_pixels(dir, kept.len(), w, h)?;
+    }
+    let frames = kept
+        .iter()
+        .map(|&i| {
+            Ok(Frame {
+                image: decode_file(&files[i])?,
+                name: files[i].display().to_string(),
+                file: Some(files[i].clone()),
+            })
+        })
+        .collect::<Result<Vec<_>>>()?;
+    Ok(finish(
+        frames,
+        kept_rate(&times, &kept, rate),
+        dir.display().to_string(),
+    ))
+}
+
+fn finish(frames: Vec<Frame>, fps: f32, source: String) -> Clip {
+    let has_alpha = frames.iter().any(|f| f.image.pixels().any(|p| p[3] < 255));
+    Clip {
+        frames,
+        fps,
+        source,
+        has_alpha,
+    }
+}
+
+fn read_gif(path: &Path, s: &Selection) -> Result<Clip> {
+    use image::AnimationDecoder;
+    let file = std::fs::File::open(path).map_err(|e| InputError::io(path, e))?;
+    let decoder = image::codecs::gif::GifDecoder::new(std::io::BufReader::new(file))
+        .map_err(|e| InputError::new(path, format!("not a readable GIF: {e}")))?;
+    let (w, h) = image::ImageDecoder::dimensions(&decoder);
+    // GIF frames are composited onto the canvas in order, so all are decoded (the clip's
+    // size is checked as they come), then the selection is kept.
+    let mut all = Vec::new();
+    let mut times = Vec::new();
+    let mut t = 0f32;
+    for (i, frame) in decoder.into_frames().enumerate() {
+        let frame = frame.map_err(|e| InputError::new(path, format!("frame {i}: {e}")))?;
+        times.push(t);
+        let (num, den) = frame.delay().numer_denom_ms();
+        // Browsers show a delay of 0 (or 10 ms) as 100 ms.
+        let ms = num as f32 / den.max(1) as f32;
+        t += if ms <= 10.0 { 100.0 } else { ms } / 1000.0;
+        all.push(frame);
+        if all.len() > skelgs_core::limits::MAX_FRAMES {
+            return Err(InputError::new(
+                path,
+                format!(
+                    "more than MAX_FRAMES = {} frames",
+                    skelgs_core::limits::MAX_FRAMES
+                ),
+            ));
+        }
+        check_pixels(path, all.len(), w, h)?;
+    }
+    let kept = select(&times, s);
+    let mean_rate = kept_rate(&times, &(0..times.len()).collect::<Vec<_>>(), 10.0);
+    let fps = kept_rate(&times, &kept, mean_rate);
+    let frames = kept
+        .iter()
+        .map(|&i| Frame {
+            image: all[i].buffer().clone(),
+            name: format!("{} frame {i}", path.display()),
+            file: None,
+        })
+        .collect();
+    Ok(finish(frames, fps, path.display().to_string()))
+}
+
+/// Whether `program -version` runs.
+fn have(program: &str) -> bool {
+    Command::new(program)
+        .arg("-version")
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .status()
+        .is_ok_and(|s| s.success())
+}
+
+/// How to install ffmpeg, for the message when it is missing.
+pub const FFMPEG_HELP: &str =
+    "install ffmpeg (Debian/Ubuntu: apt install ffmpeg; macOS: brew install ffmpeg; \
+     Windows: winget install ffmpeg), or give a folder of frames or a GIF";
+
+/// What ffprobe says of the first video stream: size, rate and duration.
+struct Probe {
+    width: u32,
+    height: u32,
+    fps: f32,
+    duration: Option<f32>,
+}
+
+fn probe(path: &Path) -> Result<Probe> {
+    let out = Command::new("ffprobe")
+        .args(["-v", "error", "-select_streams", "v:0", "-show_entries"])
+        .arg("stream=width,height,avg_frame_rate,r_frame_rate,duration:format=duration")
+        .args(["-of", "json"])
+        .arg(path)
+        .stdin(Stdio::null())
+        .output()
+        .map_err(|e| InputError::new(path, format!("ffprobe did not run ({e}): {FFMPEG_HELP}")))?;
+    let text = String::from_utf8_lossy(&out.stderr);
+    if !out.status.success() {
+        return Err(InputError::new(
+            path,
+            format!("not a readable video: {}", text.trim()),
+        ));
+    }
+    let json: serde_json::Value = serde_json::from_slice(&out.stdout)
+        .map_err(|e| InputError::new(path, format!("ffprobe's answer is not JSON: {e}")))?;
+    let stream = json["streams"]
+        .get(0)
+        .ok_or_else(|| InputError::new(path, "the file has no video stream"))?;
+    let rate = |key: &str| -> Option<f32> {
+        let r = stream[key].as_str()?;
+        let (n, d) = r.split_once('/').unwrap_or((r, "1"));
+        let (n, d) = (n.parse::<f32>().ok()?, d.parse::<f32>().ok()?);
+        (d > 0.0 && n > 0.0).then_some(n / d)
+    };
+    let seconds = |v: &serde_json::Value| v.as_str().and_then(|s| s.parse::<f32>().ok());
+    let dim = |key: &str| {
+        stream[key]
+            .as_u64()
+            .filter(|&v| v > 0 && v <= 1 << 15)
+            .map(|v| v as u32)
+    };
+    let (Some(width), Some(height)) = (dim("width"), dim("height")) else {
+        return Err(InputError::new(path, "the video stream has no valid size"));
+    };
+    Ok(Probe {
+        width,
+        height,
+        fps: rate("avg_frame_rate")
+            .or_else(|| rate("r_frame_rate"))
+            .unwrap_or(25.0),
+        duration: seconds(&stream["duration"]).or_else(|| seconds(&json["format"]["duration"])),
+    })
+}
+
+fn read_video(path: &Path, s: &Selection) -> Result<Clip> {
+    if !have("ffmpeg") || !have("ffprobe") {
+        return Err(InputError::new(
+            path,
+            format!("reading a video needs the ffmpeg program: {FFMPEG_HELP}"),
+        ));
+    }
+    let p = probe(path)?;
+    let rate = s.fps.unwrap_or(p.fps);
+    // The frames ffmpeg will give (start, end and rate applied), bounded before decoding.
+    let start = s.start.unwrap_or(0.0);
+    let span = match (s.end, p.duration) {
+        (Some(e), Some(d)) => e.min(d) - start,
+        (Some(e), None) => e - start,
+        (None, Some(d)) => d - start,
+        (None, None) => f32::INFINITY,
+    };
+    let expected = (span * rate).ceil().max(1.0);
+    let cap = (skelgs_core::limits::MAX_FRAMES as f32).min(expected + 2.0) as usize;
+    let keep = s.frames.map_or(cap, |n| n.min(cap));
+    check_pixels(path, keep, p.width, p.height)?;
+    let tmp = tempfile::Builder::new()
+        .prefix("skelgs-frames-")
+        .tempdir()
+        .map_err(|e| InputError::io(Path::new("temporary folder"), e))?;
+    let mut cmd = Command::new("ffmpeg");
+    cmd.args(["-nostdin", "-v", "error", "-y"]);
+    if start > 0.0 {
+        cmd.args(["-ss", &format!("{start}")]);
+    }
+    cmd.arg("-i").arg(path);
+    if let Some(e) = s.end {
+        cmd.args(["-t", &format!("{}", e - start)]);
+    }
+    if let Some(f) = s.fps {
+        cmd.args(["-vf", &format!("fps={f}")]);
+    } else {
+        cmd.args(["-fps_mode", "passthrough"]);
+    }
+    cmd.args(["-frames:v", &cap.to_string(), "-pix_fmt", "rgba"])
+        .arg(tmp.path().join("%06d.png"))
+        .stdin(Stdio::null())
+        .stdout(Stdio::null());
+    let out = cmd
+        .output()
+        .map_err(|e| InputError::new(path, format!("ffmpeg did not run ({e}): {FFMPEG_HELP}")))?;
+    if !out.status.success() {
+        return Err(InputError::new(
+            path,
+            format!(
+                "ffmpeg could not decode it: {}",
+                String::from_utf8_lossy(&out.stderr).trim()
+            ),
+        ));
+    }
+    let files = image_files(tmp.path())?;
+    if files.is_empty() {
+        return Err(InputError::new(
+            path,
+            "ffmpeg decoded no frames in the selected span",
+        ));
+    }
+    let times: Vec<f32> = (0..files.len()).map(|i| start + i as f32 / rate).collect();
+    let kept = select(
+        &times,
+        &Selection {
+            frames: s.frames,
+            ..Selection::default()
+        },
+    );
+    let frames = kept
+        .iter()
+        .map(|&i| {
+            Ok(Frame {
+                image: decode_file(&files[i])?,
+                name: format!("{} at {:.3} s", path.display(), times[i]),
+                file: None,
+            })
+        })
+        .collect::<Result<Vec<_>>>()?;
+    Ok(finish(
+        frames,
+        kept_rate(&times, &kept, rate),
+        path.display().to_string(),
+    ))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn natural_order() {
+        let mut names = vec!["f10.png", "f2.png", "f1.png", "F3.png", "f02b.png", "a.png"];
+        names.sort_by(|a, b| natural_cmp(a, b));
+        assert_eq!(
+            names,
+            vec!["a.png", "f1.png", "f2.png", "f02b.png", "F3.png", "f10.png"]
+        );
+    }
+
+    #[test]
+    fn selection_by_time_rate_and_count() {
+        let times: Vec<f32> = (0..30).map(|i| i as f32 / 10.0).collect(); // 10 fps, 3 s
+        let all = Selection::default();
+        assert_eq!(select(&times, &all), (0..30).collect::<Vec<_>>());
+        let span = Selection {
+            start: Some(1.0),
+            end: Some(2.0),
+            ..all
+        };
+        assert_eq!(select(&times, &span), (10..20).collect::<Vec<_>>());
+        let half = Selection {
+            fps: Some(5.0),
+            ..all
+        };
+        assert_eq!(
+            select(&times, &half),
+            (0..30).step_by(2).collect::<Vec<_>>()
+        );
+        let four = Selection {
+            frames: Some(4),
+            ..all
+        };
+        assert_eq!(select(&times, &four), vec![0, 10, 19, 29]);
+        let one = Selection {
+            frames: Some(1),
+            ..all
+        };
+        assert_eq!(select(&times, &one), vec![0]);
+        // More frames than there are keeps them all.
+        let many = Selection {
+            frames: Some(100),
+            ..span
+        };
+        assert_eq!(select(&times, &many).len(), 10);
+        assert_eq!(kept_rate(&times, &select(&times, &half), 1.0), 5.0);
+    }
+}
