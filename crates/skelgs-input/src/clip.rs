@@ -296,6 +296,7 @@ fn read_folder(dir: &Path, s: &Selection) -> Result<Clip> {
     if files.is_empty() {
         return Err(InputError::new(dir, "no PNG or JPEG frames in this folder"));
     }
+    check_numbering(dir, &files)?;
     let rate = s.folder_fps.unwrap_or(FOLDER_FPS);
     let times: Vec<f32> = (0..files.len()).map(|i| i as f32 / rate).collect();
     let kept = select(&times, s);
@@ -323,6 +324,105 @@ fn read_folder(dir: &Path, s: &Selection) -> Result<Clip> {
         kept_rate(&times, &kept, rate),
         dir.display().to_string(),
     ))
+}
+
+/// Frames numbered with one prefix (`0.png`, `1.png`, … or `frame_0001.jpg`, …) must be
+/// consecutive: a gap is a lost frame, which would shift the clip's timing.
+fn check_numbering(dir: &Path, files: &[PathBuf]) -> Result<()> {
+    let split = |p: &PathBuf| -> Option<(String, u64)> {
+        let stem = p.file_stem()?.to_str()?;
+        let digits = stem.len()
+            - stem
+                .chars()
+                .rev()
+                .take_while(|c| c.is_ascii_digit())
+                .count();
+        let number = stem[digits..].parse().ok()?;
+        Some((stem[..digits].to_string(), number))
+    };
+    let Some(parts) = files.iter().map(split).collect::<Option<Vec<_>>>() else {
+        return Ok(());
+    };
+    if parts.iter().any(|(prefix, _)| prefix != &parts[0].0) {
+        return Ok(());
+    }
+    for (i, (_, n)) in parts.iter().enumerate().skip(1) {
+        let expected = parts[0].1 + i as u64;
+        if *n != expected {
+            return Err(InputError::new(
+                dir,
+                format!(
+                    "frame {expected} is missing (found {} next)",
+                    files[i].display()
+                ),
+            ));
+        }
+    }
+    Ok(())
+}
+
+/// The files of `dir` that go with each frame of `clip` (masks, Zero123++ grids): for
+/// a folder's frames the file of the same stem; otherwise one per selected frame, in
+/// natural order.
+pub fn companions(clip: &Clip, dir: &Path, what: &str) -> Result<Vec<PathBuf>> {
+    let files = image_files(dir)?;
+    if files.is_empty() {
+        return Err(InputError::new(
+            dir,
+            format!("no PNG or JPEG {what} in this folder"),
+        ));
+    }
+    if clip.frames.iter().all(|f| f.file.is_some()) {
+        return clip
+            .frames
+            .iter()
+            .map(|f| {
+                let stem = f
+                    .file
+                    .as_ref()
+                    .and_then(|p| p.file_stem())
+                    .unwrap_or_default();
+                files
+                    .iter()
+                    .find(|p| p.file_stem() == Some(stem))
+                    .cloned()
+                    .ok_or_else(|| {
+                        InputError::new(
+                            dir,
+                            format!(
+                                "no {what} named {}.png (or .jpg) for {}",
+                                stem.to_string_lossy(),
+                                f.name
+                            ),
+                        )
+                    })
+            })
+            .collect();
+    }
+    if files.len() != clip.frames.len() {
+        return Err(InputError::new(
+            dir,
+            format!(
+                "{} {what} for {} selected frames: give one per frame, in order",
+                files.len(),
+                clip.frames.len()
+            ),
+        ));
+    }
+    Ok(files)
+}
+
+/// Decodes a companion file (checking its size against its frame's).
+pub fn read_companion(path: &Path, width: u32, height: u32) -> Result<image::DynamicImage> {
+    let (w, h) = image::image_dimensions(path)
+        .map_err(|e| InputError::new(path, format!("not a readable image: {e}")))?;
+    if (w, h) != (width, height) {
+        return Err(InputError::new(
+            path,
+            format!("{w}x{h}, but its frame is {width}x{height}"),
+        ));
+    }
+    image::open(path).map_err(|e| InputError::new(path, format!("not a readable image: {e}")))
 }
 
 fn finish(frames: Vec<Frame>, fps: f32, source: String) -> Clip {

@@ -912,3 +912,254 @@ fn slice<'a>(node: &Node, get: &dyn Fn(usize) -> Option<&'a Tensor>) -> Result<T
         },
     })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::onnx::{decode_model, write};
+
+    fn node(
+        op: &str,
+        inputs: &[&str],
+        outputs: &[&str],
+        attributes: Vec<(&str, Attribute)>,
+    ) -> Node {
+        Node {
+            name: format!("{op}_{}", outputs[0]),
+            op_type: op.into(),
+            inputs: inputs.iter().map(|s| s.to_string()).collect(),
+            outputs: outputs.iter().map(|s| s.to_string()).collect(),
+            attributes: attributes
+                .into_iter()
+                .map(|(k, v)| (k.to_string(), v))
+                .collect(),
+            ..Node::default()
+        }
+    }
+
+    fn f32s(shape: &[usize], data: Vec<f32>) -> Tensor {
+        Tensor::F32 {
+            shape: shape.to_vec(),
+            data,
+        }
+    }
+
+    fn i64s(data: Vec<i64>) -> Tensor {
+        Tensor::I64 {
+            shape: vec![data.len()],
+            data,
+        }
+    }
+
+    fn run(bytes: &[u8], x: Tensor) -> Vec<(String, Tensor)> {
+        Graph::new(decode_model(bytes).unwrap())
+            .unwrap()
+            .run(vec![("x".into(), x)])
+            .unwrap()
+    }
+
+    /// A 4×4 image through a written model: a 3×3 box-sum convolution (padding 1) plus
+    /// a broadcast bias, ReLU, 2×2 max pooling, nearest upsampling back to 4×4 with
+    /// `align_corners` sizes from Shape/Slice/Concat, and a reversed Slice; every value
+    /// checked by hand.
+    #[test]
+    fn a_written_model_runs_as_defined() {
+        let nodes = vec![
+            node(
+                "Conv",
+                &["x", "box", ""],
+                &["c"],
+                vec![
+                    ("pads", Attribute::Ints(vec![1; 4])),
+                    ("kernel_shape", Attribute::Ints(vec![3, 3])),
+                ],
+            ),
+            node("Add", &["c", "minus"], &["a"], vec![]),
+            node("Relu", &["a"], &["r"], vec![]),
+            node(
+                "MaxPool",
+                &["r"],
+                &["p"],
+                vec![
+                    ("kernel_shape", Attribute::Ints(vec![2, 2])),
+                    ("strides", Attribute::Ints(vec![2, 2])),
+                ],
+            ),
+            node("Shape", &["x"], &["s"], vec![]),
+            node("Slice", &["s", "two", "four"], &["hw"], vec![]),
+            node("Slice", &["s", "zero", "two"], &["nc"], vec![]),
+            node(
+                "Concat",
+                &["nc", "hw"],
+                &["sizes"],
+                vec![("axis", Attribute::Int(0))],
+            ),
+            node(
+                "Resize",
+                &["p", "", "", "sizes"],
+                &["u"],
+                vec![
+                    ("mode", Attribute::Bytes(b"nearest".to_vec())),
+                    (
+                        "coordinate_transformation_mode",
+                        Attribute::Bytes(b"asymmetric".to_vec()),
+                    ),
+                    ("nearest_mode", Attribute::Bytes(b"floor".to_vec())),
+                ],
+            ),
+            node(
+                "Slice",
+                &["u", "last", "before_first", "three", "minus_one"],
+                &["flipped"],
+                vec![],
+            ),
+        ];
+        let initializers = [
+            ("box", f32s(&[1, 1, 3, 3], vec![1.0; 9])),
+            ("minus", f32s(&[1], vec![-10.0])),
+            ("zero", i64s(vec![0])),
+            ("two", i64s(vec![2])),
+            ("four", i64s(vec![4])),
+            ("three", i64s(vec![3])),
+            ("last", i64s(vec![-1])),
+            ("before_first", i64s(vec![i64::MIN])),
+            ("minus_one", i64s(vec![-1])),
+        ];
+        let bytes = write::model(
+            13,
+            &nodes,
+            &initializers,
+            &[("x", &[1, 1, 4, 4])],
+            &[("u", &[1, 1, 4, 4]), ("flipped", &[1, 1, 4, 4])],
+        );
+        let x: Vec<f32> = (0..16).map(|v| v as f32).collect();
+        let out = run(&bytes, f32s(&[1, 1, 4, 4], x.clone()));
+        // The box sums of x (zero padding), minus 10, clamped at 0, pooled 2×2.
+        let sum = |cx: i64, cy: i64| -> f32 {
+            let mut s = 0.0;
+            for y in cy - 1..=cy + 1 {
+                for xx in cx - 1..=cx + 1 {
+                    if (0..4).contains(&y) && (0..4).contains(&xx) {
+                        s += x[(y * 4 + xx) as usize];
+                    }
+                }
+            }
+            (s - 10.0).max(0.0)
+        };
+        let pooled = |px: i64, py: i64| {
+            [(0, 0), (1, 0), (0, 1), (1, 1)]
+                .iter()
+                .map(|(dx, dy)| sum(2 * px + dx, 2 * py + dy))
+                .fold(f32::MIN, f32::max)
+        };
+        let Tensor::F32 { shape, data } = &out[0].1 else {
+            panic!()
+        };
+        assert_eq!(shape, &vec![1, 1, 4, 4]);
+        for y in 0..4 {
+            for xx in 0..4 {
+                assert_eq!(
+                    data[y * 4 + xx],
+                    pooled(xx as i64 / 2, y as i64 / 2),
+                    "u at {xx},{y}"
+                );
+            }
+        }
+        let Tensor::F32 { data: flipped, .. } = &out[1].1 else {
+            panic!()
+        };
+        for y in 0..4 {
+            for xx in 0..4 {
+                assert_eq!(
+                    flipped[y * 4 + xx],
+                    data[y * 4 + 3 - xx],
+                    "flipped at {xx},{y}"
+                );
+            }
+        }
+    }
+
+    /// Linear resizing with half-pixel centres: a 1×2 ramp doubled to 1×4.
+    #[test]
+    fn linear_resize_uses_half_pixel_centres() {
+        let nodes = vec![node(
+            "Resize",
+            &["x", "", "scales"],
+            &["y"],
+            vec![("mode", Attribute::Bytes(b"linear".to_vec()))],
+        )];
+        let bytes = write::model(
+            13,
+            &nodes,
+            &[("scales", f32s(&[4], vec![1.0, 1.0, 1.0, 2.0]))],
+            &[("x", &[1, 1, 1, 2])],
+            &[("y", &[1, 1, 1, 4])],
+        );
+        let out = run(&bytes, f32s(&[1, 1, 1, 2], vec![0.0, 4.0]));
+        // Output x samples input (x + 0.5) / 2 − 0.5, clamped: −0.25, 0.25, 0.75, 1.25.
+        assert_eq!(out[0].1, f32s(&[1, 1, 1, 4], vec![0.0, 1.0, 3.0, 4.0]));
+    }
+
+    #[test]
+    fn unsupported_graphs_are_refused_by_name() {
+        let gemm = write::model(
+            13,
+            &[node("Gemm", &["x", "x"], &["y"], vec![])],
+            &[],
+            &[("x", &[2, 2])],
+            &[("y", &[2, 2])],
+        );
+        let err = Graph::new(decode_model(&gemm).unwrap())
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(
+            err.contains("\"Gemm_y\" (Gemm)") && err.contains("not supported"),
+            "{err}"
+        );
+        let grouped = write::model(
+            13,
+            &[node(
+                "Conv",
+                &["x", "w"],
+                &["y"],
+                vec![("group", Attribute::Int(2))],
+            )],
+            &[("w", f32s(&[2, 1, 1, 1], vec![1.0, 1.0]))],
+            &[("x", &[1, 2, 2, 2])],
+            &[("y", &[1, 2, 2, 2])],
+        );
+        let err = Graph::new(decode_model(&grouped).unwrap())
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(err.contains("grouped"), "{err}");
+        let dangling = write::model(
+            13,
+            &[node("Relu", &["nowhere"], &["y"], vec![])],
+            &[],
+            &[("x", &[1])],
+            &[("y", &[1])],
+        );
+        let err = Graph::new(decode_model(&dangling).unwrap())
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(err.contains("\"nowhere\""), "{err}");
+        // A wrong input shape is named before anything runs.
+        let relu = write::model(
+            13,
+            &[node("Relu", &["x"], &["y"], vec![])],
+            &[],
+            &[("x", &[1, 3])],
+            &[("y", &[1, 3])],
+        );
+        let graph = Graph::new(decode_model(&relu).unwrap()).unwrap();
+        let err = graph
+            .run(vec![("x".into(), f32s(&[1, 4], vec![0.0; 4]))])
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(err.contains("[1, 4]"), "{err}");
+    }
+}

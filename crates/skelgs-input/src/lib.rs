@@ -16,6 +16,7 @@ pub mod graph;
 pub mod grid;
 pub mod isnet;
 pub mod mask;
+pub mod masking;
 pub mod onnx;
 
 use std::path::{Path, PathBuf};

@@ -1,40 +1,93 @@
-//! `skelgs prepare`: a monocular video (a folder of RGBA frames, alpha = mask) into a
-//! dataset: the frames cropped around the object's mask over the whole clip (the same
-//! crop for every frame, so the motion is kept) with a margin, resized, composited for
-//! a reference camera with Zero-1-to-3's field of view; optionally six anchor views per
-//! frame sampled from Zero-1-to-3 (Zero123++ v1.2's azimuths and elevations).
+//! `skelgs prepare`: the clip a user has (a folder of PNG/JPEG frames, a GIF or a
+//! video) into a dataset. Frames are selected by time, rate and count; each gets a mask
+//! (its alpha, a mask file, ISNet segmentation or the plain-background estimate); one
+//! square crop around the object over the whole clip (so the motion is kept) is resized
+//! and written as the reference view, with Zero-1-to-3's field of view. Anchor views
+//! come from Zero-1-to-3 (`--anchors-zero123`) or from Zero123++ grids made elsewhere
+//! (`--anchors-grid`).
 
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
-use clap::Args;
+use clap::{Args, ValueEnum};
 use glam::Vec3;
 use skelgs_core::camera::Orbit;
 use skelgs_core::dataset::{DatasetInfo, DatasetWriter, View};
 use skelgs_core::{Camera, Role};
+use skelgs_input::clip::{self, Clip, Selection};
+use skelgs_input::crop::{Crop, DEFAULT_BORDER};
+use skelgs_input::grid;
+use skelgs_input::mask::Mask;
+use skelgs_input::masking::{self, Method, Sources};
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum Segment {
+    /// The first available of: alpha, --masks, ISNet (--segment-model), plain background.
+    Auto,
+    /// The frames' alpha channel.
+    Alpha,
+    /// The files of --masks (white = object).
+    Masks,
+    /// ISNet from the @imgly/background-removal-data package (--segment-model).
+    Isnet,
+    /// The border colour of a plain, static background.
+    Plain,
+}
 
 #[derive(Args, Debug)]
 pub struct PrepareArgs {
-    /// A folder of RGBA frames named by number (`0.png`, `1.png`, … or `0000.png`, …);
-    /// the alpha channel is the object mask.
-    pub frames: PathBuf,
+    /// The clip: a folder of PNG/JPEG frames (natural order: f2 before f10), an animated
+    /// GIF, or a video file (MP4, MOV, WebM, MKV, AVI, …; needs ffmpeg).
+    pub input: PathBuf,
     /// The dataset to write.
     #[arg(long, value_name = "DATASET")]
     pub out: PathBuf,
     /// Output size (square).
     #[arg(long, default_value_t = 256)]
     pub size: u32,
-    /// Share of the image the object's box leaves free on each side.
-    #[arg(long, default_value_t = 0.1)]
+    /// Share of the image the object's box leaves free on each side (0.2, as the
+    /// single-image-to-3D peers prepare inputs, so generated side views stay inside).
+    #[arg(long, default_value_t = DEFAULT_BORDER)]
     pub border: f32,
-    /// Frames per second of the video.
-    #[arg(long, default_value_t = 16.0)]
-    pub fps: f32,
+    /// Sample the clip at this rate (frames per second); default: the clip's own.
+    #[arg(long)]
+    pub fps: Option<f32>,
+    /// The rate of a folder of frames (a folder does not say).
+    #[arg(long, default_value_t = clip::FOLDER_FPS)]
+    pub folder_fps: f32,
+    /// Keep frames from this time (seconds).
+    #[arg(long)]
+    pub start: Option<f32>,
+    /// Keep frames before this time (seconds).
+    #[arg(long)]
+    pub end: Option<f32>,
+    /// Keep this many frames, spread evenly over the selection.
+    #[arg(long)]
+    pub frames: Option<usize>,
+    /// Where the object masks come from.
+    #[arg(long, value_enum, default_value = "auto")]
+    pub segment: Segment,
+    /// A folder of masks (white = object): for a folder of frames, one per frame with
+    /// the same name; for a GIF or video, one per selected frame in order.
+    #[arg(long, value_name = "DIR")]
+    pub masks: Option<PathBuf>,
+    /// ISNet for --segment isnet: the folder of the npm package
+    /// @imgly/background-removal-data (AGPL-3.0, installed by you:
+    /// `npm install @imgly/background-removal-data`), its dist/, or an assembled .onnx.
+    #[arg(long, value_name = "PATH", env = "SKELGS_ISNET")]
+    pub segment_model: Option<PathBuf>,
     /// Make six anchor views per frame with Zero-1-to-3 from this diffusers-layout folder
     /// (needs the `zero123` feature).
-    #[arg(long, value_name = "WEIGHTS")]
+    #[arg(long, value_name = "WEIGHTS", conflicts_with = "anchors_grid")]
     pub anchors_zero123: Option<PathBuf>,
-    /// DDIM steps and guidance scale of the anchor views.
+    /// Six anchor views per frame from Zero123++ grids made elsewhere (one 640x960 image
+    /// per frame: for a folder of frames, named as the frame; otherwise in order).
+    #[arg(long, value_name = "DIR")]
+    pub anchors_grid: Option<PathBuf>,
+    /// The Zero123++ version that made the grids (its elevations and field of view).
+    #[arg(long, default_value = "1.2", value_parser = ["1.1", "1.2"])]
+    pub version: String,
+    /// DDIM steps and guidance scale of the Zero-1-to-3 anchor views.
     #[arg(long, default_value_t = 50)]
     pub steps: usize,
     #[arg(long, default_value_t = 3.0)]
@@ -48,163 +101,215 @@ pub struct PrepareArgs {
 pub const ZERO123_FOV: f32 = 49.1;
 pub const ZERO123_RADIUS: f32 = 2.0;
 
-/// The numbered frame files of `dir`, in order.
-fn frame_files(dir: &Path) -> Result<Vec<PathBuf>> {
-    let mut files: Vec<(usize, PathBuf)> = std::fs::read_dir(dir)
-        .with_context(|| format!("reading {}", dir.display()))?
-        .filter_map(|e| e.ok())
-        .filter_map(|e| {
-            let p = e.path();
-            let stem = p.file_stem()?.to_str()?.parse::<usize>().ok()?;
-            (p.extension()?.to_str()? == "png").then_some((stem, p))
-        })
-        .collect();
-    files.sort();
-    if files.is_empty() {
-        bail!(
-            "{}: no numbered PNG frames (0.png, 1.png, …)",
-            dir.display()
-        );
-    }
-    for (i, (n, p)) in files.iter().enumerate() {
-        if *n != files[0].0 + i {
-            bail!(
-                "{}: frame {} is missing (found {} next)",
-                dir.display(),
-                files[0].0 + i,
-                p.display()
-            );
-        }
-    }
-    Ok(files.into_iter().map(|f| f.1).collect())
-}
-
-fn camera(azimuth_deg: f32, elevation_deg: f32, size: u32) -> Camera {
+fn camera(azimuth_deg: f32, elevation_deg: f32, size: u32, fov_deg: f32, radius: f32) -> Camera {
     Camera::orbit(
         Orbit {
             azimuth_deg,
             elevation_deg,
-            radius: ZERO123_RADIUS,
+            radius,
         },
         size,
         size,
-        ZERO123_FOV,
+        fov_deg,
     )
 }
 
-pub fn run(args: &PrepareArgs) -> Result<()> {
-    let files = frame_files(&args.frames)?;
-    let frames: Vec<image::RgbaImage> = files
-        .iter()
-        .map(|p| {
-            image::open(p)
-                .with_context(|| format!("{}: not a readable image", p.display()))
-                .map(|i| i.to_rgba8())
-        })
-        .collect::<Result<_>>()?;
-    let (w, h) = frames[0].dimensions();
-    if let Some((p, f)) = files
-        .iter()
-        .zip(&frames)
-        .find(|(_, f)| f.dimensions() != (w, h))
-    {
-        bail!(
-            "{}: {}x{}, but the first frame is {w}x{h}",
-            p.display(),
-            f.width(),
-            f.height()
-        );
+fn method(s: Segment) -> Method {
+    match s {
+        Segment::Auto => Method::Auto,
+        Segment::Alpha => Method::Alpha,
+        Segment::Masks => Method::Folder,
+        Segment::Isnet => Method::Isnet,
+        Segment::Plain => Method::Plain,
     }
-    // The mask's box over the whole clip, squared, with the border.
-    let (mut x0, mut y0, mut x1, mut y1) = (u32::MAX, u32::MAX, 0u32, 0u32);
-    for f in &frames {
-        for (x, y, px) in f.enumerate_pixels() {
-            if px[3] > 127 {
-                (x0, y0, x1, y1) = (x0.min(x), y0.min(y), x1.max(x), y1.max(y));
-            }
-        }
-    }
-    if x0 > x1 {
-        bail!(
-            "{}: the alpha masks are empty in every frame",
-            args.frames.display()
-        );
-    }
-    let side = ((x1 - x0 + 1).max(y1 - y0 + 1) as f32 / (1.0 - 2.0 * args.border)).ceil() as i64;
-    let (cx, cy) = ((x0 + x1) as i64 / 2, (y0 + y1) as i64 / 2);
-    let (left, top) = (cx - side / 2, cy - side / 2);
-    let size = args.size;
-    let crop = |f: &image::RgbaImage| -> image::RgbaImage {
-        // Outside the frame is transparent.
-        let mut square = image::RgbaImage::new(side as u32, side as u32);
-        for (x, y, px) in square.enumerate_pixels_mut() {
-            let (sx, sy) = (left + x as i64, top + y as i64);
-            if sx >= 0 && sy >= 0 && (sx as u32) < w && (sy as u32) < h {
-                *px = *f.get_pixel(sx as u32, sy as u32);
-            }
-        }
-        image::imageops::resize(&square, size, size, image::imageops::FilterType::CatmullRom)
+}
+
+/// The masks of the clip, with a progress bar for segmentation and a warning for the
+/// plain-background estimate.
+fn clip_masks(args: &PrepareArgs, clip: &Clip) -> Result<(Vec<Mask>, Method)> {
+    let sources = Sources {
+        folder: args.masks.clone(),
+        isnet: args.segment_model.clone(),
     };
-    let cropped: Vec<image::RgbaImage> = frames.iter().map(crop).collect();
+    let chosen = masking::resolve(method(args.segment), clip, &sources);
+    if chosen == Method::Plain {
+        eprintln!(
+            "warning: no alpha channel, --masks or --segment-model: masks come from the border colour of a plain, \
+             static background. Check the contact sheet (skelgs dataset show); for other footage install ISNet \
+             (npm install @imgly/background-removal-data) and give --segment-model"
+        );
+    }
+    let bar = (chosen == Method::Isnet)
+        .then(|| crate::progress::bar(clip.frames.len() as u64, "segmenting (ISNet)", "frames"));
+    let masks = masking::masks(clip, chosen, &sources, &args.input, || {
+        if let Some(b) = &bar {
+            b.inc(1)
+        }
+    })?;
+    if let Some(b) = bar {
+        b.finish_and_clear();
+    }
+    Ok((masks, chosen))
+}
+
+pub fn run(args: &PrepareArgs) -> Result<()> {
+    let selection = Selection {
+        start: args.start,
+        end: args.end,
+        fps: args.fps,
+        frames: args.frames,
+        folder_fps: Some(args.folder_fps),
+    };
+    let clip = clip::open(&args.input, &selection)?;
+    let (masks, chosen) = clip_masks(args, &clip)?;
+    let crop = Crop::around(&masks, args.border)
+        .with_context(|| format!("{}: the masks are empty in every frame", args.input.display()))?;
+    let size = args.size;
+    let cropped: Vec<image::RgbaImage> = clip
+        .frames
+        .iter()
+        .zip(&masks)
+        .map(|(f, m)| crop.apply(&f.image, m, size))
+        .collect();
 
     let mut views = vec![View {
         name: "ref".into(),
         role: Role::Reference,
-        camera: camera(0.0, 0.0, size),
+        camera: camera(0.0, 0.0, size, ZERO123_FOV, ZERO123_RADIUS),
     }];
-    if args.anchors_zero123.is_some() {
-        for (i, &(az, el)) in skelgs_core::dataset::ANCHOR_VIEWS.iter().enumerate() {
-            views.push(View {
-                name: format!("anchor_{i}"),
-                role: Role::Anchor,
-                camera: camera(az, el, size),
-            });
-        }
+    let grids = match &args.anchors_grid {
+        Some(dir) => Some(grid_anchors(args, dir, &clip, &cropped)?),
+        None => None,
+    };
+    let anchor_views: Option<Vec<(f32, f32, f32, f32)>> = match (&grids, &args.anchors_zero123) {
+        (Some((_, cameras)), _) => Some(cameras.clone()),
+        (None, Some(_)) => Some(
+            skelgs_core::dataset::ANCHOR_VIEWS
+                .iter()
+                .map(|&(az, el)| (az, el, ZERO123_FOV, ZERO123_RADIUS))
+                .collect(),
+        ),
+        (None, None) => None,
+    };
+    for (i, &(az, el, fov, radius)) in anchor_views.iter().flatten().enumerate() {
+        views.push(View {
+            name: format!("anchor_{i}"),
+            role: Role::Anchor,
+            camera: camera(az, el, size, fov, radius),
+        });
     }
+    let anchors_text = match (&args.anchors_grid, &args.anchors_zero123) {
+        (Some(dir), _) => format!("; anchors from Zero123++ v{} grids in {}", args.version, dir.display()),
+        (None, Some(w)) => format!(
+            "; anchors sampled from Zero-1-to-3 ({}), {} DDIM steps, guidance {}",
+            w.display(),
+            args.steps,
+            args.guidance
+        ),
+        (None, None) => String::new(),
+    };
     let info = DatasetInfo {
         name: args
             .out
             .file_name()
             .map_or("video".into(), |n| n.to_string_lossy().to_string()),
         frames: cropped.len(),
-        fps: args.fps,
+        fps: clip.fps,
         background: Vec3::ONE,
         views,
         source: format!(
-            "skelgs prepare {}{}",
-            args.frames.display(),
-            args.anchors_zero123
-                .as_ref()
-                .map_or(String::new(), |w| format!(
-                    "; anchors sampled from Zero-1-to-3 ({}), {} DDIM steps, guidance {}",
-                    w.display(),
-                    args.steps,
-                    args.guidance
-                ))
+            "skelgs prepare {}: {} frames, masks from {}{anchors_text}",
+            clip.source,
+            cropped.len(),
+            chosen.describe()
         ),
     };
     let writer = DatasetWriter::create(&args.out, info)?;
-    let bar = indicatif::ProgressBar::new(cropped.len() as u64);
     for (k, f) in cropped.iter().enumerate() {
         writer.write_frame(0, k, f.as_raw())?;
-        bar.inc(1);
     }
-    bar.finish_and_clear();
-    if let Some(weights) = &args.anchors_zero123 {
+    if let Some((tiles, _)) = &grids {
+        for (k, frame_tiles) in tiles.iter().enumerate() {
+            for (i, t) in frame_tiles.iter().enumerate() {
+                writer.write_frame(i + 1, k, t.as_raw())?;
+            }
+        }
+    } else if let Some(weights) = &args.anchors_zero123 {
         anchors(args, weights, &cropped, &writer)?;
     }
     writer.finish()?;
     println!(
-        "wrote {}: {} frames at {size}x{size}, reference view{}",
+        "wrote {}: {} frames at {size}x{size} ({:.2} fps), masks from {}, reference view{}",
         args.out.display(),
         cropped.len(),
-        if args.anchors_zero123.is_some() {
+        clip.fps,
+        chosen.describe(),
+        if grids.is_some() {
+            " and 6 Zero123++ anchor views"
+        } else if args.anchors_zero123.is_some() {
             " and 6 Zero-1-to-3 anchor views"
         } else {
             " only"
         }
     );
     Ok(())
+}
+
+/// Per frame, the six anchor tiles of its Zero123++ grid at the dataset's size, and the
+/// six cameras `(azimuth, elevation, fov, radius)`. The grids' camera distance is not
+/// stated by Zero123++, so it is chosen to make the object as tall in the tiles as in
+/// the reference view: the median mask height of the lower-elevation tiles against the
+/// reference frames', through both fields of view.
+type GridAnchors = (Vec<[image::RgbaImage; 6]>, Vec<(f32, f32, f32, f32)>);
+
+fn grid_anchors(args: &PrepareArgs, dir: &Path, clip: &Clip, cropped: &[image::RgbaImage]) -> Result<GridAnchors> {
+    let version = grid::Version::parse(&args.version).expect("clap checks the version");
+    let files = clip::companions(clip, dir, "Zero123++ grids")?;
+    let mut tiles = Vec::with_capacity(files.len());
+    for p in &files {
+        let img = image::open(p)
+            .with_context(|| format!("{}: not a readable image", p.display()))?
+            .to_rgba8();
+        let split = grid::split(&img, p)?;
+        tiles.push(split.map(|t| {
+            image::imageops::resize(&t, args.size, args.size, image::imageops::FilterType::CatmullRom)
+        }));
+    }
+    let height_share = |img: &image::RgbaImage| -> Option<f32> {
+        let rows: Vec<u32> = img
+            .enumerate_pixels()
+            .filter(|p| p.2[3] > 127)
+            .map(|p| p.1)
+            .collect();
+        let (lo, hi) = (rows.iter().min()?, rows.iter().max()?);
+        Some((hi - lo + 1) as f32 / img.height() as f32)
+    };
+    let median = |mut v: Vec<f32>| -> Option<f32> {
+        v.sort_by(f32::total_cmp);
+        v.get(v.len() / 2).copied()
+    };
+    let reference = median(cropped.iter().filter_map(height_share).collect());
+    let generated = median(
+        tiles
+            .iter()
+            .flat_map(|t| [1usize, 3, 5].map(|i| height_share(&t[i])))
+            .flatten()
+            .collect(),
+    );
+    let half = |fov: f32| (fov.to_radians() / 2.0).tan();
+    let radius = match (reference, generated) {
+        (Some(r), Some(g)) if g > 0.0 => {
+            (ZERO123_RADIUS * half(ZERO123_FOV) * r / (half(version.fov_deg()) * g))
+                .clamp(0.25 * ZERO123_RADIUS, 8.0 * ZERO123_RADIUS)
+        }
+        _ => ZERO123_RADIUS,
+    };
+    let cameras = version
+        .views()
+        .iter()
+        .map(|&(az, el)| (az, el, version.fov_deg(), radius))
+        .collect();
+    Ok((tiles, cameras))
 }
 
 /// Six anchor views per frame from Zero-1-to-3, conditioned on that frame.
