@@ -162,8 +162,12 @@ pub fn run(args: &PrepareArgs) -> Result<()> {
     };
     let clip = clip::open(&args.input, &selection)?;
     let (masks, chosen) = clip_masks(args, &clip)?;
-    let crop = Crop::around(&masks, args.border)
-        .with_context(|| format!("{}: the masks are empty in every frame", args.input.display()))?;
+    let crop = Crop::around(&masks, args.border).with_context(|| {
+        format!(
+            "{}: the masks are empty in every frame",
+            args.input.display()
+        )
+    })?;
     let size = args.size;
     let cropped: Vec<image::RgbaImage> = clip
         .frames
@@ -199,7 +203,11 @@ pub fn run(args: &PrepareArgs) -> Result<()> {
         });
     }
     let anchors_text = match (&args.anchors_grid, &args.anchors_zero123) {
-        (Some(dir), _) => format!("; anchors from Zero123++ v{} grids in {}", args.version, dir.display()),
+        (Some(dir), _) => format!(
+            "; anchors from Zero123++ v{} grids in {}",
+            args.version,
+            dir.display()
+        ),
         (None, Some(w)) => format!(
             "; anchors sampled from Zero-1-to-3 ({}), {} DDIM steps, guidance {}",
             w.display(),
@@ -262,7 +270,12 @@ pub fn run(args: &PrepareArgs) -> Result<()> {
 /// reference frames', through both fields of view.
 type GridAnchors = (Vec<[image::RgbaImage; 6]>, Vec<(f32, f32, f32, f32)>);
 
-fn grid_anchors(args: &PrepareArgs, dir: &Path, clip: &Clip, cropped: &[image::RgbaImage]) -> Result<GridAnchors> {
+fn grid_anchors(
+    args: &PrepareArgs,
+    dir: &Path,
+    clip: &Clip,
+    cropped: &[image::RgbaImage],
+) -> Result<GridAnchors> {
     let version = grid::Version::parse(&args.version).expect("clap checks the version");
     let files = clip::companions(clip, dir, "Zero123++ grids")?;
     let mut tiles = Vec::with_capacity(files.len());
@@ -272,7 +285,12 @@ fn grid_anchors(args: &PrepareArgs, dir: &Path, clip: &Clip, cropped: &[image::R
             .to_rgba8();
         let split = grid::split(&img, p)?;
         tiles.push(split.map(|t| {
-            image::imageops::resize(&t, args.size, args.size, image::imageops::FilterType::CatmullRom)
+            image::imageops::resize(
+                &t,
+                args.size,
+                args.size,
+                image::imageops::FilterType::CatmullRom,
+            )
         }));
     }
     let height_share = |img: &image::RgbaImage| -> Option<f32> {
@@ -298,10 +316,9 @@ fn grid_anchors(args: &PrepareArgs, dir: &Path, clip: &Clip, cropped: &[image::R
     );
     let half = |fov: f32| (fov.to_radians() / 2.0).tan();
     let radius = match (reference, generated) {
-        (Some(r), Some(g)) if g > 0.0 => {
-            (ZERO123_RADIUS * half(ZERO123_FOV) * r / (half(version.fov_deg()) * g))
-                .clamp(0.25 * ZERO123_RADIUS, 8.0 * ZERO123_RADIUS)
-        }
+        (Some(r), Some(g)) if g > 0.0 => (ZERO123_RADIUS * half(ZERO123_FOV) * r
+            / (half(version.fov_deg()) * g))
+            .clamp(0.25 * ZERO123_RADIUS, 8.0 * ZERO123_RADIUS),
         _ => ZERO123_RADIUS,
     };
     let cameras = version

@@ -1510,6 +1510,370 @@ fn prepare_a_video_into_a_dataset() {
     }
 }
 
+/// A red square moving right over a plain grey background, frame `k` of 64x48 (no
+/// alpha: the masks must be found).
+fn moving_square(k: u32) -> image::RgbaImage {
+    image::RgbaImage::from_fn(64, 48, |x, y| {
+        if (12 + 3 * k..26 + 3 * k).contains(&x) && (14..30).contains(&y) {
+            image::Rgba([210, 30, 30, 255])
+        } else {
+            image::Rgba([120, 122, 125, 255])
+        }
+    })
+}
+
+/// The mean x of the mask (alpha > 127) of a written frame.
+fn mask_centre_x(path: &Path) -> f32 {
+    let img = image::open(path).unwrap().to_rgba8();
+    let xs: Vec<u32> = img
+        .enumerate_pixels()
+        .filter(|p| p.2[3] > 127)
+        .map(|p| p.0)
+        .collect();
+    assert!(!xs.is_empty(), "{}: empty mask", path.display());
+    xs.iter().sum::<u32>() as f32 / xs.len() as f32
+}
+
+fn manifest(data: &Path) -> serde_json::Value {
+    serde_json::from_slice(&std::fs::read(data.join("dataset.json")).unwrap()).unwrap()
+}
+
+#[test]
+fn prepare_reads_folders_gifs_videos_masks_and_grids() {
+    // Masks by the order of preference, without an ISNet the environment may name.
+    let prepare = || {
+        let mut cmd = skelgs();
+        cmd.env_remove("SKELGS_ISNET").arg("prepare");
+        cmd
+    };
+    let tmp = tempfile::tempdir().unwrap();
+    // Frames f1.png … f10.png: natural order puts f10 last.
+    let folder = tmp.path().join("frames");
+    std::fs::create_dir_all(&folder).unwrap();
+    for k in 0..10u32 {
+        moving_square(k)
+            .save(folder.join(format!("f{}.png", k + 1)))
+            .unwrap();
+    }
+    let data = tmp.path().join("from_folder");
+    let err_text = run_ok(
+        prepare()
+            .arg(&folder)
+            .args(["--size", "32", "--out"])
+            .arg(&data),
+    );
+    assert!(err_text.contains("plain-background"), "{err_text}");
+    let m = manifest(&data);
+    assert_eq!(m["frames"], 10);
+    assert!(
+        m["source"].as_str().unwrap().contains("plain-background"),
+        "{m}"
+    );
+    let xs: Vec<f32> = (0..10)
+        .map(|k| mask_centre_x(&data.join(format!("ref/{k:04}.png"))))
+        .collect();
+    assert!(
+        xs.windows(2).all(|w| w[1] > w[0]),
+        "natural order keeps the motion: {xs:?}"
+    );
+
+    // The same frames as a GIF at 10 fps, every other frame kept (--fps 5).
+    let gif = tmp.path().join("clip.gif");
+    {
+        use image::codecs::gif::{GifEncoder, Repeat};
+        let mut bytes = Vec::new();
+        let mut enc = GifEncoder::new(&mut bytes);
+        enc.set_repeat(Repeat::Infinite).unwrap();
+        for k in 0..10 {
+            enc.encode_frame(image::Frame::from_parts(
+                moving_square(k),
+                0,
+                0,
+                image::Delay::from_numer_denom_ms(100, 1),
+            ))
+            .unwrap();
+        }
+        drop(enc);
+        std::fs::write(&gif, bytes).unwrap();
+    }
+    let data = tmp.path().join("from_gif");
+    run_ok(
+        prepare()
+            .arg(&gif)
+            .args(["--size", "32", "--fps", "5", "--out"])
+            .arg(&data),
+    );
+    let m = manifest(&data);
+    assert_eq!(m["frames"], 5);
+    assert!((m["fps"].as_f64().unwrap() - 5.0).abs() < 1e-3, "{m}");
+
+    // An MP4 made with ffmpeg: 4 frames kept evenly from 1 s to the end.
+    let has_ffmpeg = Command::new("ffmpeg").arg("-version").output().is_ok();
+    if std::env::var_os("CI").is_some() {
+        assert!(has_ffmpeg, "CI must install ffmpeg (.ci/run)");
+    }
+    if has_ffmpeg {
+        let mp4 = tmp.path().join("clip.mp4");
+        let status = Command::new("ffmpeg")
+            .args([
+                "-v",
+                "error",
+                "-y",
+                "-framerate",
+                "10",
+                "-start_number",
+                "1",
+                "-i",
+            ])
+            .arg(folder.join("f%d.png"))
+            .args([
+                "-c:v",
+                "libx264",
+                "-pix_fmt",
+                "yuv420p",
+                "-vf",
+                "scale=64:48",
+            ])
+            .arg(&mp4)
+            .status()
+            .unwrap();
+        assert!(status.success());
+        let data = tmp.path().join("from_mp4");
+        run_ok(
+            prepare()
+                .arg(&mp4)
+                .args(["--size", "32", "--start", "0.2", "--frames", "4", "--out"])
+                .arg(&data),
+        );
+        assert_eq!(manifest(&data)["frames"], 4);
+        let xs: Vec<f32> = (0..4)
+            .map(|k| mask_centre_x(&data.join(format!("ref/{k:04}.png"))))
+            .collect();
+        assert!(xs.windows(2).all(|w| w[1] > w[0]), "{xs:?}");
+        // Without ffmpeg on the PATH the message says how to install it.
+        let err = run_err(
+            prepare()
+                .env("PATH", tmp.path())
+                .arg(&mp4)
+                .arg("--out")
+                .arg(tmp.path().join("none")),
+        );
+        assert!(err.contains("apt install ffmpeg"), "{err}");
+    }
+
+    // --masks: files named as the frames; only the left half of each square is object.
+    let masks = tmp.path().join("masks");
+    std::fs::create_dir_all(&masks).unwrap();
+    for k in 0..10u32 {
+        image::GrayImage::from_fn(64, 48, |x, y| {
+            image::Luma([
+                if (12 + 3 * k..19 + 3 * k).contains(&x) && (14..30).contains(&y) {
+                    255
+                } else {
+                    0
+                },
+            ])
+        })
+        .save(masks.join(format!("f{}.png", k + 1)))
+        .unwrap();
+    }
+    let data = tmp.path().join("from_masks");
+    run_ok(
+        prepare()
+            .arg(&folder)
+            .args(["--size", "32", "--border", "0.1", "--masks"])
+            .arg(&masks)
+            .arg("--out")
+            .arg(&data),
+    );
+    assert!(manifest(&data)["source"]
+        .as_str()
+        .unwrap()
+        .contains("mask files"));
+    // The object is the left half: red under the mask, its right half outside.
+    let f0 = image::open(data.join("ref/0000.png")).unwrap().to_rgba8();
+    let red_opaque = f0.pixels().filter(|p| p[3] > 200 && p[0] > 150).count();
+    let red_clear = f0
+        .pixels()
+        .filter(|p| p[3] < 50 && p[0] > 150 && p[1] < 90)
+        .count();
+    assert!(
+        red_opaque > 20 && red_clear > 20,
+        "{red_opaque} {red_clear}"
+    );
+
+    // Zero123++ grids named as the frames: tile i's square is coloured by i.
+    let grids = tmp.path().join("grids");
+    std::fs::create_dir_all(&grids).unwrap();
+    for k in 0..10u32 {
+        image::RgbaImage::from_fn(640, 960, |x, y| {
+            let i = (y / 320) * 2 + x / 320;
+            let (u, v) = (x % 320, y % 320);
+            if (110..210).contains(&u) && (80..240).contains(&v) {
+                image::Rgba([(40 * i) as u8, 250 - (40 * i) as u8, 30, 255])
+            } else {
+                image::Rgba([128, 128, 128, 255])
+            }
+        })
+        .save(grids.join(format!("f{}.png", k + 1)))
+        .unwrap();
+    }
+    let data = tmp.path().join("with_grids");
+    run_ok(
+        prepare()
+            .arg(&folder)
+            .args(["--size", "32", "--anchors-grid"])
+            .arg(&grids)
+            .arg("--out")
+            .arg(&data),
+    );
+    let m = manifest(&data);
+    assert_eq!(m["views"].as_array().unwrap().len(), 7);
+    assert!(
+        m["source"].as_str().unwrap().contains("Zero123++ v1.2"),
+        "{m}"
+    );
+    for i in 0..6usize {
+        let tile = image::open(data.join(format!("anchor_{i}/0003.png")))
+            .unwrap()
+            .to_rgba8();
+        let centre = tile.get_pixel(16, 16);
+        assert_eq!(centre[3], 255, "anchor {i}");
+        assert!(
+            (centre[0] as i32 - 40 * i as i32).abs() <= 3,
+            "anchor {i}: {centre:?}"
+        );
+        assert_eq!(
+            tile.get_pixel(1, 1)[3],
+            0,
+            "anchor {i}: the grey is background"
+        );
+    }
+    let camera = &m["views"][4]["camera"];
+    assert!(camera.is_object(), "{m}");
+
+    // Bad inputs, each named.
+    let empty = tmp.path().join("empty");
+    std::fs::create_dir_all(&empty).unwrap();
+    let out = tmp.path().join("bad");
+    let err = run_err(prepare().arg(&empty).arg("--out").arg(&out));
+    assert!(err.contains("no PNG or JPEG frames"), "{err}");
+    let mixed = tmp.path().join("mixed");
+    std::fs::create_dir_all(&mixed).unwrap();
+    moving_square(0).save(mixed.join("0.png")).unwrap();
+    image::RgbaImage::new(32, 32)
+        .save(mixed.join("1.png"))
+        .unwrap();
+    let err = run_err(prepare().arg(&mixed).arg("--out").arg(&out));
+    assert!(
+        err.contains("1.png is 32x32") && err.contains("same size"),
+        "{err}"
+    );
+    std::fs::write(mixed.join("1.png"), b"not a png").unwrap();
+    let err = run_err(prepare().arg(&mixed).arg("--out").arg(&out));
+    assert!(
+        err.contains("1.png") && err.contains("not a readable image"),
+        "{err}"
+    );
+    let black = tmp.path().join("black_masks");
+    std::fs::create_dir_all(&black).unwrap();
+    for k in 0..10 {
+        image::GrayImage::new(64, 48)
+            .save(black.join(format!("f{}.png", k + 1)))
+            .unwrap();
+    }
+    let err = run_err(
+        prepare()
+            .arg(&folder)
+            .arg("--masks")
+            .arg(&black)
+            .arg("--out")
+            .arg(&out),
+    );
+    assert!(
+        err.contains("f1.png") && err.contains("mask of this frame is empty"),
+        "{err}"
+    );
+    image::RgbaImage::new(320, 320)
+        .save(grids.join("f4.png"))
+        .unwrap();
+    let err = run_err(
+        prepare()
+            .arg(&folder)
+            .arg("--anchors-grid")
+            .arg(&grids)
+            .arg("--out")
+            .arg(&out),
+    );
+    assert!(err.contains("f4.png") && err.contains("640x960"), "{err}");
+    let err = run_err(
+        prepare()
+            .arg(&folder)
+            .args(["--segment", "isnet", "--segment-model"])
+            .arg(tmp.path().join("nowhere"))
+            .arg("--out")
+            .arg(&out),
+    );
+    assert!(
+        err.contains("npm install @imgly/background-removal-data"),
+        "{err}"
+    );
+    assert!(!out.exists(), "no half-written dataset");
+}
+
+/// ISNet through `skelgs prepare` on two frames of a real clip over a busy background
+/// (the package from `$SKELGS_ISNET`, which CI installs).
+#[test]
+fn prepare_segments_a_real_clip_with_isnet() {
+    let Some(model) = std::env::var_os("SKELGS_ISNET") else {
+        assert!(
+            std::env::var_os("CI").is_none(),
+            "CI must set SKELGS_ISNET (.ci/run)"
+        );
+        eprintln!("skipped: set SKELGS_ISNET to an @imgly/background-removal-data folder");
+        return;
+    };
+    let tmp = tempfile::tempdir().unwrap();
+    let frames = tmp.path().join("jay");
+    std::fs::create_dir_all(&frames).unwrap();
+    for (k, source) in ["0", "31"].iter().enumerate() {
+        let rgba = image::open(testdata_dir().join(format!("real/pecking_blue_jay/{source}.png")))
+            .unwrap()
+            .to_rgba8();
+        // Over horizontal stripes of two greens: no alpha left, no plain border.
+        let mut rgb = image::RgbaImage::from_fn(rgba.width(), rgba.height(), |_, y| {
+            if (y / 24) % 2 == 0 {
+                image::Rgba([60, 110, 50, 255])
+            } else {
+                image::Rgba([90, 140, 70, 255])
+            }
+        });
+        for (o, f) in rgb.pixels_mut().zip(rgba.pixels()) {
+            let a = f[3] as f32 / 255.0;
+            for c in 0..3 {
+                o[c] = (f[c] as f32 * a + o[c] as f32 * (1.0 - a)).round() as u8;
+            }
+        }
+        image::DynamicImage::ImageRgba8(rgb)
+            .to_rgb8()
+            .save(frames.join(format!("{k}.jpg")))
+            .unwrap();
+    }
+    let data = tmp.path().join("data");
+    run_ok(
+        skelgs()
+            .arg("prepare")
+            .arg(&frames)
+            .args(["--size", "64", "--segment", "isnet", "--segment-model"])
+            .arg(&model)
+            .arg("--out")
+            .arg(&data),
+    );
+    let m = manifest(&data);
+    assert_eq!(m["frames"], 2);
+    assert!(m["source"].as_str().unwrap().contains("ISNet"), "{m}");
+}
+
 /// The files a fit computes, by name, for comparing two assets (the manifest's times
 /// differ from run to run and are left out).
 fn computed_files(dir: &Path) -> Vec<(String, Vec<u8>)> {
