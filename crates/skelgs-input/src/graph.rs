@@ -144,14 +144,27 @@ impl Graph {
             }
             values.insert(name, tensor);
         }
+        // Time per operator type, for the debug log.
+        let mut profile: Vec<(&str, std::time::Duration)> = Vec::new();
         for (node, frees) in self.model.nodes.iter().zip(&self.frees) {
-            let get = |i: usize| -> Option<&Tensor> {
-                let name = node.inputs.get(i).filter(|n| !n.is_empty())?;
-                values
-                    .get(name)
-                    .or_else(|| self.model.initializers.get(name))
+            let start = std::time::Instant::now();
+            let outputs = match in_place(node, frees, &mut values) {
+                Some(t) => vec![t],
+                None => {
+                    let get = |i: usize| -> Option<&Tensor> {
+                        let name = node.inputs.get(i).filter(|n| !n.is_empty())?;
+                        values
+                            .get(name)
+                            .or_else(|| self.model.initializers.get(name))
+                    };
+                    run_node(node, &get)?
+                }
             };
-            let outputs = run_node(node, &get)?;
+            let spent = start.elapsed();
+            match profile.iter_mut().find(|(op, _)| *op == node.op_type) {
+                Some((_, t)) => *t += spent,
+                None => profile.push((&node.op_type, spent)),
+            }
             for (name, t) in node.outputs.iter().zip(outputs) {
                 values.insert(name.clone(), t);
             }
@@ -159,6 +172,15 @@ impl Graph {
                 values.remove(name);
             }
         }
+        profile.sort_by(|a, b| b.1.cmp(&a.1));
+        tracing::debug!(
+            "graph run: {}",
+            profile
+                .iter()
+                .map(|(op, t)| format!("{op} {:.1} ms", t.as_secs_f64() * 1e3))
+                .collect::<Vec<_>>()
+                .join(", ")
+        );
         self.model
             .outputs
             .iter()
@@ -211,6 +233,38 @@ fn topological(nodes: Vec<Node>, model: &Model) -> Result<Vec<Node>> {
         return Err(at(&stuck, "its inputs are never produced (a cycle?)"));
     }
     Ok(order)
+}
+
+/// Elementwise f32 operators on an input this node is the last user of: computed in
+/// that tensor's own buffer (no copy; a cast between float types is a move).
+fn in_place(node: &Node, frees: &[String], values: &mut HashMap<String, Tensor>) -> Option<Tensor> {
+    let input = node.inputs.first()?;
+    let f: fn(f32) -> f32 = match node.op_type.as_str() {
+        "Relu" => |v| v.max(0.0),
+        "Sigmoid" => |v| 1.0 / (1.0 + (-v).exp()),
+        "Identity" => |v| v,
+        "Cast"
+            if matches!(
+                node.int("to"),
+                Some(onnx::FLOAT | onnx::FLOAT16 | onnx::DOUBLE)
+            ) =>
+        {
+            |v| v
+        }
+        _ => return None,
+    };
+    if !frees.contains(input) || !matches!(values.get(input), Some(Tensor::F32 { .. })) {
+        return None;
+    }
+    let Some(Tensor::F32 { shape, mut data }) = values.remove(input) else {
+        unreachable!("checked above")
+    };
+    if !matches!(node.op_type.as_str(), "Identity" | "Cast") {
+        data.par_iter_mut()
+            .with_min_len(1 << 14)
+            .for_each(|v| *v = f(*v));
+    }
+    Some(Tensor::F32 { shape, data })
 }
 
 /// The attribute checks of [`Graph::new`]: what each operator implements.
@@ -806,12 +860,26 @@ fn concat<'a>(node: &Node, get: &dyn Fn(usize) -> Option<&'a Tensor>) -> Result<
     }
     count(&shape).ok_or_else(|| at(node, "output too large"))?;
     let outer: usize = shape[..ax].iter().product();
-    fn gather<T: Copy>(parts: &[(&[usize], &[T])], outer: usize, ax: usize) -> Vec<T> {
-        let mut out = Vec::new();
+    fn gather<T: Copy + Send + Sync + Default>(
+        parts: &[(&[usize], &[T])],
+        outer: usize,
+        ax: usize,
+    ) -> Vec<T> {
+        let blocks: Vec<usize> = parts
+            .iter()
+            .map(|(s, _)| s[ax..].iter().product())
+            .collect();
+        let row: usize = blocks.iter().sum();
+        let mut out = vec![T::default(); outer * row];
+        let mut at = 0;
         for o in 0..outer {
-            for (s, d) in parts {
-                let block: usize = s[ax..].iter().product();
-                out.extend_from_slice(&d[o * block..(o + 1) * block]);
+            for ((_, d), &block) in parts.iter().zip(&blocks) {
+                // Activations are large: the copy runs in parallel chunks.
+                out[at..at + block]
+                    .par_chunks_mut(1 << 16)
+                    .zip(d[o * block..(o + 1) * block].par_chunks(1 << 16))
+                    .for_each(|(dst, src)| dst.copy_from_slice(src));
+                at += block;
             }
         }
         out

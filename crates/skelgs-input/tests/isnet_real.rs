@@ -116,7 +116,7 @@ fn isnet_segments_the_real_clips_over_clutter() {
     for (k, clip) in ["pecking_blue_jay", "blooming_rose"].iter().enumerate() {
         let mut truths = Vec::new();
         let mut probabilities = Vec::new();
-        for frame in ["0.png", "15.png", "31.png"] {
+        for frame in ["0.png", "1.png", "2.png"] {
             let file = testdata(&format!("real/{clip}/{frame}"));
             let rgba = image::open(&file)
                 .unwrap_or_else(|e| panic!("{}: {e}", file.display()))

@@ -28,6 +28,23 @@ pub enum BenchCommand {
     /// VGG16) and CLIP ViT-B/32 of F frames × V views, and one 16-frame I3D window, at
     /// full size with random weights (no download). Needs the `metrics` feature.
     Metrics(BenchMetricsArgs),
+    /// Time of ISNet segmentation per frame (`skelgs prepare --segment isnet`): the
+    /// model of your @imgly/background-removal-data install on generated frames, with
+    /// the time per operator type.
+    Segment(BenchSegmentArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct BenchSegmentArgs {
+    /// The @imgly/background-removal-data folder, its dist/, or an assembled .onnx.
+    #[arg(long, value_name = "PATH", env = "SKELGS_ISNET")]
+    pub segment_model: std::path::PathBuf,
+    /// Timed frames (after one warm-up).
+    #[arg(long, default_value_t = 3)]
+    pub iters: usize,
+    /// Frame side (the model itself always runs at its own input size).
+    #[arg(long, default_value_t = 720)]
+    pub size: u32,
 }
 
 #[derive(Args, Debug)]
@@ -105,7 +122,64 @@ pub fn run(cmd: &BenchCommand) -> Result<()> {
         BenchCommand::Sds(args) => bench_sds(args),
         BenchCommand::Studio(args) => bench_studio(args),
         BenchCommand::Metrics(args) => bench_metrics(args),
+        BenchCommand::Segment(args) => bench_segment(args),
     }
+}
+
+/// The process's resident-memory high-water mark in GB (Linux: `VmHWM`).
+fn peak_resident_gb() -> Option<f64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let kb: f64 = status
+        .lines()
+        .find_map(|l| l.strip_prefix("VmHWM:"))?
+        .trim()
+        .trim_end_matches("kB")
+        .trim()
+        .parse()
+        .ok()?;
+    Some(kb * 1024.0 / 1e9)
+}
+
+fn bench_segment(args: &BenchSegmentArgs) -> Result<()> {
+    anyhow::ensure!(args.iters >= 1, "--iters must be at least 1");
+    anyhow::ensure!(
+        (16..=4096).contains(&args.size),
+        "--size must be 16 to 4096"
+    );
+    let t = std::time::Instant::now();
+    let net = skelgs_input::isnet::Isnet::load(&args.segment_model)?;
+    println!(
+        "ISNet from {} loaded in {:.2} s; input {}², {} threads",
+        args.segment_model.display(),
+        t.elapsed().as_secs_f64(),
+        net.input_side(),
+        rayon::current_num_threads()
+    );
+    let s = args.size;
+    let frame = image::RgbaImage::from_fn(s, s, |x, y| {
+        let inside = (x as i64 - s as i64 / 2).pow(2) + (y as i64 - s as i64 / 2).pow(2)
+            < (s as i64 / 4).pow(2);
+        if inside {
+            image::Rgba([200, 60, 40, 255])
+        } else {
+            image::Rgba([(x * 255 / s) as u8, (y * 255 / s) as u8, 120, 255])
+        }
+    });
+    net.probability(&frame)?;
+    let mut times = Vec::new();
+    for _ in 0..args.iters {
+        let t = std::time::Instant::now();
+        net.probability(&frame)?;
+        times.push(t.elapsed().as_secs_f64());
+    }
+    let mean = times.iter().sum::<f64>() / times.len() as f64;
+    let min = times.iter().cloned().fold(f64::INFINITY, f64::min);
+    println!(
+        "per frame ({s}x{s}): mean {mean:.2} s, min {min:.2} s over {} frames; peak memory {:.2} GB",
+        args.iters,
+        peak_resident_gb().unwrap_or(f64::NAN)
+    );
+    Ok(())
 }
 
 #[cfg(not(feature = "metrics"))]
@@ -397,19 +471,9 @@ fn bench_sds(args: &BenchSdsArgs) -> Result<()> {
         bench_sds_with(args, backward, unet)?;
     }
     // The high-water mark of the process (every configuration above, loaded one at a
-    // time); Linux only.
-    if let Some(kb) = std::fs::read_to_string("/proc/self/status")
-        .ok()
-        .and_then(|s| {
-            s.lines()
-                .find_map(|l| l.strip_prefix("VmHWM:"))
-                .and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<f64>().ok())
-        })
-    {
-        println!(
-            "peak memory (resident)          {:8.2} GB",
-            kb * 1024.0 / 1e9
-        );
+    // time).
+    if let Some(gb) = peak_resident_gb() {
+        println!("peak memory (resident)          {gb:8.2} GB");
     }
     Ok(())
 }

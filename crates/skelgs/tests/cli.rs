@@ -1836,7 +1836,7 @@ fn prepare_segments_a_real_clip_with_isnet() {
     let tmp = tempfile::tempdir().unwrap();
     let frames = tmp.path().join("jay");
     std::fs::create_dir_all(&frames).unwrap();
-    for (k, source) in ["0", "31"].iter().enumerate() {
+    for (k, source) in ["0", "2"].iter().enumerate() {
         let rgba = image::open(testdata_dir().join(format!("real/pecking_blue_jay/{source}.png")))
             .unwrap()
             .to_rgba8();
