@@ -135,7 +135,8 @@ pub fn extract(g: &Gaussians, opts: &RigOptions) -> Result<Extraction, RigError>
     }
     timings.push(("joints", clock.elapsed().as_secs_f64()));
     clock = Instant::now();
-    let skeleton = tree::build(balls, &occupancy, scale, &opts.tree, opts.max_joints);
+    let mut skeleton = tree::build(balls, &occupancy, scale, &opts.tree, opts.max_joints);
+    skeleton.names = crate::naming::structural_names(&skeleton, scale, &mesh.positions);
     timings.push(("tree", clock.elapsed().as_secs_f64()));
     if skeleton.is_empty() {
         return Err(RigError::Invalid {

@@ -17,6 +17,7 @@ pub mod kinematics;
 pub mod limits;
 pub mod motion;
 pub mod motion_import;
+pub mod naming;
 pub mod skeleton;
 pub mod skinning;
 pub mod surface;

@@ -8,7 +8,7 @@
 
 use std::path::{Path, PathBuf};
 
-use anyhow::{bail, Context, Result};
+use anyhow::{Context, Result};
 use clap::{Args, ValueEnum};
 use glam::Vec3;
 use skelgs_core::camera::Orbit;
@@ -375,7 +375,7 @@ fn anchors(
     _: &[image::RgbaImage],
     _: &DatasetWriter,
 ) -> Result<()> {
-    bail!(
+    anyhow::bail!(
         "--anchors-zero123 {} needs a skelgs built with the zero123 feature: cargo build --release --features zero123",
         weights.display()
     )

@@ -1,0 +1,404 @@
+//! Names that say where a joint is, for an extracted skeleton (the rules are in
+//! `docs/formats.md`, "Rig JSON"): `root`; trunks, the chains from the root along the
+//! object's mirror plane, of which the one with the highest tip is the spine (`spine_1`,
+//! …, its tip `head`) and the others tails (`tail_1`, …); limbs, the chains branching
+//! off a trunk, by side and numbered from the head end, then from the body out
+//! (`left_limb_1_2`); forks of a limb get a letter (`left_limb_1b_1`). Without a mirror
+//! plane there are no sides. Imported rigs keep their own names.
+
+use glam::Vec3;
+
+use crate::skeleton::Skeleton;
+
+/// Mean distance (object radii) from each mirrored joint to its nearest joint below
+/// which the skeleton counts as mirror-symmetric.
+pub const MIRROR_TOLERANCE: f32 = 0.08;
+
+/// A chain is on a side when its tip is farther from the mirror plane than this share
+/// of the farthest joint's distance…
+pub const SIDE_SHARE: f32 = 0.35;
+/// … and than this many object radii.
+pub const SIDE_DISTANCE: f32 = 0.03;
+
+/// The mirror plane of a set of points: a point on it and its unit normal, oriented
+/// toward "left".
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct MirrorPlane {
+    pub point: Vec3,
+    pub normal: Vec3,
+    /// The mean mirror error (object radii).
+    pub error: f32,
+}
+
+impl MirrorPlane {
+    pub fn signed_distance(&self, p: Vec3) -> f32 {
+        (p - self.point).dot(self.normal)
+    }
+}
+
+/// The principal axes of `points` (eigenvectors of their covariance), by Jacobi
+/// rotations on the 3×3 matrix.
+fn principal_axes(points: &[Vec3], centre: Vec3) -> [Vec3; 3] {
+    let mut a = [[0f64; 3]; 3];
+    for p in points {
+        let d = *p - centre;
+        let d = [d.x as f64, d.y as f64, d.z as f64];
+        for i in 0..3 {
+            for j in 0..3 {
+                a[i][j] += d[i] * d[j];
+            }
+        }
+    }
+    let mut v = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0f64]];
+    for _ in 0..50 {
+        for (p, q) in [(0, 1), (0, 2), (1, 2)] {
+            if a[p][q].abs() < 1e-12 {
+                continue;
+            }
+            let theta = (a[q][q] - a[p][p]) / (2.0 * a[p][q]);
+            let t = theta.signum() / (theta.abs() + (theta * theta + 1.0).sqrt());
+            let c = 1.0 / (t * t + 1.0).sqrt();
+            let s = t * c;
+            for k in 0..3 {
+                let (akp, akq) = (a[k][p], a[k][q]);
+                a[k][p] = c * akp - s * akq;
+                a[k][q] = s * akp + c * akq;
+            }
+            for k in 0..3 {
+                let (apk, aqk) = (a[p][k], a[q][k]);
+                a[p][k] = c * apk - s * aqk;
+                a[q][k] = s * apk + c * aqk;
+            }
+            for row in v.iter_mut() {
+                let (vp, vq) = (row[p], row[q]);
+                row[p] = c * vp - s * vq;
+                row[q] = s * vp + c * vq;
+            }
+        }
+    }
+    std::array::from_fn(|k| {
+        Vec3::new(v[0][k] as f32, v[1][k] as f32, v[2][k] as f32).normalize_or_zero()
+    })
+}
+
+/// The best mirror plane of `points` (lengths in units of `scale`), whether or not it
+/// is good enough to call the points symmetric.
+pub fn mirror_plane(points: &[Vec3], scale: f32) -> Option<MirrorPlane> {
+    if points.len() < 2 || scale <= 0.0 {
+        return None;
+    }
+    let centre = points.iter().copied().sum::<Vec3>() / points.len() as f32;
+    let mut candidates: Vec<Vec3> = principal_axes(points, centre).to_vec();
+    candidates.extend([Vec3::X, Vec3::Y, Vec3::Z]);
+    candidates
+        .into_iter()
+        .filter(|n| n.length_squared() > 0.5)
+        .map(|n| {
+            let error = points
+                .iter()
+                .map(|&p| {
+                    let m = p - 2.0 * (p - centre).dot(n) * n;
+                    points
+                        .iter()
+                        .map(|&q| (q - m).length())
+                        .fold(f32::INFINITY, f32::min)
+                })
+                .sum::<f32>()
+                / points.len() as f32
+                / scale;
+            let toward = if n.x.abs() > 0.3 { Vec3::X } else { Vec3::Z };
+            let normal = if n.dot(toward) < 0.0 { -n } else { n };
+            MirrorPlane {
+                point: centre,
+                normal,
+                error,
+            }
+        })
+        .min_by(|a, b| a.error.total_cmp(&b.error))
+}
+
+/// Structural names for `skeleton` (object radius `scale`), in its joint order. The
+/// mirror plane is sought among `shape` (points of the object, such as its surface;
+/// the joints themselves when empty), which show the symmetry better than a few joints.
+pub fn structural_names(skeleton: &Skeleton, scale: f32, shape: &[Vec3]) -> Vec<String> {
+    let n = skeleton.len();
+    if n == 0 {
+        return Vec::new();
+    }
+    let pos = &skeleton.positions;
+    // At most ~1000 shape points (the mirror error is quadratic in their number).
+    let step = shape.len().div_ceil(1000).max(1);
+    let sample: Vec<Vec3> = shape.iter().step_by(step).copied().collect();
+    let plane = mirror_plane(if sample.is_empty() { pos } else { &sample }, scale).filter(|p| {
+        // Symmetric, and with joints off the plane (a straight chain is trivially
+        // symmetric about any plane through it, and has no sides).
+        p.error < MIRROR_TOLERANCE
+            && pos
+                .iter()
+                .any(|&q| p.signed_distance(q).abs() > SIDE_DISTANCE * scale)
+    });
+    let children: Vec<Vec<usize>> = (0..n).map(|j| skeleton.children(j).collect()).collect();
+    let root = (0..n).find(|&j| skeleton.parents[j] < 0).unwrap_or(0);
+
+    // How far a joint may be from the plane and still be on it.
+    let widest = plane.map_or(0.0, |p| {
+        pos.iter()
+            .map(|&q| p.signed_distance(q).abs())
+            .fold(0.0, f32::max)
+    });
+    let threshold = (SIDE_SHARE * widest).max(SIDE_DISTANCE * scale);
+    let distance = |j: usize| plane.map_or(0.0, |p| p.signed_distance(pos[j]));
+    let on_plane = |j: usize| distance(j).abs() <= threshold;
+
+    // Chains: one starts at each child of the root, where a branch leaves a chain, and
+    // where a trunk (a chain from the root along the plane) would leave the plane. At a
+    // fork the chain goes on along the child that turns least (a trunk: among those on
+    // the plane).
+    struct Chain {
+        joints: Vec<usize>,
+        /// The chain it branches from (None: from the root).
+        parent: Option<usize>,
+        trunk: bool,
+    }
+    let mut chains: Vec<Chain> = Vec::new();
+    let mut chain_of = vec![usize::MAX; n];
+    let mut stack: Vec<(usize, Option<usize>)> =
+        children[root].iter().rev().map(|&c| (c, None)).collect();
+    while let Some((j, continuing)) = stack.pop() {
+        let c = continuing.unwrap_or_else(|| {
+            let parent = skeleton.parents[j] as usize;
+            chains.push(Chain {
+                joints: Vec::new(),
+                parent: (parent != root).then(|| chain_of[parent]),
+                trunk: parent == root && on_plane(j),
+            });
+            chains.len() - 1
+        });
+        chains[c].joints.push(j);
+        chain_of[j] = c;
+        let heading = (pos[j] - pos[skeleton.parents[j].max(0) as usize]).normalize_or_zero();
+        let turn = |k: usize| -(pos[k] - pos[j]).normalize_or_zero().dot(heading);
+        let trunk = chains[c].trunk;
+        let next = children[j]
+            .iter()
+            .copied()
+            .filter(|&k| !trunk || on_plane(k))
+            .min_by(|&a, &b| turn(a).total_cmp(&turn(b)).then(a.cmp(&b)));
+        // The others start chains (pushed first, so they are numbered after it).
+        for &k in children[j].iter().rev() {
+            if Some(k) != next {
+                stack.push((k, None));
+            }
+        }
+        if let Some(k) = next {
+            stack.push((k, Some(c)));
+        }
+    }
+    // A limb's side is that of its joint farthest from the plane.
+    let side = |c: &Chain| -> i8 {
+        let far = c.joints.iter().map(|&j| distance(j)).fold(0.0f32, |a, d| {
+            if d.abs() > a.abs() {
+                d
+            } else {
+                a
+            }
+        });
+        if plane.is_none() || c.trunk || far.abs() <= threshold {
+            0
+        } else if far > 0.0 {
+            1
+        } else {
+            -1
+        }
+    };
+    let sides: Vec<i8> = chains.iter().map(side).collect();
+    // Trunks: chains from the root that end on the plane (every chain from the root
+    // when there is no plane). The spine is the trunk whose tip is highest.
+    let trunk: Vec<bool> = (0..chains.len())
+        .map(|c| chains[c].parent.is_none() && sides[c] == 0)
+        .collect();
+    let spine = (0..chains.len()).filter(|&c| trunk[c]).max_by(|&a, &b| {
+        pos[*chains[a].joints.last().unwrap()]
+            .y
+            .total_cmp(&pos[*chains[b].joints.last().unwrap()].y)
+    });
+    let head = spine.map(|c| *chains[c].joints.last().unwrap());
+    // Limbs: the other chains from the root or a trunk; a chain from a limb is that
+    // limb's fork. Limbs per side are numbered from the head end: by their first
+    // joint's distance to the head (without a spine, from the top down).
+    let limb_parent = |c: usize| chains[c].parent.filter(|&p| !trunk[p]);
+    let order_key = |c: usize| {
+        let start = pos[chains[c].joints[0]];
+        match head {
+            Some(h) => (start - pos[h]).length(),
+            None => -start.y,
+        }
+    };
+    let mut base: Vec<String> = vec![String::new(); chains.len()];
+    let mut top: Vec<usize> = (0..chains.len())
+        .filter(|&c| limb_parent(c).is_none())
+        .collect();
+    top.sort_by(|&a, &b| order_key(a).total_cmp(&order_key(b)).then(a.cmp(&b)));
+    let (mut tails, mut limbs) = (0usize, [0usize; 3]);
+    for &c in &top {
+        base[c] = if Some(c) == spine {
+            "spine".into()
+        } else if trunk[c] && plane.is_some() {
+            tails += 1;
+            if tails == 1 {
+                "tail".into()
+            } else {
+                format!("tail{}", letter(tails - 1))
+            }
+        } else {
+            let k = (sides[c] + 1) as usize;
+            limbs[k] += 1;
+            let prefix = match sides[c] {
+                1 => "left_",
+                -1 => "right_",
+                _ => "",
+            };
+            format!("{prefix}limb_{}", limbs[k])
+        };
+    }
+    // Forks after their parents (chains are made parents first).
+    let mut forks = vec![0usize; chains.len()];
+    for c in 0..chains.len() {
+        if let Some(p) = limb_parent(c) {
+            forks[p] += 1;
+            base[c] = format!("{}{}", base[p], letter(forks[p]));
+        }
+    }
+    let mut names = vec![String::new(); n];
+    names[root] = "root".into();
+    for (c, chain) in chains.iter().enumerate() {
+        for (i, &j) in chain.joints.iter().enumerate() {
+            names[j] = if Some(j) == head {
+                "head".into()
+            } else {
+                format!("{}_{}", base[c], i + 1)
+            };
+        }
+    }
+    dedupe(names)
+}
+
+/// `b`, `c`, … for the first, second, … extra branch (`z` then `z2`, … past 25).
+fn letter(k: usize) -> String {
+    if k <= 25 {
+        ((b'a' + k as u8) as char).to_string()
+    } else {
+        format!("z{}", k - 24)
+    }
+}
+
+fn dedupe(mut names: Vec<String>) -> Vec<String> {
+    let mut seen = std::collections::HashSet::new();
+    for name in names.iter_mut() {
+        if !seen.insert(name.clone()) {
+            let mut k = 2;
+            while !seen.insert(format!("{name}_{k}")) {
+                k += 1;
+            }
+            *name = format!("{name}_{k}");
+        }
+    }
+    names
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn skeleton(joints: &[(&str, i32, [f32; 3])]) -> Skeleton {
+        Skeleton {
+            names: joints.iter().map(|j| j.0.to_string()).collect(),
+            parents: joints.iter().map(|j| j.1).collect(),
+            positions: joints.iter().map(|j| Vec3::from(j.2)).collect(),
+        }
+    }
+
+    /// A quadruped along Z (head at +Z, up +Y), legs at ±X.
+    fn quadruped() -> Skeleton {
+        skeleton(&[
+            ("body", -1, [0.0, 0.0, 0.0]),
+            ("neck", 0, [0.0, 0.1, 0.4]),
+            ("skull", 1, [0.0, 0.3, 0.7]),
+            ("tail1", 0, [0.0, 0.0, -0.5]),
+            ("tail2", 3, [0.0, -0.05, -0.8]),
+            ("front_l_top", 1, [0.3, -0.1, 0.4]),
+            ("front_l_foot", 5, [0.3, -0.6, 0.4]),
+            ("front_r_top", 1, [-0.3, -0.1, 0.4]),
+            ("front_r_foot", 7, [-0.3, -0.6, 0.4]),
+            ("hind_l_top", 0, [0.3, -0.1, -0.3]),
+            ("hind_l_foot", 9, [0.3, -0.6, -0.3]),
+            ("hind_r_top", 0, [-0.3, -0.1, -0.3]),
+            ("hind_r_foot", 11, [-0.3, -0.6, -0.3]),
+        ])
+    }
+
+    #[test]
+    fn a_quadruped_gets_spine_head_tail_and_sided_limbs() {
+        let s = quadruped();
+        let names = structural_names(&s, 1.0, &[]);
+        let by = |old: &str| names[s.names.iter().position(|n| n == old).unwrap()].as_str();
+        assert_eq!(by("body"), "root");
+        assert_eq!(by("neck"), "spine_1");
+        assert_eq!(by("skull"), "head");
+        assert_eq!(by("tail1"), "tail_1");
+        assert_eq!(by("tail2"), "tail_2");
+        // Front limbs are nearer the head, so they are limb 1; +X is left.
+        assert_eq!(by("front_l_top"), "left_limb_1_1");
+        assert_eq!(by("front_l_foot"), "left_limb_1_2");
+        assert_eq!(by("front_r_foot"), "right_limb_1_2");
+        assert_eq!(by("hind_l_top"), "left_limb_2_1");
+        assert_eq!(by("hind_r_foot"), "right_limb_2_2");
+        let plane = mirror_plane(&s.positions, 1.0).unwrap();
+        assert!(plane.normal.x > 0.99 && plane.error < 1e-5, "{plane:?}");
+    }
+
+    #[test]
+    fn without_a_mirror_plane_limbs_have_no_side_and_forks_get_letters() {
+        // A plant: a stem up from the root, two leaves at different heights on one side
+        // and a forked branch.
+        let s = skeleton(&[
+            ("base", -1, [0.0, 0.0, 0.0]),
+            ("stem1", 0, [0.0, 0.5, 0.0]),
+            ("stem2", 1, [0.05, 1.0, 0.0]),
+            ("leaf_low", 0, [0.6, 0.2, 0.1]),
+            ("leaf_high", 1, [0.5, 0.7, 0.3]),
+            ("leaf_high_tip", 4, [0.8, 0.8, 0.4]),
+            ("leaf_high_fork", 4, [0.7, 0.5, 0.6]),
+        ]);
+        let names = structural_names(&s, 1.0, &[]);
+        assert_eq!(names[0], "root");
+        assert_eq!(names[1], "spine_1");
+        assert_eq!(names[2], "head");
+        assert!(
+            names
+                .iter()
+                .all(|n| !n.starts_with("left") && !n.starts_with("right")),
+            "{names:?}"
+        );
+        // The high leaf is nearer the head: limb 1; its fork continues as limb_1 and
+        // its smaller branch is limb_1b.
+        assert_eq!(names[4], "limb_1_1");
+        assert_eq!(names[5], "limb_1_2");
+        assert_eq!(names[6], "limb_1b_1");
+        assert_eq!(names[3], "limb_2_1");
+        let unique: std::collections::HashSet<&String> = names.iter().collect();
+        assert_eq!(unique.len(), names.len());
+    }
+
+    #[test]
+    fn a_straight_chain_has_no_sides() {
+        let s = skeleton(&[
+            ("a", -1, [0.0, 0.0, 0.0]),
+            ("b", 0, [0.0, 0.0, 0.5]),
+            ("c", 1, [0.0, 0.0, 1.0]),
+            ("d", 0, [0.0, 0.01, -0.5]),
+        ]);
+        let names = structural_names(&s, 1.0, &[]);
+        assert_eq!(names, vec!["root", "limb_1_1", "limb_1_2", "head"]);
+    }
+}
