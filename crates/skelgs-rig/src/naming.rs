@@ -129,14 +129,26 @@ pub fn structural_names(skeleton: &Skeleton, scale: f32, shape: &[Vec3]) -> Vec<
     // At most ~1000 shape points (the mirror error is quadratic in their number).
     let step = shape.len().div_ceil(1000).max(1);
     let sample: Vec<Vec3> = shape.iter().step_by(step).copied().collect();
-    let plane = mirror_plane(if sample.is_empty() { pos } else { &sample }, scale).filter(|p| {
-        // Symmetric, and with joints off the plane (a straight chain is trivially
-        // symmetric about any plane through it, and has no sides).
-        p.error < MIRROR_TOLERANCE
-            && pos
-                .iter()
-                .any(|&q| p.signed_distance(q).abs() > SIDE_DISTANCE * scale)
-    });
+    let plane = mirror_plane(if sample.is_empty() { pos } else { &sample }, scale)
+        .map(|p| {
+            // The surface gives the plane's direction; the skeleton's own midline (the
+            // median of its joints' distances) places it, as the extracted joints may
+            // sit off the surface's centre.
+            let mut d: Vec<f32> = pos.iter().map(|&q| p.signed_distance(q)).collect();
+            d.sort_by(f32::total_cmp);
+            MirrorPlane {
+                point: p.point + d[d.len() / 2] * p.normal,
+                ..p
+            }
+        })
+        .filter(|p| {
+            // Symmetric, and with joints off the plane (a straight chain is trivially
+            // symmetric about any plane through it, and has no sides).
+            p.error < MIRROR_TOLERANCE
+                && pos
+                    .iter()
+                    .any(|&q| p.signed_distance(q).abs() > SIDE_DISTANCE * scale)
+        });
     let children: Vec<Vec<usize>> = (0..n).map(|j| skeleton.children(j).collect()).collect();
     let root = (0..n).find(|&j| skeleton.parents[j] < 0).unwrap_or(0);
 
@@ -146,9 +158,27 @@ pub fn structural_names(skeleton: &Skeleton, scale: f32, shape: &[Vec3]) -> Vec<
             .map(|&q| p.signed_distance(q).abs())
             .fold(0.0, f32::max)
     });
-    let threshold = (SIDE_SHARE * widest).max(SIDE_DISTANCE * scale);
+    let threshold = (SIDE_SHARE * widest)
+        .min(0.1 * scale)
+        .max(SIDE_DISTANCE * scale);
     let distance = |j: usize| plane.map_or(0.0, |p| p.signed_distance(pos[j]));
     let on_plane = |j: usize| distance(j).abs() <= threshold;
+    // The range of distances over each joint's subtree: a trunk goes on into a joint
+    // that is on the plane or whose subtree reaches both sides (a chest between arms).
+    let mut reach: Vec<(f32, f32)> = (0..n).map(|j| (distance(j), distance(j))).collect();
+    for j in (0..n).rev() {
+        if let Ok(p) = usize::try_from(skeleton.parents[j]) {
+            reach[p] = (reach[p].0.min(reach[j].0), reach[p].1.max(reach[j].1));
+        }
+    }
+    // Joints in each joint's subtree (itself included).
+    let mut size = vec![1usize; n];
+    for j in (0..n).rev() {
+        if let Ok(p) = usize::try_from(skeleton.parents[j]) {
+            size[p] += size[j];
+        }
+    }
+    let along_plane = |j: usize| on_plane(j) || (reach[j].0 < -threshold && reach[j].1 > threshold);
 
     // Chains: one starts at each child of the root, where a branch leaves a chain, and
     // where a trunk (a chain from the root along the plane) would leave the plane. At a
@@ -170,7 +200,7 @@ pub fn structural_names(skeleton: &Skeleton, scale: f32, shape: &[Vec3]) -> Vec<
             chains.push(Chain {
                 joints: Vec::new(),
                 parent: (parent != root).then(|| chain_of[parent]),
-                trunk: parent == root && on_plane(j),
+                trunk: parent == root && along_plane(j),
             });
             chains.len() - 1
         });
@@ -182,8 +212,13 @@ pub fn structural_names(skeleton: &Skeleton, scale: f32, shape: &[Vec3]) -> Vec<
         let next = children[j]
             .iter()
             .copied()
-            .filter(|&k| !trunk || on_plane(k))
-            .min_by(|&a, &b| turn(a).total_cmp(&turn(b)).then(a.cmp(&b)));
+            .filter(|&k| !trunk || along_plane(k))
+            .min_by(|&a, &b| {
+                size[b]
+                    .cmp(&size[a])
+                    .then(turn(a).total_cmp(&turn(b)))
+                    .then(a.cmp(&b))
+            });
         // The others start chains (pushed first, so they are numbered after it).
         for &k in children[j].iter().rev() {
             if Some(k) != next {
@@ -211,22 +246,43 @@ pub fn structural_names(skeleton: &Skeleton, scale: f32, shape: &[Vec3]) -> Vec<
             -1
         }
     };
-    let sides: Vec<i8> = chains.iter().map(side).collect();
-    // Trunks: chains from the root that end on the plane (every chain from the root
-    // when there is no plane). The spine is the trunk whose tip is highest.
-    let trunk: Vec<bool> = (0..chains.len())
-        .map(|c| chains[c].parent.is_none() && sides[c] == 0)
-        .collect();
+    let trunk: Vec<bool> = chains.iter().map(|c| c.trunk).collect();
+    // The spine is the trunk whose tip is highest.
     let spine = (0..chains.len()).filter(|&c| trunk[c]).max_by(|&a, &b| {
         pos[*chains[a].joints.last().unwrap()]
             .y
             .total_cmp(&pos[*chains[b].joints.last().unwrap()].y)
     });
     let head = spine.map(|c| *chains[c].joints.last().unwrap());
+    // Left is the object's own: up × forward, with forward the spine's horizontal
+    // direction when it leans (a quadruped's), else +Z (an upright object faces the
+    // reference camera, docs/formats.md). Where the plane's normal is nearly
+    // perpendicular to it, the normal's own orientation stands.
+    let left = {
+        let spine_dir = head.map_or(Vec3::ZERO, |h| pos[h] - pos[root]);
+        let horizontal = Vec3::new(spine_dir.x, 0.0, spine_dir.z);
+        let forward = if horizontal.length() > 0.5 * spine_dir.length() && horizontal.length() > 0.0
+        {
+            horizontal.normalize()
+        } else {
+            Vec3::Z
+        };
+        Vec3::Y.cross(forward)
+    };
+    let flip = plane.is_some_and(|p| p.normal.dot(left) < -0.3);
+    let sides: Vec<i8> = chains
+        .iter()
+        .map(|c| if flip { -side(c) } else { side(c) })
+        .collect();
     // Limbs: the other chains from the root or a trunk; a chain from a limb is that
     // limb's fork. Limbs per side are numbered from the head end: by their first
     // joint's distance to the head (without a spine, from the top down).
-    let limb_parent = |c: usize| chains[c].parent.filter(|&p| !trunk[p]);
+    // A chain that leaves its limb for another side is a limb of its own.
+    let limb_parent = |c: usize| {
+        chains[c]
+            .parent
+            .filter(|&p| !trunk[p] && sides[p] == sides[c])
+    };
     let order_key = |c: usize| {
         let start = pos[chains[c].joints[0]];
         match head {
@@ -357,35 +413,55 @@ mod tests {
         assert!(plane.normal.x > 0.99 && plane.error < 1e-5, "{plane:?}");
     }
 
+    /// The same quadruped turned to face +X: its left legs are now at −Z.
+    #[test]
+    fn left_is_the_objects_own_left() {
+        let mut s = quadruped();
+        for p in s.positions.iter_mut() {
+            *p = Vec3::new(p.z, p.y, -p.x);
+        }
+        let names = structural_names(&s, 1.0, &[]);
+        let by = |old: &str| names[s.names.iter().position(|n| n == old).unwrap()].as_str();
+        assert_eq!(by("front_l_foot"), "left_limb_1_2");
+        assert_eq!(by("hind_r_foot"), "right_limb_2_2");
+        assert!(s.positions[6].z < 0.0, "front_l_foot is at -Z now");
+    }
+
     #[test]
     fn without_a_mirror_plane_limbs_have_no_side_and_forks_get_letters() {
-        // A plant: a stem up from the root, two leaves at different heights on one side
-        // and a forked branch.
+        // A plant: a stem up from the root (the larger branch), a leaf low on it and a
+        // forked leaf higher up, all to one side.
         let s = skeleton(&[
             ("base", -1, [0.0, 0.0, 0.0]),
-            ("stem1", 0, [0.0, 0.5, 0.0]),
-            ("stem2", 1, [0.05, 1.0, 0.0]),
+            ("stem1", 0, [0.0, 0.4, 0.0]),
+            ("stem2", 1, [0.05, 0.8, 0.0]),
+            ("stem3", 2, [0.05, 1.2, 0.0]),
+            ("stem4", 3, [0.0, 1.6, 0.0]),
+            ("stem5", 4, [0.0, 2.0, 0.0]),
             ("leaf_low", 0, [0.6, 0.2, 0.1]),
             ("leaf_high", 1, [0.5, 0.7, 0.3]),
-            ("leaf_high_tip", 4, [0.8, 0.8, 0.4]),
-            ("leaf_high_fork", 4, [0.7, 0.5, 0.6]),
+            ("leaf_high_tip", 7, [0.8, 0.8, 0.4]),
+            ("leaf_high_tip2", 8, [1.0, 0.85, 0.45]),
+            ("leaf_high_fork", 7, [0.7, 0.5, 0.6]),
         ]);
         let names = structural_names(&s, 1.0, &[]);
-        assert_eq!(names[0], "root");
-        assert_eq!(names[1], "spine_1");
-        assert_eq!(names[2], "head");
+        assert_eq!(
+            &names[..6],
+            &["root", "spine_1", "spine_2", "spine_3", "spine_4", "head"]
+        );
         assert!(
             names
                 .iter()
                 .all(|n| !n.starts_with("left") && !n.starts_with("right")),
             "{names:?}"
         );
-        // The high leaf is nearer the head: limb 1; its fork continues as limb_1 and
-        // its smaller branch is limb_1b.
-        assert_eq!(names[4], "limb_1_1");
-        assert_eq!(names[5], "limb_1_2");
-        assert_eq!(names[6], "limb_1b_1");
-        assert_eq!(names[3], "limb_2_1");
+        // The high leaf is nearer the head: limb 1; it goes on along its larger branch
+        // and the smaller one is its fork, limb_1b.
+        assert_eq!(
+            &names[7..],
+            &["limb_1_1", "limb_1_2", "limb_1_3", "limb_1b_1"]
+        );
+        assert_eq!(names[6], "limb_2_1");
         let unique: std::collections::HashSet<&String> = names.iter().collect();
         assert_eq!(unique.len(), names.len());
     }

@@ -13,7 +13,7 @@ use skelgs_synth::dataset::{synthesize, SynthOptions};
 use skelgs_synth::subjects::{Subject, SUBJECTS};
 
 /// Gaussians on the normalised surface of `subject` at frame 0, and the true joints.
-fn subject_gaussians(name: &str) -> (Gaussians, Vec<Vec3>, Vec<i32>) {
+fn subject_gaussians(name: &str) -> (Gaussians, Vec<Vec3>, Vec<i32>, Vec<String>) {
     let tmp = tempfile::tempdir().unwrap();
     let subject = Subject::build(name, 0).unwrap();
     let options = SynthOptions {
@@ -49,13 +49,18 @@ fn subject_gaussians(name: &str) -> (Gaussians, Vec<Vec3>, Vec<i32>) {
         );
     }
     let joints = gt.positions[0].iter().map(|p| Vec3::from(*p)).collect();
-    (g, joints, gt.joints.parents.clone())
+    (
+        g,
+        joints,
+        gt.joints.parents.clone(),
+        gt.joints.names.clone(),
+    )
 }
 
 #[test]
 fn extracted_skeletons_follow_the_true_ones() {
     for name in SUBJECTS {
-        let (g, truth, parents) = subject_gaussians(name);
+        let (g, truth, parents, _) = subject_gaussians(name);
         let ex = extract(&g, &RigOptions::default()).unwrap();
         let s = &ex.skeleton;
         // Connected and acyclic: one root, every parent earlier (a tree by construction).
@@ -96,5 +101,59 @@ fn extracted_skeletons_follow_the_true_ones() {
             "{name}: a true joint is {worst:.3} from every extracted one"
         );
         assert!(ex.surface.is_watertight(), "{name}: the surface is closed");
+    }
+}
+
+/// Structural names on the extracted skeletons: the extracted joint nearest each true
+/// hand, foot and head is named by its side and role (the subjects' own left is +X for
+/// the upright biped and −Z for the quadruped facing +X, as `naming` defines it).
+#[test]
+fn extracted_joints_are_named_by_side_and_role() {
+    let cases: [(&str, &[(&str, &str)]); 2] = [
+        (
+            "quadruped",
+            &[
+                ("front_left_lower", "left_limb"),
+                ("front_right_lower", "right_limb"),
+                ("hind_left_lower", "left_limb"),
+                ("hind_right_lower", "right_limb"),
+                ("head", "head"),
+            ],
+        ),
+        (
+            "biped",
+            &[
+                ("forearm_left", "left_limb"),
+                ("forearm_right", "right_limb"),
+                ("shin_left", "left_limb"),
+                ("shin_right", "right_limb"),
+                ("head", "head"),
+            ],
+        ),
+    ];
+    for (subject, expected) in cases {
+        let (g, truth, _, names) = subject_gaussians(subject);
+        let s = extract(&g, &RigOptions::default()).unwrap().skeleton;
+        eprintln!("{subject}: {:?}", s.names);
+        for (true_joint, prefix) in expected {
+            let t = truth[names.iter().position(|n| n == true_joint).unwrap()];
+            let nearest = (0..s.len())
+                .min_by(|&a, &b| {
+                    (s.positions[a] - t)
+                        .length()
+                        .total_cmp(&(s.positions[b] - t).length())
+                })
+                .unwrap();
+            let name = &s.names[nearest];
+            let ok = if *prefix == "head" {
+                name == "head" || name.starts_with("spine_")
+            } else {
+                name.starts_with(prefix)
+            };
+            assert!(
+                ok,
+                "{subject}: the joint nearest the true {true_joint} is {name}, expected {prefix}…"
+            );
+        }
     }
 }
