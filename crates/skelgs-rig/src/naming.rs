@@ -14,11 +14,12 @@ use crate::skeleton::Skeleton;
 /// which the skeleton counts as mirror-symmetric.
 pub const MIRROR_TOLERANCE: f32 = 0.08;
 
-/// A chain is on a side when its tip is farther from the mirror plane than this share
-/// of the farthest joint's distance…
+/// A joint is off the mirror plane when farther from it than this share of the
+/// farthest joint's distance, clamped to [`SIDE_DISTANCE`, `SIDE_DISTANCE_MAX`] object
+/// radii.
 pub const SIDE_SHARE: f32 = 0.35;
-/// … and than this many object radii.
 pub const SIDE_DISTANCE: f32 = 0.03;
+pub const SIDE_DISTANCE_MAX: f32 = 0.1;
 
 /// The mirror plane of a set of points: a point on it and its unit normal, oriented
 /// toward "left".
@@ -159,7 +160,7 @@ pub fn structural_names(skeleton: &Skeleton, scale: f32, shape: &[Vec3]) -> Vec<
             .fold(0.0, f32::max)
     });
     let threshold = (SIDE_SHARE * widest)
-        .min(0.1 * scale)
+        .min(SIDE_DISTANCE_MAX * scale)
         .max(SIDE_DISTANCE * scale);
     let distance = |j: usize| plane.map_or(0.0, |p| p.signed_distance(pos[j]));
     let on_plane = |j: usize| distance(j).abs() <= threshold;
@@ -182,8 +183,8 @@ pub fn structural_names(skeleton: &Skeleton, scale: f32, shape: &[Vec3]) -> Vec<
 
     // Chains: one starts at each child of the root, where a branch leaves a chain, and
     // where a trunk (a chain from the root along the plane) would leave the plane. At a
-    // fork the chain goes on along the child that turns least (a trunk: among those on
-    // the plane).
+    // fork the chain goes on along the child with the larger subtree, then the one that
+    // turns least (a trunk: among those along the plane).
     struct Chain {
         joints: Vec<usize>,
         /// The chain it branches from (None: from the root).
