@@ -12,6 +12,7 @@ pub mod image_io;
 pub mod io;
 pub mod json;
 pub mod limits;
+pub mod linalg;
 pub mod ply;
 pub mod scene;
 pub mod tensors;

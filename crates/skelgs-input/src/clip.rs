@@ -90,20 +90,32 @@ pub fn open(path: &Path, selection: &Selection) -> Result<Clip> {
     if clip.frames.is_empty() {
         return Err(InputError::new(path, "the selection holds no frames"));
     }
-    let (w, h) = clip.frames[0].image.dimensions();
-    if let Some(f) = clip.frames.iter().find(|f| f.image.dimensions() != (w, h)) {
-        return Err(InputError::new(
+    same_size(
+        path,
+        clip.frames
+            .iter()
+            .map(|f| (f.name.as_str(), f.image.dimensions())),
+    )?;
+    Ok(clip)
+}
+
+/// Every frame must have the first one's size; the message names both.
+fn same_size<'a>(
+    path: &Path,
+    mut sizes: impl Iterator<Item = (&'a str, (u32, u32))>,
+) -> Result<()> {
+    let Some((first, (w, h))) = sizes.next() else {
+        return Ok(());
+    };
+    match sizes.find(|(_, size)| *size != (w, h)) {
+        Some((name, (fw, fh))) => Err(InputError::new(
             path,
             format!(
-                "{} is {}x{}, but {} is {w}x{h}: every frame must have the same size",
-                f.name,
-                f.image.width(),
-                f.image.height(),
-                clip.frames[0].name
+                "{name} is {fw}x{fh}, but {first} is {w}x{h}: every frame must have the same size"
             ),
-        ));
+        )),
+        None => Ok(()),
     }
-    Ok(clip)
 }
 
 fn extension(path: &Path) -> String {
@@ -301,20 +313,31 @@ fn read_folder(dir: &Path, s: &Selection) -> Result<Clip> {
     let times: Vec<f32> = (0..files.len()).map(|i| i as f32 / rate).collect();
     let kept = select(&times, s);
     // Headers only, before any pixel is decoded: sizes must agree and fit the limit.
-    let dims = |p: &Path| {
-        image::image_dimensions(p)
-            .map_err(|e| InputError::new(p, format!("not a readable image: {e}")))
-    };
-    if let Some(&i) = kept.first() {
-        let (w, h) = dims(&files[i])?;
+    let names: Vec<String> = kept
+        .iter()
+        .map(|&i| files[i].display().to_string())
+        .collect();
+    let sizes: Vec<(u32, u32)> = kept
+        .iter()
+        .map(|&i| {
+            image::image_dimensions(&files[i])
+                .map_err(|e| InputError::new(&files[i], format!("not a readable image: {e}")))
+        })
+        .collect::<Result<_>>()?;
+    same_size(
+        dir,
+        names.iter().map(String::as_str).zip(sizes.iter().copied()),
+    )?;
+    if let Some(&(w, h)) = sizes.first() {
         check_pixels(dir, kept.len(), w, h)?;
     }
     let frames = kept
         .iter()
-        .map(|&i| {
+        .zip(names)
+        .map(|(&i, name)| {
             Ok(Frame {
                 image: decode_file(&files[i])?,
-                name: files[i].display().to_string(),
+                name,
                 file: Some(files[i].clone()),
             })
         })

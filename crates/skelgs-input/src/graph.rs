@@ -104,10 +104,6 @@ impl Graph {
         Ok(Graph { model, frees })
     }
 
-    pub fn model(&self) -> &Model {
-        &self.model
-    }
-
     /// Runs the graph on named inputs and returns its outputs, in the graph's order.
     pub fn run(&self, inputs: Vec<(String, Tensor)>) -> Result<Vec<(String, Tensor)>> {
         let mut values: HashMap<String, Tensor> = HashMap::new();
@@ -235,31 +231,40 @@ fn topological(nodes: Vec<Node>, model: &Model) -> Result<Vec<Node>> {
     Ok(order)
 }
 
+/// The elementwise operator of `node` on floats, if it is one (Relu, Sigmoid).
+fn elementwise(node: &Node) -> Option<fn(f32) -> f32> {
+    match node.op_type.as_str() {
+        "Relu" => Some(|v| v.max(0.0)),
+        "Sigmoid" => Some(|v| 1.0 / (1.0 + (-v).exp())),
+        _ => None,
+    }
+}
+
+/// Whether `node` is a Cast to a float type (all kept in f32).
+fn casts_to_float(node: &Node) -> bool {
+    matches!(
+        node.int("to"),
+        Some(onnx::FLOAT | onnx::FLOAT16 | onnx::DOUBLE)
+    )
+}
+
 /// Elementwise f32 operators on an input this node is the last user of: computed in
-/// that tensor's own buffer (no copy; a cast between float types is a move).
+/// that tensor's own buffer (no copy; Identity and a cast between float types are a
+/// move).
 fn in_place(node: &Node, frees: &[String], values: &mut HashMap<String, Tensor>) -> Option<Tensor> {
     let input = node.inputs.first()?;
-    let f: fn(f32) -> f32 = match node.op_type.as_str() {
-        "Relu" => |v| v.max(0.0),
-        "Sigmoid" => |v| 1.0 / (1.0 + (-v).exp()),
-        "Identity" => |v| v,
-        "Cast"
-            if matches!(
-                node.int("to"),
-                Some(onnx::FLOAT | onnx::FLOAT16 | onnx::DOUBLE)
-            ) =>
-        {
-            |v| v
-        }
-        _ => return None,
-    };
-    if !frees.contains(input) || !matches!(values.get(input), Some(Tensor::F32 { .. })) {
+    let f = elementwise(node);
+    let moves = node.op_type == "Identity" || (node.op_type == "Cast" && casts_to_float(node));
+    if (f.is_none() && !moves)
+        || !frees.contains(input)
+        || !matches!(values.get(input), Some(Tensor::F32 { .. }))
+    {
         return None;
     }
     let Some(Tensor::F32 { shape, mut data }) = values.remove(input) else {
         unreachable!("checked above")
     };
-    if !matches!(node.op_type.as_str(), "Identity" | "Cast") {
+    if let Some(f) = f {
         data.par_iter_mut()
             .with_min_len(1 << 14)
             .for_each(|v| *v = f(*v));
@@ -269,16 +274,12 @@ fn in_place(node: &Node, frees: &[String], values: &mut HashMap<String, Tensor>)
 
 /// The attribute checks of [`Graph::new`]: what each operator implements.
 fn check_attributes(node: &Node) -> Result<()> {
-    let bytes = |name: &str| {
-        node.bytes(name)
-            .map(|b| String::from_utf8_lossy(b).into_owned())
-    };
     match node.op_type.as_str() {
         "Conv" => {
             if node.int("group").unwrap_or(1) != 1 {
                 return Err(at(node, "grouped convolutions are not supported"));
             }
-            if bytes("auto_pad").is_some_and(|p| p != "NOTSET") {
+            if node.text("auto_pad").is_some_and(|p| p != "NOTSET") {
                 return Err(at(node, "auto_pad is not supported; explicit pads are"));
             }
             square(node, "strides")?;
@@ -290,7 +291,7 @@ fn check_attributes(node: &Node) -> Result<()> {
             }
         }
         "MaxPool" => {
-            if bytes("auto_pad").is_some_and(|p| p != "NOTSET") {
+            if node.text("auto_pad").is_some_and(|p| p != "NOTSET") {
                 return Err(at(node, "auto_pad is not supported; explicit pads are"));
             }
             if node
@@ -313,15 +314,16 @@ fn check_attributes(node: &Node) -> Result<()> {
             }
         }
         "Resize" => {
-            let mode = bytes("mode").unwrap_or_else(|| "nearest".into());
+            let mode = node.text("mode").unwrap_or_else(|| "nearest".into());
             if mode != "linear" && mode != "nearest" {
                 return Err(at(
                     node,
                     format!("mode \"{mode}\" is not supported (linear, nearest)"),
                 ));
             }
-            let ctm =
-                bytes("coordinate_transformation_mode").unwrap_or_else(|| "half_pixel".into());
+            let ctm = node
+                .text("coordinate_transformation_mode")
+                .unwrap_or_else(|| "half_pixel".into());
             if ![
                 "half_pixel",
                 "pytorch_half_pixel",
@@ -336,7 +338,9 @@ fn check_attributes(node: &Node) -> Result<()> {
                 ));
             }
             if mode == "nearest" {
-                let nm = bytes("nearest_mode").unwrap_or_else(|| "round_prefer_floor".into());
+                let nm = node
+                    .text("nearest_mode")
+                    .unwrap_or_else(|| "round_prefer_floor".into());
                 if !["floor", "round_prefer_floor", "round_prefer_ceil", "ceil"]
                     .contains(&nm.as_str())
                 {
@@ -431,8 +435,11 @@ fn run_node<'a>(node: &Node, get: &dyn Fn(usize) -> Option<&'a Tensor>) -> Resul
         "Conv" => one(conv(node, get)?),
         "MaxPool" => one(max_pool(node, get)?),
         "Resize" => one(resize(node, get)?),
-        "Relu" => one(map(node, get(0), |v| v.max(0.0))?),
-        "Sigmoid" => one(map(node, get(0), |v| 1.0 / (1.0 + (-v).exp()))?),
+        "Relu" | "Sigmoid" => one(map(
+            node,
+            get(0),
+            elementwise(node).expect("an elementwise operator"),
+        )?),
         "Identity" => one(get(0).ok_or_else(|| at(node, "input is missing"))?.clone()),
         "Add" => one(binary(node, get, |a, b| a + b, |a, b| a.wrapping_add(b))?),
         "Sub" => one(binary(node, get, |a, b| a - b, |a, b| a.wrapping_sub(b))?),
@@ -459,11 +466,7 @@ fn run_node<'a>(node: &Node, get: &dyn Fn(usize) -> Option<&'a Tensor>) -> Resul
         "Slice" => one(slice(node, get)?),
         "Cast" => {
             let t = get(0).ok_or_else(|| at(node, "input is missing"))?;
-            let to_float = matches!(
-                node.int("to"),
-                Some(onnx::FLOAT | onnx::FLOAT16 | onnx::DOUBLE)
-            );
-            one(match (t, to_float) {
+            one(match (t, casts_to_float(node)) {
                 (Tensor::F32 { .. }, true) | (Tensor::I64 { .. }, false) => t.clone(),
                 (Tensor::I64 { shape, data }, true) => Tensor::F32 {
                     shape: shape.clone(),
@@ -475,28 +478,37 @@ fn run_node<'a>(node: &Node, get: &dyn Fn(usize) -> Option<&'a Tensor>) -> Resul
                 },
             })
         }
-        "Constant" => one(match &node.attributes.get("value") {
-            Some(Attribute::Tensor(t)) => t.clone(),
-            _ => match node.attributes.iter().next() {
-                Some((_, Attribute::Float(f))) => Tensor::F32 {
+        "Constant" => one(
+            match [
+                "value",
+                "value_float",
+                "value_int",
+                "value_floats",
+                "value_ints",
+            ]
+            .iter()
+            .find_map(|k| node.attributes.get(*k))
+            {
+                Some(Attribute::Tensor(t)) => t.clone(),
+                Some(Attribute::Float(f)) => Tensor::F32 {
                     shape: vec![],
                     data: vec![*f],
                 },
-                Some((_, Attribute::Int(i))) => Tensor::I64 {
+                Some(Attribute::Int(i)) => Tensor::I64 {
                     shape: vec![],
                     data: vec![*i],
                 },
-                Some((_, Attribute::Floats(f))) => Tensor::F32 {
+                Some(Attribute::Floats(f)) => Tensor::F32 {
                     shape: vec![f.len()],
                     data: f.clone(),
                 },
-                Some((_, Attribute::Ints(i))) => Tensor::I64 {
+                Some(Attribute::Ints(i)) => Tensor::I64 {
                     shape: vec![i.len()],
                     data: i.clone(),
                 },
                 _ => return Err(at(node, "no constant value")),
             },
-        }),
+        ),
         other => Err(at(node, format!("operator {other} is not supported"))),
     }
 }
@@ -798,11 +810,7 @@ fn resize<'a>(node: &Node, get: &dyn Fn(usize) -> Option<&'a Tensor>) -> Result<
         let wo = (w as f32 * s[3]).floor() as usize;
         (ho.max(1), wo.max(1), s[2], s[3])
     };
-    let text = |name: &str, default: &str| {
-        node.bytes(name).map_or(default.to_string(), |b| {
-            String::from_utf8_lossy(b).into_owned()
-        })
-    };
+    let text = |name: &str, default: &str| node.text(name).unwrap_or_else(|| default.into());
     let linear = text("mode", "nearest") == "linear";
     let ctm = text("coordinate_transformation_mode", "half_pixel");
     let nearest = text("nearest_mode", "round_prefer_floor");

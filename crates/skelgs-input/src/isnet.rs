@@ -204,7 +204,10 @@ impl Isnet {
     /// The object's probability at every pixel of `frame` (its RGB; alpha ignored).
     pub fn probability(&self, frame: &RgbaImage) -> Result<Mask> {
         let s = self.side as u32;
-        let rgb = image::DynamicImage::ImageRgba8(frame.clone()).to_rgb32f();
+        let rgb = image::Rgb32FImage::from_fn(frame.width(), frame.height(), |x, y| {
+            let p = frame.get_pixel(x, y);
+            image::Rgb([0, 1, 2].map(|c| p[c] as f32 / 255.0))
+        });
         let resized = image::imageops::resize(&rgb, s, s, image::imageops::FilterType::Triangle);
         let n = (s * s) as usize;
         let mut data = vec![0f32; 3 * n];

@@ -10,13 +10,18 @@ use crate::mask::{self, Cleanup, Mask};
 use crate::InputError;
 
 /// What the user asked for (`--segment`).
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
 pub enum Method {
-    /// The first of alpha, masks folder, ISNet, plain background that is available.
+    /// The first available of: alpha, --masks, ISNet (--segment-model), plain background.
     Auto,
+    /// The frames' alpha channel.
     Alpha,
+    /// The files of --masks (white = object).
+    #[value(name = "masks")]
     Folder,
+    /// ISNet from the @imgly/background-removal-data package (--segment-model).
     Isnet,
+    /// The border colour of a plain, static background.
     Plain,
 }
 

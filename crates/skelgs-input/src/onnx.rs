@@ -79,6 +79,12 @@ impl Node {
             _ => None,
         }
     }
+
+    /// A string attribute (ONNX stores them as bytes).
+    pub fn text(&self, name: &str) -> Option<String> {
+        self.bytes(name)
+            .map(|b| String::from_utf8_lossy(b).into_owned())
+    }
 }
 
 /// A graph input or output: its name and the element type and shape it declares
@@ -303,77 +309,70 @@ fn decode_tensor(bytes: &[u8]) -> Result<(String, Tensor)> {
         FLOAT16 => 2,
         other => return Err(context(format!("element type {other} is not read"))),
     };
-    let have = match raw {
-        Some(r) => r.len() / width,
-        None => match data_type {
-            FLOAT => floats.len(),
-            INT32 | FLOAT16 => int32s.len(),
-            INT64 => int64s.len(),
-            _ => doubles.len(),
-        },
+    if let Some(r) = raw {
+        if count.checked_mul(width) != Some(r.len()) {
+            return Err(context(format!(
+                "shape {shape:?} needs {count} elements, the raw data holds {} bytes",
+                r.len()
+            )));
+        }
+        // Raw little-endian data into the same lists the typed fields fill.
+        match data_type {
+            FLOAT => floats = packed_f32(r)?,
+            DOUBLE => doubles = packed_f64(r)?,
+            INT64 => {
+                int64s = r
+                    .chunks_exact(8)
+                    .map(|c| i64::from_le_bytes(c.try_into().unwrap()))
+                    .collect()
+            }
+            INT32 => {
+                int32s = r
+                    .chunks_exact(4)
+                    .map(|c| i32::from_le_bytes(c.try_into().unwrap()) as i64)
+                    .collect()
+            }
+            _ => {
+                int32s = r
+                    .chunks_exact(2)
+                    .map(|c| u16::from_le_bytes([c[0], c[1]]) as i64)
+                    .collect()
+            }
+        }
+    }
+    let have = match data_type {
+        FLOAT => floats.len(),
+        INT32 | FLOAT16 => int32s.len(),
+        INT64 => int64s.len(),
+        _ => doubles.len(),
     };
-    if have != count || raw.is_some_and(|r| r.len() % width != 0) {
+    if have != count {
         return Err(context(format!(
             "shape {shape:?} needs {count} elements, the data holds {have}"
         )));
     }
-    let tensor = match (data_type, raw) {
-        (FLOAT, Some(r)) => Tensor::F32 {
-            shape,
-            data: r
-                .chunks_exact(4)
-                .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
-                .collect(),
-        },
-        (FLOAT16, Some(r)) => Tensor::F32 {
-            shape,
-            data: r
-                .chunks_exact(2)
-                .map(|c| f16_to_f32(u16::from_le_bytes([c[0], c[1]])))
-                .collect(),
-        },
-        (DOUBLE, Some(r)) => Tensor::F32 {
-            shape,
-            data: r
-                .chunks_exact(8)
-                .map(|c| f64::from_le_bytes(c.try_into().unwrap()) as f32)
-                .collect(),
-        },
-        (INT64, Some(r)) => Tensor::I64 {
-            shape,
-            data: r
-                .chunks_exact(8)
-                .map(|c| i64::from_le_bytes(c.try_into().unwrap()))
-                .collect(),
-        },
-        (INT32, Some(r)) => Tensor::I64 {
-            shape,
-            data: r
-                .chunks_exact(4)
-                .map(|c| i32::from_le_bytes(c.try_into().unwrap()) as i64)
-                .collect(),
-        },
-        (FLOAT, None) => Tensor::F32 {
+    let tensor = match data_type {
+        FLOAT => Tensor::F32 {
             shape,
             data: floats,
         },
-        (FLOAT16, None) => Tensor::F32 {
+        FLOAT16 => Tensor::F32 {
             shape,
             data: int32s.iter().map(|&v| f16_to_f32(v as u16)).collect(),
         },
-        (DOUBLE, None) => Tensor::F32 {
+        DOUBLE => Tensor::F32 {
             shape,
             data: doubles.iter().map(|&v| v as f32).collect(),
         },
-        (INT64, None) => Tensor::I64 {
+        INT64 => Tensor::I64 {
             shape,
             data: int64s,
         },
-        (_, None) => Tensor::I64 {
+        // Int32 varints carry negative values sign-extended to 64 bits.
+        _ => Tensor::I64 {
             shape,
             data: int32s.iter().map(|&v| v as i32 as i64).collect(),
         },
-        _ => unreachable!("element types were checked above"),
     };
     Ok((name, tensor))
 }

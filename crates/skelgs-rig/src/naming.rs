@@ -37,48 +37,20 @@ impl MirrorPlane {
     }
 }
 
-/// The principal axes of `points` (eigenvectors of their covariance), by Jacobi
-/// rotations on the 3×3 matrix.
+/// The principal axes of `points` (eigenvectors of their covariance about `centre`).
 fn principal_axes(points: &[Vec3], centre: Vec3) -> [Vec3; 3] {
-    let mut a = [[0f64; 3]; 3];
+    let mut cov = [0f64; 9];
     for p in points {
-        let d = *p - centre;
-        let d = [d.x as f64, d.y as f64, d.z as f64];
+        let d = (*p - centre).as_dvec3().to_array();
         for i in 0..3 {
             for j in 0..3 {
-                a[i][j] += d[i] * d[j];
+                cov[i * 3 + j] += d[i] * d[j];
             }
         }
     }
-    let mut v = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0f64]];
-    for _ in 0..50 {
-        for (p, q) in [(0, 1), (0, 2), (1, 2)] {
-            if a[p][q].abs() < 1e-12 {
-                continue;
-            }
-            let theta = (a[q][q] - a[p][p]) / (2.0 * a[p][q]);
-            let t = theta.signum() / (theta.abs() + (theta * theta + 1.0).sqrt());
-            let c = 1.0 / (t * t + 1.0).sqrt();
-            let s = t * c;
-            for k in 0..3 {
-                let (akp, akq) = (a[k][p], a[k][q]);
-                a[k][p] = c * akp - s * akq;
-                a[k][q] = s * akp + c * akq;
-            }
-            for k in 0..3 {
-                let (apk, aqk) = (a[p][k], a[q][k]);
-                a[p][k] = c * apk - s * aqk;
-                a[q][k] = s * apk + c * aqk;
-            }
-            for row in v.iter_mut() {
-                let (vp, vq) = (row[p], row[q]);
-                row[p] = c * vp - s * vq;
-                row[q] = s * vp + c * vq;
-            }
-        }
-    }
+    let (_, v) = skelgs_core::linalg::symmetric_eigen(&cov, 3);
     std::array::from_fn(|k| {
-        Vec3::new(v[0][k] as f32, v[1][k] as f32, v[2][k] as f32).normalize_or_zero()
+        Vec3::new(v[k] as f32, v[3 + k] as f32, v[6 + k] as f32).normalize_or_zero()
     })
 }
 

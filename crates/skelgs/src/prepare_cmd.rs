@@ -9,7 +9,7 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
-use clap::{Args, ValueEnum};
+use clap::Args;
 use glam::Vec3;
 use skelgs_core::camera::Orbit;
 use skelgs_core::dataset::{DatasetInfo, DatasetWriter, View};
@@ -19,20 +19,6 @@ use skelgs_input::crop::{Crop, DEFAULT_BORDER};
 use skelgs_input::grid;
 use skelgs_input::mask::Mask;
 use skelgs_input::masking::{self, Method, Sources};
-
-#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
-pub enum Segment {
-    /// The first available of: alpha, --masks, ISNet (--segment-model), plain background.
-    Auto,
-    /// The frames' alpha channel.
-    Alpha,
-    /// The files of --masks (white = object).
-    Masks,
-    /// ISNet from the @imgly/background-removal-data package (--segment-model).
-    Isnet,
-    /// The border colour of a plain, static background.
-    Plain,
-}
 
 #[derive(Args, Debug)]
 pub struct PrepareArgs {
@@ -66,7 +52,7 @@ pub struct PrepareArgs {
     pub frames: Option<usize>,
     /// Where the object masks come from.
     #[arg(long, value_enum, default_value = "auto")]
-    pub segment: Segment,
+    pub segment: Method,
     /// A folder of masks (white = object): for a folder of frames, one per frame with
     /// the same name; for a GIF or video, one per selected frame in order.
     #[arg(long, value_name = "DIR")]
@@ -114,16 +100,6 @@ fn camera(azimuth_deg: f32, elevation_deg: f32, size: u32, fov_deg: f32, radius:
     )
 }
 
-fn method(s: Segment) -> Method {
-    match s {
-        Segment::Auto => Method::Auto,
-        Segment::Alpha => Method::Alpha,
-        Segment::Masks => Method::Folder,
-        Segment::Isnet => Method::Isnet,
-        Segment::Plain => Method::Plain,
-    }
-}
-
 /// The masks of the clip, with a progress bar for segmentation and a warning for the
 /// plain-background estimate.
 fn clip_masks(args: &PrepareArgs, clip: &Clip) -> Result<(Vec<Mask>, Method)> {
@@ -131,7 +107,7 @@ fn clip_masks(args: &PrepareArgs, clip: &Clip) -> Result<(Vec<Mask>, Method)> {
         folder: args.masks.clone(),
         isnet: args.segment_model.clone(),
     };
-    let chosen = masking::resolve(method(args.segment), clip, &sources);
+    let chosen = masking::resolve(args.segment, clip, &sources);
     if chosen == Method::Plain {
         eprintln!(
             "warning: no alpha channel, --masks or --segment-model: masks come from the border colour of a plain, \
@@ -294,12 +270,12 @@ fn grid_anchors(
         }));
     }
     let height_share = |img: &image::RgbaImage| -> Option<f32> {
-        let rows: Vec<u32> = img
-            .enumerate_pixels()
-            .filter(|p| p.2[3] > 127)
-            .map(|p| p.1)
-            .collect();
-        let (lo, hi) = (rows.iter().min()?, rows.iter().max()?);
+        let (lo, hi) = img.enumerate_pixels().filter(|p| p.2[3] > 127).fold(
+            None,
+            |range: Option<(u32, u32)>, p| {
+                Some(range.map_or((p.1, p.1), |(lo, hi)| (lo.min(p.1), hi.max(p.1))))
+            },
+        )?;
         Some((hi - lo + 1) as f32 / img.height() as f32)
     };
     let median = |mut v: Vec<f32>| -> Option<f32> {
