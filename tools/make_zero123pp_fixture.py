@@ -223,6 +223,7 @@ rgba[..., 2] = rng.integers(0, 256, (20, 24))
 rgba[..., 3] = np.where((xx - 12) ** 2 + (yy - 10) ** 2 < 64, 255, 0)
 rgba[9, 3, 3] = 128  # one soft alpha pixel
 Image.fromarray(rgba, "RGBA").save(f"{OUT}/input.png")
+saved["input_rgba"] = torch.from_numpy(rgba.astype(np.float32))
 image = Image.open(f"{OUT}/input.png")
 
 with torch.no_grad():

@@ -67,112 +67,7 @@ struct AnyConfig {
     flat: serde_json::Value,
 }
 
-/// CLIP's image processor settings.
-#[derive(Clone, Debug, PartialEq)]
-pub struct Preprocess {
-    pub shortest_edge: usize,
-    /// Crop height and width; `None`: no centre crop.
-    pub crop: Option<(usize, usize)>,
-    pub mean: [f32; 3],
-    pub std: [f32; 3],
-}
-
-impl Preprocess {
-    /// OpenAI's CLIP settings (every released CLIP checkpoint uses them).
-    pub const OPENAI: Preprocess = Preprocess {
-        shortest_edge: 224,
-        crop: Some((224, 224)),
-        mean: [0.48145466, 0.4578275, 0.40821073],
-        std: [0.26862954, 0.26130258, 0.27577711],
-    };
-
-    /// Reads `preprocessor_config.json` (sizes as numbers or as `{shortest_edge}` /
-    /// `{height, width}` objects, as transformers writes either).
-    fn read(path: &Path) -> Result<Self, MetricsError> {
-        let text = std::fs::read_to_string(path)
-            .map_err(|e| load_err(path, format!("unreadable: {e}")))?;
-        let v: serde_json::Value =
-            serde_json::from_str(&text).map_err(|e| load_err(path, format!("not JSON: {e}")))?;
-        let bad = |what: &str| load_err(path, format!("{what} is missing or not understood"));
-        let num = |x: &serde_json::Value| x.as_u64().map(|n| n as usize);
-        let shortest_edge = match &v["size"] {
-            s if s.is_number() => num(s),
-            s => num(&s["shortest_edge"]),
-        }
-        .ok_or_else(|| bad("size.shortest_edge"))?;
-        let crop = if v["do_center_crop"].as_bool().unwrap_or(true) {
-            Some(
-                match &v["crop_size"] {
-                    s if s.is_number() => num(s).map(|n| (n, n)),
-                    s => num(&s["height"]).zip(num(&s["width"])),
-                }
-                .ok_or_else(|| bad("crop_size"))?,
-            )
-        } else {
-            None
-        };
-        let triple = |key: &str| -> Result<[f32; 3], MetricsError> {
-            let a = v[key]
-                .as_array()
-                .filter(|a| a.len() == 3)
-                .ok_or_else(|| bad(key))?;
-            let mut out = [0f32; 3];
-            for (o, x) in out.iter_mut().zip(a) {
-                *o = x.as_f64().ok_or_else(|| bad(key))? as f32;
-            }
-            Ok(out)
-        };
-        if v["resample"].as_u64().is_some_and(|r| r != 3) {
-            return Err(load_err(
-                path,
-                "resample is not 3 (bicubic), the only filter CLIP uses",
-            ));
-        }
-        Ok(Self {
-            shortest_edge,
-            crop,
-            mean: triple("image_mean")?,
-            std: triple("image_std")?,
-        })
-    }
-
-    /// Pixel values `[3, H, W]` (planar) of an 8-bit image, as CLIPImageProcessor.
-    pub fn pixels(&self, img: &RgbU8) -> (Vec<f32>, usize, usize) {
-        // Resize so the short side is `shortest_edge`, the long one truncated.
-        let (w, h) = (img.width, img.height);
-        let (short, long) = if w <= h { (w, h) } else { (h, w) };
-        let new_long = (self.shortest_edge as f64 * long as f64 / short as f64) as usize;
-        let (rw, rh) = if w <= h {
-            (self.shortest_edge, new_long)
-        } else {
-            (new_long, self.shortest_edge)
-        };
-        let resized = img.resized(rw, rh);
-        let (ch, cw) = self.crop.unwrap_or((rh, rw));
-        // transformers pads where the crop exceeds the image; the crop is centred with
-        // the offsets truncated.
-        let top = (rh as i64 - ch as i64) / 2;
-        let left = (rw as i64 - cw as i64) / 2;
-        let mut out = vec![0f32; 3 * ch * cw];
-        for y in 0..ch {
-            for x in 0..cw {
-                let (sy, sx) = (y as i64 + top, x as i64 + left);
-                let inside = sy >= 0 && sx >= 0 && (sy as usize) < rh && (sx as usize) < rw;
-                for c in 0..3 {
-                    let v = if inside {
-                        resized.data[(sy as usize * rw + sx as usize) * 3 + c]
-                    } else {
-                        0
-                    };
-                    // rescale in f64 then f32, normalise in f32, as the processor does.
-                    let scaled = (v as f64 * (1.0 / 255.0)) as f32;
-                    out[c * ch * cw + y * cw + x] = (scaled - self.mean[c]) / self.std[c];
-                }
-            }
-        }
-        (out, cw, ch)
-    }
-}
+pub use skelgs_prior::pil::ClipProcessor as Preprocess;
 
 /// A loaded CLIP image encoder.
 pub struct ClipSimilarity {
@@ -210,7 +105,7 @@ impl ClipSimilarity {
         };
         let pre_path = dir.join("preprocessor_config.json");
         let preprocess = if pre_path.is_file() {
-            Preprocess::read(&pre_path)?
+            Preprocess::read(&pre_path).map_err(|e| load_err(&pre_path, e))?
         } else {
             tracing::warn!(
                 "{} is missing; using OpenAI's CLIP preprocessing (224 short side, 224² crop)",
@@ -303,7 +198,7 @@ impl ClipSimilarity {
         let mut all = Vec::new();
         let (mut w, mut h) = (0, 0);
         for img in imgs {
-            let (px, pw, ph) = self.preprocess.pixels(img);
+            let (px, pw, ph) = self.preprocess.pixels(&img.data, img.width, img.height);
             (w, h) = (pw, ph);
             all.extend(px);
         }

@@ -167,7 +167,10 @@ pub fn clip(folder: &Path, checks: &mut Vec<Check>) -> Result<(), MetricsError> 
             let model = ClipSimilarity::load(&dir)?;
             let tag = format!("clip {class} {layout}");
             for i in [0, 3] {
-                let (px, _, _) = model.preprocess.pixels(&imgs[i]);
+                let (px, _, _) =
+                    model
+                        .preprocess
+                        .pixels(&imgs[i].data, imgs[i].width, imgs[i].height);
                 checks.push(Check {
                     name: format!(
                         "{tag}: pixels of image {i} ({}×{})",

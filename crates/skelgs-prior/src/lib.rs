@@ -4,10 +4,17 @@
 //! anchor views can be sampled from it.
 //!
 //! [`Guidance`] is what a fit talks to; [`zero123`] (cargo feature `zero123`) is
-//! Zero-1-to-3 (zero123-xl) in candle, loaded from a diffusers-layout folder.
+//! Zero-1-to-3 (zero123-xl) in candle, loaded from a diffusers-layout folder;
+//! [`zero123pp`] (same feature) is Zero123++, the paper's anchor generator.
 
 #[cfg(feature = "zero123")]
 pub mod zero123;
+
+#[cfg(feature = "zero123")]
+pub mod zero123pp;
+
+#[cfg(feature = "zero123")]
+pub mod clip;
 
 pub mod pil;
 

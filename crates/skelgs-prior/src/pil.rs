@@ -154,6 +154,113 @@ pub fn resize_bicubic_u8(
     out
 }
 
+/// CLIP's image processor settings.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ClipProcessor {
+    pub shortest_edge: usize,
+    /// Crop height and width; `None`: no centre crop.
+    pub crop: Option<(usize, usize)>,
+    pub mean: [f32; 3],
+    pub std: [f32; 3],
+}
+
+impl ClipProcessor {
+    /// OpenAI's CLIP settings (every released CLIP checkpoint uses them).
+    pub const OPENAI: ClipProcessor = ClipProcessor {
+        shortest_edge: 224,
+        crop: Some((224, 224)),
+        mean: [0.48145466, 0.4578275, 0.40821073],
+        std: [0.26862954, 0.26130258, 0.27577711],
+    };
+
+    /// Reads `preprocessor_config.json` (sizes as numbers or as `{shortest_edge}` /
+    /// `{height, width}` objects, as transformers writes either).
+    pub fn read(path: &std::path::Path) -> Result<Self, String> {
+        let text = std::fs::read_to_string(path).map_err(|e| format!("unreadable: {e}"))?;
+        let v: serde_json::Value =
+            serde_json::from_str(&text).map_err(|e| format!("not JSON: {e}"))?;
+        let bad = |what: &str| format!("{what} is missing or not understood");
+        let num = |x: &serde_json::Value| x.as_u64().map(|n| n as usize);
+        let shortest_edge = match &v["size"] {
+            s if s.is_number() => num(s),
+            s => num(&s["shortest_edge"]),
+        }
+        .ok_or_else(|| bad("size.shortest_edge"))?;
+        let crop = if v["do_center_crop"].as_bool().unwrap_or(true) {
+            Some(
+                match &v["crop_size"] {
+                    s if s.is_number() => num(s).map(|n| (n, n)),
+                    s => num(&s["height"]).zip(num(&s["width"])),
+                }
+                .ok_or_else(|| bad("crop_size"))?,
+            )
+        } else {
+            None
+        };
+        let triple = |key: &str| -> Result<[f32; 3], String> {
+            let a = v[key]
+                .as_array()
+                .filter(|a| a.len() == 3)
+                .ok_or_else(|| bad(key))?;
+            let mut out = [0f32; 3];
+            for (o, x) in out.iter_mut().zip(a) {
+                *o = x.as_f64().ok_or_else(|| bad(key))? as f32;
+            }
+            Ok(out)
+        };
+        if v["resample"].as_u64().is_some_and(|r| r != 3) {
+            return Err("resample is not 3 (bicubic), the only filter CLIP uses".into());
+        }
+        Ok(Self {
+            shortest_edge,
+            crop,
+            mean: triple("image_mean")?,
+            std: triple("image_std")?,
+        })
+    }
+
+    /// Pixel values `[3, H, W]` (planar) and their width and height, of an 8-bit RGB
+    /// image (HWC) of `w × h`, as CLIPImageProcessor (the Pillow one) makes them.
+    pub fn pixels(&self, rgb: &[u8], w: usize, h: usize) -> (Vec<f32>, usize, usize) {
+        // Resize so the short side is `shortest_edge`, the long one truncated.
+        let (short, long) = if w <= h { (w, h) } else { (h, w) };
+        let new_long = (self.shortest_edge as f64 * long as f64 / short as f64) as usize;
+        let (rw, rh) = if w <= h {
+            (self.shortest_edge, new_long)
+        } else {
+            (new_long, self.shortest_edge)
+        };
+        let resized = if (rw, rh) == (w, h) {
+            rgb.to_vec()
+        } else {
+            resize_bicubic_u8(rgb, w, h, 3, rw, rh)
+        };
+        let (ch, cw) = self.crop.unwrap_or((rh, rw));
+        // transformers pads where the crop exceeds the image; the crop is centred with
+        // the offsets truncated.
+        let top = (rh as i64 - ch as i64) / 2;
+        let left = (rw as i64 - cw as i64) / 2;
+        let mut out = vec![0f32; 3 * ch * cw];
+        for y in 0..ch {
+            for x in 0..cw {
+                let (sy, sx) = (y as i64 + top, x as i64 + left);
+                let inside = sy >= 0 && sx >= 0 && (sy as usize) < rh && (sx as usize) < rw;
+                for c in 0..3 {
+                    let v = if inside {
+                        resized[(sy as usize * rw + sx as usize) * 3 + c]
+                    } else {
+                        0
+                    };
+                    // rescale in f64 then f32, normalise in f32, as the processor does.
+                    let scaled = (v as f64 * (1.0 / 255.0)) as f32;
+                    out[c * ch * cw + y * cw + x] = (scaled - self.mean[c]) / self.std[c];
+                }
+            }
+        }
+        (out, cw, ch)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -122,6 +122,13 @@ pub struct VaeConfig {
     pub in_channels: usize,
     #[serde(default = "three")]
     pub out_channels: usize,
+    /// The latent's scale (`AutoencoderKL`'s `scaling_factor`; SD's 0.18215).
+    #[serde(default = "sd_scale")]
+    pub scaling_factor: f64,
+}
+
+fn sd_scale() -> f64 {
+    0.18215
 }
 
 #[derive(Clone, Debug, Deserialize)]

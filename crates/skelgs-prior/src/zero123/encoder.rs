@@ -479,6 +479,8 @@ pub struct VaeEncoder {
     conv_out: FrozenConv,
     /// The mean's rows of `quant_conv`: `[latent, 2·latent, 1, 1]`.
     quant_mean: FrozenConv,
+    /// The log-variance's rows (for sampling the latent, as Zero123++ does).
+    quant_logvar: FrozenConv,
 }
 
 /// The shape of an SD-style VAE encoder.
@@ -563,6 +565,13 @@ impl VaeEncoder {
             1,
             cpu_kernels,
         )?;
+        let quant_logvar = FrozenConv::new(
+            quant.get((2 * l, 2 * l, 1, 1), "weight")?.narrow(0, l, l)?,
+            Some(quant.get(2 * l, "bias")?.narrow(0, l, l)?),
+            0,
+            1,
+            cpu_kernels,
+        )?;
         Ok(VaeEncoder {
             conv_in,
             levels,
@@ -570,13 +579,21 @@ impl VaeEncoder {
             norm_out,
             conv_out,
             quant_mean,
+            quant_logvar,
         })
     }
 }
 
-impl Module for VaeEncoder {
-    /// The latent mean (unscaled) of `x` `[B, 3, H, W]` in the VAE's [−1, 1] range.
-    fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+impl VaeEncoder {
+    /// The latent distribution's mean and log-variance (unscaled) of `x` `[B, 3, H, W]`
+    /// in the VAE's [−1, 1] range.
+    pub fn moments(&self, x: &Tensor) -> candle_core::Result<(Tensor, Tensor)> {
+        let h = self.features(x)?;
+        Ok((self.quant_mean.forward(&h)?, self.quant_logvar.forward(&h)?))
+    }
+
+    /// Everything before `quant_conv`.
+    fn features(&self, x: &Tensor) -> candle_core::Result<Tensor> {
         let mut h = self.conv_in.forward(x)?;
         for level in &self.levels {
             for resnet in &level.resnets {
@@ -591,7 +608,14 @@ impl Module for VaeEncoder {
         let (first, attention, second) = &self.mid;
         h = second.forward(&attention.forward(&first.forward(&h)?)?)?;
         let h = self.norm_out.forward(&h)?;
-        self.quant_mean.forward(&self.conv_out.forward(&h)?)
+        self.conv_out.forward(&h)
+    }
+}
+
+impl Module for VaeEncoder {
+    /// The latent mean (unscaled) of `x` `[B, 3, H, W]` in the VAE's [−1, 1] range.
+    fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        self.quant_mean.forward(&self.features(x)?)
     }
 }
 

@@ -22,14 +22,14 @@ use super::{EncoderBackward, LoadOptions, UnetKernels, UnetModel, Zero123};
 use crate::weights::{load_err, read_tensors, RandomWeights};
 use crate::PriorError;
 
-fn read_config<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T, PriorError> {
+pub(crate) fn read_config<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T, PriorError> {
     let text =
         std::fs::read_to_string(path).map_err(|e| load_err(path, format!("unreadable: {e}")))?;
     serde_json::from_str(&text).map_err(|e| load_err(path, format!("not a valid config: {e}")))
 }
 
 /// The weights file of a part: the f32 safetensors, else the fp16 variant, else a pickle.
-fn weights_file(dir: &Path, stem: &str, pickle: &str) -> Result<PathBuf, PriorError> {
+pub(crate) fn weights_file(dir: &Path, stem: &str, pickle: &str) -> Result<PathBuf, PriorError> {
     let candidates = [
         format!("{stem}.safetensors"),
         format!("{stem}.fp16.safetensors"),
@@ -49,7 +49,7 @@ fn weights_file(dir: &Path, stem: &str, pickle: &str) -> Result<PathBuf, PriorEr
 
 /// The VAE: our encoder (to the mean) and candle's `AutoEncoderKL` for the decoder,
 /// sharing the tensors.
-fn vae(
+pub(crate) fn vae(
     vb: &VarBuilder,
     cfg: &VaeConfig,
     backward: EncoderBackward,
@@ -133,34 +133,43 @@ fn build_unet(
             false,
             unet_config(cfg),
         )?),
-        UnetKernels::Ours => {
-            let c = unet_config(cfg);
-            let ours = UnetConfig {
-                in_channels: cfg.in_channels,
-                out_channels: cfg.out_channels,
-                levels: c
-                    .blocks
-                    .iter()
-                    .map(|b| LevelConfig {
-                        channels: b.out_channels,
-                        transformer_layers: b.use_cross_attn,
-                        heads: b.attention_head_dim,
-                    })
-                    .collect(),
-                layers_per_block: c.layers_per_block,
-                cross_attention_dim: c.cross_attention_dim,
-                flip_sin_to_cos: c.flip_sin_to_cos,
-                freq_shift: c.freq_shift,
-                norm_num_groups: c.norm_num_groups,
-                norm_eps: c.norm_eps,
-                downsample_padding: c.downsample_padding,
-                mid_block_scale_factor: c.mid_block_scale_factor,
-                use_linear_projection: c.use_linear_projection,
-                center_input_sample: c.center_input_sample,
-            };
-            UnetModel::Ours(Unet::load(&vb, ours, true)?)
-        }
+        UnetKernels::Ours => UnetModel::Ours(ours_unet(&vb, cfg, false)?),
     })
+}
+
+/// Our UNet (CPU kernels on the CPU) from a diffusers UNet config; `exact_gelu` as
+/// [`UnetConfig::exact_gelu`].
+pub(crate) fn ours_unet(
+    vb: &VarBuilder,
+    cfg: &UNetConfig,
+    exact_gelu: bool,
+) -> candle_core::Result<Unet> {
+    let c = unet_config(cfg);
+    let ours = UnetConfig {
+        in_channels: cfg.in_channels,
+        out_channels: cfg.out_channels,
+        levels: c
+            .blocks
+            .iter()
+            .map(|b| LevelConfig {
+                channels: b.out_channels,
+                transformer_layers: b.use_cross_attn,
+                heads: b.attention_head_dim,
+            })
+            .collect(),
+        layers_per_block: c.layers_per_block,
+        cross_attention_dim: c.cross_attention_dim,
+        flip_sin_to_cos: c.flip_sin_to_cos,
+        freq_shift: c.freq_shift,
+        norm_num_groups: c.norm_num_groups,
+        norm_eps: c.norm_eps,
+        downsample_padding: c.downsample_padding,
+        mid_block_scale_factor: c.mid_block_scale_factor,
+        use_linear_projection: c.use_linear_projection,
+        center_input_sample: c.center_input_sample,
+        exact_gelu,
+    };
+    Unet::load(vb, ours, true)
 }
 
 /// `ᾱ_t` of the scheduler, recomputed in float64.

@@ -10,10 +10,10 @@
 //! unconditional branch zeroes both the projected embedding and the concat latent;
 //! batches are `[cond, uncond]`.
 
-mod config;
+pub(crate) mod config;
 pub mod encoder;
-mod load;
-mod unet;
+pub(crate) mod load;
+pub(crate) mod unet;
 pub mod verify;
 
 use candle_core::{Module, Var, D};

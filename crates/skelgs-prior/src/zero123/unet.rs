@@ -13,6 +13,8 @@
 //! concatenated on channels, and a nearest ×2 upsampling convolution; GroupNorm, SiLU,
 //! `conv_out`.
 
+use std::collections::HashMap;
+
 use candle_core::{Module, Tensor, D};
 use candle_nn::{GroupNorm, LayerNorm, Linear, VarBuilder};
 
@@ -47,6 +49,21 @@ pub struct UnetConfig {
     pub mid_block_scale_factor: f64,
     pub use_linear_projection: bool,
     pub center_input_sample: bool,
+    /// GEGLU with the exact (erf) GELU, as diffusers; false: the tanh form, as candle's
+    /// UNet (zero123's fixtures check both).
+    pub exact_gelu: bool,
+}
+
+/// Reference attention (Zero123++): a pass in `Write` mode stores each self-attention's
+/// input (after its LayerNorm) under the block's diffusers name
+/// (`down_blocks.0.attentions.0.transformer_blocks.0.attn1`); a pass in `Read` mode
+/// appends the stored tokens to that self-attention's keys and values.
+#[derive(Debug, Default)]
+pub enum Reference {
+    #[default]
+    Off,
+    Write(HashMap<String, Tensor>),
+    Read(HashMap<String, Tensor>),
 }
 
 fn linear(vb: &VarBuilder, c_in: usize, c_out: usize, bias: bool) -> candle_core::Result<Linear> {
@@ -191,15 +208,36 @@ impl Attention {
     }
 }
 
+/// Attention logits held at once (f32 values): 2²⁶, 256 MB. Longer query runs are taken
+/// in slices (Zero123++'s first level has 9,600 queries against 11,200 keys).
+const ATTENTION_BLOCK: usize = 1 << 26;
+
 /// `softmax(q kᵀ · scale) v` for `[B, N, d]`, `[B, M, d]`, `[B, M, d]`.
 fn attention(q: &Tensor, k: &Tensor, v: &Tensor, scale: f64) -> candle_core::Result<Tensor> {
-    let s = (q * scale)?.matmul(&k.t()?)?;
-    candle_nn::ops::softmax_last_dim(&s)?.matmul(v)
+    let (b, n, _) = q.dims3()?;
+    let m = k.dim(1)?;
+    let rows = (ATTENTION_BLOCK / (b * m).max(1)).clamp(1, n.max(1));
+    let kt = k.t()?;
+    let slice = |q: &Tensor| -> candle_core::Result<Tensor> {
+        let s = (q * scale)?.matmul(&kt)?;
+        candle_nn::ops::softmax_last_dim(&s)?.matmul(v)
+    };
+    if rows >= n {
+        return slice(q);
+    }
+    let parts = (0..n)
+        .step_by(rows)
+        .map(|i| slice(&q.narrow(1, i, rows.min(n - i))?))
+        .collect::<candle_core::Result<Vec<_>>>()?;
+    Tensor::cat(&parts, 1)
 }
 
 /// diffusers' `BasicTransformerBlock`: self-attention, cross-attention, GEGLU, each
 /// after a LayerNorm and added back.
 struct TransformerBlock {
+    /// diffusers' name of the self-attention, for [`Reference`].
+    name: String,
+    exact_gelu: bool,
     norm1: LayerNorm,
     attn1: Attention,
     norm2: LayerNorm,
@@ -212,11 +250,15 @@ struct TransformerBlock {
 impl TransformerBlock {
     fn load(
         vb: &VarBuilder,
+        name: String,
         c: usize,
-        c_ctx: usize,
+        cfg: &UnetConfig,
         heads: usize,
     ) -> candle_core::Result<TransformerBlock> {
+        let c_ctx = cfg.cross_attention_dim;
         Ok(TransformerBlock {
+            name,
+            exact_gelu: cfg.exact_gelu,
             norm1: layer_norm(&vb.pp("norm1"), c)?,
             attn1: Attention::load(&vb.pp("attn1"), c, c, heads)?,
             norm2: layer_norm(&vb.pp("norm2"), c)?,
@@ -227,14 +269,38 @@ impl TransformerBlock {
         })
     }
 
-    fn forward(&self, x: &Tensor, context: &Tensor) -> candle_core::Result<Tensor> {
+    fn forward(
+        &self,
+        x: &Tensor,
+        context: &Tensor,
+        reference: &mut Reference,
+    ) -> candle_core::Result<Tensor> {
         let n = self.norm1.forward(x)?;
-        let x = (self.attn1.forward(&n, &n)? + x)?;
+        let own = match reference {
+            Reference::Off => n.clone(),
+            Reference::Write(store) => {
+                store.insert(self.name.clone(), n.clone());
+                n.clone()
+            }
+            Reference::Read(store) => {
+                let r = store.get(&self.name).ok_or_else(|| {
+                    candle_core::Error::Msg(format!("no reference tokens for {}", self.name))
+                })?;
+                Tensor::cat(&[&n, r], 1)?
+            }
+        };
+        let x = (self.attn1.forward(&n, &own)? + x)?;
         let x = (self.attn2.forward(&self.norm2.forward(&x)?, context)? + x)?;
-        // GEGLU: the first half times GELU (tanh form, as candle's) of the second.
+        // GEGLU: the first half times GELU of the second.
         let h = self.ff_in.forward(&self.norm3.forward(&x)?)?;
         let half = h.dim(D::Minus1)? / 2;
-        let h = (h.narrow(D::Minus1, 0, half)? * h.narrow(D::Minus1, half, half)?.gelu()?)?;
+        let gate = h.narrow(D::Minus1, half, half)?;
+        let gate = if self.exact_gelu {
+            gate.gelu_erf()?
+        } else {
+            gate.gelu()?
+        };
+        let h = (h.narrow(D::Minus1, 0, half)? * gate)?;
         self.ff_out.forward(&h)? + x
     }
 }
@@ -257,6 +323,7 @@ struct Transformer {
 impl Transformer {
     fn load(
         vb: &VarBuilder,
+        name: &str,
         c: usize,
         layers: usize,
         heads: usize,
@@ -288,7 +355,8 @@ impl Transformer {
         let blocks = (0..layers)
             .map(|i| {
                 let vb = vb.pp("transformer_blocks").pp(i.to_string());
-                TransformerBlock::load(&vb, c, cfg.cross_attention_dim, heads)
+                let name = format!("{name}.transformer_blocks.{i}.attn1");
+                TransformerBlock::load(&vb, name, c, cfg, heads)
             })
             .collect::<candle_core::Result<_>>()?;
         Ok(Transformer {
@@ -299,7 +367,12 @@ impl Transformer {
         })
     }
 
-    fn forward(&self, x: &Tensor, context: &Tensor) -> candle_core::Result<Tensor> {
+    fn forward(
+        &self,
+        x: &Tensor,
+        context: &Tensor,
+        reference: &mut Reference,
+    ) -> candle_core::Result<Tensor> {
         let (b, c, h, w) = x.dims4()?;
         let to_tokens = |t: Tensor| t.permute((0, 2, 3, 1))?.reshape((b, h * w, c));
         let to_image = |t: Tensor| t.reshape((b, h, w, c))?.permute((0, 3, 1, 2))?.contiguous();
@@ -309,7 +382,7 @@ impl Transformer {
             Projection::Linear(l) => l.forward(&to_tokens(n)?)?,
         };
         for block in &self.blocks {
-            t = block.forward(&t, context)?;
+            t = block.forward(&t, context, reference)?;
         }
         let out = match &self.proj_out {
             Projection::Conv(conv) => conv.forward(&to_image(t)?)?,
@@ -334,10 +407,11 @@ impl Level {
         x: &Tensor,
         temb: &Tensor,
         context: &Tensor,
+        reference: &mut Reference,
     ) -> candle_core::Result<Tensor> {
         let h = self.resnets[i].forward(x, temb)?;
         match self.transformers.get(i) {
-            Some(t) => t.forward(&h, context),
+            Some(t) => t.forward(&h, context, reference),
             None => Ok(h),
         }
     }
@@ -371,12 +445,14 @@ impl Unet {
         let time_1 = linear(&te.pp("linear_1"), c0, temb, true)?;
         let time_2 = linear(&te.pp("linear_2"), temb, temb, true)?;
         let conv_in = FrozenConv::load(&vb.pp("conv_in"), cfg.in_channels, c0, 3, 1, 1, cpu)?;
-        let transformers = |vb: &VarBuilder, level: &LevelConfig, count: usize| {
+        let transformers = |vb: &VarBuilder, name: &str, level: &LevelConfig, count: usize| {
             (0..count)
                 .filter_map(|j| {
                     level.transformer_layers.map(|layers| {
                         let vb = vb.pp("attentions").pp(j.to_string());
-                        Transformer::load(&vb, level.channels, layers, level.heads, &cfg, cpu)
+                        let name = format!("{name}.attentions.{j}");
+                        let (c, heads) = (level.channels, level.heads);
+                        Transformer::load(&vb, &name, c, layers, heads, &cfg, cpu)
                     })
                 })
                 .collect::<candle_core::Result<Vec<_>>>()
@@ -401,7 +477,12 @@ impl Unet {
             };
             down.push(Level {
                 resnets,
-                transformers: transformers(&vb, level, cfg.layers_per_block)?,
+                transformers: transformers(
+                    &vb,
+                    &format!("down_blocks.{i}"),
+                    level,
+                    cfg.layers_per_block,
+                )?,
                 resample,
             });
         }
@@ -412,6 +493,7 @@ impl Unet {
             Resnet::load(&mid_vb.pp("resnets").pp("0"), c, c, temb, &cfg, s, cpu)?,
             Transformer::load(
                 &mid_vb.pp("attentions").pp("0"),
+                "mid_block.attentions.0",
                 c,
                 top.transformer_layers.unwrap_or(1),
                 top.heads,
@@ -452,7 +534,7 @@ impl Unet {
             };
             up.push(Level {
                 resnets,
-                transformers: transformers(&vb, level, count)?,
+                transformers: transformers(&vb, &format!("up_blocks.{i}"), level, count)?,
                 resample,
             });
         }
@@ -498,6 +580,17 @@ impl Unet {
     /// The predicted noise for `x` `[B, C_in, H, W]` at timestep `t`, conditioned on
     /// `context` `[B, M, C_ctx]`.
     pub fn forward(&self, x: &Tensor, t: f64, context: &Tensor) -> candle_core::Result<Tensor> {
+        self.forward_with(x, t, context, &mut Reference::Off)
+    }
+
+    /// [`Unet::forward`] with reference attention.
+    pub fn forward_with(
+        &self,
+        x: &Tensor,
+        t: f64,
+        context: &Tensor,
+        reference: &mut Reference,
+    ) -> candle_core::Result<Tensor> {
         let b = x.dim(0)?;
         let x = if self.cfg.center_input_sample {
             ((x * 2.0)? - 1.0)?
@@ -512,7 +605,7 @@ impl Unet {
         let mut skips = vec![h.clone()];
         for level in &self.down {
             for i in 0..level.resnets.len() {
-                h = level.block(i, &h, &temb, context)?;
+                h = level.block(i, &h, &temb, context, reference)?;
                 skips.push(h.clone());
             }
             if let Some(conv) = &level.resample {
@@ -525,11 +618,15 @@ impl Unet {
             }
         }
         let (r0, tr, r1) = &self.mid;
-        h = r1.forward(&tr.forward(&r0.forward(&h, &temb)?, context)?, &temb)?;
+        h = r1.forward(
+            &tr.forward(&r0.forward(&h, &temb)?, context, reference)?,
+            &temb,
+        )?;
         for level in &self.up {
             for i in 0..level.resnets.len() {
                 let skip = skips.pop().expect("one skip per up ResNet");
-                h = level.block(i, &Tensor::cat(&[&h, &skip], 1)?, &temb, context)?;
+                let x = Tensor::cat(&[&h, &skip], 1)?;
+                h = level.block(i, &x, &temb, context, reference)?;
             }
             if let Some(conv) = &level.resample {
                 // Up to the next skip's size (the down path may have rounded down).
