@@ -68,8 +68,8 @@ unet = UNet2DConditionModel(
     upcast_attention=True)
 vae = AutoencoderKL(
     in_channels=3, out_channels=3, latent_channels=4, norm_num_groups=8, layers_per_block=1,
-    block_out_channels=(16, 16, 32),
-    down_block_types=("DownEncoderBlock2D",) * 3, up_block_types=("UpDecoderBlock2D",) * 3)
+    block_out_channels=(16, 16, 32, 32),  # factor 8, as the real VAE
+    down_block_types=("DownEncoderBlock2D",) * 4, up_block_types=("UpDecoderBlock2D",) * 4)
 text = CLIPTextModel(CLIPTextConfig(
     vocab_size=16, hidden_size=32, intermediate_size=64, num_hidden_layers=2,
     num_attention_heads=2, max_position_embeddings=MAX_LEN, hidden_act="gelu",
@@ -107,7 +107,7 @@ clip_proc = CLIPImageProcessor(
     size={"shortest_edge": 16}, crop_size={"height": 16, "width": 16}, resample=3,
     image_mean=[0.48145466, 0.4578275, 0.40821073], image_std=[0.26862954, 0.26130258, 0.27577711])
 vae_proc = CLIPImageProcessor(
-    size={"shortest_edge": 16}, crop_size={"height": 16, "width": 16}, resample=3,
+    size={"shortest_edge": 32}, crop_size={"height": 32, "width": 32}, resample=3,
     image_mean=[0.5, 0.5, 0.5], image_std=[0.5, 0.5, 0.5])
 ramp = [round(float(x), 6) for x in rng.uniform(0.0, 1.0, MAX_LEN)]
 

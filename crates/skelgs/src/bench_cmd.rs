@@ -32,6 +32,26 @@ pub enum BenchCommand {
     /// model of your @imgly/background-removal-data install on generated frames, with
     /// the time per operator type.
     Segment(BenchSegmentArgs),
+    /// Time of Zero123++ denoising steps (reference pass + guided main pass) and of the
+    /// rest of a generation (conditioning, decoding): a model folder, or v1.2's full
+    /// shapes with random weights (no download). Needs the `zero123` feature.
+    Zero123pp(BenchZero123ppArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct BenchZero123ppArgs {
+    /// A Zero123++ folder; without it, v1.2's shapes with random weights.
+    #[arg(long, value_name = "FOLDER")]
+    pub model: Option<std::path::PathBuf>,
+    /// Timed denoising steps (one generation of this many steps).
+    #[arg(long, default_value_t = 2)]
+    pub steps: usize,
+    /// The grid's size.
+    #[arg(long, value_name = "WxH", default_value = "640x960", value_parser = crate::scene_args::parse_size)]
+    pub size: (u32, u32),
+    /// Where to run: cpu, or cuda (a build with the `cuda` feature).
+    #[arg(long, value_enum, default_value = "cpu")]
+    pub device: crate::fit_cmd::Device,
 }
 
 #[derive(Args, Debug)]
@@ -123,6 +143,7 @@ pub fn run(cmd: &BenchCommand) -> Result<()> {
         BenchCommand::Studio(args) => bench_studio(args),
         BenchCommand::Metrics(args) => bench_metrics(args),
         BenchCommand::Segment(args) => bench_segment(args),
+        BenchCommand::Zero123pp(args) => bench_zero123pp(args),
     }
 }
 
@@ -551,6 +572,102 @@ fn bench_sds_with(
         step_s - unet_s - encode_s
     );
     Ok(())
+}
+
+#[cfg(feature = "zero123")]
+fn bench_zero123pp(args: &BenchZero123ppArgs) -> Result<()> {
+    use skelgs_prior::zero123pp::{Generate, SeededNoise, Zero123pp};
+    let device = skelgs_prior::zero123::device(args.device.name())?;
+    let t0 = Instant::now();
+    let model = match &args.model {
+        Some(f) => Zero123pp::load(f, &device)?,
+        None => Zero123pp::full_size_random(&device)?,
+    };
+    let load_s = t0.elapsed().as_secs_f64();
+    let opts = Generate {
+        steps: args.steps.max(1),
+        width: args.size.0 as usize,
+        height: args.size.1 as usize,
+        ..Generate::default()
+    };
+    // A grey disc on white, 320² (the input's size does not change the work).
+    let side = 320usize;
+    let rgb: Vec<u8> = (0..side * side)
+        .flat_map(|i| {
+            let (x, y) = ((i % side) as f64 - 160.0, (i / side) as f64 - 160.0);
+            let v = if x * x + y * y < 100.0 * 100.0 {
+                90
+            } else {
+                255
+            };
+            [v, v, v]
+        })
+        .collect();
+    let mut marks = vec![];
+    let t1 = Instant::now();
+    let mut last = Instant::now();
+    let grid = model.generate(
+        (&rgb, side, side),
+        &opts,
+        &mut SeededNoise::new(1),
+        None,
+        &mut |_, _| {
+            marks.push(last.elapsed().as_secs_f64());
+            last = Instant::now();
+        },
+    )?;
+    let total_s = t1.elapsed().as_secs_f64();
+    anyhow::ensure!(
+        grid.flatten_all()?
+            .to_vec1::<f32>()?
+            .iter()
+            .all(|v| v.is_finite()),
+        "the grid is not finite"
+    );
+    // The first mark also holds the conditioning (VAE encoder, CLIP, text).
+    let steps: Vec<f64> = marks.iter().skip(1).copied().collect();
+    let step_s = if steps.is_empty() {
+        marks[0]
+    } else {
+        steps.iter().sum::<f64>() / steps.len() as f64
+    };
+    println!(
+        "{}, {}×{} grid, latent {}×{}, {} on {}, {} threads",
+        args.model
+            .as_ref()
+            .map_or("Zero123++ v1.2 shapes, random weights".to_string(), |m| m
+                .display()
+                .to_string()),
+        opts.width,
+        opts.height,
+        opts.width / model.vae_factor,
+        opts.height / model.vae_factor,
+        format!("{:?}", model.dtype).to_lowercase(),
+        args.device.name(),
+        rayon::current_num_threads()
+    );
+    println!("  load                          {load_s:8.2} s");
+    println!(
+        "  denoising step (ref + guided) {step_s:8.2} s (mean of {})",
+        steps.len().max(1)
+    );
+    println!(
+        "  rest (conditioning, decode)   {:8.2} s",
+        total_s - step_s * opts.steps as f64
+    );
+    println!(
+        "  generation of {} steps        {total_s:8.2} s",
+        opts.steps
+    );
+    if let Some(gb) = peak_resident_gb() {
+        println!("  peak memory (resident)        {gb:8.2} GB");
+    }
+    Ok(())
+}
+
+#[cfg(not(feature = "zero123"))]
+fn bench_zero123pp(_: &BenchZero123ppArgs) -> Result<()> {
+    anyhow::bail!("this skelgs was built without the zero123 feature: cargo build --release --features zero123")
 }
 
 #[cfg(not(feature = "zero123"))]

@@ -3,8 +3,9 @@
 //! (its alpha, a mask file, ISNet segmentation or the plain-background estimate); one
 //! square crop around the object over the whole clip (so the motion is kept) is resized
 //! and written as the reference view, with Zero-1-to-3's field of view. Anchor views
-//! come from Zero-1-to-3 (`--anchors-zero123`) or from Zero123++ grids made elsewhere
-//! (`--anchors-grid`).
+//! come from Zero123++ (`--anchors-zero123pp`, the paper's generator, one grid per
+//! frame, resumable), from Zero123++ grids made elsewhere (`--anchors-grid`), or from
+//! Zero-1-to-3 (`--anchors-zero123`).
 
 use std::path::{Path, PathBuf};
 
@@ -64,8 +65,14 @@ pub struct PrepareArgs {
     pub segment_model: Option<PathBuf>,
     /// Make six anchor views per frame with Zero-1-to-3 from this diffusers-layout folder
     /// (needs the `zero123` feature).
-    #[arg(long, value_name = "WEIGHTS", conflicts_with = "anchors_grid")]
+    #[arg(long, value_name = "WEIGHTS", conflicts_with_all = ["anchors_grid", "anchors_zero123pp"])]
     pub anchors_zero123: Option<PathBuf>,
+    /// Make six anchor views per frame with Zero123++ from this diffusers-layout folder
+    /// (sudo-ai/zero123plus-v1.1 or -v1.2, with --version; needs the `zero123`
+    /// feature). Each frame's grid is kept in <DATASET>.zero123pp/ as it is made, so an
+    /// interrupted run goes on at the next frame.
+    #[arg(long, value_name = "WEIGHTS", conflicts_with = "anchors_grid")]
+    pub anchors_zero123pp: Option<PathBuf>,
     /// Six anchor views per frame from Zero123++ grids made elsewhere (one 640x960 image
     /// per frame: for a folder of frames, named as the frame; otherwise in order).
     #[arg(long, value_name = "DIR")]
@@ -73,14 +80,29 @@ pub struct PrepareArgs {
     /// The Zero123++ version that made the grids (its elevations and field of view).
     #[arg(long, default_value = "1.2", value_parser = ["1.1", "1.2"])]
     pub version: String,
-    /// DDIM steps and guidance scale of the Zero-1-to-3 anchor views.
-    #[arg(long, default_value_t = 50)]
-    pub steps: usize,
-    #[arg(long, default_value_t = 3.0)]
-    pub guidance: f64,
+    /// Denoising steps of the generated anchor views (default: 50 DDIM steps for
+    /// Zero-1-to-3, 75 Euler-ancestral steps for Zero123++).
+    #[arg(long)]
+    pub steps: Option<usize>,
+    /// Classifier-free guidance scale (default: 3 for Zero-1-to-3, 4 for Zero123++).
+    #[arg(long)]
+    pub guidance: Option<f64>,
     /// Where the prior runs: cpu, or cuda (a build with the `cuda` feature).
     #[arg(long, value_enum, default_value = "cpu")]
     pub device: crate::fit_cmd::Device,
+}
+
+/// Which generator makes the anchor views, and its steps and guidance.
+fn generator_settings(args: &PrepareArgs) -> (usize, f64) {
+    let (steps, guidance) = if args.anchors_zero123pp.is_some() {
+        (75, 4.0)
+    } else {
+        (50, 3.0)
+    };
+    (
+        args.steps.unwrap_or(steps),
+        args.guidance.unwrap_or(guidance),
+    )
 }
 
 /// Zero-1-to-3's field of view (degrees) and camera distance.
@@ -157,9 +179,28 @@ pub fn run(args: &PrepareArgs) -> Result<()> {
         role: Role::Reference,
         camera: camera(0.0, 0.0, size, ZERO123_FOV, ZERO123_RADIUS),
     }];
-    let grids = match &args.anchors_grid {
-        Some(dir) => Some(grid_anchors(args, dir, &clip, &cropped)?),
-        None => None,
+    let (steps, guidance) = generator_settings(args);
+    let grids = match (&args.anchors_grid, &args.anchors_zero123pp) {
+        (Some(dir), _) => {
+            let files = clip::companions(&clip, dir, "Zero123++ grids")?;
+            let images = files
+                .iter()
+                .map(|p| Ok((read_grid(p)?, p.clone())))
+                .collect::<Result<Vec<_>>>()?;
+            Some(grid_anchors(args, &images, &cropped)?)
+        }
+        (None, Some(weights)) => {
+            // Zero123++ is conditioned at 320² (its VAE processor's size).
+            let inputs: Vec<image::RgbaImage> = clip
+                .frames
+                .iter()
+                .zip(&masks)
+                .map(|(f, m)| crop.apply(&f.image, m, ZERO123PP_INPUT))
+                .collect();
+            let images = zero123pp_grids(args, weights, &inputs, steps, guidance)?;
+            Some(grid_anchors(args, &images, &cropped)?)
+        }
+        (None, None) => None,
     };
     let anchor_views: Option<Vec<(f32, f32, f32, f32)>> = match (&grids, &args.anchors_zero123) {
         (Some((_, cameras)), _) => Some(cameras.clone()),
@@ -178,19 +219,26 @@ pub fn run(args: &PrepareArgs) -> Result<()> {
             camera: camera(az, el, size, fov, radius),
         });
     }
-    let anchors_text = match (&args.anchors_grid, &args.anchors_zero123) {
-        (Some(dir), _) => format!(
+    let anchors_text = match (
+        &args.anchors_grid,
+        &args.anchors_zero123,
+        &args.anchors_zero123pp,
+    ) {
+        (Some(dir), _, _) => format!(
             "; anchors from Zero123++ v{} grids in {}",
             args.version,
             dir.display()
         ),
-        (None, Some(w)) => format!(
-            "; anchors sampled from Zero-1-to-3 ({}), {} DDIM steps, guidance {}",
+        (None, Some(w), _) => format!(
+            "; anchors sampled from Zero-1-to-3 ({}), {steps} DDIM steps, guidance {guidance}",
             w.display(),
-            args.steps,
-            args.guidance
         ),
-        (None, None) => String::new(),
+        (None, None, Some(w)) => format!(
+            "; anchors from Zero123++ v{} ({}), {steps} Euler-ancestral steps, guidance {guidance}",
+            args.version,
+            w.display(),
+        ),
+        (None, None, None) => String::new(),
     };
     let info = DatasetInfo {
         name: args
@@ -219,7 +267,7 @@ pub fn run(args: &PrepareArgs) -> Result<()> {
             }
         }
     } else if let Some(weights) = &args.anchors_zero123 {
-        anchors(args, weights, &cropped, &writer)?;
+        anchors(args, weights, &cropped, &writer, steps, guidance)?;
     }
     writer.finish()?;
     println!(
@@ -246,20 +294,22 @@ pub fn run(args: &PrepareArgs) -> Result<()> {
 /// reference frames', through both fields of view.
 type GridAnchors = (Vec<[image::RgbaImage; 6]>, Vec<(f32, f32, f32, f32)>);
 
+fn read_grid(p: &Path) -> Result<image::RgbaImage> {
+    Ok(image::open(p)
+        .with_context(|| format!("{}: not a readable image", p.display()))?
+        .to_rgba8())
+}
+
+/// `grids`: per frame its grid image and the file it came from (named in errors).
 fn grid_anchors(
     args: &PrepareArgs,
-    dir: &Path,
-    clip: &Clip,
+    grids: &[(image::RgbaImage, PathBuf)],
     cropped: &[image::RgbaImage],
 ) -> Result<GridAnchors> {
     let version = grid::Version::parse(&args.version).expect("clap checks the version");
-    let files = clip::companions(clip, dir, "Zero123++ grids")?;
-    let mut tiles = Vec::with_capacity(files.len());
-    for p in &files {
-        let img = image::open(p)
-            .with_context(|| format!("{}: not a readable image", p.display()))?
-            .to_rgba8();
-        let split = grid::split(&img, p)?;
+    let mut tiles = Vec::with_capacity(grids.len());
+    for (img, p) in grids {
+        let split = grid::split(img, p)?;
         tiles.push(split.map(|t| {
             image::imageops::resize(
                 &t,
@@ -305,6 +355,127 @@ fn grid_anchors(
     Ok((tiles, cameras))
 }
 
+/// Side of the frames Zero123++ is conditioned on.
+const ZERO123PP_INPUT: u32 = 320;
+
+/// The folder that keeps the generated grids of `out` (for resuming, and to look at).
+fn grid_cache(out: &Path) -> PathBuf {
+    let mut name = out.file_name().unwrap_or_default().to_os_string();
+    name.push(".zero123pp");
+    out.with_file_name(name)
+}
+
+/// FNV-1a of the bytes: names a cached grid by what made it (input and settings), so a
+/// changed input or setting makes a new grid rather than reusing an old one.
+fn fingerprint(parts: &[&[u8]]) -> u64 {
+    let mut h = 0xcbf2_9ce4_8422_2325u64;
+    for part in parts {
+        for &b in part.iter().chain(&[0xff]) {
+            h = (h ^ b as u64).wrapping_mul(0x0100_0000_01b3);
+        }
+    }
+    h
+}
+
+/// One Zero123++ grid per frame, each written to [`grid_cache`] as soon as it is made
+/// (a temporary file renamed into place) and reused when it is there already.
+#[cfg(feature = "zero123")]
+fn zero123pp_grids(
+    args: &PrepareArgs,
+    weights: &Path,
+    inputs: &[image::RgbaImage],
+    steps: usize,
+    guidance: f64,
+) -> Result<Vec<(image::RgbaImage, PathBuf)>> {
+    use skelgs_prior::zero123pp::{composite_on_grey, Generate, SeededNoise, Zero123pp};
+    let cache = grid_cache(&args.out);
+    std::fs::create_dir_all(&cache)
+        .with_context(|| format!("{}: cannot create the grid folder", cache.display()))?;
+    let settings = format!("{} v{} {steps} {guidance}", weights.display(), args.version);
+    let paths: Vec<PathBuf> = inputs
+        .iter()
+        .enumerate()
+        .map(|(k, f)| {
+            let key = fingerprint(&[f.as_raw(), settings.as_bytes(), &k.to_le_bytes()]);
+            cache.join(format!("frame_{k:04}_{key:016x}.png"))
+        })
+        .collect();
+    let cached =
+        |p: &Path| image::image_dimensions(p).ok() == Some((grid::GRID_WIDTH, grid::GRID_HEIGHT));
+    let todo = paths.iter().filter(|p| !cached(p)).count();
+    if todo < paths.len() {
+        eprintln!(
+            "{}: {} of {} grids already made, going on with the rest",
+            cache.display(),
+            paths.len() - todo,
+            paths.len()
+        );
+    }
+    if todo > 0 {
+        let device = skelgs_prior::zero123::device(args.device.name())?;
+        let model = Zero123pp::load(weights, &device)?;
+        let opts = Generate {
+            steps,
+            guidance,
+            ..Generate::default()
+        };
+        let bar = crate::progress::bar((todo * steps) as u64, "Zero123++ anchors", "steps");
+        for (k, (frame, path)) in inputs.iter().zip(&paths).enumerate() {
+            if cached(path) {
+                continue;
+            }
+            let t0 = std::time::Instant::now();
+            let (w, h) = (frame.width() as usize, frame.height() as usize);
+            let rgb = composite_on_grey(frame.as_raw());
+            let grid = model.generate(
+                (&rgb, w, h),
+                &opts,
+                &mut SeededNoise::new(k as u64),
+                None,
+                &mut |_, _| bar.inc(1),
+            )?;
+            let img = grid_image(&grid)?;
+            let tmp = path.with_extension("png.partial");
+            img.save_with_format(&tmp, image::ImageFormat::Png)
+                .and_then(|_| std::fs::rename(&tmp, path).map_err(image::ImageError::IoError))
+                .with_context(|| format!("{}: cannot write the grid", path.display()))?;
+            bar.set_message(format!(
+                "Zero123++ anchors ({:.0} s/frame)",
+                t0.elapsed().as_secs_f64()
+            ));
+        }
+        bar.finish_and_clear();
+    }
+    paths.into_iter().map(|p| Ok((read_grid(&p)?, p))).collect()
+}
+
+/// A grid `[3, H, W]` in [0, 1] as an opaque 8-bit image.
+#[cfg(feature = "zero123")]
+fn grid_image(grid: &skelgs_prior::zero123::Tensor) -> Result<image::RgbaImage> {
+    let (_, h, w) = grid.dims3()?;
+    let v: Vec<f32> = grid.flatten_all()?.to_vec1()?;
+    let n = w * h;
+    Ok(image::RgbaImage::from_fn(w as u32, h as u32, |x, y| {
+        let i = y as usize * w + x as usize;
+        let c = |k: usize| skelgs_core::image_io::to_u8(v[k * n + i]);
+        image::Rgba([c(0), c(1), c(2), 255])
+    }))
+}
+
+#[cfg(not(feature = "zero123"))]
+fn zero123pp_grids(
+    _: &PrepareArgs,
+    weights: &Path,
+    _: &[image::RgbaImage],
+    _: usize,
+    _: f64,
+) -> Result<Vec<(image::RgbaImage, PathBuf)>> {
+    anyhow::bail!(
+        "--anchors-zero123pp {} needs a skelgs built with the zero123 feature: cargo build --release --features zero123",
+        weights.display()
+    )
+}
+
 /// Six anchor views per frame from Zero-1-to-3, conditioned on that frame.
 #[cfg(feature = "zero123")]
 fn anchors(
@@ -312,6 +483,8 @@ fn anchors(
     weights: &Path,
     frames: &[image::RgbaImage],
     writer: &DatasetWriter,
+    steps: usize,
+    guidance: f64,
 ) -> Result<()> {
     use skelgs_prior::zero123::{device, Zero123};
     use skelgs_prior::RelativeCamera;
@@ -334,8 +507,7 @@ fn anchors(
                 d_azimuth_deg: az,
                 d_radius: 0.0,
             };
-            let view =
-                model.novel_view(&cond, camera, args.steps, args.guidance, (k * 6 + i) as u64)?;
+            let view = model.novel_view(&cond, camera, steps, guidance, (k * 6 + i) as u64)?;
             writer.write_frame(i + 1, k, &anchor_rgba(&view, size))?;
             bar.inc(1);
         }
@@ -350,6 +522,8 @@ fn anchors(
     weights: &Path,
     _: &[image::RgbaImage],
     _: &DatasetWriter,
+    _: usize,
+    _: f64,
 ) -> Result<()> {
     anyhow::bail!(
         "--anchors-zero123 {} needs a skelgs built with the zero123 feature: cargo build --release --features zero123",

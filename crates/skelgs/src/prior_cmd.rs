@@ -7,9 +7,11 @@ use clap::{Args, Subcommand};
 
 #[derive(Subcommand, Debug)]
 pub enum PriorCommand {
-    /// Recompute every case of a fixture-layout folder (a zero123 model plus cases.json
-    /// and expected.safetensors) and print each output's relative error; exit 1 when one
-    /// is above its tolerance. Proves a port or a converted checkpoint.
+    /// Recompute every case of a fixture-layout folder and print each output's relative
+    /// error; exit 1 when one is above its tolerance. Proves a port or a converted
+    /// checkpoint. Two layouts: a zero123 model plus cases.json and
+    /// expected.safetensors, or a Zero123++ fixture (model/, case.json,
+    /// expected.safetensors, as tools/make_zero123pp_fixture.py writes).
     Verify(VerifyArgs),
 }
 
@@ -32,7 +34,11 @@ pub fn run(cmd: &PriorCommand) -> Result<()> {
 fn verify(args: &VerifyArgs) -> Result<()> {
     use skelgs_prior::zero123::{device, verify::verify};
     let device = device(args.device.name())?;
-    let checks = verify(&args.folder, &device)?;
+    let checks = if args.folder.join("case.json").is_file() {
+        skelgs_prior::zero123pp::verify::verify(&args.folder, &device)?
+    } else {
+        verify(&args.folder, &device)?
+    };
     let rows: Vec<(&str, f64, f64)> = checks
         .iter()
         .map(|c| (c.name.as_str(), c.rel, c.tolerance))

@@ -1,8 +1,10 @@
 //! The CPU kernels of the VAE encoder's SDS path, forward and input gradient, on plain
-//! buffers: the convolution ([`conv`]) and GroupNorm fused with SiLU ([`group_norm`]).
-//! candle runs them as custom ops (`crate::zero123::encoder`); the ONNX graph runner of
+//! buffers: the convolution ([`conv`]) and GroupNorm fused with SiLU ([`group_norm`]);
+//! and the UNets' attention without its logits matrix ([`attention`]). candle runs them
+//! as custom ops or on copied buffers (`crate::zero123`); the ONNX graph runner of
 //! skelgs-input runs the convolution directly.
 
+pub mod attention;
 pub mod conv;
 pub mod group_norm;
 

@@ -208,28 +208,25 @@ impl Attention {
     }
 }
 
-/// Attention logits held at once (f32 values): 2²⁶, 256 MB. Longer query runs are taken
-/// in slices (Zero123++'s first level has 9,600 queries against 11,200 keys).
-const ATTENTION_BLOCK: usize = 1 << 26;
-
-/// `softmax(q kᵀ · scale) v` for `[B, N, d]`, `[B, M, d]`, `[B, M, d]`.
+/// `softmax(q kᵀ · scale) v` for `[B, N, d]`, `[B, M, d]`, `[B, M, d]`: on the CPU in
+/// f32 our blocked kernel ([`crate::kernels::attention`]), elsewhere candle's ops.
 fn attention(q: &Tensor, k: &Tensor, v: &Tensor, scale: f64) -> candle_core::Result<Tensor> {
-    let (b, n, _) = q.dims3()?;
-    let m = k.dim(1)?;
-    let rows = (ATTENTION_BLOCK / (b * m).max(1)).clamp(1, n.max(1));
-    let kt = k.t()?;
-    let slice = |q: &Tensor| -> candle_core::Result<Tensor> {
-        let s = (q * scale)?.matmul(&kt)?;
-        candle_nn::ops::softmax_last_dim(&s)?.matmul(v)
-    };
-    if rows >= n {
-        return slice(q);
+    if q.device().is_cpu() && q.dtype() == candle_core::DType::F32 {
+        let (b, n, d) = q.dims3()?;
+        let m = k.dim(1)?;
+        let flat = |t: &Tensor| t.flatten_all()?.to_vec1::<f32>();
+        let out = crate::kernels::attention::attention(
+            &flat(q)?,
+            &flat(k)?,
+            &flat(v)?,
+            b,
+            (n, m, d),
+            scale as f32,
+        );
+        return Tensor::from_vec(out, (b, n, d), q.device());
     }
-    let parts = (0..n)
-        .step_by(rows)
-        .map(|i| slice(&q.narrow(1, i, rows.min(n - i))?))
-        .collect::<candle_core::Result<Vec<_>>>()?;
-    Tensor::cat(&parts, 1)
+    let s = (q * scale)?.matmul(&k.t()?)?;
+    candle_nn::ops::softmax_last_dim(&s)?.matmul(v)
 }
 
 /// diffusers' `BasicTransformerBlock`: self-attention, cross-attention, GEGLU, each

@@ -168,15 +168,13 @@ impl Zero123pp {
         f().map_err(run_err)
     }
 
-    /// The six views of `rgb` (8-bit HWC, `width × height`, already composited: see
+    /// The six views of `rgb` (8-bit HWC of `width × height`, already composited: see
     /// [`composite_on_grey`]) as the grid image `[3, H, W]` in [0, 1] (f32).
     /// `progress(step, steps)` is called after every step; `trace` collects the named
     /// intermediates.
     pub fn generate(
         &self,
-        rgb: &[u8],
-        width: usize,
-        height: usize,
+        (rgb, width, height): (&[u8], usize, usize),
         opts: &Generate,
         noise: &mut dyn Noise,
         mut trace: Option<&mut Trace>,
@@ -190,7 +188,10 @@ impl Zero123pp {
             )));
         }
         let f = self.vae_factor;
-        if opts.width % (2 * f) != 0 || opts.height % (3 * f) != 0 || opts.width == 0 {
+        if !opts.width.is_multiple_of(2 * f)
+            || !opts.height.is_multiple_of(3 * f)
+            || opts.width == 0
+        {
             return Err(PriorError::Run(format!(
                 "a grid of {}×{} does not split into 2×3 tiles of whole latent cells ({f} px)",
                 opts.width, opts.height

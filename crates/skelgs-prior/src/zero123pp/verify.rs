@@ -101,9 +101,7 @@ pub fn verify(folder: &Path, device: &Device) -> Result<Vec<Check>, PriorError> 
     let mut trace = Trace::new();
     let mut noise = Recorded { draws, next: 0 };
     model.generate(
-        &rgb,
-        w,
-        h,
+        (&rgb, w, h),
         &opts,
         &mut noise,
         Some(&mut trace),
