@@ -359,6 +359,7 @@ fn grid_anchors(
 const ZERO123PP_INPUT: u32 = 320;
 
 /// The folder that keeps the generated grids of `out` (for resuming, and to look at).
+#[cfg(feature = "zero123")]
 fn grid_cache(out: &Path) -> PathBuf {
     let mut name = out.file_name().unwrap_or_default().to_os_string();
     name.push(".zero123pp");
@@ -367,6 +368,7 @@ fn grid_cache(out: &Path) -> PathBuf {
 
 /// FNV-1a of the bytes: names a cached grid by what made it (input and settings), so a
 /// changed input or setting makes a new grid rather than reusing an old one.
+#[cfg(feature = "zero123")]
 fn fingerprint(parts: &[&[u8]]) -> u64 {
     let mut h = 0xcbf2_9ce4_8422_2325u64;
     for part in parts {

@@ -1375,6 +1375,12 @@ fn prior_verify_checks_a_fixture_folder() {
         // A folder that is not a model is named.
         let err = run_err(skelgs().args(["prior", "verify"]).arg(testdata_dir()));
         assert!(err.contains("not a zero123 folder"), "{err}");
+        // A Zero123++ fixture, told by its case.json.
+        let out = run_ok(skelgs().args(["prior", "verify"]).arg(testdata("zero123pp")));
+        assert!(
+            out.contains("within tolerance") && out.contains("step0.reference.mid_block"),
+            "{out}"
+        );
     } else {
         let err = run_err(&mut cmd);
         assert!(err.contains("without the zero123 feature"), "{err}");
@@ -1508,6 +1514,57 @@ fn prepare_a_video_into_a_dataset() {
         let err = run_err(&mut cmd);
         assert!(err.contains("zero123 feature"), "{err}");
     }
+}
+
+/// Zero123++ anchors (the tiny model: the plumbing, not the pictures), each frame's grid
+/// kept beside the dataset; a rerun after an interruption makes only the missing grids.
+#[test]
+fn prepare_makes_zero123pp_anchors_and_resumes() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("jay");
+    let prepare = || {
+        let mut cmd = skelgs();
+        cmd.arg("prepare")
+            .arg(testdata("real/pecking_blue_jay"))
+            .args(["--size", "32", "--frames", "2", "--steps", "1", "--anchors-zero123pp"])
+            .arg(testdata("zero123pp/model"))
+            .arg("--out")
+            .arg(&out);
+        cmd
+    };
+    if !cfg!(feature = "zero123") {
+        let err = run_err(&mut prepare());
+        assert!(err.contains("zero123 feature"), "{err}");
+        return;
+    }
+    run_ok(&mut prepare());
+    let m = manifest(&out);
+    assert_eq!(m["views"].as_array().unwrap().len(), 7);
+    assert!(m["source"].as_str().unwrap().contains("Zero123++ v1.2"), "{m}");
+    assert!(out.join("anchor_5/0001.png").is_file());
+    let cache = tmp.path().join("jay.zero123pp");
+    let mut grids: Vec<PathBuf> = std::fs::read_dir(&cache)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .collect();
+    grids.sort();
+    assert_eq!(grids.len(), 2, "{grids:?}");
+    assert_eq!(image::image_dimensions(&grids[0]).unwrap(), (640, 960));
+
+    // As if the run had been killed during the second frame: only that grid is made.
+    let first = std::fs::read(&grids[0]).unwrap();
+    let first_time = std::fs::metadata(&grids[0]).unwrap().modified().unwrap();
+    std::fs::remove_file(&grids[1]).unwrap();
+    std::fs::remove_dir_all(&out).unwrap();
+    let run = prepare().output().unwrap();
+    let err = String::from_utf8_lossy(&run.stderr);
+    assert!(run.status.success(), "{err}");
+    assert!(err.contains("1 of 2 grids already made"), "{err}");
+    assert_eq!(std::fs::read(&grids[0]).unwrap(), first);
+    assert_eq!(std::fs::metadata(&grids[0]).unwrap().modified().unwrap(), first_time);
+    assert!(grids[1].is_file());
+    assert_eq!(std::fs::read_dir(&cache).unwrap().count(), 2, "no partial files left");
+    assert!(out.join("anchor_5/0001.png").is_file());
 }
 
 /// A red square moving right over a plain grey background, frame `k` of 64x48 (no
