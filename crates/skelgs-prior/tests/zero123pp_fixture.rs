@@ -151,6 +151,10 @@ fn bad_folders_are_named() {
         v["cross_attention_dim"] = 48.into();
     }));
     assert!(e.contains("cross_attention_dim 48 differs"), "{e}");
+    let e = broken(&edit_json("unet/config.json", &|v| {
+        v["class_embed_type"] = "timestep".into();
+    }));
+    assert!(e.contains("class_embed_type is \"timestep\""), "{e}");
     let e = broken(&|d: &Path| {
         std::fs::write(d.join("unet/diffusion_pytorch_model.safetensors"), b"junk").unwrap()
     });

@@ -1376,7 +1376,11 @@ fn prior_verify_checks_a_fixture_folder() {
         let err = run_err(skelgs().args(["prior", "verify"]).arg(testdata_dir()));
         assert!(err.contains("not a zero123 folder"), "{err}");
         // A Zero123++ fixture, told by its case.json.
-        let out = run_ok(skelgs().args(["prior", "verify"]).arg(testdata("zero123pp")));
+        let out = run_ok(
+            skelgs()
+                .args(["prior", "verify"])
+                .arg(testdata("zero123pp")),
+        );
         assert!(
             out.contains("within tolerance") && out.contains("step0.reference.mid_block"),
             "{out}"
@@ -1526,7 +1530,15 @@ fn prepare_makes_zero123pp_anchors_and_resumes() {
         let mut cmd = skelgs();
         cmd.arg("prepare")
             .arg(testdata("real/pecking_blue_jay"))
-            .args(["--size", "32", "--frames", "2", "--steps", "1", "--anchors-zero123pp"])
+            .args([
+                "--size",
+                "32",
+                "--frames",
+                "2",
+                "--steps",
+                "1",
+                "--anchors-zero123pp",
+            ])
             .arg(testdata("zero123pp/model"))
             .arg("--out")
             .arg(&out);
@@ -1540,7 +1552,10 @@ fn prepare_makes_zero123pp_anchors_and_resumes() {
     run_ok(&mut prepare());
     let m = manifest(&out);
     assert_eq!(m["views"].as_array().unwrap().len(), 7);
-    assert!(m["source"].as_str().unwrap().contains("Zero123++ v1.2"), "{m}");
+    assert!(
+        m["source"].as_str().unwrap().contains("Zero123++ v1.2"),
+        "{m}"
+    );
     assert!(out.join("anchor_5/0001.png").is_file());
     let cache = tmp.path().join("jay.zero123pp");
     let mut grids: Vec<PathBuf> = std::fs::read_dir(&cache)
@@ -1561,9 +1576,16 @@ fn prepare_makes_zero123pp_anchors_and_resumes() {
     assert!(run.status.success(), "{err}");
     assert!(err.contains("1 of 2 grids already made"), "{err}");
     assert_eq!(std::fs::read(&grids[0]).unwrap(), first);
-    assert_eq!(std::fs::metadata(&grids[0]).unwrap().modified().unwrap(), first_time);
+    assert_eq!(
+        std::fs::metadata(&grids[0]).unwrap().modified().unwrap(),
+        first_time
+    );
     assert!(grids[1].is_file());
-    assert_eq!(std::fs::read_dir(&cache).unwrap().count(), 2, "no partial files left");
+    assert_eq!(
+        std::fs::read_dir(&cache).unwrap().count(),
+        2,
+        "no partial files left"
+    );
     assert!(out.join("anchor_5/0001.png").is_file());
 }
 

@@ -79,6 +79,54 @@ fn check(parts: &Parts, tokens: usize, ramp: usize, folder: &Path) -> Result<(),
     Ok(())
 }
 
+/// UNet config keys that change the architecture, with the values our UNet builds (an
+/// absent key takes diffusers' default, which is this value).
+const UNET_FIXED: [(&str, &str); 18] = [
+    ("class_embed_type", "null"),
+    ("addition_embed_type", "null"),
+    ("num_class_embeds", "null"),
+    ("encoder_hid_dim", "null"),
+    ("time_cond_proj_dim", "null"),
+    ("timestep_post_act", "null"),
+    ("resnet_time_scale_shift", "\"default\""),
+    ("time_embedding_type", "\"positional\""),
+    ("act_fn", "\"silu\""),
+    ("only_cross_attention", "false"),
+    ("dual_cross_attention", "false"),
+    ("mid_block_type", "\"UNetMidBlock2DCrossAttn\""),
+    ("attention_type", "\"default\""),
+    ("encoder_hid_dim_type", "null"),
+    ("cross_attention_norm", "null"),
+    ("class_embeddings_concat", "false"),
+    ("reverse_transformer_layers_per_block", "null"),
+    // attention_head_dim holds the head counts (diffusers' old naming) when this is null.
+    ("num_attention_heads", "null"),
+];
+
+/// Refuses a UNet config whose architecture our UNet does not build, by key.
+fn check_unet_keys(path: &Path) -> Result<(), PriorError> {
+    let raw: serde_json::Value = read_config(path)?;
+    for (key, want) in UNET_FIXED {
+        if let Some(v) = raw.get(key) {
+            if v.to_string() != want {
+                return Err(load_err(
+                    path,
+                    format!("{key} is {v}; Zero123++'s UNet has {want} (not supported otherwise)"),
+                ));
+            }
+        }
+    }
+    for key in ["conv_in_kernel", "conv_out_kernel"] {
+        if raw.get(key).is_some_and(|v| v.as_u64() != Some(3)) {
+            return Err(load_err(
+                path,
+                format!("{key} is {}; only 3 is supported", raw[key]),
+            ));
+        }
+    }
+    Ok(())
+}
+
 /// A special token's text in a tokenizer config: a string or `{"content": …}`.
 fn token_text(v: &serde_json::Value) -> Option<String> {
     v.as_str()
@@ -190,6 +238,7 @@ pub fn load(folder: &Path, device: &Device, dtype: DType) -> Result<Zero123pp, P
             )
         })?;
     let cfg = |part: &str| folder.join(part).join("config.json");
+    check_unet_keys(&cfg("unet"))?;
     let parts = Parts {
         unet: read_config(&cfg("unet"))?,
         vae: read_config(&cfg("vae"))?,
