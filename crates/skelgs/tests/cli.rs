@@ -1521,11 +1521,13 @@ fn prepare_a_video_into_a_dataset() {
 }
 
 /// Zero123++ anchors (the tiny model: the plumbing, not the pictures), each frame's grid
-/// kept beside the dataset; a rerun after an interruption makes only the missing grids.
+/// kept beside the dataset; a run killed after its first grid, started again, makes
+/// only the second and ends with the same dataset as a run never stopped.
 #[test]
 fn prepare_makes_zero123pp_anchors_and_resumes() {
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("jay");
+    let cache = tmp.path().join("jay.zero123pp");
     let prepare = || {
         let mut cmd = skelgs();
         cmd.arg("prepare")
@@ -1549,6 +1551,16 @@ fn prepare_makes_zero123pp_anchors_and_resumes() {
         assert!(err.contains("zero123 feature"), "{err}");
         return;
     }
+    let files = |dir: &Path| -> Vec<(PathBuf, Vec<u8>)> {
+        let mut v: Vec<PathBuf> = std::fs::read_dir(dir)
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .collect();
+        v.sort();
+        v.into_iter()
+            .map(|p| (p.clone(), std::fs::read(&p).unwrap()))
+            .collect()
+    };
     run_ok(&mut prepare());
     let m = manifest(&out);
     assert_eq!(m["views"].as_array().unwrap().len(), 7);
@@ -1556,37 +1568,65 @@ fn prepare_makes_zero123pp_anchors_and_resumes() {
         m["source"].as_str().unwrap().contains("Zero123++ v1.2"),
         "{m}"
     );
-    assert!(out.join("anchor_5/0001.png").is_file());
-    let cache = tmp.path().join("jay.zero123pp");
-    let mut grids: Vec<PathBuf> = std::fs::read_dir(&cache)
-        .unwrap()
-        .map(|e| e.unwrap().path())
+    let grids = files(&cache);
+    assert_eq!(
+        grids.len(),
+        2,
+        "{:?}",
+        grids.iter().map(|g| &g.0).collect::<Vec<_>>()
+    );
+    assert_eq!(image::image_dimensions(&grids[0].0).unwrap(), (640, 960));
+    let anchors: Vec<_> = (0..6)
+        .map(|i| files(&out.join(format!("anchor_{i}"))))
         .collect();
-    grids.sort();
-    assert_eq!(grids.len(), 2, "{grids:?}");
-    assert_eq!(image::image_dimensions(&grids[0]).unwrap(), (640, 960));
+    assert_eq!(anchors[5].len(), 2);
 
-    // As if the run had been killed during the second frame: only that grid is made.
-    let first = std::fs::read(&grids[0]).unwrap();
-    let first_time = std::fs::metadata(&grids[0]).unwrap().modified().unwrap();
-    std::fs::remove_file(&grids[1]).unwrap();
+    // Killed once its first grid is written.
     std::fs::remove_dir_all(&out).unwrap();
+    std::fs::remove_dir_all(&cache).unwrap();
+    let mut child = prepare()
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let started = std::time::Instant::now();
+    let grid_count = || {
+        std::fs::read_dir(&cache).map_or(0, |d| {
+            d.filter(|e| {
+                e.as_ref()
+                    .unwrap()
+                    .path()
+                    .extension()
+                    .is_some_and(|x| x == "png")
+            })
+            .count()
+        })
+    };
+    while grid_count() == 0 {
+        assert!(
+            child.try_wait().unwrap().is_none(),
+            "the run ended before its first grid"
+        );
+        assert!(started.elapsed().as_secs() < 300, "no grid after 300 s");
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    assert_eq!(grid_count(), 1, "killed after the first grid");
+    assert!(!out.join("dataset.json").exists());
+
     let run = prepare().output().unwrap();
     let err = String::from_utf8_lossy(&run.stderr);
     assert!(run.status.success(), "{err}");
     assert!(err.contains("1 of 2 grids already made"), "{err}");
-    assert_eq!(std::fs::read(&grids[0]).unwrap(), first);
     assert_eq!(
-        std::fs::metadata(&grids[0]).unwrap().modified().unwrap(),
-        first_time
+        files(&cache),
+        grids,
+        "the resumed grids equal the uninterrupted run's"
     );
-    assert!(grids[1].is_file());
-    assert_eq!(
-        std::fs::read_dir(&cache).unwrap().count(),
-        2,
-        "no partial files left"
-    );
-    assert!(out.join("anchor_5/0001.png").is_file());
+    for (i, a) in anchors.iter().enumerate() {
+        assert_eq!(&files(&out.join(format!("anchor_{i}"))), a, "anchor_{i}");
+    }
 }
 
 /// A red square moving right over a plain grey background, frame `k` of 64x48 (no
