@@ -64,7 +64,8 @@ pub struct PrepareArgs {
     #[arg(long, value_name = "PATH", env = "SKELGS_ISNET")]
     pub segment_model: Option<PathBuf>,
     /// Make six anchor views per frame with Zero-1-to-3 from this diffusers-layout folder
-    /// (needs the `zero123` feature).
+    /// (needs the `zero123` feature). Each frame's views are kept in <DATASET>.zero123/
+    /// as they are made, so an interrupted run goes on at the next frame.
     #[arg(long, value_name = "WEIGHTS", conflicts_with_all = ["anchors_grid", "anchors_zero123pp"])]
     pub anchors_zero123: Option<PathBuf>,
     /// Make six anchor views per frame with Zero123++ from this diffusers-layout folder
@@ -358,16 +359,80 @@ fn grid_anchors(
 /// Side of the frames Zero123++ is conditioned on.
 const ZERO123PP_INPUT: u32 = 320;
 
-/// The folder that keeps the generated grids of `out` (for resuming, and to look at).
+/// Generated images kept per frame beside the dataset, in `<DATASET>.<kind>/`: each is
+/// written through a temporary file renamed into place as soon as it is made, so an
+/// interrupted run goes on at the next frame, and is named by a fingerprint of its
+/// input and settings, so a changed input or setting makes a new image rather than
+/// reusing an old one. The folder stays, to look at (and, for Zero123++, to give to
+/// `--anchors-grid`).
 #[cfg(feature = "zero123")]
-fn grid_cache(out: &Path) -> PathBuf {
-    let mut name = out.file_name().unwrap_or_default().to_os_string();
-    name.push(".zero123pp");
-    out.with_file_name(name)
+struct FrameCache {
+    dir: PathBuf,
+    paths: Vec<PathBuf>,
+    /// The size every image has.
+    size: (u32, u32),
 }
 
-/// FNV-1a of the bytes: names a cached grid by what made it (input and settings), so a
-/// changed input or setting makes a new grid rather than reusing an old one.
+#[cfg(feature = "zero123")]
+impl FrameCache {
+    fn new(
+        out: &Path,
+        kind: &str,
+        inputs: &[image::RgbaImage],
+        settings: &str,
+        size: (u32, u32),
+    ) -> Result<FrameCache> {
+        let mut name = out.file_name().unwrap_or_default().to_os_string();
+        name.push(format!(".{kind}"));
+        let dir = out.with_file_name(name);
+        std::fs::create_dir_all(&dir)
+            .with_context(|| format!("{}: cannot create the folder", dir.display()))?;
+        let paths = inputs
+            .iter()
+            .enumerate()
+            .map(|(k, f)| {
+                let key = fingerprint(&[f.as_raw(), settings.as_bytes(), &k.to_le_bytes()]);
+                dir.join(format!("frame_{k:04}_{key:016x}.png"))
+            })
+            .collect();
+        Ok(FrameCache { dir, paths, size })
+    }
+
+    fn done(&self, k: usize) -> bool {
+        image::image_dimensions(&self.paths[k]).ok() == Some(self.size)
+    }
+
+    /// The frames still to make; says how many are made already.
+    fn todo(&self, what: &str) -> usize {
+        let todo = (0..self.paths.len()).filter(|&k| !self.done(k)).count();
+        if todo < self.paths.len() {
+            eprintln!(
+                "{}: {} of {} {what} already made, going on with the rest",
+                self.dir.display(),
+                self.paths.len() - todo,
+                self.paths.len()
+            );
+        }
+        todo
+    }
+
+    fn store(&self, k: usize, img: &image::RgbaImage) -> Result<()> {
+        let path = &self.paths[k];
+        let tmp = path.with_extension("png.partial");
+        img.save_with_format(&tmp, image::ImageFormat::Png)
+            .and_then(|_| std::fs::rename(&tmp, path).map_err(image::ImageError::IoError))
+            .with_context(|| format!("{}: cannot write", path.display()))
+    }
+
+    fn load(&self) -> Result<Vec<(image::RgbaImage, PathBuf)>> {
+        self.paths
+            .iter()
+            .map(|p| Ok((read_grid(p)?, p.clone())))
+            .collect()
+    }
+}
+
+/// FNV-1a of the parts, each followed by a separator byte.
 #[cfg(feature = "zero123")]
 fn fingerprint(parts: &[&[u8]]) -> u64 {
     let mut h = 0xcbf2_9ce4_8422_2325u64;
@@ -379,8 +444,7 @@ fn fingerprint(parts: &[&[u8]]) -> u64 {
     h
 }
 
-/// One Zero123++ grid per frame, each written to [`grid_cache`] as soon as it is made
-/// (a temporary file renamed into place) and reused when it is there already.
+/// One Zero123++ grid per frame, kept in `<DATASET>.zero123pp/` ([`FrameCache`]).
 #[cfg(feature = "zero123")]
 fn zero123pp_grids(
     args: &PrepareArgs,
@@ -390,29 +454,10 @@ fn zero123pp_grids(
     guidance: f64,
 ) -> Result<Vec<(image::RgbaImage, PathBuf)>> {
     use skelgs_prior::zero123pp::{composite_on_grey, Generate, SeededNoise, Zero123pp};
-    let cache = grid_cache(&args.out);
-    std::fs::create_dir_all(&cache)
-        .with_context(|| format!("{}: cannot create the grid folder", cache.display()))?;
     let settings = format!("{} v{} {steps} {guidance}", weights.display(), args.version);
-    let paths: Vec<PathBuf> = inputs
-        .iter()
-        .enumerate()
-        .map(|(k, f)| {
-            let key = fingerprint(&[f.as_raw(), settings.as_bytes(), &k.to_le_bytes()]);
-            cache.join(format!("frame_{k:04}_{key:016x}.png"))
-        })
-        .collect();
-    let cached =
-        |p: &Path| image::image_dimensions(p).ok() == Some((grid::GRID_WIDTH, grid::GRID_HEIGHT));
-    let todo = paths.iter().filter(|p| !cached(p)).count();
-    if todo < paths.len() {
-        eprintln!(
-            "{}: {} of {} grids already made, going on with the rest",
-            cache.display(),
-            paths.len() - todo,
-            paths.len()
-        );
-    }
+    let size = (grid::GRID_WIDTH, grid::GRID_HEIGHT);
+    let cache = FrameCache::new(&args.out, "zero123pp", inputs, &settings, size)?;
+    let todo = cache.todo("grids");
     if todo > 0 {
         let device = skelgs_prior::zero123::device(args.device.name())?;
         let model = Zero123pp::load(weights, &device)?;
@@ -422,8 +467,8 @@ fn zero123pp_grids(
             ..Generate::default()
         };
         let bar = crate::progress::bar((todo * steps) as u64, "Zero123++ anchors", "steps");
-        for (k, (frame, path)) in inputs.iter().zip(&paths).enumerate() {
-            if cached(path) {
+        for (k, frame) in inputs.iter().enumerate() {
+            if cache.done(k) {
                 continue;
             }
             let t0 = std::time::Instant::now();
@@ -436,11 +481,7 @@ fn zero123pp_grids(
                 None,
                 &mut |_, _| bar.inc(1),
             )?;
-            let img = grid_image(&grid)?;
-            let tmp = path.with_extension("png.partial");
-            img.save_with_format(&tmp, image::ImageFormat::Png)
-                .and_then(|_| std::fs::rename(&tmp, path).map_err(image::ImageError::IoError))
-                .with_context(|| format!("{}: cannot write the grid", path.display()))?;
+            cache.store(k, &grid_image(&grid)?)?;
             bar.set_message(format!(
                 "Zero123++ anchors ({:.0} s/frame)",
                 t0.elapsed().as_secs_f64()
@@ -448,7 +489,7 @@ fn zero123pp_grids(
         }
         bar.finish_and_clear();
     }
-    paths.into_iter().map(|p| Ok((read_grid(&p)?, p))).collect()
+    cache.load()
 }
 
 /// A grid `[3, H, W]` in [0, 1] as an opaque 8-bit image.
@@ -478,7 +519,8 @@ fn zero123pp_grids(
     )
 }
 
-/// Six anchor views per frame from Zero-1-to-3, conditioned on that frame.
+/// Six anchor views per frame from Zero-1-to-3, conditioned on that frame; each frame's
+/// six views (side by side) kept in `<DATASET>.zero123/` ([`FrameCache`]).
 #[cfg(feature = "zero123")]
 fn anchors(
     args: &PrepareArgs,
@@ -490,31 +532,50 @@ fn anchors(
 ) -> Result<()> {
     use skelgs_prior::zero123::{device, Zero123};
     use skelgs_prior::RelativeCamera;
-    let model = Zero123::load(weights, &device(args.device.name())?)?;
-    let bar = indicatif::ProgressBar::new((6 * frames.len()) as u64);
-    for (k, f) in frames.iter().enumerate() {
-        // Zero-1-to-3 is conditioned on the view composited over white.
-        let rgb: Vec<u8> = f
-            .pixels()
-            .flat_map(|p| {
-                let a = p[3] as f32 / 255.0;
-                (0..3).map(move |c| (p[c] as f32 * a + 255.0 * (1.0 - a)).round() as u8)
-            })
-            .collect();
-        let size = f.width() as usize;
-        let cond = model.condition_rgb8(&rgb, size, size)?;
-        for (i, &(az, el)) in skelgs_core::dataset::ANCHOR_VIEWS.iter().enumerate() {
-            let camera = RelativeCamera {
-                d_polar_deg: -el,
-                d_azimuth_deg: az,
-                d_radius: 0.0,
-            };
-            let view = model.novel_view(&cond, camera, steps, guidance, (k * 6 + i) as u64)?;
-            writer.write_frame(i + 1, k, &anchor_rgba(&view, size))?;
-            bar.inc(1);
+    let size = frames.first().map_or(args.size, |f| f.width());
+    let settings = format!("{} {steps} {guidance}", weights.display());
+    let cache = FrameCache::new(&args.out, "zero123", frames, &settings, (6 * size, size))?;
+    let todo = cache.todo("frames' views");
+    if todo > 0 {
+        let model = Zero123::load(weights, &device(args.device.name())?)?;
+        let bar = crate::progress::bar((6 * todo) as u64, "Zero-1-to-3 anchors", "views");
+        for (k, f) in frames.iter().enumerate() {
+            if cache.done(k) {
+                continue;
+            }
+            // Zero-1-to-3 is conditioned on the view composited over white.
+            let rgb: Vec<u8> = f
+                .pixels()
+                .flat_map(|p| {
+                    let a = p[3] as f32 / 255.0;
+                    (0..3).map(move |c| (p[c] as f32 * a + 255.0 * (1.0 - a)).round() as u8)
+                })
+                .collect();
+            let cond = model.condition_rgb8(&rgb, size as usize, size as usize)?;
+            let mut strip = image::RgbaImage::new(6 * size, size);
+            for (i, &(az, el)) in skelgs_core::dataset::ANCHOR_VIEWS.iter().enumerate() {
+                let camera = RelativeCamera {
+                    d_polar_deg: -el,
+                    d_azimuth_deg: az,
+                    d_radius: 0.0,
+                };
+                let view = model.novel_view(&cond, camera, steps, guidance, (k * 6 + i) as u64)?;
+                let tile =
+                    image::RgbaImage::from_raw(size, size, anchor_rgba(&view, size as usize))
+                        .expect("a view of the frame's size");
+                image::imageops::replace(&mut strip, &tile, (i as u32 * size) as i64, 0);
+                bar.inc(1);
+            }
+            cache.store(k, &strip)?;
+        }
+        bar.finish_and_clear();
+    }
+    for (k, (strip, _)) in cache.load()?.iter().enumerate() {
+        for i in 0..6u32 {
+            let tile = image::imageops::crop_imm(strip, i * size, 0, size, size).to_image();
+            writer.write_frame(i as usize + 1, k, tile.as_raw())?;
         }
     }
-    bar.finish_and_clear();
     Ok(())
 }
 

@@ -1513,7 +1513,31 @@ fn prepare_a_video_into_a_dataset() {
         )
         .unwrap();
         assert_eq!(m["views"].as_array().unwrap().len(), 7);
-        assert!(tmp.path().join("anchored/anchor_5/0002.png").is_file());
+        let anchor = tmp.path().join("anchored/anchor_5/0002.png");
+        let views = std::fs::read(&anchor).unwrap();
+        // Each frame's six views are kept; a rerun without one of them makes only it,
+        // and the same views.
+        let cache = tmp.path().join("anchored.zero123");
+        let mut kept: Vec<PathBuf> = std::fs::read_dir(&cache)
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .collect();
+        kept.sort();
+        let frames = kept.len();
+        assert!(frames >= 3, "{kept:?}");
+        std::fs::remove_file(&kept[2]).unwrap();
+        std::fs::remove_dir_all(tmp.path().join("anchored")).unwrap();
+        let out = cmd.output().unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(out.status.success(), "{err}");
+        assert!(
+            err.contains(&format!(
+                "{} of {frames} frames' views already made",
+                frames - 1
+            )),
+            "{err}"
+        );
+        assert_eq!(std::fs::read(&anchor).unwrap(), views);
     } else {
         let err = run_err(&mut cmd);
         assert!(err.contains("zero123 feature"), "{err}");
