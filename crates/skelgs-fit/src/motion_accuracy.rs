@@ -88,6 +88,95 @@ pub fn of_asset(
     })
 }
 
+/// One paired joint's distance from where it stands at the canonical frame, fitted and
+/// true, per frame (object radii): how far and when the joint moves, which a picture
+/// shows at a glance.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Track {
+    pub joint: String,
+    pub true_joint: String,
+    pub fitted: Vec<(usize, f64)>,
+    pub truth: Vec<(usize, f64)>,
+}
+
+impl Track {
+    /// The range of the true track: how much the joint moves.
+    pub fn true_range(&self) -> f64 {
+        let (lo, hi) = self
+            .truth
+            .iter()
+            .fold((f64::MAX, f64::MIN), |(a, b), p| (a.min(p.1), b.max(p.1)));
+        (hi - lo).max(0.0)
+    }
+}
+
+/// The tracks of the pairs of `accuracy` (as [`of_asset`] measured them) over `frames`.
+pub fn tracks(
+    asset: &Asset,
+    animator: &Animator,
+    dataset: &Dataset,
+    frames: &[usize],
+    accuracy: &MotionAccuracy,
+) -> Result<Vec<Track>, FitError> {
+    let bad = |message: String| FitError::Asset {
+        path: dataset.dir.join(GROUND_TRUTH),
+        message,
+    };
+    let (Some(truth), Some(skeleton)) = (dataset.ground_truth()?, asset.skeleton()?) else {
+        return Err(bad("no ground truth or no skeleton to track".into()));
+    };
+    let canonical = asset.manifest.canonical_frame;
+    let ours: Vec<Vec<Vec3>> = frames
+        .iter()
+        .map(|&t| animator.joints_at(&skeleton, t))
+        .collect();
+    let ours_canonical = animator.joints_at(&skeleton, canonical);
+    let true_at = |t: usize| -> Result<Vec<Vec3>, FitError> {
+        truth
+            .positions
+            .get(t)
+            .map(|p| p.iter().map(|&q| Vec3::from(q)).collect())
+            .ok_or_else(|| bad(format!("the ground truth has no frame {t}")))
+    };
+    let theirs: Vec<Vec<Vec3>> = frames
+        .iter()
+        .map(|&t| true_at(t))
+        .collect::<Result<_, _>>()?;
+    let theirs_canonical = true_at(canonical)?;
+    let r = accuracy.object_radius;
+    accuracy
+        .pairs
+        .iter()
+        .map(|pair| {
+            let i = skeleton.names.iter().position(|n| *n == pair.joint);
+            let j = truth
+                .joints
+                .names
+                .iter()
+                .position(|n| *n == pair.true_joint);
+            let (Some(i), Some(j)) = (i, j) else {
+                return Err(bad(format!(
+                    "the pair {} / {} is not in the skeletons",
+                    pair.joint, pair.true_joint
+                )));
+            };
+            let along = |positions: &[Vec<Vec3>], k: usize, start: Vec3| -> Vec<(usize, f64)> {
+                frames
+                    .iter()
+                    .zip(positions)
+                    .map(|(&t, p)| (t, (p[k] - start).length() as f64 / r))
+                    .collect()
+            };
+            Ok(Track {
+                joint: pair.joint.clone(),
+                true_joint: pair.true_joint.clone(),
+                fitted: along(&ours, i, ours_canonical[i]),
+                truth: along(&theirs, j, theirs_canonical[j]),
+            })
+        })
+        .collect()
+}
+
 /// The object's size: the 99th percentile of the distances of `means` (`[N, 3]`) from
 /// their centroid, so that a few stray Gaussians do not set it.
 pub fn object_radius(means: &[f32]) -> f64 {

@@ -1,4 +1,4 @@
-//! Small line plots for the pictures the commands write (loss curves).
+//! Small line plots for the pictures the commands write (loss curves, joint tracks).
 
 use std::path::Path;
 
@@ -17,14 +17,50 @@ pub struct Series<'a> {
     pub log: bool,
 }
 
+/// One panel: a title and the series drawn in it over one shared range.
+pub struct Panel<'a> {
+    pub title: String,
+    pub series: Vec<Series<'a>>,
+}
+
 /// Plots each series in its own panel, stacked, with its range printed, to a PNG.
 pub fn plot(path: &Path, title: &str, series: &[Series]) -> Result<()> {
-    let (w, panel_h, margin) = (640u32, 200u32, 12u32);
+    let panels: Vec<Panel> = series
+        .iter()
+        .map(|s| Panel {
+            title: s.label.to_string(),
+            series: vec![Series {
+                label: s.label,
+                colour: s.colour,
+                points: s.points.clone(),
+                log: s.log,
+            }],
+        })
+        .collect();
+    plot_panels(path, title, &panels)
+}
+
+/// Plots the panels stacked, each with its series over their shared range (printed
+/// after the title, in the first series' colour; a log panel if its first series is).
+pub fn plot_panels(path: &Path, title: &str, panels: &[Panel]) -> Result<()> {
+    let (panel_h, margin) = (200u32, 12u32);
+    // Wide enough for the title and a panel's title with its range (two numbers).
+    let chars = panels
+        .iter()
+        .map(|p| p.title.chars().count() + 22)
+        .chain([title.chars().count()])
+        .max()
+        .unwrap_or(0) as u32;
+    let w = (chars * 2 * GLYPH + 2 * margin).max(640);
     let top = 2 * GLYPH + 2 * margin;
-    let h = top + series.len() as u32 * (panel_h + margin) + margin;
+    let h = top + panels.len() as u32 * (panel_h + margin) + margin;
     let mut c = Canvas::new(w, h, [250, 250, 250]);
     c.text(margin as i64, margin as i64, title, 2, [30, 30, 30]);
-    for (k, s) in series.iter().enumerate() {
+    for (k, panel) in panels.iter().enumerate() {
+        let Some(first) = panel.series.first() else {
+            continue;
+        };
+        let log = first.log;
         let y0 = (top + k as u32 * (panel_h + margin)) as i64;
         let (x_left, x_right) = (margin as i64, (w - margin) as i64);
         let (y_top, y_bottom) = (y0 + 2 * GLYPH as i64 + 4, y0 + panel_h as i64);
@@ -35,33 +71,37 @@ pub fn plot(path: &Path, title: &str, series: &[Series]) -> Result<()> {
             (y_bottom - y_top) as u32,
             [236, 236, 236],
         );
-        let pts: Vec<(f64, f64)> = s
-            .points
+        let curves: Vec<Vec<(f64, f64)>> = panel
+            .series
             .iter()
-            .filter(|p| p.1.is_finite() && (!s.log || p.1 > 0.0))
-            .map(|&(x, y)| (x, if s.log { y.log10() } else { y }))
+            .map(|s| {
+                s.points
+                    .iter()
+                    .filter(|p| p.1.is_finite() && (!log || p.1 > 0.0))
+                    .map(|&(x, y)| (x, if log { y.log10() } else { y }))
+                    .collect()
+            })
             .collect();
-        if pts.is_empty() {
+        let all = curves.iter().flatten();
+        let (xmin, xmax) = all
+            .clone()
+            .fold((f64::MAX, f64::MIN), |(a, b), p| (a.min(p.0), b.max(p.0)));
+        let (ymin, ymax) = all.fold((f64::MAX, f64::MIN), |(a, b), p| (a.min(p.1), b.max(p.1)));
+        if xmin > xmax {
             continue;
         }
-        let (xmin, xmax) = pts
-            .iter()
-            .fold((f64::MAX, f64::MIN), |(a, b), p| (a.min(p.0), b.max(p.0)));
-        let (ymin, ymax) = pts
-            .iter()
-            .fold((f64::MAX, f64::MIN), |(a, b), p| (a.min(p.1), b.max(p.1)));
-        let shown = |v: f64| if s.log { 10f64.powf(v) } else { v };
+        let shown = |v: f64| if log { 10f64.powf(v) } else { v };
         c.text(
             x_left,
             y0,
             &format!(
                 "{}: {} .. {}",
-                s.label,
+                panel.title,
                 number(shown(ymin)),
                 number(shown(ymax))
             ),
             2,
-            s.colour,
+            first.colour,
         );
         let to_px = |(x, y): (f64, f64)| {
             let fx = if xmax > xmin {
@@ -79,8 +119,10 @@ pub fn plot(path: &Path, title: &str, series: &[Series]) -> Result<()> {
                 y_bottom - 1 - (fy * (y_bottom - y_top - 1) as f64).round() as i64,
             )
         };
-        for pair in pts.windows(2) {
-            c.line(to_px(pair[0]), to_px(pair[1]), s.colour);
+        for (s, pts) in panel.series.iter().zip(&curves) {
+            for pair in pts.windows(2) {
+                c.line(to_px(pair[0]), to_px(pair[1]), s.colour);
+            }
         }
     }
     c.save_png(path)?;

@@ -59,6 +59,50 @@ pub struct EvalArgs {
     /// difference (×4).
     #[arg(long, value_name = "SHEET.png")]
     pub sheet: Option<PathBuf>,
+    /// Also write a picture of the joints' motion against the truth (a dataset with
+    /// `ground_truth.json`, an asset with a skeletal motion): for the six paired joints
+    /// that move most, each one's distance from its canonical position per frame,
+    /// fitted and true.
+    #[arg(long, value_name = "TRACKS.png")]
+    pub tracks: Option<PathBuf>,
+}
+
+/// How many joints the tracks picture shows.
+const TRACKED_JOINTS: usize = 6;
+
+/// The tracks picture (see [`EvalArgs::tracks`]).
+fn tracks_picture(
+    asset: &Asset,
+    animator: &skelgs_fit::asset::Animator,
+    ds: &Dataset,
+    frames: &[usize],
+    motion: &MotionAccuracy,
+    path: &std::path::Path,
+) -> Result<()> {
+    let mut tracks = motion_accuracy::tracks(asset, animator, ds, frames, motion)?;
+    tracks.sort_by(|a, b| b.true_range().total_cmp(&a.true_range()));
+    tracks.truncate(TRACKED_JOINTS);
+    let panels: Vec<skelgs_fit::plot::Panel> = tracks
+        .iter()
+        .map(|t| skelgs_fit::plot::Panel {
+            title: format!("{} / {}", t.joint, t.true_joint),
+            series: [(&t.truth, [40, 40, 40]), (&t.fitted, [200, 60, 30])]
+                .into_iter()
+                .map(|(points, colour)| skelgs_fit::plot::Series {
+                    label: "",
+                    colour,
+                    points: points.iter().map(|&(f, d)| (f as f64, d)).collect(),
+                    log: false,
+                })
+                .collect(),
+        })
+        .collect();
+    let title = format!(
+        "fitted (red) / true (grey) joints: distance from frame {}, object radii",
+        asset.manifest.canonical_frame
+    );
+    skelgs_fit::plot::plot_panels(path, &title, &panels)?;
+    Ok(())
 }
 
 pub fn run(args: &EvalArgs) -> Result<()> {
@@ -74,9 +118,9 @@ pub fn run(args: &EvalArgs) -> Result<()> {
     let frames = asset.frames()?;
     let animator = asset.animator()?;
     let (report, ds) = if consistent4d {
-        if args.sheet.is_some() {
+        if args.sheet.is_some() || args.tracks.is_some() {
             bail!(
-                "--sheet draws a dataset's eval views; it is not made for --protocol consistent4d"
+                "--sheet and --tracks draw a dataset's eval views and true motion; they are not made for --protocol consistent4d"
             );
         }
         let setup = consistent4d::CameraSetup::of_asset(&asset, args.c4d_radius, args.c4d_fov)?;
@@ -94,6 +138,12 @@ pub fn run(args: &EvalArgs) -> Result<()> {
         (report, None)
     } else {
         let ds = Dataset::open(&args.dataset)?;
+        if args.tracks.is_some() && ds.ground_truth()?.is_none() {
+            bail!(
+                "--tracks compares the joints with the true motion, and {} has no ground_truth.json",
+                args.dataset.display()
+            );
+        }
         if asset.manifest.frames != ds.info.frames {
             bail!(
                 "the asset covers {} frames but {} has {}: is it the dataset the asset was fitted to?",
@@ -121,6 +171,13 @@ pub fn run(args: &EvalArgs) -> Result<()> {
     }
     if let Some(path) = &args.json {
         io::write_atomic(path, serde_json::to_string_pretty(&report)?.as_bytes())?;
+    }
+    if let (Some(path), Some(ds)) = (&args.tracks, &ds) {
+        let Some(motion) = &report.motion else {
+            bail!("--tracks needs an asset with a skeletal motion (this one has none)");
+        };
+        tracks_picture(&asset, &animator, ds, &frames, motion, path)?;
+        println!("wrote {}", path.display());
     }
     if let (Some(path), Some(ds)) = (&args.sheet, &ds) {
         let frame = asset.manifest.canonical_frame;

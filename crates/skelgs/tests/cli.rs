@@ -916,9 +916,30 @@ fn ablate_fits_three_modes_from_one_static_stage() {
             .arg("--json")
             .arg(&json)
             .arg("--sheet")
-            .arg(&sheet),
+            .arg(&sheet)
+            .arg("--tracks")
+            .arg(tmp.path().join("tracks.png")),
     );
     assert!(out.contains("motion vs ground truth"), "{out}");
+    let tracks = image::open(tmp.path().join("tracks.png"))
+        .unwrap()
+        .to_rgb8();
+    // One panel per tracked joint (up to six), the fitted curve drawn in red.
+    assert!(tracks.height() > 200, "{}", tracks.height());
+    assert!(tracks.pixels().any(|p| p.0 == [200, 60, 30]));
+    // A dataset without true motion is refused by name.
+    let truth = data.join("ground_truth.json");
+    std::fs::rename(&truth, tmp.path().join("truth.json")).unwrap();
+    let err = run_err(
+        skelgs()
+            .arg("eval")
+            .arg(out_dir.join("rigid"))
+            .arg(&data)
+            .arg("--tracks")
+            .arg(tmp.path().join("no.png")),
+    );
+    std::fs::rename(tmp.path().join("truth.json"), &truth).unwrap();
+    assert!(err.contains("has no ground_truth.json"), "{err}");
     let report: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
     let motion = &report["motion"];
     assert_eq!(motion["matched_by"], "distance");
