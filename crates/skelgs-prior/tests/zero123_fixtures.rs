@@ -3,7 +3,7 @@
 #![cfg(feature = "zero123")]
 
 mod common;
-use common::{copy_dir, fixture, worst};
+use common::{copy_dir, fixture, worst, ZERO123_EXACT};
 
 use skelgs_prior::zero123::{
     clamp01, seeded_normal, verify::verify, Device, EncoderBackward, Layout, LoadOptions,
@@ -84,7 +84,7 @@ fn half_precision_runs_the_same_cases() {
     };
     let model = Zero123::load_with(&dir, &Device::Cpu, options).unwrap();
     let checks = skelgs_prior::zero123::verify::verify_model(&model, &dir, &Device::Cpu).unwrap();
-    let worst = worst(&checks);
+    let worst = worst(&checks, &ZERO123_EXACT);
     eprintln!("f16 on the CPU: worst rel {:.2e} ({})", worst.0, worst.1);
     assert!(worst.0 < 2e-2, "{worst:?}");
 }

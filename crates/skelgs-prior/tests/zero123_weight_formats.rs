@@ -4,12 +4,10 @@
 #![cfg(feature = "zero123")]
 
 mod common;
-use common::{fixture, rewritten, worst, write_torch_pickle};
-
-use std::collections::HashMap;
+use common::{fixture, rewritten, worst, write_fp16, write_torch_pickle, ZERO123_EXACT};
 
 use skelgs_prior::zero123::verify::verify_model;
-use skelgs_prior::zero123::{DType, Device, Tensor, Zero123};
+use skelgs_prior::zero123::{DType, Device, Zero123};
 
 /// A zero123 folder's parts (with its camera projection in `projection/`): transformers
 /// names CLIP's file `model`, diffusers the others'.
@@ -36,7 +34,7 @@ fn pickled_weights_give_the_same_outputs() {
     let model = Zero123::load(tmp.path(), &Device::Cpu).unwrap();
     let checks = verify_model(&model, tmp.path(), &Device::Cpu).unwrap();
     let all_pass = checks.iter().all(|c| c.passed());
-    let (rel, name) = worst(&checks);
+    let (rel, name) = worst(&checks, &ZERO123_EXACT);
     eprintln!(".bin weights: worst rel {rel:.2e} ({name})");
     assert!(
         all_pass,
@@ -64,18 +62,14 @@ fn fp16_variant_files_load() {
     let tmp = rewritten(
         &src,
         &zero123_parts("clip_camera_projection"),
-        |tensors, dir, stem, _| {
-            let half: HashMap<String, Tensor> = tensors
-                .into_iter()
-                .map(|(k, t)| (k, t.to_dtype(DType::F16).unwrap()))
-                .collect();
-            candle_core::safetensors::save(&half, dir.join(format!("{stem}.fp16.safetensors")))
-                .unwrap();
-        },
+        |tensors, dir, stem, _| write_fp16(tensors, dir, stem),
     );
     let model = Zero123::load(tmp.path(), &Device::Cpu).unwrap();
     assert_eq!(model.dtype, DType::F32);
-    let (rel, name) = worst(&verify_model(&model, tmp.path(), &Device::Cpu).unwrap());
+    let (rel, name) = worst(
+        &verify_model(&model, tmp.path(), &Device::Cpu).unwrap(),
+        &ZERO123_EXACT,
+    );
     eprintln!("fp16 weights, f32 compute: worst rel {rel:.2e} ({name})");
     assert!(rel < 2e-2, "worst rel {rel:.2e} ({name})");
 }

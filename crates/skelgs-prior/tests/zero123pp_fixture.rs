@@ -4,13 +4,12 @@
 #![cfg(feature = "zero123")]
 
 mod common;
-use common::{copy_dir, rewritten, write_torch_pickle, Part};
+use common::{copy_dir, rewritten, testdata, worst, write_fp16, write_torch_pickle, Part};
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
-use skelgs_prior::zero123::verify::Check;
-use skelgs_prior::zero123::{DType, Device, Tensor};
+use skelgs_prior::zero123::{Device, Tensor};
 use skelgs_prior::zero123pp::{verify::verify, Zero123pp};
 
 /// The weight files of a Zero123++ folder (transformers names its files `model`).
@@ -29,23 +28,12 @@ const PARTS: [Part; 4] = [
     ("model/vision_encoder", "model", "pytorch_model.bin"),
 ];
 
-fn worst(checks: &[Check]) -> (f64, String) {
-    checks
-        .iter()
-        .filter(|c| c.name != "token_ids")
-        .map(|c| (c.rel, c.name.clone()))
-        .fold((0.0, String::new()), |a, b| if b.0 > a.0 { b } else { a })
+fn fixture() -> PathBuf {
+    testdata("zero123pp")
 }
 
-fn fixture() -> PathBuf {
-    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../testdata/zero123pp");
-    assert!(
-        dir.is_dir(),
-        "the Zero123++ fixture {} is missing (it is part of the repository)",
-        dir.display()
-    );
-    dir
-}
+/// The token ids are exact.
+const EXACT: [&str; 1] = ["token_ids"];
 
 #[test]
 fn every_intermediate_matches_the_official_pipeline() {
@@ -77,7 +65,7 @@ fn pickled_weights_with_published_names_give_the_same_outputs() {
         write_torch_pickle(&dir.join(pickle), &tensors)
     });
     let checks = verify(tmp.path(), &Device::Cpu).unwrap();
-    let (rel, name) = worst(&checks);
+    let (rel, name) = worst(&checks, &EXACT);
     eprintln!(".bin weights: worst rel {rel:.2e} ({name})");
     assert!(
         checks.iter().all(|c| c.passed()),
@@ -90,14 +78,9 @@ fn pickled_weights_with_published_names_give_the_same_outputs() {
 #[test]
 fn fp16_variant_files_load() {
     let tmp = rewritten(&fixture(), &PARTS, |tensors, dir, stem, _| {
-        let half: HashMap<String, Tensor> = tensors
-            .into_iter()
-            .map(|(k, t)| (k, t.to_dtype(DType::F16).unwrap()))
-            .collect();
-        candle_core::safetensors::save(&half, dir.join(format!("{stem}.fp16.safetensors")))
-            .unwrap();
+        write_fp16(tensors, dir, stem)
     });
-    let (rel, name) = worst(&verify(tmp.path(), &Device::Cpu).unwrap());
+    let (rel, name) = worst(&verify(tmp.path(), &Device::Cpu).unwrap(), &EXACT);
     eprintln!("fp16 weights, f32 compute: worst rel {rel:.2e} ({name})");
     assert!(rel < 2e-2, "worst rel {rel:.2e} ({name})");
 }

@@ -168,12 +168,15 @@ pub fn run(args: &PrepareArgs) -> Result<()> {
         )
     })?;
     let size = args.size;
-    let cropped: Vec<image::RgbaImage> = clip
-        .frames
-        .iter()
-        .zip(&masks)
-        .map(|(f, m)| crop.apply(&f.image, m, size))
-        .collect();
+    // The clip's frames cut by the one crop, at `side`².
+    let crop_at = |side: u32| -> Vec<image::RgbaImage> {
+        clip.frames
+            .iter()
+            .zip(&masks)
+            .map(|(f, m)| crop.apply(&f.image, m, side))
+            .collect()
+    };
+    let cropped = crop_at(size);
 
     let mut views = vec![View {
         name: "ref".into(),
@@ -186,18 +189,13 @@ pub fn run(args: &PrepareArgs) -> Result<()> {
             let files = clip::companions(&clip, dir, "Zero123++ grids")?;
             let images = files
                 .iter()
-                .map(|p| Ok((read_grid(p)?, p.clone())))
+                .map(|p| Ok((read_image(p)?, p.clone())))
                 .collect::<Result<Vec<_>>>()?;
             Some(grid_anchors(args, &images, &cropped)?)
         }
         (None, Some(weights)) => {
             // Zero123++ is conditioned at 320² (its VAE processor's size).
-            let inputs: Vec<image::RgbaImage> = clip
-                .frames
-                .iter()
-                .zip(&masks)
-                .map(|(f, m)| crop.apply(&f.image, m, ZERO123PP_INPUT))
-                .collect();
+            let inputs = crop_at(ZERO123PP_INPUT);
             let images = zero123pp_grids(args, weights, &inputs, steps, guidance)?;
             Some(grid_anchors(args, &images, &cropped)?)
         }
@@ -295,7 +293,8 @@ pub fn run(args: &PrepareArgs) -> Result<()> {
 /// reference frames', through both fields of view.
 type GridAnchors = (Vec<[image::RgbaImage; 6]>, Vec<(f32, f32, f32, f32)>);
 
-fn read_grid(p: &Path) -> Result<image::RgbaImage> {
+/// An image file as RGBA, with the file named when it is not one.
+fn read_image(p: &Path) -> Result<image::RgbaImage> {
     Ok(image::open(p)
         .with_context(|| format!("{}: not a readable image", p.display()))?
         .to_rgba8())
@@ -427,7 +426,7 @@ impl FrameCache {
     fn load(&self) -> Result<Vec<(image::RgbaImage, PathBuf)>> {
         self.paths
             .iter()
-            .map(|p| Ok((read_grid(p)?, p.clone())))
+            .map(|p| Ok((read_image(p)?, p.clone())))
             .collect()
     }
 }

@@ -47,6 +47,24 @@ pub(crate) fn weights_file(dir: &Path, stem: &str, pickle: &str) -> Result<PathB
         })
 }
 
+/// A part's weight file names: transformers calls its files `model`, diffusers
+/// `diffusion_pytorch_model` (stem, pickle).
+pub(crate) const TRANSFORMERS_FILES: (&str, &str) = ("model", "pytorch_model.bin");
+pub(crate) const DIFFUSERS_FILES: (&str, &str) =
+    ("diffusion_pytorch_model", "diffusion_pytorch_model.bin");
+
+/// The tensors of the part in `dir` as a `VarBuilder`, and the file they came from.
+pub(crate) fn part_weights(
+    dir: &Path,
+    (stem, pickle): (&str, &str),
+    device: &Device,
+    dtype: DType,
+) -> Result<(VarBuilder<'static>, PathBuf), PriorError> {
+    let path = weights_file(dir, stem, pickle)?;
+    let vb = VarBuilder::from_tensors(read_tensors(&path, device, dtype)?, dtype, device);
+    Ok((vb, path))
+}
+
 /// The VAE: our encoder (to the mean) and candle's `AutoEncoderKL` for the decoder,
 /// sharing the tensors.
 pub(crate) fn vae(
@@ -172,23 +190,26 @@ pub(crate) fn ours_unet(
     Unet::load(vb, ours, true)
 }
 
-/// `ᾱ_t` of the scheduler, recomputed in float64.
-fn alphas_cumprod(cfg: &SchedulerConfig, path: &Path) -> Result<Vec<f64>, PriorError> {
-    let n = cfg.num_train_timesteps;
-    if n < 2 {
+/// `ᾱ_t` for t = 0…T−1 of a diffusers beta schedule (`scaled_linear` or `linear`),
+/// recomputed in float64; `path` names the scheduler config in errors.
+pub(crate) fn alphas_cumprod_of(
+    schedule: &str,
+    (beta_start, beta_end): (f64, f64),
+    n: usize,
+    path: &Path,
+) -> Result<Vec<f64>, PriorError> {
+    if !(2..=100_000).contains(&n) {
         return Err(load_err(
             path,
-            format!("num_train_timesteps {n} is too small"),
+            format!("num_train_timesteps {n} is out of range"),
         ));
     }
     let lerp = |a: f64, b: f64, i: usize| a + (b - a) * i as f64 / (n - 1) as f64;
-    let betas: Vec<f64> = match cfg.beta_schedule.as_str() {
+    let betas: Vec<f64> = match schedule {
         "scaled_linear" => (0..n)
-            .map(|i| lerp(cfg.beta_start.sqrt(), cfg.beta_end.sqrt(), i).powi(2))
+            .map(|i| lerp(beta_start.sqrt(), beta_end.sqrt(), i).powi(2))
             .collect(),
-        "linear" => (0..n)
-            .map(|i| lerp(cfg.beta_start, cfg.beta_end, i))
-            .collect(),
+        "linear" => (0..n).map(|i| lerp(beta_start, beta_end, i)).collect(),
         other => {
             return Err(load_err(
                 path,
@@ -196,6 +217,18 @@ fn alphas_cumprod(cfg: &SchedulerConfig, path: &Path) -> Result<Vec<f64>, PriorE
             ))
         }
     };
+    let mut acc = 1.0;
+    Ok(betas
+        .iter()
+        .map(|b| {
+            acc *= 1.0 - b;
+            acc
+        })
+        .collect())
+}
+
+/// zero123's `ᾱ_t` (an epsilon-prediction scheduler).
+fn alphas_cumprod(cfg: &SchedulerConfig, path: &Path) -> Result<Vec<f64>, PriorError> {
     if cfg.prediction_type != "epsilon" {
         return Err(load_err(
             path,
@@ -205,14 +238,12 @@ fn alphas_cumprod(cfg: &SchedulerConfig, path: &Path) -> Result<Vec<f64>, PriorE
             ),
         ));
     }
-    let mut acc = 1.0;
-    Ok(betas
-        .iter()
-        .map(|b| {
-            acc *= 1.0 - b;
-            acc
-        })
-        .collect())
+    alphas_cumprod_of(
+        &cfg.beta_schedule,
+        (cfg.beta_start, cfg.beta_end),
+        cfg.num_train_timesteps,
+        path,
+    )
 }
 
 pub fn load(folder: &Path, device: &Device, options: LoadOptions) -> Result<Zero123, PriorError> {
@@ -239,17 +270,12 @@ pub fn load(folder: &Path, device: &Device, options: LoadOptions) -> Result<Zero
     // CLIP image encoder with its projection.
     let dir = folder.join("image_encoder");
     let clip_cfg: ClipConfig = read_config(&dir.join("config.json"))?;
-    let path = weights_file(&dir, "model", "pytorch_model.bin")?;
-    let vb = VarBuilder::from_tensors(read_tensors(&path, device, dtype)?, dtype, device);
+    let (vb, path) = part_weights(&dir, TRANSFORMERS_FILES, device, dtype)?;
     let (clip, visual_projection) = clip_vision(&vb, &clip_cfg, &dir.join("config.json"), &path)?;
 
     // Camera projection: sizes from the weight, [P, P + 4].
     let dir = folder.join(layout.folder());
-    let path = weights_file(
-        &dir,
-        "diffusion_pytorch_model",
-        "diffusion_pytorch_model.bin",
-    )?;
+    let path = weights_file(&dir, DIFFUSERS_FILES.0, DIFFUSERS_FILES.1)?;
     let tensors = read_tensors(&path, device, dtype)?;
     let key = format!("{}.weight", layout.prefix());
     let shape = tensors
@@ -297,23 +323,13 @@ pub fn load(folder: &Path, device: &Device, options: LoadOptions) -> Result<Zero
             ),
         ));
     }
-    let path = weights_file(
-        &dir,
-        "diffusion_pytorch_model",
-        "diffusion_pytorch_model.bin",
-    )?;
-    let vb = VarBuilder::from_tensors(read_tensors(&path, device, dtype)?, dtype, device);
+    let (vb, path) = part_weights(&dir, DIFFUSERS_FILES, device, dtype)?;
     let unet = build_unet(vb, &unet_cfg, options.unet).map_err(|e| load_err(&path, e))?;
 
     // VAE.
     let dir = folder.join("vae");
     let vae_cfg: VaeConfig = read_config(&dir.join("config.json"))?;
-    let path = weights_file(
-        &dir,
-        "diffusion_pytorch_model",
-        "diffusion_pytorch_model.bin",
-    )?;
-    let vb = VarBuilder::from_tensors(read_tensors(&path, device, dtype)?, dtype, device);
+    let (vb, path) = part_weights(&dir, DIFFUSERS_FILES, device, dtype)?;
     let (encoder, vae) =
         vae(&vb, &vae_cfg, options.encoder_backward).map_err(|e| load_err(&path, e))?;
 

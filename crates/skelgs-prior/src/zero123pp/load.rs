@@ -14,10 +14,12 @@ use super::scheduler::{EulerAncestral, EulerConfig};
 use super::Zero123pp;
 use crate::clip::{TextTower, TowerConfig, VisionTower};
 use crate::pil::ClipProcessor;
-use crate::weights::{load_err, read_tensors, RandomWeights};
+use crate::weights::{load_err, RandomWeights};
 use crate::zero123::config::{UNetConfig, VaeConfig};
 use crate::zero123::encoder::VaeEncoder;
-use crate::zero123::load::{ours_unet, read_config, vae, weights_file};
+use crate::zero123::load::{
+    ours_unet, part_weights, read_config, vae, DIFFUSERS_FILES, TRANSFORMERS_FILES,
+};
 use crate::zero123::unet::Unet;
 use crate::zero123::EncoderBackward;
 use crate::PriorError;
@@ -202,18 +204,6 @@ fn processor(folder: &Path, part: &str) -> Result<ClipProcessor, PriorError> {
     ClipProcessor::read(&path).map_err(|e| load_err(&path, e))
 }
 
-fn tensors(
-    dir: &Path,
-    stem: &str,
-    pickle: &str,
-    device: &Device,
-    dtype: DType,
-) -> Result<(VarBuilder<'static>, std::path::PathBuf), PriorError> {
-    let path = weights_file(dir, stem, pickle)?;
-    let vb = VarBuilder::from_tensors(read_tensors(&path, device, dtype)?, dtype, device);
-    Ok((vb, path))
-}
-
 pub fn load(folder: &Path, device: &Device, dtype: DType) -> Result<Zero123pp, PriorError> {
     if !folder.is_dir() {
         return Err(load_err(folder, "is not a folder"));
@@ -252,30 +242,26 @@ pub fn load(folder: &Path, device: &Device, dtype: DType) -> Result<Zero123pp, P
     let sched: EulerConfig = read_config(&sched_path)?;
     let scheduler = EulerAncestral::new(&sched, &sched_path)?;
 
-    let (vb, path) = tensors(
+    let (vb, path) = part_weights(
         &folder.join("text_encoder"),
-        "model",
-        "pytorch_model.bin",
+        TRANSFORMERS_FILES,
         device,
         dtype,
     )?;
     let text = TextTower::load(&vb, &parts.text).map_err(|e| load_err(&path, e))?;
-    let (vb, path) = tensors(
+    let (vb, path) = part_weights(
         &folder.join("vision_encoder"),
-        "model",
-        "pytorch_model.bin",
+        TRANSFORMERS_FILES,
         device,
         dtype,
     )?;
     let vision = VisionTower::load(&vb, &parts.vision).map_err(|e| load_err(&path, e))?;
-    let stem = "diffusion_pytorch_model";
-    let pickle = "diffusion_pytorch_model.bin";
-    let (vb, path) = tensors(&folder.join("unet"), stem, pickle, device, dtype)?;
+    let (vb, path) = part_weights(&folder.join("unet"), DIFFUSERS_FILES, device, dtype)?;
     let unet = ours_unet(&vb, &parts.unet, true).map_err(|e| load_err(&path, e))?;
-    let (vb, path) = tensors(&folder.join("vae"), stem, pickle, device, dtype)?;
+    let (vb, path) = part_weights(&folder.join("vae"), DIFFUSERS_FILES, device, dtype)?;
     let (encoder, decoder) =
         vae(&vb, &parts.vae, EncoderBackward::InputOnly).map_err(|e| load_err(&path, e))?;
-    Ok(assemble(
+    assemble(
         device,
         dtype,
         &parts,
@@ -285,7 +271,7 @@ pub fn load(folder: &Path, device: &Device, dtype: DType) -> Result<Zero123pp, P
         scheduler,
         processor(folder, "feature_extractor_clip")?,
         processor(folder, "feature_extractor_vae")?,
-    ))
+    )
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -299,8 +285,12 @@ fn assemble(
     scheduler: EulerAncestral,
     clip_processor: ClipProcessor,
     vae_processor: ClipProcessor,
-) -> Zero123pp {
-    Zero123pp {
+) -> Result<Zero123pp, PriorError> {
+    // The prompt is always the empty one: its embedding is the model's, made once.
+    let text_embeds = text
+        .forward(&tokens, device)
+        .map_err(|e| PriorError::Run(format!("the text encoder: {e}")))?;
+    Ok(Zero123pp {
         device: device.clone(),
         dtype,
         unet,
@@ -309,14 +299,14 @@ fn assemble(
         vae,
         scaling_factor: parts.vae.scaling_factor,
         vae_factor: 1 << parts.vae.block_out_channels.len().saturating_sub(1),
-        text,
+        text_embeds,
         tokens,
         vision,
         ramp,
         scheduler,
         clip_processor,
         vae_processor,
-    }
+    })
 }
 
 /// See [`Zero123pp::full_size_random`].
@@ -371,7 +361,7 @@ pub fn full_size_random(device: &Device) -> Result<Zero123pp, PriorError> {
         mean,
         std,
     };
-    Ok(assemble(
+    assemble(
         device,
         dtype,
         &parts,
@@ -381,5 +371,5 @@ pub fn full_size_random(device: &Device) -> Result<Zero123pp, PriorError> {
         scheduler,
         square(224, ClipProcessor::OPENAI.mean, ClipProcessor::OPENAI.std),
         square(320, [0.5; 3], [0.5; 3]),
-    ))
+    )
 }

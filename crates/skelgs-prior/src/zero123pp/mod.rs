@@ -29,7 +29,7 @@ use std::collections::HashMap;
 use candle_core::{DType, Device, Tensor};
 use candle_transformers::models::stable_diffusion::vae::AutoEncoderKL;
 
-use crate::clip::{TextTower, VisionTower};
+use crate::clip::VisionTower;
 use crate::pil::ClipProcessor;
 use crate::zero123::encoder::VaeEncoder;
 use crate::zero123::unet::{Reference, Unet};
@@ -51,7 +51,8 @@ pub struct Zero123pp {
     scaling_factor: f64,
     /// Pixels per latent cell.
     pub vae_factor: usize,
-    text: TextTower,
+    /// The empty prompt's CLIP text embedding `[1, L, C]` (the pipeline's prompt).
+    text_embeds: Tensor,
     /// The empty prompt's token ids.
     pub(crate) tokens: Vec<u32>,
     vision: VisionTower,
@@ -226,18 +227,15 @@ impl Zero123pp {
         };
         let image_embeds = self.vision.forward(&px_clip).map_err(run_err)?;
         keep("image_embeds", &image_embeds);
-        let text = self
-            .text
-            .forward(&self.tokens, &self.device)
-            .map_err(run_err)?;
-        keep("text_embeds", &text);
+        let text = &self.text_embeds;
+        keep("text_embeds", text);
         let n = self.tokens.len();
         let ramp =
             self.input(Tensor::from_slice(&self.ramp, (1, n, 1), &self.device).map_err(run_err)?)?;
         let context = (|| {
-            let mixed = (&text + image_embeds.unsqueeze(1)?.broadcast_mul(&ramp)?)?;
+            let mixed = (text + image_embeds.unsqueeze(1)?.broadcast_mul(&ramp)?)?;
             if guided {
-                Tensor::cat(&[&text, &mixed], 0)
+                Tensor::cat(&[text, &mixed], 0)
             } else {
                 Ok(mixed)
             }

@@ -12,6 +12,7 @@ use std::path::Path;
 use serde::Deserialize;
 
 use crate::weights::load_err;
+use crate::zero123::load::alphas_cumprod_of;
 use crate::PriorError;
 
 fn beta_start() -> f64 {
@@ -92,34 +93,18 @@ pub struct Schedule {
 impl EulerAncestral {
     /// From a `scheduler_config.json` (`path` names it in errors).
     pub fn new(cfg: &EulerConfig, path: &Path) -> Result<EulerAncestral, PriorError> {
-        let n = cfg.num_train_timesteps;
-        if !(2..=100_000).contains(&n) {
-            return Err(load_err(
-                path,
-                format!("num_train_timesteps {n} is out of range"),
-            ));
-        }
         if cfg.rescale_betas_zero_snr {
             return Err(load_err(path, "rescale_betas_zero_snr is not supported"));
         }
         if cfg.trained_betas.as_ref().is_some_and(|b| !b.is_null()) {
             return Err(load_err(path, "trained_betas is not supported"));
         }
-        let lerp = |a: f64, b: f64, i: usize| a + (b - a) * i as f64 / (n - 1) as f64;
-        let betas: Vec<f64> = match cfg.beta_schedule.as_str() {
-            "scaled_linear" => (0..n)
-                .map(|i| lerp(cfg.beta_start.sqrt(), cfg.beta_end.sqrt(), i).powi(2))
-                .collect(),
-            "linear" => (0..n)
-                .map(|i| lerp(cfg.beta_start, cfg.beta_end, i))
-                .collect(),
-            other => {
-                return Err(load_err(
-                    path,
-                    format!("beta_schedule \"{other}\" is not supported"),
-                ))
-            }
-        };
+        let alphas_cumprod = alphas_cumprod_of(
+            &cfg.beta_schedule,
+            (cfg.beta_start, cfg.beta_end),
+            cfg.num_train_timesteps,
+            path,
+        )?;
         let prediction = match cfg.prediction_type.as_str() {
             "v_prediction" => Prediction::V,
             "epsilon" => Prediction::Epsilon,
@@ -141,13 +126,9 @@ impl EulerAncestral {
                 ))
             }
         };
-        let mut acc = 1.0;
-        let sigmas = betas
+        let sigmas = alphas_cumprod
             .iter()
-            .map(|b| {
-                acc *= 1.0 - b;
-                ((1.0 - acc) / acc).sqrt()
-            })
+            .map(|a| ((1.0 - a) / a).sqrt())
             .collect();
         Ok(EulerAncestral {
             prediction,

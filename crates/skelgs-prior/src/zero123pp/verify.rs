@@ -116,16 +116,15 @@ pub fn verify(folder: &Path, device: &Device) -> Result<Vec<Check>, PriorError> 
 
     // The schedules of the three spacings (the scheduler alone).
     let mut checks = Vec::new();
+    let sched_path = folder.join("model/scheduler/scheduler_config.json");
+    let mut cfg: super::scheduler::EulerConfig = crate::zero123::load::read_config(&sched_path)?;
     for spacing in ["linspace", "leading", "trailing"] {
         let key = format!("schedule.{spacing}.timesteps");
         if !expected.contains_key(&key) {
             continue;
         }
-        let mut cfg: super::scheduler::EulerConfig = crate::zero123::load::read_config(
-            &folder.join("model/scheduler/scheduler_config.json"),
-        )?;
         cfg.timestep_spacing = spacing.into();
-        let s = super::EulerAncestral::new(&cfg, &case_path)?.schedule(7)?;
+        let s = super::EulerAncestral::new(&cfg, &sched_path)?.schedule(7)?;
         let as_tensor = |v: &[f64]| Tensor::new(v, device).map_err(run);
         trace.insert(key, as_tensor(&s.timesteps)?);
         trace.insert(format!("schedule.{spacing}.sigmas"), as_tensor(&s.sigmas)?);

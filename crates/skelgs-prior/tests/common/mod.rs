@@ -9,21 +9,26 @@ use skelgs_prior::zero123::{DType, Device, Tensor};
 
 use skelgs_prior::zero123::verify::Check;
 
-/// A zero123 fixture folder of the repository's `testdata/zero123/`; panics, naming the
-/// path, when it is missing.
-pub fn fixture(name: &str) -> PathBuf {
+/// A folder of the repository's `testdata/`; panics, naming the path, when it is
+/// missing.
+pub fn testdata(rel: &str) -> PathBuf {
     let dir = Path::new(env!("CARGO_MANIFEST_DIR"))
         .ancestors()
         .nth(2)
         .expect("crates/<name> is two levels below the repository root")
-        .join("testdata/zero123")
-        .join(name);
+        .join("testdata")
+        .join(rel);
     assert!(
         dir.is_dir(),
-        "the zero123 test fixture {} is missing (it is part of the repository)",
+        "the test fixture {} is missing (it is part of the repository)",
         dir.display()
     );
     dir
+}
+
+/// A zero123 fixture folder of `testdata/zero123/`.
+pub fn fixture(name: &str) -> PathBuf {
+    testdata(&format!("zero123/{name}"))
 }
 
 /// A copy of folder `from` at `to`.
@@ -40,14 +45,27 @@ pub fn copy_dir(from: &Path, to: &Path) {
     }
 }
 
-/// The largest relative error of the checks that are not exact by construction (the
-/// Pillow resize and ᾱ), and its output's name.
-pub fn worst(checks: &[Check]) -> (f64, String) {
+/// The largest relative error, and its output's name, of the checks whose names
+/// contain none of `exact` (outputs exact by construction).
+pub fn worst(checks: &[Check], exact: &[&str]) -> (f64, String) {
     checks
         .iter()
-        .filter(|c| !c.name.contains("Pillow") && !c.name.contains("alphas"))
+        .filter(|c| !exact.iter().any(|e| c.name.contains(e)))
         .map(|c| (c.rel, c.name.clone()))
         .fold((0.0, String::new()), |a, b| if b.0 > a.0 { b } else { a })
+}
+
+/// zero123's exact outputs: the Pillow resize and ᾱ.
+pub const ZERO123_EXACT: [&str; 2] = ["Pillow", "alphas"];
+
+/// Writes `tensors` as the fp16 variant `{stem}.fp16.safetensors` in `dir` (a
+/// [`rewritten`] rewrite).
+pub fn write_fp16(tensors: HashMap<String, Tensor>, dir: &Path, stem: &str) {
+    let half: HashMap<String, Tensor> = tensors
+        .into_iter()
+        .map(|(k, t)| (k, t.to_dtype(DType::F16).unwrap()))
+        .collect();
+    candle_core::safetensors::save(&half, dir.join(format!("{stem}.fp16.safetensors"))).unwrap();
 }
 
 /// A model part: its folder (relative to the fixture), weight file stem and pickle name.
