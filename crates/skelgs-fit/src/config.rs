@@ -181,11 +181,22 @@ impl Losses {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct RigidConfig {
-    pub steps: u32,
+    /// Steps per frame of the clip: the stage runs `steps_per_frame × frames` steps, so
+    /// every frame gets the same work however long the clip is.
+    pub steps_per_frame: u32,
+    /// A step count for the whole stage instead, whatever the clip's length (assets
+    /// written before `steps_per_frame` existed recorded this).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub steps: Option<u32>,
     /// Anchor views rendered per step besides the reference view.
     pub anchors_per_step: u32,
     /// Half-width of the pose smoothing window (paper eq. 8; 0 switches it off).
     pub window: u32,
+    /// Fraction of the steps over which the frames are solved outward from the
+    /// canonical frame, each newly reached frame starting from its solved neighbours'
+    /// motion carried on; the rest of the steps refine every frame. 0 draws any frame
+    /// from the first step, all starting from the rest pose.
+    pub sweep: f32,
     /// Learning rates of the quaternion components and of the root translation
     /// (world units), decaying exponentially over the steps.
     pub lr_pose_init: f32,
@@ -200,6 +211,15 @@ pub struct RigidConfig {
 impl Default for RigidConfig {
     fn default() -> Self {
         Preset::Paper.config().rigid
+    }
+}
+
+impl RigidConfig {
+    /// The stage's steps on a clip of `frames` frames.
+    pub fn steps(&self, frames: usize) -> u32 {
+        self.steps.unwrap_or_else(|| {
+            (self.steps_per_frame as u64 * frames as u64).min(u32::MAX as u64) as u32
+        })
     }
 }
 
@@ -472,7 +492,7 @@ pub enum Preset {
     Quick,
     /// With the diffusion prior on a CPU, in the spirit of DreamGaussian: 500 static
     /// steps, each with an SDS view, then the quick preset's dynamic stages with SDS on
-    /// every 10th step (600 SDS evaluations in a full fit).
+    /// every 10th step (720 SDS evaluations in a full fit of 32 frames).
     CpuPrior,
 }
 
@@ -520,9 +540,12 @@ impl Preset {
                 checkpoint_every: 500,
             },
             rigid: RigidConfig {
-                steps: 2500,
+                // The paper's 2500 steps were for 32-frame clips.
+                steps_per_frame: 78,
+                steps: None,
                 anchors_per_step: 2,
                 window: 1,
+                sweep: 0.5,
                 lr_pose_init: 5e-3,
                 lr_pose_final: 5e-4,
                 lr_root_init: 2e-3,
@@ -589,7 +612,7 @@ impl Preset {
                 s.densify.every = 50;
                 s.densify.opacity_reset_every = 0;
                 s.checkpoint_every = 100;
-                c.rigid.steps = 400;
+                c.rigid.steps_per_frame = 50;
                 c.nonrigid.steps = 600;
                 c.nonrigid.checkpoint_every = 200;
                 c
@@ -601,8 +624,8 @@ impl Preset {
 impl FitConfig {
     /// The SDS evaluations (prior calls) of `stages` of a fit with this configuration: the static
     /// stage on every step, the dynamic ones on every `dynamic_every`-th, each
-    /// `views_per_step` times. The rig step has none.
-    pub fn sds_evaluations(&self, stages: &[StageId]) -> u64 {
+    /// `views_per_step` times, on a clip of `frames` frames. The rig step has none.
+    pub fn sds_evaluations(&self, stages: &[StageId], frames: usize) -> u64 {
         let p = &self.prior;
         let dynamic = |steps: u32| match p.dynamic_every {
             0 => 0,
@@ -613,7 +636,7 @@ impl FitConfig {
             .map(|s| match s {
                 StageId::Static => self.static_stage.steps as u64,
                 StageId::Rig => 0,
-                StageId::Rigid => dynamic(self.rigid.steps),
+                StageId::Rigid => dynamic(self.rigid.steps(frames)),
                 StageId::Nonrigid => dynamic(self.nonrigid.steps),
             })
             .sum();
@@ -657,14 +680,15 @@ impl FitConfig {
                 message,
             })
         };
-        for (section, steps) in [
-            ("static", s.steps),
-            ("rigid", self.rigid.steps),
-            ("nonrigid", self.nonrigid.steps),
+        for (key, steps) in [
+            ("static.steps", s.steps),
+            ("rigid.steps", self.rigid.steps.unwrap_or(0)),
+            ("rigid.steps_per_frame", self.rigid.steps_per_frame),
+            ("nonrigid.steps", self.nonrigid.steps),
         ] {
             if steps > MAX_STEPS {
                 return Err(FitError::Config {
-                    key: format!("{section}.steps"),
+                    key: key.to_string(),
                     message: format!("{steps} is above the limit of {MAX_STEPS} steps"),
                 });
             }
@@ -751,6 +775,9 @@ impl FitConfig {
         }
         if r.window > 16 {
             return bad_rigid("window", format!("{} is above 16", r.window));
+        }
+        if !(0.0..=1.0).contains(&r.sweep) {
+            return bad_rigid("sweep", format!("{} is outside [0, 1]", r.sweep));
         }
         self.rig.validate()?;
         self.validate_nonrigid()?;
@@ -929,29 +956,40 @@ mod tests {
         c.validate().unwrap();
         assert_eq!(Preset::CpuPrior.name(), "cpu-prior");
         assert_eq!(
-            (c.static_stage.steps, c.rigid.steps, c.nonrigid.steps),
-            (500, 400, 600)
+            (
+                c.static_stage.steps,
+                c.rigid.steps_per_frame,
+                c.rigid.steps,
+                c.nonrigid.steps
+            ),
+            (500, 50, None, 600)
         );
         assert_eq!((c.prior.views_per_step, c.prior.dynamic_every), (1, 10));
         let d = &c.static_stage.densify;
         assert_eq!((d.from, d.until, d.every), (100, 400, 100));
-        // Steps 0, 10, …, 390 of the rigid stage; 0, …, 590 of the non-rigid one.
-        let on: Vec<u32> = (0..c.rigid.steps)
+        // On an 8-frame clip: steps 0, 10, …, 390 of the rigid stage's 400; 0, …, 590 of
+        // the non-rigid one.
+        let on: Vec<u32> = (0..c.rigid.steps(8))
             .filter(|&s| c.prior.sds_on_dynamic_step(s))
             .collect();
         assert_eq!((on.len(), on[1], *on.last().unwrap()), (40, 10, 390));
-        assert_eq!(c.sds_evaluations(&StageId::ALL), 500 + 40 + 60);
+        assert_eq!(c.sds_evaluations(&StageId::ALL, 8), 500 + 40 + 60);
         assert_eq!(
-            c.sds_evaluations(&[StageId::Static, StageId::Nonrigid]),
+            c.sds_evaluations(&[StageId::Static, StageId::Nonrigid], 8),
             560
         );
-        // The paper's preset guides every step of every stage; 0 turns the dynamic off.
+        // The paper's preset guides every step of every stage (its rigid stage 78 steps
+        // per frame); 0 turns the dynamic off.
         let mut p = Preset::Paper.config();
-        assert_eq!(p.sds_evaluations(&StageId::ALL), 1500 + 2500 + 7000);
+        assert_eq!(p.sds_evaluations(&StageId::ALL, 32), 1500 + 2496 + 7000);
+        // A fixed step count overrides the per-frame budget.
+        let mut fixed = p.clone();
+        fixed.rigid.steps = Some(2500);
+        assert_eq!(fixed.sds_evaluations(&StageId::ALL, 7), 1500 + 2500 + 7000);
         p.prior.dynamic_every = 0;
         p.prior.views_per_step = 2;
         assert!(!p.prior.sds_on_dynamic_step(0));
-        assert_eq!(p.sds_evaluations(&StageId::ALL), 3000);
+        assert_eq!(p.sds_evaluations(&StageId::ALL, 32), 3000);
     }
 
     #[test]

@@ -417,8 +417,8 @@ impl<'a> Pipeline<'a> {
         let skin = asset.skin()?.ok_or_else(no_rig)?;
         // The stage runs with the configuration of this call.
         asset.manifest.config.rigid = self.config.rigid.clone();
-        observer.stage_started(StageId::Rigid, self.config.rigid.steps);
         let (ds, dir, resume) = (self.dataset, self.dir, self.resume);
+        observer.stage_started(StageId::Rigid, self.config.rigid.steps(ds.info.frames));
         let shape = self.take_shape(true)?;
         let prior = self.guidance()?;
         let mut progress = |r: &StepReport| observer.step(r);
@@ -426,6 +426,7 @@ impl<'a> Pipeline<'a> {
         let result = stage_rigid::fit_with_shape(
             ds,
             &canonical,
+            asset.manifest.canonical_frame,
             &skeleton,
             &skin,
             prior,

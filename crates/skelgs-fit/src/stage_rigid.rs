@@ -4,6 +4,7 @@
 
 use std::collections::BTreeMap;
 
+use rand::Rng;
 use skelgs_core::dataset::Dataset;
 use skelgs_core::{Gaussians, Role};
 use skelgs_prior::{Guidance, ViewAngles};
@@ -22,7 +23,7 @@ use crate::sds::SdsStep;
 use crate::shape_prior::ShapePrior;
 use crate::targets::{TargetCache, DEFAULT_BUDGET};
 use crate::trainer::{self, restore_groups, RunOptions, Stage, StepLoss};
-use crate::views::{draw_step, render_views};
+use crate::views::{draw_views, render_views};
 use crate::FitError;
 
 pub use skelgs_rig::motion::{frame_kinematics, Motion};
@@ -36,23 +37,35 @@ pub struct RigidResult {
     pub resumed_from: Option<u32>,
 }
 
-/// Fits the poses of every frame of `dataset` for `canonical`, skinned to `skeleton` by
-/// `skin`, guided by `prior` when given.
+/// Fits the poses of every frame of `dataset` for `canonical` (the model of frame
+/// `canonical_frame`), skinned to `skeleton` by `skin`, guided by `prior` when given.
 pub fn fit(
     dataset: &Dataset,
     canonical: &Gaussians,
+    canonical_frame: usize,
     skeleton: &Skeleton,
     skin: &SkinWeights,
     prior: Option<&mut dyn Guidance>,
     options: RunOptions,
 ) -> Result<RigidResult, FitError> {
-    fit_with_shape(dataset, canonical, skeleton, skin, prior, None, options)
+    fit_with_shape(
+        dataset,
+        canonical,
+        canonical_frame,
+        skeleton,
+        skin,
+        prior,
+        None,
+        options,
+    )
 }
 
 /// [`fit`], with the shape prior's per-frame pseudo masks as weak targets when given.
+#[allow(clippy::too_many_arguments)]
 pub fn fit_with_shape(
     dataset: &Dataset,
     canonical: &Gaussians,
+    canonical_frame: usize,
     skeleton: &Skeleton,
     skin: &SkinWeights,
     prior: Option<&mut dyn Guidance>,
@@ -63,6 +76,7 @@ pub fn fit_with_shape(
     let mut stage = RigidStage::new(
         dataset,
         canonical,
+        canonical_frame,
         skeleton,
         skin,
         options.config,
@@ -94,6 +108,9 @@ struct RigidStage<'a> {
     /// The shape prior's per-frame pseudo masks, when the fit uses it.
     shape: Option<&'a ShapePrior>,
     inputs: Vec<(usize, ViewAngles)>,
+    /// Steps of the stage on this clip.
+    steps: u32,
+    sweep: Sweep,
     theta: ParamGroup,
     root: ParamGroup,
     targets: TargetCache<'a>,
@@ -108,9 +125,11 @@ struct RigidStage<'a> {
 }
 
 impl<'a> RigidStage<'a> {
+    #[allow(clippy::too_many_arguments)]
     fn new(
         dataset: &'a Dataset,
         canonical: &'a Gaussians,
+        canonical_frame: usize,
         skeleton: &'a Skeleton,
         skin: &'a SkinWeights,
         config: &'a FitConfig,
@@ -118,6 +137,7 @@ impl<'a> RigidStage<'a> {
         shape: Option<&'a ShapePrior>,
     ) -> RigidStage<'a> {
         let cfg = &config.rigid;
+        let steps = cfg.steps(dataset.info.frames);
         let (theta0, root0) = identity_poses(dataset.info.frames, skeleton.len());
         let n = canonical.len();
         RigidStage {
@@ -129,17 +149,23 @@ impl<'a> RigidStage<'a> {
             prior,
             shape,
             inputs: crate::sds::dataset_inputs(&dataset.info),
+            steps,
+            sweep: Sweep {
+                centre: canonical_frame.min(dataset.info.frames.saturating_sub(1)),
+                frames: dataset.info.frames,
+                steps: (cfg.sweep as f64 * steps as f64).round() as u32,
+            },
             theta: ParamGroup::new(
                 "poses",
                 4,
                 theta0.iter().map(|&v| v as f32).collect(),
-                Schedule::exponential(cfg.lr_pose_init, cfg.lr_pose_final, cfg.steps),
+                Schedule::exponential(cfg.lr_pose_init, cfg.lr_pose_final, steps),
             ),
             root: ParamGroup::new(
                 "root_translation",
                 3,
                 root0.iter().map(|&v| v as f32).collect(),
-                Schedule::exponential(cfg.lr_root_init, cfg.lr_root_final, cfg.steps),
+                Schedule::exponential(cfg.lr_root_init, cfg.lr_root_final, steps),
             ),
             targets: TargetCache::new(dataset, DEFAULT_BUDGET),
             raster: Rasterizer::new(),
@@ -156,7 +182,7 @@ impl Stage for RigidStage<'_> {
     const NAME: &'static str = "rigid";
 
     fn steps(&self) -> u32 {
-        self.config.rigid.steps
+        self.steps
     }
 
     fn checkpoint_every(&self) -> u32 {
@@ -176,7 +202,21 @@ impl Stage for RigidStage<'_> {
         let per_step = (cfg.anchors_per_step as usize).min(anchors.len());
         let weight = 1.0 / (1 + per_step) as f32;
         let mut rng = step_rng(self.config.seed, Purpose::RigidViews, step);
-        let (frame, views) = draw_step(&mut rng, frames, info.reference(), &anchors, per_step);
+        let frame = match self.sweep.radius(step) {
+            Some(radius) => {
+                if step == 0 || self.sweep.radius(step - 1) != Some(radius) {
+                    self.sweep.carry_on(
+                        radius,
+                        self.skeleton.len(),
+                        &mut self.theta,
+                        &mut self.root,
+                    );
+                }
+                self.sweep.frame(&mut rng, radius)
+            }
+            None => rng.random_range(0..frames),
+        };
+        let views = draw_views(&mut rng, info.reference(), &anchors, per_step);
 
         let (canonical, skin) = (self.canonical, self.skin);
         let k = frame_kinematics(
@@ -203,7 +243,7 @@ impl Stage for RigidStage<'_> {
                 info,
                 &self.inputs,
                 frame,
-                (step, cfg.steps),
+                (step, self.steps),
                 step_rng(self.config.seed, Purpose::RigidSds, step),
             )
         });
@@ -303,6 +343,84 @@ impl Stage for RigidStage<'_> {
     }
 }
 
+/// The rigid stage's outward sweep (`rigid.sweep`): over its first steps the frames
+/// within a growing distance of the canonical frame are trained, and each frame the
+/// sweep reaches starts from the solved frame before it, so a large movement is found
+/// a frame's change at a time instead of all at once from the rest pose.
+struct Sweep {
+    centre: usize,
+    frames: usize,
+    /// Steps of the sweep.
+    steps: u32,
+}
+
+impl Sweep {
+    /// The largest distance of a frame from the centre.
+    fn reach(&self) -> usize {
+        self.centre.max(self.frames.saturating_sub(1) - self.centre)
+    }
+
+    /// How far from the centre the frames reached at `step` lie (1..=reach, in equal
+    /// shares of the sweep's steps); None once the sweep is over.
+    fn radius(&self, step: u32) -> Option<usize> {
+        let reach = self.reach();
+        (step < self.steps && reach > 0)
+            .then(|| 1 + (step as u64 * reach as u64 / self.steps as u64) as usize)
+    }
+
+    /// The frames at `radius` from the centre (one or two).
+    fn front(&self, radius: usize) -> impl Iterator<Item = (usize, isize)> + '_ {
+        [-1isize, 1]
+            .into_iter()
+            .map(move |side| (self.centre as isize + side * radius as isize, side))
+            .filter(|&(f, _)| f >= 0 && (f as usize) < self.frames)
+            .map(|(f, side)| (f as usize, side))
+    }
+
+    /// The frame of a sweep step: half the time one on the front, otherwise any frame
+    /// reached so far (so the solved ones keep their fit).
+    fn frame(&self, rng: &mut impl Rng, radius: usize) -> usize {
+        if rng.random_bool(0.5) {
+            let front: Vec<usize> = self.front(radius).map(|(f, _)| f).collect();
+            front[rng.random_range(0..front.len())]
+        } else {
+            let lo = self.centre.saturating_sub(radius);
+            let hi = (self.centre + radius).min(self.frames - 1);
+            rng.random_range(lo..=hi)
+        }
+    }
+
+    /// Starts the front at `radius`, and every frame beyond it, from the pose and root
+    /// of the solved frame before it (held, not extrapolated: carrying the last change
+    /// on measured worse, as it amplifies a frame's error into the next). Adam's moments
+    /// of those rows restart.
+    fn carry_on(
+        &self,
+        radius: usize,
+        joints: usize,
+        theta: &mut ParamGroup,
+        root: &mut ParamGroup,
+    ) {
+        for (front, side) in self.front(radius).collect::<Vec<_>>() {
+            let last = (front as isize - side) as usize;
+            let beyond = if side < 0 {
+                0..front + 1
+            } else {
+                front..self.frames
+            };
+            for (group, row) in [(&mut *theta, 4 * joints), (&mut *root, 3)] {
+                let solved = group.values[row * last..][..row].to_vec();
+                for t in beyond.clone() {
+                    let rows = row * t..row * (t + 1);
+                    group.values[rows.clone()].copy_from_slice(&solved);
+                    group.m[rows.clone()].fill(0.0);
+                    group.v[rows].fill(0.0);
+                }
+            }
+        }
+    }
+}
+
 /// Stores the motion in the asset: `poses [T, B, 4]` and `root_translation [T, 3]` join
 /// the skinning weights in `rig.safetensors`; `asset.json` records the stage.
 pub fn store(asset: &mut Asset, result: &RigidResult) -> Result<(), FitError> {
@@ -321,4 +439,92 @@ pub fn store(asset: &mut Asset, result: &RigidResult) -> Result<(), FitError> {
     let stale = asset.forget_later(StageId::Rigid);
     asset.manifest.save(&asset.dir)?;
     remove_stale(&stale)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_sweep_reaches_every_frame_outward_in_equal_shares() {
+        // 10 frames, centre 3: distances up to 6 on the right, 3 on the left.
+        let sweep = Sweep {
+            centre: 3,
+            frames: 10,
+            steps: 60,
+        };
+        let radii: Vec<usize> = (0..60).map(|s| sweep.radius(s).unwrap()).collect();
+        assert_eq!(radii[0], 1);
+        assert_eq!(*radii.last().unwrap(), 6);
+        assert!(radii.windows(2).all(|w| w[1] == w[0] || w[1] == w[0] + 1));
+        for r in 1..=6 {
+            assert_eq!(radii.iter().filter(|&&x| x == r).count(), 10, "radius {r}");
+        }
+        assert_eq!(sweep.radius(60), None);
+        // Past the left end only the right front remains.
+        assert_eq!(sweep.front(2).collect::<Vec<_>>(), vec![(1, -1), (5, 1)]);
+        assert_eq!(sweep.front(5).collect::<Vec<_>>(), vec![(8, 1)]);
+        let mut rng = step_rng(0, Purpose::RigidViews, 0);
+        let drawn: Vec<usize> = (0..400).map(|_| sweep.frame(&mut rng, 2)).collect();
+        assert!(drawn.iter().all(|f| (1..=5).contains(f)));
+        let on_front = drawn.iter().filter(|&&f| f == 1 || f == 5).count();
+        assert!(on_front > 200, "{on_front} of 400 on the front");
+        for f in 1..=5 {
+            assert!(drawn.contains(&f), "frame {f} never drawn");
+        }
+        // A centre at the clip's end, a one-frame clip, no sweep.
+        let end = Sweep {
+            centre: 9,
+            frames: 10,
+            steps: 9,
+        };
+        assert_eq!(
+            (0..9).map(|s| end.radius(s).unwrap()).collect::<Vec<_>>(),
+            (1..=9).collect::<Vec<_>>()
+        );
+        let one = Sweep {
+            centre: 0,
+            frames: 1,
+            steps: 5,
+        };
+        assert_eq!(one.radius(0), None);
+        let off = Sweep { steps: 0, ..end };
+        assert_eq!(off.radius(0), None);
+    }
+
+    #[test]
+    fn a_reached_frame_starts_from_its_solved_neighbour() {
+        let (frames, joints) = (6, 2);
+        let sweep = Sweep {
+            centre: 2,
+            frames,
+            steps: 30,
+        };
+        let group = |name: &str, row: usize| {
+            let values = (0..frames * row).map(|i| i as f32).collect();
+            let mut g = ParamGroup::new(name, row, values, Schedule::constant(1e-3));
+            g.m.iter_mut().for_each(|m| *m = 0.5);
+            g.v.iter_mut().for_each(|v| *v = 0.25);
+            g
+        };
+        let (mut theta, mut root) = (group("poses", 4 * joints), group("root", 3));
+        let before = (theta.clone(), root.clone());
+        sweep.carry_on(2, joints, &mut theta, &mut root);
+        for (g, old, row) in [(&theta, &before.0, 4 * joints), (&root, &before.1, 3)] {
+            let rows = |gr: &ParamGroup, t: usize| gr.values[row * t..row * (t + 1)].to_vec();
+            // Frame 0 (the left front) takes frame 1's values; frames 4 and 5 (the right
+            // front and beyond) take frame 3's; frames 1..=3 keep theirs.
+            assert_eq!(rows(g, 0), rows(old, 1));
+            assert_eq!(rows(g, 4), rows(old, 3));
+            assert_eq!(rows(g, 5), rows(old, 3));
+            for t in 1..=3 {
+                assert_eq!(rows(g, t), rows(old, t));
+                assert!(g.m[row * t..row * (t + 1)].iter().all(|&m| m == 0.5));
+            }
+            for t in [0, 4, 5] {
+                let r = row * t..row * (t + 1);
+                assert!(g.m[r.clone()].iter().chain(&g.v[r]).all(|&x| x == 0.0));
+            }
+        }
+    }
 }

@@ -20,13 +20,23 @@ pub(crate) fn draw_step(
     per_step: usize,
 ) -> (usize, Vec<usize>) {
     let frame = rng.random_range(0..frames);
+    (frame, draw_views(rng, reference, anchors, per_step))
+}
+
+/// The reference view and `per_step` distinct random anchors.
+pub(crate) fn draw_views(
+    rng: &mut impl rand::Rng,
+    reference: usize,
+    anchors: &[usize],
+    per_step: usize,
+) -> Vec<usize> {
     let mut views = vec![reference];
     views.extend(
         rand::seq::index::sample(rng, anchors.len(), per_step.min(anchors.len()))
             .into_iter()
             .map(|i| anchors[i]),
     );
-    (frame, views)
+    views
 }
 
 /// Renders `g` from `views` (the reference first, as [`draw_step`] gives

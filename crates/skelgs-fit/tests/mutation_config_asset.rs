@@ -121,7 +121,7 @@ fn asset(dir: &Path) -> std::path::PathBuf {
     config.static_stage.steps = 20;
     config.static_stage.num_points = 200;
     config.rig.resolution = 32;
-    config.rigid.steps = 4;
+    config.rigid.steps = Some(4);
     config.nonrigid.steps = 4;
     config.nonrigid.resolution = 4;
     let out = dir.join("asset");

@@ -168,7 +168,7 @@ fn nonrigid_resume_equals_an_uninterrupted_run() {
     let tmp = tempfile::tempdir().unwrap();
     let mut config = Preset::Quick.config();
     config.static_stage.steps = 60;
-    config.rigid.steps = 20;
+    config.rigid.steps = Some(20);
     config.nonrigid.steps = 30;
     config.nonrigid.checkpoint_every = 10;
     let f = rigid_fit(tmp.path(), "biped", 4, 48, &config);
@@ -208,7 +208,7 @@ fn the_prior_guides_the_dynamic_stages() {
     let tmp = tempfile::tempdir().unwrap();
     let mut config = Preset::Quick.config();
     let f = rigid_fit(tmp.path(), "worm", 4, 32, &config);
-    config.rigid.steps = 12;
+    config.rigid.steps = Some(12);
     config.nonrigid.steps = 12;
     config.prior.views_per_step = 2;
     let inputs = skelgs_fit::sds::dataset_inputs(&f.ds.info);
@@ -248,6 +248,7 @@ fn the_prior_guides_the_dynamic_stages() {
         stage_rigid::fit(
             &f.ds,
             &f.canonical,
+            f.ds.info.frames / 2,
             &f.skeleton,
             &f.weights,
             prior,

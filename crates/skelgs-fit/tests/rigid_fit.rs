@@ -82,8 +82,11 @@ fn rigid_resume_equals_an_uninterrupted_run() {
     .unwrap();
     let mut config = Preset::Quick.config();
     config.static_stage.steps = 60;
-    config.rigid.steps = 30;
-    config.rigid.checkpoint_every = 10;
+    config.rigid.steps = Some(30);
+    // The whole stage sweeps outward (radius 2 from step 15), and the resumed run
+    // (from the checkpoint at step 14) crosses that change.
+    config.rigid.sweep = 1.0;
+    config.rigid.checkpoint_every = 7;
     let fit = |dir: &str, resume: bool, stop: Option<u32>| {
         fit_asset(
             &tmp.path().join("d"),
@@ -97,13 +100,13 @@ fn rigid_resume_equals_an_uninterrupted_run() {
         )
     };
     let whole = fit("a", false, None).unwrap();
-    let err = fit("b", false, Some(25)).err().unwrap();
+    let err = fit("b", false, Some(17)).err().unwrap();
     assert!(
         matches!(
             err,
             skelgs_fit::FitError::Interrupted {
-                step: 25,
-                checkpoint: Some(20)
+                step: 17,
+                checkpoint: Some(14)
             }
         ),
         "{err}"

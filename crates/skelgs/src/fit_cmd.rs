@@ -93,9 +93,10 @@ pub const CPU_SDS_STEP_SECONDS: f64 = 17.7;
 pub fn expected_time_line(
     config: &FitConfig,
     stages: &[StageId],
+    frames: usize,
     per_step: Option<(f64, &str)>,
 ) -> String {
-    let n = config.sds_evaluations(stages);
+    let n = config.sds_evaluations(stages, frames);
     match per_step {
         Some((s, source)) => {
             let total = n as f64 * s;
@@ -186,7 +187,10 @@ pub fn run(args: &FitArgs) -> Result<()> {
             )),
             (None, Device::Cuda) => None,
         };
-        println!("{}", expected_time_line(&config, &stages, per_step));
+        println!(
+            "{}",
+            expected_time_line(&config, &stages, ds.info.frames, per_step)
+        );
         let (weights, device) = (weights.clone(), args.device);
         pipeline = pipeline.with_prior(Box::new(move || {
             make_guidance(&weights, device)
