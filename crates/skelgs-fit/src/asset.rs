@@ -73,7 +73,14 @@ impl StageId {
         match self {
             StageId::Static => [vec![CANONICAL.to_string()], trained("static")].concat(),
             StageId::Rig => vec![RIG_TENSORS.into(), SURFACE.into()],
-            StageId::Rigid => trained("rigid"),
+            StageId::Rigid => [
+                trained("rigid"),
+                crate::stage_rigid::REFITS
+                    .iter()
+                    .map(|n| crate::checkpoint::checkpoint_file(n))
+                    .collect(),
+            ]
+            .concat(),
             StageId::Nonrigid => [
                 vec![DEFORM.to_string(), CANONICAL_REFINED.to_string()],
                 trained("nonrigid"),
@@ -236,6 +243,9 @@ pub struct AssetManifest {
     /// Present once the fitted motion has been edited, retimed or imported.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub motion: Option<MotionInfo>,
+    /// The rigid stage's skeleton simplification, when it ran.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub simplified: Option<SimplifiedInfo>,
 }
 
 /// Where an edited motion came from.
@@ -290,6 +300,32 @@ pub struct RigInfo {
     pub timings: Vec<(String, f64)>,
 }
 
+/// What the rigid stage's skeleton simplification did.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SimplifiedInfo {
+    /// Whether the simplified skeleton replaced the rig's (false: it lost more quality
+    /// than `rigid.simplify.max_loss_db` allows, and the rig's skeleton stayed).
+    pub kept: bool,
+    /// The merge angle of the simplification (the last one tried when none was kept).
+    pub merge_degrees: f32,
+    pub joints_before: usize,
+    pub joints_after: usize,
+    /// Joints merged into their parents, and leaves dropped, by name.
+    pub merged: Vec<String>,
+    pub dropped: Vec<String>,
+    /// The training views' PSNR over the clip (dB) with the rig's skeleton, and with the
+    /// simplified one after its re-fit.
+    pub psnr_before: f64,
+    pub psnr_after: f64,
+    /// Re-fit steps over every attempt.
+    pub refit_steps: u32,
+    pub seconds: f64,
+    /// The rig stage's skeleton and skinning (its weights are remade from these), which
+    /// a rerun of the rigid stage starts from again.
+    pub rig_skeleton: serde_json::Value,
+    pub rig_skinning: SkinningInfo,
+}
+
 /// Deletes the stale files `files` (see [`Asset::forget_later`]); absent ones are fine.
 pub fn remove_stale(files: &[PathBuf]) -> Result<(), FitError> {
     for path in files {
@@ -339,6 +375,7 @@ impl AssetManifest {
             "rigid" => {
                 self.statistics.rigid = None;
                 self.loss_history.rigid = None;
+                self.simplified = None;
             }
             "nonrigid" => {
                 self.statistics.nonrigid = None;
@@ -439,12 +476,29 @@ impl Asset {
     /// Writes `motion` with the skinning weights into `rig.safetensors` (poses
     /// `[T, B, 4]`, root translation `[T, 3]`); the manifest is the caller's.
     pub fn write_motion(&self, motion: &skelgs_rig::motion::Motion) -> Result<(), FitError> {
-        use skelgs_core::tensors::{self, NamedTensor};
         let skin = self.skin()?.ok_or_else(|| FitError::Asset {
             path: self.dir.clone(),
             message: "has no skinning weights: run `skelgs rig` first".into(),
         })?;
-        let info = self.manifest.skinning.as_ref().expect("skin() found it");
+        self.write_rig(&skin, motion)
+    }
+
+    /// Writes `skin` and `motion` into the skinning file (`rig.safetensors`); the
+    /// manifest is the caller's.
+    pub fn write_rig(
+        &self,
+        skin: &skelgs_rig::skinning::SkinWeights,
+        motion: &skelgs_rig::motion::Motion,
+    ) -> Result<(), FitError> {
+        use skelgs_core::tensors::{self, NamedTensor};
+        let info = self
+            .manifest
+            .skinning
+            .as_ref()
+            .ok_or_else(|| FitError::Asset {
+                path: self.dir.clone(),
+                message: "has no skinning weights: run `skelgs rig` first".into(),
+            })?;
         let joints = motion.joints();
         let n = self.canonical.len();
         let indices: Vec<i32> = skin.indices.iter().map(|&i| i as i32).collect();
@@ -511,6 +565,35 @@ impl Asset {
             rig,
             deformation: self.deformation()?,
         })
+    }
+
+    /// The rig stage's skeleton and skinning weights, which the rigid stage fits: the
+    /// asset's own, or, once the rigid stage has simplified them, those it started from
+    /// (their weights remade as the rig stage made them).
+    pub fn rig_skeleton_and_skin(
+        &self,
+    ) -> Result<
+        Option<(
+            skelgs_rig::skeleton::Skeleton,
+            skelgs_rig::skinning::SkinWeights,
+        )>,
+        FitError,
+    > {
+        let Some(s) = &self.manifest.simplified else {
+            return Ok(self.skeleton()?.zip(self.skin()?));
+        };
+        let skeleton = skelgs_rig::skeleton::Skeleton::from_json(
+            &s.rig_skeleton,
+            &format!(
+                "{} (simplified.rig_skeleton)",
+                self.dir.join(MANIFEST).display()
+            ),
+        )?;
+        let canonical = self.static_canonical()?;
+        let points: Vec<glam::Vec3> = (0..canonical.len()).map(|i| canonical.mean(i)).collect();
+        let weights =
+            skelgs_rig::skinning::skin(&points, &skeleton, s.rig_skinning.k, s.rig_skinning.mode);
+        Ok(Some((skeleton, weights)))
     }
 
     /// The asset's skeleton, if it has been rigged.

@@ -206,6 +206,49 @@ pub struct RigidConfig {
     pub loss: Losses,
     /// Checkpoint interval in steps (a checkpoint is also written at the end).
     pub checkpoint_every: u32,
+    /// The extracted skeleton's simplification after the fit.
+    pub simplify: SimplifyConfig,
+}
+
+/// After the rigid stage, an extracted skeleton loses the joints that never bend and
+/// the leaves that carry almost nothing; the model is re-skinned and the motion briefly
+/// re-fitted (an imported rig is kept as it is).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SimplifyConfig {
+    pub enabled: bool,
+    /// A joint whose local rotation stays within this many degrees of the rest pose over
+    /// the clip merges into its parent (tried again at 0.7× and 0.49× when too much
+    /// quality is lost).
+    pub merge_degrees: f32,
+    /// A leaf joint with less than this fraction of the skinning weight is dropped.
+    pub min_weight: f32,
+    /// Steps per frame of the re-fit on the simplified skeleton.
+    pub refit_steps_per_frame: u32,
+    /// The simplified skeleton is kept only if the training views' PSNR over the clip
+    /// falls by at most this many dB; otherwise the full skeleton stays.
+    pub max_loss_db: f32,
+}
+
+impl Default for SimplifyConfig {
+    fn default() -> Self {
+        SimplifyConfig {
+            enabled: true,
+            merge_degrees: 10.0,
+            min_weight: 0.01,
+            refit_steps_per_frame: 25,
+            max_loss_db: 0.3,
+        }
+    }
+}
+
+impl SimplifyConfig {
+    pub fn options(&self) -> skelgs_rig::simplify::SimplifyOptions {
+        skelgs_rig::simplify::SimplifyOptions {
+            merge_degrees: self.merge_degrees,
+            min_weight: self.min_weight,
+        }
+    }
 }
 
 impl Default for RigidConfig {
@@ -552,6 +595,7 @@ impl Preset {
                 lr_root_final: 2e-4,
                 loss: Losses::PAPER,
                 checkpoint_every: 500,
+                simplify: SimplifyConfig::default(),
             },
             rig: RigConfig::default(),
             prior: PriorConfig::default(),
@@ -778,6 +822,22 @@ impl FitConfig {
         }
         if !(0.0..=1.0).contains(&r.sweep) {
             return bad_rigid("sweep", format!("{} is outside [0, 1]", r.sweep));
+        }
+        let m = &r.simplify;
+        for (key, v, hi) in [
+            ("simplify.merge_degrees", m.merge_degrees, 180.0),
+            ("simplify.min_weight", m.min_weight, 1.0),
+            ("simplify.max_loss_db", m.max_loss_db, 100.0),
+        ] {
+            if !(0.0..=hi).contains(&v) {
+                return bad_rigid(key, format!("{v} is outside [0, {hi}]"));
+            }
+        }
+        if m.refit_steps_per_frame > 10_000 {
+            return bad_rigid(
+                "simplify.refit_steps_per_frame",
+                format!("{} is above 10000", m.refit_steps_per_frame),
+            );
         }
         self.rig.validate()?;
         self.validate_nonrigid()?;

@@ -127,8 +127,8 @@ pub fn evaluate(
 pub fn evaluate_observed(
     dataset: &Dataset,
     frames: &[usize],
-    mut gaussians_at: impl FnMut(usize) -> Gaussians,
-    mut observe: impl FnMut(usize, usize, &[f32], &skelgs_core::dataset::Target),
+    gaussians_at: impl FnMut(usize) -> Gaussians,
+    observe: impl FnMut(usize, usize, &[f32], &skelgs_core::dataset::Target),
 ) -> Result<EvalReport, FitError> {
     let eval_views = dataset.info.views_with_role(Role::Eval);
     if eval_views.is_empty() {
@@ -137,14 +137,36 @@ pub fn evaluate_observed(
             message: "the dataset has no eval views to evaluate on".into(),
         });
     }
+    score_views(dataset, &eval_views, frames, gaussians_at, observe)
+}
+
+/// The scores on the views a dynamic stage trains on (the reference and the anchors),
+/// at `frames`: what a fit can measure of itself without its held-out views.
+pub fn evaluate_training_views(
+    dataset: &Dataset,
+    frames: &[usize],
+    gaussians_at: impl FnMut(usize) -> Gaussians,
+) -> Result<EvalReport, FitError> {
+    let mut views = vec![dataset.info.reference()];
+    views.extend(dataset.info.views_with_role(Role::Anchor));
+    score_views(dataset, &views, frames, gaussians_at, |_, _, _, _| {})
+}
+
+fn score_views(
+    dataset: &Dataset,
+    view_ids: &[usize],
+    frames: &[usize],
+    mut gaussians_at: impl FnMut(usize) -> Gaussians,
+    mut observe: impl FnMut(usize, usize, &[f32], &skelgs_core::dataset::Target),
+) -> Result<EvalReport, FitError> {
     let mut raster = Rasterizer::new();
-    let mut views: Vec<ViewScores> = eval_views
+    let mut views: Vec<ViewScores> = view_ids
         .iter()
         .map(|&v| ViewScores::new(dataset.info.views[v].name.clone()))
         .collect();
     for &frame in frames {
         let g = gaussians_at(frame);
-        for (row, (scores, &v)) in views.iter_mut().zip(&eval_views).enumerate() {
+        for (row, (scores, &v)) in views.iter_mut().zip(view_ids).enumerate() {
             let target = dataset.load(v, frame)?;
             let out = raster.forward(&g, &dataset.info.views[v].camera, dataset.info.background);
             observe(row, frame, &out.image, &target);

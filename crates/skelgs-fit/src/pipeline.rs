@@ -365,6 +365,7 @@ impl<'a> Pipeline<'a> {
             rig: None,
             deformation: None,
             motion: None,
+            simplified: None,
         };
         manifest.save(dir)?;
         let stale: Vec<_> = StageId::ALL[1..]
@@ -413,29 +414,60 @@ impl<'a> Pipeline<'a> {
             path: self.dir.to_path_buf(),
             message: "has no skeleton and skinning weights: run the rig stage first".into(),
         };
-        let skeleton = asset.skeleton()?.ok_or_else(no_rig)?;
-        let skin = asset.skin()?.ok_or_else(no_rig)?;
+        let (skeleton, skin) = asset.rig_skeleton_and_skin()?.ok_or_else(no_rig)?;
+        let skinning = asset.manifest.skinning.clone().ok_or_else(no_rig)?;
+        let skinning = match &asset.manifest.simplified {
+            Some(s) => s.rig_skinning.clone(),
+            None => skinning,
+        };
+        // Only an extracted skeleton is simplified: an imported rig is the user's.
+        let extracted = asset
+            .manifest
+            .rig
+            .as_ref()
+            .is_some_and(|r| r.source == "extracted");
         // The stage runs with the configuration of this call.
         asset.manifest.config.rigid = self.config.rigid.clone();
         let (ds, dir, resume) = (self.dataset, self.dir, self.resume);
         observer.stage_started(StageId::Rigid, self.config.rigid.steps(ds.info.frames));
         let shape = self.take_shape(true)?;
-        let prior = self.guidance()?;
-        let mut progress = |r: &StepReport| observer.step(r);
         let canonical = asset.static_canonical()?;
-        let result = stage_rigid::fit_with_shape(
-            ds,
-            &canonical,
-            asset.manifest.canonical_frame,
-            &skeleton,
-            &skin,
-            prior,
-            shape.as_ref(),
-            Self::options(dir, resume, &asset.manifest.config, &mut progress),
-        );
+        let result = {
+            let prior = self.guidance()?;
+            let mut progress = |r: &StepReport| observer.step(r);
+            stage_rigid::fit_with_shape(
+                ds,
+                &canonical,
+                asset.manifest.canonical_frame,
+                &skeleton,
+                &skin,
+                prior,
+                shape.as_ref(),
+                Self::options(dir, resume, &asset.manifest.config, &mut progress),
+            )
+        };
+        let simplified = match result {
+            Ok(ref result) if extracted && self.config.rigid.simplify.enabled => {
+                let prior = self.guidance()?;
+                let mut progress = |r: &StepReport| observer.step(r);
+                Some(stage_rigid::simplify(
+                    ds,
+                    &canonical,
+                    &skeleton,
+                    &skin,
+                    &skinning,
+                    &result.motion,
+                    prior,
+                    shape.as_ref(),
+                    Self::options(dir, resume, &asset.manifest.config, &mut progress),
+                ))
+            }
+            _ => None,
+        };
         self.shape = shape;
         let result = result?;
-        stage_rigid::store(&mut asset, &result)?;
+        let simplified = simplified.transpose()?;
+        stage_rigid::store(&mut asset, &result, simplified.as_ref())?;
         plot::history(
             &dir.join("loss_rigid.png"),
             "rigid",
@@ -443,7 +475,7 @@ impl<'a> Pipeline<'a> {
             &result.history,
         )?;
         let params = result.motion.theta.len() + result.motion.root.len();
-        Ok(format!(
+        let mut summary = format!(
             "rigid: {} frames x {} joints ({} pose parameters), reference-view PSNR {:.2} dB at the last step, {} steps in {:.1} s",
             result.motion.frames,
             skeleton.len(),
@@ -451,7 +483,27 @@ impl<'a> Pipeline<'a> {
             result.history.last().map_or(f64::NAN, |h| h.psnr),
             result.history.len(),
             result.seconds
-        ))
+        );
+        if let Some(s) = &simplified {
+            let i = &s.info;
+            summary += &format!(
+                "; simplified {} -> {} joints ({} merged, {} leaves dropped), training-view PSNR {:.2} -> {:.2} dB after {} re-fit steps, {:.1} s: {}",
+                i.joints_before,
+                i.joints_after,
+                i.merged.len(),
+                i.dropped.len(),
+                i.psnr_before,
+                i.psnr_after,
+                i.refit_steps,
+                i.seconds,
+                if i.kept {
+                    "kept"
+                } else {
+                    "the rig's skeleton stays (rigid.simplify.max_loss_db)"
+                }
+            );
+        }
+        Ok(summary)
     }
 
     fn nonrigid(&mut self, observer: &mut dyn Observer) -> Result<String, FitError> {

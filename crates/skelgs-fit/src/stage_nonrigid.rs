@@ -242,7 +242,9 @@ impl<'a> NonrigidStage<'a> {
 }
 
 impl Stage for NonrigidStage<'_> {
-    const NAME: &'static str = "nonrigid";
+    fn name(&self) -> &'static str {
+        "nonrigid"
+    }
 
     fn steps(&self) -> u32 {
         self.config.nonrigid.steps

@@ -13,9 +13,12 @@ use skelgs_rig::kinematics::{self, identity_poses};
 use skelgs_rig::skeleton::Skeleton;
 use skelgs_rig::skinning::SkinWeights;
 
-use crate::asset::{remove_stale, Asset, HistoryEntry, StageId, StageStatistics};
+use crate::asset::{
+    remove_stale, Asset, HistoryEntry, SimplifiedInfo, SkinningInfo, StageId, StageStatistics,
+};
 use crate::checkpoint::Checkpoint;
 use crate::config::FitConfig;
+use crate::eval::evaluate_training_views;
 use crate::loss::LossBuffers;
 use crate::optim::{Adam, ParamGroup, Schedule};
 use crate::rng::{step_rng, Purpose};
@@ -99,6 +102,8 @@ pub fn fit_with_shape(
 
 /// The poses and root translations being fitted, with the step's scratch buffers.
 struct RigidStage<'a> {
+    /// `rigid`, or [`REFIT`] for the re-fit on a simplified skeleton.
+    name: &'static str,
     dataset: &'a Dataset,
     canonical: &'a Gaussians,
     skeleton: &'a Skeleton,
@@ -141,6 +146,7 @@ impl<'a> RigidStage<'a> {
         let (theta0, root0) = identity_poses(dataset.info.frames, skeleton.len());
         let n = canonical.len();
         RigidStage {
+            name: "rigid",
             dataset,
             canonical,
             skeleton,
@@ -179,7 +185,9 @@ impl<'a> RigidStage<'a> {
 }
 
 impl Stage for RigidStage<'_> {
-    const NAME: &'static str = "rigid";
+    fn name(&self) -> &'static str {
+        self.name
+    }
 
     fn steps(&self) -> u32 {
         self.steps
@@ -421,11 +429,212 @@ impl Sweep {
     }
 }
 
+/// The checkpoint names of the re-fits on a simplified skeleton, one per attempt.
+pub const REFITS: [&str; 3] = ["rigid_refit_1", "rigid_refit_2", "rigid_refit_3"];
+
+/// A fit's skeleton simplified (`rigid.simplify`), with the motion re-fitted on it.
+pub struct Simplification {
+    pub skeleton: Skeleton,
+    pub skin: SkinWeights,
+    pub motion: Motion,
+    pub info: SimplifiedInfo,
+}
+
+impl Simplification {
+    /// Whether the simplified skeleton replaces the rig's.
+    pub fn kept(&self) -> bool {
+        self.info.kept
+    }
+}
+
+/// Simplifies `skeleton` (skinned by `skin`, made as `skinning` says) after the fit
+/// `fitted`: merges the joints that never turn more than `merge_degrees` and drops the
+/// leaves that carry almost nothing, re-skins, and re-fits the motion from the fitted
+/// one. The training views' PSNR over the clip is measured before and after; a result
+/// more than `max_loss_db` below is refused and the merge angle tried again at 0.7× and
+/// 0.49× of it (each attempt with its own checkpoint, so a resumed run retraces them).
+/// When all three lose too much the rig's skeleton stays (`info.kept` false).
+#[allow(clippy::too_many_arguments)]
+pub fn simplify(
+    dataset: &Dataset,
+    canonical: &Gaussians,
+    skeleton: &Skeleton,
+    skin: &SkinWeights,
+    skinning: &SkinningInfo,
+    fitted: &Motion,
+    mut prior: Option<&mut dyn Guidance>,
+    shape: Option<&ShapePrior>,
+    options: RunOptions,
+) -> Result<Simplification, FitError> {
+    let start = std::time::Instant::now();
+    let RunOptions {
+        dir,
+        resume,
+        config,
+        progress,
+    } = options;
+    let cfg = &config.rigid.simplify;
+    let points: Vec<glam::Vec3> = (0..canonical.len()).map(|i| canonical.mean(i)).collect();
+    let frames: Vec<usize> = (0..dataset.info.frames).collect();
+    let psnr = |s: &Skeleton, w: &SkinWeights, m: &Motion| {
+        evaluate_training_views(dataset, &frames, |t| m.posed(canonical, s, w, t)).map(|r| r.psnr)
+    };
+    let psnr_before = psnr(skeleton, skin, fitted)?;
+    let unchanged = |info: SimplifiedInfo| Simplification {
+        skeleton: skeleton.clone(),
+        skin: skin.clone(),
+        motion: fitted.clone(),
+        info,
+    };
+    let mut info = SimplifiedInfo {
+        kept: true,
+        merge_degrees: cfg.merge_degrees,
+        joints_before: skeleton.len(),
+        joints_after: skeleton.len(),
+        merged: Vec::new(),
+        dropped: Vec::new(),
+        psnr_before,
+        psnr_after: psnr_before,
+        refit_steps: 0,
+        seconds: 0.0,
+        rig_skeleton: skeleton.to_json(),
+        rig_skinning: skinning.clone(),
+    };
+    let mut options = skelgs_rig::simplify::SimplifyOptions {
+        merge_degrees: cfg.merge_degrees,
+        min_weight: cfg.min_weight,
+    };
+    for name in REFITS {
+        let plan = skelgs_rig::simplify::simplify(
+            skeleton,
+            fitted,
+            &points,
+            skinning.k,
+            skinning.mode,
+            &options,
+        );
+        if plan.kept.len() == skeleton.len() {
+            // Nothing to simplify (at this angle, or any smaller one).
+            info.kept = true;
+            info.merge_degrees = options.merge_degrees;
+            info.seconds = start.elapsed().as_secs_f64();
+            return Ok(unchanged(info));
+        }
+        let steps = cfg.refit_steps_per_frame * dataset.info.frames as u32;
+        let motion = refit(
+            dataset,
+            canonical,
+            &plan.skeleton,
+            &plan.weights,
+            &plan.motion(fitted),
+            steps,
+            name,
+            prior.as_mut().map(|g| &mut **g as &mut dyn Guidance),
+            shape,
+            RunOptions {
+                dir,
+                resume,
+                config,
+                progress: &mut *progress,
+            },
+        )?;
+        let psnr_after = psnr(&plan.skeleton, &plan.weights, &motion)?;
+        info.merge_degrees = options.merge_degrees;
+        info.joints_after = plan.skeleton.len();
+        info.merged = plan.merged.clone();
+        info.dropped = plan.dropped.clone();
+        info.psnr_after = psnr_after;
+        info.refit_steps += steps;
+        info.kept = psnr_after >= psnr_before - cfg.max_loss_db as f64;
+        tracing::info!(
+            "simplify at {:.1}°: {} -> {} joints, training-view PSNR {:.2} -> {:.2} dB{}",
+            options.merge_degrees,
+            skeleton.len(),
+            plan.skeleton.len(),
+            psnr_before,
+            psnr_after,
+            if info.kept { "" } else { ": too much lost" }
+        );
+        if info.kept {
+            info.seconds = start.elapsed().as_secs_f64();
+            return Ok(Simplification {
+                skeleton: plan.skeleton,
+                skin: plan.weights,
+                motion,
+                info,
+            });
+        }
+        options.merge_degrees *= 0.7;
+    }
+    info.seconds = start.elapsed().as_secs_f64();
+    Ok(unchanged(info))
+}
+
+/// Re-fits `start` (a motion that is nearly right) on `skeleton` for `steps` steps,
+/// checkpointing under `name`: no sweep, and rates starting between the stage's first
+/// and last, so the first steps do not undo the fit.
+#[allow(clippy::too_many_arguments)]
+fn refit(
+    dataset: &Dataset,
+    canonical: &Gaussians,
+    skeleton: &Skeleton,
+    skin: &SkinWeights,
+    start: &Motion,
+    steps: u32,
+    name: &'static str,
+    prior: Option<&mut dyn Guidance>,
+    shape: Option<&ShapePrior>,
+    options: RunOptions,
+) -> Result<Motion, FitError> {
+    let config = options.config;
+    let r = &config.rigid;
+    let prior = prior.map(|g| g as &mut dyn Guidance);
+    let mut stage = RigidStage::new(dataset, canonical, 0, skeleton, skin, config, prior, shape);
+    stage.name = name;
+    stage.steps = steps;
+    stage.sweep.steps = 0;
+    stage.theta.values.copy_from_slice(&start.theta);
+    stage.root.values.copy_from_slice(&start.root);
+    let between = |a: f32, b: f32| (a * b).sqrt();
+    stage.theta.schedule = Schedule::exponential(
+        between(r.lr_pose_init, r.lr_pose_final),
+        r.lr_pose_final,
+        steps,
+    );
+    stage.root.schedule = Schedule::exponential(
+        between(r.lr_root_init, r.lr_root_final),
+        r.lr_root_final,
+        steps,
+    );
+    trainer::run(&mut stage, options)?;
+    Ok(Motion {
+        frames: dataset.info.frames,
+        theta: stage.theta.values,
+        root: stage.root.values,
+        window: r.window as usize,
+    })
+}
+
 /// Stores the motion in the asset: `poses [T, B, 4]` and `root_translation [T, 3]` join
-/// the skinning weights in `rig.safetensors`; `asset.json` records the stage.
-pub fn store(asset: &mut Asset, result: &RigidResult) -> Result<(), FitError> {
-    asset.write_motion(&result.motion)?;
+/// the skinning weights in `rig.safetensors`; `asset.json` records the stage. With a
+/// kept simplification, its skeleton, weights and re-fitted motion replace the rig's.
+pub fn store(
+    asset: &mut Asset,
+    result: &RigidResult,
+    simplified: Option<&Simplification>,
+) -> Result<(), FitError> {
+    match simplified.filter(|s| s.kept()) {
+        Some(s) => {
+            asset.manifest.skeleton = Some(s.skeleton.to_json());
+            if let Some(info) = asset.manifest.skinning.as_mut() {
+                info.k = s.skin.k;
+            }
+            asset.write_rig(&s.skin, &s.motion)?;
+        }
+        None => asset.write_motion(&result.motion)?,
+    }
     asset.manifest.motion = None;
+    asset.manifest.simplified = simplified.map(|s| s.info.clone());
     let n = asset.canonical.len();
     let man = &mut asset.manifest;
     man.statistics.rigid = Some(StageStatistics::of_history(

@@ -264,7 +264,9 @@ impl StaticStage<'_> {
 }
 
 impl Stage for StaticStage<'_> {
-    const NAME: &'static str = "static";
+    fn name(&self) -> &'static str {
+        "static"
+    }
 
     fn steps(&self) -> u32 {
         self.config.static_stage.steps

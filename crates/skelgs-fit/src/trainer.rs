@@ -40,8 +40,8 @@ pub struct StepReport {
 
 /// A training stage, as [`run`] drives it.
 pub trait Stage {
-    /// The stage's name: in `asset.json`, its checkpoint's file name and metadata.
-    const NAME: &'static str;
+    /// The stage's name: its checkpoint's file name and metadata, and in the logs.
+    fn name(&self) -> &'static str;
 
     /// Steps of the whole stage.
     fn steps(&self) -> u32;
@@ -126,11 +126,12 @@ pub fn run<S: Stage>(stage: &mut S, options: RunOptions) -> Result<Trained, FitE
         config,
         progress,
     } = options;
-    let path = dir.join(checkpoint_file(S::NAME));
+    let name = stage.name();
+    let path = dir.join(checkpoint_file(name));
     let steps = stage.steps();
     let resumed = resume && path.exists();
     let (first, mut history, seconds_before) = if resumed {
-        let c = Checkpoint::open(&path, S::NAME, config)?;
+        let c = Checkpoint::open(&path, name, config)?;
         let group_steps: BTreeMap<String, u32> = c.field("group_steps")?;
         stage.restore(&c, &group_steps)?;
         let step: u32 = c.field("step")?;
@@ -139,7 +140,7 @@ pub fn run<S: Stage>(stage: &mut S, options: RunOptions) -> Result<Trained, FitE
         }
         tracing::info!(
             "resuming the {} stage at step {step} from {}",
-            S::NAME,
+            name,
             path.display()
         );
         (step, c.field("history")?, c.field::<f64>("seconds")?)
@@ -148,7 +149,7 @@ pub fn run<S: Stage>(stage: &mut S, options: RunOptions) -> Result<Trained, FitE
             tracing::warn!(
                 "--resume: no checkpoint at {}; the {} stage starts afresh",
                 path.display(),
-                S::NAME
+                name
             );
         }
         (0, Vec::new(), 0.0)
@@ -172,7 +173,7 @@ pub fn run<S: Stage>(stage: &mut S, options: RunOptions) -> Result<Trained, FitE
             return Err(FitError::NonFinite {
                 step,
                 what,
-                checkpoint: left_behind(S::NAME, last_good, &path),
+                checkpoint: left_behind(name, last_good, &path),
             });
         }
         stage.update(step, &adam);
@@ -230,7 +231,7 @@ fn save<S: Stage>(
         ("history", value(history)),
     ];
     fields.extend(extra_fields);
-    checkpoint::save(path, S::NAME, config, &tensors, &fields)
+    checkpoint::save(path, stage.name(), config, &tensors, &fields)
 }
 
 /// What a stopped stage leaves: its last good checkpoint, or that it wrote none.

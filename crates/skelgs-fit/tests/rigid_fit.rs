@@ -130,3 +130,187 @@ fn rigid_resume_equals_an_uninterrupted_run() {
         assert_eq!(read("a"), read("b"), "{f}");
     }
 }
+
+/// A quadruped clip whose fitted skeleton has joints that never bend.
+fn quadruped(dir: &std::path::Path) -> skelgs_core::dataset::Dataset {
+    let options = SynthOptions {
+        frames: 6,
+        size: 64,
+        ..SynthOptions::default()
+    };
+    synthesize(
+        &Subject::build("quadruped", 0).unwrap(),
+        &options,
+        dir,
+        &|| {},
+    )
+    .unwrap()
+}
+
+fn simplify_config() -> skelgs_fit::config::FitConfig {
+    let mut config = Preset::Quick.config();
+    config.static_stage.steps = 150;
+    config.rigid.steps_per_frame = 40;
+    config.rigid.simplify.refit_steps_per_frame = 10;
+    config.rigid.checkpoint_every = 25;
+    config
+}
+
+#[test]
+fn simplification_merges_still_joints_keeps_quality_and_reruns_from_the_rig() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("d");
+    let ds = quadruped(&data);
+    let config = simplify_config();
+    let fit = |dir: &str, config: &skelgs_fit::config::FitConfig| {
+        fit_asset(
+            &data,
+            &ds,
+            &tmp.path().join(dir),
+            config,
+            Mode::Rigid,
+            3,
+            false,
+            &mut StopAt::new(None, 0),
+        )
+        .unwrap()
+    };
+    let asset = fit("a", &config);
+    let info = asset
+        .manifest
+        .simplified
+        .clone()
+        .expect("simplification ran");
+    let skeleton = asset.skeleton().unwrap().unwrap();
+    let rig = skelgs_rig::skeleton::Skeleton::from_json(&info.rig_skeleton, "rig").unwrap();
+    eprintln!(
+        "simplified {} -> {} joints at {:.1}°: {} merged, {} dropped; training views {:.2} -> {:.2} dB",
+        info.joints_before,
+        info.joints_after,
+        info.merge_degrees,
+        info.merged.len(),
+        info.dropped.len(),
+        info.psnr_before,
+        info.psnr_after
+    );
+    assert!(info.kept, "{info:?}");
+    assert_eq!(info.joints_before, rig.len());
+    assert_eq!(info.joints_after, skeleton.len());
+    assert!(skeleton.len() < rig.len(), "nothing was simplified");
+    assert_eq!(
+        info.merged.len() + info.dropped.len(),
+        rig.len() - skeleton.len()
+    );
+    assert!(info.psnr_after >= info.psnr_before - 0.3);
+    // The kept joints are the rig's, where they were; the gone ones are gone.
+    for (j, name) in skeleton.names.iter().enumerate() {
+        let r = rig.names.iter().position(|n| n == name).unwrap();
+        assert_eq!(skeleton.positions[j], rig.positions[r]);
+    }
+    for gone in info.merged.iter().chain(&info.dropped) {
+        assert!(!skeleton.names.contains(gone));
+    }
+    // The stored asset poses with the simplified skeleton and weights: it scores on
+    // the eval views within the same budget of the unsimplified fit.
+    let motion = asset.motion().unwrap().unwrap();
+    let weights = asset.skin().unwrap().unwrap();
+    assert_eq!(motion.joints(), skeleton.len());
+    assert!(weights
+        .indices
+        .iter()
+        .all(|&i| (i as usize) < skeleton.len()));
+    let frames: Vec<usize> = (0..6).collect();
+    let score = |a: &skelgs_fit::asset::Asset| {
+        let (s, w, m) = (
+            a.skeleton().unwrap().unwrap(),
+            a.skin().unwrap().unwrap(),
+            a.motion().unwrap().unwrap(),
+        );
+        evaluate(&ds, &frames, |t| m.posed(&a.canonical, &s, &w, t)).unwrap()
+    };
+    let mut off = config.clone();
+    off.rigid.simplify.enabled = false;
+    let full = fit("off", &off);
+    assert!(full.manifest.simplified.is_none());
+    assert_eq!(full.skeleton().unwrap().unwrap(), rig);
+    let (simple, whole) = (score(&asset), score(&full));
+    eprintln!(
+        "eval views: {:.2} dB / IoU {:.3} simplified, {:.2} dB / IoU {:.3} not",
+        simple.psnr, simple.mask_iou, whole.psnr, whole.mask_iou
+    );
+    assert!(simple.psnr > whole.psnr - 0.5);
+    // Rerunning the rigid stage starts from the rig's skeleton again, not the
+    // simplified one: the same asset comes out.
+    let dir = tmp.path().join("a");
+    let mut again =
+        skelgs_fit::pipeline::Pipeline::new(&data, &ds, &dir, &config, Mode::Rigid, Some(3), false)
+            .unwrap();
+    let before = std::fs::read(tmp.path().join("a/rig.safetensors")).unwrap();
+    again
+        .run(&[StageId::Rigid], &mut StopAt::new(None, 0))
+        .unwrap();
+    let rerun = skelgs_fit::asset::Asset::load(&tmp.path().join("a")).unwrap();
+    assert_eq!(
+        rerun.manifest.simplified,
+        asset.manifest.simplified.map(|mut i| {
+            i.seconds = rerun.manifest.simplified.as_ref().unwrap().seconds;
+            i
+        })
+    );
+    assert_eq!(
+        std::fs::read(tmp.path().join("a/rig.safetensors")).unwrap(),
+        before
+    );
+}
+
+#[test]
+fn a_fit_stopped_in_the_simplifying_refit_resumes_to_the_same_asset() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("d");
+    let ds = quadruped(&data);
+    let config = simplify_config();
+    let fit = |dir: &str, resume: bool, stop: &mut StopAt| {
+        fit_asset(
+            &data,
+            &ds,
+            &tmp.path().join(dir),
+            &config,
+            Mode::Rigid,
+            3,
+            resume,
+            stop,
+        )
+    };
+    let whole = fit("a", false, &mut StopAt::new(None, 0)).unwrap();
+    // Step 30 of the rigid stage passes once (the fit), then stops the re-fit.
+    let err = fit("b", false, &mut StopAt::nth(Some(StageId::Rigid), 30, 1))
+        .err()
+        .unwrap();
+    assert!(
+        matches!(
+            err,
+            skelgs_fit::FitError::Interrupted {
+                step: 30,
+                checkpoint: Some(25)
+            }
+        ),
+        "{err}"
+    );
+    assert!(!skelgs_fit::asset::Asset::load(&tmp.path().join("b"))
+        .unwrap()
+        .manifest
+        .has(StageId::Rigid));
+    let resumed = fit("b", true, &mut StopAt::new(None, 0)).unwrap();
+    assert_eq!(resumed.motion().unwrap(), whole.motion().unwrap());
+    assert_eq!(resumed.skeleton().unwrap(), whole.skeleton().unwrap());
+    let info = |a: &skelgs_fit::asset::Asset| {
+        let mut i = a.manifest.simplified.clone().unwrap();
+        i.seconds = 0.0;
+        i
+    };
+    assert_eq!(info(&resumed), info(&whole));
+    for f in ["canonical.ply", "rig.safetensors"] {
+        let read = |d: &str| std::fs::read(tmp.path().join(d).join(f)).unwrap();
+        assert_eq!(read("a"), read("b"), "{f}");
+    }
+}

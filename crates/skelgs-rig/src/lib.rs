@@ -2,7 +2,7 @@
 //! Skinning Weights"): the density [`grid`] and the solid it encloses, the [`surface`]
 //! mesh, [`joints`] on the medial axis, the kinematic [`tree`], [`skinning`] weights,
 //! and [`skeleton`] import and export; then [`kinematics`] (FK + LBS) and the
-//! [`motion`] it plays, with its edits.
+//! [`motion`] it plays, with its edits, and [`simplify`] for a skeleton after a fit.
 
 pub mod align;
 pub mod bvh;
@@ -18,6 +18,7 @@ pub mod limits;
 pub mod motion;
 pub mod motion_import;
 pub mod naming;
+pub mod simplify;
 pub mod skeleton;
 pub mod skinning;
 pub mod surface;

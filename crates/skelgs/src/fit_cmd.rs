@@ -133,6 +133,12 @@ pub struct ConfigArgs {
     /// dataset has no anchor views and no --prior is given).
     #[arg(long, value_enum, value_name = "KIND")]
     pub shape_prior: Option<ShapePriorKind>,
+    /// After the rigid stage, simplify an extracted skeleton: merge the joints that never
+    /// bend into their parents, drop the leaves that carry almost nothing, re-skin and
+    /// briefly re-fit, keeping the result only if the training views lose at most
+    /// `rigid.simplify.max_loss_db` (on by default; `rigid.simplify.*` in the config).
+    #[arg(long, value_name = "on|off", value_parser = clap::builder::BoolishValueParser::new())]
+    pub simplify: Option<bool>,
 }
 
 impl ConfigArgs {
@@ -151,6 +157,9 @@ impl ConfigArgs {
         }
         if let Some(kind) = self.shape_prior {
             config.shape_prior.kind = kind;
+        }
+        if let Some(on) = self.simplify {
+            config.rigid.simplify.enabled = on;
         }
         Ok(config)
     }

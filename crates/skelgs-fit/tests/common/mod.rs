@@ -73,14 +73,24 @@ pub struct StopAt {
     pub stage: Option<skelgs_fit::asset::StageId>,
     pub step: u32,
     current: Option<skelgs_fit::asset::StageId>,
+    /// Times `step` of `stage` is let pass before stopping (a stage may train more
+    /// than once: the rigid stage's re-fits count their steps from 0 again).
+    pass: u32,
 }
 
 impl StopAt {
     pub fn new(stage: Option<skelgs_fit::asset::StageId>, step: u32) -> StopAt {
+        StopAt::nth(stage, step, 0)
+    }
+
+    /// Stops at the `pass + 1`-th time `stage` reaches `step`.
+    #[allow(dead_code)]
+    pub fn nth(stage: Option<skelgs_fit::asset::StageId>, step: u32, pass: u32) -> StopAt {
         StopAt {
             stage,
             step,
             current: None,
+            pass,
         }
     }
 }
@@ -92,10 +102,12 @@ impl skelgs_fit::pipeline::Observer for StopAt {
 
     fn step(&mut self, r: &skelgs_fit::trainer::StepReport) -> std::ops::ControlFlow<()> {
         if self.current.is_some() && self.current == self.stage && r.step == self.step {
-            std::ops::ControlFlow::Break(())
-        } else {
-            std::ops::ControlFlow::Continue(())
+            if self.pass == 0 {
+                return std::ops::ControlFlow::Break(());
+            }
+            self.pass -= 1;
         }
+        std::ops::ControlFlow::Continue(())
     }
 }
 

@@ -26,9 +26,11 @@ pub fn fitted() -> (&'static Path, &'static Path) {
             ..SynthOptions::default()
         };
         let ds = synthesize(&Subject::build("worm", 0).unwrap(), &options, &data, &|| {}).unwrap();
+        // The editing tests want the extracted skeleton's many joints: a 40-step fit
+        // barely bends, and simplification would merge most of them.
         let config = FitConfig::from_toml(
             Preset::Quick,
-            "[static]\nsteps = 80\nnum_points = 1500\n[rigid]\nsteps = 40\n[nonrigid]\nsteps = 30\n",
+            "[static]\nsteps = 80\nnum_points = 1500\n[rigid]\nsteps = 40\n[rigid.simplify]\nenabled = false\n[nonrigid]\nsteps = 30\n",
             "the studio tests' config",
         )
         .unwrap();
