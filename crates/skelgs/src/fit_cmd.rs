@@ -137,7 +137,12 @@ pub struct ConfigArgs {
     /// bend into their parents, drop the leaves that carry almost nothing, re-skin and
     /// briefly re-fit, keeping the result only if the training views lose at most
     /// `rigid.simplify.max_loss_db` (on by default; `rigid.simplify.*` in the config).
-    #[arg(long, value_name = "on|off", value_parser = clap::builder::BoolishValueParser::new())]
+    #[arg(
+        long,
+        value_name = "on|off",
+        hide_possible_values = true,
+        value_parser = clap::builder::BoolishValueParser::new()
+    )]
     pub simplify: Option<bool>,
 }
 

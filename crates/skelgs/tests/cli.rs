@@ -1048,6 +1048,18 @@ fn edit_export_import_and_check_an_asset() {
     let manifest = |dir: &std::path::Path| -> serde_json::Value {
         serde_json::from_slice(&std::fs::read(dir.join("asset.json")).unwrap()).unwrap()
     };
+    // By default the rigid stage simplifies the extracted skeleton (a 20-step fit
+    // barely bends, so chain joints merge) and records what it did.
+    let simplified = &manifest(&asset)["simplified"];
+    assert_eq!(simplified["kept"], true, "{simplified}");
+    assert_eq!(
+        simplified["joints_after"].as_u64().unwrap() as usize,
+        manifest(&asset)["skeleton"]["joints"]
+            .as_array()
+            .unwrap()
+            .len()
+    );
+    assert!(simplified["joints_after"].as_u64() < simplified["joints_before"].as_u64());
     let joint = manifest(&asset)["skeleton"]["joints"][1]["name"]
         .as_str()
         .unwrap()
@@ -1301,7 +1313,7 @@ fn blender_imports_the_export_and_its_edit_comes_back() {
         tmp.path(),
         6,
         "[static]\nsteps = 40\nnum_points = 600\n[rigid]\nsteps = 20\n",
-        &["--mode", "rigid", "--preset", "quick"],
+        &["--mode", "rigid", "--preset", "quick", "--simplify", "off"],
     );
     let (glb, bvh) = (tmp.path().join("a.glb"), tmp.path().join("a.bvh"));
     run_ok(
@@ -1316,6 +1328,13 @@ fn blender_imports_the_export_and_its_edit_comes_back() {
     let manifest: serde_json::Value =
         serde_json::from_slice(&std::fs::read(asset.join("asset.json")).unwrap()).unwrap();
     let joints = manifest["skeleton"]["joints"].as_array().unwrap();
+    // --simplify off: the extracted skeleton stays whole.
+    assert!(manifest.get("simplified").is_none(), "{manifest}");
+    assert_eq!(manifest["config"]["rigid"]["simplify"]["enabled"], false);
+    assert_eq!(
+        joints.len(),
+        manifest["rig"]["joints"].as_u64().unwrap() as usize
+    );
     let bone = joints[1]["name"].as_str().unwrap();
     let (edited_glb, report) = (tmp.path().join("b.glb"), tmp.path().join("report.json"));
     let script =
