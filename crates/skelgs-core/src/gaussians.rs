@@ -86,6 +86,11 @@ impl Gaussians {
         Vec3::from_slice(&self.means[3 * i..3 * i + 3])
     }
 
+    /// Every Gaussian's centre.
+    pub fn centres(&self) -> Vec<Vec3> {
+        self.means.chunks_exact(3).map(Vec3::from_slice).collect()
+    }
+
     pub fn log_scale(&self, i: usize) -> Vec3 {
         Vec3::from_slice(&self.log_scales[3 * i..3 * i + 3])
     }

@@ -567,20 +567,26 @@ impl Asset {
         })
     }
 
-    /// The rig stage's skeleton and skinning weights, which the rigid stage fits: the
-    /// asset's own, or, once the rigid stage has simplified them, those it started from
-    /// (their weights remade as the rig stage made them).
+    /// The rig stage's skeleton, skinning weights and how they were made, which the
+    /// rigid stage fits: the asset's own, or, once the rigid stage has simplified them,
+    /// those it started from (their weights remade as the rig stage made them).
     pub fn rig_skeleton_and_skin(
         &self,
     ) -> Result<
         Option<(
             skelgs_rig::skeleton::Skeleton,
             skelgs_rig::skinning::SkinWeights,
+            SkinningInfo,
         )>,
         FitError,
     > {
         let Some(s) = &self.manifest.simplified else {
-            return Ok(self.skeleton()?.zip(self.skin()?));
+            let info = self.manifest.skinning.clone();
+            return Ok(self
+                .skeleton()?
+                .zip(self.skin()?)
+                .zip(info)
+                .map(|((skeleton, skin), info)| (skeleton, skin, info)));
         };
         let skeleton = skelgs_rig::skeleton::Skeleton::from_json(
             &s.rig_skeleton,
@@ -589,11 +595,10 @@ impl Asset {
                 self.dir.join(MANIFEST).display()
             ),
         )?;
-        let canonical = self.static_canonical()?;
-        let points: Vec<glam::Vec3> = (0..canonical.len()).map(|i| canonical.mean(i)).collect();
-        let weights =
-            skelgs_rig::skinning::skin(&points, &skeleton, s.rig_skinning.k, s.rig_skinning.mode);
-        Ok(Some((skeleton, weights)))
+        let points = self.static_canonical()?.centres();
+        let info = s.rig_skinning.clone();
+        let weights = skelgs_rig::skinning::skin(&points, &skeleton, info.k, info.mode);
+        Ok(Some((skeleton, weights, info)))
     }
 
     /// The asset's skeleton, if it has been rigged.

@@ -414,12 +414,7 @@ impl<'a> Pipeline<'a> {
             path: self.dir.to_path_buf(),
             message: "has no skeleton and skinning weights: run the rig stage first".into(),
         };
-        let (skeleton, skin) = asset.rig_skeleton_and_skin()?.ok_or_else(no_rig)?;
-        let skinning = asset.manifest.skinning.clone().ok_or_else(no_rig)?;
-        let skinning = match &asset.manifest.simplified {
-            Some(s) => s.rig_skinning.clone(),
-            None => skinning,
-        };
+        let (skeleton, skin, skinning) = asset.rig_skeleton_and_skin()?.ok_or_else(no_rig)?;
         // Only an extracted skeleton is simplified: an imported rig is the user's.
         let extracted = asset
             .manifest

@@ -89,8 +89,7 @@ pub fn rig_asset(
         }
     };
     let start = std::time::Instant::now();
-    let points: Vec<glam::Vec3> = (0..g.len()).map(|i| g.mean(i)).collect();
-    let weights = skin(&points, &skeleton, k, mode);
+    let weights = skin(&g.centres(), &skeleton, k, mode);
     timings.push(("skinning".into(), start.elapsed().as_secs_f64()));
 
     let n = g.len();

@@ -440,13 +440,6 @@ pub struct Simplification {
     pub info: SimplifiedInfo,
 }
 
-impl Simplification {
-    /// Whether the simplified skeleton replaces the rig's.
-    pub fn kept(&self) -> bool {
-        self.info.kept
-    }
-}
-
 /// Simplifies `skeleton` (skinned by `skin`, made as `skinning` says) after the fit
 /// `fitted`: merges the joints that never turn more than `merge_degrees` and drops the
 /// leaves that carry almost nothing, re-skins, and re-fits the motion from the fitted
@@ -474,19 +467,15 @@ pub fn simplify(
         progress,
     } = options;
     let cfg = &config.rigid.simplify;
-    let points: Vec<glam::Vec3> = (0..canonical.len()).map(|i| canonical.mean(i)).collect();
+    let points = canonical.centres();
     let frames: Vec<usize> = (0..dataset.info.frames).collect();
     let psnr = |s: &Skeleton, w: &SkinWeights, m: &Motion| {
         evaluate_training_views(dataset, &frames, |t| m.posed(canonical, s, w, t)).map(|r| r.psnr)
     };
     let psnr_before = psnr(skeleton, skin, fitted)?;
-    let unchanged = |info: SimplifiedInfo| Simplification {
-        skeleton: skeleton.clone(),
-        skin: skin.clone(),
-        motion: fitted.clone(),
-        info,
-    };
-    let mut info = SimplifiedInfo {
+    // The record of a simplification that changed nothing; each attempt's is this with
+    // its own outcome.
+    let nothing = SimplifiedInfo {
         kept: true,
         merge_degrees: cfg.merge_degrees,
         joints_before: skeleton.len(),
@@ -500,10 +489,8 @@ pub fn simplify(
         rig_skeleton: skeleton.to_json(),
         rig_skinning: skinning.clone(),
     };
-    let mut options = skelgs_rig::simplify::SimplifyOptions {
-        merge_degrees: cfg.merge_degrees,
-        min_weight: cfg.min_weight,
-    };
+    let mut rejected: Option<SimplifiedInfo> = None;
+    let mut options = cfg.options();
     for name in REFITS {
         let plan = skelgs_rig::simplify::simplify(
             skeleton,
@@ -514,11 +501,8 @@ pub fn simplify(
             &options,
         );
         if plan.kept.len() == skeleton.len() {
-            // Nothing to simplify (at this angle, or any smaller one).
-            info.kept = true;
-            info.merge_degrees = options.merge_degrees;
-            info.seconds = start.elapsed().as_secs_f64();
-            return Ok(unchanged(info));
+            // Nothing to simplify at this angle, nor at any smaller one.
+            break;
         }
         let steps = cfg.refit_steps_per_frame * dataset.info.frames as u32;
         let motion = refit(
@@ -539,24 +523,27 @@ pub fn simplify(
             },
         )?;
         let psnr_after = psnr(&plan.skeleton, &plan.weights, &motion)?;
-        info.merge_degrees = options.merge_degrees;
-        info.joints_after = plan.skeleton.len();
-        info.merged = plan.merged.clone();
-        info.dropped = plan.dropped.clone();
-        info.psnr_after = psnr_after;
-        info.refit_steps += steps;
-        info.kept = psnr_after >= psnr_before - cfg.max_loss_db as f64;
+        let info = SimplifiedInfo {
+            kept: psnr_after >= psnr_before - cfg.max_loss_db as f64,
+            merge_degrees: options.merge_degrees,
+            joints_after: plan.skeleton.len(),
+            merged: plan.merged,
+            dropped: plan.dropped,
+            psnr_after,
+            refit_steps: rejected.as_ref().map_or(0, |r| r.refit_steps) + steps,
+            seconds: start.elapsed().as_secs_f64(),
+            ..nothing.clone()
+        };
         tracing::info!(
             "simplify at {:.1}°: {} -> {} joints, training-view PSNR {:.2} -> {:.2} dB{}",
-            options.merge_degrees,
-            skeleton.len(),
-            plan.skeleton.len(),
+            info.merge_degrees,
+            info.joints_before,
+            info.joints_after,
             psnr_before,
             psnr_after,
             if info.kept { "" } else { ": too much lost" }
         );
         if info.kept {
-            info.seconds = start.elapsed().as_secs_f64();
             return Ok(Simplification {
                 skeleton: plan.skeleton,
                 skin: plan.weights,
@@ -564,10 +551,21 @@ pub fn simplify(
                 info,
             });
         }
+        rejected = Some(info);
         options.merge_degrees *= 0.7;
     }
-    info.seconds = start.elapsed().as_secs_f64();
-    Ok(unchanged(info))
+    // The rig's skeleton stays: nothing to simplify, or every attempt lost too much
+    // (the last one is recorded).
+    let info = SimplifiedInfo {
+        seconds: start.elapsed().as_secs_f64(),
+        ..rejected.unwrap_or(nothing)
+    };
+    Ok(Simplification {
+        skeleton: skeleton.clone(),
+        skin: skin.clone(),
+        motion: fitted.clone(),
+        info,
+    })
 }
 
 /// Re-fits `start` (a motion that is nearly right) on `skeleton` for `steps` steps,
@@ -623,7 +621,7 @@ pub fn store(
     result: &RigidResult,
     simplified: Option<&Simplification>,
 ) -> Result<(), FitError> {
-    match simplified.filter(|s| s.kept()) {
+    match simplified.filter(|s| s.info.kept) {
         Some(s) => {
             asset.manifest.skeleton = Some(s.skeleton.to_json());
             if let Some(info) = asset.manifest.skinning.as_mut() {

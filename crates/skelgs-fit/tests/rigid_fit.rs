@@ -3,30 +3,17 @@
 //! keeping its finished stages.
 
 mod common;
-use common::{fit_asset, StopAt};
+use common::{fit_asset, synth, StopAt};
 
 use skelgs_fit::asset::StageId;
 use skelgs_fit::config::Preset;
 use skelgs_fit::eval::evaluate;
 use skelgs_fit::pipeline::Mode;
-use skelgs_synth::dataset::{synthesize, SynthOptions};
-use skelgs_synth::subjects::Subject;
 
 #[test]
 fn rigid_fit_beats_the_static_model_held_still() {
     let tmp = tempfile::tempdir().unwrap();
-    let options = SynthOptions {
-        frames: 8,
-        size: 64,
-        ..SynthOptions::default()
-    };
-    let ds = synthesize(
-        &Subject::build("worm", 0).unwrap(),
-        &options,
-        &tmp.path().join("d"),
-        &|| {},
-    )
-    .unwrap();
+    let ds = synth("worm", 0, 8, 64, &tmp.path().join("d"));
     let config = Preset::Quick.config();
     let asset = fit_asset(
         &tmp.path().join("d"),
@@ -68,18 +55,7 @@ fn rigid_fit_beats_the_static_model_held_still() {
 #[test]
 fn rigid_resume_equals_an_uninterrupted_run() {
     let tmp = tempfile::tempdir().unwrap();
-    let options = SynthOptions {
-        frames: 4,
-        size: 48,
-        ..SynthOptions::default()
-    };
-    let ds = synthesize(
-        &Subject::build("biped", 1).unwrap(),
-        &options,
-        &tmp.path().join("d"),
-        &|| {},
-    )
-    .unwrap();
+    let ds = synth("biped", 1, 4, 48, &tmp.path().join("d"));
     let mut config = Preset::Quick.config();
     config.static_stage.steps = 60;
     config.rigid.steps = Some(30);
@@ -133,18 +109,7 @@ fn rigid_resume_equals_an_uninterrupted_run() {
 
 /// A quadruped clip whose fitted skeleton has joints that never bend.
 fn quadruped(dir: &std::path::Path) -> skelgs_core::dataset::Dataset {
-    let options = SynthOptions {
-        frames: 6,
-        size: 64,
-        ..SynthOptions::default()
-    };
-    synthesize(
-        &Subject::build("quadruped", 0).unwrap(),
-        &options,
-        dir,
-        &|| {},
-    )
-    .unwrap()
+    synth("quadruped", 0, 6, 64, dir)
 }
 
 fn simplify_config() -> skelgs_fit::config::FitConfig {

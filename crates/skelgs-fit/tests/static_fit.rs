@@ -15,22 +15,9 @@ use skelgs_fit::sds::view_angles;
 use skelgs_fit::stage_static::{self, training_views, StaticResult};
 use skelgs_fit::trainer::RunOptions;
 use skelgs_fit::FitError;
-use skelgs_synth::dataset::{synthesize, SynthOptions};
-use skelgs_synth::subjects::Subject;
 
 fn dataset(dir: &Path) -> Dataset {
-    let options = SynthOptions {
-        frames: 4,
-        size: 64,
-        ..SynthOptions::default()
-    };
-    synthesize(
-        &Subject::build("quadruped", 0).unwrap(),
-        &options,
-        dir,
-        &|| {},
-    )
-    .unwrap()
+    common::synth("quadruped", 0, 4, 64, dir)
 }
 
 fn fit(

@@ -1,6 +1,23 @@
 #![allow(dead_code)]
 //! What the fit tests share.
 
+/// `skelgs synth SUBJECT --seed SEED --frames FRAMES --size SIZE` into `dir`.
+pub fn synth(
+    subject: &str,
+    seed: u64,
+    frames: usize,
+    size: u32,
+    dir: &std::path::Path,
+) -> skelgs_core::dataset::Dataset {
+    let options = skelgs_synth::dataset::SynthOptions {
+        frames,
+        size,
+        ..skelgs_synth::dataset::SynthOptions::default()
+    };
+    let subject = skelgs_synth::subjects::Subject::build(subject, seed).unwrap();
+    skelgs_synth::dataset::synthesize(&subject, &options, dir, &|| {}).unwrap()
+}
+
 /// A stand-in prior whose SDS gradient is the image itself (it pulls every SDS view
 /// towards black) and which records what it was conditioned on and shown.
 pub struct Darken {
