@@ -3,9 +3,10 @@
 //! each pixel back to front.
 //!
 //! Within a tile the loop runs Gaussian by Gaussian over the rows its footprint reaches,
-//! each row two 8-lane vectors (a half that the footprint misses is skipped), so the
-//! per-pixel arithmetic vectorises in both passes; each pixel still sees its Gaussians in
-//! depth order, so the result is the per-pixel rule.
+//! each row two 8-lane halves (a half that the footprint misses is skipped), four rows of
+//! a half at a time ([`Block`]), so the per-pixel arithmetic vectorises in both passes
+//! and keeps the core busy; each pixel still sees its Gaussians in depth order, so the
+//! result is the per-pixel rule.
 
 use glam::Vec3;
 use rayon::prelude::*;
@@ -115,6 +116,148 @@ impl Lanes for f32x8 {
     }
 }
 
+/// Rows of a tile processed together, one 8-lane vector each. The per-pixel arithmetic is
+/// one long chain of dependent operations (the exponential's polynomial above all), so a
+/// loop over one vector at a time waits on latency; four independent rows in flight keep
+/// the core busy (the forward 1.4× faster than one row at a time on a 2-core Zen 1, 10k
+/// Gaussians at 512²; two rows measured in between).
+const BLOCK: usize = 4;
+
+/// A tile's rows, padded so that a block starting at any row of the tile stays in bounds.
+const PADDED: usize = TILE + BLOCK - 1;
+
+/// `BLOCK` rows of eight pixels: the [`Lanes`] of both compositing loops.
+#[derive(Clone, Copy, Debug)]
+pub struct Block(pub [f32x8; BLOCK]);
+
+macro_rules! block_op {
+    ($trait:ident, $method:ident) => {
+        impl std::ops::$trait for Block {
+            type Output = Block;
+            #[inline(always)]
+            fn $method(self, rhs: Block) -> Block {
+                Block(std::array::from_fn(|i| self.0[i].$method(rhs.0[i])))
+            }
+        }
+    };
+}
+block_op!(Add, add);
+block_op!(Sub, sub);
+block_op!(Mul, mul);
+block_op!(Div, div);
+block_op!(BitAnd, bitand);
+block_op!(BitXor, bitxor);
+
+impl std::ops::Neg for Block {
+    type Output = Block;
+    #[inline(always)]
+    fn neg(self) -> Block {
+        self.map(|v| -v)
+    }
+}
+
+impl Block {
+    #[inline(always)]
+    fn map(self, f: impl Fn(f32x8) -> f32x8) -> Block {
+        Block(self.0.map(f))
+    }
+    #[inline(always)]
+    fn zip(self, other: Block, f: impl Fn(f32x8, f32x8) -> f32x8) -> Block {
+        Block(std::array::from_fn(|i| f(self.0[i], other.0[i])))
+    }
+    /// Lanes of `on_true` where `self` (a mask) is set, else of `on_false`.
+    #[inline(always)]
+    fn select(self, on_true: Block, on_false: Block) -> Block {
+        Block(std::array::from_fn(|i| {
+            self.0[i].select(on_true.0[i], on_false.0[i])
+        }))
+    }
+    /// `select` written as `on_false ^ (mask & (on_true ^ on_false))`, the same bits: LLVM
+    /// turns a select whose result is stored back where `on_false` was loaded from into a
+    /// masked store (`vmaskmovps`), which is microcoded on AMD's Zen; with them the
+    /// forward took 1.5× as long there.
+    #[inline(always)]
+    fn merge(self, on_true: Block, on_false: Block) -> Block {
+        Block(std::array::from_fn(|i| {
+            on_false.0[i] ^ (self.0[i] & (on_true.0[i] ^ on_false.0[i]))
+        }))
+    }
+    #[inline(always)]
+    fn lt(self, rhs: Block) -> Block {
+        self.zip(rhs, |a, b| a.simd_lt(b))
+    }
+    #[inline(always)]
+    fn le(self, rhs: Block) -> Block {
+        self.zip(rhs, |a, b| a.simd_le(b))
+    }
+    /// The rows' vectors summed lane by lane.
+    #[inline(always)]
+    fn sum(self) -> f32x8 {
+        self.0.iter().fold(f32x8::ZERO, |s, v| s + *v)
+    }
+    /// Number of set lanes of a mask.
+    #[inline(always)]
+    fn count(self) -> usize {
+        self.0
+            .iter()
+            .map(|m| m.to_bitmask().count_ones() as usize)
+            .sum()
+    }
+    /// Whether no lane of a mask is set.
+    #[inline(always)]
+    fn none(self) -> bool {
+        self.0.iter().fold(0, |bits, m| bits | m.to_bitmask()) == 0
+    }
+    /// Rows `r..r + BLOCK` of one half of a tile's state.
+    #[inline(always)]
+    fn load(rows: &[f32x8; PADDED], r: usize) -> Block {
+        Block(std::array::from_fn(|i| rows[r + i]))
+    }
+    #[inline(always)]
+    fn store(self, rows: &mut [f32x8; PADDED], r: usize) {
+        rows[r..r + BLOCK].copy_from_slice(&self.0);
+    }
+}
+
+impl Lanes for Block {
+    type Mask = Block;
+    #[inline(always)]
+    fn splat(v: f32) -> Block {
+        Block([f32x8::splat(v); BLOCK])
+    }
+    #[inline(always)]
+    fn max_bound(self, bound: Block) -> Block {
+        self.zip(bound, f32x8::max_bound)
+    }
+    #[inline(always)]
+    fn min_bound(self, bound: Block) -> Block {
+        self.zip(bound, f32x8::min_bound)
+    }
+    #[inline(always)]
+    fn ge(self, rhs: Block) -> Block {
+        self.zip(rhs, f32x8::ge)
+    }
+    #[inline(always)]
+    fn pow2_from_shifted(shifted: Block) -> Block {
+        shifted.map(f32x8::pow2_from_shifted)
+    }
+}
+
+/// All lanes set, as a mask.
+const ON: f32x8 = f32x8::new([f32::from_bits(u32::MAX); 8]);
+
+/// The mask of the rows of a block that lie in `r..=last`.
+#[inline(always)]
+fn rows_through(r: usize, last: usize) -> Block {
+    Block(std::array::from_fn(|i| {
+        if r + i <= last {
+            ON
+        } else {
+            f32x8::ZERO
+        }
+    }))
+}
+
 /// `e^x` for `x ≤ 0`, accurate to about 1 ulp (Cody–Waite range reduction and the Cephes
 /// minimax polynomial), branch-free so that it vectorises; on one or eight lanes with the
 /// same bits. Arguments above 0 give 1, below −87 (and NaN) give `e^−87`.
@@ -162,8 +305,7 @@ pub struct PixelAlpha<T: Lanes> {
 /// from its mean, the one implementation both compositing passes use.
 #[inline(always)]
 pub fn pixel_alpha<T: Lanes>(dx: T, dy: T, conic: [T; 3], opacity: T) -> PixelAlpha<T> {
-    let [ca, cb, cc] = conic;
-    let sigma = T::splat(0.5) * (ca * dx * dx + cc * dy * dy) + cb * dx * dy;
+    let sigma = sigma_of(dx, dy, conic);
     let falloff = exp_nonpositive_lanes(T::splat(0.0) - sigma);
     let raw = opacity * falloff;
     let alpha = raw.min_bound(T::splat(ALPHA_MAX));
@@ -175,6 +317,13 @@ pub fn pixel_alpha<T: Lanes>(dx: T, dy: T, conic: [T; 3], opacity: T) -> PixelAl
         alpha,
         passes,
     }
+}
+
+/// The falloff exponent `σ = ½ (a dx² + c dy²) + b dx dy` of [`pixel_alpha`].
+#[inline(always)]
+pub fn sigma_of<T: Lanes>(dx: T, dy: T, conic: [T; 3]) -> T {
+    let [ca, cb, cc] = conic;
+    T::splat(0.5) * (ca * dx * dx + cc * dy * dy) + cb * dx * dy
 }
 
 /// What one Gaussian contributes, gathered once per tile.
@@ -214,20 +363,36 @@ impl Splat {
         }
     }
 
-    /// The 8-lane halves (inclusive) of the tile row at offset `dy` whose pixels can pass
-    /// the rule, when lane `l`'s pixel centre is at offset `dx0 + l`: those of the
-    /// ellipse's chord within the bounding box. A pixel outside cannot pass, so skipping
-    /// it changes nothing. Only the backward tests each row: its per-pixel work is several
-    /// times the forward's, so the test pays there (measured on the donut at 512²), while
-    /// in the forward it cost as much as it saved; the forward skips only the halves that
-    /// the bounding box misses.
+    /// Per 8-lane half of the tile, the rows (bit r for tile row r) whose pixels can
+    /// pass the rule, with lane `l`'s pixel centre at offset `dx0 + l` from the mean and
+    /// tile row `r`'s at `y0 + r + 0.5 − mean_y`: those where the ellipse's chord meets
+    /// the half within the bounding box (all rows at once, eight per vector). A pixel outside cannot pass, so skipping it changes nothing. Only
+    /// the backward asks: its per-pixel work is several times the forward's, so the test
+    /// pays there (measured on the donut at 512²), while in the forward it cost as much as
+    /// it saved; the forward skips only the halves that the bounding box misses.
     #[inline(always)]
-    fn row_halves(&self, chord: &Chord, dx0: f32, dy: f32) -> Option<(usize, usize)> {
-        let (lo, hi) = chord.span(dy)?;
-        // A thousandth of a pixel covers the rounding of `dx0 + l` and of the span.
-        let first = (lo - dx0 - 1e-3).ceil().max(self.columns.0 as f32);
-        let last = (hi - dx0 + 1e-3).floor().min(self.columns.1 as f32);
-        (first <= last).then(|| (first as usize / HALF, last as usize / HALF))
+    fn reached_rows(&self, chord: &Chord, dx0: f32, y0: usize, mean_y: f32) -> [u32; 2] {
+        let (c0, c1) = (self.columns.0 as f32, self.columns.1 as f32);
+        let mut halves = [0u32; 2];
+        for (v, offsets) in LANES.iter().enumerate() {
+            let dy = (f32x8::splat(y0 as f32) + *offsets) + f32x8::splat(0.5 - mean_y);
+            let (lo, hi, reached) = chord.spans(dy);
+            // A thousandth of a pixel covers the rounding of `dx0 + l` and of the span.
+            let first = (lo - f32x8::splat(dx0 + 1e-3)).ceil().max(f32x8::splat(c0));
+            let last = (hi - f32x8::splat(dx0 - 1e-3))
+                .floor()
+                .min(f32x8::splat(c1));
+            let meets = reached & first.simd_le(last);
+            let bits = [
+                meets & first.simd_lt(f32x8::splat(HALF as f32)),
+                meets & last.simd_ge(f32x8::splat(HALF as f32)),
+            ];
+            for h in 0..2 {
+                halves[h] |= bits[h].to_bitmask() << (HALF * v);
+            }
+        }
+        let box_rows = (u32::MAX >> (31 - self.rows.1)) & (u32::MAX << self.rows.0);
+        halves.map(|rows| rows & box_rows)
     }
 }
 
@@ -240,12 +405,14 @@ const LANES: [f32x8; 2] = [
     f32x8::new([8., 9., 10., 11., 12., 13., 14., 15.]),
 ];
 
-/// 16 floats as a row of two 8-lane vectors.
-fn join_lanes(row: &[f32; TILE]) -> [f32x8; 2] {
-    [
-        f32x8::from(<[f32; HALF]>::try_from(&row[..HALF]).unwrap()),
-        f32x8::from(<[f32; HALF]>::try_from(&row[HALF..]).unwrap()),
-    ]
+/// A tile's rows of 16 floats as its two halves' padded columns of 8-lane vectors.
+fn halves_of(rows: &[[f32; TILE]; TILE]) -> [[f32x8; PADDED]; 2] {
+    std::array::from_fn(|h| {
+        std::array::from_fn(|r| match rows.get(r) {
+            Some(row) => f32x8::from(<[f32; HALF]>::try_from(&row[h * HALF..][..HALF]).unwrap()),
+            None => f32x8::ZERO,
+        })
+    })
 }
 
 /// Output buffers of one forward pass and the state its backward needs.
@@ -289,63 +456,77 @@ pub fn forward(
             for tx in 0..bins.tiles_x {
                 let x0 = tx * TILE;
                 let cols = TILE.min(width - x0);
-                // Tile state as rows of two 8-lane vectors. `last` holds list positions as
-                // floats (exact below 2^24) and `alive` is a lane mask.
-                let mut trans = [[f32x8::ONE; 2]; TILE];
-                let mut colour = [[[f32x8::ZERO; 2]; TILE]; 3];
-                let mut last = [[f32x8::ZERO; 2]; TILE];
-                let mut alive = [[f32x8::ZERO; 2]; TILE];
-                for row in alive.iter_mut().take(rows) {
-                    for (h, mask) in row.iter_mut().enumerate() {
-                        *mask = f32x8::splat(cols as f32).simd_gt(LANES[h]);
-                    }
+                // Tile state per 8-lane half, as padded columns of rows (a block of rows is
+                // contiguous). `last` holds list positions as floats (exact below 2^24) and
+                // `alive` is a lane mask; padding rows are never alive.
+                let mut trans = [[f32x8::ONE; PADDED]; 2];
+                let mut colour = [[[f32x8::ZERO; PADDED]; 2]; 3];
+                let mut last = [[f32x8::ZERO; PADDED]; 2];
+                let mut alive = [[f32x8::ZERO; PADDED]; 2];
+                for (h, half) in alive.iter_mut().enumerate() {
+                    let mask = f32x8::splat(cols as f32).simd_gt(LANES[h]);
+                    half[..rows].fill(mask);
                 }
                 let mut remaining = rows * cols;
-                let t_stop = f32x8::splat(T_STOP);
+                let t_stop = Block::splat(T_STOP);
                 for (k, &id) in bins.tile(row * bins.tiles_x + tx).iter().enumerate() {
                     if remaining == 0 {
                         break;
                     }
                     let s = Splat::new(proj, id as usize, x0, y0, rows);
-                    let k1 = f32x8::splat((k + 1) as f32);
-                    let conic = s.conic.map(f32x8::splat);
-                    let opacity = f32x8::splat(s.opacity);
-                    let col = [
-                        f32x8::splat(s.colour.x),
-                        f32x8::splat(s.colour.y),
-                        f32x8::splat(s.colour.z),
-                    ];
-                    let dx0 = f32x8::splat(x0 as f32 + 0.5 - s.mean[0]);
+                    let k1 = Block::splat((k + 1) as f32);
+                    let limit = Block::splat(s.sigma_limit);
+                    let conic = s.conic.map(Block::splat);
+                    let opacity = Block::splat(s.opacity);
+                    let col = s.colour.to_array().map(Block::splat);
                     let (h0, h1) = (s.columns.0 / HALF, s.columns.1 / HALF);
-                    for r in s.rows.0..=s.rows.1 {
-                        let dy = f32x8::splat((y0 + r) as f32 + 0.5 - s.mean[1]);
-                        // A constant-bound loop, unrolled; a half the box misses is skipped.
-                        for h in 0..2 {
-                            if h < h0 || h > h1 {
+                    for h in h0..=h1 {
+                        let dx =
+                            Block([f32x8::splat(x0 as f32 + 0.5 - s.mean[0]) + LANES[h]; BLOCK]);
+                        for r in (s.rows.0..=s.rows.1).step_by(BLOCK) {
+                            let live = Block::load(&alive[h], r) & rows_through(r, s.rows.1);
+                            if live.none() {
                                 continue;
                             }
-                            let dx = dx0 + LANES[h];
-                            let px = pixel_alpha(dx, dy, conic, opacity);
-                            let a = px.alpha;
-                            let t = trans[r][h];
-                            let t_next = t * (f32x8::ONE - a);
-                            let ok = alive[r][h] & px.passes;
-                            let stop = ok & t_next.simd_le(t_stop);
-                            let comp = ok & t_next.simd_gt(t_stop);
-                            let w = comp.select(a * t, f32x8::ZERO);
-                            for c in 0..3 {
-                                colour[c][r][h] += w * col[c];
+                            let dy = Block(std::array::from_fn(|i| {
+                                f32x8::splat((y0 + r + i) as f32 + 0.5 - s.mean[1])
+                            }));
+                            // Rows the ellipse misses cost only their σ.
+                            if (live & sigma_of(dx, dy, conic).le(limit)).none() {
+                                continue;
                             }
-                            trans[r][h] = comp.select(t_next, t);
-                            last[r][h] = comp.select(k1, last[r][h]);
-                            alive[r][h] = stop.select(f32x8::ZERO, alive[r][h]);
-                            remaining -= stop.to_bitmask().count_ones() as usize;
+                            let px = pixel_alpha(dx, dy, conic, opacity);
+                            let ok = live & px.passes;
+                            // The alpha where the Gaussian is composited unless the pixel
+                            // stops, 0 elsewhere: there `t · (1 − 0)` and `0 · t` leave the
+                            // pixel exactly as it was, so the common case needs no select.
+                            let a = ok & px.alpha;
+                            let t = Block::load(&trans[h], r);
+                            let t_next = t * (Block::splat(1.0) - a);
+                            // Live pixels have t above T_STOP, so only lanes of `ok` stop.
+                            let stop = t_next.le(t_stop);
+                            let (comp, t_kept) = if stop.none() {
+                                (ok, t_next)
+                            } else {
+                                let comp = ok ^ stop;
+                                (Block::load(&alive[h], r) ^ stop).store(&mut alive[h], r);
+                                remaining -= stop.count();
+                                (comp, stop.merge(t, t_next))
+                            };
+                            let w = (comp & a) * t;
+                            for c in 0..3 {
+                                (Block::load(&colour[c][h], r) + w * col[c])
+                                    .store(&mut colour[c][h], r);
+                            }
+                            t_kept.store(&mut trans[h], r);
+                            comp.merge(k1, Block::load(&last[h], r))
+                                .store(&mut last[h], r);
                         }
                     }
                 }
-                let trans = trans.map(split_lanes);
-                let colour = colour.map(|plane| plane.map(split_lanes));
-                let last = last.map(split_lanes);
+                let trans = rows_of(&trans);
+                let colour = colour.map(|plane| rows_of(&plane));
+                let last = rows_of(&last);
                 for r in 0..rows {
                     for lane in 0..cols {
                         let q = r * width + x0 + lane;
@@ -360,6 +541,11 @@ pub fn forward(
                 }
             }
         });
+}
+
+/// A tile's state by half as rows of 16 floats.
+fn rows_of(halves: &[[f32x8; PADDED]; 2]) -> [[f32; TILE]; TILE] {
+    std::array::from_fn(|r| split_lanes([halves[0][r], halves[1][r]]))
 }
 
 /// A row of two 8-lane vectors as 16 floats.
@@ -423,70 +609,102 @@ pub fn backward(
                         k_end = k_end.max(rendered.last[q] as usize);
                     }
                 }
-                let mut trans = trans.map(|row| join_lanes(&row));
-                let d_col = d_col.map(|plane| plane.map(|row| join_lanes(&row)));
-                let d_trans_final = d_trans_final.map(|row| join_lanes(&row));
-                let last = last.map(|row| join_lanes(&row));
-                let mut behind = [[[f32x8::ZERO; 2]; TILE]; 3];
+                let mut trans = halves_of(&trans);
+                let d_col = d_col.map(|plane| halves_of(&plane));
+                let d_trans_final = halves_of(&d_trans_final);
+                let last = halves_of(&last);
+                let mut behind = [[[f32x8::ZERO; PADDED]; 2]; 3];
                 let ids = bins.tile(tile);
-                let alpha_max = f32x8::splat(ALPHA_MAX);
+                let zero = Block::splat(0.0);
                 for k in (0..k_end).rev() {
                     let s = Splat::new(proj, ids[k] as usize, x0, y0, rows);
-                    let mut acc = [[f32x8::ZERO; 2]; F];
                     let chord = Chord::new(s.conic, s.sigma_limit);
                     let dx_lane0 = x0 as f32 + 0.5 - s.mean[0];
-                    let dx0 = f32x8::splat(dx_lane0);
-                    let conic = s.conic.map(f32x8::splat);
-                    let [ca, cb, cc] = conic;
-                    let opacity = f32x8::splat(s.opacity);
-                    let col = s.colour.to_array().map(f32x8::splat);
-                    let half = f32x8::splat(0.5);
-                    let k32 = f32x8::splat(k as f32);
-                    for r in s.rows.0..=s.rows.1 {
-                        let dy_row = (y0 + r) as f32 + 0.5 - s.mean[1];
-                        let Some((h0, h1)) = s.row_halves(&chord, dx_lane0, dy_row) else {
-                            continue;
-                        };
-                        let dy = f32x8::splat(dy_row);
-                        for h in 0..2 {
-                            if h < h0 || h > h1 {
+                    let reached = s.reached_rows(&chord, dx_lane0, y0, s.mean[1]);
+                    let conic = s.conic.map(Block::splat);
+                    let opacity = Block::splat(s.opacity);
+                    let col = s.colour.to_array().map(Block::splat);
+                    let k32 = Block::splat(k as f32);
+                    let mut sums = [0.0f32; F];
+                    for h in 0..2 {
+                        let mut acc = [f32x8::ZERO; F];
+                        let dx = Block([f32x8::splat(dx_lane0) + LANES[h]; BLOCK]);
+                        for r in (s.rows.0..=s.rows.1).step_by(BLOCK) {
+                            let in_chord = Block(std::array::from_fn(|i| {
+                                if reached[h] >> (r + i) & 1 == 1 {
+                                    ON
+                                } else {
+                                    f32x8::ZERO
+                                }
+                            }));
+                            let wanted = in_chord & k32.lt(Block::load(&last[h], r));
+                            if wanted.none() {
                                 continue;
                             }
-                            let dx = dx0 + LANES[h];
+                            let dy = Block(std::array::from_fn(|i| {
+                                f32x8::splat((y0 + r + i) as f32 + 0.5 - s.mean[1])
+                            }));
                             let px = pixel_alpha(dx, dy, conic, opacity);
                             let (g, raw, a) = (px.falloff, px.raw, px.alpha);
-                            let valid = k32.simd_lt(last[r][h]) & px.passes;
-                            let one_minus = f32x8::ONE - a;
+                            let valid = wanted & px.passes;
+                            // The alpha where this Gaussian was composited, 0 elsewhere,
+                            // where the updates below then leave the pixel exactly as it
+                            // was (`t · 1`, `0 · c + 1 · b`): no selects needed.
+                            let a = valid & a;
+                            let one_minus = Block::splat(1.0) - a;
+                            let inv = Block::splat(1.0) / one_minus;
                             // Transmittance in front of this Gaussian.
-                            let t = trans[r][h] / one_minus;
-                            let [b0, b1, b2] = [behind[0][r][h], behind[1][r][h], behind[2][r][h]];
-                            let [g0, g1, g2] = [d_col[0][r][h], d_col[1][r][h], d_col[2][r][h]];
-                            let dot = (col[0] - b0) * g0 + (col[1] - b1) * g1 + (col[2] - b2) * g2;
-                            let d_a = t * dot - d_trans_final[r][h] / one_minus;
-                            let w = valid.select(a * t, f32x8::ZERO);
+                            let t_behind = Block::load(&trans[h], r);
+                            let t = t_behind * inv;
+                            let b = [0, 1, 2].map(|c| Block::load(&behind[c][h], r));
+                            let gc = [0, 1, 2].map(|c| Block::load(&d_col[c][h], r));
+                            let dot = (col[0] - b[0]) * gc[0]
+                                + (col[1] - b[1]) * gc[1]
+                                + (col[2] - b[2]) * gc[2];
+                            let d_a = t * dot - Block::load(&d_trans_final[h], r) * inv;
+                            let w = a * t;
                             // The clamp at 0.99 passes no gradient where it is active.
-                            let d_raw = (valid & raw.simd_lt(alpha_max)).select(d_a, f32x8::ZERO);
+                            let d_raw = (valid & raw.lt(Block::splat(ALPHA_MAX))).select(d_a, zero);
                             let d_sigma = -raw * d_raw;
-                            acc[0][h] -= d_sigma * (ca * dx + cb * dy);
-                            acc[1][h] -= d_sigma * (cb * dx + cc * dy);
-                            acc[2][h] += d_sigma * half * dx * dx;
-                            acc[3][h] += d_sigma * dx * dy;
-                            acc[4][h] += d_sigma * half * dy * dy;
-                            acc[5][h] += w * g0;
-                            acc[6][h] += w * g1;
-                            acc[7][h] += w * g2;
-                            acc[8][h] += g * d_raw;
-                            behind[0][r][h] = valid.select(a * col[0] + one_minus * b0, b0);
-                            behind[1][r][h] = valid.select(a * col[1] + one_minus * b1, b1);
-                            behind[2][r][h] = valid.select(a * col[2] + one_minus * b2, b2);
-                            trans[r][h] = valid.select(t, trans[r][h]);
+                            // dσ/d(mean, conic) are linear in dσ·(dx, dy, dx², dx dy, dy²),
+                            // so those moments are summed and the conic applied once.
+                            let (ex, ey) = (d_sigma * dx, d_sigma * dy);
+                            let terms = [
+                                ex,
+                                ey,
+                                ex * dx,
+                                ex * dy,
+                                ey * dy,
+                                w * gc[0],
+                                w * gc[1],
+                                w * gc[2],
+                                g * d_raw,
+                            ];
+                            // The block's rows summed first: nine 8-lane sums fit in
+                            // registers, nine blocks would not.
+                            for (sum, term) in acc.iter_mut().zip(terms) {
+                                *sum += term.sum();
+                            }
+                            for c in 0..3 {
+                                (a * col[c] + one_minus * b[c]).store(&mut behind[c][h], r);
+                            }
+                            t.store(&mut trans[h], r);
+                        }
+                        for (sum, lanes) in sums.iter_mut().zip(acc) {
+                            *sum += lanes.reduce_add();
                         }
                     }
-                    // Lane sums in pixel order, so the result does not depend on the halves.
+                    // Sums in a fixed order, so the result does not depend on which halves
+                    // were skipped; then the moments to the mean and conic.
+                    let [sx, sy, sxx, sxy, syy, ..] = sums;
+                    let [ca, cb, cc] = s.conic;
                     let slot = F * (bins.offsets[tile] + k - row_start);
-                    for (j, halves) in acc.iter().enumerate() {
-                        out[slot + j] = split_lanes(*halves).iter().sum();
-                    }
+                    out[slot] = -(ca * sx + cb * sy);
+                    out[slot + 1] = -(cb * sx + cc * sy);
+                    out[slot + 2] = 0.5 * sxx;
+                    out[slot + 3] = sxy;
+                    out[slot + 4] = 0.5 * syy;
+                    out[slot + 5..slot + F].copy_from_slice(&sums[5..]);
                 }
             }
         });

@@ -6,6 +6,8 @@
 //! only ever leave out pixels whose σ is above the limit, so the images and gradients are
 //! those of the per-pixel rule.
 
+use wide::f32x8;
+
 /// Whether some point of the rectangle `x × y` (offsets from the mean, inclusive) has
 /// `σ ≤ limit`. σ is convex, so its minimum is at the mean when the rectangle holds it,
 /// otherwise on an edge, where σ is a parabola in the free coordinate.
@@ -56,6 +58,18 @@ impl Chord {
         }
         let (centre, half) = (self.slope * dy, disc.sqrt());
         Some((centre - half, centre + half))
+    }
+
+    /// [`Chord::span`] on eight rows at once, with the same bits: `(lo, hi, reached)`,
+    /// where `reached` masks the rows that meet the ellipse (`lo`, `hi` are meaningless
+    /// in the others).
+    #[inline(always)]
+    pub fn spans(&self, dy: f32x8) -> (f32x8, f32x8, f32x8) {
+        let disc = f32x8::splat(self.reach) - f32x8::splat(self.narrowing) * dy * dy;
+        let reached = disc.simd_ge(f32x8::ZERO);
+        let centre = f32x8::splat(self.slope) * dy;
+        let half = disc.max(f32x8::ZERO).sqrt();
+        (centre - half, centre + half, reached)
     }
 }
 
@@ -133,6 +147,12 @@ mod tests {
                     .map(|i| xmax * 1.01 * i as f64 / 2000.0)
                     .filter(|&dx| sigma(conic, dx, dy as f64) <= limit as f64)
                     .collect();
+                // The eight-row form agrees bit for bit.
+                let (lo8, hi8, reached) = chord.spans(f32x8::splat(dy));
+                let vector =
+                    (reached.to_bitmask() == 0xff).then(|| (lo8.to_array()[3], hi8.to_array()[3]));
+                let bits = |v: Option<(f32, f32)>| v.map(|(a, b)| (a.to_bits(), b.to_bits()));
+                assert_eq!(bits(vector), bits(chord.span(dy)), "{conic:?} row {dy}");
                 match chord.span(dy) {
                     Some((lo, hi)) => {
                         for &dx in &inside {
