@@ -5,11 +5,16 @@
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::field::{Field, FieldGrad, QueryCache, OUTPUTS};
+use crate::field::{Field, FieldCache, FieldGrad, OUTPUTS};
 
 /// Gaussians per backward chunk: each chunk sums into its own gradient, and the chunks
-/// are added in order, so the result does not depend on the thread count.
-const CHUNK: usize = 2048;
+/// are added in order, so the result does not depend on the thread count. Small enough
+/// that a few thousand Gaussians still spread over the threads, large enough that
+/// zeroing and adding the chunks' gradients stays a small part.
+const CHUNK: usize = 512;
+
+/// Gaussians per forward task (the forward has no sums to keep in order).
+const FORWARD_CHUNK: usize = 256;
 
 /// The box the field's spatial coordinates span: `x_n = 2 (x − lo) / (hi − lo) − 1`.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
@@ -68,24 +73,39 @@ pub fn apply(
     means: &mut [f32],
     quats: &mut [f32],
     log_scales: &mut [f32],
-) -> Vec<QueryCache> {
+) -> FieldCache {
+    let mut cache = FieldCache::new(field, means.len() / 3);
+    let (features, hidden) = cache.chunks_mut(FORWARD_CHUNK);
     means
-        .par_chunks_mut(3)
-        .zip(quats.par_chunks_mut(4))
-        .zip(log_scales.par_chunks_mut(3))
-        .map(|((m, q), s)| {
-            let x = bounds.normalise(m);
-            let (out, cache) = field.query([x[0], x[1], x[2], t]);
-            for a in 0..3 {
-                m[a] += out[a];
-                s[a] += out[7 + a];
+        .par_chunks_mut(3 * FORWARD_CHUNK)
+        .zip(quats.par_chunks_mut(4 * FORWARD_CHUNK))
+        .zip(log_scales.par_chunks_mut(3 * FORWARD_CHUNK))
+        .zip(features.collect::<Vec<_>>())
+        .zip(hidden.collect::<Vec<_>>())
+        .for_each(|((((m, q), s), features), hidden)| {
+            let per = (field.hidden.inputs, field.hidden.outputs);
+            for (j, ((m, q), s)) in m
+                .chunks_exact_mut(3)
+                .zip(q.chunks_exact_mut(4))
+                .zip(s.chunks_exact_mut(3))
+                .enumerate()
+            {
+                let x = bounds.normalise(m);
+                let out = field.query_into(
+                    [x[0], x[1], x[2], t],
+                    &mut features[j * per.0..(j + 1) * per.0],
+                    &mut hidden[j * per.1..(j + 1) * per.1],
+                );
+                for a in 0..3 {
+                    m[a] += out[a];
+                    s[a] += out[7 + a];
+                }
+                for a in 0..4 {
+                    q[a] += out[3 + a];
+                }
             }
-            for a in 0..4 {
-                q[a] += out[3 + a];
-            }
-            cache
-        })
-        .collect()
+        });
+    cache
 }
 
 /// Back-propagates gradients of the offset Gaussians: adds into the field gradient, and
@@ -97,7 +117,7 @@ pub fn apply_backward(
     bounds: &Bounds,
     t: f32,
     means_before: &[f32],
-    caches: &[QueryCache],
+    cache: &FieldCache,
     d_means: &mut [f32],
     d_quats: &[f32],
     d_log_scales: &[f32],
@@ -105,18 +125,19 @@ pub fn apply_backward(
 ) {
     let partials: Vec<FieldGrad> = d_means
         .par_chunks_mut(3 * CHUNK)
-        .zip(caches.par_chunks(CHUNK))
         .enumerate()
-        .map(|(c, (d_means, caches))| {
+        .map(|(c, d_means)| {
             let mut partial = field.zero_grad();
-            for (j, cache) in caches.iter().enumerate() {
+            let mut scratch = field.scratch();
+            for j in 0..d_means.len() / 3 {
                 let i = c * CHUNK + j;
                 let x = bounds.normalise(&means_before[3 * i..3 * i + 3]);
                 let mut d_out = [0.0f32; OUTPUTS];
                 d_out[..3].copy_from_slice(&d_means[3 * j..3 * j + 3]);
                 d_out[3..7].copy_from_slice(&d_quats[4 * i..4 * i + 4]);
                 d_out[7..].copy_from_slice(&d_log_scales[3 * i..3 * i + 3]);
-                let dq = field.query_backward([x[0], x[1], x[2], t], cache, &d_out, &mut partial);
+                let q = [x[0], x[1], x[2], t];
+                let dq = field.query_backward(q, cache.get(i), &d_out, &mut partial, &mut scratch);
                 for a in 0..3 {
                     d_means[3 * j + a] += dq[a] * bounds.scale(a);
                 }
@@ -179,7 +200,7 @@ mod tests {
                 .sum::<f64>()
         };
         let (mut m, mut q, mut s) = (means.clone(), quats.clone(), scales.clone());
-        let caches = apply(&field, &bounds, t, &mut m, &mut q, &mut s);
+        let cache = apply(&field, &bounds, t, &mut m, &mut q, &mut s);
         let mut d_means = probe[..3 * n].to_vec();
         let mut grad = field.zero_grad();
         apply_backward(
@@ -187,7 +208,7 @@ mod tests {
             &bounds,
             t,
             &means,
-            &caches,
+            &cache,
             &mut d_means,
             &probe[3 * n..7 * n],
             &probe[7 * n..],

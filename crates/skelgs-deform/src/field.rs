@@ -31,23 +31,23 @@ impl Dense {
     fn forward(&self, x: &[f32], y: &mut [f32]) {
         for o in 0..self.outputs {
             let row = &self.weight[o * self.inputs..(o + 1) * self.inputs];
-            y[o] = self.bias[o] + row.iter().zip(x).map(|(w, v)| w * v).sum::<f32>();
+            y[o] = self.bias[o] + dot(row, x);
         }
     }
 
-    /// Adds dW, db into `grad` and returns dx.
-    fn backward(&self, x: &[f32], dy: &[f32], grad: &mut Dense) -> Vec<f32> {
-        let mut dx = vec![0.0f32; self.inputs];
-        for o in 0..self.outputs {
-            let row = &self.weight[o * self.inputs..(o + 1) * self.inputs];
-            let grow = &mut grad.weight[o * self.inputs..(o + 1) * self.inputs];
-            for i in 0..self.inputs {
-                grow[i] += dy[o] * x[i];
-                dx[i] += dy[o] * row[i];
+    /// Adds dW, db into `grad` and writes dx.
+    fn backward(&self, x: &[f32], dy: &[f32], grad: &mut Dense, dx: &mut [f32]) {
+        dx.fill(0.0);
+        let rows = self.weight.chunks_exact(self.inputs);
+        let grad_rows = grad.weight.chunks_exact_mut(self.inputs);
+        for (((row, grow), &d), db) in rows.zip(grad_rows).zip(dy).zip(&mut grad.bias) {
+            // Zipped slices of one length: no bounds checks, so the loop vectorises.
+            for (((g, dxi), &xi), &w) in grow.iter_mut().zip(dx.iter_mut()).zip(x).zip(row) {
+                *g += d * xi;
+                *dxi += d * w;
             }
-            grad.bias[o] += dy[o];
+            *db += d;
         }
-        dx
     }
 
     fn zeros_like(&self) -> Dense {
@@ -68,10 +68,63 @@ pub struct Field {
     pub heads: Dense,
 }
 
-/// What the backward of one query needs from its forward.
-pub struct QueryCache {
+/// What the backward of a batch of queries needs from their forward: per query, the
+/// HexPlane features (the MLP's input) and the hidden activations, in two flat arrays.
+pub struct FieldCache {
     features: Vec<f32>,
     hidden: Vec<f32>,
+    dim: usize,
+    width: usize,
+}
+
+impl FieldCache {
+    /// Room for `n` queries of `field`.
+    pub fn new(field: &Field, n: usize) -> FieldCache {
+        let (dim, width) = (field.hidden.inputs, field.hidden.outputs);
+        FieldCache {
+            features: vec![0.0; n * dim],
+            hidden: vec![0.0; n * width],
+            dim,
+            width,
+        }
+    }
+
+    pub fn len(&self) -> usize {
+        self.hidden.len() / self.width.max(1)
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Query `i`'s features and hidden activations.
+    pub fn get(&self, i: usize) -> (&[f32], &[f32]) {
+        (
+            &self.features[i * self.dim..(i + 1) * self.dim],
+            &self.hidden[i * self.width..(i + 1) * self.width],
+        )
+    }
+
+    /// The features and hidden activations of `chunk` queries at a time, in order.
+    pub fn chunks_mut(
+        &mut self,
+        chunk: usize,
+    ) -> (
+        std::slice::ChunksMut<'_, f32>,
+        std::slice::ChunksMut<'_, f32>,
+    ) {
+        (
+            self.features.chunks_mut(chunk * self.dim),
+            self.hidden.chunks_mut(chunk * self.width),
+        )
+    }
+}
+
+/// Buffers one thread's backward queries reuse, so that a query allocates nothing.
+pub struct Scratch {
+    planes: Vec<f32>,
+    d_hidden: Vec<f32>,
+    d_features: Vec<f32>,
 }
 
 /// Gradients of the field's parameters.
@@ -158,15 +211,25 @@ impl Field {
     }
 
     /// The field at the normalised point `q ∈ [−1, 1]⁴`: `[Δp, Δq, Δlog s]`.
-    pub fn query(&self, q: [f32; 4]) -> ([f32; OUTPUTS], QueryCache) {
-        let mut features = vec![0.0f32; self.planes.output_dim()];
-        self.planes.sample(q, &mut features);
+    pub fn query(&self, q: [f32; 4]) -> [f32; OUTPUTS] {
+        let mut features = vec![0.0f32; self.hidden.inputs];
         let mut hidden = vec![0.0f32; self.hidden.outputs];
-        self.hidden.forward(&features, &mut hidden);
+        self.query_into(q, &mut features, &mut hidden)
+    }
+
+    /// [`Field::query`], keeping in `features` and `hidden` what the backward needs.
+    pub fn query_into(
+        &self,
+        q: [f32; 4],
+        features: &mut [f32],
+        hidden: &mut [f32],
+    ) -> [f32; OUTPUTS] {
+        self.planes.sample(q, features);
+        self.hidden.forward(features, hidden);
         hidden.iter_mut().for_each(|h| *h = h.max(0.0));
         let mut out = [0.0f32; OUTPUTS];
-        self.heads.forward(&hidden, &mut out);
-        (out, QueryCache { features, hidden })
+        self.heads.forward(hidden, &mut out);
+        out
     }
 
     pub fn zero_grad(&self) -> FieldGrad {
@@ -177,23 +240,56 @@ impl Field {
         }
     }
 
-    /// Back-propagates `d_out` of the query at `q`; adds into `grad`, returns d/dq.
+    /// Scratch space for [`Field::query_backward`].
+    pub fn scratch(&self) -> Scratch {
+        Scratch {
+            planes: vec![0.0; self.planes.scratch_len()],
+            d_hidden: vec![0.0; self.hidden.outputs],
+            d_features: vec![0.0; self.hidden.inputs],
+        }
+    }
+
+    /// Back-propagates `d_out` of the query at `q`, whose forward kept `features` and
+    /// `hidden`; adds into `grad`, returns d/dq.
     pub fn query_backward(
         &self,
         q: [f32; 4],
-        cache: &QueryCache,
+        (features, hidden): (&[f32], &[f32]),
         d_out: &[f32; OUTPUTS],
         grad: &mut FieldGrad,
+        scratch: &mut Scratch,
     ) -> [f32; 4] {
-        let mut dh = self.heads.backward(&cache.hidden, d_out, &mut grad.heads);
-        for (d, h) in dh.iter_mut().zip(&cache.hidden) {
+        let dh = &mut scratch.d_hidden;
+        self.heads.backward(hidden, d_out, &mut grad.heads, dh);
+        for (d, h) in dh.iter_mut().zip(hidden) {
             if *h <= 0.0 {
                 *d = 0.0;
             }
         }
-        let df = self.hidden.backward(&cache.features, &dh, &mut grad.hidden);
-        self.planes.sample_backward(q, &df, &mut grad.planes)
+        let df = &mut scratch.d_features;
+        self.hidden.backward(features, dh, &mut grad.hidden, df);
+        self.planes
+            .sample_backward(q, df, &mut grad.planes, &mut scratch.planes)
     }
+}
+
+/// `Σ a_i b_i` in eight interleaved partial sums, which vectorise (a single running sum
+/// is a chain of dependent adds).
+fn dot(a: &[f32], b: &[f32]) -> f32 {
+    let (a8, b8) = (a.chunks_exact(8), b.chunks_exact(8));
+    let tail: f32 = a8
+        .remainder()
+        .iter()
+        .zip(b8.remainder())
+        .map(|(x, y)| x * y)
+        .sum();
+    let mut acc = [0.0f32; 8];
+    for (x, y) in a8.zip(b8) {
+        for l in 0..8 {
+            acc[l] += x[l] * y[l];
+        }
+    }
+    acc.iter().sum::<f32>() + tail
 }
 
 impl FieldGrad {
@@ -357,7 +453,7 @@ mod tests {
     #[test]
     fn a_new_field_is_the_identity() {
         let f = Field::new(&cfg(), 1);
-        let (out, _) = f.query([0.3, -0.2, 0.9, 0.1]);
+        let out = f.query([0.3, -0.2, 0.9, 0.1]);
         assert_eq!(out, [0.0; OUTPUTS]);
     }
 
@@ -369,7 +465,7 @@ mod tests {
             [-1.0, 1.0, 0.0, -1.0],
             [0.77, 0.01, -0.5, 0.99],
         ] {
-            let (out, _) = f.query(q);
+            let out = f.query(q);
             let reference = naive(&f, q.map(|v| v as f64));
             for (a, b) in out.iter().zip(&reference) {
                 assert!((*a as f64 - b).abs() < 1e-5 * (1.0 + b.abs()), "{a} vs {b}");
@@ -389,9 +485,11 @@ mod tests {
                 .map(|(a, b)| a * *b as f64)
                 .sum::<f64>()
         };
-        let (_, cache) = f.query(q);
+        let mut cache = FieldCache::new(&f, 1);
+        let (mut features, mut hidden) = cache.chunks_mut(1);
+        f.query_into(q, features.next().unwrap(), hidden.next().unwrap());
         let mut grad = f.zero_grad();
-        let dq = f.query_backward(q, &cache, &probe, &mut grad);
+        let dq = f.query_backward(q, cache.get(0), &probe, &mut grad, &mut f.scratch());
         let q64 = q.map(|v| v as f64);
         let h = 1e-4;
         let tol = |n: f64| 2e-4 * (1.0 + n.abs());
@@ -462,9 +560,13 @@ mod tests {
             f.flat_planes().len() + f.flat_mlp().len(),
             f.parameter_count()
         );
-        let (_, cache) = f.query([0.1, 0.2, 0.3, 0.4]);
+        let q = [0.1, 0.2, 0.3, 0.4];
+        let mut cache = FieldCache::new(&f, 1);
+        let (mut features, mut hidden) = cache.chunks_mut(1);
+        f.query_into(q, features.next().unwrap(), hidden.next().unwrap());
         let mut grad = f.zero_grad();
-        f.query_backward([0.1, 0.2, 0.3, 0.4], &cache, &[1.0; OUTPUTS], &mut grad);
+        let one = [1.0; OUTPUTS];
+        f.query_backward(q, cache.get(0), &one, &mut grad, &mut f.scratch());
         let mut twice = f.zero_grad();
         twice.add(&grad);
         twice.add(&grad);

@@ -100,15 +100,18 @@ impl HexPlane {
     /// Features at `q = (x, y, z, t)` into `out` (`output_dim` values).
     pub fn sample(&self, q: [f32; 4], out: &mut [f32]) {
         let c = self.features;
-        let mut f = vec![0.0f32; c];
         for (s, planes) in self.planes.iter().enumerate() {
             let o = &mut out[s * c..(s + 1) * c];
-            o.iter_mut().for_each(|v| *v = 1.0);
+            o.fill(1.0);
             for (p, plane) in planes.iter().enumerate() {
-                bilinear(plane, c, q[PLANES[p].0], q[PLANES[p].1], &mut f);
-                o.iter_mut().zip(&f).for_each(|(v, x)| *v *= x);
+                bilinear(plane, c, q[PLANES[p].0], q[PLANES[p].1], |k, x| o[k] *= x);
             }
         }
+    }
+
+    /// Floats of scratch space that [`HexPlane::sample_backward`] needs.
+    pub fn scratch_len(&self) -> usize {
+        14 * self.features
     }
 
     /// Back-propagates `d_out` at `q`: adds into `grad` (same layout as the planes) and
@@ -118,23 +121,34 @@ impl HexPlane {
         q: [f32; 4],
         d_out: &[f32],
         grad: &mut [[Vec<f32>; 6]],
+        scratch: &mut [f32],
     ) -> [f32; 4] {
         let c = self.features;
         let mut dq = [0.0f32; 4];
-        let mut feats = vec![vec![0.0f32; c]; 6];
-        let mut g = vec![0.0f32; c];
+        let (feats, rest) = scratch[..14 * c].split_at_mut(6 * c);
+        let (after, rest) = rest.split_at_mut(6 * c);
+        let (before, g) = rest.split_at_mut(c);
         for (s, planes) in self.planes.iter().enumerate() {
             for (p, plane) in planes.iter().enumerate() {
-                bilinear(plane, c, q[PLANES[p].0], q[PLANES[p].1], &mut feats[p]);
+                let f = &mut feats[p * c..(p + 1) * c];
+                bilinear(plane, c, q[PLANES[p].0], q[PLANES[p].1], |k, x| f[k] = x);
             }
-            let d = &d_out[s * c..(s + 1) * c];
+            // d(product)/d(f_p) = the product of the other five: the planes before p
+            // times `after[p]`, d_out times the planes after p (built from the back).
+            after[5 * c..].copy_from_slice(&d_out[s * c..(s + 1) * c]);
+            for p in (0..5).rev() {
+                let (head, tail) = after.split_at_mut((p + 1) * c);
+                let f = &feats[(p + 1) * c..(p + 2) * c];
+                for ((a, &next), &x) in head[p * c..].iter_mut().zip(&tail[..c]).zip(f) {
+                    *a = next * x;
+                }
+            }
+            before.fill(1.0);
             for p in 0..6 {
-                // d(product)/d(f_p) = product of the other five.
-                g.copy_from_slice(d);
-                for (other, f) in feats.iter().enumerate() {
-                    if other != p {
-                        g.iter_mut().zip(f).for_each(|(x, y)| *x *= y);
-                    }
+                let (f, rear) = (&feats[p * c..(p + 1) * c], &after[p * c..(p + 1) * c]);
+                for (((gk, b), &r), &x) in g.iter_mut().zip(before.iter_mut()).zip(rear).zip(f) {
+                    *gk = *b * r;
+                    *b *= x;
                 }
                 let (a, b) = PLANES[p];
                 let (du, dv) = bilinear_backward(&planes[p], c, q[a], q[b], &g, &mut grad[s][p]);
@@ -154,7 +168,8 @@ impl HexPlane {
     }
 }
 
-fn bilinear(plane: &Plane, c: usize, u: f32, v: f32, out: &mut [f32]) {
+#[inline(always)]
+fn bilinear(plane: &Plane, c: usize, u: f32, v: f32, mut emit: impl FnMut(usize, f32)) {
     let (i, fu, _) = locate(u, plane.width);
     let (j, fv, _) = locate(v, plane.height);
     let at = |jj: usize, ii: usize| {
@@ -164,7 +179,7 @@ fn bilinear(plane: &Plane, c: usize, u: f32, v: f32, out: &mut [f32]) {
     for k in 0..c {
         let top = a[k] + fu * (b[k] - a[k]);
         let bottom = cc[k] + fu * (d[k] - cc[k]);
-        out[k] = top + fv * (bottom - top);
+        emit(k, top + fv * (bottom - top));
     }
 }
 

@@ -286,7 +286,7 @@ impl Stage for NonrigidStage<'_> {
             );
         }
         self.before_field.clone_from(&work.means);
-        let caches = apply::apply(
+        let cache = apply::apply(
             &self.field,
             &self.bounds,
             t,
@@ -341,7 +341,7 @@ impl Stage for NonrigidStage<'_> {
             &self.bounds,
             t,
             &self.before_field,
-            &caches,
+            &cache,
             &mut grads.means,
             &grads.quats,
             &grads.log_scales,

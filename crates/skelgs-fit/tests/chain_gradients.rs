@@ -602,7 +602,7 @@ struct NonrigidGrads {
 }
 
 /// canonical → LBS at the frozen poses → field at (posed position, t); returns the
-/// offset Gaussians, the posed positions the field read, and the field's caches.
+/// offset Gaussians, the posed positions the field read, and the field's cache.
 fn nonrigid_posed(
     sc: &Scene,
     canonical: &Gaussians,
@@ -610,7 +610,7 @@ fn nonrigid_posed(
 ) -> (
     Gaussians,
     Vec<f32>,
-    Vec<skelgs_deform::field::QueryCache>,
+    skelgs_deform::field::FieldCache,
     FrameKinematics,
 ) {
     let motion = motion_of(&sc.theta, &sc.root);
@@ -626,7 +626,7 @@ fn nonrigid_posed(
     );
     let before_field = work.means.clone();
     let t = time_coordinate(FRAME, FRAMES);
-    let caches = apply::apply(
+    let cache = apply::apply(
         field,
         &sc.bounds,
         t,
@@ -634,7 +634,7 @@ fn nonrigid_posed(
         &mut work.quats,
         &mut work.log_scales,
     );
-    (work, before_field, caches, k)
+    (work, before_field, cache, k)
 }
 
 fn nonrigid(
@@ -643,7 +643,7 @@ fn nonrigid(
     field: &Field,
     want: bool,
 ) -> (f64, Record, Option<NonrigidGrads>) {
-    let (work, before_field, caches, k) = nonrigid_posed(sc, canonical, field);
+    let (work, before_field, cache, k) = nonrigid_posed(sc, canonical, field);
     let mut field_grad = field.zero_grad();
     let hp = &field.planes;
     let reg = regularise::plane_tv(hp, LAMBDA_PLANE_TV, &mut field_grad.planes)
@@ -667,7 +667,7 @@ fn nonrigid(
         &sc.bounds,
         t,
         &before_field,
-        &caches,
+        &cache,
         &mut grads.means,
         &grads.quats,
         &grads.log_scales,
