@@ -223,10 +223,13 @@ fn an_edit_changes_pixels_only_where_the_subtree_is() {
     let studio = skelgs_studio::open(&common::options(&asset, &tmp.path().join("o"))).unwrap();
     let session = studio.session.as_ref().unwrap();
     let skeleton = studio.scene.skeleton.clone().unwrap();
+    // The joint with the largest subtree that is at most half the skeleton, so that the
+    // rest of the body (skinned to joints outside it) stays put whichever end the
+    // extraction rooted the skeleton at.
     let joint = (1..skeleton.len())
         .max_by_key(|&j| {
-            subtree(&skeleton.parents, j).iter().filter(|&&x| x).count()
-                * (j < skeleton.len() / 2) as usize
+            let size = subtree(&skeleton.parents, j).iter().filter(|&&x| x).count();
+            size * (2 * size <= skeleton.len()) as usize
         })
         .unwrap();
     let v = view(128, 128, 3);
