@@ -25,17 +25,24 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 DONUT = os.path.join(ROOT, "testdata", "raster", "donut128")
 
 
+def run_bench(binary, args):
+    out = subprocess.run([binary, "bench", "render", *args, "--json"], check=True,
+                         capture_output=True, text=True).stdout
+    return json.loads(out)
+
+
+def keep_min(best, r):
+    """`r` with the smaller forward and backward of `best` and `r`."""
+    if best is not None:
+        r["forward_ms"] = min(r["forward_ms"], best["forward_ms"])
+        r["backward_ms"] = min(r["backward_ms"], best["backward_ms"])
+    return r
+
+
 def bench(binary, args, rounds):
     best = None
     for _ in range(rounds):
-        out = subprocess.run([binary, "bench", "render", *args, "--json"], check=True,
-                             capture_output=True, text=True).stdout
-        r = json.loads(out)
-        if best is None:
-            best = r
-        else:
-            best["forward_ms"] = min(best["forward_ms"], r["forward_ms"])
-            best["backward_ms"] = min(best["backward_ms"], r["backward_ms"])
+        best = keep_min(best, run_bench(binary, args))
     return best
 
 
@@ -44,12 +51,7 @@ def interleaved(binaries, args, rounds):
     results = {b: None for b in binaries}
     for _ in range(rounds):
         for b in binaries:
-            r = bench(b, args, 1)
-            old = results[b]
-            if old is not None:
-                r["forward_ms"] = min(r["forward_ms"], old["forward_ms"])
-                r["backward_ms"] = min(r["backward_ms"], old["backward_ms"])
-            results[b] = r
+            results[b] = keep_min(results[b], run_bench(b, args))
     return results
 
 

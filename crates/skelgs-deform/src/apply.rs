@@ -7,11 +7,18 @@ use serde::{Deserialize, Serialize};
 
 use crate::field::{Field, FieldCache, FieldGrad, OUTPUTS};
 
-/// Gaussians per backward chunk: each chunk sums into its own gradient, and the chunks
-/// are added in order, so the result does not depend on the thread count. Small enough
-/// that a few thousand Gaussians still spread over the threads, large enough that
-/// zeroing and adding the chunks' gradients stays a small part.
-const CHUNK: usize = 512;
+/// The backward's chunks: each sums into its own whole-field gradient, and the chunks are
+/// added in order, so the result does not depend on the thread count. Their size follows
+/// the Gaussian count only (never the threads): at most `MAX_PARTIALS` of them, so the
+/// zeroing and adding of the partial gradients (a full field's size each) stays small,
+/// and at least `MIN_CHUNK` Gaussians each; a few thousand Gaussians still spread over
+/// several threads.
+const MAX_PARTIALS: usize = 8;
+const MIN_CHUNK: usize = 256;
+
+fn backward_chunk(n: usize) -> usize {
+    n.div_ceil(MAX_PARTIALS).max(MIN_CHUNK)
+}
 
 /// Gaussians per forward task (the forward has no sums to keep in order).
 const FORWARD_CHUNK: usize = 256;
@@ -76,6 +83,7 @@ pub fn apply(
 ) -> FieldCache {
     let mut cache = FieldCache::new(field, means.len() / 3);
     let (features, hidden) = cache.chunks_mut(FORWARD_CHUNK);
+    let (dim, width) = (field.hidden.inputs, field.hidden.outputs);
     means
         .par_chunks_mut(3 * FORWARD_CHUNK)
         .zip(quats.par_chunks_mut(4 * FORWARD_CHUNK))
@@ -83,19 +91,16 @@ pub fn apply(
         .zip(features.collect::<Vec<_>>())
         .zip(hidden.collect::<Vec<_>>())
         .for_each(|((((m, q), s), features), hidden)| {
-            let per = (field.hidden.inputs, field.hidden.outputs);
-            for (j, ((m, q), s)) in m
+            let gaussians = m
                 .chunks_exact_mut(3)
                 .zip(q.chunks_exact_mut(4))
-                .zip(s.chunks_exact_mut(3))
-                .enumerate()
-            {
+                .zip(s.chunks_exact_mut(3));
+            let kept = features
+                .chunks_exact_mut(dim)
+                .zip(hidden.chunks_exact_mut(width));
+            for (((m, q), s), (features, hidden)) in gaussians.zip(kept) {
                 let x = bounds.normalise(m);
-                let out = field.query_into(
-                    [x[0], x[1], x[2], t],
-                    &mut features[j * per.0..(j + 1) * per.0],
-                    &mut hidden[j * per.1..(j + 1) * per.1],
-                );
+                let out = field.query_into([x[0], x[1], x[2], t], features, hidden);
                 for a in 0..3 {
                     m[a] += out[a];
                     s[a] += out[7 + a];
@@ -123,14 +128,15 @@ pub fn apply_backward(
     d_log_scales: &[f32],
     grad: &mut FieldGrad,
 ) {
+    let chunk = backward_chunk(d_means.len() / 3);
     let partials: Vec<FieldGrad> = d_means
-        .par_chunks_mut(3 * CHUNK)
+        .par_chunks_mut(3 * chunk)
         .enumerate()
         .map(|(c, d_means)| {
             let mut partial = field.zero_grad();
             let mut scratch = field.scratch();
             for j in 0..d_means.len() / 3 {
-                let i = c * CHUNK + j;
+                let i = c * chunk + j;
                 let x = bounds.normalise(&means_before[3 * i..3 * i + 3]);
                 let mut d_out = [0.0f32; OUTPUTS];
                 d_out[..3].copy_from_slice(&d_means[3 * j..3 * j + 3]);

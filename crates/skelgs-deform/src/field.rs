@@ -89,14 +89,6 @@ impl FieldCache {
         }
     }
 
-    pub fn len(&self) -> usize {
-        self.hidden.len() / self.width.max(1)
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.len() == 0
-    }
-
     /// Query `i`'s features and hidden activations.
     pub fn get(&self, i: usize) -> (&[f32], &[f32]) {
         (

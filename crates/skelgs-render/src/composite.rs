@@ -246,11 +246,11 @@ impl Lanes for Block {
 /// All lanes set, as a mask.
 const ON: f32x8 = f32x8::new([f32::from_bits(u32::MAX); 8]);
 
-/// The mask of the rows of a block that lie in `r..=last`.
+/// The mask of rows `r..r + BLOCK` of a tile: the rows whose bit is set in `rows`.
 #[inline(always)]
-fn rows_through(r: usize, last: usize) -> Block {
+fn rows_in(rows: u32, r: usize) -> Block {
     Block(std::array::from_fn(|i| {
-        if r + i <= last {
+        if rows >> (r + i) & 1 == 1 {
             ON
         } else {
             f32x8::ZERO
@@ -363,15 +363,40 @@ impl Splat {
         }
     }
 
-    /// Per 8-lane half of the tile, the rows (bit r for tile row r) whose pixels can
-    /// pass the rule, with lane `l`'s pixel centre at offset `dx0 + l` from the mean and
-    /// tile row `r`'s at `y0 + r + 0.5 − mean_y`: those where the ellipse's chord meets
-    /// the half within the bounding box (all rows at once, eight per vector). A pixel outside cannot pass, so skipping it changes nothing. Only
+    /// The tile rows of the bounding box, bit r for row r.
+    fn box_rows(&self) -> u32 {
+        (u32::MAX >> (31 - self.rows.1)) & (u32::MAX << self.rows.0)
+    }
+
+    /// The offset from the mean of lane 0's pixel centre in the tile starting at `x0`.
+    #[inline(always)]
+    fn dx0(&self, x0: usize) -> f32 {
+        x0 as f32 + 0.5 - self.mean[0]
+    }
+
+    /// The pixel offsets `dx` of half `h` of the tile starting at `x0` (every row alike).
+    #[inline(always)]
+    fn dx(&self, x0: usize, h: usize) -> Block {
+        Block([f32x8::splat(self.dx0(x0)) + LANES[h]; BLOCK])
+    }
+
+    /// The pixel offsets `dy` of rows `r..r + BLOCK` of the tile starting at `y0`.
+    #[inline(always)]
+    fn dy(&self, y0: usize, r: usize) -> Block {
+        Block(std::array::from_fn(|i| {
+            f32x8::splat((y0 + r + i) as f32 + 0.5 - self.mean[1])
+        }))
+    }
+
+    /// Per 8-lane half of the tile starting at `(x0, y0)`, the rows (bit r for tile row
+    /// r) whose pixels can pass the rule: those where the ellipse's chord meets the half
+    /// within the bounding box (all rows at once, eight per vector). A pixel outside cannot pass, so skipping it changes nothing. Only
     /// the backward asks: its per-pixel work is several times the forward's, so the test
     /// pays there (measured on the donut at 512²), while in the forward it cost as much as
     /// it saved; the forward skips only the halves that the bounding box misses.
     #[inline(always)]
-    fn reached_rows(&self, chord: &Chord, dx0: f32, y0: usize, mean_y: f32) -> [u32; 2] {
+    fn reached_rows(&self, chord: &Chord, x0: usize, y0: usize) -> [u32; 2] {
+        let (dx0, mean_y) = (self.dx0(x0), self.mean[1]);
         let (c0, c1) = (self.columns.0 as f32, self.columns.1 as f32);
         let mut halves = [0u32; 2];
         for (v, offsets) in LANES.iter().enumerate() {
@@ -391,8 +416,7 @@ impl Splat {
                 halves[h] |= bits[h].to_bitmask() << (HALF * v);
             }
         }
-        let box_rows = (u32::MAX >> (31 - self.rows.1)) & (u32::MAX << self.rows.0);
-        halves.map(|rows| rows & box_rows)
+        halves.map(|rows| rows & self.box_rows())
     }
 }
 
@@ -480,17 +504,15 @@ pub fn forward(
                     let opacity = Block::splat(s.opacity);
                     let col = s.colour.to_array().map(Block::splat);
                     let (h0, h1) = (s.columns.0 / HALF, s.columns.1 / HALF);
+                    let box_rows = s.box_rows();
                     for h in h0..=h1 {
-                        let dx =
-                            Block([f32x8::splat(x0 as f32 + 0.5 - s.mean[0]) + LANES[h]; BLOCK]);
+                        let dx = s.dx(x0, h);
                         for r in (s.rows.0..=s.rows.1).step_by(BLOCK) {
-                            let live = Block::load(&alive[h], r) & rows_through(r, s.rows.1);
+                            let live = Block::load(&alive[h], r) & rows_in(box_rows, r);
                             if live.none() {
                                 continue;
                             }
-                            let dy = Block(std::array::from_fn(|i| {
-                                f32x8::splat((y0 + r + i) as f32 + 0.5 - s.mean[1])
-                            }));
+                            let dy = s.dy(y0, r);
                             // Rows the ellipse misses cost only their σ.
                             if (live & sigma_of(dx, dy, conic).le(limit)).none() {
                                 continue;
@@ -585,8 +607,8 @@ pub fn backward(
                 let x0 = tx * TILE;
                 let cols = TILE.min(width - x0);
                 let tile = row * bins.tiles_x + tx;
-                // Per pixel, as rows of two 8-lane vectors: transmittance in front of the
-                // current Gaussian, the colour composited behind it (normalised by that
+                // Per pixel, gathered as rows and then as the halves' padded columns of
+                // 8-lane vectors: transmittance in front of the current Gaussian, the colour composited behind it (normalised by that
                 // transmittance), dL/dC, dL/dT_final, and one past the last list position
                 // composited (as a float, exact below 2^24; 0 outside the image).
                 let mut trans = [[0.0f32; TILE]; TILE];
@@ -619,8 +641,7 @@ pub fn backward(
                 for k in (0..k_end).rev() {
                     let s = Splat::new(proj, ids[k] as usize, x0, y0, rows);
                     let chord = Chord::new(s.conic, s.sigma_limit);
-                    let dx_lane0 = x0 as f32 + 0.5 - s.mean[0];
-                    let reached = s.reached_rows(&chord, dx_lane0, y0, s.mean[1]);
+                    let reached = s.reached_rows(&chord, x0, y0);
                     let conic = s.conic.map(Block::splat);
                     let opacity = Block::splat(s.opacity);
                     let col = s.colour.to_array().map(Block::splat);
@@ -628,22 +649,14 @@ pub fn backward(
                     let mut sums = [0.0f32; F];
                     for h in 0..2 {
                         let mut acc = [f32x8::ZERO; F];
-                        let dx = Block([f32x8::splat(dx_lane0) + LANES[h]; BLOCK]);
+                        let dx = s.dx(x0, h);
                         for r in (s.rows.0..=s.rows.1).step_by(BLOCK) {
-                            let in_chord = Block(std::array::from_fn(|i| {
-                                if reached[h] >> (r + i) & 1 == 1 {
-                                    ON
-                                } else {
-                                    f32x8::ZERO
-                                }
-                            }));
+                            let in_chord = rows_in(reached[h], r);
                             let wanted = in_chord & k32.lt(Block::load(&last[h], r));
                             if wanted.none() {
                                 continue;
                             }
-                            let dy = Block(std::array::from_fn(|i| {
-                                f32x8::splat((y0 + r + i) as f32 + 0.5 - s.mean[1])
-                            }));
+                            let dy = s.dy(y0, r);
                             let px = pixel_alpha(dx, dy, conic, opacity);
                             let (g, raw, a) = (px.falloff, px.raw, px.alpha);
                             let valid = wanted & px.passes;
