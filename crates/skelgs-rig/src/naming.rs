@@ -54,11 +54,12 @@ fn principal_axes(points: &[Vec3], centre: Vec3) -> [Vec3; 3] {
     })
 }
 
-/// The best mirror plane of `points` (lengths in units of `scale`), whether or not it
-/// is good enough to call the points symmetric.
-pub fn mirror_plane(points: &[Vec3], scale: f32) -> Option<MirrorPlane> {
+/// The candidate mirror planes of `points` (lengths in units of `scale`): through their
+/// centre, normal to each principal axis and each coordinate axis, with their mirror
+/// errors, whether or not any is good enough to call the points symmetric.
+pub fn mirror_planes(points: &[Vec3], scale: f32) -> Vec<MirrorPlane> {
     if points.len() < 2 || scale <= 0.0 {
-        return None;
+        return Vec::new();
     }
     let centre = points.iter().copied().sum::<Vec3>() / points.len() as f32;
     let mut candidates: Vec<Vec3> = principal_axes(points, centre).to_vec();
@@ -87,7 +88,37 @@ pub fn mirror_plane(points: &[Vec3], scale: f32) -> Option<MirrorPlane> {
                 error,
             }
         })
+        .collect()
+}
+
+/// The mirror plane of `points` with the least error.
+pub fn mirror_plane(points: &[Vec3], scale: f32) -> Option<MirrorPlane> {
+    mirror_planes(points, scale)
+        .into_iter()
         .min_by(|a, b| a.error.total_cmp(&b.error))
+}
+
+/// The direction an object faces, up to sign: the longer horizontal extent of `points`
+/// when it exceeds their height by a quarter (a quadruped, a lying worm), else +Z.
+fn forward_axis(points: &[Vec3]) -> Vec3 {
+    let extent = |d: Vec3| {
+        let (lo, hi) = points
+            .iter()
+            .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), p| {
+                (lo.min(p.dot(d)), hi.max(p.dot(d)))
+            });
+        hi - lo
+    };
+    let flat: Vec<Vec3> = points.iter().map(|p| Vec3::new(p.x, 0.0, p.z)).collect();
+    let centre = flat.iter().copied().sum::<Vec3>() / flat.len().max(1) as f32;
+    let longest = principal_axes(&flat, centre)
+        .into_iter()
+        .filter(|a| a.y.abs() < 0.5 && a.length_squared() > 0.5)
+        .max_by(|a, b| extent(*a).total_cmp(&extent(*b)));
+    match longest {
+        Some(a) if extent(a) > 1.25 * extent(Vec3::Y) => a,
+        _ => Vec3::Z,
+    }
 }
 
 /// Structural names for `skeleton` (object radius `scale`), in its joint order. The
@@ -99,31 +130,54 @@ pub fn structural_names(skeleton: &Skeleton, scale: f32, shape: &[Vec3]) -> Vec<
         return Vec::new();
     }
     let pos = &skeleton.positions;
+    let root = (0..n).find(|&j| skeleton.parents[j] < 0).unwrap_or(0);
     // At most ~1000 shape points (the mirror error is quadratic in their number).
     let step = shape.len().div_ceil(1000).max(1);
     let sample: Vec<Vec3> = shape.iter().step_by(step).copied().collect();
-    let plane = mirror_plane(if sample.is_empty() { pos } else { &sample }, scale)
+    // A flat figure (a biped in the image plane) is also symmetric front to back, and a
+    // long animal may be nearly symmetric head to tail: of the symmetric planes with
+    // joints off them and the root on them, the sides are across the one that contains
+    // the object's forward direction (docs/formats.md): the longer horizontal axis of a
+    // shape longer than it is tall, else +Z (an upright object faces the camera).
+    let points: &[Vec3] = if sample.is_empty() { pos } else { &sample };
+    let forward = forward_axis(points);
+    let across = |p: &MirrorPlane| p.normal.dot(forward).abs() + p.normal.y.abs();
+    let plane = mirror_planes(points, scale)
+        .into_iter()
         .map(|p| {
-            // The surface gives the plane's direction; the skeleton's own midline (the
-            // median of its joints' distances) places it, as the extracted joints may
-            // sit off the surface's centre.
-            let mut d: Vec<f32> = pos.iter().map(|&q| p.signed_distance(q)).collect();
-            d.sort_by(f32::total_cmp);
-            MirrorPlane {
-                point: p.point + d[d.len() / 2] * p.normal,
-                ..p
-            }
+            // The surface gives the plane's direction; the skeleton places it where its
+            // joints mirror best (within 0.1 radii of the surface's centre), as the
+            // extracted joints may sit off the surface's centre and a median of their
+            // distances leans toward whichever side has the longer chains.
+            let placed = |k: i32| {
+                let point = p.point + (k as f32 * 0.005 * scale) * p.normal;
+                let error: f32 = pos
+                    .iter()
+                    .map(|&q| {
+                        let m = q - 2.0 * (q - point).dot(p.normal) * p.normal;
+                        pos.iter()
+                            .map(|&r| (r - m).length())
+                            .fold(f32::INFINITY, f32::min)
+                    })
+                    .sum();
+                (error, point)
+            };
+            let (_, point) = (-20..=20)
+                .map(placed)
+                .min_by(|a, b| a.0.total_cmp(&b.0))
+                .unwrap();
+            MirrorPlane { point, ..p }
         })
         .filter(|p| {
-            // Symmetric, and with joints off the plane (a straight chain is trivially
-            // symmetric about any plane through it, and has no sides).
             p.error < MIRROR_TOLERANCE
                 && pos
                     .iter()
                     .any(|&q| p.signed_distance(q).abs() > SIDE_DISTANCE * scale)
-        });
+                && p.signed_distance(pos[root]).abs() <= SIDE_DISTANCE_MAX * scale
+        })
+        .min_by(|a, b| across(a).total_cmp(&across(b)));
+    tracing::debug!(?plane, "naming: mirror plane");
     let children: Vec<Vec<usize>> = (0..n).map(|j| skeleton.children(j).collect()).collect();
-    let root = (0..n).find(|&j| skeleton.parents[j] < 0).unwrap_or(0);
 
     // How far a joint may be from the plane and still be on it.
     let widest = plane.map_or(0.0, |p| {
@@ -152,11 +206,28 @@ pub fn structural_names(skeleton: &Skeleton, scale: f32, shape: &[Vec3]) -> Vec<
         }
     }
     let along_plane = |j: usize| on_plane(j) || (reach[j].0 < -threshold && reach[j].1 > threshold);
+    // The highest joint on the plane in each joint's subtree: at a fork a trunk goes on
+    // toward it, so a spine passes a shoulder that sits near the midline (an arm may
+    // have more joints than the neck) and even a neck that hangs off a shoulder.
+    let mut top: Vec<f32> = (0..n)
+        .map(|j| {
+            if on_plane(j) {
+                pos[j].y
+            } else {
+                f32::NEG_INFINITY
+            }
+        })
+        .collect();
+    for j in (0..n).rev() {
+        if let Ok(p) = usize::try_from(skeleton.parents[j]) {
+            top[p] = top[p].max(top[j]);
+        }
+    }
 
     // Chains: one starts at each child of the root, where a branch leaves a chain, and
     // where a trunk (a chain from the root along the plane) would leave the plane. At a
     // fork the chain goes on along the child with the larger subtree, then the one that
-    // turns least (a trunk: among those along the plane).
+    // turns least (a trunk: among those along the plane, toward the highest joint on it).
     struct Chain {
         joints: Vec<usize>,
         /// The chain it branches from (None: from the root).
@@ -185,10 +256,17 @@ pub fn structural_names(skeleton: &Skeleton, scale: f32, shape: &[Vec3]) -> Vec<
         let next = children[j]
             .iter()
             .copied()
-            .filter(|&k| !trunk || along_plane(k))
+            // A trunk goes on along the plane, or toward a joint on it above this one
+            // (a neck that the extraction hung off a shoulder).
+            .filter(|&k| !trunk || along_plane(k) || top[k] > pos[j].y)
             .min_by(|&a, &b| {
-                size[b]
-                    .cmp(&size[a])
+                let height = if trunk {
+                    top[b].total_cmp(&top[a])
+                } else {
+                    std::cmp::Ordering::Equal
+                };
+                height
+                    .then(size[b].cmp(&size[a]))
                     .then(turn(a).total_cmp(&turn(b)))
                     .then(a.cmp(&b))
             });
@@ -219,13 +297,48 @@ pub fn structural_names(skeleton: &Skeleton, scale: f32, shape: &[Vec3]) -> Vec<
             -1
         }
     };
-    let trunk: Vec<bool> = chains.iter().map(|c| c.trunk).collect();
     // The spine is the trunk whose tip is highest.
-    let spine = (0..chains.len()).filter(|&c| trunk[c]).max_by(|&a, &b| {
-        pos[*chains[a].joints.last().unwrap()]
-            .y
-            .total_cmp(&pos[*chains[b].joints.last().unwrap()].y)
-    });
+    let highest = |chains: &[Chain]| {
+        (0..chains.len())
+            .filter(|&c| chains[c].trunk)
+            .max_by(|&a, &b| {
+                pos[*chains[a].joints.last().unwrap()]
+                    .y
+                    .total_cmp(&pos[*chains[b].joints.last().unwrap()].y)
+            })
+    };
+    // Another trunk whose tip goes on into one chain, at least as long, to one side is
+    // the start of that limb (a leg whose hip the extraction put on the midline; a tail
+    // that only curls aside at its tip stays a tail): its joints join the limb, and the
+    // chain left empty names nothing.
+    if plane.is_some() {
+        let spine = highest(&chains);
+        for c in 0..chains.len() {
+            if !chains[c].trunk || Some(c) == spine {
+                continue;
+            }
+            let tip = *chains[c].joints.last().unwrap() as i32;
+            let on: Vec<usize> = (0..chains.len())
+                .filter(|&k| {
+                    chains[k].parent == Some(c) && skeleton.parents[chains[k].joints[0]] == tip
+                })
+                .collect();
+            if let [k] = on[..] {
+                if side(&chains[k]) != 0 && chains[k].joints.len() >= chains[c].joints.len() {
+                    let mut joints = std::mem::take(&mut chains[c].joints);
+                    joints.append(&mut chains[k].joints);
+                    chains[k].joints = joints;
+                    chains[k].parent = chains[c].parent;
+                    chains[c].trunk = false;
+                    for other in chains.iter_mut().filter(|o| o.parent == Some(c)) {
+                        other.parent = Some(k);
+                    }
+                }
+            }
+        }
+    }
+    let trunk: Vec<bool> = chains.iter().map(|c| c.trunk).collect();
+    let spine = highest(&chains);
     let head = spine.map(|c| *chains[c].joints.last().unwrap());
     // Left is the object's own: up × forward, with forward the spine's horizontal
     // direction when it leans (a quadruped's), else +Z (an upright object faces the
@@ -265,7 +378,7 @@ pub fn structural_names(skeleton: &Skeleton, scale: f32, shape: &[Vec3]) -> Vec<
     };
     let mut base: Vec<String> = vec![String::new(); chains.len()];
     let mut top: Vec<usize> = (0..chains.len())
-        .filter(|&c| limb_parent(c).is_none())
+        .filter(|&c| !chains[c].joints.is_empty() && limb_parent(c).is_none())
         .collect();
     top.sort_by(|&a, &b| order_key(a).total_cmp(&order_key(b)).then(a.cmp(&b)));
     let (mut tails, mut limbs) = (0usize, [0usize; 3]);
@@ -292,7 +405,7 @@ pub fn structural_names(skeleton: &Skeleton, scale: f32, shape: &[Vec3]) -> Vec<
     }
     // Forks after their parents (chains are made parents first).
     let mut forks = vec![0usize; chains.len()];
-    for c in 0..chains.len() {
+    for c in (0..chains.len()).filter(|&c| !chains[c].joints.is_empty()) {
         if let Some(p) = limb_parent(c) {
             forks[p] += 1;
             base[c] = format!("{}{}", base[p], letter(forks[p]));
@@ -437,6 +550,94 @@ mod tests {
         assert_eq!(names[6], "limb_2_1");
         let unique: std::collections::HashSet<&String> = names.iter().collect();
         assert_eq!(unique.len(), names.len());
+    }
+
+    /// An upright biped whose shoulders sit within the side threshold of the midline and
+    /// whose arms have more joints than the neck: the spine still goes on up the neck
+    /// (an arm's subtree lies to one side), so the head is the skull and the arms get
+    /// their sides. When a trunk followed the larger subtree, the spine turned into an arm.
+    fn long_armed_biped() -> Skeleton {
+        skeleton(&[
+            ("pelvis", -1, [0.0, 0.0, 0.0]),
+            ("chest", 0, [0.0, 0.5, 0.0]),
+            ("hip_l", 0, [0.15, -0.1, 0.0]),
+            ("hip_r", 0, [-0.15, -0.1, 0.0]),
+            ("neck", 1, [0.0, 0.7, 0.0]),
+            ("shoulder_l", 1, [0.05, 0.55, 0.0]),
+            ("shoulder_r", 1, [-0.05, 0.55, 0.0]),
+            ("knee_l", 2, [0.15, -0.5, 0.0]),
+            ("knee_r", 3, [-0.15, -0.5, 0.0]),
+            ("skull", 4, [0.0, 0.9, 0.0]),
+            ("elbow_l", 5, [0.3, 0.55, 0.0]),
+            ("elbow_r", 6, [-0.3, 0.55, 0.0]),
+            ("wrist_l", 10, [0.5, 0.55, 0.0]),
+            ("wrist_r", 11, [-0.5, 0.55, 0.0]),
+            ("hand_l", 12, [0.6, 0.55, 0.0]),
+            ("hand_r", 13, [-0.6, 0.55, 0.0]),
+        ])
+    }
+
+    #[test]
+    fn a_spine_goes_up_the_neck_past_long_arms() {
+        let s = long_armed_biped();
+        let names = structural_names(&s, 1.0, &[]);
+        let by = |old: &str| names[s.names.iter().position(|n| n == old).unwrap()].as_str();
+        assert_eq!(by("chest"), "spine_1");
+        assert_eq!(by("neck"), "spine_2");
+        assert_eq!(by("skull"), "head");
+        // Upright, facing +Z: the object's left is +X.
+        for joint in ["shoulder_l", "elbow_l", "hand_l", "knee_l"] {
+            assert!(by(joint).starts_with("left_limb_"), "{joint}: {names:?}");
+        }
+        for joint in ["shoulder_r", "elbow_r", "hand_r", "knee_r"] {
+            assert!(by(joint).starts_with("right_limb_"), "{joint}: {names:?}");
+        }
+        // The arms branch nearer the head than the legs: limb 1.
+        assert_eq!(by("hand_l"), "left_limb_1_4");
+        assert_eq!(by("knee_r"), "right_limb_2_2");
+    }
+
+    /// The same biped, flat (every joint at z = 0) and with its left hand a little higher
+    /// than its right: the plane z = 0 mirrors it exactly and x = 0 nearly. The sides are
+    /// across its width, where the limbs are, not front and back.
+    #[test]
+    fn a_flat_biped_takes_its_sides_across_its_width() {
+        let mut s = long_armed_biped();
+        let hand_l = s.names.iter().position(|n| n == "hand_l").unwrap();
+        s.positions[hand_l].y += 0.05;
+        let exact = mirror_planes(&s.positions, 1.0)
+            .into_iter()
+            .min_by(|a, b| a.error.total_cmp(&b.error))
+            .unwrap();
+        assert!(
+            exact.normal.z.abs() > 0.99 && exact.error < 1e-6,
+            "{exact:?}"
+        );
+        let names = structural_names(&s, 1.0, &[]);
+        let by = |old: &str| names[s.names.iter().position(|n| n == old).unwrap()].as_str();
+        assert_eq!(by("skull"), "head");
+        assert_eq!(by("hand_l"), "left_limb_1_4");
+        assert_eq!(by("hand_r"), "right_limb_1_4");
+        assert_eq!(by("knee_l"), "left_limb_2_2");
+    }
+
+    /// The same biped with its hips on the midline: each leg is one limb from the hip
+    /// down, not a tail that turns into a limb at the knee.
+    #[test]
+    fn a_leg_that_starts_on_the_midline_is_one_limb() {
+        let mut s = long_armed_biped();
+        for (hip, x) in [("hip_l", 0.02), ("hip_r", -0.02)] {
+            let j = s.names.iter().position(|n| n == hip).unwrap();
+            s.positions[j].x = x;
+        }
+        let names = structural_names(&s, 1.0, &[]);
+        let by = |old: &str| names[s.names.iter().position(|n| n == old).unwrap()].as_str();
+        assert_eq!(by("skull"), "head");
+        assert_eq!(by("hip_l"), "left_limb_2_1");
+        assert_eq!(by("knee_l"), "left_limb_2_2");
+        assert_eq!(by("hip_r"), "right_limb_2_1");
+        assert_eq!(by("knee_r"), "right_limb_2_2");
+        assert!(names.iter().all(|n| !n.starts_with("tail")), "{names:?}");
     }
 
     #[test]
