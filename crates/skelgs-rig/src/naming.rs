@@ -1,10 +1,11 @@
 //! Names that say where a joint is, for an extracted skeleton (the rules are in
 //! `docs/formats.md`, "Rig JSON"): `root`; trunks, the chains from the root along the
 //! object's mirror plane, of which the one with the highest tip is the spine (`spine_1`,
-//! …, its tip `head`) and the others tails (`tail_1`, …); limbs, the chains branching
-//! off a trunk, by side and numbered from the head end, then from the body out
-//! (`left_limb_1_2`); forks of a limb get a letter (`left_limb_1b_1`). Without a mirror
-//! plane there are no sides. Imported rigs keep their own names.
+//! …, its tip `head`) and the others tails (`tail_1`, …) or, when one ends in a pair of
+//! legs, the hips (`hips_1`, …); limbs, the chains branching off a trunk, by side and
+//! numbered from the head end, then from the body out (`left_limb_1_2`); forks of a limb
+//! get a letter (`left_limb_1b_1`). Without a mirror plane there are no sides. Imported
+//! rigs keep their own names.
 
 use glam::Vec3;
 
@@ -381,17 +382,38 @@ pub fn structural_names(skeleton: &Skeleton, scale: f32, shape: &[Vec3]) -> Vec<
         .filter(|&c| !chains[c].joints.is_empty() && limb_parent(c).is_none())
         .collect();
     top.sort_by(|&a, &b| order_key(a).total_cmp(&order_key(b)).then(a.cmp(&b)));
-    let (mut tails, mut limbs) = (0usize, [0usize; 3]);
+    // A trunk other than the spine from which chains branch to both sides and whose tip
+    // goes on only into such chains carries the legs and nothing beyond them: the hips,
+    // not a tail (a tail runs on past the legs to a free tip).
+    let hips = |c: usize| {
+        let tip = *chains[c].joints.last().unwrap() as i32;
+        let branches = |at_tip: bool, side: i8| {
+            (0..chains.len()).any(|k| {
+                chains[k].parent == Some(c)
+                    && !chains[k].joints.is_empty()
+                    && (!at_tip || skeleton.parents[chains[k].joints[0]] == tip)
+                    && sides[k] == side
+            })
+        };
+        branches(false, 1) && branches(false, -1) && (branches(true, 1) || branches(true, -1))
+    };
+    let (mut tails, mut hip_chains, mut limbs) = (0usize, 0usize, [0usize; 3]);
+    let numbered = |name: &str, k: usize| -> String {
+        if k == 1 {
+            name.into()
+        } else {
+            format!("{name}{}", letter(k - 1))
+        }
+    };
     for &c in &top {
         base[c] = if Some(c) == spine {
             "spine".into()
+        } else if trunk[c] && plane.is_some() && hips(c) {
+            hip_chains += 1;
+            numbered("hips", hip_chains)
         } else if trunk[c] && plane.is_some() {
             tails += 1;
-            if tails == 1 {
-                "tail".into()
-            } else {
-                format!("tail{}", letter(tails - 1))
-            }
+            numbered("tail", tails)
         } else {
             let k = (sides[c] + 1) as usize;
             limbs[k] += 1;
@@ -637,6 +659,35 @@ mod tests {
         assert_eq!(by("knee_l"), "left_limb_2_2");
         assert_eq!(by("hip_r"), "right_limb_2_1");
         assert_eq!(by("knee_r"), "right_limb_2_2");
+        assert!(names.iter().all(|n| !n.starts_with("tail")), "{names:?}");
+    }
+
+    /// The same biped with a pelvis joint below the root from which both hips branch: the
+    /// chain down to it is the hips, not a tail, and the legs keep their sides.
+    #[test]
+    fn a_chain_that_ends_in_a_pair_of_legs_is_the_hips() {
+        // Parents first, as skeletons are stored.
+        let s = skeleton(&[
+            ("pelvis", -1, [0.0, 0.0, 0.0]),
+            ("chest", 0, [0.0, 0.5, 0.0]),
+            ("pelvis_low", 0, [0.0, -0.15, 0.0]),
+            ("neck", 1, [0.0, 0.7, 0.0]),
+            ("shoulder_l", 1, [0.05, 0.55, 0.0]),
+            ("shoulder_r", 1, [-0.05, 0.55, 0.0]),
+            ("hip_l", 2, [0.15, -0.2, 0.0]),
+            ("hip_r", 2, [-0.15, -0.2, 0.0]),
+            ("skull", 3, [0.0, 0.9, 0.0]),
+            ("elbow_l", 4, [0.3, 0.55, 0.0]),
+            ("elbow_r", 5, [-0.3, 0.55, 0.0]),
+            ("knee_l", 6, [0.15, -0.5, 0.0]),
+            ("knee_r", 7, [-0.15, -0.5, 0.0]),
+        ]);
+        let names = structural_names(&s, 1.0, &[]);
+        let by = |old: &str| names[s.names.iter().position(|n| n == old).unwrap()].as_str();
+        assert_eq!(by("pelvis_low"), "hips_1");
+        assert_eq!(by("skull"), "head");
+        assert!(by("knee_l").starts_with("left_limb_"), "{names:?}");
+        assert!(by("knee_r").starts_with("right_limb_"), "{names:?}");
         assert!(names.iter().all(|n| !n.starts_with("tail")), "{names:?}");
     }
 
