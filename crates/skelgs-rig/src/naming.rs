@@ -55,6 +55,21 @@ fn principal_axes(points: &[Vec3], centre: Vec3) -> [Vec3; 3] {
     })
 }
 
+/// The summed distance from each of `points`, mirrored in the plane through `point`
+/// with unit normal `normal`, to the nearest of `points`.
+fn mirror_error(points: &[Vec3], point: Vec3, normal: Vec3) -> f32 {
+    points
+        .iter()
+        .map(|&p| {
+            let m = p - 2.0 * (p - point).dot(normal) * normal;
+            points
+                .iter()
+                .map(|&q| (q - m).length())
+                .fold(f32::INFINITY, f32::min)
+        })
+        .sum()
+}
+
 /// The candidate mirror planes of `points` (lengths in units of `scale`): through their
 /// centre, normal to each principal axis and each coordinate axis, with their mirror
 /// errors, whether or not any is good enough to call the points symmetric.
@@ -69,18 +84,7 @@ pub fn mirror_planes(points: &[Vec3], scale: f32) -> Vec<MirrorPlane> {
         .into_iter()
         .filter(|n| n.length_squared() > 0.5)
         .map(|n| {
-            let error = points
-                .iter()
-                .map(|&p| {
-                    let m = p - 2.0 * (p - centre).dot(n) * n;
-                    points
-                        .iter()
-                        .map(|&q| (q - m).length())
-                        .fold(f32::INFINITY, f32::min)
-                })
-                .sum::<f32>()
-                / points.len() as f32
-                / scale;
+            let error = mirror_error(points, centre, n) / points.len() as f32 / scale;
             let toward = if n.x.abs() > 0.3 { Vec3::X } else { Vec3::Z };
             let normal = if n.dot(toward) < 0.0 { -n } else { n };
             MirrorPlane {
@@ -152,16 +156,7 @@ pub fn structural_names(skeleton: &Skeleton, scale: f32, shape: &[Vec3]) -> Vec<
             // distances leans toward whichever side has the longer chains.
             let placed = |k: i32| {
                 let point = p.point + (k as f32 * 0.005 * scale) * p.normal;
-                let error: f32 = pos
-                    .iter()
-                    .map(|&q| {
-                        let m = q - 2.0 * (q - point).dot(p.normal) * p.normal;
-                        pos.iter()
-                            .map(|&r| (r - m).length())
-                            .fold(f32::INFINITY, f32::min)
-                    })
-                    .sum();
-                (error, point)
+                (mirror_error(pos, point, p.normal), point)
             };
             let (_, point) = (-20..=20)
                 .map(placed)
@@ -312,17 +307,21 @@ pub fn structural_names(skeleton: &Skeleton, scale: f32, shape: &[Vec3]) -> Vec<
     // the start of that limb (a leg whose hip the extraction put on the midline; a tail
     // that only curls aside at its tip stays a tail): its joints join the limb, and the
     // chain left empty names nothing.
+    // Whether chain `k` branches from the tip of chain `c`.
+    let from_tip = |chains: &[Chain], c: usize, k: usize| {
+        chains[k].parent == Some(c)
+            && !chains[k].joints.is_empty()
+            && chains[c].joints.last().map(|&t| t as i32)
+                == Some(skeleton.parents[chains[k].joints[0]])
+    };
     if plane.is_some() {
         let spine = highest(&chains);
         for c in 0..chains.len() {
             if !chains[c].trunk || Some(c) == spine {
                 continue;
             }
-            let tip = *chains[c].joints.last().unwrap() as i32;
             let on: Vec<usize> = (0..chains.len())
-                .filter(|&k| {
-                    chains[k].parent == Some(c) && skeleton.parents[chains[k].joints[0]] == tip
-                })
+                .filter(|&k| from_tip(&chains, c, k))
                 .collect();
             if let [k] = on[..] {
                 if side(&chains[k]) != 0 && chains[k].joints.len() >= chains[c].joints.len() {
@@ -383,19 +382,14 @@ pub fn structural_names(skeleton: &Skeleton, scale: f32, shape: &[Vec3]) -> Vec<
         .collect();
     top.sort_by(|&a, &b| order_key(a).total_cmp(&order_key(b)).then(a.cmp(&b)));
     // A trunk other than the spine from which chains branch to both sides and whose tip
-    // goes on only into such chains carries the legs and nothing beyond them: the hips,
-    // not a tail (a tail runs on past the legs to a free tip).
+    // goes on into such a chain (a trunk only stops where no child is on the plane)
+    // carries the legs and nothing beyond them: the hips, not a tail (a tail runs on
+    // past the legs to a free tip).
     let hips = |c: usize| {
-        let tip = *chains[c].joints.last().unwrap() as i32;
-        let branches = |at_tip: bool, side: i8| {
-            (0..chains.len()).any(|k| {
-                chains[k].parent == Some(c)
-                    && !chains[k].joints.is_empty()
-                    && (!at_tip || skeleton.parents[chains[k].joints[0]] == tip)
-                    && sides[k] == side
-            })
-        };
-        branches(false, 1) && branches(false, -1) && (branches(true, 1) || branches(true, -1))
+        let branch = |k: usize| chains[k].parent == Some(c) && !chains[k].joints.is_empty();
+        let to = |side: i8| (0..chains.len()).any(|k| branch(k) && sides[k] == side);
+        let at_tip = (0..chains.len()).any(|k| from_tip(&chains, c, k) && sides[k] != 0);
+        to(1) && to(-1) && at_tip
     };
     let (mut tails, mut hip_chains, mut limbs) = (0usize, 0usize, [0usize; 3]);
     let numbered = |name: &str, k: usize| -> String {
@@ -574,10 +568,8 @@ mod tests {
         assert_eq!(unique.len(), names.len());
     }
 
-    /// An upright biped whose shoulders sit within the side threshold of the midline and
-    /// whose arms have more joints than the neck: the spine still goes on up the neck
-    /// (an arm's subtree lies to one side), so the head is the skull and the arms get
-    /// their sides. When a trunk followed the larger subtree, the spine turned into an arm.
+    /// An upright biped (facing +Z) whose shoulders sit within the side threshold of the
+    /// midline and whose arms have more joints than its neck.
     fn long_armed_biped() -> Skeleton {
         skeleton(&[
             ("pelvis", -1, [0.0, 0.0, 0.0]),
@@ -599,6 +591,9 @@ mod tests {
         ])
     }
 
+    /// The spine goes on up the neck, toward the highest joint on the plane, so the head
+    /// is the skull and the arms get their sides. When a trunk followed the larger
+    /// subtree, the spine turned into an arm.
     #[test]
     fn a_spine_goes_up_the_neck_past_long_arms() {
         let s = long_armed_biped();
@@ -627,10 +622,7 @@ mod tests {
         let mut s = long_armed_biped();
         let hand_l = s.names.iter().position(|n| n == "hand_l").unwrap();
         s.positions[hand_l].y += 0.05;
-        let exact = mirror_planes(&s.positions, 1.0)
-            .into_iter()
-            .min_by(|a, b| a.error.total_cmp(&b.error))
-            .unwrap();
+        let exact = mirror_plane(&s.positions, 1.0).unwrap();
         assert!(
             exact.normal.z.abs() > 0.99 && exact.error < 1e-6,
             "{exact:?}"
