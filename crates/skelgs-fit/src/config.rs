@@ -133,6 +133,13 @@ pub struct Losses {
     pub rgb_loss: RgbLoss,
     /// λ of D-SSIM in the `l1_dssim` loss.
     pub lambda_dssim: f32,
+    /// Weight of the coarse mask term: the mask's squared error after both masks are
+    /// blurred (0: off). It reaches a limb whose target lies beyond its own pixels.
+    #[serde(default)]
+    pub lambda_mask_coarse: f32,
+    /// The coarse term's blur: the Gaussian's σ as a fraction of the image height.
+    #[serde(default = "Losses::default_coarse_blur")]
+    pub mask_coarse_blur: f32,
 }
 
 impl Losses {
@@ -142,7 +149,13 @@ impl Losses {
         lambda_mask: 1e3,
         rgb_loss: RgbLoss::L2,
         lambda_dssim: 0.2,
+        lambda_mask_coarse: 0.0,
+        mask_coarse_blur: 0.05,
     };
+
+    fn default_coarse_blur() -> f32 {
+        Losses::PAPER.mask_coarse_blur
+    }
 
     /// Refuses negative or non-finite weights, an all-zero loss and a D-SSIM share outside
     /// [0, 1], naming the key under `section`.
@@ -156,6 +169,7 @@ impl Losses {
         for (key, v) in [
             ("lambda_rgb", self.lambda_rgb),
             ("lambda_mask", self.lambda_mask),
+            ("lambda_mask_coarse", self.lambda_mask_coarse),
         ] {
             if !(v >= 0.0 && v.is_finite()) {
                 return bad(key, format!("{v} must be ≥ 0"));
@@ -171,6 +185,15 @@ impl Losses {
             return bad(
                 "lambda_dssim",
                 format!("{} is outside [0, 1]", self.lambda_dssim),
+            );
+        }
+        if !(0.0..=1.0).contains(&self.mask_coarse_blur) {
+            return bad(
+                "mask_coarse_blur",
+                format!(
+                    "{} is outside [0, 1] (a fraction of the image height)",
+                    self.mask_coarse_blur
+                ),
             );
         }
         Ok(())
@@ -593,7 +616,13 @@ impl Preset {
                 lr_pose_final: 5e-4,
                 lr_root_init: 2e-3,
                 lr_root_final: 2e-4,
-                loss: Losses::PAPER,
+                // The coarse mask term pulls a fast limb to where it went, which the
+                // per-pixel terms cannot see from a neighbouring frame's pose
+                // (docs/design.md, "rigid").
+                loss: Losses {
+                    lambda_mask_coarse: 3e4,
+                    ..Losses::PAPER
+                },
                 checkpoint_every: 500,
                 simplify: SimplifyConfig::default(),
             },
@@ -996,17 +1025,21 @@ mod tests {
             let back = FitConfig::from_toml(Preset::Paper, &c.to_toml(), "printed").unwrap();
             assert_eq!(back, c);
         }
-        // A configuration written before the loss weights had their own table.
-        let c = Preset::Quick.config();
+        // A configuration written before the loss weights had their own table (and
+        // before the coarse mask term, which it reads as off).
+        let mut c = Preset::Quick.config();
         let mut v = serde_json::to_value(&c).unwrap();
         for stage in ["static", "rigid", "nonrigid"] {
             let t = v[stage].as_object_mut().unwrap();
             let loss = t.remove("loss").unwrap();
             for (k, x) in loss.as_object().unwrap() {
-                t.insert(k.clone(), x.clone());
+                if k != "lambda_mask_coarse" && k != "mask_coarse_blur" {
+                    t.insert(k.clone(), x.clone());
+                }
             }
         }
         v.as_object_mut().unwrap().remove("rig");
+        c.rigid.loss.lambda_mask_coarse = 0.0;
         assert_eq!(FitConfig::from_json(v).unwrap(), c);
     }
 

@@ -1,7 +1,7 @@
 //! The loss of a view: its weighted photometric and mask terms and their gradient.
 
 use skelgs_core::dataset::Target;
-use skelgs_render::loss::{dssim, l1, mse};
+use skelgs_render::loss::{coarse_mse, dssim, l1, mse};
 
 use crate::config::{Losses, RgbLoss};
 
@@ -66,8 +66,83 @@ pub fn view_loss(
         weight * cfg.lambda_mask,
         Some(&mut buf.d_alpha),
     );
+    let coarse_term = if cfg.lambda_mask_coarse > 0.0 {
+        // Cells of about σ/2 pixels keep the blur short (about 13 taps) at any size.
+        let sigma = cfg.mask_coarse_blur * h as f32;
+        let cell = ((sigma / 2.0) as usize).max(1);
+        coarse_mse(
+            alpha,
+            &target.alpha,
+            w,
+            h,
+            cell,
+            sigma / cell as f32,
+            weight * cfg.lambda_mask_coarse,
+            Some(&mut buf.d_alpha),
+        )
+    } else {
+        0.0
+    };
     (
-        cfg.lambda_rgb as f64 * rgb_term + cfg.lambda_mask as f64 * mask_term,
+        cfg.lambda_rgb as f64 * rgb_term
+            + cfg.lambda_mask as f64 * mask_term
+            + cfg.lambda_mask_coarse as f64 * coarse_term,
         rgb_mse,
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The view loss with every mask term on: its gradient on the mask is the finite
+    /// difference of `weight ×` its value (float32 render, float64 sums; tolerance 2e-3
+    /// of the largest gradient).
+    #[test]
+    fn the_mask_gradient_of_a_view_loss_matches_finite_differences() {
+        let (w, h) = (9usize, 7usize);
+        let target = Target {
+            width: w as u32,
+            height: h as u32,
+            rgb: (0..3 * w * h).map(|i| (i % 5) as f32 / 4.0).collect(),
+            alpha: (0..w * h).map(|i| ((i % w) > 5) as u32 as f32).collect(),
+        };
+        let image: Vec<f32> = (0..3 * w * h).map(|i| (i % 7) as f32 / 6.0).collect();
+        let alpha: Vec<f32> = (0..w * h).map(|i| ((i * 29) % 13) as f32 / 12.0).collect();
+        let cfg = Losses {
+            lambda_mask_coarse: 2e3,
+            mask_coarse_blur: 0.3,
+            ..Losses::PAPER
+        };
+        let weight = 0.5;
+        let mut buf = LossBuffers::default();
+        view_loss(&cfg, &image, &alpha, &target, weight, &mut buf);
+        let analytic = buf.d_alpha.clone();
+        let largest = analytic.iter().fold(0.0f32, |m, g| m.max(g.abs()));
+        let eps = 1e-3f32;
+        for i in 0..alpha.len() {
+            let mut a = alpha.clone();
+            a[i] += eps;
+            let up = view_loss(&cfg, &image, &a, &target, weight, &mut buf).0;
+            a[i] -= 2.0 * eps;
+            let down = view_loss(&cfg, &image, &a, &target, weight, &mut buf).0;
+            let numeric = weight as f64 * (up - down) / (2.0 * eps as f64);
+            assert!(
+                (numeric - analytic[i] as f64).abs() < 2e-3 * largest as f64,
+                "pixel {i}: {} vs {numeric}",
+                analytic[i]
+            );
+        }
+        // The coarse term is there: without it the gradient differs.
+        let plain = Losses {
+            lambda_mask_coarse: 0.0,
+            ..cfg
+        };
+        view_loss(&plain, &image, &alpha, &target, weight, &mut buf);
+        assert!(buf
+            .d_alpha
+            .iter()
+            .zip(&analytic)
+            .any(|(a, b)| (a - b).abs() > 1e-2 * largest));
+    }
 }

@@ -583,6 +583,7 @@ impl ShapePrior {
                 0.0
             },
             lambda_mask: stage.lambda_mask * self.config.mask_weight,
+            lambda_mask_coarse: stage.lambda_mask_coarse * self.config.mask_weight,
             ..*stage
         }
     }

@@ -17,7 +17,7 @@ use crate::asset::{
     remove_stale, Asset, HistoryEntry, SimplifiedInfo, SkinningInfo, StageId, StageStatistics,
 };
 use crate::checkpoint::Checkpoint;
-use crate::config::FitConfig;
+use crate::config::{FitConfig, Losses};
 use crate::eval::evaluate_training_views;
 use crate::loss::LossBuffers;
 use crate::optim::{Adam, ParamGroup, Schedule};
@@ -225,6 +225,13 @@ impl Stage for RigidStage<'_> {
             None => rng.random_range(0..frames),
         };
         let views = draw_views(&mut rng, info.reference(), &anchors, per_step);
+        // Coarse to fine: the coarse mask term, which finds a limb far from its target,
+        // fades out over the stage, leaving the per-pixel terms to settle the detail.
+        let losses = Losses {
+            lambda_mask_coarse: cfg.loss.lambda_mask_coarse
+                * (1.0 - step as f32 / self.steps.max(1) as f32),
+            ..cfg.loss
+        };
 
         let (canonical, skin) = (self.canonical, self.skin);
         let k = frame_kinematics(
@@ -261,7 +268,7 @@ impl Stage for RigidStage<'_> {
             &views,
             frame,
             &mut self.targets,
-            &cfg.loss,
+            &losses,
             weight,
             sds,
             &mut self.buf,
@@ -274,7 +281,7 @@ impl Stage for RigidStage<'_> {
                 frame,
                 &mut self.raster,
                 &self.deformed,
-                &cfg.loss,
+                &losses,
                 weight,
                 &mut self.buf,
                 &mut self.grads,

@@ -63,6 +63,104 @@ pub fn dssim(
     )
 }
 
+/// Mean squared error of two `[H, W]` masks seen coarsely: each is averaged over cells of
+/// `cell × cell` pixels (smaller at the right and bottom edges) and blurred by a Gaussian
+/// of `sigma` cells, zero outside the image. A shape some way from its target still
+/// overlaps it there, so this gradient pulls it across distances the per-pixel error
+/// cannot see, and it vanishes where the masks agree. Adds `weight · dloss/dpred`.
+#[allow(clippy::too_many_arguments)]
+pub fn coarse_mse(
+    pred: &[f32],
+    target: &[f32],
+    width: usize,
+    height: usize,
+    cell: usize,
+    sigma: f32,
+    weight: f32,
+    grad: Option<&mut [f32]>,
+) -> f64 {
+    assert_eq!(pred.len(), width * height, "coarse_mse: pred is not [H, W]");
+    assert_eq!(target.len(), width * height, "coarse_mse: sizes differ");
+    let cell = cell.max(1);
+    let (cw, ch) = (width.div_ceil(cell), height.div_ceil(cell));
+    let kernel = gaussian_kernel(sigma);
+    // 1 / pixels of each cell: `cell²` inside, fewer along the right and bottom edges.
+    let span = |c: usize, len: usize| (len - c * cell).min(cell);
+    let inv_pixels: Vec<f32> = (0..cw * ch)
+        .map(|i| 1.0 / (span(i % cw, width) * span(i / cw, height)) as f32)
+        .collect();
+    let coarse = |x: &[f32]| {
+        let mut c = vec![0.0f32; cw * ch];
+        for (y, row) in x.chunks_exact(width).enumerate() {
+            let cells = &mut c[(y / cell) * cw..][..cw];
+            for (sum, px) in cells.iter_mut().zip(row.chunks(cell)) {
+                *sum += px.iter().sum::<f32>();
+            }
+        }
+        c.iter_mut().zip(&inv_pixels).for_each(|(v, k)| *v *= k);
+        blur(&c, cw, ch, &kernel)
+    };
+    let residual: Vec<f32> = coarse(pred)
+        .iter()
+        .zip(coarse(target))
+        .map(|(p, t)| p - t)
+        .collect();
+    let n = residual.len().max(1) as f64;
+    let loss = residual.iter().map(|r| (*r as f64).powi(2)).sum::<f64>() / n;
+    if let Some(g) = grad {
+        // The blur is symmetric, so its adjoint is itself; the cell mean spreads each
+        // cell's gradient evenly over its pixels.
+        let k = (2.0 * weight as f64 / n) as f32;
+        let scaled: Vec<f32> = residual.iter().map(|r| k * r).collect();
+        let mut back = blur(&scaled, cw, ch, &kernel);
+        back.iter_mut()
+            .zip(&inv_pixels)
+            .for_each(|(v, inv)| *v *= inv);
+        for (y, row) in g.chunks_exact_mut(width).enumerate() {
+            let cells = &back[(y / cell) * cw..][..cw];
+            for (v, px) in cells.iter().zip(row.chunks_mut(cell)) {
+                px.iter_mut().for_each(|g| *g += v);
+            }
+        }
+    }
+    loss
+}
+
+/// A normalised Gaussian kernel of `sigma` taps, cut at 3σ (`[1]` for σ ≤ 0).
+fn gaussian_kernel(sigma: f32) -> Vec<f32> {
+    if !(sigma > 0.0) {
+        return vec![1.0];
+    }
+    let r = (3.0 * sigma).ceil() as i32;
+    let mut k: Vec<f32> = (-r..=r)
+        .map(|i| (-(i * i) as f32 / (2.0 * sigma * sigma)).exp())
+        .collect();
+    let total: f32 = k.iter().sum();
+    k.iter_mut().for_each(|v| *v /= total);
+    k
+}
+
+/// Separable blur of a `[h, w]` image by a symmetric `kernel`, zero outside.
+fn blur(x: &[f32], w: usize, h: usize, kernel: &[f32]) -> Vec<f32> {
+    let r = kernel.len() / 2;
+    let pass = |src: &[f32], stride: usize, len: usize, lines: usize, step: usize| {
+        let mut out = vec![0.0f32; src.len()];
+        for line in 0..lines {
+            let base = line * step;
+            for i in 0..len {
+                let lo = i.saturating_sub(r);
+                let hi = (i + r).min(len - 1);
+                out[base + i * stride] = (lo..=hi)
+                    .map(|j| kernel[j + r - i] * src[base + j * stride])
+                    .sum();
+            }
+        }
+        out
+    };
+    let rows = pass(x, 1, w, h, w);
+    pass(&rows, w, h, w, 1)
+}
+
 /// Peak signal-to-noise ratio in dB for data in [0, 1], from a mean squared error.
 pub fn psnr(mse: f64) -> f64 {
     -10.0 * mse.max(1e-12).log10()
@@ -114,6 +212,33 @@ mod tests {
         fd_check(|p, g| l1(p, &target, 0.5, g) * 0.5, &pred);
         assert!((mse(&pred, &target, 1.0, None) - 0.091).abs() < 1e-6);
         assert!((l1(&pred, &target, 1.0, None) - 0.24).abs() < 1e-6);
+    }
+
+    #[test]
+    fn coarse_mse_backward_matches_finite_differences() {
+        // 7 × 5 pixels in cells of 2 (edge cells of 1 pixel), blurred by 0.8 cells.
+        let (w, h) = (7, 5);
+        let pred: Vec<f32> = (0..w * h).map(|i| ((i * 37) % 11) as f32 / 10.0).collect();
+        let target: Vec<f32> = (0..w * h).map(|i| ((i * 13) % 7) as f32 / 6.0).collect();
+        fd_check(
+            |p, g| coarse_mse(p, &target, w, h, 2, 0.8, 2.0, g) * 2.0,
+            &pred,
+        );
+        // No blur and cells of one pixel: the plain mean squared error.
+        let plain = coarse_mse(&pred, &target, w, h, 1, 0.0, 1.0, None);
+        assert!((plain - mse(&pred, &target, 1.0, None)).abs() < 1e-9);
+        // Two single-pixel dots three pixels apart: no per-pixel gradient on the dot's
+        // neighbours, but coarsely the gradient lowers the loss by moving mass toward the
+        // target (the pixel nearer it gets the more negative gradient).
+        let (w, h) = (16, 1);
+        let mut dot = vec![0.0f32; w];
+        let mut goal = vec![0.0f32; w];
+        dot[4] = 1.0;
+        goal[7] = 1.0;
+        let mut g = vec![0.0f32; w];
+        coarse_mse(&dot, &goal, w, h, 1, 2.0, 1.0, Some(&mut g));
+        assert!(g[5] < g[3], "{} {}", g[5], g[3]);
+        assert!(coarse_mse(&goal, &goal, w, h, 1, 2.0, 1.0, None) == 0.0);
     }
 
     #[test]

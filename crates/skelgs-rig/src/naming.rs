@@ -164,6 +164,14 @@ pub fn structural_names(skeleton: &Skeleton, scale: f32, shape: &[Vec3]) -> Vec<
                 .unwrap();
             MirrorPlane { point, ..p }
         })
+        .inspect(|p| {
+            tracing::debug!(
+                normal = ?p.normal,
+                error = p.error,
+                root = p.signed_distance(pos[root]) / scale,
+                "naming: candidate mirror plane (object radii)"
+            )
+        })
         .filter(|p| {
             p.error < MIRROR_TOLERANCE
                 && pos
