@@ -81,6 +81,9 @@ pub fn coarse_mse(
 ) -> f64 {
     assert_eq!(pred.len(), width * height, "coarse_mse: pred is not [H, W]");
     assert_eq!(target.len(), width * height, "coarse_mse: sizes differ");
+    if width == 0 || height == 0 {
+        return 0.0;
+    }
     let cell = cell.max(1);
     let (cw, ch) = (width.div_ceil(cell), height.div_ceil(cell));
     let kernel = gaussian_kernel(sigma);
