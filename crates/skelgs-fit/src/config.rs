@@ -616,10 +616,13 @@ impl Preset {
                 lr_pose_final: 5e-4,
                 lr_root_init: 2e-3,
                 lr_root_final: 2e-4,
-                // The coarse mask term (`lambda_mask_coarse`) stays off: it helps the
-                // paper preset follow cesium_man's stride but costs the quick preset
+                // The coarse mask term pulls a fast limb to where it went, which the
+                // per-pixel terms cannot see from a neighbouring frame's pose
                 // (docs/design.md, "rigid").
-                loss: Losses::PAPER,
+                loss: Losses {
+                    lambda_mask_coarse: 3e4,
+                    ..Losses::PAPER
+                },
                 checkpoint_every: 500,
                 simplify: SimplifyConfig::default(),
             },
@@ -1024,7 +1027,7 @@ mod tests {
         }
         // A configuration written before the loss weights had their own table (and
         // before the coarse mask term, which it reads as off).
-        let c = Preset::Quick.config();
+        let mut c = Preset::Quick.config();
         let mut v = serde_json::to_value(&c).unwrap();
         for stage in ["static", "rigid", "nonrigid"] {
             let t = v[stage].as_object_mut().unwrap();
@@ -1036,6 +1039,7 @@ mod tests {
             }
         }
         v.as_object_mut().unwrap().remove("rig");
+        c.rigid.loss.lambda_mask_coarse = 0.0;
         assert_eq!(FitConfig::from_json(v).unwrap(), c);
     }
 

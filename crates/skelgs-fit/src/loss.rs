@@ -10,7 +10,13 @@ use crate::config::{Losses, RgbLoss};
 pub struct LossBuffers {
     pub d_image: Vec<f32>,
     pub d_alpha: Vec<f32>,
+    /// The coarse mask term's gradient on the lifted alpha.
+    d_lifted: Vec<f32>,
 }
+
+/// The coarse mask term sees alpha above this only (measured: without it the haze
+/// of the quick preset's static model cost `cesium_man` 0.05 IoU; docs/design.md).
+pub const COARSE_ALPHA_FLOOR: f32 = 0.2;
 
 /// `λ_rgb · L_rgb + λ_mask · L_mask` of one view, each term averaged over its pixels, with
 /// `weight` on the gradient. Returns (weighted loss, RGB MSE).
@@ -70,16 +76,30 @@ pub fn view_loss(
         // Cells of about σ/2 pixels keep the blur short (about 13 taps) at any size.
         let sigma = cfg.mask_coarse_blur * h as f32;
         let cell = ((sigma / 2.0) as usize).max(1);
-        coarse_mse(
-            alpha,
-            &target.alpha,
+        // Alpha above the floor only, rescaled to [0, 1]: a faint haze of low-opacity
+        // Gaussians, which the per-pixel terms tolerate, would add up under the blur
+        // to mass the target lacks, and the term would pull the limbs carrying it.
+        let lift = |a: &f32| ((a - COARSE_ALPHA_FLOOR) / (1.0 - COARSE_ALPHA_FLOOR)).max(0.0);
+        let lifted: Vec<f32> = alpha.iter().map(lift).collect();
+        let lifted_target: Vec<f32> = target.alpha.iter().map(lift).collect();
+        buf.d_lifted.clear();
+        buf.d_lifted.resize(alpha.len(), 0.0);
+        let term = coarse_mse(
+            &lifted,
+            &lifted_target,
             w,
             h,
             cell,
             sigma / cell as f32,
             weight * cfg.lambda_mask_coarse,
-            Some(&mut buf.d_alpha),
-        )
+            Some(&mut buf.d_lifted),
+        );
+        for ((d, g), a) in buf.d_alpha.iter_mut().zip(&buf.d_lifted).zip(alpha) {
+            if *a > COARSE_ALPHA_FLOOR {
+                *d += g / (1.0 - COARSE_ALPHA_FLOOR);
+            }
+        }
+        term
     } else {
         0.0
     };

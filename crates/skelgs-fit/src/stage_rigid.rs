@@ -116,6 +116,8 @@ struct RigidStage<'a> {
     /// Steps of the stage on this clip.
     steps: u32,
     sweep: Sweep,
+    /// The coarse mask term's weight at the first step (it fades to 0 by the last).
+    coarse: f32,
     theta: ParamGroup,
     root: ParamGroup,
     targets: TargetCache<'a>,
@@ -161,6 +163,7 @@ impl<'a> RigidStage<'a> {
                 frames: dataset.info.frames,
                 steps: (cfg.sweep as f64 * steps as f64).round() as u32,
             },
+            coarse: cfg.loss.lambda_mask_coarse,
             theta: ParamGroup::new(
                 "poses",
                 4,
@@ -228,8 +231,7 @@ impl Stage for RigidStage<'_> {
         // Coarse to fine: the coarse mask term, which finds a limb far from its target,
         // fades out over the stage, leaving the per-pixel terms to settle the detail.
         let losses = Losses {
-            lambda_mask_coarse: cfg.loss.lambda_mask_coarse
-                * (1.0 - step as f32 / self.steps.max(1) as f32),
+            lambda_mask_coarse: self.coarse * (1.0 - step as f32 / self.steps.max(1) as f32),
             ..cfg.loss
         };
 
@@ -598,6 +600,9 @@ fn refit(
     stage.name = name;
     stage.steps = steps;
     stage.sweep.steps = 0;
+    // The re-fit starts from the fitted motion, so no limb is far from its target; the
+    // coarse term would only unsettle the detail in its few steps.
+    stage.coarse = 0.0;
     stage.theta.values.copy_from_slice(&start.theta);
     stage.root.values.copy_from_slice(&start.root);
     let between = |a: f32, b: f32| (a * b).sqrt();
