@@ -282,6 +282,11 @@ pub struct SkinningInfo {
     pub mode: skelgs_rig::skinning::SkinningMode,
     /// Holds `skin_indices` `[N, K]` (i32) and `skin_weights` `[N, K]` (f32).
     pub file: String,
+    /// Set when the rigid stage refined the weights (`rigid.refine_skin`): their mean
+    /// change per Gaussian, `Σ_k |w_k − w⁰_k|`. The rig's own weights are then remade
+    /// from the skeleton for a rerun.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub refined: Option<f64>,
 }
 
 /// Where the skeleton came from and what making it cost.
@@ -568,8 +573,9 @@ impl Asset {
     }
 
     /// The rig stage's skeleton, skinning weights and how they were made, which the
-    /// rigid stage fits: the asset's own, or, once the rigid stage has simplified them,
-    /// those it started from (their weights remade as the rig stage made them).
+    /// rigid stage fits: the asset's own, or, once the rigid stage has simplified or
+    /// refined them, those it started from (their weights remade as the rig stage made
+    /// them).
     pub fn rig_skeleton_and_skin(
         &self,
     ) -> Result<
@@ -581,12 +587,23 @@ impl Asset {
         FitError,
     > {
         let Some(s) = &self.manifest.simplified else {
-            let info = self.manifest.skinning.clone();
-            return Ok(self
-                .skeleton()?
-                .zip(self.skin()?)
-                .zip(info)
-                .map(|((skeleton, skin), info)| (skeleton, skin, info)));
+            let Some(info) = self.manifest.skinning.clone() else {
+                return Ok(None);
+            };
+            let Some(skeleton) = self.skeleton()? else {
+                return Ok(None);
+            };
+            if info.refined.is_none() {
+                return Ok(self.skin()?.map(|skin| (skeleton, skin, info)));
+            }
+            // The file holds the rigid stage's refined weights: the rig's are remade.
+            let points = self.static_canonical()?.centres();
+            let weights = skelgs_rig::skinning::skin(&points, &skeleton, info.k, info.mode);
+            let info = SkinningInfo {
+                refined: None,
+                ..info
+            };
+            return Ok(Some((skeleton, weights, info)));
         };
         let skeleton = skelgs_rig::skeleton::Skeleton::from_json(
             &s.rig_skeleton,

@@ -231,6 +231,45 @@ pub struct RigidConfig {
     pub checkpoint_every: u32,
     /// The extracted skeleton's simplification after the fit.
     pub simplify: SimplifyConfig,
+    /// Skinning refinement; a manifest written before it existed reads it as off.
+    #[serde(default)]
+    pub refine_skin: SkinRefineConfig,
+}
+
+/// Skinning refinement in the rigid stage (the paper's future work): each Gaussian's
+/// weights over its K joints (the joints stay those the rig chose, so the weights stay
+/// sparse) are optimised with the poses, pulled towards the rig's weights and towards
+/// their neighbours' (docs/design.md, "rigid").
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SkinRefineConfig {
+    pub enabled: bool,
+    /// Fraction of the rigid stage's steps after which the weights move too.
+    pub from: f32,
+    /// Adam's rate on the weights' logits.
+    pub lr: f32,
+    /// Weight of `Σ_i Σ_k (w_ik − w⁰_ik)²`, the distance from the rig's weights.
+    pub lambda_prior: f32,
+    /// Weight of `Σ_i mean_{j ∈ N(i)} Σ_J (w_iJ − w_jJ)²` over each Gaussian's nearest
+    /// canonical neighbours.
+    pub lambda_smooth: f32,
+    /// Neighbours per Gaussian for the smoothness term.
+    pub neighbours: usize,
+}
+
+/// Off, as a manifest written before the refinement existed reads it; the presets turn
+/// it on.
+impl Default for SkinRefineConfig {
+    fn default() -> Self {
+        SkinRefineConfig {
+            enabled: false,
+            from: 0.5,
+            lr: 0.01,
+            lambda_prior: 1e-3,
+            lambda_smooth: 1e-3,
+            neighbours: 8,
+        }
+    }
 }
 
 /// After the rigid stage, an extracted skeleton loses the joints that never bend and
@@ -625,6 +664,7 @@ impl Preset {
                 },
                 checkpoint_every: 500,
                 simplify: SimplifyConfig::default(),
+                refine_skin: SkinRefineConfig::default(),
             },
             rig: RigConfig::default(),
             prior: PriorConfig::default(),
@@ -862,6 +902,27 @@ impl FitConfig {
                 return bad_rigid(key, format!("{v} is outside [0, {hi}]"));
             }
         }
+        let f = &r.refine_skin;
+        if !(0.0..=1.0).contains(&f.from) {
+            return bad_rigid("refine_skin.from", format!("{} is outside [0, 1]", f.from));
+        }
+        if !(f.lr > 0.0 && f.lr < 10.0) {
+            return bad_rigid("refine_skin.lr", format!("{} is outside (0, 10)", f.lr));
+        }
+        for (key, v) in [
+            ("refine_skin.lambda_prior", f.lambda_prior),
+            ("refine_skin.lambda_smooth", f.lambda_smooth),
+        ] {
+            if !(v >= 0.0 && v.is_finite()) {
+                return bad_rigid(key, format!("{v} must be a finite number ≥ 0"));
+            }
+        }
+        if !(1..=64).contains(&f.neighbours) {
+            return bad_rigid(
+                "refine_skin.neighbours",
+                format!("{} is outside 1..=64", f.neighbours),
+            );
+        }
         if m.refit_steps_per_frame > 10_000 {
             return bad_rigid(
                 "simplify.refit_steps_per_frame",
@@ -1026,7 +1087,8 @@ mod tests {
             assert_eq!(back, c);
         }
         // A configuration written before the loss weights had their own table (and
-        // before the coarse mask term, which it reads as off).
+        // before the coarse mask term and the skinning refinement, which it reads as
+        // off).
         let mut c = Preset::Quick.config();
         let mut v = serde_json::to_value(&c).unwrap();
         for stage in ["static", "rigid", "nonrigid"] {
@@ -1039,7 +1101,9 @@ mod tests {
             }
         }
         v.as_object_mut().unwrap().remove("rig");
+        v["rigid"].as_object_mut().unwrap().remove("refine_skin");
         c.rigid.loss.lambda_mask_coarse = 0.0;
+        c.rigid.refine_skin.enabled = false;
         assert_eq!(FitConfig::from_json(v).unwrap(), c);
     }
 

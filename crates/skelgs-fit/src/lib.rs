@@ -37,6 +37,7 @@ pub mod rigging;
 pub mod rng;
 pub mod sds;
 pub mod shape_prior;
+pub mod skin_refine;
 pub mod stage_nonrigid;
 pub mod stage_rigid;
 pub mod stage_static;

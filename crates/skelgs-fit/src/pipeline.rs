@@ -445,11 +445,13 @@ impl<'a> Pipeline<'a> {
             Ok(ref result) if extracted && self.config.rigid.simplify.enabled => {
                 let prior = self.guidance()?;
                 let mut progress = |r: &StepReport| observer.step(r);
+                // It starts from the weights the motion was fitted with.
+                let fitted_skin = result.refined_skin.as_ref().map_or(&skin, |r| &r.weights);
                 Some(stage_rigid::simplify(
                     ds,
                     &canonical,
                     &skeleton,
-                    &skin,
+                    fitted_skin,
                     &skinning,
                     &result.motion,
                     prior,
@@ -462,7 +464,7 @@ impl<'a> Pipeline<'a> {
         self.shape = shape;
         let result = result?;
         let simplified = simplified.transpose()?;
-        stage_rigid::store(&mut asset, &result, simplified.as_ref())?;
+        stage_rigid::store(&mut asset, &result, &skin, simplified.as_ref())?;
         plot::history(
             &dir.join("loss_rigid.png"),
             "rigid",
@@ -479,6 +481,12 @@ impl<'a> Pipeline<'a> {
             result.history.len(),
             result.seconds
         );
+        if let Some(r) = &result.refined_skin {
+            summary += &format!(
+                "; skinning weights refined (mean change {:.3} per Gaussian)",
+                r.mean_change
+            );
+        }
         if let Some(s) = &simplified {
             let i = &s.info;
             summary += &format!(

@@ -110,6 +110,7 @@ pub fn rig_asset(
         k: weights.k,
         mode,
         file: RIG_TENSORS.into(),
+        refined: None,
     });
     m.rig = Some(RigInfo {
         source: info_source,

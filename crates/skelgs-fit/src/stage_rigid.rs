@@ -24,6 +24,7 @@ use crate::optim::{Adam, ParamGroup, Schedule};
 use crate::rng::{step_rng, Purpose};
 use crate::sds::SdsStep;
 use crate::shape_prior::ShapePrior;
+use crate::skin_refine::SkinRefiner;
 use crate::targets::{TargetCache, DEFAULT_BUDGET};
 use crate::trainer::{self, restore_groups, RunOptions, Stage, StepLoss};
 use crate::views::{draw_views, render_views};
@@ -34,10 +35,20 @@ pub use skelgs_rig::motion::{frame_kinematics, Motion};
 /// The fitted motion and its history.
 pub struct RigidResult {
     pub motion: Motion,
+    /// The skinning weights refined with the motion (`rigid.refine_skin`).
+    pub refined_skin: Option<RefinedSkin>,
     pub history: Vec<HistoryEntry>,
     pub seconds: f64,
     /// The step the run continued from, when it was resumed.
     pub resumed_from: Option<u32>,
+}
+
+/// Skinning weights that the rigid stage refined.
+#[derive(Clone, Debug)]
+pub struct RefinedSkin {
+    pub weights: SkinWeights,
+    /// Mean over Gaussians of `Σ_k |w_k − w⁰_k|` against the rig's weights (0 to 2).
+    pub mean_change: f64,
 }
 
 /// Fits the poses of every frame of `dataset` for `canonical` (the model of frame
@@ -88,6 +99,7 @@ pub fn fit_with_shape(
     );
     let trained = trainer::run(&mut stage, options)?;
     Ok(RigidResult {
+        refined_skin: stage.refined_skin(),
         motion: Motion {
             frames: dataset.info.frames,
             theta: stage.theta.values,
@@ -120,6 +132,11 @@ struct RigidStage<'a> {
     coarse: f32,
     theta: ParamGroup,
     root: ParamGroup,
+    /// The skinning weights' refinement, when on, and the step it starts at.
+    refine: Option<SkinRefiner>,
+    refine_from: u32,
+    /// The image loss's gradient with respect to the refined weights.
+    d_weights: Vec<f32>,
     targets: TargetCache<'a>,
     raster: Rasterizer,
     deformed: Gaussians,
@@ -176,6 +193,16 @@ impl<'a> RigidStage<'a> {
                 root0.iter().map(|&v| v as f32).collect(),
                 Schedule::exponential(cfg.lr_root_init, cfg.lr_root_final, steps),
             ),
+            refine: cfg
+                .refine_skin
+                .enabled
+                .then(|| SkinRefiner::new(&canonical.centres(), skin, &cfg.refine_skin)),
+            refine_from: (cfg.refine_skin.from as f64 * steps as f64).round() as u32,
+            d_weights: if cfg.refine_skin.enabled {
+                vec![0.0; skin.weights.len()]
+            } else {
+                Vec::new()
+            },
             targets: TargetCache::new(dataset, DEFAULT_BUDGET),
             raster: Rasterizer::new(),
             deformed: canonical.clone(),
@@ -184,6 +211,17 @@ impl<'a> RigidStage<'a> {
             scratch_means: vec![0.0; 3 * n],
             scratch_quats: vec![0.0; 4 * n],
         }
+    }
+
+    /// The refined weights after the last step, if the refinement ran.
+    fn refined_skin(&mut self) -> Option<RefinedSkin> {
+        let started = self.steps > self.refine_from;
+        let r = self.refine.as_mut().filter(|_| started)?;
+        r.refresh();
+        Some(RefinedSkin {
+            weights: r.skin.clone(),
+            mean_change: r.mean_change(),
+        })
     }
 }
 
@@ -201,7 +239,9 @@ impl Stage for RigidStage<'_> {
     }
 
     fn groups(&self) -> Vec<&ParamGroup> {
-        vec![&self.theta, &self.root]
+        let mut groups = vec![&self.theta, &self.root];
+        groups.extend(self.refine.as_ref().map(|r| &r.logits));
+        groups
     }
 
     fn step(&mut self, step: u32) -> Result<StepLoss, FitError> {
@@ -235,7 +275,20 @@ impl Stage for RigidStage<'_> {
             ..cfg.loss
         };
 
-        let (canonical, skin) = (self.canonical, self.skin);
+        // The weights move once the refinement has started; until then they are the
+        // rig's, exactly.
+        let refining = match self.refine.as_mut() {
+            Some(r) => {
+                r.logits.frozen = step < self.refine_from;
+                if !r.logits.frozen {
+                    r.refresh();
+                }
+                !r.logits.frozen
+            }
+            None => false,
+        };
+        let canonical = self.canonical;
+        let skin = self.refine.as_ref().map_or(self.skin, |r| &r.skin);
         let k = frame_kinematics(
             self.skeleton,
             &self.theta.values,
@@ -301,6 +354,18 @@ impl Stage for RigidStage<'_> {
             &mut self.scratch_means,
             &mut self.scratch_quats,
         );
+        if let Some(r) = self.refine.as_mut().filter(|_| refining) {
+            kinematics::skin_weights_backward(
+                &k,
+                &canonical.means,
+                &canonical.quats,
+                &r.skin,
+                &self.grads.means,
+                &self.grads.quats,
+                &mut self.d_weights,
+            );
+            loss += r.backward(&self.d_weights);
+        }
         let mut d_theta = vec![0.0f64; self.theta.values.len()];
         let mut d_root = vec![0.0f64; self.root.values.len()];
         kinematics::fk_backward(
@@ -337,14 +402,27 @@ impl Stage for RigidStage<'_> {
                 i / 4 / joints
             ));
         }
-        self.root
-            .first_non_finite_grad()
-            .map(|i| format!("the gradient of the root translation at frame {}", i / 3))
+        if let Some(i) = self.root.first_non_finite_grad() {
+            return Some(format!(
+                "the gradient of the root translation at frame {}",
+                i / 3
+            ));
+        }
+        let r = self.refine.as_ref()?;
+        r.logits.first_non_finite_grad().map(|i| {
+            format!(
+                "the gradient of the skinning weights of Gaussian {}",
+                i / r.skin.k
+            )
+        })
     }
 
     fn update(&mut self, step: u32, adam: &Adam) {
         self.theta.adam_step(adam, step);
         self.root.adam_step(adam, step);
+        if let Some(r) = self.refine.as_mut() {
+            r.logits.adam_step(adam, step);
+        }
     }
 
     fn gaussians(&self) -> usize {
@@ -356,7 +434,9 @@ impl Stage for RigidStage<'_> {
         c: &Checkpoint,
         group_steps: &BTreeMap<String, u32>,
     ) -> Result<(), FitError> {
-        restore_groups(c, vec![&mut self.theta, &mut self.root], group_steps)
+        let mut groups = vec![&mut self.theta, &mut self.root];
+        groups.extend(self.refine.as_mut().map(|r| &mut r.logits));
+        restore_groups(c, groups, group_steps)
     }
 }
 
@@ -514,7 +594,7 @@ pub fn simplify(
             break;
         }
         let steps = cfg.refit_steps_per_frame * dataset.info.frames as u32;
-        let motion = refit(
+        let (motion, refined) = refit(
             dataset,
             canonical,
             &plan.skeleton,
@@ -531,7 +611,8 @@ pub fn simplify(
                 progress: &mut *progress,
             },
         )?;
-        let psnr_after = psnr(&plan.skeleton, &plan.weights, &motion)?;
+        let weights = refined.map_or(plan.weights, |r| r.weights);
+        let psnr_after = psnr(&plan.skeleton, &weights, &motion)?;
         let info = SimplifiedInfo {
             kept: psnr_after >= psnr_before - cfg.max_loss_db as f64,
             merge_degrees: options.merge_degrees,
@@ -555,7 +636,7 @@ pub fn simplify(
         if info.kept {
             return Ok(Simplification {
                 skeleton: plan.skeleton,
-                skin: plan.weights,
+                skin: weights,
                 motion,
                 info,
             });
@@ -579,7 +660,8 @@ pub fn simplify(
 
 /// Re-fits `start` (a motion that is nearly right) on `skeleton` for `steps` steps,
 /// checkpointing under `name`: no sweep, and rates starting between the stage's first
-/// and last, so the first steps do not undo the fit.
+/// and last, so the first steps do not undo the fit. With `rigid.refine_skin` on, the
+/// weights are refined from the first step and returned too.
 #[allow(clippy::too_many_arguments)]
 fn refit(
     dataset: &Dataset,
@@ -592,7 +674,7 @@ fn refit(
     prior: Option<&mut dyn Guidance>,
     shape: Option<&ShapePrior>,
     options: RunOptions,
-) -> Result<Motion, FitError> {
+) -> Result<(Motion, Option<RefinedSkin>), FitError> {
     let config = options.config;
     let r = &config.rigid;
     let prior = prior.map(|g| g as &mut dyn Guidance);
@@ -603,6 +685,8 @@ fn refit(
     // The re-fit starts from the fitted motion, so no limb is far from its target; the
     // coarse term would only unsettle the detail in its few steps.
     stage.coarse = 0.0;
+    // The poses start right, so the weights may move from the first step.
+    stage.refine_from = 0;
     stage.theta.values.copy_from_slice(&start.theta);
     stage.root.values.copy_from_slice(&start.root);
     let between = |a: f32, b: f32| (a * b).sqrt();
@@ -617,20 +701,24 @@ fn refit(
         steps,
     );
     trainer::run(&mut stage, options)?;
-    Ok(Motion {
+    let refined = stage.refined_skin();
+    let motion = Motion {
         frames: dataset.info.frames,
         theta: stage.theta.values,
         root: stage.root.values,
         window: r.window as usize,
-    })
+    };
+    Ok((motion, refined))
 }
 
 /// Stores the motion in the asset: `poses [T, B, 4]` and `root_translation [T, 3]` join
-/// the skinning weights in `rig.safetensors`; `asset.json` records the stage. With a
-/// kept simplification, its skeleton, weights and re-fitted motion replace the rig's.
+/// the skinning weights it was fitted with in `rig.safetensors` (`skin`, the rig's, or
+/// the refined ones); `asset.json` records the stage. With a kept simplification, its
+/// skeleton, weights and re-fitted motion replace the rig's.
 pub fn store(
     asset: &mut Asset,
     result: &RigidResult,
+    skin: &SkinWeights,
     simplified: Option<&Simplification>,
 ) -> Result<(), FitError> {
     match simplified.filter(|s| s.info.kept) {
@@ -641,7 +729,15 @@ pub fn store(
             }
             asset.write_rig(&s.skin, &s.motion)?;
         }
-        None => asset.write_motion(&result.motion)?,
+        None => {
+            let weights = result.refined_skin.as_ref().map_or(skin, |r| &r.weights);
+            asset.write_rig(weights, &result.motion)?
+        }
+    }
+    // The file's weights are no longer the rig's to remake from the skeleton alone
+    // (`Asset::rig_skeleton_and_skin` remakes them for a rerun).
+    if let Some(info) = asset.manifest.skinning.as_mut() {
+        info.refined = result.refined_skin.as_ref().map(|r| r.mean_change);
     }
     asset.manifest.motion = None;
     asset.manifest.simplified = simplified.map(|s| s.info.clone());

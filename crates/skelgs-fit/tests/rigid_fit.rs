@@ -5,10 +5,13 @@
 mod common;
 use common::{fit_asset, synth, StopAt};
 
-use skelgs_fit::asset::StageId;
-use skelgs_fit::config::Preset;
+use std::path::Path;
+
+use skelgs_core::dataset::Dataset;
+use skelgs_fit::asset::{Asset, StageId};
+use skelgs_fit::config::{FitConfig, Preset};
 use skelgs_fit::eval::evaluate;
-use skelgs_fit::pipeline::Mode;
+use skelgs_fit::pipeline::{Mode, Pipeline};
 
 #[test]
 fn rigid_fit_beats_the_static_model_held_still() {
@@ -63,6 +66,9 @@ fn rigid_resume_equals_an_uninterrupted_run() {
     // (from the checkpoint at step 14) crosses that change.
     config.rigid.sweep = 1.0;
     config.rigid.checkpoint_every = 7;
+    // The skinning weights start moving at step 12, so the resumed run restores them.
+    config.rigid.refine_skin.enabled = true;
+    config.rigid.refine_skin.from = 0.4;
     let fit = |dir: &str, resume: bool, stop: Option<u32>| {
         fit_asset(
             &tmp.path().join("d"),
@@ -107,12 +113,99 @@ fn rigid_resume_equals_an_uninterrupted_run() {
     }
 }
 
+#[test]
+fn skin_refinement_moves_the_weights_keeps_their_joints_and_reruns_from_the_rig() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("d");
+    let ds = synth("worm", 0, 8, 64, &data);
+    let mut off = Preset::Quick.config();
+    off.rigid.steps_per_frame = 30;
+    off.rigid.simplify.enabled = false;
+    off.rigid.refine_skin.enabled = false;
+    let mut on = off.clone();
+    on.rigid.refine_skin.enabled = true;
+    let fit =
+        |dir: &str, config: &FitConfig| fit_rigid(&data, &ds, &tmp.path().join(dir), config, 4);
+    let (plain, refined) = (fit("off", &off), fit("on", &on));
+    let (w0, w) = (
+        plain.skin().unwrap().unwrap(),
+        refined.skin().unwrap().unwrap(),
+    );
+    let change = refined.manifest.skinning.as_ref().unwrap().refined;
+    assert!(plain.manifest.skinning.as_ref().unwrap().refined.is_none());
+    // Each Gaussian keeps the rig's joints; its weights are a distribution over them.
+    assert_eq!(w.indices, w0.indices);
+    for row in w.weights.chunks(w.k) {
+        let total: f32 = row.iter().sum();
+        assert!((total - 1.0).abs() < 1e-5 && row.iter().all(|&v| v >= 0.0));
+    }
+    let moved: f64 = w
+        .weights
+        .iter()
+        .zip(&w0.weights)
+        .map(|(a, b)| (a - b).abs() as f64)
+        .sum::<f64>()
+        / (w.weights.len() / w.k) as f64;
+    eprintln!("skinning weights moved by {moved:.4} per Gaussian (recorded {change:?})");
+    let change = change.expect("the refinement is recorded");
+    assert!(change > 1e-3, "the weights did not move ({change})");
+    // Recorded against the rig's normalised weights, which IDW's are to rounding.
+    assert!((change - moved).abs() < 1e-4, "{change} vs {moved}");
+    let frames: Vec<usize> = (0..8).collect();
+    let training = |a: &Asset| {
+        let (s, w, m) = (
+            a.skeleton().unwrap().unwrap(),
+            a.skin().unwrap().unwrap(),
+            a.motion().unwrap().unwrap(),
+        );
+        skelgs_fit::eval::evaluate_training_views(&ds, &frames, |t| {
+            m.posed(&a.canonical, &s, &w, t)
+        })
+        .unwrap()
+    };
+    let (a, b) = (training(&plain), training(&refined));
+    eprintln!(
+        "training views: {:.2} dB / IoU {:.3} with the rig's weights, {:.2} dB / IoU {:.3} refined",
+        a.psnr, a.mask_iou, b.psnr, b.mask_iou
+    );
+    // A rerun of the rigid stage without the refinement starts from the rig's weights,
+    // remade from the skeleton: the unrefined asset comes out, byte for byte.
+    let rerun = rerun_rigid(&data, &ds, &tmp.path().join("on"), &off, 4);
+    let read = |d: &str| std::fs::read(tmp.path().join(d).join("rig.safetensors")).unwrap();
+    assert_eq!(read("on"), read("off"));
+    assert!(rerun.manifest.skinning.unwrap().refined.is_none());
+}
+
+/// A rigid-mode fit of `ds` (stored at `data`) into `dir`, run to the end.
+fn fit_rigid(data: &Path, ds: &Dataset, dir: &Path, config: &FitConfig, frame: usize) -> Asset {
+    fit_asset(
+        data,
+        ds,
+        dir,
+        config,
+        Mode::Rigid,
+        frame,
+        false,
+        &mut StopAt::new(None, 0),
+    )
+    .unwrap()
+}
+
+/// Reruns only the rigid stage of the asset in `dir`, with `config`.
+fn rerun_rigid(data: &Path, ds: &Dataset, dir: &Path, config: &FitConfig, frame: usize) -> Asset {
+    Pipeline::new(data, ds, dir, config, Mode::Rigid, Some(frame), false)
+        .unwrap()
+        .run(&[StageId::Rigid], &mut StopAt::new(None, 0))
+        .unwrap();
+    Asset::load(dir).unwrap()
+}
+
 /// A quadruped clip whose fitted skeleton has joints that never bend.
-fn quadruped(dir: &std::path::Path) -> skelgs_core::dataset::Dataset {
+fn quadruped(dir: &Path) -> Dataset {
     synth("quadruped", 0, 6, 64, dir)
 }
 
-fn simplify_config() -> skelgs_fit::config::FitConfig {
+fn simplify_config() -> FitConfig {
     let mut config = Preset::Quick.config();
     config.static_stage.steps = 150;
     config.rigid.steps_per_frame = 40;
@@ -127,19 +220,8 @@ fn simplification_merges_still_joints_keeps_quality_and_reruns_from_the_rig() {
     let data = tmp.path().join("d");
     let ds = quadruped(&data);
     let config = simplify_config();
-    let fit = |dir: &str, config: &skelgs_fit::config::FitConfig| {
-        fit_asset(
-            &data,
-            &ds,
-            &tmp.path().join(dir),
-            config,
-            Mode::Rigid,
-            3,
-            false,
-            &mut StopAt::new(None, 0),
-        )
-        .unwrap()
-    };
+    let fit =
+        |dir: &str, config: &FitConfig| fit_rigid(&data, &ds, &tmp.path().join(dir), config, 3);
     let asset = fit("a", &config);
     let info = asset
         .manifest
@@ -185,7 +267,7 @@ fn simplification_merges_still_joints_keeps_quality_and_reruns_from_the_rig() {
         .iter()
         .all(|&i| (i as usize) < skeleton.len()));
     let frames: Vec<usize> = (0..6).collect();
-    let score = |a: &skelgs_fit::asset::Asset| {
+    let score = |a: &Asset| {
         let (s, w, m) = (
             a.skeleton().unwrap().unwrap(),
             a.skin().unwrap().unwrap(),
@@ -206,15 +288,8 @@ fn simplification_merges_still_joints_keeps_quality_and_reruns_from_the_rig() {
     assert!(simple.psnr > whole.psnr - 0.5);
     // Rerunning the rigid stage starts from the rig's skeleton again, not the
     // simplified one: the same asset comes out.
-    let dir = tmp.path().join("a");
-    let mut again =
-        skelgs_fit::pipeline::Pipeline::new(&data, &ds, &dir, &config, Mode::Rigid, Some(3), false)
-            .unwrap();
     let before = std::fs::read(tmp.path().join("a/rig.safetensors")).unwrap();
-    again
-        .run(&[StageId::Rigid], &mut StopAt::new(None, 0))
-        .unwrap();
-    let rerun = skelgs_fit::asset::Asset::load(&tmp.path().join("a")).unwrap();
+    let rerun = rerun_rigid(&data, &ds, &tmp.path().join("a"), &config, 3);
     assert_eq!(
         rerun.manifest.simplified,
         asset.manifest.simplified.map(|mut i| {
@@ -261,14 +336,14 @@ fn a_fit_stopped_in_the_simplifying_refit_resumes_to_the_same_asset() {
         ),
         "{err}"
     );
-    assert!(!skelgs_fit::asset::Asset::load(&tmp.path().join("b"))
+    assert!(!Asset::load(&tmp.path().join("b"))
         .unwrap()
         .manifest
         .has(StageId::Rigid));
     let resumed = fit("b", true, &mut StopAt::new(None, 0)).unwrap();
     assert_eq!(resumed.motion().unwrap(), whole.motion().unwrap());
     assert_eq!(resumed.skeleton().unwrap(), whole.skeleton().unwrap());
-    let info = |a: &skelgs_fit::asset::Asset| {
+    let info = |a: &Asset| {
         let mut i = a.manifest.simplified.clone().unwrap();
         i.seconds = 0.0;
         i

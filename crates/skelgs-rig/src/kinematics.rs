@@ -249,6 +249,26 @@ pub fn deform(
         });
 }
 
+/// Gaussian i's canonical mean and rotation and the gradients arriving at its deformed
+/// ones, widened to float64.
+struct Upstream {
+    pc: DVec3,
+    gp: DVec3,
+    qc: DQuat,
+    gq: DVec4,
+}
+
+fn upstream(means: &[f32], quats: &[f32], d_means: &[f32], d_quats: &[f32], i: usize) -> Upstream {
+    let v3 = |s: &[f32]| DVec3::new(s[3 * i] as f64, s[3 * i + 1] as f64, s[3 * i + 2] as f64);
+    let q4 = |s: &[f32]| [0, 1, 2, 3].map(|c| s[4 * i + c] as f64);
+    Upstream {
+        pc: v3(means),
+        gp: v3(d_means),
+        qc: quat(&q4(quats)),
+        gq: DVec4::from_array(q4(d_quats)),
+    }
+}
+
 /// Gradients with respect to the joints' world maps and quaternions.
 #[derive(Clone, Debug)]
 pub struct JointGrads {
@@ -302,29 +322,8 @@ pub fn deform_backward(
             let mut g = JointGrads::zeros(bj);
             for local in 0..dm_out.len() / 3 {
                 let i = chunk * CHUNK + local;
+                let Upstream { pc, gp, qc, gq } = upstream(means, quats, d_means, d_quats, i);
                 let (m, _, u, signs) = blend(k, skin, i);
-                let pc = DVec3::new(
-                    means[3 * i] as f64,
-                    means[3 * i + 1] as f64,
-                    means[3 * i + 2] as f64,
-                );
-                let gp = DVec3::new(
-                    d_means[3 * i] as f64,
-                    d_means[3 * i + 1] as f64,
-                    d_means[3 * i + 2] as f64,
-                );
-                let qc = quat(&[
-                    quats[4 * i] as f64,
-                    quats[4 * i + 1] as f64,
-                    quats[4 * i + 2] as f64,
-                    quats[4 * i + 3] as f64,
-                ]);
-                let gq = DVec4::new(
-                    d_quats[4 * i] as f64,
-                    d_quats[4 * i + 1] as f64,
-                    d_quats[4 * i + 2] as f64,
-                    d_quats[4 * i + 3] as f64,
-                );
                 // p = M p_c + c.
                 let gpc = m.transpose() * gp;
                 let outer = DMat3::from_cols(gp * pc.x, gp * pc.y, gp * pc.z);
@@ -356,6 +355,49 @@ pub fn deform_backward(
     partials
         .iter()
         .fold(JointGrads::zeros(bj), |acc, p| acc.add(p))
+}
+
+/// Writes the gradient with respect to the stored skinning weights `[N, K]`, given the
+/// gradients `d_means [N, 3]`, `d_quats [N, 4]` of the deformed Gaussians. `blend` uses
+/// `w_s / Σ w`, so this is that quotient's gradient: scaling all of a Gaussian's weights
+/// alike changes nothing, and the gradient is orthogonal to them.
+pub fn skin_weights_backward(
+    k: &FrameKinematics,
+    means: &[f32],
+    quats: &[f32],
+    skin: &SkinWeights,
+    d_means: &[f32],
+    d_quats: &[f32],
+    d_weights: &mut [f32],
+) {
+    let kk = skin.k;
+    assert_eq!(
+        d_weights.len(),
+        skin.weights.len(),
+        "one gradient per weight"
+    );
+    d_weights
+        .par_chunks_mut(kk)
+        .enumerate()
+        .for_each(|(i, out)| {
+            let Upstream { pc, gp, qc, gq } = upstream(means, quats, d_means, d_quats, i);
+            let (_, _, u, signs) = blend(k, skin, i);
+            let (g_qb, _) = mul_vjp(from_v4(u / u.length()), qc, gq);
+            let gu = normalise_vjp(u, g_qb);
+            let row = &skin.weights[kk * i..kk * (i + 1)];
+            let total: f64 = row.iter().map(|&w| w as f64).sum();
+            // d loss / d (w_s / Σ w): where the joint alone would put the Gaussian.
+            let mut g = [0.0f64; 16];
+            for (s, gs) in g.iter_mut().enumerate().take(kk) {
+                let j = skin.indices[kk * i + s] as usize;
+                *gs =
+                    gp.dot(k.world_a[j] * pc + k.world_b[j]) + gu.dot(v4(k.world_q[j]) * signs[s]);
+            }
+            let mean: f64 = (0..kk).map(|s| row[s] as f64 / total * g[s]).sum();
+            for s in 0..kk {
+                out[s] = ((g[s] - mean) / total) as f32;
+            }
+        });
 }
 
 /// Back-propagates joint gradients of one frame to `d_theta [T, B, 4]` and
@@ -540,17 +582,9 @@ mod tests {
         (pm, pq)
     }
 
-    #[test]
-    fn gradients_match_finite_differences_through_fk_lbs_and_smoothing() {
-        let s = skeleton();
-        let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(7);
-        let (frames, frame, w) = (4, 1, 1);
-        let n = 40;
-        let (mf, qf) = cloud(n, &mut rng);
-        let skinw = skin(&points(&mf), &s, 3, SkinningMode::Idw);
-        let means: Vec<f64> = mf.iter().map(|&v| v as f64).collect();
-        let quats: Vec<f64> = qf.iter().map(|&v| v as f64).collect();
-        let mut theta: Vec<f64> = (0..frames * s.len())
+    /// `count` random unnormalised joint quaternions (turns up to 0.8 rad).
+    fn random_poses(count: usize, rng: &mut impl Rng) -> Vec<f64> {
+        (0..count)
             .flat_map(|_| {
                 let axis = DVec3::new(
                     rng.random_range(-1.0..1.0),
@@ -562,7 +596,20 @@ mod tests {
                     * rng.random_range(0.7..1.3);
                 wxyz(q)
             })
-            .collect();
+            .collect()
+    }
+
+    #[test]
+    fn gradients_match_finite_differences_through_fk_lbs_and_smoothing() {
+        let s = skeleton();
+        let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(7);
+        let (frames, frame, w) = (4, 1, 1);
+        let n = 40;
+        let (mf, qf) = cloud(n, &mut rng);
+        let skinw = skin(&points(&mf), &s, 3, SkinningMode::Idw);
+        let means: Vec<f64> = mf.iter().map(|&v| v as f64).collect();
+        let quats: Vec<f64> = qf.iter().map(|&v| v as f64).collect();
+        let mut theta = random_poses(frames * s.len(), &mut rng);
         let root: Vec<f64> = (0..frames * 3)
             .map(|_| rng.random_range(-0.1..0.1))
             .collect();
@@ -642,5 +689,59 @@ mod tests {
             );
         }
         theta.clear();
+    }
+
+    #[test]
+    fn skin_weight_gradients_match_finite_differences() {
+        let s = skeleton();
+        let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(11);
+        let n = 30;
+        let (mf, qf) = cloud(n, &mut rng);
+        let mut skinw = skin(&points(&mf), &s, 3, SkinningMode::Idw);
+        // Rows that do not sum to 1 exercise the renormalisation's part of the gradient.
+        for w in &mut skinw.weights {
+            *w *= rng.random_range(0.5..2.0);
+        }
+        let theta = random_poses(s.len(), &mut rng);
+        let root = [0.05, -0.02, 0.03];
+        let means: Vec<f64> = mf.iter().map(|&v| v as f64).collect();
+        let quats: Vec<f64> = qf.iter().map(|&v| v as f64).collect();
+        let (a, b): (Vec<f64>, Vec<f64>) = (
+            (0..3 * n).map(|_| rng.random_range(-1.0..1.0)).collect(),
+            (0..4 * n).map(|_| rng.random_range(-1.0..1.0)).collect(),
+        );
+        let loss = |w: &SkinWeights| {
+            let (pm, pq) = deformed64(&s, &theta, &root, 1, 0, 0, &means, &quats, w);
+            pm.iter().zip(&a).map(|(x, y)| x * y).sum::<f64>()
+                + pq.iter().zip(&b).map(|(x, y)| x * y).sum::<f64>()
+        };
+        let k = forward(&s, &theta, &root, 1, 0, 0);
+        let (dm, dq): (Vec<f32>, Vec<f32>) = (
+            a.iter().map(|&v| v as f32).collect(),
+            b.iter().map(|&v| v as f32).collect(),
+        );
+        let mut gw = vec![0.0f32; skinw.weights.len()];
+        skin_weights_backward(&k, &mf, &qf, &skinw, &dm, &dq, &mut gw);
+        let mut largest = 0.0f64;
+        for i in 0..gw.len() {
+            // The weights are f32: difference over the step the f32 values really took.
+            let (mut plus, mut minus) = (skinw.clone(), skinw.clone());
+            plus.weights[i] += 1e-3;
+            minus.weights[i] -= 1e-3;
+            let step = plus.weights[i] as f64 - minus.weights[i] as f64;
+            let numeric = (loss(&plus) - loss(&minus)) / step;
+            largest = largest.max(numeric.abs());
+            assert!(
+                (gw[i] as f64 - numeric).abs() <= 1e-5 * (1.0 + numeric.abs()),
+                "weight {i}: analytic {} numeric {numeric}",
+                gw[i]
+            );
+        }
+        assert!(largest > 0.05, "the probe reaches the weights ({largest})");
+        // Scaling a Gaussian's weights alike changes nothing.
+        for (g, w) in gw.chunks(3).zip(skinw.weights.chunks(3)) {
+            let along: f64 = g.iter().zip(w).map(|(g, w)| *g as f64 * *w as f64).sum();
+            assert!(along.abs() < 1e-5, "gradient along the weights: {along}");
+        }
     }
 }

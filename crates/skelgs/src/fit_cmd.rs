@@ -144,6 +144,16 @@ pub struct ConfigArgs {
         value_parser = clap::builder::BoolishValueParser::new()
     )]
     pub simplify: Option<bool>,
+    /// Refine the skinning weights with the poses in the rigid stage (each Gaussian's
+    /// weights over the joints the rig gave it; on by default; `rigid.refine_skin.*` in
+    /// the config).
+    #[arg(
+        long,
+        value_name = "on|off",
+        hide_possible_values = true,
+        value_parser = clap::builder::BoolishValueParser::new()
+    )]
+    pub refine_skin: Option<bool>,
 }
 
 impl ConfigArgs {
@@ -165,6 +175,9 @@ impl ConfigArgs {
         }
         if let Some(on) = self.simplify {
             config.rigid.simplify.enabled = on;
+        }
+        if let Some(on) = self.refine_skin {
+            config.rigid.refine_skin.enabled = on;
         }
         Ok(config)
     }
