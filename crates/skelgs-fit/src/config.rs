@@ -664,7 +664,12 @@ impl Preset {
                 },
                 checkpoint_every: 500,
                 simplify: SimplifyConfig::default(),
-                refine_skin: SkinRefineConfig::default(),
+                // Weak pulls: on cesium_man's rigid stage (paper preset), 1e-3 scored
+                // best of 1e-3 … 10 (docs/design.md, "rigid").
+                refine_skin: SkinRefineConfig {
+                    enabled: true,
+                    ..SkinRefineConfig::default()
+                },
             },
             rig: RigConfig::default(),
             prior: PriorConfig::default(),
