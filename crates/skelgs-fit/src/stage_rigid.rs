@@ -277,16 +277,13 @@ impl Stage for RigidStage<'_> {
 
         // The weights move once the refinement has started; until then they are the
         // rig's, exactly.
-        let refining = match self.refine.as_mut() {
-            Some(r) => {
-                r.logits.frozen = step < self.refine_from;
-                if !r.logits.frozen {
-                    r.refresh();
-                }
-                !r.logits.frozen
+        let refining = self.refine.is_some() && step >= self.refine_from;
+        if let Some(r) = self.refine.as_mut() {
+            r.logits.frozen = !refining;
+            if refining {
+                r.refresh();
             }
-            None => false,
-        };
+        }
         let canonical = self.canonical;
         let skin = self.refine.as_ref().map_or(self.skin, |r| &r.skin);
         let k = frame_kinematics(
