@@ -586,34 +586,35 @@ impl Asset {
         )>,
         FitError,
     > {
-        let Some(s) = &self.manifest.simplified else {
-            let Some(info) = self.manifest.skinning.clone() else {
-                return Ok(None);
-            };
-            let Some(skeleton) = self.skeleton()? else {
-                return Ok(None);
-            };
-            if info.refined.is_none() {
-                return Ok(self.skin()?.map(|skin| (skeleton, skin, info)));
-            }
-            // The file holds the rigid stage's refined weights: the rig's are remade.
-            let points = self.static_canonical()?.centres();
-            let weights = skelgs_rig::skinning::skin(&points, &skeleton, info.k, info.mode);
-            let info = SkinningInfo {
-                refined: None,
-                ..info
-            };
-            return Ok(Some((skeleton, weights, info)));
-        };
-        let skeleton = skelgs_rig::skeleton::Skeleton::from_json(
-            &s.rig_skeleton,
-            &format!(
-                "{} (simplified.rig_skeleton)",
-                self.dir.join(MANIFEST).display()
+        let (skeleton, info) = match &self.manifest.simplified {
+            Some(s) => (
+                skelgs_rig::skeleton::Skeleton::from_json(
+                    &s.rig_skeleton,
+                    &format!(
+                        "{} (simplified.rig_skeleton)",
+                        self.dir.join(MANIFEST).display()
+                    ),
+                )?,
+                s.rig_skinning.clone(),
             ),
-        )?;
+            None => {
+                let (Some(info), Some(skeleton)) =
+                    (self.manifest.skinning.clone(), self.skeleton()?)
+                else {
+                    return Ok(None);
+                };
+                if info.refined.is_none() {
+                    return Ok(self.skin()?.map(|skin| (skeleton, skin, info)));
+                }
+                let info = SkinningInfo {
+                    refined: None,
+                    ..info
+                };
+                (skeleton, info)
+            }
+        };
+        // The file holds other weights (simplified or refined): the rig's are remade.
         let points = self.static_canonical()?.centres();
-        let info = s.rig_skinning.clone();
         let weights = skelgs_rig::skinning::skin(&points, &skeleton, info.k, info.mode);
         Ok(Some((skeleton, weights, info)))
     }

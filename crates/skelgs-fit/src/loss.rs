@@ -10,7 +10,10 @@ use crate::config::{Losses, RgbLoss};
 pub struct LossBuffers {
     pub d_image: Vec<f32>,
     pub d_alpha: Vec<f32>,
-    /// The coarse mask term's gradient on the lifted alpha.
+    /// The coarse mask term's alphas above the floor (rendered, target) and its
+    /// gradient on the rendered one, kept between calls.
+    lifted: Vec<f32>,
+    lifted_target: Vec<f32>,
     d_lifted: Vec<f32>,
 }
 
@@ -80,13 +83,15 @@ pub fn view_loss(
         // Gaussians, which the per-pixel terms tolerate, would add up under the blur
         // to mass the target lacks, and the term would pull the limbs carrying it.
         let lift = |a: &f32| ((a - COARSE_ALPHA_FLOOR) / (1.0 - COARSE_ALPHA_FLOOR)).max(0.0);
-        let lifted: Vec<f32> = alpha.iter().map(lift).collect();
-        let lifted_target: Vec<f32> = target.alpha.iter().map(lift).collect();
+        buf.lifted.clear();
+        buf.lifted.extend(alpha.iter().map(lift));
+        buf.lifted_target.clear();
+        buf.lifted_target.extend(target.alpha.iter().map(lift));
         buf.d_lifted.clear();
         buf.d_lifted.resize(alpha.len(), 0.0);
         let term = coarse_mse(
-            &lifted,
-            &lifted_target,
+            &buf.lifted,
+            &buf.lifted_target,
             w,
             h,
             cell,

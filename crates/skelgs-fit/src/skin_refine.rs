@@ -28,6 +28,10 @@ pub struct SkinRefiner {
     initial: SkinWeights,
     /// The current weights, `softmax(logits)` (the rig's until the refinement starts).
     pub skin: SkinWeights,
+    /// The image loss's gradient with respect to `skin`, which the stage writes.
+    pub d_weights: Vec<f32>,
+    /// The whole loss's gradient with respect to `skin`, in float64.
+    scratch: Vec<f64>,
     /// `[N, M]` nearest canonical neighbours of each Gaussian (itself excluded).
     neighbours: Vec<u32>,
     m: usize,
@@ -56,6 +60,8 @@ impl SkinRefiner {
         SkinRefiner {
             logits: ParamGroup::new("skin_logits", kk, logits, Schedule::constant(cfg.lr)),
             skin: skin.clone(),
+            d_weights: vec![0.0; skin.weights.len()],
+            scratch: Vec::new(),
             initial,
             neighbours: nearest_neighbours(centres, m),
             m,
@@ -84,12 +90,14 @@ impl SkinRefiner {
         }
     }
 
-    /// The regularisers' value; writes the logits' gradient from `d_weights`, the image
-    /// loss's gradient with respect to the current weights, plus the regularisers'.
-    pub fn backward(&mut self, d_weights: &[f32]) -> f64 {
+    /// The regularisers' value; writes the logits' gradient from `d_weights` (the image
+    /// loss's gradient with respect to the current weights) plus the regularisers'.
+    pub fn backward(&mut self) -> f64 {
         let kk = self.skin.k;
         let w = &self.skin;
-        let mut g: Vec<f64> = d_weights.iter().map(|&v| v as f64).collect();
+        let g = &mut self.scratch;
+        g.clear();
+        g.extend(self.d_weights.iter().map(|&v| v as f64));
         let mut loss = 0.0;
         for (gi, (wi, w0)) in g
             .chunks_mut(kk)
@@ -106,33 +114,26 @@ impl SkinRefiner {
             for i in 0..w.weights.len() / kk {
                 for &j in &self.neighbours[self.m * i..self.m * (i + 1)] {
                     let j = j as usize;
-                    // Σ_J (w_iJ − w_jJ)² over the union of the two joint lists.
-                    let diff = |a: usize, b: usize, s: usize| {
-                        let joint = w.indices[kk * a + s];
-                        let other = (0..kk)
-                            .find(|&r| w.indices[kk * b + r] == joint)
-                            .map_or(0.0, |r| w.weights[kk * b + r] as f64);
-                        w.weights[kk * a + s] as f64 - other
-                    };
+                    // Σ_J (w_iJ − w_jJ)² over the union of the two joint lists: first
+                    // i's joints (with j's weight of each, 0 where j lacks it) …
+                    let mut shared = [false; 16];
                     for s in 0..kk {
-                        let d = diff(i, j, s);
+                        let joint = w.indices[kk * i + s];
+                        let r = (0..kk).find(|&r| w.indices[kk * j + r] == joint);
+                        let other = r.map_or(0.0, |r| w.weights[kk * j + r] as f64);
+                        let d = w.weights[kk * i + s] as f64 - other;
                         loss += scale * d * d;
                         g[kk * i + s] += 2.0 * scale * d;
-                        // The same joint in j's list: counted once, from i's side.
-                        if let Some(r) =
-                            (0..kk).find(|&r| w.indices[kk * j + r] == w.indices[kk * i + s])
-                        {
+                        if let Some(r) = r {
+                            shared[r] = true;
                             g[kk * j + r] -= 2.0 * scale * d;
                         }
                     }
-                    for r in 0..kk {
-                        let joint = w.indices[kk * j + r];
-                        if (0..kk).all(|s| w.indices[kk * i + s] != joint) {
-                            // j's joint is absent from i's list: (0 − w_jJ)².
-                            let d = diff(j, i, r);
-                            loss += scale * d * d;
-                            g[kk * j + r] += 2.0 * scale * d;
-                        }
+                    // … then j's joints that i lacks: (0 − w_jJ)².
+                    for r in (0..kk).filter(|&r| !shared[r]) {
+                        let d = w.weights[kk * j + r] as f64;
+                        loss += scale * d * d;
+                        g[kk * j + r] += 2.0 * scale * d;
                     }
                 }
             }
@@ -267,8 +268,8 @@ mod tests {
         }
         r.refresh();
         let probe: Vec<f64> = (0..n * kk).map(|_| rng.random_range(-1.0..1.0)).collect();
-        let d_weights: Vec<f32> = probe.iter().map(|&v| v as f32).collect();
-        let reg = r.backward(&d_weights);
+        r.d_weights = probe.iter().map(|&v| v as f32).collect();
+        let reg = r.backward();
         let logits: Vec<f64> = r.logits.values.iter().map(|&v| v as f64).collect();
         let image: f64 = probe
             .iter()

@@ -135,8 +135,6 @@ struct RigidStage<'a> {
     /// The skinning weights' refinement, when on, and the step it starts at.
     refine: Option<SkinRefiner>,
     refine_from: u32,
-    /// The image loss's gradient with respect to the refined weights.
-    d_weights: Vec<f32>,
     targets: TargetCache<'a>,
     raster: Rasterizer,
     deformed: Gaussians,
@@ -198,11 +196,6 @@ impl<'a> RigidStage<'a> {
                 .enabled
                 .then(|| SkinRefiner::new(&canonical.centres(), skin, &cfg.refine_skin)),
             refine_from: (cfg.refine_skin.from as f64 * steps as f64).round() as u32,
-            d_weights: if cfg.refine_skin.enabled {
-                vec![0.0; skin.weights.len()]
-            } else {
-                Vec::new()
-            },
             targets: TargetCache::new(dataset, DEFAULT_BUDGET),
             raster: Rasterizer::new(),
             deformed: canonical.clone(),
@@ -359,9 +352,9 @@ impl Stage for RigidStage<'_> {
                 &r.skin,
                 &self.grads.means,
                 &self.grads.quats,
-                &mut self.d_weights,
+                &mut r.d_weights,
             );
-            loss += r.backward(&self.d_weights);
+            loss += r.backward();
         }
         let mut d_theta = vec![0.0f64; self.theta.values.len()];
         let mut d_root = vec![0.0f64; self.root.values.len()];
@@ -522,6 +515,8 @@ pub const REFITS: [&str; 3] = ["rigid_refit_1", "rigid_refit_2", "rigid_refit_3"
 pub struct Simplification {
     pub skeleton: Skeleton,
     pub skin: SkinWeights,
+    /// The re-fit's refinement of `skin`, when it ran: the mean change per Gaussian.
+    pub skin_change: Option<f64>,
     pub motion: Motion,
     pub info: SimplifiedInfo,
 }
@@ -608,6 +603,7 @@ pub fn simplify(
                 progress: &mut *progress,
             },
         )?;
+        let skin_change = refined.as_ref().map(|r| r.mean_change);
         let weights = refined.map_or(plan.weights, |r| r.weights);
         let psnr_after = psnr(&plan.skeleton, &weights, &motion)?;
         let info = SimplifiedInfo {
@@ -634,6 +630,7 @@ pub fn simplify(
             return Ok(Simplification {
                 skeleton: plan.skeleton,
                 skin: weights,
+                skin_change,
                 motion,
                 info,
             });
@@ -650,6 +647,7 @@ pub fn simplify(
     Ok(Simplification {
         skeleton: skeleton.clone(),
         skin: skin.clone(),
+        skin_change: None,
         motion: fitted.clone(),
         info,
     })
@@ -718,23 +716,25 @@ pub fn store(
     skin: &SkinWeights,
     simplified: Option<&Simplification>,
 ) -> Result<(), FitError> {
-    match simplified.filter(|s| s.info.kept) {
+    let refined = match simplified.filter(|s| s.info.kept) {
         Some(s) => {
             asset.manifest.skeleton = Some(s.skeleton.to_json());
             if let Some(info) = asset.manifest.skinning.as_mut() {
                 info.k = s.skin.k;
             }
             asset.write_rig(&s.skin, &s.motion)?;
+            s.skin_change
         }
         None => {
-            let weights = result.refined_skin.as_ref().map_or(skin, |r| &r.weights);
-            asset.write_rig(weights, &result.motion)?
+            let refined = result.refined_skin.as_ref();
+            asset.write_rig(refined.map_or(skin, |r| &r.weights), &result.motion)?;
+            refined.map(|r| r.mean_change)
         }
-    }
-    // The file's weights are no longer the rig's to remake from the skeleton alone
+    };
+    // Refined weights are no longer the rig's to remake from the skeleton alone
     // (`Asset::rig_skeleton_and_skin` remakes them for a rerun).
     if let Some(info) = asset.manifest.skinning.as_mut() {
-        info.refined = result.refined_skin.as_ref().map(|r| r.mean_change);
+        info.refined = refined;
     }
     asset.manifest.motion = None;
     asset.manifest.simplified = simplified.map(|s| s.info.clone());
