@@ -20,7 +20,6 @@ thread count of ours (--threads, default 2).
 
 import argparse
 import resource
-import statistics
 import time
 
 import torch
@@ -107,15 +106,18 @@ def main():
         dt = time.perf_counter() - t_step
         if i > 0:
             times.append((dt, parts))
-    times.sort(key=lambda r: r[0])
-    step_s, (enc_s, unet_s, bwd_s) = times[len(times) // 2]
+    # The median step, and the minima (the figures least disturbed by other work on
+    # the machine), as `skelgs bench sds` reports them.
+    steps = sorted(dt for dt, _ in times)
+    enc_s, unet_s, bwd_s = (min(p[i] for _, p in times) for i in range(3))
     peak_gb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 / 1e9
     print(
         f"PyTorch {torch.__version__} (diffusers), zero123-xl shapes, random weights, "
         f"{torch.get_num_threads()} threads"
     )
     print(f"  load                          {load_s:8.2f} s")
-    print(f"  SDS step, median of {len(times)}        {step_s:8.2f} s")
+    print(f"  SDS step, median of {len(steps)}        {steps[len(steps) // 2]:8.2f} s")
+    print(f"  SDS step, min of {len(steps)}           {steps[0]:8.2f} s")
     print(f"    UNet, batch [cond, uncond]  {unet_s:8.2f} s")
     print(f"    VAE encoder forward         {enc_s:8.2f} s")
     print(f"    encoder backward            {bwd_s:8.2f} s")

@@ -658,16 +658,7 @@ fn conv<'a>(node: &Node, get: &dyn Fn(usize) -> Option<&'a Tensor>) -> Result<Te
     }
     let shape = [n, c_out, s.out_h(), s.out_w()];
     let mut out = zeros(node, &shape)?;
-    let (per_in, per_out) = (c_in * h * width, c_out * s.out_h() * s.out_w());
-    for b in 0..n {
-        conv2d_into(
-            &x[b * per_in..(b + 1) * per_in],
-            w,
-            bias,
-            &s,
-            &mut out[b * per_out..(b + 1) * per_out],
-        );
-    }
+    conv2d_into(x, n, w, bias, &s, &mut out);
     Ok(Tensor::F32 {
         shape: shape.to_vec(),
         data: out,

@@ -474,6 +474,7 @@ fn bench_edit(args: &BenchEditArgs) -> Result<()> {
 #[cfg(feature = "zero123")]
 fn bench_sds(args: &BenchSdsArgs) -> Result<()> {
     use skelgs_prior::zero123::{EncoderBackward, UnetKernels};
+    anyhow::ensure!(args.iters >= 1, "--iters must be at least 1");
     let mut kinds = vec![(EncoderBackward::InputOnly, UnetKernels::Ours)];
     if args.baseline {
         kinds.push((EncoderBackward::InputOnly, UnetKernels::Candle));
@@ -535,26 +536,31 @@ fn bench_sds_with(
         d_radius: 0.0,
     };
     let noise = seeded_normal(2, &[1, 4, model.latent_size, model.latent_size], &device)?;
-    let mut times = Vec::new();
+    // Each iteration times a whole step, then its UNet and its encoder forward apart;
+    // the parts are reported as minima, the figure least disturbed by other work on
+    // the machine.
+    let projected = model.project(&cond.image_embeds, &[camera])?;
+    let (mut steps, mut unets, mut encodes) = (Vec::new(), Vec::new(), Vec::new());
     for i in 0..args.iters + 1 {
         let t = Instant::now();
         let parts = model.sds_parts(&image, &cond, camera, 500, &noise, 5.0)?;
-        let dt = t.elapsed().as_secs_f64();
+        let step_s = t.elapsed().as_secs_f64();
         anyhow::ensure!(parts.loss.is_finite(), "the SDS loss is not finite");
+        let t = Instant::now();
+        model.eps(&noise, &cond, &projected, 500)?;
+        let unet_s = t.elapsed().as_secs_f64();
+        let t = Instant::now();
+        model.encode_mean(&image)?;
+        let encode_s = t.elapsed().as_secs_f64();
         if i > 0 {
-            times.push(dt);
+            steps.push(step_s);
+            unets.push(unet_s);
+            encodes.push(encode_s);
         }
     }
-    times.sort_by(f64::total_cmp);
-    let step_s = times[times.len() / 2];
-    // The parts of one step, timed apart.
-    let projected = model.project(&cond.image_embeds, &[camera])?;
-    let t = Instant::now();
-    model.eps(&noise, &cond, &projected, 500)?;
-    let unet_s = t.elapsed().as_secs_f64();
-    let t = Instant::now();
-    model.encode_mean(&image)?;
-    let encode_s = t.elapsed().as_secs_f64();
+    let min = |v: &[f64]| v.iter().copied().fold(f64::INFINITY, f64::min);
+    let (step_s, unet_s, encode_s) = (min(&steps), min(&unets), min(&encodes));
+    steps.sort_by(f64::total_cmp);
     println!(
         "UNet: {unet:?}; encoder backward: {encoder_backward:?}; image {s}², latent {}²",
         model.latent_size
@@ -562,8 +568,13 @@ fn bench_sds_with(
     println!("  load                          {load_s:8.2} s");
     println!("  conditioning (CLIP + VAE)     {cond_s:8.2} s");
     println!(
-        "  SDS step, median of {}        {step_s:8.2} s",
-        times.len()
+        "  SDS step, median of {}        {:8.2} s",
+        steps.len(),
+        steps[steps.len() / 2]
+    );
+    println!(
+        "  SDS step, min of {}           {step_s:8.2} s",
+        steps.len()
     );
     println!("    UNet, batch [cond, uncond]  {unet_s:8.2} s");
     println!("    VAE encoder forward         {encode_s:8.2} s");

@@ -13,6 +13,13 @@ use super::Element;
 /// im2col block stays in cache and there are tiles for every thread.
 const TILE_PIXELS: usize = 1024;
 
+/// Below this many tiles per thread, the output channels are split instead (blocks of
+/// output channels per thread, a few so that uneven blocks still even out, and the
+/// fewest channels a block takes).
+const MIN_TILES_PER_THREAD: usize = 4;
+const BLOCKS_PER_THREAD: usize = 4;
+const MIN_BLOCK_ROWS: usize = 32;
+
 /// One image's convolution: `[c_in, h, w]` by a square `[c_out, c_in, k, k]` kernel with
 /// symmetric zero padding, a stride and a dilation (taps `dilation` pixels apart).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -54,44 +61,81 @@ impl<T> SharedOut<T> {
     }
 }
 
-/// The im2col block of output rows `y0..y1`: row `(ci·k + ky)·k + kx` holds the input
-/// seen by kernel tap `(ci, ky, kx)` at each output pixel of the tile.
-fn fill_columns<T: Element>(input: &[T], s: &ConvShape, y0: usize, y1: usize, col: &mut [T]) {
-    let (w_out, n) = (s.out_w(), (y1 - y0) * s.out_w());
+/// The im2col block of output rows `y0..y1` of images `first .. first + count` of the
+/// batch `input`, side by side: row `(ci·k + ky)·k + kx` holds the input seen by kernel
+/// tap `(ci, ky, kx)` at each output pixel of the tile, image after image. Filled one
+/// input channel (`k²` rows of `col`) at a time, in parallel when `parallel`.
+#[allow(clippy::too_many_arguments)]
+fn fill_columns<T: Element>(
+    input: &[T],
+    s: &ConvShape,
+    first: usize,
+    count: usize,
+    y0: usize,
+    y1: usize,
+    col: &mut [T],
+    parallel: bool,
+) {
+    let n = (y1 - y0) * s.out_w();
+    let (plane, image) = (s.h * s.w, s.c_in * s.h * s.w);
+    let fill = |(ci, rows): (usize, &mut [T])| {
+        for j in 0..count {
+            let at = (first + j) * image + ci * plane;
+            fill_channel(&input[at..at + plane], s, y0, y1, rows, count * n, j * n);
+        }
+    };
+    let per_channel = s.k * s.k * count * n;
+    if parallel {
+        col.par_chunks_exact_mut(per_channel)
+            .enumerate()
+            .for_each(fill);
+    } else {
+        col.chunks_exact_mut(per_channel).enumerate().for_each(fill);
+    }
+}
+
+/// One input channel's `k²` im2col rows (`plane` is `[h, w]`): row `r` of the tile's
+/// `(y1 − y0)·w_out` values at `rows[r·ld + offset ..]`.
+fn fill_channel<T: Element>(
+    plane: &[T],
+    s: &ConvShape,
+    y0: usize,
+    y1: usize,
+    rows: &mut [T],
+    ld: usize,
+    offset: usize,
+) {
+    let w_out = s.out_w();
     let p = s.padding as isize;
-    for ci in 0..s.c_in {
-        let plane = &input[ci * s.h * s.w..(ci + 1) * s.h * s.w];
-        for ky in 0..s.k {
-            for kx in 0..s.k {
-                let r = (ci * s.k + ky) * s.k + kx;
-                let row = &mut col[r * n..(r + 1) * n];
-                for (j, y) in (y0..y1).enumerate() {
-                    let dst = &mut row[j * w_out..(j + 1) * w_out];
-                    let iy = (y * s.stride + ky * s.dilation) as isize - p;
-                    if iy < 0 || iy >= s.h as isize {
-                        dst.fill(T::ZERO);
-                        continue;
-                    }
-                    let src = &plane[iy as usize * s.w..(iy as usize + 1) * s.w];
-                    let shift = (kx * s.dilation) as isize - p;
-                    if s.stride == 1 {
-                        // Output x reads input x + shift: one contiguous run, zeros outside.
-                        let lo = (-shift).clamp(0, w_out as isize) as usize;
-                        let hi = (s.w as isize - shift).clamp(lo as isize, w_out as isize) as usize;
-                        dst[..lo].fill(T::ZERO);
-                        dst[lo..hi].copy_from_slice(
-                            &src[(lo as isize + shift) as usize..(hi as isize + shift) as usize],
-                        );
-                        dst[hi..].fill(T::ZERO);
-                    } else {
-                        for (x, d) in dst.iter_mut().enumerate() {
-                            let ix = (x * s.stride) as isize + shift;
-                            *d = if ix >= 0 && ix < s.w as isize {
-                                src[ix as usize]
-                            } else {
-                                T::ZERO
-                            };
-                        }
+    for ky in 0..s.k {
+        for kx in 0..s.k {
+            let row = &mut rows[(ky * s.k + kx) * ld + offset..];
+            for (j, y) in (y0..y1).enumerate() {
+                let dst = &mut row[j * w_out..(j + 1) * w_out];
+                let iy = (y * s.stride + ky * s.dilation) as isize - p;
+                if iy < 0 || iy >= s.h as isize {
+                    dst.fill(T::ZERO);
+                    continue;
+                }
+                let src = &plane[iy as usize * s.w..(iy as usize + 1) * s.w];
+                let shift = (kx * s.dilation) as isize - p;
+                if s.stride == 1 {
+                    // Output x reads input x + shift: one contiguous run, zeros outside.
+                    let lo = (-shift).clamp(0, w_out as isize) as usize;
+                    let hi = (s.w as isize - shift).clamp(lo as isize, w_out as isize) as usize;
+                    dst[..lo].fill(T::ZERO);
+                    dst[lo..hi].copy_from_slice(
+                        &src[(lo as isize + shift) as usize..(hi as isize + shift) as usize],
+                    );
+                    dst[hi..].fill(T::ZERO);
+                } else {
+                    for (x, d) in dst.iter_mut().enumerate() {
+                        let ix = (x * s.stride) as isize + shift;
+                        *d = if ix >= 0 && ix < s.w as isize {
+                            src[ix as usize]
+                        } else {
+                            T::ZERO
+                        };
                     }
                 }
             }
@@ -102,76 +146,214 @@ fn fill_columns<T: Element>(input: &[T], s: &ConvShape, y0: usize, y1: usize, co
 /// `conv(input, kernel) + bias` for one image: `[c_in, h, w]` → `[c_out, h_out, w_out]`.
 pub fn conv2d<T: Element>(input: &[T], kernel: &[T], bias: Option<&[T]>, s: &ConvShape) -> Vec<T> {
     let mut out = vec![T::ZERO; s.c_out * s.out_h() * s.out_w()];
-    conv2d_into(input, kernel, bias, s, &mut out);
+    conv2d_into(input, 1, kernel, bias, s, &mut out);
     out
 }
 
-/// [`conv2d`] written into `out` (`[c_out, h_out, w_out]`; overwritten), so that a batch
-/// goes straight into one buffer.
+/// `dst = kernel rows m0 .. m0 + m × rhs` (`depth` × `n`, row stride `rhs_rs`), into a
+/// buffer of row stride `dst_rs`, added to what `dst` holds when `accumulate`.
+///
+/// # Safety
+/// `dst` must be valid for `m` rows of `n` values at stride `dst_rs` that no other
+/// thread touches meanwhile.
+#[allow(clippy::too_many_arguments)]
+unsafe fn product<T: Element>(
+    kernel: &[T],
+    depth: usize,
+    (m0, m): (usize, usize),
+    rhs: &[T],
+    rhs_rs: usize,
+    n: usize,
+    dst: *mut T,
+    dst_rs: usize,
+    accumulate: bool,
+) {
+    assert!((m0 + m) * depth <= kernel.len(), "kernel rows");
+    assert!((depth - 1) * rhs_rs + n <= rhs.len(), "right-hand side");
+    // SAFETY: both operands are read in bounds (above); the caller vouches for `dst`.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            depth,
+            dst,
+            1,
+            dst_rs as isize,
+            accumulate,
+            kernel.as_ptr().add(m0 * depth),
+            1,
+            depth as isize,
+            rhs.as_ptr(),
+            1,
+            rhs_rs as isize,
+            T::ONE,
+            T::ONE,
+            false,
+            false,
+            false,
+            Parallelism::None,
+        );
+    }
+}
+
+/// [`conv2d`] of `batch` images (`[batch, c_in, h, w]`) written into `out`
+/// (`[batch, c_out, h_out, w_out]`; overwritten).
+///
+/// Large images are split into tiles of output rows, one product per tile on each
+/// thread. Small ones (the UNet's latents, one tile per image) would leave threads idle
+/// that way and repack the whole kernel for every image, which costs as much as the
+/// arithmetic where a deep kernel meets few pixels. So their tiles are filled in
+/// parallel over input channels, a batch of one-tile images side by side as one
+/// operand (the kernel is packed once per block for all of them), and the output
+/// channels are split over the threads.
 pub fn conv2d_into<T: Element>(
     input: &[T],
+    batch: usize,
     kernel: &[T],
     bias: Option<&[T]>,
     s: &ConvShape,
     out: &mut [T],
 ) {
-    assert_eq!(input.len(), s.c_in * s.h * s.w, "input size");
-    assert_eq!(kernel.len(), s.c_out * s.c_in * s.k * s.k, "kernel size");
     let (h_out, w_out) = (s.out_h(), s.out_w());
-    let pixels = h_out * w_out;
+    let (image, pixels) = (s.c_in * s.h * s.w, h_out * w_out);
     let depth = s.c_in * s.k * s.k;
-    assert_eq!(out.len(), s.c_out * pixels, "output size");
+    assert_eq!(input.len(), batch * image, "input size");
+    assert_eq!(kernel.len(), s.c_out * depth, "kernel size");
+    assert_eq!(out.len(), batch * s.c_out * pixels, "output size");
     if let Some(bias) = bias {
-        for (row, &b) in out.chunks_exact_mut(pixels).zip(bias) {
+        for (row, &b) in out.chunks_exact_mut(pixels).zip(bias.iter().cycle()) {
             row.fill(b);
         }
     }
-    // A 1×1 stride-1 convolution is a plain matrix product with the input.
+    // A 1×1 stride-1 convolution of one image is a plain matrix product with it.
     let direct = s.k == 1 && s.stride == 1 && s.padding == 0;
-    let rows_per_tile = (TILE_PIXELS / w_out).max(1);
+    let threads = rayon::current_num_threads();
+    // Where the columns outweigh the kernel, tiles small enough for every thread to have
+    // several (each repacks the smaller operand, the kernel).
+    let columns_outweigh = depth * batch * pixels >= s.c_out * depth;
+    let rows_per_tile = if columns_outweigh {
+        (batch * h_out / (MIN_TILES_PER_THREAD * threads)).clamp(1, (TILE_PIXELS / w_out).max(1))
+    } else {
+        (TILE_PIXELS / w_out).max(1)
+    };
     let tiles = h_out.div_ceil(rows_per_tile);
+    let tile_rows = |tile: usize| {
+        let y0 = tile * rows_per_tile;
+        (y0, (y0 + rows_per_tile).min(h_out))
+    };
     let shared = SharedOut(out.as_mut_ptr());
     let shared = &shared;
-    (0..tiles)
-        .into_par_iter()
-        .for_each_init(Vec::new, |col: &mut Vec<T>, tile| {
-            let y0 = tile * rows_per_tile;
-            let y1 = (y0 + rows_per_tile).min(h_out);
+    if columns_outweigh || batch * tiles >= MIN_TILES_PER_THREAD * threads {
+        (0..batch * tiles)
+            .into_par_iter()
+            .for_each_init(Vec::new, |col: &mut Vec<T>, piece| {
+                let (b, (y0, y1)) = (piece / tiles, tile_rows(piece % tiles));
+                let n = (y1 - y0) * w_out;
+                let (rhs, rhs_rs) = if direct {
+                    (&input[b * image + y0 * w_out..], pixels)
+                } else {
+                    col.resize(depth * n, T::ZERO);
+                    fill_columns(input, s, b, 1, y0, y1, col, false);
+                    (&col[..], n)
+                };
+                // SAFETY: the piece writes image b's output columns y0·w_out ..
+                // y1·w_out of every row (stride `pixels`), which no other piece touches.
+                unsafe {
+                    let dst = shared.at(b * s.c_out * pixels + y0 * w_out);
+                    product(
+                        kernel,
+                        depth,
+                        (0, s.c_out),
+                        rhs,
+                        rhs_rs,
+                        n,
+                        dst,
+                        pixels,
+                        bias.is_some(),
+                    );
+                }
+            });
+        return;
+    }
+    let joint = if tiles == 1 { batch } else { 1 };
+    let blocks = (BLOCKS_PER_THREAD * threads).min(s.c_out.div_ceil(MIN_BLOCK_ROWS));
+    // Whole 16-row panels of the GEMM's micro-kernel.
+    let block_rows = s.c_out.div_ceil(blocks.max(1)).next_multiple_of(16);
+    let blocks: Vec<(usize, usize)> = (0..s.c_out)
+        .step_by(block_rows)
+        .map(|m0| (m0, block_rows.min(s.c_out - m0)))
+        .collect();
+    let mut col = Vec::new();
+    // The joint product's result, `[c_out, joint·n]`, before it is spread over images.
+    let mut staged = Vec::new();
+    for first in (0..batch).step_by(joint) {
+        for tile in 0..tiles {
+            let (y0, y1) = tile_rows(tile);
             let n = (y1 - y0) * w_out;
-            let (rhs, rhs_rs) = if direct {
-                (input[y0 * w_out..].as_ptr(), pixels)
-            } else {
-                col.resize(depth * n, T::ZERO);
-                fill_columns(input, s, y0, y1, col);
-                (col.as_ptr(), n)
-            };
-            // SAFETY: the tile writes output columns y0·w_out .. y1·w_out of every row
-            // (row stride `pixels`), which no other tile touches; the operands are read
-            // within their lengths (`depth` × `n` with the given strides).
-            unsafe {
-                gemm::gemm(
-                    s.c_out,
-                    n,
-                    depth,
-                    shared.at(y0 * w_out),
-                    1,
-                    pixels as isize,
-                    bias.is_some(),
-                    kernel.as_ptr(),
-                    1,
-                    depth as isize,
-                    rhs,
-                    1,
-                    rhs_rs as isize,
-                    T::ONE,
-                    T::ONE,
-                    false,
-                    false,
-                    false,
-                    Parallelism::None,
-                );
+            let ld = joint * n;
+            if joint > 1 {
+                staged.resize(s.c_out * ld, T::ZERO);
             }
-        });
+            let stage = &SharedOut(staged.as_mut_ptr());
+            let (rhs, rhs_rs) = if direct && joint == 1 {
+                (&input[first * image + y0 * w_out..], pixels)
+            } else {
+                col.resize(depth * ld, T::ZERO);
+                fill_columns(input, s, first, joint, y0, y1, &mut col, true);
+                (&col[..], ld)
+            };
+            blocks.par_iter().for_each(|&(m0, m)| {
+                if joint == 1 {
+                    // SAFETY: the block writes output rows m0 .. m0 + m of image
+                    // `first`, columns y0·w_out .. y1·w_out: no other block's.
+                    unsafe {
+                        let dst = shared.at((first * s.c_out + m0) * pixels + y0 * w_out);
+                        product(
+                            kernel,
+                            depth,
+                            (m0, m),
+                            rhs,
+                            rhs_rs,
+                            n,
+                            dst,
+                            pixels,
+                            bias.is_some(),
+                        );
+                    }
+                    return;
+                }
+                // SAFETY: the block writes rows m0 .. m0 + m of `staged`, then the same
+                // output rows of each image: no other block's.
+                unsafe {
+                    product(
+                        kernel,
+                        depth,
+                        (m0, m),
+                        rhs,
+                        rhs_rs,
+                        ld,
+                        stage.at(m0 * ld),
+                        ld,
+                        false,
+                    );
+                    for i in m0..m0 + m {
+                        for j in 0..joint {
+                            let from = std::slice::from_raw_parts(stage.at(i * ld + j * n), n);
+                            let to = std::slice::from_raw_parts_mut(
+                                shared.at(((first + j) * s.c_out + i) * pixels),
+                                n,
+                            );
+                            if bias.is_some() {
+                                to.iter_mut().zip(from).for_each(|(o, &v)| *o = *o + v);
+                            } else {
+                                to.copy_from_slice(from);
+                            }
+                        }
+                    }
+                }
+            });
+        }
+    }
 }
 
 /// `kernel` `[c_out, c_in, k, k]` as the kernel of its input gradient: channels swapped
@@ -325,6 +507,64 @@ mod tests {
             let want = naive(&input, &kernel, &vec![0.0; s.c_out], &s);
             for (a, b) in no_bias.iter().zip(&want) {
                 assert!((a - b).abs() < 1e-12, "{s:?} without bias: {a} vs {b}");
+            }
+        }
+    }
+
+    /// Batches of one and three images, on one thread and on three, with 70 output
+    /// channels: images with more pixels than that are split into tiles (small ones
+    /// where the threads need more pieces), smaller ones by output channels into blocks
+    /// (a partial last block), three-image batches then as one product (a 1×1 kernel
+    /// too). Every way gives the definition's values for every image.
+    #[test]
+    fn batches_split_by_tiles_or_by_channels_match_the_definition() {
+        let cases = [
+            (5, 6, 3, 1, 1),
+            (40, 33, 3, 1, 1),
+            (9, 8, 3, 0, 2),
+            (6, 5, 1, 0, 1),
+            (3, 4, 1, 0, 1),
+            (4, 3, 3, 1, 1),
+        ];
+        for (threads, batch) in [(1, 1), (1, 3), (3, 1), (3, 3)] {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            for (h, w, k, padding, stride) in cases {
+                let s = ConvShape {
+                    c_in: 4,
+                    h,
+                    w,
+                    c_out: 70,
+                    k,
+                    padding,
+                    stride,
+                    dilation: 1,
+                };
+                let image = s.c_in * h * w;
+                let input = values(batch * image, 7);
+                let kernel = values(s.c_out * s.c_in * k * k, 8);
+                let bias = values(s.c_out, 9);
+                let per_out = s.c_out * s.out_h() * s.out_w();
+                for bias in [Some(&bias[..]), None] {
+                    // Stale values in `out`: they must be overwritten.
+                    let mut got = vec![7.0; batch * per_out];
+                    pool.install(|| conv2d_into(&input, batch, &kernel, bias, &s, &mut got));
+                    let zeros = vec![0.0; s.c_out];
+                    for b in 0..batch {
+                        let image = &input[b * image..(b + 1) * image];
+                        let want = naive(image, &kernel, bias.unwrap_or(&zeros), &s);
+                        for (a, w) in got[b * per_out..(b + 1) * per_out].iter().zip(&want) {
+                            assert!(
+                                (a - w).abs() < 1e-12,
+                                "{threads} threads, {s:?}, image {b} of {batch}, bias {}: \
+                                 {a} vs {w}",
+                                bias.is_some()
+                            );
+                        }
+                    }
+                }
             }
         }
     }

@@ -9,7 +9,7 @@ pub mod conv;
 pub mod group_norm;
 
 /// The element types the kernels run on (f32, and f64 for the tests).
-pub trait Element: Copy + Send + Sync + 'static {
+pub trait Element: Copy + Send + Sync + std::ops::Add<Output = Self> + 'static {
     const ZERO: Self;
     const ONE: Self;
     fn to_f64(self) -> f64;

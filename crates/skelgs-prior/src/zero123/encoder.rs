@@ -199,18 +199,8 @@ impl CpuConv {
         b: usize,
         s: &ConvShape,
     ) -> (Vec<T>, Shape) {
-        let image = s.c_in * s.h * s.w;
-        let out_image = s.c_out * s.out_h() * s.out_w();
-        let mut out = vec![T::ZERO; b * out_image];
-        for (i, out) in out.chunks_exact_mut(out_image).enumerate() {
-            conv_cpu::conv2d_into(
-                &x[i * image..(i + 1) * image],
-                &weights.kernel,
-                weights.bias.as_deref(),
-                s,
-                out,
-            );
-        }
+        let mut out = vec![T::ZERO; b * s.c_out * s.out_h() * s.out_w()];
+        conv_cpu::conv2d_into(x, b, &weights.kernel, weights.bias.as_deref(), s, &mut out);
         (out, Shape::from((b, s.c_out, s.out_h(), s.out_w())))
     }
 
