@@ -21,6 +21,10 @@ pub enum BenchCommand {
     /// backward to the image): a model folder, or zero123-xl's full shapes with zero
     /// weights (no download needed). Needs the `zero123` feature.
     Sds(BenchSdsArgs),
+    /// Time of our CPU convolution (im2col + GEMM) on the shapes of one SDS step: the
+    /// VAE encoder's at 256² (one image; forward and input gradient) and the zero123
+    /// UNet's at the 32² latent (the batch [cond, uncond]). Needs the `zero123` feature.
+    Conv(BenchConvArgs),
     /// The studio as the page sees it: a studio on loopback driven over its WebSocket;
     /// latency from an orbit or a joint rotation to its frame, playback rate, bytes.
     Studio(BenchStudioArgs),
@@ -108,6 +112,13 @@ pub struct BenchSdsArgs {
 }
 
 #[derive(Args, Debug)]
+pub struct BenchConvArgs {
+    /// Timed calls per shape (after one warm-up); the minimum is reported.
+    #[arg(long, default_value_t = 5)]
+    pub iters: usize,
+}
+
+#[derive(Args, Debug)]
 pub struct BenchEditArgs {
     /// An asset with a skeletal motion.
     pub asset: std::path::PathBuf,
@@ -140,6 +151,7 @@ pub fn run(cmd: &BenchCommand) -> Result<()> {
         BenchCommand::Render(args) => bench_render(args),
         BenchCommand::Edit(args) => bench_edit(args),
         BenchCommand::Sds(args) => bench_sds(args),
+        BenchCommand::Conv(args) => bench_conv(args),
         BenchCommand::Studio(args) => bench_studio(args),
         BenchCommand::Metrics(args) => bench_metrics(args),
         BenchCommand::Segment(args) => bench_segment(args),
@@ -583,6 +595,110 @@ fn bench_sds_with(
         step_s - unet_s - encode_s
     );
     Ok(())
+}
+
+/// Minimum time and GFLOP/s of each convolution shape of an SDS step.
+#[cfg(feature = "zero123")]
+fn bench_conv(args: &BenchConvArgs) -> Result<()> {
+    use skelgs_prior::kernels::conv::{conv2d_input_grad, conv2d_into, flip_kernel, ConvShape};
+    anyhow::ensure!(args.iters >= 1, "--iters must be at least 1");
+    // (what, c_in, c_out, side, k, padding, stride, batch, input gradient)
+    let shapes = [
+        ("VAE level 1", 128, 128, 256, 3, 1, 1, 1, false),
+        (
+            "VAE level 1, input gradient",
+            128,
+            128,
+            256,
+            3,
+            1,
+            1,
+            1,
+            true,
+        ),
+        ("VAE downsampler 1", 128, 128, 257, 3, 0, 2, 1, false),
+        (
+            "VAE downsampler 1, input gradient",
+            128,
+            128,
+            257,
+            3,
+            0,
+            2,
+            1,
+            true,
+        ),
+        ("VAE level 2", 256, 256, 128, 3, 1, 1, 1, false),
+        ("VAE level 3", 512, 512, 64, 3, 1, 1, 1, false),
+        ("VAE level 4", 512, 512, 32, 3, 1, 1, 1, false),
+        ("UNet level 1 (32²)", 320, 320, 32, 3, 1, 1, 2, false),
+        ("UNet level 2 (16²)", 640, 640, 16, 3, 1, 1, 2, false),
+        ("UNet level 3 (8²)", 1280, 1280, 8, 3, 1, 1, 2, false),
+        ("UNet level 4 (4²)", 1280, 1280, 4, 3, 1, 1, 2, false),
+        (
+            "UNet up, skip concatenated (4²)",
+            2560,
+            1280,
+            4,
+            3,
+            1,
+            1,
+            2,
+            false,
+        ),
+    ];
+    println!(
+        "our CPU convolution, {} threads, minimum of {} calls:",
+        rayon::current_num_threads(),
+        args.iters
+    );
+    for (what, c_in, c_out, side, k, padding, stride, batch, input_grad) in shapes {
+        let s = ConvShape {
+            c_in,
+            h: side,
+            w: side,
+            c_out,
+            k,
+            padding,
+            stride,
+            dilation: 1,
+        };
+        let per_image = c_in * side * side;
+        let input: Vec<f32> = (0..batch * per_image)
+            .map(|i| (i % 7) as f32 * 0.1)
+            .collect();
+        let kernel: Vec<f32> = (0..c_out * c_in * k * k)
+            .map(|i| (i % 5) as f32 * 0.01)
+            .collect();
+        let bias = vec![0.1f32; c_out];
+        let flipped = flip_kernel(&kernel, c_out, c_in, k);
+        let grad = vec![0.01f32; c_out * s.out_h() * s.out_w()];
+        let mut out = vec![0f32; batch * c_out * s.out_h() * s.out_w()];
+        let mut best = f64::INFINITY;
+        for i in 0..args.iters + 1 {
+            let t = Instant::now();
+            if input_grad {
+                std::hint::black_box(conv2d_input_grad(&grad, &flipped, &s));
+            } else {
+                conv2d_into(&input, batch, &kernel, Some(&bias), &s, &mut out);
+            }
+            if i > 0 {
+                best = best.min(t.elapsed().as_secs_f64());
+            }
+        }
+        let flops = 2.0 * (batch * c_out * c_in * k * k * s.out_h() * s.out_w()) as f64;
+        println!(
+            "  {what:<36} {c_in:>4} → {c_out:<4} {side:>3}² ×{batch}  {:8.2} ms  {:6.1} GFLOP/s",
+            best * 1e3,
+            flops / best / 1e9
+        );
+    }
+    Ok(())
+}
+
+#[cfg(not(feature = "zero123"))]
+fn bench_conv(_: &BenchConvArgs) -> Result<()> {
+    anyhow::bail!("this skelgs was built without the zero123 feature: cargo build --release --features zero123")
 }
 
 #[cfg(feature = "zero123")]
