@@ -199,13 +199,17 @@ unsafe fn product<T: Element>(
 /// [`conv2d`] of `batch` images (`[batch, c_in, h, w]`) written into `out`
 /// (`[batch, c_out, h_out, w_out]`; overwritten).
 ///
-/// Large images are split into tiles of output rows, one product per tile on each
-/// thread. Small ones (the UNet's latents, one tile per image) would leave threads idle
-/// that way and repack the whole kernel for every image, which costs as much as the
-/// arithmetic where a deep kernel meets few pixels. So their tiles are filled in
-/// parallel over input channels, a batch of one-tile images side by side as one
-/// operand (the kernel is packed once per block for all of them), and the output
-/// channels are split over the threads.
+/// The work is split one of two ways, by which GEMM operand is larger (the smaller one
+/// is what each piece repacks):
+/// - where the im2col columns outweigh the kernel (`batch · pixels ≥ c_out`: the VAE
+///   encoder, the UNet's 32² level), into tiles of output rows, one product per tile,
+///   small enough that every thread has several;
+/// - where a deep kernel meets few pixels (the UNet's 16², 8² and 4² levels), by output
+///   channels into blocks over the threads, each tile's columns filled once, in
+///   parallel over input channels, and a batch of one-tile images side by side as one
+///   operand, so that the kernel is packed once per block for all of them. One piece
+///   per image there would leave threads idle and repack the whole kernel for every
+///   image, which costs as much as the arithmetic.
 pub fn conv2d_into<T: Element>(
     input: &[T],
     batch: usize,
@@ -228,9 +232,8 @@ pub fn conv2d_into<T: Element>(
     // A 1×1 stride-1 convolution of one image is a plain matrix product with it.
     let direct = s.k == 1 && s.stride == 1 && s.padding == 0;
     let threads = rayon::current_num_threads();
-    // Where the columns outweigh the kernel, tiles small enough for every thread to have
-    // several (each repacks the smaller operand, the kernel).
-    let columns_outweigh = depth * batch * pixels >= s.c_out * depth;
+    // The columns are depth × batch·pixels, the kernel c_out × depth.
+    let columns_outweigh = batch * pixels >= s.c_out;
     let rows_per_tile = if columns_outweigh {
         (batch * h_out / (MIN_TILES_PER_THREAD * threads)).clamp(1, (TILE_PIXELS / w_out).max(1))
     } else {
