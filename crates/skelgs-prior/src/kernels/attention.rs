@@ -8,6 +8,8 @@
 use gemm::Parallelism;
 use rayon::prelude::*;
 
+use super::exp_nonpositive;
+
 pub const QUERY_BLOCK: usize = 64;
 pub const KEY_BLOCK: usize = 256;
 
@@ -134,32 +136,11 @@ fn query_block(
     }
 }
 
-/// `x ← exp(x − shift)` over the row (every `x − shift` ≤ 0), returning the row's sum:
-/// Cephes' single-precision exp (2ⁿ times a degree-6 polynomial on [−ln2/2, ln2/2],
-/// about 1 ulp), written branch-free so the loop vectorises.
+/// `x ← exp(x − shift)` over the row (every `x − shift` ≤ 0), returning the row's sum
+/// ([`exp_nonpositive`], vectorised).
 fn exp_shifted(row: &mut [f32], shift: f32) -> f32 {
-    const LOG2E: f32 = std::f32::consts::LOG2_E;
-    // ln 2 split in two so n·C1 is exact.
-    const C1: f32 = 0.693_359_4;
-    const C2: f32 = -2.121_944_4e-4;
-    const P: [f32; 6] = [
-        1.987_569_2e-4,
-        1.398_199_9e-3,
-        8.333_452e-3,
-        4.166_579_6e-2,
-        0.166_666_65,
-        0.5,
-    ];
     for x in row.iter_mut() {
-        // Below −87.3, e^x is under f32's smallest normal: 0.
-        let a = (*x - shift).max(-87.3);
-        let n = (a * LOG2E + 0.5).floor();
-        let r = a - n * C1 - n * C2;
-        let poly = ((((P[0] * r + P[1]) * r + P[2]) * r + P[3]) * r + P[4]) * r + P[5];
-        // SAFETY: n is in [−126, 0], inside i32.
-        let bits = (unsafe { n.to_int_unchecked::<i32>() } + 127) << 23;
-        let e = (poly * r * r + r + 1.0) * f32::from_bits(bits as u32);
-        *x = if a <= -87.3 { 0.0 } else { e };
+        *x = exp_nonpositive(*x - shift);
     }
     // Eight partial sums, so the sum vectorises too.
     let mut lanes = [0f32; 8];

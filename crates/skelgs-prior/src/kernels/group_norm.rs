@@ -2,7 +2,8 @@
 //! `z = silu(γ_c (x − μ_g) / √(σ²_g + ε) + β_c)`, with the mean and (biased) variance
 //! over each image's group of channels, and its input gradient (γ and β are frozen).
 //! Fused, the backward is two passes over each group instead of a dozen tensor ops.
-//! Sums are taken in f64.
+//! Sums are taken in f64; the per-element arithmetic in the element's precision (as
+//! PyTorch's f32 kernels do), so that its loops vectorise.
 
 use rayon::prelude::*;
 
@@ -37,10 +38,6 @@ fn stats<T: Element>(x: &[T], eps: f64) -> (f64, f64) {
     (mean, 1.0 / (var + eps).sqrt())
 }
 
-fn sigmoid(y: f64) -> f64 {
-    1.0 / (1.0 + (-y).exp())
-}
-
 /// `z` for a batch `x` (any number of images, NCHW, contiguous).
 pub fn forward<T: Element>(x: &[T], gamma: &[T], beta: &[T], s: &NormShape) -> Vec<T> {
     assert_eq!(s.channels % s.groups, 0, "channels divisible by groups");
@@ -55,10 +52,10 @@ pub fn forward<T: Element>(x: &[T], gamma: &[T], beta: &[T], s: &NormShape) -> V
             for (c_local, (z, x)) in z.chunks_mut(s.pixels).zip(x.chunks(s.pixels)).enumerate() {
                 let c = s.channel(chunk, c_local * s.pixels);
                 let a = gamma[c].to_f64() * r;
-                let b = beta[c].to_f64() - a * mean;
-                for (z, x) in z.iter_mut().zip(x) {
-                    let y = a * x.to_f64() + b;
-                    *z = T::from_f64(y * sigmoid(y));
+                let (a, b) = (T::from_f64(a), T::from_f64(beta[c].to_f64() - a * mean));
+                for (z, &x) in z.iter_mut().zip(x) {
+                    let y = a * x + b;
+                    *z = y * y.sigmoid();
                 }
             }
         });
@@ -83,7 +80,8 @@ pub fn input_grad<T: Element>(
         .enumerate()
         .for_each(|(chunk, (dx, (x, dz)))| {
             let (mean, r) = stats(x, s.eps);
-            // Pass 1: g into dx, and the two group sums.
+            let (mean_t, r_t) = (T::from_f64(mean), T::from_f64(r));
+            // Pass 1: g into dx (a loop that vectorises), then the two group sums.
             let (mut sum_g, mut sum_gx) = (0.0, 0.0);
             for (c_local, ((dx, x), dz)) in dx
                 .chunks_mut(s.pixels)
@@ -92,23 +90,24 @@ pub fn input_grad<T: Element>(
                 .enumerate()
             {
                 let c = s.channel(chunk, c_local * s.pixels);
-                let (gm, bt) = (gamma[c].to_f64(), beta[c].to_f64());
-                for ((dx, x), dz) in dx.iter_mut().zip(x).zip(dz) {
-                    let xh = (x.to_f64() - mean) * r;
-                    let y = gm * xh + bt;
-                    let sg = sigmoid(y);
-                    let g = gm * dz.to_f64() * sg * (1.0 + y * (1.0 - sg));
+                let (gm, bt) = (gamma[c], beta[c]);
+                for ((dx, &x), &dz) in dx.iter_mut().zip(x).zip(dz) {
+                    let y = gm * ((x - mean_t) * r_t) + bt;
+                    let sg = y.sigmoid();
+                    *dx = gm * dz * sg * (T::ONE + y * (T::ONE - sg));
+                }
+                for (&g, &x) in dx.iter().zip(x) {
+                    let g = g.to_f64();
                     sum_g += g;
-                    sum_gx += g * xh;
-                    *dx = T::from_f64(g);
+                    sum_gx += g * (x.to_f64() - mean) * r;
                 }
             }
             // Pass 2: dx = r (g − mean(g) − x̂ mean(g x̂)).
             let n = len as f64;
-            let (mean_g, mean_gx) = (sum_g / n, sum_gx / n);
-            for (dx, x) in dx.iter_mut().zip(x) {
-                let xh = (x.to_f64() - mean) * r;
-                *dx = T::from_f64(r * (dx.to_f64() - mean_g - xh * mean_gx));
+            let (mean_g, mean_gx) = (T::from_f64(sum_g / n), T::from_f64(sum_gx / n));
+            for (dx, &x) in dx.iter_mut().zip(x) {
+                let xh = (x - mean_t) * r_t;
+                *dx = r_t * (*dx - mean_g - xh * mean_gx);
             }
         });
     out
@@ -153,6 +152,50 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// In f32 (the per-element arithmetic in single precision, the exp a polynomial),
+    /// forward and input gradient stay within single precision of the f64 results, on a
+    /// group of realistic size with inputs far into both tails of the sigmoid.
+    #[test]
+    fn single_precision_matches_double() {
+        let s = NormShape {
+            channels: 8,
+            groups: 2,
+            pixels: 300,
+            eps: 1e-6,
+        };
+        let x: Vec<f64> = values(s.channels * s.pixels, 8)
+            .iter()
+            .map(|v| 4.0 * v + 0.3)
+            .collect();
+        let gamma: Vec<f64> = values(s.channels, 9).iter().map(|v| 6.0 * v).collect();
+        let beta = values(s.channels, 10);
+        let r = values(x.len(), 11);
+        // The f64 reference reads the same (rounded) inputs.
+        let single = |v: &[f64]| v.iter().map(|&v| v as f32).collect::<Vec<f32>>();
+        let (x32, g32, b32, r32) = (single(&x), single(&gamma), single(&beta), single(&r));
+        let double = |v: &[f32]| v.iter().map(|&v| v as f64).collect::<Vec<f64>>();
+        let (x, gamma, beta, r) = (double(&x32), double(&g32), double(&b32), double(&r32));
+        let check = |got: &[f32], want: &[f64], what: &str| {
+            let scale = want.iter().fold(0f64, |m, v| m.max(v.abs()));
+            for (i, (&g, &w)) in got.iter().zip(want).enumerate() {
+                assert!(
+                    (g as f64 - w).abs() <= 2e-6 * scale,
+                    "{what} {i}: {g} vs {w}"
+                );
+            }
+        };
+        check(
+            &forward(&x32, &g32, &b32, &s),
+            &forward(&x, &gamma, &beta, &s),
+            "z",
+        );
+        check(
+            &input_grad(&x32, &g32, &b32, &r32, &s),
+            &input_grad(&x, &gamma, &beta, &r, &s),
+            "dx",
+        );
     }
 
     /// The input gradient against central finite differences of `Σ r ⊙ z`, float64.
