@@ -143,6 +143,30 @@ fn fill_channel<T: Element>(
     }
 }
 
+/// The GEMM's right-hand side (and its row stride) for output rows `y0..y1` of images
+/// `first .. first + count`: the input itself for a 1×1 stride-1 convolution (`direct`)
+/// of one image, otherwise their im2col block, filled into `col`.
+#[allow(clippy::too_many_arguments)]
+fn right_hand_side<'a, T: Element>(
+    input: &'a [T],
+    s: &ConvShape,
+    direct: bool,
+    first: usize,
+    count: usize,
+    (y0, y1): (usize, usize),
+    col: &'a mut Vec<T>,
+    parallel: bool,
+) -> (&'a [T], usize) {
+    let w_out = s.out_w();
+    if direct && count == 1 {
+        return (&input[first * s.c_in * s.h * s.w + y0 * w_out..], s.h * s.w);
+    }
+    let ld = count * (y1 - y0) * w_out;
+    col.resize(s.c_in * s.k * s.k * ld, T::ZERO);
+    fill_columns(input, s, first, count, y0, y1, col, parallel);
+    (&col[..], ld)
+}
+
 /// `conv(input, kernel) + bias` for one image: `[c_in, h, w]` → `[c_out, h_out, w_out]`.
 pub fn conv2d<T: Element>(input: &[T], kernel: &[T], bias: Option<&[T]>, s: &ConvShape) -> Vec<T> {
     let mut out = vec![T::ZERO; s.c_out * s.out_h() * s.out_w()];
@@ -246,35 +270,33 @@ pub fn conv2d_into<T: Element>(
     };
     let shared = SharedOut(out.as_mut_ptr());
     let shared = &shared;
+    // Output channels m0 .. m0 + m of image b at output rows y0..y1, written straight
+    // into `out` (onto the bias, when there is one).
+    let write = |b: usize, (y0, y1): (usize, usize), (m0, m), (rhs, rhs_rs): (&[T], usize)| {
+        let n = (y1 - y0) * w_out;
+        // SAFETY: callers give each (image, rows, channels) piece to one thread only.
+        unsafe {
+            let dst = shared.at((b * s.c_out + m0) * pixels + y0 * w_out);
+            product(
+                kernel,
+                depth,
+                (m0, m),
+                rhs,
+                rhs_rs,
+                n,
+                dst,
+                pixels,
+                bias.is_some(),
+            );
+        }
+    };
     if columns_outweigh || batch * tiles >= MIN_TILES_PER_THREAD * threads {
         (0..batch * tiles)
             .into_par_iter()
             .for_each_init(Vec::new, |col: &mut Vec<T>, piece| {
-                let (b, (y0, y1)) = (piece / tiles, tile_rows(piece % tiles));
-                let n = (y1 - y0) * w_out;
-                let (rhs, rhs_rs) = if direct {
-                    (&input[b * image + y0 * w_out..], pixels)
-                } else {
-                    col.resize(depth * n, T::ZERO);
-                    fill_columns(input, s, b, 1, y0, y1, col, false);
-                    (&col[..], n)
-                };
-                // SAFETY: the piece writes image b's output columns y0·w_out ..
-                // y1·w_out of every row (stride `pixels`), which no other piece touches.
-                unsafe {
-                    let dst = shared.at(b * s.c_out * pixels + y0 * w_out);
-                    product(
-                        kernel,
-                        depth,
-                        (0, s.c_out),
-                        rhs,
-                        rhs_rs,
-                        n,
-                        dst,
-                        pixels,
-                        bias.is_some(),
-                    );
-                }
+                let (b, rows) = (piece / tiles, tile_rows(piece % tiles));
+                let rhs = right_hand_side(input, s, direct, b, 1, rows, col, false);
+                write(b, rows, (0, s.c_out), rhs);
             });
         return;
     }
@@ -298,31 +320,12 @@ pub fn conv2d_into<T: Element>(
                 staged.resize(s.c_out * ld, T::ZERO);
             }
             let stage = &SharedOut(staged.as_mut_ptr());
-            let (rhs, rhs_rs) = if direct && joint == 1 {
-                (&input[first * image + y0 * w_out..], pixels)
-            } else {
-                col.resize(depth * ld, T::ZERO);
-                fill_columns(input, s, first, joint, y0, y1, &mut col, true);
-                (&col[..], ld)
-            };
+            let (rhs, rhs_rs) =
+                right_hand_side(input, s, direct, first, joint, (y0, y1), &mut col, true);
             blocks.par_iter().for_each(|&(m0, m)| {
                 if joint == 1 {
-                    // SAFETY: the block writes output rows m0 .. m0 + m of image
-                    // `first`, columns y0·w_out .. y1·w_out: no other block's.
-                    unsafe {
-                        let dst = shared.at((first * s.c_out + m0) * pixels + y0 * w_out);
-                        product(
-                            kernel,
-                            depth,
-                            (m0, m),
-                            rhs,
-                            rhs_rs,
-                            n,
-                            dst,
-                            pixels,
-                            bias.is_some(),
-                        );
-                    }
+                    // Each block its own output channels.
+                    write(first, (y0, y1), (m0, m), (rhs, rhs_rs));
                     return;
                 }
                 // SAFETY: the block writes rows m0 .. m0 + m of `staged`, then the same
