@@ -600,7 +600,9 @@ fn bench_sds_with(
 /// Minimum time and GFLOP/s of each convolution shape of an SDS step.
 #[cfg(feature = "zero123")]
 fn bench_conv(args: &BenchConvArgs) -> Result<()> {
-    use skelgs_prior::kernels::conv::{conv2d_input_grad, conv2d_into, flip_kernel, ConvShape};
+    use skelgs_prior::kernels::conv::{
+        backward_kernel, conv2d_input_grad_into, conv2d_into, ConvShape,
+    };
     anyhow::ensure!(args.iters >= 1, "--iters must be at least 1");
     // (what, c_in, c_out, side, k, padding, stride, batch, input gradient)
     let shapes = [
@@ -616,6 +618,7 @@ fn bench_conv(args: &BenchConvArgs) -> Result<()> {
             1,
             true,
         ),
+        ("VAE conv_in, input gradient", 3, 128, 256, 3, 1, 1, 1, true),
         ("VAE downsampler 1", 128, 128, 257, 3, 0, 2, 1, false),
         (
             "VAE downsampler 1, input gradient",
@@ -629,6 +632,17 @@ fn bench_conv(args: &BenchConvArgs) -> Result<()> {
             true,
         ),
         ("VAE level 2", 256, 256, 128, 3, 1, 1, 1, false),
+        (
+            "VAE level 2, input gradient",
+            256,
+            256,
+            128,
+            3,
+            1,
+            1,
+            1,
+            true,
+        ),
         ("VAE level 3", 512, 512, 64, 3, 1, 1, 1, false),
         ("VAE level 4", 512, 512, 32, 3, 1, 1, 1, false),
         ("UNet level 1 (32²)", 320, 320, 32, 3, 1, 1, 2, false),
@@ -671,14 +685,15 @@ fn bench_conv(args: &BenchConvArgs) -> Result<()> {
             .map(|i| (i % 5) as f32 * 0.01)
             .collect();
         let bias = vec![0.1f32; c_out];
-        let flipped = flip_kernel(&kernel, c_out, c_in, k);
-        let grad = vec![0.01f32; c_out * s.out_h() * s.out_w()];
+        let backward = backward_kernel(&kernel, &s);
+        let mut input_grad_out = vec![0f32; batch * per_image];
+        let grad = vec![0.01f32; batch * c_out * s.out_h() * s.out_w()];
         let mut out = vec![0f32; batch * c_out * s.out_h() * s.out_w()];
         let mut best = f64::INFINITY;
         for i in 0..args.iters + 1 {
             let t = Instant::now();
             if input_grad {
-                std::hint::black_box(conv2d_input_grad(&grad, &flipped, &s));
+                conv2d_input_grad_into(&grad, batch, &backward, &s, &mut input_grad_out);
             } else {
                 conv2d_into(&input, batch, &kernel, Some(&bias), &s, &mut out);
             }

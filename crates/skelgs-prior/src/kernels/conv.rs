@@ -143,6 +143,14 @@ fn fill_channel<T: Element>(
     }
 }
 
+/// Output rows per tile where a batch is split into tiles of rows: at most
+/// [`TILE_PIXELS`] pixels, and few enough that every thread gets
+/// [`MIN_TILES_PER_THREAD`].
+fn rows_per_tile(batch: usize, h_out: usize, w_out: usize) -> usize {
+    let threads = rayon::current_num_threads();
+    (batch * h_out / (MIN_TILES_PER_THREAD * threads)).clamp(1, (TILE_PIXELS / w_out).max(1))
+}
+
 /// The GEMM's right-hand side (and its row stride) for output rows `y0..y1` of images
 /// `first .. first + count`: the input itself for a 1×1 stride-1 convolution (`direct`)
 /// of one image, otherwise their im2col block, filled into `col`.
@@ -259,7 +267,7 @@ pub fn conv2d_into<T: Element>(
     // The columns are depth × batch·pixels, the kernel c_out × depth.
     let columns_outweigh = batch * pixels >= s.c_out;
     let rows_per_tile = if columns_outweigh {
-        (batch * h_out / (MIN_TILES_PER_THREAD * threads)).clamp(1, (TILE_PIXELS / w_out).max(1))
+        rows_per_tile(batch, h_out, w_out)
     } else {
         (TILE_PIXELS / w_out).max(1)
     };
@@ -362,72 +370,144 @@ pub fn conv2d_into<T: Element>(
     }
 }
 
-/// `kernel` `[c_out, c_in, k, k]` as the kernel of its input gradient: channels swapped
-/// and both spatial axes reversed, `[c_in, c_out, k, k]`.
-pub fn flip_kernel<T: Element>(kernel: &[T], c_out: usize, c_in: usize, k: usize) -> Vec<T> {
-    let mut flipped = vec![T::ZERO; kernel.len()];
-    for co in 0..c_out {
-        for ci in 0..c_in {
-            for ky in 0..k {
-                for kx in 0..k {
-                    flipped[((ci * c_out + co) * k + (k - 1 - ky)) * k + (k - 1 - kx)] =
-                        kernel[((co * c_in + ci) * k + ky) * k + kx];
-                }
-            }
+/// `kernel` `[c_out, c_in, k, k]` transposed to `[c_in·k·k, c_out]`, the layout
+/// [`conv2d_input_grad_into`] takes. Made once per frozen kernel.
+pub fn backward_kernel<T: Element>(kernel: &[T], s: &ConvShape) -> Vec<T> {
+    let depth = s.c_in * s.k * s.k;
+    assert_eq!(kernel.len(), s.c_out * depth, "kernel size");
+    let mut out = vec![T::ZERO; kernel.len()];
+    for (co, row) in kernel.chunks_exact(depth).enumerate() {
+        for (tap, &v) in row.iter().enumerate() {
+            out[tap * s.c_out + co] = v;
         }
     }
-    flipped
+    out
 }
 
-/// `∂L/∂input` of [`conv2d`] for one image, from `grad` `[c_out, h_out, w_out]` and the
-/// flipped kernel ([`flip_kernel`]): the convolution of the gradient, zero-dilated by the
-/// stride, with padding `k − 1 − p` (plus, on the bottom and right, the input rows and
-/// columns the forward's stride skipped).
-pub fn conv2d_input_grad<T: Element>(grad: &[T], flipped: &[T], s: &ConvShape) -> Vec<T> {
+/// `∂L/∂input` of [`conv2d_into`] for a batch, from `grad` `[batch, c_out, h_out, w_out]`
+/// and [`backward_kernel`], written into `out` `[batch, c_in, h, w]` (overwritten).
+///
+/// Per tile of output rows, the transposed kernel times the gradient gives every tap's
+/// share (`[c_in·k·k, pixels]`, the im2col block's adjoint), which is then added onto
+/// the input pixels the taps read ("col2im"). The gradient needs no im2col of its own,
+/// and a strided convolution costs what its forward does (convolving the zero-dilated
+/// gradient with the flipped kernel would cost `stride²` times as much: 3× the time of
+/// the encoder's downsamplers, measured).
+pub fn conv2d_input_grad_into<T: Element>(
+    grad: &[T],
+    batch: usize,
+    backward: &[T],
+    s: &ConvShape,
+    out: &mut [T],
+) {
     let (h_out, w_out) = (s.out_h(), s.out_w());
-    assert_eq!(grad.len(), s.c_out * h_out * w_out, "gradient size");
     assert_eq!(
         s.dilation, 1,
         "the input gradient is for undilated kernels only"
     );
-    let edge = s.k - 1 - s.padding;
-    if s.stride == 1 {
-        let back = ConvShape {
-            c_in: s.c_out,
-            h: h_out,
-            w: w_out,
-            c_out: s.c_in,
-            k: s.k,
-            padding: edge,
-            stride: 1,
-            dilation: 1,
-        };
-        return conv2d(grad, flipped, None, &back);
+    assert_eq!(grad.len(), batch * s.c_out * h_out * w_out, "gradient size");
+    assert_eq!(out.len(), batch * s.c_in * s.h * s.w, "input gradient size");
+    assert_eq!(backward.len(), s.c_out * s.c_in * s.k * s.k, "kernel size");
+    out.fill(T::ZERO);
+    let pixels = h_out * w_out;
+    let depth = s.c_in * s.k * s.k;
+    let rows = rows_per_tile(batch, h_out, w_out);
+    let tiles = h_out.div_ceil(rows);
+    // A tile of `rows` output rows adds into `(rows − 1)·stride + k` input rows; tiles
+    // `waves` apart touch none in common, so each wave's tiles run in parallel.
+    let waves = (1..)
+        .find(|w| w * rows * s.stride > (rows - 1) * s.stride + s.k - 1)
+        .unwrap_or(1);
+    let shared = SharedOut(out.as_mut_ptr());
+    let shared = &shared;
+    for wave in 0..waves {
+        let pieces: Vec<usize> = (0..batch * tiles)
+            .filter(|p| (p % tiles) % waves == wave)
+            .collect();
+        pieces
+            .into_par_iter()
+            .for_each_init(Vec::new, |col: &mut Vec<T>, piece| {
+                let (b, y0) = (piece / tiles, (piece % tiles) * rows);
+                let y1 = (y0 + rows).min(h_out);
+                let n = (y1 - y0) * w_out;
+                col.resize(depth * n, T::ZERO);
+                let g = &grad[b * s.c_out * pixels + y0 * w_out..];
+                // SAFETY: `col` holds depth × n values and is this thread's own.
+                unsafe {
+                    product(
+                        backward,
+                        s.c_out,
+                        (0, depth),
+                        g,
+                        pixels,
+                        n,
+                        col.as_mut_ptr(),
+                        n,
+                        false,
+                    );
+                }
+                // The input rows this tile's taps read.
+                let first = (y0 * s.stride).saturating_sub(s.padding);
+                let last = ((y1 - 1) * s.stride + s.k)
+                    .saturating_sub(s.padding)
+                    .min(s.h);
+                for (ci, taps) in col.chunks_exact(s.k * s.k * n).enumerate() {
+                    let at = ((b * s.c_in + ci) * s.h + first) * s.w;
+                    // SAFETY: the tiles of one wave add into disjoint input rows
+                    // (above), and each image's rows are its own.
+                    let rows = unsafe {
+                        std::slice::from_raw_parts_mut(shared.at(at), (last - first) * s.w)
+                    };
+                    scatter_channel(taps, s, (y0, y1), first, rows);
+                }
+            });
     }
-    let extra_h = (s.h + 2 * s.padding - s.k) % s.stride;
-    let extra_w = (s.w + 2 * s.padding - s.k) % s.stride;
-    let hd = (h_out - 1) * s.stride + 1 + 2 * edge + extra_h;
-    let wd = (w_out - 1) * s.stride + 1 + 2 * edge + extra_w;
-    let mut dilated = vec![T::ZERO; s.c_out * hd * wd];
-    for c in 0..s.c_out {
-        for y in 0..h_out {
-            let row = (c * hd + edge + y * s.stride) * wd + edge;
-            for x in 0..w_out {
-                dilated[row + x * s.stride] = grad[(c * h_out + y) * w_out + x];
+}
+
+/// Adds one input channel's `k²` rows of tap values (for output rows `y0..y1`) onto the
+/// input pixels each tap read, `rows` holding the input rows from `first` on: the
+/// adjoint of [`fill_channel`].
+fn scatter_channel<T: Element>(
+    taps: &[T],
+    s: &ConvShape,
+    (y0, y1): (usize, usize),
+    first: usize,
+    rows: &mut [T],
+) {
+    let w_out = s.out_w();
+    let n = (y1 - y0) * w_out;
+    let p = s.padding as isize;
+    for ky in 0..s.k {
+        for kx in 0..s.k {
+            let row = &taps[(ky * s.k + kx) * n..][..n];
+            let shift = kx as isize - p;
+            for (j, y) in (y0..y1).enumerate() {
+                let iy = (y * s.stride + ky) as isize - p;
+                if iy < 0 || iy >= s.h as isize {
+                    continue;
+                }
+                let iy = iy as usize - first;
+                let dst = &mut rows[iy * s.w..(iy + 1) * s.w];
+                let src = &row[j * w_out..(j + 1) * w_out];
+                // Output x added into input x·stride + shift, where that lies inside.
+                let lo = ((-shift).max(0) as usize).div_ceil(s.stride);
+                let hi = ((s.w as isize - shift + s.stride as isize - 1) / s.stride as isize)
+                    .clamp(lo as isize, w_out as isize) as usize;
+                if s.stride == 1 {
+                    let d =
+                        &mut dst[(lo as isize + shift) as usize..(hi as isize + shift) as usize];
+                    d.iter_mut()
+                        .zip(&src[lo..hi])
+                        .for_each(|(d, &v)| *d = *d + v);
+                } else {
+                    for (x, &v) in src.iter().enumerate().take(hi).skip(lo) {
+                        let ix = (x as isize * s.stride as isize + shift) as usize;
+                        dst[ix] = dst[ix] + v;
+                    }
+                }
             }
         }
     }
-    let back = ConvShape {
-        c_in: s.c_out,
-        h: hd,
-        w: wd,
-        c_out: s.c_in,
-        k: s.k,
-        padding: 0,
-        stride: 1,
-        dilation: 1,
-    };
-    conv2d(&dilated, flipped, None, &back)
 }
 
 #[cfg(test)]
@@ -463,6 +543,33 @@ mod tests {
             }
         }
         out
+    }
+
+    /// The adjoint of [`naive`] (no bias), summed directly.
+    fn naive_input_grad(grad: &[f64], kernel: &[f64], s: &ConvShape) -> Vec<f64> {
+        let (h_out, w_out) = (s.out_h(), s.out_w());
+        let mut gx = vec![0.0; s.c_in * s.h * s.w];
+        for co in 0..s.c_out {
+            for y in 0..h_out {
+                for x in 0..w_out {
+                    for ci in 0..s.c_in {
+                        for ky in 0..s.k {
+                            for kx in 0..s.k {
+                                let iy = (y * s.stride + ky) as isize - s.padding as isize;
+                                let ix = (x * s.stride + kx) as isize - s.padding as isize;
+                                if iy >= 0 && ix >= 0 && (iy as usize) < s.h && (ix as usize) < s.w
+                                {
+                                    gx[(ci * s.h + iy as usize) * s.w + ix as usize] += kernel
+                                        [((co * s.c_in + ci) * s.k + ky) * s.k + kx]
+                                        * grad[(co * h_out + y) * w_out + x];
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        gx
     }
 
     fn shapes() -> Vec<ConvShape> {
@@ -575,24 +682,49 @@ mod tests {
         }
     }
 
-    /// `⟨conv(x), g⟩ = ⟨x, conv_input_grad(g)⟩` for random x and g: the input gradient is
-    /// the adjoint of the (linear) forward, which is what the backward must be.
+    /// The input gradient is the adjoint of the (linear) forward: each tap's weight times
+    /// the output's gradient, added onto the input pixel the tap read. With fewer and
+    /// more output channels than input, for batches of one and two images, on one
+    /// thread and on three (where tiles of one row need three waves to stay apart).
     #[test]
     fn the_input_gradient_is_the_adjoint() {
-        for s in shapes() {
-            let input = values(s.c_in * s.h * s.w, 4);
-            let kernel = values(s.c_out * s.c_in * s.k * s.k, 5);
-            let grad = values(s.c_out * s.out_h() * s.out_w(), 6);
-            let y = conv2d(&input, &kernel, None, &s);
-            let flipped = flip_kernel(&kernel, s.c_out, s.c_in, s.k);
-            let gx = conv2d_input_grad(&grad, &flipped, &s);
-            assert_eq!(gx.len(), input.len(), "{s:?}");
-            let lhs: f64 = y.iter().zip(&grad).map(|(a, b)| a * b).sum();
-            let rhs: f64 = input.iter().zip(&gx).map(|(a, b)| a * b).sum();
-            assert!(
-                (lhs - rhs).abs() < 1e-10 * lhs.abs().max(1.0),
-                "{s:?}: {lhs} vs {rhs}"
-            );
+        for (threads, batch) in [(1, 1), (3, 2)] {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            for base in shapes() {
+                for (c_in, c_out) in [(3, 5), (5, 3)] {
+                    let s = ConvShape {
+                        c_in,
+                        c_out,
+                        ..base
+                    };
+                    let (image, per_out) = (c_in * s.h * s.w, c_out * s.out_h() * s.out_w());
+                    let kernel = values(c_out * c_in * s.k * s.k, 5);
+                    let grad = values(batch * per_out, 6);
+                    // Stale values in `gx`: they must be overwritten.
+                    let mut gx = vec![7.0; batch * image];
+                    pool.install(|| {
+                        conv2d_input_grad_into(
+                            &grad,
+                            batch,
+                            &backward_kernel(&kernel, &s),
+                            &s,
+                            &mut gx,
+                        )
+                    });
+                    for b in 0..batch {
+                        let want = naive_input_grad(&grad[b * per_out..][..per_out], &kernel, &s);
+                        for (a, w) in gx[b * image..][..image].iter().zip(&want) {
+                            assert!(
+                                (a - w).abs() < 1e-12,
+                                "{threads} threads, {s:?}, image {b} of {batch}: {a} vs {w}"
+                            );
+                        }
+                    }
+                }
+            }
         }
     }
 }

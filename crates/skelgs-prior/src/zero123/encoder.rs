@@ -127,11 +127,26 @@ fn contiguous_range(layout: &Layout, op: &str) -> candle_core::Result<std::ops::
         .ok_or_else(|| candle_core::Error::Msg(format!("{op}: the input is not contiguous")))
 }
 
-/// A kernel, its flip (the kernel of the input gradient, made at the first backward:
-/// the UNet never needs it) and the bias, as plain buffers.
+/// `f` of a CPU tensor's values in place (made contiguous first if need be): the
+/// backward ops read their gradients and saved inputs without copying them out.
+fn with_cpu_slice<T: WithDType, R>(
+    t: &Tensor,
+    op: &str,
+    f: impl FnOnce(&[T]) -> R,
+) -> candle_core::Result<R> {
+    let t = t.contiguous()?;
+    let (storage, layout) = t.storage_and_layout();
+    let candle_core::Storage::Cpu(storage) = &*storage else {
+        candle_core::bail!("{op}: the tensor is not on the CPU");
+    };
+    Ok(f(&storage.as_slice::<T>()?[contiguous_range(layout, op)?]))
+}
+
+/// A kernel, its layout for the input gradient (made at the first backward: the UNet
+/// never needs it) and the bias, as plain buffers.
 struct Weights<T> {
     kernel: Vec<T>,
-    flipped: std::sync::OnceLock<Vec<T>>,
+    backward: std::sync::OnceLock<Vec<T>>,
     bias: Option<Vec<T>>,
 }
 
@@ -139,7 +154,7 @@ impl<T: Element + WithDType> Weights<T> {
     fn new(kernel: &Tensor, bias: Option<&Tensor>) -> candle_core::Result<Weights<T>> {
         let kernel: Vec<T> = kernel.flatten_all()?.to_vec1()?;
         Ok(Weights {
-            flipped: std::sync::OnceLock::new(),
+            backward: std::sync::OnceLock::new(),
             kernel,
             bias: bias.map(|b| b.to_vec1()).transpose()?,
         })
@@ -210,18 +225,13 @@ impl CpuConv {
         b: usize,
         s: &ConvShape,
     ) -> candle_core::Result<Tensor> {
-        let g: Vec<T> = grad.flatten_all()?.to_vec1()?;
-        let image = s.c_out * s.out_h() * s.out_w();
-        let mut out = Vec::with_capacity(b * s.c_in * s.h * s.w);
-        for i in 0..b {
-            out.extend(conv_cpu::conv2d_input_grad(
-                &g[i * image..(i + 1) * image],
-                weights
-                    .flipped
-                    .get_or_init(|| conv_cpu::flip_kernel(&weights.kernel, s.c_out, s.c_in, s.k)),
-                s,
-            ));
-        }
+        let backward = weights
+            .backward
+            .get_or_init(|| conv_cpu::backward_kernel(&weights.kernel, s));
+        let mut out = vec![T::ZERO; b * s.c_in * s.h * s.w];
+        with_cpu_slice(grad, "frozen-conv2d", |g| {
+            conv_cpu::conv2d_input_grad_into(g, b, backward, s, &mut out)
+        })?;
         Tensor::from_vec(out, (b, s.c_in, s.h, s.w), grad.device())
     }
 }
@@ -390,9 +400,11 @@ impl CustomOp1 for CpuNormSilu {
             beta: &[T],
             s: &NormShape,
         ) -> candle_core::Result<Tensor> {
-            let x: Vec<T> = arg.flatten_all()?.to_vec1()?;
-            let g: Vec<T> = grad.flatten_all()?.to_vec1()?;
-            let dx = group_norm::input_grad(&x, gamma, beta, &g, s);
+            let dx = with_cpu_slice(arg, "norm-silu", |x| {
+                with_cpu_slice(grad, "norm-silu", |g| {
+                    group_norm::input_grad(x, gamma, beta, g, s)
+                })
+            })??;
             Tensor::from_vec(dx, arg.shape(), arg.device())
         }
         Ok(Some(match self.params.as_ref() {
