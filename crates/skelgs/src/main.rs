@@ -91,6 +91,8 @@ enum Command {
 }
 
 fn main() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    keep_freed_memory();
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
@@ -103,6 +105,21 @@ fn main() {
     if let Err(e) = dispatch(cli.command) {
         eprintln!("error: {e:#}");
         std::process::exit(1);
+    }
+}
+
+/// Keeps freed memory in the process for reuse. glibc hands every block above its
+/// mmap threshold (at most 32 MiB; the VAE encoder's 128-channel 256² activations are
+/// 32 MiB each) straight back to the kernel, which zeroes the pages again at the next
+/// allocation: in `skelgs bench sds --iters 3` that was 7.5 s of system time and 4.0 M
+/// page faults, 3.6 s and 1.6 M with this (docs/performance.md). The heap then stays at
+/// its high-water mark, which a fit reaches anyway.
+#[cfg(all(target_os = "linux", target_env = "gnu"))]
+fn keep_freed_memory() {
+    // SAFETY: mallopt only sets the allocator's parameters, before any thread starts.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_MAX, 0);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, i32::MAX);
     }
 }
 
