@@ -166,6 +166,37 @@ enum CpuWeights {
     F64(Weights<f64>),
 }
 
+/// The element types our CPU ops run on, with typed access to their weights.
+trait CpuElement: Element + WithDType {
+    fn conv(w: &CpuWeights) -> candle_core::Result<&Weights<Self>>;
+    fn norm(p: &NormParams) -> candle_core::Result<(&[Self], &[Self])>;
+}
+
+macro_rules! cpu_element {
+    ($t:ty, $v:ident) => {
+        impl CpuElement for $t {
+            fn conv(w: &CpuWeights) -> candle_core::Result<&Weights<$t>> {
+                match w {
+                    CpuWeights::$v(w) => Ok(w),
+                    _ => candle_core::bail!(
+                        "FrozenConv: the input's dtype differs from the kernel's"
+                    ),
+                }
+            }
+            fn norm(p: &NormParams) -> candle_core::Result<(&[$t], &[$t])> {
+                match p {
+                    NormParams::$v(g, b) => Ok((g, b)),
+                    _ => {
+                        candle_core::bail!("GroupNorm: the input's dtype differs from the weights'")
+                    }
+                }
+            }
+        }
+    };
+}
+cpu_element!(f32, F32);
+cpu_element!(f64, F64);
+
 /// The op of a CPU [`FrozenConv`]: our convolution forward, and a backward that is the
 /// input gradient only (the weights are frozen).
 #[derive(Clone)]
@@ -219,20 +250,13 @@ impl CpuConv {
         (out, Shape::from((b, s.c_out, s.out_h(), s.out_w())))
     }
 
-    fn input_grad<T: Element + WithDType>(
-        weights: &Weights<T>,
-        grad: &Tensor,
-        b: usize,
-        s: &ConvShape,
-    ) -> candle_core::Result<Tensor> {
+    fn input_grad<T: Element>(weights: &Weights<T>, g: &[T], b: usize, s: &ConvShape) -> Vec<T> {
         let backward = weights
             .backward
             .get_or_init(|| conv_cpu::backward_kernel(&weights.kernel, s));
         let mut out = vec![T::ZERO; b * s.c_in * s.h * s.w];
-        with_cpu_slice(grad, "frozen-conv2d", |g| {
-            conv_cpu::conv2d_input_grad_into(g, b, backward, s, &mut out)
-        })?;
-        Tensor::from_vec(out, (b, s.c_in, s.h, s.w), grad.device())
+        conv_cpu::conv2d_input_grad_into(g, b, backward, s, &mut out);
+        out
     }
 }
 
@@ -268,9 +292,14 @@ impl CustomOp1 for CpuConv {
         grad: &Tensor,
     ) -> candle_core::Result<Option<Tensor>> {
         let (b, s) = self.shape(arg.dims())?;
+        let dims = (b, s.c_in, s.h, s.w);
         let g = match self.weights.as_ref() {
-            CpuWeights::F32(w) => CpuConv::input_grad(w, grad, b, &s)?,
-            CpuWeights::F64(w) => CpuConv::input_grad(w, grad, b, &s)?,
+            CpuWeights::F32(w) => with_cpu_slice(grad, self.name(), |g| {
+                Tensor::from_vec(CpuConv::input_grad(w, g, b, &s), dims, grad.device())
+            })??,
+            CpuWeights::F64(w) => with_cpu_slice(grad, self.name(), |g| {
+                Tensor::from_vec(CpuConv::input_grad(w, g, b, &s), dims, grad.device())
+            })??,
         };
         Ok(Some(g))
     }
@@ -454,8 +483,31 @@ impl ResnetBlock {
     }
 }
 
+impl ResnetBlock {
+    /// The block as one op, where all its parts run on our CPU kernels in `x`'s dtype.
+    fn cpu_op(&self, x: &Tensor) -> Option<CpuResnet> {
+        let norm = |n: &NormSilu| n.cpu.clone().filter(|op| op.dtype() == x.dtype());
+        let shortcut = match &self.shortcut {
+            Some(conv) => Some(conv.cpu.clone()?),
+            None => None,
+        };
+        x.device().is_cpu().then_some(())?;
+        Some(CpuResnet {
+            norm1: norm(&self.norm1)?,
+            conv1: self.conv1.cpu.clone()?,
+            norm2: norm(&self.norm2)?,
+            conv2: self.conv2.cpu.clone()?,
+            shortcut,
+            saved: Arc::new(std::sync::Mutex::new(None)),
+        })
+    }
+}
+
 impl Module for ResnetBlock {
     fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        if let Some(op) = self.cpu_op(x) {
+            return x.contiguous()?.apply_op1(op);
+        }
         let h = self.norm1.forward(x)?.apply(&self.conv1)?;
         let h = self.norm2.forward(&h)?.apply(&self.conv2)?;
         let skip = match &self.shortcut {
@@ -463,6 +515,148 @@ impl Module for ResnetBlock {
             None => x.clone(),
         };
         skip + h
+    }
+}
+
+/// A whole [`ResnetBlock`] as one op on our CPU kernels. Through candle each of its
+/// five ops would have its own backward node, and candle's backward allocates, zeroes
+/// and adds a gradient tensor for every node (the encoder's largest are 32 MiB); here
+/// the backward runs straight through, from the one tensor the forward keeps: the
+/// first convolution's output, the second norm's input (the first norm's is the op's
+/// input).
+#[derive(Clone)]
+struct CpuResnet {
+    norm1: CpuNormSilu,
+    conv1: CpuConv,
+    norm2: CpuNormSilu,
+    conv2: CpuConv,
+    shortcut: Option<CpuConv>,
+    /// The first convolution's output, kept by the forward for the backward.
+    saved: Arc<std::sync::Mutex<Option<CpuStorage>>>,
+}
+
+impl CpuResnet {
+    /// The block's output and the first convolution's output.
+    fn forward<T: CpuElement>(
+        &self,
+        x: &[T],
+        dims: &[usize],
+    ) -> candle_core::Result<(Vec<T>, Vec<T>)> {
+        let (b, s1) = self.conv1.shape(dims)?;
+        let (g1, b1) = T::norm(&self.norm1.params)?;
+        let h1 = group_norm::forward(x, g1, b1, &self.norm1.shape(dims)?);
+        let (c1, _) = CpuConv::forward(T::conv(&self.conv1.weights)?, &h1, b, &s1);
+        let mid = [b, s1.c_out, s1.out_h(), s1.out_w()];
+        let (b2, s2) = self.conv2.shape(&mid)?;
+        let (g2, bt2) = T::norm(&self.norm2.params)?;
+        let h2 = group_norm::forward(&c1, g2, bt2, &self.norm2.shape(&mid)?);
+        let (mut out, _) = CpuConv::forward(T::conv(&self.conv2.weights)?, &h2, b2, &s2);
+        match &self.shortcut {
+            Some(conv) => {
+                let (b, s) = conv.shape(dims)?;
+                let (skip, _) = CpuConv::forward(T::conv(&conv.weights)?, x, b, &s);
+                out.iter_mut().zip(&skip).for_each(|(o, &v)| *o = *o + v);
+            }
+            None => out.iter_mut().zip(x).for_each(|(o, &v)| *o = *o + v),
+        }
+        Ok((out, c1))
+    }
+
+    /// `∂L/∂x` from the output's gradient `g`, the input `x` and the first
+    /// convolution's output `c1`.
+    fn input_grad<T: CpuElement>(
+        &self,
+        x: &[T],
+        c1: &[T],
+        g: &[T],
+        dims: &[usize],
+    ) -> candle_core::Result<Vec<T>> {
+        let (b, s1) = self.conv1.shape(dims)?;
+        let mid = [b, s1.c_out, s1.out_h(), s1.out_w()];
+        let (_, s2) = self.conv2.shape(&mid)?;
+        let d_h2 = CpuConv::input_grad(T::conv(&self.conv2.weights)?, g, b, &s2);
+        let (g2, bt2) = T::norm(&self.norm2.params)?;
+        let d_c1 = group_norm::input_grad(c1, g2, bt2, &d_h2, &self.norm2.shape(&mid)?);
+        let d_h1 = CpuConv::input_grad(T::conv(&self.conv1.weights)?, &d_c1, b, &s1);
+        let (g1, b1) = T::norm(&self.norm1.params)?;
+        let mut dx = group_norm::input_grad(x, g1, b1, &d_h1, &self.norm1.shape(dims)?);
+        match &self.shortcut {
+            Some(conv) => {
+                let (_, s) = conv.shape(dims)?;
+                let d_skip = CpuConv::input_grad(T::conv(&conv.weights)?, g, b, &s);
+                dx.iter_mut().zip(&d_skip).for_each(|(d, &v)| *d = *d + v);
+            }
+            None => dx.iter_mut().zip(g).for_each(|(d, &v)| *d = *d + v),
+        }
+        Ok(dx)
+    }
+
+    fn run_forward<T: CpuElement>(
+        &self,
+        x: &[T],
+        layout: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let x = &x[contiguous_range(layout, self.name())?];
+        let (out, c1) = self.forward(x, layout.dims())?;
+        // Both convolutions keep the size (3×3, padding 1, stride 1).
+        let (b, s) = self.conv1.shape(layout.dims())?;
+        *self.saved.lock().map_err(|_| poisoned())? = Some(T::to_cpu_storage_owned(c1));
+        Ok((
+            T::to_cpu_storage_owned(out),
+            Shape::from((b, self.conv2.c_out, s.out_h(), s.out_w())),
+        ))
+    }
+
+    fn run_backward<T: CpuElement>(
+        &self,
+        arg: &Tensor,
+        grad: &Tensor,
+    ) -> candle_core::Result<Tensor> {
+        let saved = self.saved.lock().map_err(|_| poisoned())?;
+        let dims = arg.dims();
+        let dx = with_cpu_slice(arg, self.name(), |x: &[T]| {
+            with_cpu_slice(grad, self.name(), |g: &[T]| match saved.as_ref() {
+                Some(c1) => self.input_grad(x, T::cpu_storage_as_slice(c1)?, g, dims),
+                // Only a forward that failed leaves nothing: recompute.
+                None => self.input_grad(x, &self.forward(x, dims)?.1, g, dims),
+            })
+        })???;
+        Tensor::from_vec(dx, arg.shape(), arg.device())
+    }
+}
+
+fn poisoned() -> candle_core::Error {
+    candle_core::Error::Msg("resnet-block: a thread panicked holding its saved tensor".into())
+}
+
+impl CustomOp1 for CpuResnet {
+    fn name(&self) -> &'static str {
+        "resnet-block"
+    }
+
+    fn cpu_fwd(
+        &self,
+        storage: &CpuStorage,
+        layout: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        match storage {
+            CpuStorage::F32(x) => self.run_forward(x, layout),
+            CpuStorage::F64(x) => self.run_forward(x, layout),
+            _ => candle_core::bail!("resnet-block: the input is neither f32 nor f64"),
+        }
+    }
+
+    fn bwd(
+        &self,
+        arg: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> candle_core::Result<Option<Tensor>> {
+        Ok(Some(match arg.dtype() {
+            DType::F32 => self.run_backward::<f32>(arg, grad)?,
+            DType::F64 => self.run_backward::<f64>(arg, grad)?,
+            other => candle_core::bail!("resnet-block: f32 or f64 input, got {other:?}"),
+        }))
     }
 }
 
@@ -698,6 +892,55 @@ mod tests {
                         (fd - grad[i]).abs() <= 1e-7 * scale,
                         "k {k} p {p} s {s} {h}x{w} at {i}: fd {fd} vs {}",
                         grad[i]
+                    );
+                }
+            }
+        }
+    }
+
+    /// The fused ResNet block (one op, its backward straight through) against the same
+    /// block run as candle's modules and differentiated by candle's autograd, in f64,
+    /// with and without the 1×1 skip convolution, on a batch of two.
+    #[test]
+    fn the_fused_resnet_block_equals_candles_modules() {
+        for (c_in, c_out) in [(4, 4), (4, 8)] {
+            let mut tensors = std::collections::HashMap::new();
+            let mut add = |name: &str, shape: &[usize], seed: u64, offset: f64| {
+                let t = (normal(seed, shape) * 0.5).unwrap() + offset;
+                tensors.insert(name.to_string(), t.unwrap());
+            };
+            add("norm1.weight", &[c_in], 1, 1.0);
+            add("norm1.bias", &[c_in], 2, 0.0);
+            add("conv1.weight", &[c_out, c_in, 3, 3], 3, 0.0);
+            add("conv1.bias", &[c_out], 4, 0.0);
+            add("norm2.weight", &[c_out], 5, 1.0);
+            add("norm2.bias", &[c_out], 6, 0.0);
+            add("conv2.weight", &[c_out, c_out, 3, 3], 7, 0.0);
+            add("conv2.bias", &[c_out], 8, 0.0);
+            add("conv_shortcut.weight", &[c_out, c_in, 1, 1], 9, 0.0);
+            add("conv_shortcut.bias", &[c_out], 10, 0.0);
+            let vb = VarBuilder::from_tensors(tensors, DType::F64, &Device::Cpu);
+            let fused = ResnetBlock::load(&vb, c_in, c_out, 2, true).unwrap();
+            let modules = ResnetBlock::load(&vb, c_in, c_out, 2, false).unwrap();
+            let x = normal(11, &[2, c_in, 7, 6]);
+            assert!(fused.cpu_op(&x).is_some() && modules.cpu_op(&x).is_none());
+            let r = normal(12, &[2, c_out, 7, 6]);
+            let run = |block: &ResnetBlock| {
+                let x = Var::from_tensor(&x).unwrap();
+                let y = block.forward(x.as_tensor()).unwrap();
+                let grads = (&y * &r).unwrap().sum_all().unwrap().backward().unwrap();
+                (
+                    values(&y),
+                    values(grads.get(x.as_tensor()).expect("a gradient")),
+                )
+            };
+            let ((y, g), (y_ref, g_ref)) = (run(&fused), run(&modules));
+            for (what, a, b) in [("output", &y, &y_ref), ("gradient", &g, &g_ref)] {
+                let scale = b.iter().fold(0f64, |m, v| m.max(v.abs()));
+                for (u, v) in a.iter().zip(b.iter()) {
+                    assert!(
+                        (u - v).abs() <= 1e-12 * scale,
+                        "{c_in}->{c_out} {what}: {u} vs {v}"
                     );
                 }
             }
