@@ -85,8 +85,9 @@ pub struct FitArgs {
 
 /// The per-step estimate of one SDS step on a CPU when --sds-seconds is not given:
 /// `skelgs bench sds` (zero123-xl shapes, 2 threads) on a shared 2-core AMD EPYC
-/// (Zen 2, AVX2), 9.5 and 9.7 s in two rounds (give your own with --sds-seconds).
-pub const CPU_SDS_STEP_SECONDS: f64 = 9.6;
+/// (Zen 2, AVX2), 6.70, 6.77 and 6.82 s in three rounds (give your own with
+/// --sds-seconds).
+pub const CPU_SDS_STEP_SECONDS: f64 = 6.8;
 
 /// The line printed before a fit with a prior: how many SDS evaluations the stages to run
 /// make and what they cost at `per_step` seconds each (None: no estimate, e.g. CUDA).

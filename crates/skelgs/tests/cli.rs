@@ -1023,7 +1023,7 @@ fn cpu_prior_preset_prints_its_schedule_and_expected_time() {
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(!out.status.success());
     assert!(
-        stdout.contains("expected wall time of the prior: 580 SDS evaluations × 9.6 s (a stated per-step estimate"),
+        stdout.contains("expected wall time of the prior: 580 SDS evaluations × 6.8 s (a stated per-step estimate"),
         "{stdout}"
     );
     let out = fit(&["--stages", "static", "--sds-seconds", "6"]);

@@ -2,7 +2,8 @@
 //! rows, each an im2col block (filled row by row with contiguous copies) times the
 //! kernel in one GEMM written straight into the NCHW output. candle's own CPU
 //! convolution gathers its im2col tiles element by element and spends more time there
-//! than in the GEMM.
+//! than in the GEMM. The input gradient is the adjoint: the transposed kernel times the
+//! gradient, per tile, added back onto the input pixels the taps read (col2im).
 
 use gemm::Parallelism;
 use rayon::prelude::*;

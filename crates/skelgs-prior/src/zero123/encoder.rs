@@ -3,9 +3,9 @@
 //! a convolution always computes the kernel's gradient too (frozen weights here) and
 //! does the input's with a naive CPU transposed convolution. On the CPU every
 //! convolution of this encoder is a [`FrozenConv`] and every GroupNorm + SiLU a
-//! `NormSilu`, both our kernels (`super::cpu`) whose backward computes the input
-//! gradient only; the convolution's is a convolution of the gradient with the flipped
-//! kernel.
+//! `NormSilu`, both our kernels (`crate::kernels`) whose backward computes the input
+//! gradient only (the convolution's by col2im), and each ResNet block runs as one op
+//! whose backward goes straight through its five parts.
 //!
 //! Architecture (diffusers' `Encoder` with `DownEncoderBlock2D`s, SD 1.x): `conv_in`;
 //! per level `layers_per_block` ResNet blocks, then a stride-2 convolution after
