@@ -30,12 +30,43 @@ impl NormShape {
     }
 }
 
-/// The group's mean and `1 / √(σ² + ε)` (two passes).
+/// Partial sums per lane: f64 adds in one chain each wait for the one before, eight
+/// independent chains pipeline and vectorise (the order stays fixed).
+const LANES: usize = 8;
+
+/// `(Σ u, Σ v)` over `(u, v) = f(a_i, b_i)`, in f64.
+fn pair_sums<T: Element>(a: &[T], b: &[T], f: impl Fn(f64, f64) -> (f64, f64)) -> (f64, f64) {
+    let (mut su, mut sv) = ([0.0; LANES], [0.0; LANES]);
+    let (ca, cb) = (a.chunks_exact(LANES), b.chunks_exact(LANES));
+    let rest = ca.remainder().iter().zip(cb.remainder());
+    for (a, b) in ca.zip(cb) {
+        for j in 0..LANES {
+            let (u, v) = f(a[j].to_f64(), b[j].to_f64());
+            su[j] += u;
+            sv[j] += v;
+        }
+    }
+    let (mut u_sum, mut v_sum) = (su.iter().sum::<f64>(), sv.iter().sum::<f64>());
+    for (a, b) in rest {
+        let (u, v) = f(a.to_f64(), b.to_f64());
+        u_sum += u;
+        v_sum += v;
+    }
+    (u_sum, v_sum)
+}
+
+/// The group's mean and `1 / √(σ² + ε)`, in one pass: the sums are of `x − x₀` so that
+/// `Σd² / n − (Σd / n)²` does not cancel where the mean is far from zero.
 fn stats<T: Element>(x: &[T], eps: f64) -> (f64, f64) {
-    let n = x.len() as f64;
-    let mean = x.iter().map(|v| v.to_f64()).sum::<f64>() / n;
-    let var = x.iter().map(|v| (v.to_f64() - mean).powi(2)).sum::<f64>() / n;
-    (mean, 1.0 / (var + eps).sqrt())
+    let shift = x.first().map_or(0.0, |v| v.to_f64());
+    let (s1, s2) = pair_sums(x, x, |v, _| {
+        let d = v - shift;
+        (d, d * d)
+    });
+    let n = x.len().max(1) as f64;
+    let m = s1 / n;
+    let var = (s2 / n - m * m).max(0.0);
+    (shift + m, 1.0 / (var + eps).sqrt())
 }
 
 /// `z` for a batch `x` (any number of images, NCHW, contiguous).
@@ -81,7 +112,8 @@ pub fn input_grad<T: Element>(
         .for_each(|(chunk, (dx, (x, dz)))| {
             let (mean, r) = stats(x, s.eps);
             let (mean_t, r_t) = (T::from_f64(mean), T::from_f64(r));
-            // Pass 1: g into dx (a loop that vectorises), then the two group sums.
+            // Pass 1: g into dx (a loop that vectorises), then the two group sums while
+            // the channel is in cache.
             let (mut sum_g, mut sum_gx) = (0.0, 0.0);
             for (c_local, ((dx, x), dz)) in dx
                 .chunks_mut(s.pixels)
@@ -96,11 +128,9 @@ pub fn input_grad<T: Element>(
                     let sg = y.sigmoid();
                     *dx = gm * dz * sg * (T::ONE + y * (T::ONE - sg));
                 }
-                for (&g, &x) in dx.iter().zip(x) {
-                    let g = g.to_f64();
-                    sum_g += g;
-                    sum_gx += g * (x.to_f64() - mean) * r;
-                }
+                let (g, gx) = pair_sums(dx, x, |g, x| (g, g * (x - mean) * r));
+                sum_g += g;
+                sum_gx += gx;
             }
             // Pass 2: dx = r (g − mean(g) − x̂ mean(g x̂)).
             let n = len as f64;
