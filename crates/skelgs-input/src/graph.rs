@@ -644,6 +644,7 @@ fn conv<'a>(node: &Node, get: &dyn Fn(usize) -> Option<&'a Tensor>) -> Result<Te
         c_out,
         k: kh,
         padding: first("pads", 0) as usize,
+        pad_end: 0,
         stride: first("strides", 1).max(1) as usize,
         dilation: first("dilations", 1).max(1) as usize,
     };

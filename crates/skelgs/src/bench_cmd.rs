@@ -674,6 +674,7 @@ fn bench_conv(args: &BenchConvArgs) -> Result<()> {
             c_out,
             k,
             padding,
+            pad_end: 0,
             stride,
             dilation: 1,
         };

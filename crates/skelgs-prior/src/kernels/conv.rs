@@ -22,7 +22,9 @@ const BLOCKS_PER_THREAD: usize = 4;
 const MIN_BLOCK_ROWS: usize = 32;
 
 /// One image's convolution: `[c_in, h, w]` by a square `[c_out, c_in, k, k]` kernel with
-/// symmetric zero padding, a stride and a dilation (taps `dilation` pixels apart).
+/// zero padding (`padding` on every side, and `pad_end` more after the last row and
+/// column: diffusers' downsamplers pad only there), a stride and a dilation (taps
+/// `dilation` pixels apart).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct ConvShape {
     pub c_in: usize,
@@ -31,6 +33,7 @@ pub struct ConvShape {
     pub c_out: usize,
     pub k: usize,
     pub padding: usize,
+    pub pad_end: usize,
     pub stride: usize,
     pub dilation: usize,
 }
@@ -42,11 +45,11 @@ impl ConvShape {
     }
 
     pub fn out_h(&self) -> usize {
-        (self.h + 2 * self.padding - self.span()) / self.stride + 1
+        (self.h + 2 * self.padding + self.pad_end - self.span()) / self.stride + 1
     }
 
     pub fn out_w(&self) -> usize {
-        (self.w + 2 * self.padding - self.span()) / self.stride + 1
+        (self.w + 2 * self.padding + self.pad_end - self.span()) / self.stride + 1
     }
 }
 
@@ -263,7 +266,7 @@ pub fn conv2d_into<T: Element>(
         }
     }
     // A 1×1 stride-1 convolution of one image is a plain matrix product with it.
-    let direct = s.k == 1 && s.stride == 1 && s.padding == 0;
+    let direct = s.k == 1 && s.stride == 1 && s.padding == 0 && s.pad_end == 0;
     let threads = rayon::current_num_threads();
     // The columns are depth × batch·pixels, the kernel c_out × depth.
     let columns_outweigh = batch * pixels >= s.c_out;
@@ -586,7 +589,7 @@ mod tests {
 
     fn shapes_with(cases: &[(usize, usize, usize)], dilation: usize) -> Vec<ConvShape> {
         let mut v = Vec::new();
-        for &(k, padding, stride) in cases {
+        for (&(k, padding, stride), pad_end) in cases.iter().flat_map(|c| [(c, 0), (c, 1)]) {
             // Sizes around the tile width, so some tiles are partial; odd and even sides.
             for (h, w) in [(7, 6), (6, 7), (40, 33), (3, 1100)] {
                 v.push(ConvShape {
@@ -596,13 +599,17 @@ mod tests {
                     c_out: 5,
                     k,
                     padding,
+                    pad_end,
                     stride,
                     dilation,
                 });
             }
         }
         // Only shapes with at least one output pixel.
-        v.retain(|s| s.h + 2 * s.padding >= s.span() && s.w + 2 * s.padding >= s.span());
+        v.retain(|s| {
+            let pad = 2 * s.padding + s.pad_end;
+            s.h + pad >= s.span() && s.w + pad >= s.span()
+        });
         v
     }
 
@@ -653,6 +660,7 @@ mod tests {
                     c_out: 70,
                     k,
                     padding,
+                    pad_end: 0,
                     stride,
                     dilation: 1,
                 };

@@ -28,13 +28,14 @@ use crate::kernels::Element;
 
 const NORM_EPS: f64 = 1e-6;
 
-/// A convolution with frozen weights (square kernel, symmetric padding, no dilation or
-/// groups).
+/// A convolution with frozen weights (square kernel, symmetric padding and optionally
+/// more after the last row and column, no dilation or groups).
 pub struct FrozenConv {
     /// candle's kernel and bias, kept only where our kernels do not run (they hold their
     /// own copy: the UNet's weights are gigabytes).
     candle: Option<(Tensor, Option<Tensor>)>,
     padding: usize,
+    pad_end: usize,
     stride: usize,
     /// Our CPU kernels' copy of the weights (f32 or f64 on the CPU, when asked for): the
     /// op's forward and its input-only backward.
@@ -71,6 +72,7 @@ impl FrozenConv {
             c_in,
             k: k_h,
             padding,
+            pad_end: 0,
             stride,
         });
         Ok(FrozenConv {
@@ -80,9 +82,21 @@ impl FrozenConv {
                 Some((kernel, bias))
             },
             padding,
+            pad_end: 0,
             stride,
             cpu,
         })
+    }
+
+    /// The same convolution with `pad_end` more zero rows and columns after the input's
+    /// last (diffusers' downsamplers pad right and bottom by one, then convolve with
+    /// padding 0); our kernel reads them as zeros instead of copying the input padded.
+    pub(super) fn padded_at_end(mut self, pad_end: usize) -> FrozenConv {
+        self.pad_end = pad_end;
+        if let Some(cpu) = &mut self.cpu {
+            cpu.pad_end = pad_end;
+        }
+        self
     }
 
     /// Loads `{vb}.weight` `[C_out, C_in, k, k]` and `{vb}.bias`.
@@ -108,6 +122,9 @@ impl Module for FrozenConv {
             // kernel's is refused by the op.
             (Some(op), _) => x.contiguous()?.apply_op1(op.clone()),
             (None, Some((kernel, bias))) => {
+                let x =
+                    &x.pad_with_zeros(3, 0, self.pad_end)?
+                        .pad_with_zeros(2, 0, self.pad_end)?;
                 let y = x.conv2d(kernel, self.padding, self.stride, 1, 1)?;
                 match bias {
                     Some(b) => y.broadcast_add(&b.reshape((1, (), 1, 1))?),
@@ -206,6 +223,7 @@ struct CpuConv {
     c_in: usize,
     k: usize,
     padding: usize,
+    pad_end: usize,
     stride: usize,
 }
 
@@ -214,13 +232,15 @@ impl CpuConv {
         let &[b, c_in, h, w] = dims else {
             candle_core::bail!("FrozenConv: input of shape {dims:?}, expected [B, C, H, W]");
         };
-        if c_in != self.c_in || h + 2 * self.padding < self.k || w + 2 * self.padding < self.k {
+        let pad = 2 * self.padding + self.pad_end;
+        if c_in != self.c_in || h + pad < self.k || w + pad < self.k {
             candle_core::bail!(
                 "FrozenConv: input of shape {dims:?} for a kernel [{}, {}, {k}, {k}] with \
-                 padding {}",
+                 padding {} (and {} after the end)",
                 self.c_out,
                 self.c_in,
                 self.padding,
+                self.pad_end,
                 k = self.k
             );
         }
@@ -233,6 +253,7 @@ impl CpuConv {
                 c_out: self.c_out,
                 k: self.k,
                 padding: self.padding,
+                pad_end: self.pad_end,
                 stride: self.stride,
                 dilation: 1,
             },
@@ -724,7 +745,7 @@ impl VaeEncoder {
             }
             let downsample = if i + 1 < channels.len() {
                 let vb = block.pp("downsamplers").pp("0").pp("conv");
-                Some(FrozenConv::load(&vb, c_out, c_out, 3, 0, 2, cpu_kernels)?)
+                Some(FrozenConv::load(&vb, c_out, c_out, 3, 0, 2, cpu_kernels)?.padded_at_end(1))
             } else {
                 None
             };
@@ -796,8 +817,6 @@ impl VaeEncoder {
                 h = resnet.forward(&h)?;
             }
             if let Some(down) = &level.downsample {
-                // diffusers pads right and bottom by one, then convolves with padding 0.
-                h = h.pad_with_zeros(3, 0, 1)?.pad_with_zeros(2, 0, 1)?;
                 h = down.forward(&h)?;
             }
         }
@@ -845,16 +864,28 @@ mod tests {
 
     /// The input-only backward against central finite differences (float64) and against
     /// candle's own convolution backward, for every kernel size, padding and stride the
-    /// encoder uses, on odd and even sides (where stride 2 skips the last row or not).
+    /// encoder uses (the downsampler's padding after the end too, which candle's path
+    /// makes by padding the input), on odd and even sides (where stride 2 skips the last
+    /// row or not).
     #[test]
     fn input_gradient_matches_finite_differences_and_candle() {
-        for (k, p, s) in [(3, 1, 1), (3, 0, 2), (1, 0, 1), (3, 1, 2)] {
+        for (k, p, s, end) in [
+            (3, 1, 1, 0),
+            (3, 0, 2, 0),
+            (3, 0, 2, 1),
+            (1, 0, 1, 0),
+            (3, 1, 2, 0),
+        ] {
             for (h, w) in [(7, 7), (6, 6), (7, 6), (6, 7)] {
                 let kernel = normal(10 + k as u64, &[4, 3, k, k]);
                 let bias = normal(20, &[4]);
                 let x = normal(30, &[1, 3, h, w]);
-                let fast = FrozenConv::new(kernel.clone(), Some(bias.clone()), p, s, true).unwrap();
-                let plain = FrozenConv::new(kernel, Some(bias), p, s, false).unwrap();
+                let fast = FrozenConv::new(kernel.clone(), Some(bias.clone()), p, s, true)
+                    .unwrap()
+                    .padded_at_end(end);
+                let plain = FrozenConv::new(kernel, Some(bias), p, s, false)
+                    .unwrap()
+                    .padded_at_end(end);
                 let out_shape = plain.forward(&x).unwrap().dims().to_vec();
                 let r = normal(40, &out_shape);
 
