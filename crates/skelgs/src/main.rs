@@ -111,9 +111,10 @@ fn main() {
 /// Keeps freed memory in the process for reuse. glibc hands every block above its
 /// mmap threshold (at most 32 MiB; the VAE encoder's 128-channel 256² activations are
 /// 32 MiB each) straight back to the kernel, which zeroes the pages again at the next
-/// allocation: in `skelgs bench sds --iters 3` that was 7.5 s of system time and 4.0 M
-/// page faults, 3.6 s and 1.6 M with this (docs/performance.md). The heap then stays at
-/// its high-water mark, which a fit reaches anyway.
+/// allocation: `/usr/bin/time -f "%S s, %R faults" skelgs bench sds --iters 3` gave
+/// 7.5 s of system time and 4.0 M page faults before, 4.5 s and 1.6 M with this
+/// (docs/performance.md). The heap then stays at its high-water mark, which a fit
+/// reaches anyway.
 #[cfg(all(target_os = "linux", target_env = "gnu"))]
 fn keep_freed_memory() {
     // SAFETY: mallopt only sets the allocator's parameters, before any thread starts.

@@ -417,11 +417,11 @@ pub fn conv2d_input_grad_into<T: Element>(
     let depth = s.c_in * s.k * s.k;
     let rows = rows_per_tile(batch, h_out, w_out);
     let tiles = h_out.div_ceil(rows);
-    // A tile of `rows` output rows adds into `(rows − 1)·stride + k` input rows; tiles
-    // `waves` apart touch none in common, so each wave's tiles run in parallel.
-    let waves = (1..)
-        .find(|w| w * rows * s.stride > (rows - 1) * s.stride + s.k - 1)
-        .unwrap_or(1);
+    // A tile of `rows` output rows adds into `(rows − 1)·stride + k` input rows, and the
+    // next tile starts `rows·stride` lower: tiles `waves` apart (the fewest with
+    // `waves·rows·stride > (rows − 1)·stride + k − 1`) touch none in common, so each
+    // wave's tiles run in parallel.
+    let waves = ((rows - 1) * s.stride + s.k - 1) / (rows * s.stride) + 1;
     let shared = SharedOut(out.as_mut_ptr());
     let shared = &shared;
     for wave in 0..waves {
@@ -450,11 +450,12 @@ pub fn conv2d_input_grad_into<T: Element>(
                         false,
                     );
                 }
-                // The input rows this tile's taps read.
-                let first = (y0 * s.stride).saturating_sub(s.padding);
+                // The input rows this tile's taps read (none where it reads only the
+                // padding after the end).
+                let first = (y0 * s.stride).saturating_sub(s.padding).min(s.h);
                 let last = ((y1 - 1) * s.stride + s.k)
                     .saturating_sub(s.padding)
-                    .min(s.h);
+                    .clamp(first, s.h);
                 for (ci, taps) in col.chunks_exact(s.k * s.k * n).enumerate() {
                     let at = ((b * s.c_in + ci) * s.h + first) * s.w;
                     // SAFETY: the tiles of one wave add into disjoint input rows
@@ -485,6 +486,10 @@ fn scatter_channel<T: Element>(
         for kx in 0..s.k {
             let row = &taps[(ky * s.k + kx) * n..][..n];
             let shift = kx as isize - p;
+            // Output x adds into input x·stride + shift, for x in lo..hi (inside).
+            let lo = ((-shift).max(0) as usize).div_ceil(s.stride);
+            let hi = ((s.w as isize - shift + s.stride as isize - 1) / s.stride as isize)
+                .clamp(lo as isize, w_out as isize) as usize;
             for (j, y) in (y0..y1).enumerate() {
                 let iy = (y * s.stride + ky) as isize - p;
                 if iy < 0 || iy >= s.h as isize {
@@ -493,10 +498,6 @@ fn scatter_channel<T: Element>(
                 let iy = iy as usize - first;
                 let dst = &mut rows[iy * s.w..(iy + 1) * s.w];
                 let src = &row[j * w_out..(j + 1) * w_out];
-                // Output x added into input x·stride + shift, where that lies inside.
-                let lo = ((-shift).max(0) as usize).div_ceil(s.stride);
-                let hi = ((s.w as isize - shift + s.stride as isize - 1) / s.stride as isize)
-                    .clamp(lo as isize, w_out as isize) as usize;
                 if s.stride == 1 {
                     let d =
                         &mut dst[(lo as isize + shift) as usize..(hi as isize + shift) as usize];
@@ -589,7 +590,10 @@ mod tests {
 
     fn shapes_with(cases: &[(usize, usize, usize)], dilation: usize) -> Vec<ConvShape> {
         let mut v = Vec::new();
-        for (&(k, padding, stride), pad_end) in cases.iter().flat_map(|c| [(c, 0), (c, 1)]) {
+        // Padding after the end too: by two, a 1×1 kernel's last output rows read
+        // nothing but padding.
+        for (&(k, padding, stride), pad_end) in cases.iter().flat_map(|c| [(c, 0), (c, 1), (c, 2)])
+        {
             // Sizes around the tile width, so some tiles are partial; odd and even sides.
             for (h, w) in [(7, 6), (6, 7), (40, 33), (3, 1100)] {
                 v.push(ConvShape {

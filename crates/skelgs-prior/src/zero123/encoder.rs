@@ -291,18 +291,10 @@ impl CustomOp1 for CpuConv {
         storage: &CpuStorage,
         layout: &Layout,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
-        let range = contiguous_range(layout, self.name())?;
-        let (b, s) = self.shape(layout.dims())?;
-        match (storage, self.weights.as_ref()) {
-            (CpuStorage::F32(x), CpuWeights::F32(w)) => {
-                let (out, shape) = CpuConv::forward(w, &x[range], b, &s);
-                Ok((CpuStorage::F32(out), shape))
-            }
-            (CpuStorage::F64(x), CpuWeights::F64(w)) => {
-                let (out, shape) = CpuConv::forward(w, &x[range], b, &s);
-                Ok((CpuStorage::F64(out), shape))
-            }
-            _ => candle_core::bail!("FrozenConv: the input's dtype differs from the kernel's"),
+        match storage {
+            CpuStorage::F32(x) => self.run_forward(x, layout),
+            CpuStorage::F64(x) => self.run_forward(x, layout),
+            _ => candle_core::bail!("FrozenConv: the input is neither f32 nor f64"),
         }
     }
 
@@ -312,17 +304,37 @@ impl CustomOp1 for CpuConv {
         _res: &Tensor,
         grad: &Tensor,
     ) -> candle_core::Result<Option<Tensor>> {
+        Ok(Some(match arg.dtype() {
+            DType::F32 => self.run_backward::<f32>(arg, grad)?,
+            DType::F64 => self.run_backward::<f64>(arg, grad)?,
+            other => candle_core::bail!("FrozenConv: f32 or f64 input, got {other:?}"),
+        }))
+    }
+}
+
+impl CpuConv {
+    fn run_forward<T: CpuElement>(
+        &self,
+        x: &[T],
+        layout: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let (b, s) = self.shape(layout.dims())?;
+        let x = &x[contiguous_range(layout, self.name())?];
+        let (out, shape) = CpuConv::forward(T::conv(&self.weights)?, x, b, &s);
+        Ok((T::to_cpu_storage_owned(out), shape))
+    }
+
+    fn run_backward<T: CpuElement>(
+        &self,
+        arg: &Tensor,
+        grad: &Tensor,
+    ) -> candle_core::Result<Tensor> {
         let (b, s) = self.shape(arg.dims())?;
-        let dims = (b, s.c_in, s.h, s.w);
-        let g = match self.weights.as_ref() {
-            CpuWeights::F32(w) => with_cpu_slice(grad, self.name(), |g| {
-                Tensor::from_vec(CpuConv::input_grad(w, g, b, &s), dims, grad.device())
-            })??,
-            CpuWeights::F64(w) => with_cpu_slice(grad, self.name(), |g| {
-                Tensor::from_vec(CpuConv::input_grad(w, g, b, &s), dims, grad.device())
-            })??,
-        };
-        Ok(Some(g))
+        let weights = T::conv(&self.weights)?;
+        let dx = with_cpu_slice(grad, self.name(), |g| {
+            CpuConv::input_grad(weights, g, b, &s)
+        })?;
+        Tensor::from_vec(dx, (b, s.c_in, s.h, s.w), grad.device())
     }
 }
 
@@ -422,18 +434,11 @@ impl CustomOp1 for CpuNormSilu {
         storage: &CpuStorage,
         layout: &Layout,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
-        let range = contiguous_range(layout, self.name())?;
-        let s = self.shape(layout.dims())?;
-        let out = match (storage, self.params.as_ref()) {
-            (CpuStorage::F32(x), NormParams::F32(g, b)) => {
-                CpuStorage::F32(group_norm::forward(&x[range], g, b, &s))
-            }
-            (CpuStorage::F64(x), NormParams::F64(g, b)) => {
-                CpuStorage::F64(group_norm::forward(&x[range], g, b, &s))
-            }
-            _ => candle_core::bail!("GroupNorm: the input's dtype differs from the weights'"),
-        };
-        Ok((out, layout.shape().clone()))
+        match storage {
+            CpuStorage::F32(x) => self.run_forward(x, layout),
+            CpuStorage::F64(x) => self.run_forward(x, layout),
+            _ => candle_core::bail!("GroupNorm: the input is neither f32 nor f64"),
+        }
     }
 
     fn bwd(
@@ -442,25 +447,40 @@ impl CustomOp1 for CpuNormSilu {
         _res: &Tensor,
         grad: &Tensor,
     ) -> candle_core::Result<Option<Tensor>> {
-        let s = self.shape(arg.dims())?;
-        fn run<T: Element + WithDType>(
-            arg: &Tensor,
-            grad: &Tensor,
-            gamma: &[T],
-            beta: &[T],
-            s: &NormShape,
-        ) -> candle_core::Result<Tensor> {
-            let dx = with_cpu_slice(arg, "norm-silu", |x| {
-                with_cpu_slice(grad, "norm-silu", |g| {
-                    group_norm::input_grad(x, gamma, beta, g, s)
-                })
-            })??;
-            Tensor::from_vec(dx, arg.shape(), arg.device())
-        }
-        Ok(Some(match self.params.as_ref() {
-            NormParams::F32(g, b) => run(arg, grad, g, b, &s)?,
-            NormParams::F64(g, b) => run(arg, grad, g, b, &s)?,
+        Ok(Some(match arg.dtype() {
+            DType::F32 => self.run_backward::<f32>(arg, grad)?,
+            DType::F64 => self.run_backward::<f64>(arg, grad)?,
+            other => candle_core::bail!("GroupNorm: f32 or f64 input, got {other:?}"),
         }))
+    }
+}
+
+impl CpuNormSilu {
+    fn run_forward<T: CpuElement>(
+        &self,
+        x: &[T],
+        layout: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let s = self.shape(layout.dims())?;
+        let (gamma, beta) = T::norm(&self.params)?;
+        let x = &x[contiguous_range(layout, self.name())?];
+        let out = group_norm::forward(x, gamma, beta, &s);
+        Ok((T::to_cpu_storage_owned(out), layout.shape().clone()))
+    }
+
+    fn run_backward<T: CpuElement>(
+        &self,
+        arg: &Tensor,
+        grad: &Tensor,
+    ) -> candle_core::Result<Tensor> {
+        let s = self.shape(arg.dims())?;
+        let (gamma, beta) = T::norm(&self.params)?;
+        let dx = with_cpu_slice(arg, self.name(), |x| {
+            with_cpu_slice(grad, self.name(), |g| {
+                group_norm::input_grad(x, gamma, beta, g, &s)
+            })
+        })??;
+        Tensor::from_vec(dx, arg.shape(), arg.device())
     }
 }
 
@@ -635,12 +655,13 @@ impl CpuResnet {
     ) -> candle_core::Result<Tensor> {
         let saved = self.saved.lock().map_err(|_| poisoned())?;
         let dims = arg.dims();
+        // candle runs the backward of a node only after its forward succeeded.
+        let c1 = saved.as_ref().ok_or_else(|| {
+            candle_core::Error::Msg("resnet-block: the backward ran without a forward".into())
+        })?;
+        let c1 = T::cpu_storage_as_slice(c1)?;
         let dx = with_cpu_slice(arg, self.name(), |x: &[T]| {
-            with_cpu_slice(grad, self.name(), |g: &[T]| match saved.as_ref() {
-                Some(c1) => self.input_grad(x, T::cpu_storage_as_slice(c1)?, g, dims),
-                // Only a forward that failed leaves nothing: recompute.
-                None => self.input_grad(x, &self.forward(x, dims)?.1, g, dims),
-            })
+            with_cpu_slice(grad, self.name(), |g: &[T]| self.input_grad(x, c1, g, dims))
         })???;
         Tensor::from_vec(dx, arg.shape(), arg.device())
     }
