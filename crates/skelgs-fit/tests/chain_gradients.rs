@@ -359,7 +359,8 @@ fn record(r: &Rasterizer, cam: &Camera, out: &mut Record) {
                 if !px.passes {
                     continue;
                 }
-                let t_next = t * (1.0 - px.alpha);
+                // The forward's update, one fused rounding (`t − αt`).
+                let t_next = (-px.alpha).mul_add(t, t);
                 if t_next <= T_STOP {
                     pairs.push(u32::MAX);
                     break;

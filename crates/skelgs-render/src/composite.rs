@@ -24,8 +24,9 @@ pub const T_STOP: f32 = 1e-4;
 /// The arithmetic of the per-pixel alpha, on eight pixels (`f32x8`, both compositing
 /// passes) or on one (`f32`, the scalar form the lanes are tested against bit for bit).
 /// [`exp_nonpositive_lanes`] and [`pixel_alpha`] are written once over it, so every user
-/// runs the same IEEE operations in the same order (no fused multiply-adds: Rust never
-/// contracts `a * b + c`) and the backward sees bit for bit the alphas, and the set of
+/// runs the same IEEE operations in the same order (a fused multiply-add is one rounded
+/// operation on one lane as on eight, so it keeps the bits; Rust never contracts `a * b
+/// + c` by itself) and the backward sees bit for bit the alphas, and the set of
 /// contributing Gaussians, that the forward composited.
 pub trait Lanes:
     Copy + std::ops::Add<Output = Self> + std::ops::Sub<Output = Self> + std::ops::Mul<Output = Self>
@@ -38,6 +39,8 @@ pub trait Lanes:
     /// The smaller of `self` and `bound`, and `bound` where `self` is NaN (`bound` never is).
     fn min_bound(self, bound: Self) -> Self;
     fn ge(self, rhs: Self) -> Self::Mask;
+    /// `self · a + b` rounded once (`vfmadd`; the build targets x86-64-v3, which has it).
+    fn mul_add(self, a: Self, b: Self) -> Self;
     /// `2^n` from `shifted = x log2(e) + 1.5·2^23`, whose low mantissa bits hold the
     /// integer n in two's complement, with integer arithmetic only (no float-to-int
     /// conversion, which would not vectorise).
@@ -77,6 +80,10 @@ impl Lanes for f32 {
         self >= rhs
     }
     #[inline(always)]
+    fn mul_add(self, a: f32, b: f32) -> f32 {
+        f32::mul_add(self, a, b)
+    }
+    #[inline(always)]
     fn pow2_from_shifted(shifted: f32) -> f32 {
         f32::from_bits(
             (shifted
@@ -96,17 +103,22 @@ impl Lanes for f32x8 {
     }
     #[inline(always)]
     fn max_bound(self, bound: f32x8) -> f32x8 {
-        // `wide`'s max is `maxps`, `self > bound ? self : bound` (so `bound` in NaN lanes
-        // of `self`), plus a NaN test of `bound` that folds away for constants.
-        self.max(bound)
+        // `maxps` alone, `self > bound ? self : bound` (so `bound` in NaN lanes of
+        // `self`); `wide`'s `max` adds a NaN test of `bound` and a blend, which LLVM did
+        // not fold away for constants (two more operations per vector in the exponential).
+        self.fast_max(bound)
     }
     #[inline(always)]
     fn min_bound(self, bound: f32x8) -> f32x8 {
-        self.min(bound)
+        self.fast_min(bound)
     }
     #[inline(always)]
     fn ge(self, rhs: f32x8) -> f32x8 {
         self.simd_ge(rhs)
+    }
+    #[inline(always)]
+    fn mul_add(self, a: f32x8, b: f32x8) -> f32x8 {
+        f32x8::mul_add(self, a, b)
     }
     #[inline(always)]
     fn pow2_from_shifted(shifted: f32x8) -> f32x8 {
@@ -182,6 +194,18 @@ impl Block {
             on_false.0[i] ^ (self.0[i] & (on_true.0[i] ^ on_false.0[i]))
         }))
     }
+    /// `self · a − b`, rounded once.
+    #[inline(always)]
+    fn mul_sub(self, a: Block, b: Block) -> Block {
+        Block(std::array::from_fn(|i| self.0[i].mul_sub(a.0[i], b.0[i])))
+    }
+    /// `b − self · a`, rounded once.
+    #[inline(always)]
+    fn mul_neg_add(self, a: Block, b: Block) -> Block {
+        Block(std::array::from_fn(|i| {
+            self.0[i].mul_neg_add(a.0[i], b.0[i])
+        }))
+    }
     #[inline(always)]
     fn lt(self, rhs: Block) -> Block {
         self.zip(rhs, |a, b| a.simd_lt(b))
@@ -189,11 +213,6 @@ impl Block {
     #[inline(always)]
     fn le(self, rhs: Block) -> Block {
         self.zip(rhs, |a, b| a.simd_le(b))
-    }
-    /// The rows' vectors summed lane by lane.
-    #[inline(always)]
-    fn sum(self) -> f32x8 {
-        self.0.iter().fold(f32x8::ZERO, |s, v| s + *v)
     }
     /// Number of set lanes of a mask.
     #[inline(always)]
@@ -238,6 +257,10 @@ impl Lanes for Block {
         self.zip(rhs, f32x8::ge)
     }
     #[inline(always)]
+    fn mul_add(self, a: Block, b: Block) -> Block {
+        Block(std::array::from_fn(|i| self.0[i].mul_add(a.0[i], b.0[i])))
+    }
+    #[inline(always)]
     fn pow2_from_shifted(shifted: Block) -> Block {
         shifted.map(f32x8::pow2_from_shifted)
     }
@@ -258,23 +281,24 @@ fn rows_in(rows: u32, r: usize) -> Block {
     }))
 }
 
-/// `e^x` for `x ≤ 0`, accurate to about 1 ulp (Cody–Waite range reduction and the Cephes
-/// minimax polynomial), branch-free so that it vectorises; on one or eight lanes with the
+/// `e^x` for `x ≤ 0`, to 1.8e-7 relative (Cody–Waite range reduction and a cubic
+/// polynomial), branch-free so that it vectorises; on one or eight lanes with the
 /// same bits. Arguments above 0 give 1, below −87 (and NaN) give `e^−87`.
 #[inline(always)]
 pub fn exp_nonpositive_lanes<T: Lanes>(x: T) -> T {
     let s = T::splat;
     let x = x.max_bound(s(-87.0)).min_bound(s(0.0));
-    let shifted = x * s(std::f32::consts::LOG2_E) + s(EXP_MAGIC);
+    let shifted = x.mul_add(s(std::f32::consts::LOG2_E), s(EXP_MAGIC));
     let n = shifted - s(EXP_MAGIC);
-    let r = x - n * s(0.693_359_4) + n * s(2.121_944_4e-4);
-    let mut p = s(1.987_569_1e-4);
-    p = p * r + s(1.398_199_9e-3);
-    p = p * r + s(8.333_452e-3);
-    p = p * r + s(4.166_579_6e-2);
-    p = p * r + s(1.666_666_5e-1);
-    p = p * r + s(0.5);
-    let e = p * r * r + r + s(1.0);
+    let r = n.mul_add(s(2.121_944_4e-4), n.mul_add(s(-0.693_359_4), x));
+    // e^r ≈ 1 + r + r² P(r) on |r| ≤ ln2/2, P cubic, its coefficients fitted here for the
+    // least maximum relative error (1.0e-7 in exact arithmetic, 1.8e-7 evaluated in f32;
+    // Cephes' quintic P is far closer than f32 resolves, for two more operations).
+    let mut p = s(0.008_312_523);
+    for c in [0.041_890_115, 0.166_671_14, 0.499_992_3] {
+        p = p.mul_add(r, s(c));
+    }
+    let e = p.mul_add(r * r, r) + s(1.0);
     e * T::pow2_from_shifted(shifted)
 }
 
@@ -319,11 +343,14 @@ pub fn pixel_alpha<T: Lanes>(dx: T, dy: T, conic: [T; 3], opacity: T) -> PixelAl
     }
 }
 
-/// The falloff exponent `σ = ½ (a dx² + c dy²) + b dx dy` of [`pixel_alpha`].
+/// The falloff exponent `σ = ½ (a dx² + c dy²) + b dx dy` of [`pixel_alpha`], as
+/// `(b dx) dy + (½a dx² + ½c dy²)`: the compositing loops keep `dx` across a Gaussian's
+/// rows, so its terms are computed once per half-row.
 #[inline(always)]
 pub fn sigma_of<T: Lanes>(dx: T, dy: T, conic: [T; 3]) -> T {
     let [ca, cb, cc] = conic;
-    T::splat(0.5) * (ca * dx * dx + cc * dy * dy) + cb * dx * dy
+    let half = T::splat(0.5);
+    (cb * dx).mul_add(dy, half * ca * dx * dx + half * cc * dy * dy)
 }
 
 /// What one Gaussian contributes, gathered once per tile.
@@ -480,72 +507,12 @@ pub fn forward(
             for tx in 0..bins.tiles_x {
                 let x0 = tx * TILE;
                 let cols = TILE.min(width - x0);
-                // Tile state per 8-lane half, as padded columns of rows (a block of rows is
-                // contiguous). `last` holds list positions as floats (exact below 2^24) and
-                // `alive` is a lane mask; padding rows are never alive.
-                let mut trans = [[f32x8::ONE; PADDED]; 2];
-                let mut colour = [[[f32x8::ZERO; PADDED]; 2]; 3];
-                let mut last = [[f32x8::ZERO; PADDED]; 2];
-                let mut alive = [[f32x8::ZERO; PADDED]; 2];
-                for (h, half) in alive.iter_mut().enumerate() {
-                    let mask = f32x8::splat(cols as f32).simd_gt(LANES[h]);
-                    half[..rows].fill(mask);
-                }
-                let mut remaining = rows * cols;
-                let t_stop = Block::splat(T_STOP);
-                for (k, &id) in bins.tile(row * bins.tiles_x + tx).iter().enumerate() {
-                    if remaining == 0 {
-                        break;
-                    }
-                    let s = Splat::new(proj, id as usize, x0, y0, rows);
-                    let k1 = Block::splat((k + 1) as f32);
-                    let limit = Block::splat(s.sigma_limit);
-                    let conic = s.conic.map(Block::splat);
-                    let opacity = Block::splat(s.opacity);
-                    let col = s.colour.to_array().map(Block::splat);
-                    let (h0, h1) = (s.columns.0 / HALF, s.columns.1 / HALF);
-                    let box_rows = s.box_rows();
-                    for h in h0..=h1 {
-                        let dx = s.dx(x0, h);
-                        for r in (s.rows.0..=s.rows.1).step_by(BLOCK) {
-                            let live = Block::load(&alive[h], r) & rows_in(box_rows, r);
-                            if live.none() {
-                                continue;
-                            }
-                            let dy = s.dy(y0, r);
-                            // Rows the ellipse misses cost only their σ.
-                            if (live & sigma_of(dx, dy, conic).le(limit)).none() {
-                                continue;
-                            }
-                            let px = pixel_alpha(dx, dy, conic, opacity);
-                            let ok = live & px.passes;
-                            // The alpha where the Gaussian is composited unless the pixel
-                            // stops, 0 elsewhere: there `t · (1 − 0)` and `0 · t` leave the
-                            // pixel exactly as it was, so the common case needs no select.
-                            let a = ok & px.alpha;
-                            let t = Block::load(&trans[h], r);
-                            let t_next = t * (Block::splat(1.0) - a);
-                            // Live pixels have t above T_STOP, so only lanes of `ok` stop.
-                            let stop = t_next.le(t_stop);
-                            let (comp, t_kept) = if stop.none() {
-                                (ok, t_next)
-                            } else {
-                                let comp = ok ^ stop;
-                                (Block::load(&alive[h], r) ^ stop).store(&mut alive[h], r);
-                                remaining -= stop.count();
-                                (comp, stop.merge(t, t_next))
-                            };
-                            let w = (comp & a) * t;
-                            for c in 0..3 {
-                                (Block::load(&colour[c][h], r) + w * col[c])
-                                    .store(&mut colour[c][h], r);
-                            }
-                            t_kept.store(&mut trans[h], r);
-                            comp.merge(k1, Block::load(&last[h], r))
-                                .store(&mut last[h], r);
-                        }
-                    }
-                }
+                let (trans, colour, last) = composite_tile(
+                    bins.tile(row * bins.tiles_x + tx),
+                    proj,
+                    (x0, y0),
+                    (cols, rows),
+                );
                 let trans = rows_of(&trans);
                 let colour = colour.map(|plane| rows_of(&plane));
                 let last = rows_of(&last);
@@ -563,6 +530,92 @@ pub fn forward(
                 }
             }
         });
+}
+
+/// Tile state per 8-lane half, as padded columns of rows (a block of rows is contiguous):
+/// transmittance, colour, and one past the last list position composited (as floats,
+/// exact below 2^24).
+type TileState = (
+    [[f32x8; PADDED]; 2],
+    [[[f32x8; PADDED]; 2]; 3],
+    [[f32x8; PADDED]; 2],
+);
+
+/// Composites the depth-sorted Gaussians `ids` over the tile whose first pixel is
+/// `(x0, y0)` and which has `cols × rows` pixels in the image. Not inlined, so that
+/// profiles show the compositing apart from its set-up.
+#[inline(never)]
+fn composite_tile(
+    ids: &[u32],
+    proj: &Projected,
+    (x0, y0): (usize, usize),
+    (cols, rows): (usize, usize),
+) -> TileState {
+    // `alive` is a lane mask; padding rows are never alive.
+    let mut trans = [[f32x8::ONE; PADDED]; 2];
+    let mut colour = [[[f32x8::ZERO; PADDED]; 2]; 3];
+    let mut last = [[f32x8::ZERO; PADDED]; 2];
+    let mut alive = [[f32x8::ZERO; PADDED]; 2];
+    for (h, half) in alive.iter_mut().enumerate() {
+        let mask = f32x8::splat(cols as f32).simd_gt(LANES[h]);
+        half[..rows].fill(mask);
+    }
+    let mut remaining = rows * cols;
+    let t_stop = Block::splat(T_STOP);
+    for (k, &id) in ids.iter().enumerate() {
+        if remaining == 0 {
+            break;
+        }
+        let s = Splat::new(proj, id as usize, x0, y0, rows);
+        let k1 = Block::splat((k + 1) as f32);
+        let limit = Block::splat(s.sigma_limit);
+        let conic = s.conic.map(Block::splat);
+        let opacity = Block::splat(s.opacity);
+        let col = s.colour.to_array().map(Block::splat);
+        let (h0, h1) = (s.columns.0 / HALF, s.columns.1 / HALF);
+        let box_rows = s.box_rows();
+        for h in h0..=h1 {
+            let dx = s.dx(x0, h);
+            for r in (s.rows.0..=s.rows.1).step_by(BLOCK) {
+                let live = Block::load(&alive[h], r) & rows_in(box_rows, r);
+                if live.none() {
+                    continue;
+                }
+                let dy = s.dy(y0, r);
+                // Rows the ellipse misses cost only their σ.
+                if (live & sigma_of(dx, dy, conic).le(limit)).none() {
+                    continue;
+                }
+                let px = pixel_alpha(dx, dy, conic, opacity);
+                let ok = live & px.passes;
+                // The alpha where the Gaussian is composited unless the pixel
+                // stops, 0 elsewhere: there `t · (1 − 0)` and `0 · t` leave the
+                // pixel exactly as it was, so the common case needs no select.
+                let a = ok & px.alpha;
+                let t = Block::load(&trans[h], r);
+                let t_next = a.mul_neg_add(t, t);
+                // Live pixels have t above T_STOP, so only lanes of `ok` stop.
+                let stop = t_next.le(t_stop);
+                let (comp, t_kept) = if stop.none() {
+                    (ok, t_next)
+                } else {
+                    let comp = ok ^ stop;
+                    (Block::load(&alive[h], r) ^ stop).store(&mut alive[h], r);
+                    remaining -= stop.count();
+                    (comp, stop.merge(t, t_next))
+                };
+                let w = (comp & a) * t;
+                for c in 0..3 {
+                    w.mul_add(col[c], Block::load(&colour[c][h], r))
+                        .store(&mut colour[c][h], r);
+                }
+                t_kept.store(&mut trans[h], r);
+                comp.merge(k1, Block::load(&last[h], r))
+                    .store(&mut last[h], r);
+            }
+        }
+    }
+    (trans, colour, last)
 }
 
 /// A tile's state by half as rows of 16 floats.
@@ -648,7 +701,10 @@ pub fn backward(
                     let k32 = Block::splat(k as f32);
                     let mut sums = [0.0f32; F];
                     for h in 0..2 {
-                        let mut acc = [f32x8::ZERO; F];
+                        // Per lane, summed over the rows: e, e dy, e dy² (e = −dσ), then
+                        // w dL/dC (three) and e^{−σ} d_raw. `dx` is the same in every row
+                        // of a half, so its moments come from these at the end.
+                        let mut acc = [f32x8::ZERO; 7];
                         let dx = s.dx(x0, h);
                         for r in (s.rows.0..=s.rows.1).step_by(BLOCK) {
                             let in_chord = rows_in(reached[h], r);
@@ -671,39 +727,44 @@ pub fn backward(
                             let t = t_behind * inv;
                             let b = [0, 1, 2].map(|c| Block::load(&behind[c][h], r));
                             let gc = [0, 1, 2].map(|c| Block::load(&d_col[c][h], r));
-                            let dot = (col[0] - b[0]) * gc[0]
-                                + (col[1] - b[1]) * gc[1]
-                                + (col[2] - b[2]) * gc[2];
-                            let d_a = t * dot - Block::load(&d_trans_final[h], r) * inv;
+                            let dot = (col[2] - b[2]).mul_add(
+                                gc[2],
+                                (col[1] - b[1]).mul_add(gc[1], (col[0] - b[0]) * gc[0]),
+                            );
+                            let d_a = t.mul_sub(dot, Block::load(&d_trans_final[h], r) * inv);
                             let w = a * t;
                             // The clamp at 0.99 passes no gradient where it is active.
                             let d_raw = (valid & raw.lt(Block::splat(ALPHA_MAX))).select(d_a, zero);
-                            let d_sigma = -raw * d_raw;
-                            // dσ/d(mean, conic) are linear in dσ·(dx, dy, dx², dx dy, dy²),
-                            // so those moments are summed and the conic applied once.
-                            let (ex, ey) = (d_sigma * dx, d_sigma * dy);
-                            let terms = [
-                                ex,
-                                ey,
-                                ex * dx,
-                                ex * dy,
-                                ey * dy,
-                                w * gc[0],
-                                w * gc[1],
-                                w * gc[2],
-                                g * d_raw,
-                            ];
-                            // The block's rows summed first: nine 8-lane sums fit in
-                            // registers, nine blocks would not.
-                            for (sum, term) in acc.iter_mut().zip(terms) {
-                                *sum += term.sum();
+                            let e = raw * d_raw;
+                            let ey = e * dy;
+                            for i in 0..BLOCK {
+                                acc[0] += e.0[i];
+                                acc[1] += ey.0[i];
+                                acc[2] = ey.0[i].mul_add(dy.0[i], acc[2]);
+                                for c in 0..3 {
+                                    acc[3 + c] = w.0[i].mul_add(gc[c].0[i], acc[3 + c]);
+                                }
+                                acc[6] = g.0[i].mul_add(d_raw.0[i], acc[6]);
                             }
                             for c in 0..3 {
-                                (a * col[c] + one_minus * b[c]).store(&mut behind[c][h], r);
+                                a.mul_add(col[c], one_minus * b[c])
+                                    .store(&mut behind[c][h], r);
                             }
                             t.store(&mut trans[h], r);
                         }
-                        for (sum, lanes) in sums.iter_mut().zip(acc) {
+                        // dσ/d(mean, conic) are linear in dσ·(dx, dy, dx², dx dy, dy²).
+                        let dx = dx.0[0];
+                        let moments = [
+                            -(dx * acc[0]),
+                            -acc[1],
+                            -(dx * dx * acc[0]),
+                            -(dx * acc[1]),
+                            -acc[2],
+                        ];
+                        for (sum, lanes) in sums
+                            .iter_mut()
+                            .zip(moments.into_iter().chain(acc[3..].iter().copied()))
+                        {
                             *sum += lanes.reduce_add();
                         }
                     }
@@ -749,7 +810,7 @@ mod tests {
             let rel = ((exp_nonpositive(x) as f64 - (x as f64).exp()) / (x as f64).exp()).abs();
             worst = worst.max(rel);
         }
-        assert!(worst < 3e-7, "max relative error {worst}");
+        assert!(worst < 2e-7, "max relative error {worst}");
         assert_eq!(exp_nonpositive(0.0), 1.0);
         assert!(exp_nonpositive(-1000.0) < 1e-37);
     }

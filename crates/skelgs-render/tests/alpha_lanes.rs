@@ -243,13 +243,13 @@ fn scalar_replay(r: &Rasterizer, cam: &Camera, bg: Vec3) -> (Vec<f32>, Vec<f32>,
                 if !px.passes {
                     continue;
                 }
-                let t_next = t * (1.0 - px.alpha);
+                let t_next = (-px.alpha).mul_add(t, t);
                 if t_next <= T_STOP {
                     break;
                 }
                 let wgt = px.alpha * t;
                 for c in 0..3 {
-                    colour[c] += wgt * p.colours[3 * id + c];
+                    colour[c] = wgt.mul_add(p.colours[3 * id + c], colour[c]);
                 }
                 t = t_next;
                 end = k as u32 + 1;

@@ -144,6 +144,10 @@ pub struct BenchRenderArgs {
     /// Print one JSON object instead of text.
     #[arg(long)]
     pub json: bool,
+    /// Also time each pass of the first view on its own (projection, binning,
+    /// compositing, compositing backward, per-Gaussian reduction, projection backward).
+    #[arg(long)]
+    pub passes: bool,
 }
 
 pub fn run(cmd: &BenchCommand) -> Result<()> {
@@ -413,7 +417,72 @@ fn bench_render(args: &BenchRenderArgs) -> Result<()> {
         println!("total     {:9.2} ms per step", forward_ms + backward_ms);
         println!("tile intersections per frame: {}", per_frame.round());
     }
+    if args.passes {
+        let (di, da) = &d[0];
+        for (name, ms) in pass_times(&g, &cameras[0], bg, di, da, args.iters) {
+            println!("  {name:<22} {ms:8.2} ms");
+        }
+    }
     Ok(())
+}
+
+/// Mean milliseconds of each rasterizer pass of one view, run one after another as
+/// `Rasterizer::forward` and `backward` run them.
+fn pass_times(
+    g: &skelgs_core::Gaussians,
+    camera: &skelgs_core::Camera,
+    bg: Vec3,
+    d_image: &[f32],
+    d_alpha: &[f32],
+    iters: usize,
+) -> [(&'static str, f64); 6] {
+    use skelgs_render::{composite, project};
+    let (w, h) = (camera.width as usize, camera.height as usize);
+    let mut r = Rasterizer::new();
+    let (mut pairs, mut screen, mut grads) = (Vec::new(), Vec::new(), Gradients::zeros_like(g));
+    let mut sums = [0.0f64; 6];
+    for iter in 0..iters + 2 {
+        let mut t = Instant::now();
+        let mut lap = |i: usize| {
+            let now = Instant::now();
+            if iter >= 2 {
+                sums[i] += (now - t).as_secs_f64() * 1e3;
+            }
+            t = now;
+        };
+        project::project(g, camera, &mut r.projected);
+        lap(0);
+        r.bins.build(&r.projected, camera.width, camera.height);
+        lap(1);
+        composite::forward(&r.bins, &r.projected, w, h, bg, &mut r.rendered);
+        lap(2);
+        composite::backward(
+            &r.bins,
+            &r.projected,
+            w,
+            h,
+            bg,
+            &r.rendered,
+            d_image,
+            d_alpha,
+            &mut pairs,
+        );
+        lap(3);
+        composite::reduce_pairs(&r.bins, &pairs, g.len(), &mut screen);
+        lap(4);
+        grads.reset(g);
+        project::project_backward(g, camera, &r.projected, &screen, &mut grads);
+        lap(5);
+    }
+    let names = [
+        "projection",
+        "binning",
+        "compositing",
+        "compositing backward",
+        "reduction",
+        "projection backward",
+    ];
+    std::array::from_fn(|i| (names[i], sums[i] / iters as f64))
 }
 
 fn bench_edit(args: &BenchEditArgs) -> Result<()> {
