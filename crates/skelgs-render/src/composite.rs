@@ -456,14 +456,18 @@ const LANES: [f32x8; 2] = [
     f32x8::new([8., 9., 10., 11., 12., 13., 14., 15.]),
 ];
 
-/// A tile's rows of 16 floats as its two halves' padded columns of 8-lane vectors.
-fn halves_of(rows: &[[f32; TILE]; TILE]) -> [[f32x8; PADDED]; 2] {
-    std::array::from_fn(|h| {
-        std::array::from_fn(|r| match rows.get(r) {
-            Some(row) => f32x8::from(<[f32; HALF]>::try_from(&row[h * HALF..][..HALF]).unwrap()),
-            None => f32x8::ZERO,
-        })
-    })
+/// Lanes `8h..8h + 8` of a tile row of `cols` pixels: `f(lane)` where the lane is in the
+/// image, 0 past its edge.
+#[inline(always)]
+fn half_row(cols: usize, h: usize, f: impl Fn(usize) -> f32) -> f32x8 {
+    f32x8::from(std::array::from_fn::<f32, HALF, _>(|l| {
+        let lane = h * HALF + l;
+        if lane < cols {
+            f(lane)
+        } else {
+            0.0
+        }
+    }))
 }
 
 /// Output buffers of one forward pass and the state its backward needs.
@@ -660,34 +664,37 @@ pub fn backward(
                 let x0 = tx * TILE;
                 let cols = TILE.min(width - x0);
                 let tile = row * bins.tiles_x + tx;
-                // Per pixel, gathered as rows and then as the halves' padded columns of
-                // 8-lane vectors: transmittance in front of the current Gaussian, the colour composited behind it (normalised by that
-                // transmittance), dL/dC, dL/dT_final, and one past the last list position
-                // composited (as a float, exact below 2^24; 0 outside the image).
-                let mut trans = [[0.0f32; TILE]; TILE];
-                let mut d_col = [[[0.0f32; TILE]; TILE]; 3];
-                let mut d_trans_final = [[0.0f32; TILE]; TILE];
-                let mut last = [[0.0f32; TILE]; TILE];
-                let mut k_end = 0;
+                // Per pixel, as the halves' padded columns of 8-lane vectors:
+                // transmittance in front of the current Gaussian, dL/dC, dL/dT_final, and
+                // one past the last list position composited (as a float, exact below
+                // 2^24; 0 outside the image); then the colour composited behind it.
+                let mut trans = [[f32x8::ZERO; PADDED]; 2];
+                let mut d_col = [[[f32x8::ZERO; PADDED]; 2]; 3];
+                let mut d_trans_final = [[f32x8::ZERO; PADDED]; 2];
+                let mut last = [[f32x8::ZERO; PADDED]; 2];
                 for r in 0..rows {
-                    for lane in 0..cols {
-                        let q = (y0 + r) * width + x0 + lane;
-                        let t = rendered.transmittance[q];
-                        trans[r][lane] = t;
-                        let g = Vec3::from_slice(&d_image[3 * q..3 * q + 3]);
+                    for h in 0..2 {
+                        let at = |l: usize| (y0 + r) * width + x0 + l;
+                        trans[h][r] = half_row(cols, h, |l| rendered.transmittance[at(l)]);
                         for c in 0..3 {
-                            d_col[c][r][lane] = g[c];
+                            d_col[c][h][r] = half_row(cols, h, |l| d_image[3 * at(l) + c]);
                         }
                         // image = C + T bg and alpha = 1 − T give dL/dT = g·bg − dL/dalpha.
-                        d_trans_final[r][lane] = t * (g.dot(background) - d_alpha[q]);
-                        last[r][lane] = rendered.last[q] as f32;
-                        k_end = k_end.max(rendered.last[q] as usize);
+                        d_trans_final[h][r] = half_row(cols, h, |l| {
+                            let q = at(l);
+                            let g = Vec3::from_slice(&d_image[3 * q..3 * q + 3]);
+                            rendered.transmittance[q] * (g.dot(background) - d_alpha[q])
+                        });
+                        last[h][r] = half_row(cols, h, |l| rendered.last[at(l)] as f32);
                     }
                 }
-                let mut trans = halves_of(&trans);
-                let d_col = d_col.map(|plane| halves_of(&plane));
-                let d_trans_final = halves_of(&d_trans_final);
-                let last = halves_of(&last);
+                let k_end = last
+                    .iter()
+                    .flatten()
+                    .fold(f32x8::ZERO, |m, v| m.fast_max(*v))
+                    .to_array()
+                    .into_iter()
+                    .fold(0.0, f32::max) as usize;
                 let mut behind = [[[f32x8::ZERO; PADDED]; 2]; 3];
                 let ids = bins.tile(tile);
                 let zero = Block::splat(0.0);

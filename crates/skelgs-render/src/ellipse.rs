@@ -8,22 +8,45 @@
 
 use wide::f32x8;
 
-/// Whether some point of the rectangle `x × y` (offsets from the mean, inclusive) has
-/// `σ ≤ limit`. σ is convex, so its minimum is at the mean when the rectangle holds it,
-/// otherwise on an edge, where σ is a parabola in the free coordinate.
-pub fn reaches_rect(conic: [f32; 3], limit: f32, x: (f64, f64), y: (f64, f64)) -> bool {
-    if x.0 <= 0.0 && 0.0 <= x.1 && y.0 <= 0.0 && 0.0 <= y.1 {
-        return true;
+/// The test of [`Ellipse::reaches_rect`] for one Gaussian, in f64, with the slopes of
+/// σ's minimum along each axis computed once for all the tiles it is asked about.
+pub struct Ellipse {
+    conic: [f64; 3],
+    limit: f64,
+    /// `−b/c`: on a vertical line `dx`, σ is least at `dy = dx·(−b/c)`.
+    least_dy: f64,
+    /// `−b/a`: on a horizontal line `dy`, σ is least at `dx = dy·(−b/a)`.
+    least_dx: f64,
+}
+
+impl Ellipse {
+    pub fn new(conic: [f32; 3], limit: f32) -> Ellipse {
+        let [a, b, c] = conic.map(f64::from);
+        Ellipse {
+            conic: [a, b, c],
+            limit: f64::from(limit),
+            least_dy: -b / c,
+            least_dx: -b / a,
+        }
     }
-    let [a, b, c] = conic.map(f64::from);
-    let sigma = |dx: f64, dy: f64| 0.5 * (a * dx * dx + c * dy * dy) + b * dx * dy;
-    let on_vertical = |dx: f64| sigma(dx, (-b * dx / c).clamp(y.0, y.1));
-    let on_horizontal = |dy: f64| sigma((-b * dy / a).clamp(x.0, x.1), dy);
-    let least = on_vertical(x.0)
-        .min(on_vertical(x.1))
-        .min(on_horizontal(y.0))
-        .min(on_horizontal(y.1));
-    least <= f64::from(limit)
+
+    /// Whether some point of the rectangle `x × y` (offsets from the mean, inclusive) has
+    /// `σ ≤ limit`. σ is convex, so its minimum is at the mean when the rectangle holds
+    /// it, otherwise on an edge, where σ is a parabola in the free coordinate.
+    pub fn reaches_rect(&self, x: (f64, f64), y: (f64, f64)) -> bool {
+        if x.0 <= 0.0 && 0.0 <= x.1 && y.0 <= 0.0 && 0.0 <= y.1 {
+            return true;
+        }
+        let [a, b, c] = self.conic;
+        let sigma = |dx: f64, dy: f64| 0.5 * (a * dx * dx + c * dy * dy) + b * dx * dy;
+        let on_vertical = |dx: f64| sigma(dx, (self.least_dy * dx).clamp(y.0, y.1));
+        let on_horizontal = |dy: f64| sigma((self.least_dx * dy).clamp(x.0, x.1), dy);
+        let least = on_vertical(x.0)
+            .min(on_vertical(x.1))
+            .min(on_horizontal(y.0))
+            .min(on_horizontal(y.1));
+        least <= self.limit
+    }
 }
 
 /// The ellipse's chords along pixel rows, in f32 for the compositing loops: on the row at
@@ -118,7 +141,7 @@ mod tests {
                         inside |= s <= limit as f64;
                     }
                 }
-                let got = reaches_rect(conic, limit, x, y);
+                let got = Ellipse::new(conic, limit).reaches_rect(x, y);
                 if inside {
                     assert!(got, "{conic:?} {limit} {x:?} {y:?}: a sample is inside");
                 }

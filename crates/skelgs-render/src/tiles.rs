@@ -17,6 +17,7 @@ pub struct TileBins {
     /// `offsets[t]..offsets[t+1]` is tile t's range in `ids`; tiles are row-major.
     pub offsets: Vec<usize>,
     pub ids: Vec<u32>,
+    /// The visible Gaussians' `(depth bits, index)`, sorted.
     keys: Vec<u64>,
     cursor: Vec<usize>,
     /// Per chunk of Gaussians, its (tile, Gaussian) pairs in index order.
@@ -49,19 +50,30 @@ impl TileBins {
         let tiles = self.tiles_x * self.tiles_y;
         self.offsets.clear();
         self.offsets.resize(tiles + 1, 0);
-        // The tiles each Gaussian's ellipse reaches, found in parallel (chunks of
-        // Gaussians, in index order); then a count per tile, a prefix sum, a fill in index
-        // order, and a sort of each tile by (depth, index).
-        let n = proj.len();
-        self.chunks.resize_with(n.div_ceil(CHUNK), Vec::new);
+        // The visible Gaussians sorted once by (depth, index); then the tiles each one's
+        // ellipse reaches, found in parallel over chunks of that order; then a count per
+        // tile, a prefix sum and a fill in that order, which leaves every tile's list
+        // sorted (one sort of N keys instead of one per tile).
+        self.keys.clear();
+        self.keys.extend(
+            (0..proj.len())
+                .filter(|&i| proj.is_visible(i))
+                // Depths of visible Gaussians are > 0, so their bit patterns sort like
+                // the values.
+                .map(|i| ((proj.depths[i].to_bits() as u64) << 32) | i as u64),
+        );
+        self.keys.par_sort_unstable();
+        let order = &self.keys;
+        self.chunks.resize_with(order.len().div_ceil(CHUNK), Vec::new);
         let tiles_x = self.tiles_x;
         self.chunks
             .par_iter_mut()
-            .enumerate()
-            .for_each(|(c, hits)| {
+            .zip(order.par_chunks(CHUNK))
+            .for_each(|(hits, keys)| {
                 hits.clear();
-                for i in (c * CHUNK..n.min((c + 1) * CHUNK)).filter(|&i| proj.is_visible(i)) {
-                    for_each_tile(proj, i, tiles_x, |t| hits.push((t as u32, i as u32)));
+                for &key in keys {
+                    let i = key as u32;
+                    for_each_tile(proj, i as usize, tiles_x, |t| hits.push((t as u32, i)));
                 }
             });
         for &(t, _) in self.chunks.iter().flatten() {
@@ -70,23 +82,15 @@ impl TileBins {
         for t in 0..tiles {
             self.offsets[t + 1] += self.offsets[t];
         }
-        let total = self.offsets[tiles];
-        self.keys.clear();
-        self.keys.resize(total, 0);
+        self.ids.clear();
+        self.ids.resize(self.offsets[tiles], 0);
         self.cursor.clear();
         self.cursor.extend_from_slice(&self.offsets[..tiles]);
         for &(t, i) in self.chunks.iter().flatten() {
-            // Depths of visible Gaussians are > 0, so their bit patterns sort like the values.
-            let key = ((proj.depths[i as usize].to_bits() as u64) << 32) | i as u64;
             let t = t as usize;
-            self.keys[self.cursor[t]] = key;
+            self.ids[self.cursor[t]] = i;
             self.cursor[t] += 1;
         }
-        split_by_offsets(&mut self.keys, &self.offsets)
-            .into_par_iter()
-            .for_each(|s| s.sort_unstable());
-        self.ids.clear();
-        self.ids.extend(self.keys.iter().map(|&k| k as u32));
     }
 }
 
@@ -97,25 +101,30 @@ fn for_each_tile(proj: &Projected, i: usize, tiles_x: usize, mut f: impl FnMut(u
     let b = &proj.bounds[4 * i..4 * i + 4];
     let (bx0, by0, bx1, by1) = (b[0] as usize, b[1] as usize, b[2] as usize, b[3] as usize);
     let (tx0, ty0, tx1, ty1) = (bx0 / TILE, by0 / TILE, bx1 / TILE, by1 / TILE);
-    let conic = [
-        proj.conics[3 * i],
-        proj.conics[3 * i + 1],
-        proj.conics[3 * i + 2],
-    ];
     let (mx, my) = (proj.means2d[2 * i] as f64, proj.means2d[2 * i + 1] as f64);
-    let limit = proj.sigma_limits[i];
     // The pixel centres `lo..=hi` of the box inside tile `t`, as offsets from the mean.
     let span = |t: usize, lo: usize, hi: usize, m: f64| {
         let (p0, p1) = ((t * TILE).max(lo), (t * TILE + TILE - 1).min(hi));
         (p0 as f64 + 0.5 - m, p1 as f64 + 0.5 - m)
     };
     let single = (tx0 == tx1) as usize + (ty0 == ty1) as usize;
+    let ellipse = (single == 0).then(|| {
+        let conic = [
+            proj.conics[3 * i],
+            proj.conics[3 * i + 1],
+            proj.conics[3 * i + 2],
+        ];
+        ellipse::Ellipse::new(conic, proj.sigma_limits[i])
+    });
     for ty in ty0..=ty1 {
         let y = span(ty, by0, by1, my);
         for tx in tx0..=tx1 {
             // A box within one tile row or column: every tile of it holds part of the
             // ellipse's own bounding box's span, so the test matters only with more.
-            if single > 0 || ellipse::reaches_rect(conic, limit, span(tx, bx0, bx1, mx), y) {
+            if ellipse
+                .as_ref()
+                .is_none_or(|e| e.reaches_rect(span(tx, bx0, bx1, mx), y))
+            {
                 f(ty * tiles_x + tx);
             }
         }
