@@ -369,7 +369,8 @@ mod tests {
     fn cfg() -> FieldConfig {
         FieldConfig {
             hexplane: HexPlaneConfig {
-                features: 3,
+                // One whole group of eight and a remainder (the plane backward's two loops).
+                features: 11,
                 resolution: 4,
                 time_resolution: 5,
                 multires: vec![1, 2],

@@ -194,28 +194,41 @@ fn bilinear_backward(
 ) -> (f32, f32) {
     let (i, fu, su) = locate(u, plane.width);
     let (j, fv, sv) = locate(v, plane.height);
-    let idx = |jj: usize, ii: usize| (jj * plane.width + ii) * c;
-    let (ia, ib, ic, id) = (idx(j, i), idx(j, i + 1), idx(j + 1, i), idx(j + 1, i + 1));
-    let (mut du, mut dv) = (0.0f32, 0.0f32);
+    // Corners (i, j) and (i + 1, j) are one run of 2c floats, and so are the two of row
+    // j + 1, a row (at least 2c floats) later.
+    let top = (j * plane.width + i) * c;
+    let bottom = top + plane.width * c;
+    let (a, b) = plane.data[top..top + 2 * c].split_at(c);
+    let (cc, d) = plane.data[bottom..bottom + 2 * c].split_at(c);
+    let (upper, lower) = grad[top..bottom + 2 * c].split_at_mut(bottom - top);
+    let (ga, gb) = upper[..2 * c].split_at_mut(c);
+    let (gc, gd) = lower.split_at_mut(c);
     let w = [
         (1.0 - fu) * (1.0 - fv),
         fu * (1.0 - fv),
         (1.0 - fu) * fv,
         fu * fv,
     ];
-    for k in 0..c {
-        let (a, b, cc, d) = (
-            plane.data[ia + k],
-            plane.data[ib + k],
-            plane.data[ic + k],
-            plane.data[id + k],
-        );
-        grad[ia + k] += w[0] * g[k];
-        grad[ib + k] += w[1] * g[k];
-        grad[ic + k] += w[2] * g[k];
-        grad[id + k] += w[3] * g[k];
-        du += g[k] * ((b - a) * (1.0 - fv) + (d - cc) * fv);
-        dv += g[k] * ((cc - a) * (1.0 - fu) + (d - b) * fu);
+    // d/du and d/dv in eight interleaved partial sums (lane l takes features l, l + 8,
+    // …), so that the loop over whole groups of eight vectorises.
+    let (mut du, mut dv) = ([0.0f32; 8], [0.0f32; 8]);
+    let mut feature = |k: usize, l: usize| {
+        let gk = g[k];
+        ga[k] += w[0] * gk;
+        gb[k] += w[1] * gk;
+        gc[k] += w[2] * gk;
+        gd[k] += w[3] * gk;
+        du[l] += gk * ((b[k] - a[k]) * (1.0 - fv) + (d[k] - cc[k]) * fv);
+        dv[l] += gk * ((cc[k] - a[k]) * (1.0 - fu) + (d[k] - b[k]) * fu);
+    };
+    let whole = c / 8 * 8;
+    for k0 in (0..whole).step_by(8) {
+        for l in 0..8 {
+            feature(k0 + l, l);
+        }
     }
-    (du * su, dv * sv)
+    for k in whole..c {
+        feature(k, k - whole);
+    }
+    (du.iter().sum::<f32>() * su, dv.iter().sum::<f32>() * sv)
 }
