@@ -209,26 +209,30 @@ fn bilinear_backward(
         (1.0 - fu) * fv,
         fu * fv,
     ];
-    // d/du and d/dv in eight interleaved partial sums (lane l takes features l, l + 8,
-    // …), so that the loop over whole groups of eight vectorises.
-    let (mut du, mut dv) = ([0.0f32; 8], [0.0f32; 8]);
-    let mut feature = |k: usize, l: usize| {
-        let gk = g[k];
-        ga[k] += w[0] * gk;
-        gb[k] += w[1] * gk;
-        gc[k] += w[2] * gk;
-        gd[k] += w[3] * gk;
-        du[l] += gk * ((b[k] - a[k]) * (1.0 - fv) + (d[k] - cc[k]) * fv);
-        dv[l] += gk * ((cc[k] - a[k]) * (1.0 - fu) + (d[k] - b[k]) * fu);
-    };
-    let whole = c / 8 * 8;
-    for k0 in (0..whole).step_by(8) {
-        for l in 0..8 {
-            feature(k0 + l, l);
+    for (corner, wk) in [ga, gb, gc, gd].into_iter().zip(w) {
+        for (gr, &gk) in corner.iter_mut().zip(g) {
+            *gr += wk * gk;
         }
     }
-    for k in whole..c {
-        feature(k, k - whole);
-    }
-    (du.iter().sum::<f32>() * su, dv.iter().sum::<f32>() * sv)
+    let du = (1.0 - fv) * dot_of_difference(g, b, a) + fv * dot_of_difference(g, d, cc);
+    let dv = (1.0 - fu) * dot_of_difference(g, cc, a) + fu * dot_of_difference(g, d, b);
+    (du * su, dv * sv)
 }
+
+/// `Σ g_k (hi_k − lo_k)` in eight interleaved partial sums, which vectorise.
+fn dot_of_difference(g: &[f32], hi: &[f32], lo: &[f32]) -> f32 {
+    let mut acc = [0.0f32; 8];
+    let whole = g.len() / 8 * 8;
+    for ((g8, h8), l8) in g[..whole]
+        .chunks_exact(8)
+        .zip(hi[..whole].chunks_exact(8))
+        .zip(lo[..whole].chunks_exact(8))
+    {
+        for l in 0..8 {
+            acc[l] += g8[l] * (h8[l] - l8[l]);
+        }
+    }
+    let tail: f32 = (whole..g.len()).map(|k| g[k] * (hi[k] - lo[k])).sum();
+    acc.iter().sum::<f32>() + tail
+}
+

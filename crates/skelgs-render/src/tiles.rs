@@ -64,7 +64,8 @@ impl TileBins {
         );
         self.keys.par_sort_unstable();
         let order = &self.keys;
-        self.chunks.resize_with(order.len().div_ceil(CHUNK), Vec::new);
+        self.chunks
+            .resize_with(order.len().div_ceil(CHUNK), Vec::new);
         let tiles_x = self.tiles_x;
         self.chunks
             .par_iter_mut()
