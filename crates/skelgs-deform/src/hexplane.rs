@@ -235,4 +235,3 @@ fn dot_of_difference(g: &[f32], hi: &[f32], lo: &[f32]) -> f32 {
     let tail: f32 = (whole..g.len()).map(|k| g[k] * (hi[k] - lo[k])).sum();
     acc.iter().sum::<f32>() + tail
 }
-

@@ -24,29 +24,52 @@ pub fn plane_tv(hp: &HexPlane, weight: f32, grad: &mut [[Vec<f32>; 6]]) -> f64 {
     let scale = weight * 2.0 / count.max(1) as f32;
     let mut sum = 0.0f64;
     for (s, p, plane) in spatial() {
-        let (w, h, data) = (plane.width, plane.height, &plane.data);
+        let (w, h, x) = (plane.width, plane.height, &plane.data);
         let g = &mut grad[s][p];
+        let row = w * c;
+        // A row of cells is one run of `row` floats: its differences along u pair the run
+        // from the second cell on with the run up to the last but one, and those along v
+        // pair a row with the next. Whole runs at a time, so the loops vectorise.
         for v in 0..h {
-            for u in 0..w {
-                let here = (v * w + u) * c;
-                for there in [
-                    (u + 1 < w).then_some(here + c),
-                    (v + 1 < h).then_some(here + w * c),
-                ]
-                .into_iter()
-                .flatten()
-                {
-                    for k in 0..c {
-                        let d = data[there + k] - data[here + k];
-                        sum += (d * d) as f64;
-                        g[there + k] += scale * d;
-                        g[here + k] -= scale * d;
-                    }
-                }
+            let r = v * row;
+            sum += difference_tv(x, g, (r + c, r), row - c, scale);
+            if v + 1 < h {
+                sum += difference_tv(x, g, (r + row, r), row, scale);
             }
         }
     }
     sum / count.max(1) as f64
+}
+
+/// For the runs `x[hi..hi + len]` and `x[lo..lo + len]`, the sum of their squared
+/// differences `d = x_hi − x_lo` (in eight partial sums); adds `scale · d` into the
+/// gradient at `hi` and takes it away at `lo`.
+fn difference_tv(
+    x: &[f32],
+    g: &mut [f32],
+    (hi, lo): (usize, usize),
+    len: usize,
+    scale: f32,
+) -> f64 {
+    let (a, b) = (&x[hi..hi + len], &x[lo..lo + len]);
+    let mut acc = [0.0f32; 8];
+    let (a8, b8) = (a.chunks_exact(8), b.chunks_exact(8));
+    let tail: f64 = (a8.remainder().iter().zip(b8.remainder()))
+        .map(|(&xa, &xb)| ((xa - xb) * (xa - xb)) as f64)
+        .sum();
+    for (xa, xb) in a8.zip(b8) {
+        for l in 0..8 {
+            let d = xa[l] - xb[l];
+            acc[l] += d * d;
+        }
+    }
+    for (gk, (&xa, &xb)) in g[hi..hi + len].iter_mut().zip(a.iter().zip(b)) {
+        *gk += scale * (xa - xb);
+    }
+    for (gk, (&xa, &xb)) in g[lo..lo + len].iter_mut().zip(a.iter().zip(b)) {
+        *gk -= scale * (xa - xb);
+    }
+    acc.iter().map(|&v| v as f64).sum::<f64>() + tail
 }
 
 /// Mean squared second difference along time of the time planes (xt, yt, zt).
