@@ -222,16 +222,18 @@ fn bilinear_backward(
 /// `Σ g_k (hi_k − lo_k)` in eight interleaved partial sums, which vectorise.
 fn dot_of_difference(g: &[f32], hi: &[f32], lo: &[f32]) -> f32 {
     let mut acc = [0.0f32; 8];
-    let whole = g.len() / 8 * 8;
-    for ((g8, h8), l8) in g[..whole]
-        .chunks_exact(8)
-        .zip(hi[..whole].chunks_exact(8))
-        .zip(lo[..whole].chunks_exact(8))
-    {
+    let (g8, h8, l8) = (g.chunks_exact(8), hi.chunks_exact(8), lo.chunks_exact(8));
+    let tail: f32 = (g8
+        .remainder()
+        .iter()
+        .zip(h8.remainder())
+        .zip(l8.remainder()))
+    .map(|((&gk, &h), &l)| gk * (h - l))
+    .sum();
+    for ((g8, h8), l8) in g8.zip(h8).zip(l8) {
         for l in 0..8 {
             acc[l] += g8[l] * (h8[l] - l8[l]);
         }
     }
-    let tail: f32 = (whole..g.len()).map(|k| g[k] * (hi[k] - lo[k])).sum();
     acc.iter().sum::<f32>() + tail
 }

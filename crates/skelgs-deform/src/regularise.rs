@@ -42,8 +42,9 @@ pub fn plane_tv(hp: &HexPlane, weight: f32, grad: &mut [[Vec<f32>; 6]]) -> f64 {
 }
 
 /// For the runs `x[hi..hi + len]` and `x[lo..lo + len]`, the sum of their squared
-/// differences `d = x_hi − x_lo` (in eight partial sums); adds `scale · d` into the
-/// gradient at `hi` and takes it away at `lo`.
+/// differences `d = x_hi − x_lo` (in eight f32 partial sums over the run, about 1e-7 of
+/// the run's sum; the reported value only); adds `scale · d` into the gradient at `hi`
+/// and takes it away at `lo`.
 fn difference_tv(
     x: &[f32],
     g: &mut [f32],
@@ -54,8 +55,8 @@ fn difference_tv(
     let (a, b) = (&x[hi..hi + len], &x[lo..lo + len]);
     let mut acc = [0.0f32; 8];
     let (a8, b8) = (a.chunks_exact(8), b.chunks_exact(8));
-    let tail: f64 = (a8.remainder().iter().zip(b8.remainder()))
-        .map(|(&xa, &xb)| ((xa - xb) * (xa - xb)) as f64)
+    let tail: f32 = (a8.remainder().iter().zip(b8.remainder()))
+        .map(|(&xa, &xb)| (xa - xb) * (xa - xb))
         .sum();
     for (xa, xb) in a8.zip(b8) {
         for l in 0..8 {
@@ -69,7 +70,7 @@ fn difference_tv(
     for (gk, (&xa, &xb)) in g[lo..lo + len].iter_mut().zip(a.iter().zip(b)) {
         *gk -= scale * (xa - xb);
     }
-    acc.iter().map(|&v| v as f64).sum::<f64>() + tail
+    acc.iter().map(|&v| v as f64).sum::<f64>() + tail as f64
 }
 
 /// Mean squared second difference along time of the time planes (xt, yt, zt).

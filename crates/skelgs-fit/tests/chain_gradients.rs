@@ -61,7 +61,7 @@ use skelgs_deform::apply::{self, time_coordinate, Bounds};
 use skelgs_deform::field::{Field, FieldConfig};
 use skelgs_deform::hexplane::{HexPlaneConfig, PLANES};
 use skelgs_deform::regularise;
-use skelgs_render::composite::{pixel_alpha, ALPHA_MAX, T_STOP};
+use skelgs_render::composite::{pixel_alpha, Lanes, ALPHA_MAX, T_STOP};
 use skelgs_render::loss::{dssim, l1, mse, ssim};
 use skelgs_render::reference::{self, Params64};
 use skelgs_render::tiles::TILE;
@@ -359,8 +359,8 @@ fn record(r: &Rasterizer, cam: &Camera, out: &mut Record) {
                 if !px.passes {
                     continue;
                 }
-                // The forward's update, one fused rounding (`t − αt`).
-                let t_next = (-px.alpha).mul_add(t, t);
+                // The forward's update `t − αt`, through the same `Lanes` method.
+                let t_next = Lanes::mul_add(-px.alpha, t, t);
                 if t_next <= T_STOP {
                     pairs.push(u32::MAX);
                     break;

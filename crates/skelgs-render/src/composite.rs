@@ -39,7 +39,9 @@ pub trait Lanes:
     /// The smaller of `self` and `bound`, and `bound` where `self` is NaN (`bound` never is).
     fn min_bound(self, bound: Self) -> Self;
     fn ge(self, rhs: Self) -> Self::Mask;
-    /// `self · a + b` rounded once (`vfmadd`; the build targets x86-64-v3, which has it).
+    /// `self · a + b`: rounded once where the build has FMA (x86-64-v3, as
+    /// `.cargo/config.toml` sets), as a product and a sum without it, on one lane as on
+    /// eight (`wide` makes the same choice at compile time).
     fn mul_add(self, a: Self, b: Self) -> Self;
     /// `2^n` from `shifted = x log2(e) + 1.5·2^23`, whose low mantissa bits hold the
     /// integer n in two's complement, with integer arithmetic only (no float-to-int
@@ -81,7 +83,11 @@ impl Lanes for f32 {
     }
     #[inline(always)]
     fn mul_add(self, a: f32, b: f32) -> f32 {
-        f32::mul_add(self, a, b)
+        if cfg!(target_feature = "fma") {
+            f32::mul_add(self, a, b)
+        } else {
+            self * a + b
+        }
     }
     #[inline(always)]
     fn pow2_from_shifted(shifted: f32) -> f32 {
@@ -159,14 +165,6 @@ block_op!(Mul, mul);
 block_op!(Div, div);
 block_op!(BitAnd, bitand);
 block_op!(BitXor, bitxor);
-
-impl std::ops::Neg for Block {
-    type Output = Block;
-    #[inline(always)]
-    fn neg(self) -> Block {
-        self.map(|v| -v)
-    }
-}
 
 impl Block {
     #[inline(always)]

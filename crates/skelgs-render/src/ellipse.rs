@@ -8,8 +8,9 @@
 
 use wide::f32x8;
 
-/// The test of [`Ellipse::reaches_rect`] for one Gaussian, in f64, with the slopes of
-/// σ's minimum along each axis computed once for all the tiles it is asked about.
+/// One Gaussian's ellipse `σ ≤ limit`, in f64, asked whether it reaches rectangles (the
+/// binning's candidate tiles): the slopes of σ's minimum along each axis are computed
+/// once for all of them.
 pub struct Ellipse {
     conic: [f64; 3],
     limit: f64,

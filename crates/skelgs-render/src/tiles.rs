@@ -1,5 +1,6 @@
-//! Rasterizer pass 2 of 3: bin the visible Gaussians into 16×16 pixel tiles and sort
-//! each tile's list front to back (camera z, ties by index).
+//! Rasterizer pass 2 of 3: bin the visible Gaussians into 16×16 pixel tiles, each
+//! tile's list front to back (camera z, ties by index): the Gaussians are sorted once and
+//! the tiles filled in that order.
 
 use rayon::prelude::*;
 
@@ -20,7 +21,7 @@ pub struct TileBins {
     /// The visible Gaussians' `(depth bits, index)`, sorted.
     keys: Vec<u64>,
     cursor: Vec<usize>,
-    /// Per chunk of Gaussians, its (tile, Gaussian) pairs in index order.
+    /// Per chunk of the depth-sorted Gaussians, its (tile, Gaussian) pairs in that order.
     chunks: Vec<Vec<(u32, u32)>>,
 }
 

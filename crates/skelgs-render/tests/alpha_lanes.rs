@@ -14,7 +14,7 @@ use rand_pcg::Pcg64Mcg;
 use skelgs_core::gaussians::logit;
 use skelgs_core::{Camera, Gaussians, Orbit};
 use skelgs_render::composite::{
-    exp_nonpositive, exp_nonpositive_lanes, pixel_alpha, ALPHA_MAX, T_STOP,
+    exp_nonpositive, exp_nonpositive_lanes, pixel_alpha, Lanes, ALPHA_MAX, T_STOP,
 };
 use skelgs_render::project::ALPHA_MIN;
 use skelgs_render::tiles::TILE;
@@ -243,13 +243,14 @@ fn scalar_replay(r: &Rasterizer, cam: &Camera, bg: Vec3) -> (Vec<f32>, Vec<f32>,
                 if !px.passes {
                     continue;
                 }
-                let t_next = (-px.alpha).mul_add(t, t);
+                // The forward's fused operations, through the same `Lanes` method.
+                let t_next = Lanes::mul_add(-px.alpha, t, t);
                 if t_next <= T_STOP {
                     break;
                 }
                 let wgt = px.alpha * t;
                 for c in 0..3 {
-                    colour[c] = wgt.mul_add(p.colours[3 * id + c], colour[c]);
+                    colour[c] = Lanes::mul_add(wgt, p.colours[3 * id + c], colour[c]);
                 }
                 t = t_next;
                 end = k as u32 + 1;

@@ -394,16 +394,25 @@ fn bench_render(args: &BenchRenderArgs) -> Result<()> {
     let fps = 1e3 * args.views as f64 / forward_ms;
     let per_frame = intersections as f64 / (iters * args.views as f64);
     let (w, h) = (cameras[0].width, cameras[0].height);
+    let passes = args.passes.then(|| {
+        let (di, da) = &d[0];
+        pass_times(&g, &cameras[0], bg, di, da, args.iters)
+    });
     if args.json {
-        println!(
-            "{}",
-            serde_json::json!({
-                "forward_ms": forward_ms, "backward_ms": backward_ms, "fps": fps,
-                "gaussians": g.len(), "intersections": per_frame.round() as u64,
-                "views": args.views, "width": w, "height": h, "iters": args.iters,
-                "threads": rayon::current_num_threads(),
-            })
-        );
+        let mut report = serde_json::json!({
+            "forward_ms": forward_ms, "backward_ms": backward_ms, "fps": fps,
+            "gaussians": g.len(), "intersections": per_frame.round() as u64,
+            "views": args.views, "width": w, "height": h, "iters": args.iters,
+            "threads": rayon::current_num_threads(),
+        });
+        if let Some(passes) = &passes {
+            let passes: serde_json::Map<String, serde_json::Value> = passes
+                .iter()
+                .map(|&(name, ms)| (name.into(), ms.into()))
+                .collect();
+            report["passes_ms"] = passes.into();
+        }
+        println!("{report}");
     } else {
         println!(
             "{} Gaussians, {w}x{h}, {} view(s) per step, {} threads, {} steps",
@@ -416,10 +425,7 @@ fn bench_render(args: &BenchRenderArgs) -> Result<()> {
         println!("backward  {backward_ms:9.2} ms per step");
         println!("total     {:9.2} ms per step", forward_ms + backward_ms);
         println!("tile intersections per frame: {}", per_frame.round());
-    }
-    if args.passes {
-        let (di, da) = &d[0];
-        for (name, ms) in pass_times(&g, &cameras[0], bg, di, da, args.iters) {
+        for (name, ms) in passes.iter().flatten() {
             println!("  {name:<22} {ms:8.2} ms");
         }
     }
@@ -470,9 +476,9 @@ fn pass_times(
         lap(3);
         composite::reduce_pairs(&r.bins, &pairs, g.len(), &mut screen);
         lap(4);
-        grads.reset(g);
         project::project_backward(g, camera, &r.projected, &screen, &mut grads);
         lap(5);
+        grads.reset(g);
     }
     let names = [
         "projection",
