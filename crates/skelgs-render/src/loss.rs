@@ -8,11 +8,7 @@ pub use crate::ssim::ssim;
 pub fn mse(pred: &[f32], target: &[f32], weight: f32, grad: Option<&mut [f32]>) -> f64 {
     assert_eq!(pred.len(), target.len(), "mse: sizes differ");
     let n = pred.len().max(1) as f64;
-    let sum: f64 = pred
-        .iter()
-        .zip(target)
-        .map(|(p, t)| ((p - t) as f64).powi(2))
-        .sum();
+    let sum = sum_pairs(pred, target, |p, t| ((p - t) as f64).powi(2));
     if let Some(g) = grad {
         let k = (2.0 * weight as f64 / n) as f32;
         for ((g, p), t) in g.iter_mut().zip(pred).zip(target) {
@@ -22,15 +18,28 @@ pub fn mse(pred: &[f32], target: &[f32], weight: f32, grad: Option<&mut [f32]>) 
     sum / n
 }
 
+/// `Σ f(p_i, t_i)` in eight f64 partial sums, which vectorise (one running sum is a
+/// chain of dependent adds, and the losses run on one thread between the parallel
+/// passes).
+fn sum_pairs(pred: &[f32], target: &[f32], f: impl Fn(f32, f32) -> f64) -> f64 {
+    let (p8, t8) = (pred.chunks_exact(8), target.chunks_exact(8));
+    let tail: f64 = (p8.remainder().iter().zip(t8.remainder()))
+        .map(|(&a, &b)| f(a, b))
+        .sum();
+    let mut acc = [0.0f64; 8];
+    for (a, b) in p8.zip(t8) {
+        for l in 0..8 {
+            acc[l] += f(a[l], b[l]);
+        }
+    }
+    acc.iter().sum::<f64>() + tail
+}
+
 /// Mean absolute error `mean|p − t|`; adds `weight · sign(p − t) / n` (0 at equality).
 pub fn l1(pred: &[f32], target: &[f32], weight: f32, grad: Option<&mut [f32]>) -> f64 {
     assert_eq!(pred.len(), target.len(), "l1: sizes differ");
     let n = pred.len().max(1) as f64;
-    let sum: f64 = pred
-        .iter()
-        .zip(target)
-        .map(|(p, t)| (p - t).abs() as f64)
-        .sum();
+    let sum = sum_pairs(pred, target, |p, t| (p - t).abs() as f64);
     if let Some(g) = grad {
         let k = (weight as f64 / n) as f32;
         for ((g, p), t) in g.iter_mut().zip(pred).zip(target) {
