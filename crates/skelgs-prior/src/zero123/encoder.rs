@@ -281,36 +281,44 @@ impl CpuConv {
     }
 }
 
-impl CustomOp1 for CpuConv {
-    fn name(&self) -> &'static str {
-        "frozen-conv2d"
-    }
+/// The `CustomOp1` of a CPU op whose work is its typed `run_forward::<T>` and
+/// `run_backward::<T>` (f32 or f64, through [`CpuElement`]): one dispatch on the dtype.
+macro_rules! typed_cpu_op {
+    ($op:ty, $name:literal) => {
+        impl CustomOp1 for $op {
+            fn name(&self) -> &'static str {
+                $name
+            }
 
-    fn cpu_fwd(
-        &self,
-        storage: &CpuStorage,
-        layout: &Layout,
-    ) -> candle_core::Result<(CpuStorage, Shape)> {
-        match storage {
-            CpuStorage::F32(x) => self.run_forward(x, layout),
-            CpuStorage::F64(x) => self.run_forward(x, layout),
-            _ => candle_core::bail!("FrozenConv: the input is neither f32 nor f64"),
+            fn cpu_fwd(
+                &self,
+                storage: &CpuStorage,
+                layout: &Layout,
+            ) -> candle_core::Result<(CpuStorage, Shape)> {
+                match storage {
+                    CpuStorage::F32(x) => self.run_forward(x, layout),
+                    CpuStorage::F64(x) => self.run_forward(x, layout),
+                    _ => candle_core::bail!("{}: the input is neither f32 nor f64", $name),
+                }
+            }
+
+            fn bwd(
+                &self,
+                arg: &Tensor,
+                _res: &Tensor,
+                grad: &Tensor,
+            ) -> candle_core::Result<Option<Tensor>> {
+                Ok(Some(match arg.dtype() {
+                    DType::F32 => self.run_backward::<f32>(arg, grad)?,
+                    DType::F64 => self.run_backward::<f64>(arg, grad)?,
+                    other => candle_core::bail!("{}: f32 or f64 input, got {other:?}", $name),
+                }))
+            }
         }
-    }
-
-    fn bwd(
-        &self,
-        arg: &Tensor,
-        _res: &Tensor,
-        grad: &Tensor,
-    ) -> candle_core::Result<Option<Tensor>> {
-        Ok(Some(match arg.dtype() {
-            DType::F32 => self.run_backward::<f32>(arg, grad)?,
-            DType::F64 => self.run_backward::<f64>(arg, grad)?,
-            other => candle_core::bail!("FrozenConv: f32 or f64 input, got {other:?}"),
-        }))
-    }
+    };
 }
+
+typed_cpu_op!(CpuConv, "frozen-conv2d");
 
 impl CpuConv {
     fn run_forward<T: CpuElement>(
@@ -424,36 +432,7 @@ impl CpuNormSilu {
     }
 }
 
-impl CustomOp1 for CpuNormSilu {
-    fn name(&self) -> &'static str {
-        "group-norm-silu"
-    }
-
-    fn cpu_fwd(
-        &self,
-        storage: &CpuStorage,
-        layout: &Layout,
-    ) -> candle_core::Result<(CpuStorage, Shape)> {
-        match storage {
-            CpuStorage::F32(x) => self.run_forward(x, layout),
-            CpuStorage::F64(x) => self.run_forward(x, layout),
-            _ => candle_core::bail!("GroupNorm: the input is neither f32 nor f64"),
-        }
-    }
-
-    fn bwd(
-        &self,
-        arg: &Tensor,
-        _res: &Tensor,
-        grad: &Tensor,
-    ) -> candle_core::Result<Option<Tensor>> {
-        Ok(Some(match arg.dtype() {
-            DType::F32 => self.run_backward::<f32>(arg, grad)?,
-            DType::F64 => self.run_backward::<f64>(arg, grad)?,
-            other => candle_core::bail!("GroupNorm: f32 or f64 input, got {other:?}"),
-        }))
-    }
-}
+typed_cpu_op!(CpuNormSilu, "group-norm-silu");
 
 impl CpuNormSilu {
     fn run_forward<T: CpuElement>(
@@ -671,36 +650,7 @@ fn poisoned() -> candle_core::Error {
     candle_core::Error::Msg("resnet-block: a thread panicked holding its saved tensor".into())
 }
 
-impl CustomOp1 for CpuResnet {
-    fn name(&self) -> &'static str {
-        "resnet-block"
-    }
-
-    fn cpu_fwd(
-        &self,
-        storage: &CpuStorage,
-        layout: &Layout,
-    ) -> candle_core::Result<(CpuStorage, Shape)> {
-        match storage {
-            CpuStorage::F32(x) => self.run_forward(x, layout),
-            CpuStorage::F64(x) => self.run_forward(x, layout),
-            _ => candle_core::bail!("resnet-block: the input is neither f32 nor f64"),
-        }
-    }
-
-    fn bwd(
-        &self,
-        arg: &Tensor,
-        _res: &Tensor,
-        grad: &Tensor,
-    ) -> candle_core::Result<Option<Tensor>> {
-        Ok(Some(match arg.dtype() {
-            DType::F32 => self.run_backward::<f32>(arg, grad)?,
-            DType::F64 => self.run_backward::<f64>(arg, grad)?,
-            other => candle_core::bail!("resnet-block: f32 or f64 input, got {other:?}"),
-        }))
-    }
-}
+typed_cpu_op!(CpuResnet, "resnet-block");
 
 /// One level: ResNet blocks, then (all but the last level) the stride-2 downsampler.
 struct Level {
