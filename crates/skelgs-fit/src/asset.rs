@@ -21,6 +21,8 @@ pub const CANONICAL: &str = "canonical.ply";
 /// static stage's, which the rigid and non-rigid stages start from, so either can be
 /// rerun or resumed on the same input.
 pub const CANONICAL_REFINED: &str = "canonical_nonrigid.ply";
+/// The canonical model trained with the motion in `rigid` mode (`rigid.refine_gaussians`).
+pub const CANONICAL_RIGID: &str = "canonical_rigid.ply";
 pub const RIG_TENSORS: &str = "rig.safetensors";
 pub const SURFACE: &str = "surface.ply";
 pub const DEFORM: &str = "deform.safetensors";
@@ -74,6 +76,7 @@ impl StageId {
             StageId::Static => [vec![CANONICAL.to_string()], trained("static")].concat(),
             StageId::Rig => vec![RIG_TENSORS.into(), SURFACE.into()],
             StageId::Rigid => [
+                vec![CANONICAL_RIGID.to_string()],
                 trained("rigid"),
                 crate::stage_rigid::REFITS
                     .iter()
@@ -381,12 +384,17 @@ impl AssetManifest {
                 self.statistics.rigid = None;
                 self.loss_history.rigid = None;
                 self.simplified = None;
+                if self.canonical == CANONICAL_RIGID {
+                    self.canonical = CANONICAL.into();
+                }
             }
             "nonrigid" => {
                 self.statistics.nonrigid = None;
                 self.loss_history.nonrigid = None;
                 self.deformation = None;
-                self.canonical = CANONICAL.into();
+                if self.canonical == CANONICAL_REFINED {
+                    self.canonical = CANONICAL.into();
+                }
             }
             _ => {}
         }
@@ -432,11 +440,11 @@ impl Asset {
 
     /// The static stage's canonical model (`canonical.ply`), which the dynamic stages
     /// start from; [`Asset::canonical`] is the asset's current one (refined by the
-    /// non-rigid stage once it has run).
+    /// non-rigid stage once it has run, or in `rigid` mode by the rigid stage).
+    ///
+    /// Read from the file: a stage forgotten in this session may have reset the manifest's
+    /// `canonical` while [`Asset::canonical`] still holds that stage's model.
     pub fn static_canonical(&self) -> Result<Gaussians, FitError> {
-        if self.manifest.canonical == CANONICAL {
-            return Ok(self.canonical.clone());
-        }
         Ok(ply::read_ply(&self.dir.join(CANONICAL))?)
     }
 

@@ -234,6 +234,47 @@ pub struct RigidConfig {
     /// Skinning refinement; a manifest written before it existed reads it as off.
     #[serde(default)]
     pub refine_skin: SkinRefineConfig,
+    /// The canonical Gaussians trained under the fitted motion in `rigid` mode; a
+    /// manifest written before it existed reads it as off.
+    #[serde(default)]
+    pub refine_gaussians: GaussianRefineConfig,
+}
+
+/// In `rigid` mode the rigid stage is the last, so after the motion is fitted (and the
+/// skeleton simplified) it trains the canonical Gaussians (colour, opacity, shape and a
+/// little position) on every frame under that motion, frozen, as the non-rigid stage
+/// does in `full` mode. Their count stays.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct GaussianRefineConfig {
+    pub enabled: bool,
+    /// Steps per frame of the clip.
+    pub steps_per_frame: u32,
+    /// Their learning rates (positions scaled by the object radius), over those steps.
+    pub lr: GaussianLr,
+}
+
+/// Off, as a manifest written before the refinement existed reads it; the presets turn
+/// it on. The rates are the non-rigid stage's but for positions, ten times theirs: on
+/// `cesium_man` (paper preset) that scored 0.2 dB higher, and three times more 0.2 dB
+/// lower (docs/design.md, "rigid").
+impl Default for GaussianRefineConfig {
+    fn default() -> Self {
+        GaussianRefineConfig {
+            enabled: false,
+            steps_per_frame: 62,
+            lr: GaussianLr {
+                position_init: 1.6e-3,
+                position_final: 1.6e-5,
+                position_delay_mult: 0.02,
+                position_delay_steps: 0,
+                feature: 0.0025,
+                opacity: 0.05,
+                scaling: 0.005,
+                rotation: 0.001,
+            },
+        }
+    }
 }
 
 /// Skinning refinement in the rigid stage (the paper's future work): each Gaussian's
@@ -535,6 +576,8 @@ impl Default for RigConfig {
         RigConfig {
             max_joints: options.max_joints,
             k: 4,
+            // As a manifest written before the limb distance read it; the presets take
+            // the limb distance.
             skinning: SkinningMode::Idw,
             resolution: options.resolution,
         }
@@ -670,8 +713,17 @@ impl Preset {
                     enabled: true,
                     ..SkinRefineConfig::default()
                 },
+                refine_gaussians: GaussianRefineConfig {
+                    enabled: true,
+                    ..GaussianRefineConfig::default()
+                },
             },
-            rig: RigConfig::default(),
+            // Limb distances beat the paper's joint distances on cesium_man's rigid-only
+            // fit by 0.3–0.4 dB (docs/design.md, "rig").
+            rig: RigConfig {
+                skinning: SkinningMode::Limb,
+                ..RigConfig::default()
+            },
             prior: PriorConfig::default(),
             shape_prior: ShapePriorConfig::default(),
             nonrigid: NonrigidConfig {
@@ -731,6 +783,7 @@ impl Preset {
                 s.densify.opacity_reset_every = 0;
                 s.checkpoint_every = 100;
                 c.rigid.steps_per_frame = 50;
+                c.rigid.refine_gaussians.steps_per_frame = 20;
                 c.nonrigid.steps = 600;
                 c.nonrigid.checkpoint_every = 200;
                 c
@@ -907,6 +960,14 @@ impl FitConfig {
                 return bad_rigid(key, format!("{v} is outside [0, {hi}]"));
             }
         }
+        let g = &r.refine_gaussians;
+        if g.steps_per_frame > 10_000 {
+            return bad_rigid(
+                "refine_gaussians.steps_per_frame",
+                format!("{} is above 10000", g.steps_per_frame),
+            );
+        }
+        g.lr.validate("rigid.refine_gaussians")?;
         let f = &r.refine_skin;
         if !(0.0..=1.0).contains(&f.from) {
             return bad_rigid("refine_skin.from", format!("{} is outside [0, 1]", f.from));
@@ -1092,8 +1153,9 @@ mod tests {
             assert_eq!(back, c);
         }
         // A configuration written before the loss weights had their own table (and
-        // before the coarse mask term and the skinning refinement, which it reads as
-        // off).
+        // before the coarse mask term, the skinning refinement and the Gaussians'
+        // training in rigid mode, which it reads as off, and before the limb distance:
+        // it reads the paper's).
         let mut c = Preset::Quick.config();
         let mut v = serde_json::to_value(&c).unwrap();
         for stage in ["static", "rigid", "nonrigid"] {
@@ -1107,8 +1169,15 @@ mod tests {
         }
         v.as_object_mut().unwrap().remove("rig");
         v["rigid"].as_object_mut().unwrap().remove("refine_skin");
+        v["rigid"]
+            .as_object_mut()
+            .unwrap()
+            .remove("refine_gaussians");
         c.rigid.loss.lambda_mask_coarse = 0.0;
         c.rigid.refine_skin.enabled = false;
+        c.rigid.refine_gaussians = GaussianRefineConfig::default();
+        c.rig = RigConfig::default();
+        assert_eq!(c.rig.skinning, SkinningMode::Idw);
         assert_eq!(FitConfig::from_json(v).unwrap(), c);
     }
 

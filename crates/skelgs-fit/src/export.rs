@@ -33,7 +33,13 @@ pub fn glb(
             .mesh
             .largest_component();
         surface.colour_from(&asset.canonical);
-        let weights = skin(&surface.positions, skeleton, 4, SkinningMode::Idw);
+        // Skinned as the Gaussians were (an asset without a record: as the paper).
+        let mode = asset
+            .manifest
+            .skinning
+            .as_ref()
+            .map_or(SkinningMode::Idw, |s| s.mode);
+        let weights = skin(&surface.positions, skeleton, 4, mode);
         Some((surface, weights))
     } else {
         None

@@ -12,7 +12,7 @@ use skelgs_prior::Guidance;
 
 use crate::asset::{
     self, remove_stale, Asset, AssetManifest, Constraints, DatasetRef, PerStage, StageId,
-    CANONICAL, RIG_TENSORS, SURFACE,
+    CANONICAL, CANONICAL_RIGID, RIG_TENSORS, SURFACE,
 };
 use crate::checkpoint::checkpoint_path;
 use crate::config::{FitConfig, ShapePriorFrames, ShapePriorKind};
@@ -176,6 +176,13 @@ impl<'a> Pipeline<'a> {
     /// The shape prior (made on first use, with every frame's pseudo masks once a
     /// dynamic stage needs them), taken out of the pipeline for a stage to borrow; the
     /// stage's caller puts it back.
+    /// Whether the rigid stage trains the Gaussians (`rigid.refine_gaussians`): in rigid
+    /// mode, where no non-rigid stage follows to.
+    fn trains_gaussians(&self) -> bool {
+        let g = &self.config.rigid.refine_gaussians;
+        self.mode == Mode::Rigid && g.enabled && g.steps_per_frame > 0
+    }
+
     fn take_shape(&mut self, dynamic: bool) -> Result<Option<ShapePrior>, FitError> {
         if !self.uses_shape_prior()
             || (dynamic && self.config.shape_prior.frames == ShapePriorFrames::Canonical)
@@ -274,7 +281,11 @@ impl<'a> Pipeline<'a> {
             && match stage {
                 StageId::Static => m.config.static_stage == c.static_stage,
                 StageId::Rig => m.config.rig == c.rig,
-                StageId::Rigid => m.config.rigid == c.rigid,
+                // Whether it trained the Gaussians depends on the mode too.
+                StageId::Rigid => {
+                    m.config.rigid == c.rigid
+                        && (m.canonical == CANONICAL_RIGID) == self.trains_gaussians()
+                }
                 StageId::Nonrigid => m.config.nonrigid == c.nonrigid,
             }
     }
@@ -461,10 +472,51 @@ impl<'a> Pipeline<'a> {
             }
             _ => None,
         };
+        // In rigid mode no non-rigid stage follows to train the Gaussians: this stage
+        // does, under the final motion.
+        let trained = match (&result, &simplified) {
+            (Ok(result), None | Some(Ok(_))) if self.trains_gaussians() => {
+                let (skeleton, skin, motion) = match simplified.as_ref() {
+                    Some(Ok(s)) if s.info.kept => (&s.skeleton, &s.skin, &s.motion),
+                    _ => (
+                        &skeleton,
+                        result.refined_skin.as_ref().map_or(&skin, |r| &r.weights),
+                        &result.motion,
+                    ),
+                };
+                let radius = asset
+                    .manifest
+                    .statistics
+                    .static_stage
+                    .as_ref()
+                    .map_or(0.5, |s| s.init_radius);
+                let prior = self.guidance()?;
+                let mut progress = |r: &StepReport| observer.step(r);
+                Some(stage_rigid::train_gaussians(
+                    ds,
+                    &canonical,
+                    skeleton,
+                    skin,
+                    motion,
+                    radius,
+                    prior,
+                    shape.as_ref(),
+                    Self::options(dir, resume, &asset.manifest.config, &mut progress),
+                ))
+            }
+            _ => None,
+        };
         self.shape = shape;
         let result = result?;
         let simplified = simplified.transpose()?;
-        stage_rigid::store(&mut asset, &result, &skin, simplified.as_ref())?;
+        let trained = trained.transpose()?;
+        stage_rigid::store(
+            &mut asset,
+            &result,
+            &skin,
+            simplified.as_ref(),
+            trained.as_ref().map(|(g, _)| g),
+        )?;
         plot::history(
             &dir.join("loss_rigid.png"),
             "rigid",
@@ -485,6 +537,13 @@ impl<'a> Pipeline<'a> {
             summary += &format!(
                 "; skinning weights refined (mean change {:.3} per Gaussian)",
                 r.mean_change
+            );
+        }
+        if let Some((_, seconds)) = &trained {
+            let g = &self.config.rigid.refine_gaussians;
+            summary += &format!(
+                "; Gaussians trained under the motion, {} steps in {seconds:.1} s",
+                g.steps_per_frame as usize * result.motion.frames
             );
         }
         if let Some(s) = &simplified {

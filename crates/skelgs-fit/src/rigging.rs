@@ -41,7 +41,10 @@ pub fn rig_asset(
     k: usize,
     mode: SkinningMode,
 ) -> Result<Rigged, FitError> {
-    let g = &asset.canonical;
+    // The static stage's model: the one the dynamic stages start from and the rig's
+    // weights are remade for (`Asset::rig_skeleton_and_skin`), whatever later stages
+    // refined.
+    let g = &asset.static_canonical()?;
     let (skeleton, surface, mut timings, info_source, options) = match source {
         RigSource::Extract(opts) => {
             let ex = extract(g, opts)?;

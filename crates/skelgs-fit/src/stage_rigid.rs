@@ -1,6 +1,9 @@
-//! The rigid stage (paper §3.2): the skeleton drives the frozen canonical Gaussians
-//! through every frame; per-frame joint rotations `θ [T, B, 4]` and a root translation
-//! `t_o [T, 3]` are fitted to each frame's reference and anchor views.
+//! The rigid stage (paper §3.2): the skeleton drives the canonical Gaussians through
+//! every frame; per-frame joint rotations `θ [T, B, 4]` and a root translation
+//! `t_o [T, 3]` are fitted to each frame's reference and anchor views. The Gaussians stay
+//! frozen (the paper), except in `rigid` mode, where no non-rigid stage follows to train
+//! them: there they train afterwards under the fitted motion, which stays frozen
+//! (`rigid.refine_gaussians`, [`train_gaussians`]).
 
 use std::collections::BTreeMap;
 
@@ -15,11 +18,13 @@ use skelgs_rig::skinning::SkinWeights;
 
 use crate::asset::{
     remove_stale, Asset, HistoryEntry, SimplifiedInfo, SkinningInfo, StageId, StageStatistics,
+    CANONICAL, CANONICAL_RIGID,
 };
 use crate::checkpoint::Checkpoint;
 use crate::config::{FitConfig, Losses};
 use crate::eval::evaluate_training_views;
 use crate::loss::LossBuffers;
+use crate::model::GaussianModel;
 use crate::optim::{Adam, ParamGroup, Schedule};
 use crate::rng::{step_rng, Purpose};
 use crate::sds::SdsStep;
@@ -117,7 +122,6 @@ struct RigidStage<'a> {
     /// `rigid`, or [`REFIT`] for the re-fit on a simplified skeleton.
     name: &'static str,
     dataset: &'a Dataset,
-    canonical: &'a Gaussians,
     skeleton: &'a Skeleton,
     skin: &'a SkinWeights,
     config: &'a FitConfig,
@@ -135,13 +139,17 @@ struct RigidStage<'a> {
     /// The skinning weights' refinement, when on, and the step it starts at.
     refine: Option<SkinRefiner>,
     refine_from: u32,
+    /// The canonical Gaussians' training ([`train_gaussians`]).
+    model: Option<GaussianModel>,
+    /// The canonical Gaussians of this step: the given ones, or the model's values.
+    current: Gaussians,
     targets: TargetCache<'a>,
     raster: Rasterizer,
     deformed: Gaussians,
     grads: Gradients,
     buf: LossBuffers,
-    /// Gradients of the canonical model, which is frozen: computed by LBS's backward
-    /// and not used.
+    /// Gradients of the canonical model, computed by LBS's backward (and used only
+    /// while the model trains).
     scratch_means: Vec<f32>,
     scratch_quats: Vec<f32>,
 }
@@ -165,7 +173,6 @@ impl<'a> RigidStage<'a> {
         RigidStage {
             name: "rigid",
             dataset,
-            canonical,
             skeleton,
             skin,
             config,
@@ -196,6 +203,8 @@ impl<'a> RigidStage<'a> {
                 .enabled
                 .then(|| SkinRefiner::new(&canonical.centres(), skin, &cfg.refine_skin)),
             refine_from: (cfg.refine_skin.from as f64 * steps as f64).round() as u32,
+            model: None,
+            current: canonical.clone(),
             targets: TargetCache::new(dataset, DEFAULT_BUDGET),
             raster: Rasterizer::new(),
             deformed: canonical.clone(),
@@ -234,6 +243,7 @@ impl Stage for RigidStage<'_> {
     fn groups(&self) -> Vec<&ParamGroup> {
         let mut groups = vec![&self.theta, &self.root];
         groups.extend(self.refine.as_ref().map(|r| &r.logits));
+        groups.extend(self.model.iter().flat_map(|m| m.groups()));
         groups
     }
 
@@ -277,7 +287,11 @@ impl Stage for RigidStage<'_> {
                 r.refresh();
             }
         }
-        let canonical = self.canonical;
+        if let Some(m) = &self.model {
+            m.write_gaussians(&mut self.current);
+            self.deformed.clone_from(&self.current);
+        }
+        let canonical = &self.current;
         let skin = self.refine.as_ref().map_or(self.skin, |r| &r.skin);
         let k = frame_kinematics(
             self.skeleton,
@@ -356,6 +370,13 @@ impl Stage for RigidStage<'_> {
             );
             loss += r.backward();
         }
+        if let Some(m) = self.model.as_mut() {
+            // The image gradient, in canonical space.
+            self.grads.means.copy_from_slice(&self.scratch_means);
+            self.grads.quats.copy_from_slice(&self.scratch_quats);
+            m.zero_grad();
+            m.accumulate(&self.grads);
+        }
         let mut d_theta = vec![0.0f64; self.theta.values.len()];
         let mut d_root = vec![0.0f64; self.root.values.len()];
         kinematics::fk_backward(
@@ -398,6 +419,9 @@ impl Stage for RigidStage<'_> {
                 i / 3
             ));
         }
+        if let Some((name, i)) = self.model.as_ref().and_then(|m| m.first_non_finite_grad()) {
+            return Some(format!("the gradient of {name} of Gaussian {i}"));
+        }
         let r = self.refine.as_ref()?;
         r.logits.first_non_finite_grad().map(|i| {
             format!(
@@ -413,10 +437,13 @@ impl Stage for RigidStage<'_> {
         if let Some(r) = self.refine.as_mut() {
             r.logits.adam_step(adam, step);
         }
+        if let Some(m) = self.model.as_mut() {
+            m.adam_step(adam, step);
+        }
     }
 
     fn gaussians(&self) -> usize {
-        self.canonical.len()
+        self.current.len()
     }
 
     fn restore(
@@ -426,6 +453,7 @@ impl Stage for RigidStage<'_> {
     ) -> Result<(), FitError> {
         let mut groups = vec![&mut self.theta, &mut self.root];
         groups.extend(self.refine.as_mut().map(|r| &mut r.logits));
+        groups.extend(self.model.iter_mut().flat_map(|m| m.groups_mut()));
         restore_groups(c, groups, group_steps)
     }
 }
@@ -680,7 +708,8 @@ fn refit(
     // The re-fit starts from the fitted motion, so no limb is far from its target; the
     // coarse term would only unsettle the detail in its few steps.
     stage.coarse = 0.0;
-    // The poses start right, so the weights may move from the first step.
+    // The poses start right, so the weights may move from the first step. The Gaussians
+    // (`canonical`, already trained with the fitted motion when they were) stay.
     stage.refine_from = 0;
     stage.theta.values.copy_from_slice(&start.theta);
     stage.root.values.copy_from_slice(&start.root);
@@ -706,15 +735,63 @@ fn refit(
     Ok((motion, refined))
 }
 
+/// The checkpoint name of [`train_gaussians`].
+pub const GAUSSIANS: &str = "rigid_gaussians";
+
+/// Trains the canonical Gaussians (`rigid.refine_gaussians`, in `rigid` mode) on every
+/// frame under `motion` on `skeleton` with `skin`, all three frozen, for
+/// `steps_per_frame × frames` steps, checkpointing as [`GAUSSIANS`]. `object_radius`
+/// scales their position rate. Training them with the poses instead let them absorb
+/// the poses' errors: on `cesium_man` the eval views lost 1.5 dB while the reference
+/// view gained 2.6 (docs/design.md, "rigid").
+#[allow(clippy::too_many_arguments)]
+pub fn train_gaussians(
+    dataset: &Dataset,
+    canonical: &Gaussians,
+    skeleton: &Skeleton,
+    skin: &SkinWeights,
+    motion: &Motion,
+    object_radius: f32,
+    prior: Option<&mut dyn Guidance>,
+    shape: Option<&ShapePrior>,
+    options: RunOptions,
+) -> Result<(Gaussians, f64), FitError> {
+    let config = options.config;
+    let g = &config.rigid.refine_gaussians;
+    let steps = g.steps_per_frame * dataset.info.frames as u32;
+    let prior = prior.map(|g| g as &mut dyn Guidance);
+    let mut stage = RigidStage::new(dataset, canonical, 0, skeleton, skin, config, prior, shape);
+    stage.name = GAUSSIANS;
+    stage.steps = steps;
+    stage.sweep.steps = 0;
+    stage.coarse = 0.0;
+    stage.refine = None;
+    stage.theta.values.copy_from_slice(&motion.theta);
+    stage.root.values.copy_from_slice(&motion.root);
+    stage.theta.frozen = true;
+    stage.root.frozen = true;
+    stage.model = Some(GaussianModel::from_gaussians(
+        canonical,
+        &g.lr,
+        steps,
+        object_radius,
+    ));
+    let trained = trainer::run(&mut stage, options)?;
+    let model = stage.model.expect("the stage trains a model");
+    Ok((model.gaussians(), trained.seconds))
+}
+
 /// Stores the motion in the asset: `poses [T, B, 4]` and `root_translation [T, 3]` join
 /// the skinning weights it was fitted with in `rig.safetensors` (`skin`, the rig's, or
 /// the refined ones); `asset.json` records the stage. With a kept simplification, its
-/// skeleton, weights and re-fitted motion replace the rig's.
+/// skeleton, weights and re-fitted motion replace the rig's; `trained` Gaussians
+/// ([`train_gaussians`]) become the asset's canonical model (`canonical_rigid.ply`).
 pub fn store(
     asset: &mut Asset,
     result: &RigidResult,
     skin: &SkinWeights,
     simplified: Option<&Simplification>,
+    trained: Option<&Gaussians>,
 ) -> Result<(), FitError> {
     let refined = match simplified.filter(|s| s.info.kept) {
         Some(s) => {
@@ -738,6 +815,23 @@ pub fn store(
     }
     asset.manifest.motion = None;
     asset.manifest.simplified = simplified.map(|s| s.info.clone());
+    // The Gaussians trained with the motion are the asset's canonical model now; without,
+    // the static stage's is (a rerun may have dropped an earlier run's).
+    let mut stale = Vec::new();
+    match trained {
+        Some(g) => {
+            skelgs_core::ply::write_ply(&asset.dir.join(CANONICAL_RIGID), g)?;
+            asset.canonical = g.clone();
+            asset.manifest.canonical = CANONICAL_RIGID.into();
+        }
+        None => {
+            if asset.manifest.canonical != CANONICAL {
+                asset.canonical = asset.static_canonical()?;
+                asset.manifest.canonical = CANONICAL.into();
+            }
+            stale.push(asset.dir.join(CANONICAL_RIGID));
+        }
+    }
     let n = asset.canonical.len();
     let man = &mut asset.manifest;
     man.statistics.rigid = Some(StageStatistics::of_history(
@@ -748,7 +842,7 @@ pub fn store(
     man.loss_history.rigid = Some(result.history.clone());
     man.push_stage(StageId::Rigid);
     // A field fitted on top of another motion no longer applies.
-    let stale = asset.forget_later(StageId::Rigid);
+    stale.extend(asset.forget_later(StageId::Rigid));
     asset.manifest.save(&asset.dir)?;
     remove_stale(&stale)
 }

@@ -107,7 +107,12 @@ fn rigid_resume_equals_an_uninterrupted_run() {
         "poses are bitwise equal"
     );
     assert_eq!(resumed.manifest.loss_history, whole.manifest.loss_history);
-    for f in ["canonical.ply", "rig.safetensors", "surface.ply"] {
+    for f in [
+        "canonical.ply",
+        "rig.safetensors",
+        "surface.ply",
+        "canonical_rigid.ply",
+    ] {
         let read = |d: &str| std::fs::read(tmp.path().join(d).join(f)).unwrap();
         assert_eq!(read("a"), read("b"), "{f}");
     }
@@ -349,8 +354,90 @@ fn a_fit_stopped_in_the_simplifying_refit_resumes_to_the_same_asset() {
         i
     };
     assert_eq!(info(&resumed), info(&whole));
-    for f in ["canonical.ply", "rig.safetensors"] {
+    for f in ["canonical.ply", "rig.safetensors", "canonical_rigid.ply"] {
         let read = |d: &str| std::fs::read(tmp.path().join(d).join(f)).unwrap();
         assert_eq!(read("a"), read("b"), "{f}");
     }
+    // Stopped again, now while the Gaussians train under the final motion (the third
+    // time the stage reaches step 30: the fit, the re-fit, then that training).
+    let err = fit("c", false, &mut StopAt::nth(Some(StageId::Rigid), 30, 2))
+        .err()
+        .unwrap();
+    assert!(
+        matches!(
+            err,
+            skelgs_fit::FitError::Interrupted {
+                step: 30,
+                checkpoint: Some(25)
+            }
+        ),
+        "{err}"
+    );
+    assert!(tmp
+        .path()
+        .join("c/checkpoint_rigid_gaussians.safetensors")
+        .exists());
+    fit("c", true, &mut StopAt::new(None, 0)).unwrap();
+    for f in ["canonical.ply", "rig.safetensors", "canonical_rigid.ply"] {
+        let read = |d: &str| std::fs::read(tmp.path().join(d).join(f)).unwrap();
+        assert_eq!(read("a"), read("c"), "{f}");
+    }
+}
+
+#[test]
+fn rigid_mode_trains_the_gaussians_under_the_frozen_motion_and_reruns_from_the_static_model() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("d");
+    let ds = synth("worm", 0, 8, 64, &data);
+    let mut off = Preset::Quick.config();
+    off.rigid.steps_per_frame = 30;
+    off.rigid.simplify.enabled = false;
+    off.rigid.refine_skin.enabled = false;
+    off.rigid.refine_gaussians.enabled = false;
+    let mut on = off.clone();
+    on.rigid.refine_gaussians.enabled = true;
+    let fit =
+        |dir: &str, config: &FitConfig| fit_rigid(&data, &ds, &tmp.path().join(dir), config, 4);
+    let (plain, trained) = (fit("off", &off), fit("on", &on));
+    let read = |d: &str, f: &str| std::fs::read(tmp.path().join(d).join(f)).unwrap();
+    assert_eq!(plain.manifest.canonical, "canonical.ply");
+    assert_eq!(trained.manifest.canonical, "canonical_rigid.ply");
+    assert!(!tmp.path().join("off/canonical_rigid.ply").exists());
+    // The motion was fitted first and stayed frozen: the poses and weights are the
+    // plain fit's, byte for byte, and so is the static model.
+    assert_eq!(
+        read("on", "rig.safetensors"),
+        read("off", "rig.safetensors")
+    );
+    assert_eq!(read("on", "canonical.ply"), read("off", "canonical.ply"));
+    let (g0, g) = (&plain.canonical, &trained.canonical);
+    assert_eq!(g.len(), g0.len(), "the count stays");
+    assert_ne!(g.sh, g0.sh, "the colours trained");
+    let frames: Vec<usize> = (0..8).collect();
+    let score = |a: &Asset| {
+        let (s, w, m) = (
+            a.skeleton().unwrap().unwrap(),
+            a.skin().unwrap().unwrap(),
+            a.motion().unwrap().unwrap(),
+        );
+        evaluate(&ds, &frames, |t| m.posed(&a.canonical, &s, &w, t)).unwrap()
+    };
+    let (a, b) = (score(&plain), score(&trained));
+    eprintln!(
+        "eval views, all frames: {:.2} dB / IoU {:.3} with the static model, {:.2} dB / IoU {:.3} trained under the motion",
+        a.psnr, a.mask_iou, b.psnr, b.mask_iou
+    );
+    // Stated margin: the held-out views gain at least MARGIN dB.
+    const MARGIN: f64 = 0.4;
+    assert!(b.psnr > a.psnr + MARGIN, "{:.2} vs {:.2}", b.psnr, a.psnr);
+    // A rerun without the training gives the plain asset back: the static model is the
+    // canonical one again and the trained file is gone.
+    let rerun = rerun_rigid(&data, &ds, &tmp.path().join("on"), &off, 4);
+    assert_eq!(rerun.manifest.canonical, "canonical.ply");
+    assert_eq!(rerun.canonical, plain.canonical);
+    assert!(!tmp.path().join("on/canonical_rigid.ply").exists());
+    assert_eq!(
+        read("on", "rig.safetensors"),
+        read("off", "rig.safetensors")
+    );
 }

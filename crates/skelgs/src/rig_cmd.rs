@@ -25,8 +25,9 @@ pub struct RigArgs {
     /// 40 unless configured].
     #[arg(long, value_parser = clap::value_parser!(u32).range(1..=256))]
     pub max_joints: Option<u32>,
-    /// Skinning distance: to the joint (`idw`, the paper) or to the bone segment (`bone`)
-    /// [default: the asset's configuration].
+    /// Skinning distance: to the joint (`idw`, the paper), to the bone from it to its
+    /// parent (`bone`) or to its limb, the bones to its children (`limb`) [default: the
+    /// asset's configuration, `limb` unless configured].
     #[arg(long, value_enum)]
     pub skinning: Option<SkinningMode>,
     /// Joints per Gaussian [default: the asset's configuration, 4 unless configured].
@@ -128,6 +129,7 @@ pub fn run(args: &RigArgs) -> Result<()> {
         match rig.skinning {
             SkinningMode::Idw => "idw",
             SkinningMode::Bone => "bone",
+            SkinningMode::Limb => "limb",
         },
         steps.join(", ")
     );
