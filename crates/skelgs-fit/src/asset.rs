@@ -675,6 +675,13 @@ impl Asset {
         value["config"] = serde_json::to_value(&config).expect("serialisable");
         let manifest: AssetManifest =
             serde_json::from_value(value).map_err(|e| err(e.to_string()))?;
+        let known = [CANONICAL, CANONICAL_RIGID, CANONICAL_REFINED];
+        if !known.contains(&manifest.canonical.as_str()) {
+            return Err(err(format!(
+                "canonical is {:?}, expected one of {known:?}",
+                manifest.canonical
+            )));
+        }
         let canonical = ply::read_ply(&dir.join(&manifest.canonical))?;
         Ok(Asset {
             dir: dir.to_path_buf(),

@@ -515,7 +515,7 @@ impl<'a> Pipeline<'a> {
             &result,
             &skin,
             simplified.as_ref(),
-            trained.as_ref().map(|(g, _)| g),
+            trained.as_ref().map(|(g, seconds)| (g, *seconds)),
         )?;
         plot::history(
             &dir.join("loss_rigid.png"),

@@ -785,13 +785,14 @@ pub fn train_gaussians(
 /// the skinning weights it was fitted with in `rig.safetensors` (`skin`, the rig's, or
 /// the refined ones); `asset.json` records the stage. With a kept simplification, its
 /// skeleton, weights and re-fitted motion replace the rig's; `trained` Gaussians
-/// ([`train_gaussians`]) become the asset's canonical model (`canonical_rigid.ply`).
+/// ([`train_gaussians`], with their seconds) become the asset's canonical model
+/// (`canonical_rigid.ply`). The stage's recorded seconds are the whole stage's.
 pub fn store(
     asset: &mut Asset,
     result: &RigidResult,
     skin: &SkinWeights,
     simplified: Option<&Simplification>,
-    trained: Option<&Gaussians>,
+    trained: Option<(&Gaussians, f64)>,
 ) -> Result<(), FitError> {
     let refined = match simplified.filter(|s| s.info.kept) {
         Some(s) => {
@@ -818,7 +819,7 @@ pub fn store(
     // The Gaussians trained with the motion are the asset's canonical model now; without,
     // the static stage's is (a rerun may have dropped an earlier run's).
     let mut stale = Vec::new();
-    match trained {
+    match trained.map(|t| t.0) {
         Some(g) => {
             skelgs_core::ply::write_ply(&asset.dir.join(CANONICAL_RIGID), g)?;
             asset.canonical = g.clone();
@@ -834,11 +835,10 @@ pub fn store(
     }
     let n = asset.canonical.len();
     let man = &mut asset.manifest;
-    man.statistics.rigid = Some(StageStatistics::of_history(
-        &result.history,
-        result.seconds,
-        n,
-    ));
+    // The whole stage's time: the fit, the simplification and the Gaussians' training.
+    let seconds =
+        result.seconds + simplified.map_or(0.0, |s| s.info.seconds) + trained.map_or(0.0, |t| t.1);
+    man.statistics.rigid = Some(StageStatistics::of_history(&result.history, seconds, n));
     man.loss_history.rigid = Some(result.history.clone());
     man.push_stage(StageId::Rigid);
     // A field fitted on top of another motion no longer applies.

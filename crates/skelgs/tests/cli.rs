@@ -1209,6 +1209,15 @@ fn edit_export_import_and_check_an_asset() {
     std::fs::write(broken.join("asset.json"), m.to_string()).unwrap();
     let err = run_err(skelgs().args(["asset", "check"]).arg(&broken));
     assert!(err.contains("out of order"), "{err}");
+    // The canonical model is one of the asset's own files, never a path elsewhere.
+    let mut m = good.clone();
+    m["canonical"] = serde_json::json!("../elsewhere.ply");
+    std::fs::write(broken.join("asset.json"), m.to_string()).unwrap();
+    let err = run_err(skelgs().args(["asset", "check"]).arg(&broken));
+    assert!(
+        err.contains("asset.json") && err.contains("canonical is \"../elsewhere.ply\""),
+        "{err}"
+    );
     std::fs::write(broken.join("asset.json"), good.to_string()).unwrap();
     run_ok(skelgs().args(["asset", "check"]).arg(&broken));
     // A rig file with poses of the wrong shape, then with weights that do not sum to 1.
