@@ -80,6 +80,7 @@ impl StageId {
                 trained("rigid"),
                 crate::stage_rigid::REFITS
                     .iter()
+                    .chain(&crate::stage_rigid::FINISH)
                     .map(|n| crate::checkpoint::checkpoint_file(n))
                     .collect(),
             ]

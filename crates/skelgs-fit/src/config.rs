@@ -243,13 +243,18 @@ pub struct RigidConfig {
 /// In `rigid` mode the rigid stage is the last, so after the motion is fitted (and the
 /// skeleton simplified) it trains the canonical Gaussians (colour, opacity, shape and a
 /// little position) on every frame under that motion, frozen, as the non-rigid stage
-/// does in `full` mode. Their count stays.
+/// does in `full` mode; then re-fits the motion to them (weights fixed) and trains them
+/// again. Their count stays.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct GaussianRefineConfig {
     pub enabled: bool,
-    /// Steps per frame of the clip.
+    /// Steps per frame of the clip: the Gaussians' first training.
     pub steps_per_frame: u32,
+    /// Then the motion's re-fit to them (0: none).
+    pub refit_steps_per_frame: u32,
+    /// Then their second training.
+    pub again_steps_per_frame: u32,
     /// Their learning rates (positions scaled by the object radius), over those steps.
     pub lr: GaussianLr,
 }
@@ -263,6 +268,8 @@ impl Default for GaussianRefineConfig {
         GaussianRefineConfig {
             enabled: false,
             steps_per_frame: 62,
+            refit_steps_per_frame: 25,
+            again_steps_per_frame: 31,
             lr: GaussianLr {
                 position_init: 1.6e-3,
                 position_final: 1.6e-5,
@@ -783,7 +790,12 @@ impl Preset {
                 s.densify.opacity_reset_every = 0;
                 s.checkpoint_every = 100;
                 c.rigid.steps_per_frame = 50;
-                c.rigid.refine_gaussians.steps_per_frame = 20;
+                let g = &mut c.rigid.refine_gaussians;
+                (
+                    g.steps_per_frame,
+                    g.refit_steps_per_frame,
+                    g.again_steps_per_frame,
+                ) = (20, 10, 10);
                 c.nonrigid.steps = 600;
                 c.nonrigid.checkpoint_every = 200;
                 c
@@ -961,11 +973,20 @@ impl FitConfig {
             }
         }
         let g = &r.refine_gaussians;
-        if g.steps_per_frame > 10_000 {
-            return bad_rigid(
-                "refine_gaussians.steps_per_frame",
-                format!("{} is above 10000", g.steps_per_frame),
-            );
+        for (key, v) in [
+            ("refine_gaussians.steps_per_frame", g.steps_per_frame),
+            (
+                "refine_gaussians.refit_steps_per_frame",
+                g.refit_steps_per_frame,
+            ),
+            (
+                "refine_gaussians.again_steps_per_frame",
+                g.again_steps_per_frame,
+            ),
+        ] {
+            if v > 10_000 {
+                return bad_rigid(key, format!("{v} is above 10000"));
+            }
         }
         g.lr.validate("rigid.refine_gaussians")?;
         let f = &r.refine_skin;

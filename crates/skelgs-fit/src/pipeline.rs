@@ -492,7 +492,7 @@ impl<'a> Pipeline<'a> {
                     .map_or(0.5, |s| s.init_radius);
                 let prior = self.guidance()?;
                 let mut progress = |r: &StepReport| observer.step(r);
-                Some(stage_rigid::train_gaussians(
+                Some(stage_rigid::finish(
                     ds,
                     &canonical,
                     skeleton,
@@ -515,7 +515,7 @@ impl<'a> Pipeline<'a> {
             &result,
             &skin,
             simplified.as_ref(),
-            trained.as_ref().map(|(g, seconds)| (g, *seconds)),
+            trained.as_ref(),
         )?;
         plot::history(
             &dir.join("loss_rigid.png"),
@@ -539,11 +539,14 @@ impl<'a> Pipeline<'a> {
                 r.mean_change
             );
         }
-        if let Some((_, seconds)) = &trained {
+        if let Some(f) = &trained {
             let g = &self.config.rigid.refine_gaussians;
             summary += &format!(
-                "; Gaussians trained under the motion, {} steps in {seconds:.1} s",
-                g.steps_per_frame as usize * result.motion.frames
+                "; Gaussians trained under the motion ({} + {} steps, the motion re-fitted to them in between, {} steps), {:.1} s",
+                g.steps_per_frame as usize * result.motion.frames,
+                g.again_steps_per_frame as usize * result.motion.frames,
+                g.refit_steps_per_frame as usize * result.motion.frames,
+                f.seconds
             );
         }
         if let Some(s) = &simplified {

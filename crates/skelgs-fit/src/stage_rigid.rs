@@ -2,8 +2,8 @@
 //! every frame; per-frame joint rotations `θ [T, B, 4]` and a root translation
 //! `t_o [T, 3]` are fitted to each frame's reference and anchor views. The Gaussians stay
 //! frozen (the paper), except in `rigid` mode, where no non-rigid stage follows to train
-//! them: there they train afterwards under the fitted motion, which stays frozen
-//! (`rigid.refine_gaussians`, [`train_gaussians`]).
+//! them: there they train afterwards under the fitted motion, alternating with a short
+//! re-fit of the motion to them (`rigid.refine_gaussians`, [`finish`]).
 
 use std::collections::BTreeMap;
 
@@ -622,6 +622,7 @@ pub fn simplify(
             &plan.motion(fitted),
             steps,
             name,
+            true,
             prior.as_mut().map(|g| &mut **g as &mut dyn Guidance),
             shape,
             RunOptions {
@@ -683,8 +684,8 @@ pub fn simplify(
 
 /// Re-fits `start` (a motion that is nearly right) on `skeleton` for `steps` steps,
 /// checkpointing under `name`: no sweep, and rates starting between the stage's first
-/// and last, so the first steps do not undo the fit. With `rigid.refine_skin` on, the
-/// weights are refined from the first step and returned too.
+/// and last, so the first steps do not undo the fit. With `refine_skin` and
+/// `rigid.refine_skin` on, the weights are refined from the first step and returned too.
 #[allow(clippy::too_many_arguments)]
 fn refit(
     dataset: &Dataset,
@@ -694,6 +695,7 @@ fn refit(
     start: &Motion,
     steps: u32,
     name: &'static str,
+    refine_skin: bool,
     prior: Option<&mut dyn Guidance>,
     shape: Option<&ShapePrior>,
     options: RunOptions,
@@ -711,6 +713,9 @@ fn refit(
     // The poses start right, so the weights may move from the first step. The Gaussians
     // (`canonical`, already trained with the fitted motion when they were) stay.
     stage.refine_from = 0;
+    if !refine_skin {
+        stage.refine = None;
+    }
     stage.theta.values.copy_from_slice(&start.theta);
     stage.root.values.copy_from_slice(&start.root);
     let between = |a: f32, b: f32| (a * b).sqrt();
@@ -735,33 +740,118 @@ fn refit(
     Ok((motion, refined))
 }
 
-/// The checkpoint name of [`train_gaussians`].
-pub const GAUSSIANS: &str = "rigid_gaussians";
+/// The checkpoint names of [`finish`]'s three trainings.
+pub const FINISH: [&str; 3] = [
+    "rigid_gaussians",
+    "rigid_gaussians_refit",
+    "rigid_gaussians_again",
+];
 
-/// Trains the canonical Gaussians (`rigid.refine_gaussians`, in `rigid` mode) on every
-/// frame under `motion` on `skeleton` with `skin`, all three frozen, for
-/// `steps_per_frame × frames` steps, checkpointing as [`GAUSSIANS`]. `object_radius`
-/// scales their position rate. Training them with the poses instead let them absorb
-/// the poses' errors: on `cesium_man` the eval views lost 1.5 dB while the reference
-/// view gained 2.6 (docs/design.md, "rigid").
+/// What [`finish`] made: the Gaussians trained under the motion, the motion re-fitted to
+/// them, and the seconds it took.
+pub struct Finish {
+    pub canonical: Gaussians,
+    pub motion: Motion,
+    pub seconds: f64,
+}
+
+/// The rigid stage's end in `rigid` mode (`rigid.refine_gaussians`), where no non-rigid
+/// stage follows: the canonical Gaussians train on every frame under `motion` on
+/// `skeleton` with `skin` (all frozen) for `steps_per_frame × frames` steps, then the
+/// motion is re-fitted to them with the weights fixed (`refit_steps_per_frame`), then
+/// they train again under it (`again_steps_per_frame`); each part checkpoints under its
+/// [`FINISH`] name. `object_radius` scales the Gaussians' position rate. Training them
+/// with the poses instead let them absorb the poses' errors: on `cesium_man` the eval
+/// views lost 1.5 dB while the reference view gained 2.6 (docs/design.md, "rigid").
 #[allow(clippy::too_many_arguments)]
-pub fn train_gaussians(
+pub fn finish(
     dataset: &Dataset,
     canonical: &Gaussians,
     skeleton: &Skeleton,
     skin: &SkinWeights,
     motion: &Motion,
     object_radius: f32,
+    mut prior: Option<&mut dyn Guidance>,
+    shape: Option<&ShapePrior>,
+    options: RunOptions,
+) -> Result<Finish, FitError> {
+    let start = std::time::Instant::now();
+    let RunOptions {
+        dir,
+        resume,
+        config,
+        progress,
+    } = options;
+    let g = &config.rigid.refine_gaussians;
+    let frames = dataset.info.frames as u32;
+    let mut trained = canonical.clone();
+    let mut motion = motion.clone();
+    for (part, name) in FINISH.into_iter().enumerate() {
+        let options = RunOptions {
+            dir,
+            resume,
+            config,
+            progress: &mut *progress,
+        };
+        let prior = prior.as_mut().map(|g| &mut **g as &mut dyn Guidance);
+        match part {
+            1 if g.refit_steps_per_frame > 0 => {
+                let steps = g.refit_steps_per_frame * frames;
+                let (refitted, _) = refit(
+                    dataset, &trained, skeleton, skin, &motion, steps, name, false, prior, shape,
+                    options,
+                )?;
+                motion = refitted;
+            }
+            0 | 2 => {
+                let per_frame = if part == 0 {
+                    g.steps_per_frame
+                } else {
+                    g.again_steps_per_frame
+                };
+                if per_frame > 0 {
+                    trained = train_gaussians(
+                        dataset,
+                        &trained,
+                        skeleton,
+                        skin,
+                        &motion,
+                        (per_frame * frames, name),
+                        object_radius,
+                        prior,
+                        shape,
+                        options,
+                    )?;
+                }
+            }
+            _ => {}
+        }
+    }
+    Ok(Finish {
+        canonical: trained,
+        motion,
+        seconds: start.elapsed().as_secs_f64(),
+    })
+}
+
+/// Trains `canonical` under the frozen `motion` for `steps`, checkpointing as `name`.
+#[allow(clippy::too_many_arguments)]
+fn train_gaussians(
+    dataset: &Dataset,
+    canonical: &Gaussians,
+    skeleton: &Skeleton,
+    skin: &SkinWeights,
+    motion: &Motion,
+    (steps, name): (u32, &'static str),
+    object_radius: f32,
     prior: Option<&mut dyn Guidance>,
     shape: Option<&ShapePrior>,
     options: RunOptions,
-) -> Result<(Gaussians, f64), FitError> {
+) -> Result<Gaussians, FitError> {
     let config = options.config;
-    let g = &config.rigid.refine_gaussians;
-    let steps = g.steps_per_frame * dataset.info.frames as u32;
     let prior = prior.map(|g| g as &mut dyn Guidance);
     let mut stage = RigidStage::new(dataset, canonical, 0, skeleton, skin, config, prior, shape);
-    stage.name = GAUSSIANS;
+    stage.name = name;
     stage.steps = steps;
     stage.sweep.steps = 0;
     stage.coarse = 0.0;
@@ -772,27 +862,26 @@ pub fn train_gaussians(
     stage.root.frozen = true;
     stage.model = Some(GaussianModel::from_gaussians(
         canonical,
-        &g.lr,
+        &config.rigid.refine_gaussians.lr,
         steps,
         object_radius,
     ));
-    let trained = trainer::run(&mut stage, options)?;
-    let model = stage.model.expect("the stage trains a model");
-    Ok((model.gaussians(), trained.seconds))
+    trainer::run(&mut stage, options)?;
+    Ok(stage.model.expect("the stage trains a model").gaussians())
 }
 
 /// Stores the motion in the asset: `poses [T, B, 4]` and `root_translation [T, 3]` join
 /// the skinning weights it was fitted with in `rig.safetensors` (`skin`, the rig's, or
 /// the refined ones); `asset.json` records the stage. With a kept simplification, its
-/// skeleton, weights and re-fitted motion replace the rig's; `trained` Gaussians
-/// ([`train_gaussians`], with their seconds) become the asset's canonical model
-/// (`canonical_rigid.ply`). The stage's recorded seconds are the whole stage's.
+/// skeleton, weights and re-fitted motion replace the rig's; with [`finish`]ed ones, its
+/// Gaussians become the asset's canonical model (`canonical_rigid.ply`) and its motion
+/// the stored one. The stage's recorded seconds are the whole stage's.
 pub fn store(
     asset: &mut Asset,
     result: &RigidResult,
     skin: &SkinWeights,
     simplified: Option<&Simplification>,
-    trained: Option<(&Gaussians, f64)>,
+    finished: Option<&Finish>,
 ) -> Result<(), FitError> {
     let refined = match simplified.filter(|s| s.info.kept) {
         Some(s) => {
@@ -800,12 +889,13 @@ pub fn store(
             if let Some(info) = asset.manifest.skinning.as_mut() {
                 info.k = s.skin.k;
             }
-            asset.write_rig(&s.skin, &s.motion)?;
+            asset.write_rig(&s.skin, finished.map_or(&s.motion, |f| &f.motion))?;
             s.skin_change
         }
         None => {
             let refined = result.refined_skin.as_ref();
-            asset.write_rig(refined.map_or(skin, |r| &r.weights), &result.motion)?;
+            let motion = finished.map_or(&result.motion, |f| &f.motion);
+            asset.write_rig(refined.map_or(skin, |r| &r.weights), motion)?;
             refined.map(|r| r.mean_change)
         }
     };
@@ -819,7 +909,7 @@ pub fn store(
     // The Gaussians trained with the motion are the asset's canonical model now; without,
     // the static stage's is (a rerun may have dropped an earlier run's).
     let mut stale = Vec::new();
-    match trained.map(|t| t.0) {
+    match finished.map(|f| &f.canonical) {
         Some(g) => {
             skelgs_core::ply::write_ply(&asset.dir.join(CANONICAL_RIGID), g)?;
             asset.canonical = g.clone();
@@ -836,8 +926,9 @@ pub fn store(
     let n = asset.canonical.len();
     let man = &mut asset.manifest;
     // The whole stage's time: the fit, the simplification and the Gaussians' training.
-    let seconds =
-        result.seconds + simplified.map_or(0.0, |s| s.info.seconds) + trained.map_or(0.0, |t| t.1);
+    let seconds = result.seconds
+        + simplified.map_or(0.0, |s| s.info.seconds)
+        + finished.map_or(0.0, |f| f.seconds);
     man.statistics.rigid = Some(StageStatistics::of_history(&result.history, seconds, n));
     man.loss_history.rigid = Some(result.history.clone());
     man.push_stage(StageId::Rigid);

@@ -358,34 +358,41 @@ fn a_fit_stopped_in_the_simplifying_refit_resumes_to_the_same_asset() {
         let read = |d: &str| std::fs::read(tmp.path().join(d).join(f)).unwrap();
         assert_eq!(read("a"), read("b"), "{f}");
     }
-    // Stopped again, now while the Gaussians train under the final motion (the third
-    // time the stage reaches step 30: the fit, the re-fit, then that training).
-    let err = fit("c", false, &mut StopAt::nth(Some(StageId::Rigid), 30, 2))
-        .err()
-        .unwrap();
-    assert!(
-        matches!(
-            err,
-            skelgs_fit::FitError::Interrupted {
-                step: 30,
-                checkpoint: Some(25)
-            }
-        ),
-        "{err}"
-    );
-    assert!(tmp
-        .path()
-        .join("c/checkpoint_rigid_gaussians.safetensors")
-        .exists());
-    fit("c", true, &mut StopAt::new(None, 0)).unwrap();
-    for f in ["canonical.ply", "rig.safetensors", "canonical_rigid.ply"] {
-        let read = |d: &str| std::fs::read(tmp.path().join(d).join(f)).unwrap();
-        assert_eq!(read("a"), read("c"), "{f}");
+    // Stopped again while the Gaussians train under the final motion: the third time
+    // the stage reaches step 30 (the fit, the simplifying re-fit, then their first
+    // training), and the fifth (after the motion's re-fit to them, their second).
+    for (dir, pass, part) in [
+        ("c", 2, "rigid_gaussians"),
+        ("e", 4, "rigid_gaussians_again"),
+    ] {
+        let err = fit(dir, false, &mut StopAt::nth(Some(StageId::Rigid), 30, pass))
+            .err()
+            .unwrap();
+        assert!(
+            matches!(
+                err,
+                skelgs_fit::FitError::Interrupted {
+                    step: 30,
+                    checkpoint: Some(25)
+                }
+            ),
+            "{err}"
+        );
+        let checkpoint = tmp
+            .path()
+            .join(dir)
+            .join(format!("checkpoint_{part}.safetensors"));
+        assert!(checkpoint.exists(), "{}", checkpoint.display());
+        fit(dir, true, &mut StopAt::new(None, 0)).unwrap();
+        for f in ["canonical.ply", "rig.safetensors", "canonical_rigid.ply"] {
+            let read = |d: &str| std::fs::read(tmp.path().join(d).join(f)).unwrap();
+            assert_eq!(read("a"), read(dir), "{dir}: {f}");
+        }
     }
 }
 
 #[test]
-fn rigid_mode_trains_the_gaussians_under_the_frozen_motion_and_reruns_from_the_static_model() {
+fn rigid_mode_trains_the_gaussians_under_the_motion_and_reruns_from_the_static_model() {
     let tmp = tempfile::tempdir().unwrap();
     let data = tmp.path().join("d");
     let ds = synth("worm", 0, 8, 64, &data);
@@ -403,13 +410,11 @@ fn rigid_mode_trains_the_gaussians_under_the_frozen_motion_and_reruns_from_the_s
     assert_eq!(plain.manifest.canonical, "canonical.ply");
     assert_eq!(trained.manifest.canonical, "canonical_rigid.ply");
     assert!(!tmp.path().join("off/canonical_rigid.ply").exists());
-    // The motion was fitted first and stayed frozen: the poses and weights are the
-    // plain fit's, byte for byte, and so is the static model.
-    assert_eq!(
-        read("on", "rig.safetensors"),
-        read("off", "rig.safetensors")
-    );
+    // The motion was fitted first, then only re-fitted to the trained Gaussians with the
+    // weights fixed: the weights and the static model are the plain fit's.
+    assert_eq!(trained.skin().unwrap(), plain.skin().unwrap());
     assert_eq!(read("on", "canonical.ply"), read("off", "canonical.ply"));
+    assert_ne!(trained.motion().unwrap(), plain.motion().unwrap());
     let (g0, g) = (&plain.canonical, &trained.canonical);
     assert_eq!(g.len(), g0.len(), "the count stays");
     assert_ne!(g.sh, g0.sh, "the colours trained");
@@ -428,7 +433,7 @@ fn rigid_mode_trains_the_gaussians_under_the_frozen_motion_and_reruns_from_the_s
         a.psnr, a.mask_iou, b.psnr, b.mask_iou
     );
     // Stated margin: the held-out views gain at least MARGIN dB.
-    const MARGIN: f64 = 0.4;
+    const MARGIN: f64 = 0.8;
     assert!(b.psnr > a.psnr + MARGIN, "{:.2} vs {:.2}", b.psnr, a.psnr);
     // A rerun without the training gives the plain asset back: the static model is the
     // canonical one again and the trained file is gone.
