@@ -173,16 +173,17 @@ impl<'a> Pipeline<'a> {
         }
     }
 
-    /// The shape prior (made on first use, with every frame's pseudo masks once a
-    /// dynamic stage needs them), taken out of the pipeline for a stage to borrow; the
-    /// stage's caller puts it back.
     /// Whether the rigid stage trains the Gaussians (`rigid.refine_gaussians`): in rigid
     /// mode, where no non-rigid stage follows to.
     fn trains_gaussians(&self) -> bool {
         let g = &self.config.rigid.refine_gaussians;
-        self.mode == Mode::Rigid && g.enabled && g.steps_per_frame > 0
+        let steps = g.steps_per_frame + g.again_steps_per_frame;
+        self.mode == Mode::Rigid && g.enabled && steps > 0
     }
 
+    /// The shape prior (made on first use, with every frame's pseudo masks once a
+    /// dynamic stage needs them), taken out of the pipeline for a stage to borrow; the
+    /// stage's caller puts it back.
     fn take_shape(&mut self, dynamic: bool) -> Result<Option<ShapePrior>, FitError> {
         if !self.uses_shape_prior()
             || (dynamic && self.config.shape_prior.frames == ShapePriorFrames::Canonical)
@@ -474,7 +475,7 @@ impl<'a> Pipeline<'a> {
         };
         // In rigid mode no non-rigid stage follows to train the Gaussians: this stage
         // does, under the final motion.
-        let trained = match (&result, &simplified) {
+        let finished = match (&result, &simplified) {
             (Ok(result), None | Some(Ok(_))) if self.trains_gaussians() => {
                 let (skeleton, skin, motion) = match simplified.as_ref() {
                     Some(Ok(s)) if s.info.kept => (&s.skeleton, &s.skin, &s.motion),
@@ -509,13 +510,13 @@ impl<'a> Pipeline<'a> {
         self.shape = shape;
         let result = result?;
         let simplified = simplified.transpose()?;
-        let trained = trained.transpose()?;
+        let finished = finished.transpose()?;
         stage_rigid::store(
             &mut asset,
             &result,
             &skin,
             simplified.as_ref(),
-            trained.as_ref(),
+            finished.as_ref(),
         )?;
         plot::history(
             &dir.join("loss_rigid.png"),
@@ -539,7 +540,7 @@ impl<'a> Pipeline<'a> {
                 r.mean_change
             );
         }
-        if let Some(f) = &trained {
+        if let Some(f) = &finished {
             let g = &self.config.rigid.refine_gaussians;
             summary += &format!(
                 "; Gaussians trained under the motion ({} + {} steps, the motion re-fitted to them in between, {} steps), {:.1} s",

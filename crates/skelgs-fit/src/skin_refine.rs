@@ -156,16 +156,20 @@ impl SkinRefiner {
 
     /// Mean over Gaussians of `Σ_k |w_k − w⁰_k|`: how far the weights moved (0 to 2).
     pub fn mean_change(&self) -> f64 {
-        let n = self.skin.weights.len() / self.skin.k.max(1);
-        let total: f64 = self
-            .skin
-            .weights
-            .iter()
-            .zip(&self.initial.weights)
-            .map(|(a, b)| (*a as f64 - *b as f64).abs())
-            .sum();
-        total / n.max(1) as f64
+        mean_change(&self.skin, &self.initial)
     }
+}
+
+/// Mean over Gaussians of `Σ_k |w_k − w⁰_k|` between two weight sets over the same joints.
+pub fn mean_change(w: &SkinWeights, w0: &SkinWeights) -> f64 {
+    let n = w.weights.len() / w.k.max(1);
+    let total: f64 = w
+        .weights
+        .iter()
+        .zip(&w0.weights)
+        .map(|(a, b)| (*a as f64 - *b as f64).abs())
+        .sum();
+    total / n.max(1) as f64
 }
 
 /// `[N, m]` indices of each point's `m` nearest other points.

@@ -14,7 +14,7 @@ use skelgs_prior::{Guidance, ViewAngles};
 use skelgs_render::{Gradients, Rasterizer};
 use skelgs_rig::kinematics::{self, identity_poses};
 use skelgs_rig::skeleton::Skeleton;
-use skelgs_rig::skinning::SkinWeights;
+use skelgs_rig::skinning::{SkinWeights, SkinningMode};
 
 use crate::asset::{
     remove_stale, Asset, HistoryEntry, SimplifiedInfo, SkinningInfo, StageId, StageStatistics,
@@ -29,7 +29,7 @@ use crate::optim::{Adam, ParamGroup, Schedule};
 use crate::rng::{step_rng, Purpose};
 use crate::sds::SdsStep;
 use crate::shape_prior::ShapePrior;
-use crate::skin_refine::SkinRefiner;
+use crate::skin_refine::{mean_change, SkinRefiner};
 use crate::targets::{TargetCache, DEFAULT_BUDGET};
 use crate::trainer::{self, restore_groups, RunOptions, Stage, StepLoss};
 use crate::views::{draw_views, render_views};
@@ -752,15 +752,17 @@ pub const FINISH: [&str; 3] = [
 pub struct Finish {
     pub canonical: Gaussians,
     pub motion: Motion,
+    /// The weights refined further in the re-fit (`rigid.refine_skin`).
+    pub skin: Option<SkinWeights>,
     pub seconds: f64,
 }
 
 /// The rigid stage's end in `rigid` mode (`rigid.refine_gaussians`), where no non-rigid
 /// stage follows: the canonical Gaussians train on every frame under `motion` on
 /// `skeleton` with `skin` (all frozen) for `steps_per_frame × frames` steps, then the
-/// motion is re-fitted to them with the weights fixed (`refit_steps_per_frame`), then
-/// they train again under it (`again_steps_per_frame`); each part checkpoints under its
-/// [`FINISH`] name. `object_radius` scales the Gaussians' position rate. Training them
+/// motion is re-fitted to them, the weights refined further with `rigid.refine_skin`
+/// (`refit_steps_per_frame`), then they train again under it (`again_steps_per_frame`);
+/// each part checkpoints under its [`FINISH`] name (a part of 0 steps is skipped). `object_radius` scales the Gaussians' position rate. Training them
 /// with the poses instead let them absorb the poses' errors: on `cesium_man` the eval
 /// views lost 1.5 dB while the reference view gained 2.6 (docs/design.md, "rigid").
 #[allow(clippy::too_many_arguments)]
@@ -784,57 +786,72 @@ pub fn finish(
     } = options;
     let g = &config.rigid.refine_gaussians;
     let frames = dataset.info.frames as u32;
-    let mut trained = canonical.clone();
-    let mut motion = motion.clone();
-    for (part, name) in FINISH.into_iter().enumerate() {
-        let options = RunOptions {
+    let mut trained = train_gaussians(
+        dataset,
+        canonical,
+        skeleton,
+        skin,
+        motion,
+        (g.steps_per_frame * frames, FINISH[0]),
+        object_radius,
+        prior.as_mut().map(|g| &mut **g as &mut dyn Guidance),
+        shape,
+        RunOptions {
             dir,
             resume,
             config,
             progress: &mut *progress,
-        };
-        let prior = prior.as_mut().map(|g| &mut **g as &mut dyn Guidance);
-        match part {
-            1 if g.refit_steps_per_frame > 0 => {
-                let steps = g.refit_steps_per_frame * frames;
-                let (refitted, _) = refit(
-                    dataset, &trained, skeleton, skin, &motion, steps, name, false, prior, shape,
-                    options,
-                )?;
-                motion = refitted;
-            }
-            0 | 2 => {
-                let per_frame = if part == 0 {
-                    g.steps_per_frame
-                } else {
-                    g.again_steps_per_frame
-                };
-                if per_frame > 0 {
-                    trained = train_gaussians(
-                        dataset,
-                        &trained,
-                        skeleton,
-                        skin,
-                        &motion,
-                        (per_frame * frames, name),
-                        object_radius,
-                        prior,
-                        shape,
-                        options,
-                    )?;
-                }
-            }
-            _ => {}
-        }
-    }
+        },
+    )?;
+    let (motion, refined) = match g.refit_steps_per_frame * frames {
+        0 => (motion.clone(), None),
+        steps => refit(
+            dataset,
+            &trained,
+            skeleton,
+            skin,
+            motion,
+            steps,
+            FINISH[1],
+            true,
+            prior.as_mut().map(|g| &mut **g as &mut dyn Guidance),
+            shape,
+            RunOptions {
+                dir,
+                resume,
+                config,
+                progress: &mut *progress,
+            },
+        )?,
+    };
+    let refined = refined.map(|r| r.weights);
+    trained = train_gaussians(
+        dataset,
+        &trained,
+        skeleton,
+        refined.as_ref().unwrap_or(skin),
+        &motion,
+        (g.again_steps_per_frame * frames, FINISH[2]),
+        object_radius,
+        prior,
+        shape,
+        RunOptions {
+            dir,
+            resume,
+            config,
+            progress,
+        },
+    )?;
     Ok(Finish {
         canonical: trained,
         motion,
+        skin: refined,
         seconds: start.elapsed().as_secs_f64(),
     })
 }
 
-/// Trains `canonical` under the frozen `motion` for `steps`, checkpointing as `name`.
+/// Trains `canonical` under the frozen `motion` for `steps` (none: it is returned as it
+/// is), checkpointing as `name`.
 #[allow(clippy::too_many_arguments)]
 fn train_gaussians(
     dataset: &Dataset,
@@ -848,6 +865,9 @@ fn train_gaussians(
     shape: Option<&ShapePrior>,
     options: RunOptions,
 ) -> Result<Gaussians, FitError> {
+    if steps == 0 {
+        return Ok(canonical.clone());
+    }
     let config = options.config;
     let prior = prior.map(|g| g as &mut dyn Guidance);
     let mut stage = RigidStage::new(dataset, canonical, 0, skeleton, skin, config, prior, shape);
@@ -883,20 +903,35 @@ pub fn store(
     simplified: Option<&Simplification>,
     finished: Option<&Finish>,
 ) -> Result<(), FitError> {
+    let finished_skin = finished.and_then(|f| f.skin.as_ref());
     let refined = match simplified.filter(|s| s.info.kept) {
         Some(s) => {
             asset.manifest.skeleton = Some(s.skeleton.to_json());
             if let Some(info) = asset.manifest.skinning.as_mut() {
                 info.k = s.skin.k;
             }
-            asset.write_rig(&s.skin, finished.map_or(&s.motion, |f| &f.motion))?;
-            s.skin_change
+            let motion = finished.map_or(&s.motion, |f| &f.motion);
+            match finished_skin {
+                Some(w) => {
+                    asset.write_rig(w, motion)?;
+                    // Against the reduced skeleton's own rig weights.
+                    let info = asset.manifest.skinning.as_ref();
+                    let (k, mode) = info.map_or((s.skin.k, SkinningMode::Idw), |i| (i.k, i.mode));
+                    let points = asset.static_canonical()?.centres();
+                    let rig = skelgs_rig::skinning::skin(&points, &s.skeleton, k, mode);
+                    Some(mean_change(w, &rig))
+                }
+                None => {
+                    asset.write_rig(&s.skin, motion)?;
+                    s.skin_change
+                }
+            }
         }
         None => {
-            let refined = result.refined_skin.as_ref();
             let motion = finished.map_or(&result.motion, |f| &f.motion);
-            asset.write_rig(refined.map_or(skin, |r| &r.weights), motion)?;
-            refined.map(|r| r.mean_change)
+            let weights = finished_skin.or(result.refined_skin.as_ref().map(|r| &r.weights));
+            asset.write_rig(weights.unwrap_or(skin), motion)?;
+            weights.map(|w| mean_change(w, skin))
         }
     };
     // Refined weights are no longer the rig's to remake from the skeleton alone
