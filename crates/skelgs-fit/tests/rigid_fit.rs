@@ -271,6 +271,25 @@ fn simplification_merges_still_joints_keeps_quality_and_reruns_from_the_rig() {
         .indices
         .iter()
         .all(|&i| (i as usize) < skeleton.len()));
+    // The weights went on moving in the finish's re-fit; what is recorded is their
+    // change against the simplified skeleton's own rig weights (0 to 2).
+    let info_skin = asset.manifest.skinning.clone().unwrap();
+    let points = asset.static_canonical().unwrap().centres();
+    let rig_weights = skelgs_rig::skinning::skin(&points, &skeleton, info_skin.k, info_skin.mode);
+    assert_eq!(weights.indices, rig_weights.indices, "the rig's joints");
+    let moved: f64 = weights
+        .weights
+        .iter()
+        .zip(&rig_weights.weights)
+        .map(|(a, b)| (a - b).abs() as f64)
+        .sum::<f64>()
+        / (weights.weights.len() / weights.k) as f64;
+    let recorded = info_skin.refined.expect("the weights are refined");
+    eprintln!("weights moved by {moved:.4} per Gaussian from the simplified rig's (recorded {recorded:.4})");
+    assert!(
+        moved > 1e-3 && (recorded - moved).abs() < 1e-6,
+        "{recorded} vs {moved}"
+    );
     let frames: Vec<usize> = (0..6).collect();
     let score = |a: &Asset| {
         let (s, w, m) = (
