@@ -449,6 +449,13 @@ impl Asset {
         Ok(ply::read_ply(&self.dir.join(CANONICAL))?)
     }
 
+    /// The radius the static stage started from, which scales the dynamic stages'
+    /// position rates (0.5, DreamGaussian's, for an asset without the record).
+    pub fn init_radius(&self) -> f32 {
+        let stats = self.manifest.statistics.static_stage.as_ref();
+        stats.map_or(0.5, |s| s.init_radius)
+    }
+
     /// The skinning weights, if the asset has been rigged.
     pub fn skin(&self) -> Result<Option<skelgs_rig::skinning::SkinWeights>, FitError> {
         let Some(info) = &self.manifest.skinning else {

@@ -259,6 +259,18 @@ pub struct GaussianRefineConfig {
     pub lr: GaussianLr,
 }
 
+/// The paper preset's rates for the canonical Gaussians in the non-rigid stage.
+const NONRIGID_LR: GaussianLr = GaussianLr {
+    position_init: 1.6e-4,
+    position_final: 1.6e-6,
+    position_delay_mult: 0.02,
+    position_delay_steps: 0,
+    feature: 0.0025,
+    opacity: 0.05,
+    scaling: 0.005,
+    rotation: 0.001,
+};
+
 /// Off, as a manifest written before the refinement existed reads it; the presets turn
 /// it on. The rates are the non-rigid stage's but for positions, ten times theirs: on
 /// `cesium_man` (paper preset) that scored 0.2 dB higher, and three times more 0.2 dB
@@ -271,14 +283,9 @@ impl Default for GaussianRefineConfig {
             refit_steps_per_frame: 25,
             again_steps_per_frame: 31,
             lr: GaussianLr {
-                position_init: 1.6e-3,
-                position_final: 1.6e-5,
-                position_delay_mult: 0.02,
-                position_delay_steps: 0,
-                feature: 0.0025,
-                opacity: 0.05,
-                scaling: 0.005,
-                rotation: 0.001,
+                position_init: 10.0 * NONRIGID_LR.position_init,
+                position_final: 10.0 * NONRIGID_LR.position_final,
+                ..NONRIGID_LR
             },
         }
     }
@@ -746,16 +753,7 @@ impl Preset {
                 lr_planes_final: 1.6e-5,
                 lr_mlp_init: 1.6e-4,
                 lr_mlp_final: 1.6e-6,
-                lr: GaussianLr {
-                    position_init: 1.6e-4,
-                    position_final: 1.6e-6,
-                    position_delay_mult: 0.02,
-                    position_delay_steps: 0,
-                    feature: 0.0025,
-                    opacity: 0.05,
-                    scaling: 0.005,
-                    rotation: 0.001,
-                },
+                lr: NONRIGID_LR,
                 loss: Losses::PAPER,
                 lambda_plane_tv: 0.04,
                 lambda_time_smoothness: 0.2,

@@ -485,12 +485,7 @@ impl<'a> Pipeline<'a> {
                         &result.motion,
                     ),
                 };
-                let radius = asset
-                    .manifest
-                    .statistics
-                    .static_stage
-                    .as_ref()
-                    .map_or(0.5, |s| s.init_radius);
+                let radius = asset.init_radius();
                 let prior = self.guidance()?;
                 let mut progress = |r: &StepReport| observer.step(r);
                 Some(stage_rigid::finish(
@@ -575,12 +570,7 @@ impl<'a> Pipeline<'a> {
     fn nonrigid(&mut self, observer: &mut dyn Observer) -> Result<String, FitError> {
         let mut asset = self.load(StageId::Nonrigid)?;
         asset.manifest.config.nonrigid = self.config.nonrigid.clone();
-        let radius = asset
-            .manifest
-            .statistics
-            .static_stage
-            .as_ref()
-            .map_or(0.5, |s| s.init_radius);
+        let radius = asset.init_radius();
         let dir = self.dir;
         let rigged = match self.mode {
             Mode::Full => {

@@ -566,15 +566,10 @@ pub fn simplify(
     fitted: &Motion,
     mut prior: Option<&mut dyn Guidance>,
     shape: Option<&ShapePrior>,
-    options: RunOptions,
+    mut run: RunOptions,
 ) -> Result<Simplification, FitError> {
     let start = std::time::Instant::now();
-    let RunOptions {
-        dir,
-        resume,
-        config,
-        progress,
-    } = options;
+    let config = run.config;
     let cfg = &config.rigid.simplify;
     let points = canonical.centres();
     let frames: Vec<usize> = (0..dataset.info.frames).collect();
@@ -625,12 +620,7 @@ pub fn simplify(
             true,
             prior.as_mut().map(|g| &mut **g as &mut dyn Guidance),
             shape,
-            RunOptions {
-                dir,
-                resume,
-                config,
-                progress: &mut *progress,
-            },
+            run.reborrow(),
         )?;
         let skin_change = refined.as_ref().map(|r| r.mean_change);
         let weights = refined.map_or(plan.weights, |r| r.weights);
@@ -762,9 +752,10 @@ pub struct Finish {
 /// `skeleton` with `skin` (all frozen) for `steps_per_frame × frames` steps, then the
 /// motion is re-fitted to them, the weights refined further with `rigid.refine_skin`
 /// (`refit_steps_per_frame`), then they train again under it (`again_steps_per_frame`);
-/// each part checkpoints under its [`FINISH`] name (a part of 0 steps is skipped). `object_radius` scales the Gaussians' position rate. Training them
-/// with the poses instead let them absorb the poses' errors: on `cesium_man` the eval
-/// views lost 1.5 dB while the reference view gained 2.6 (docs/design.md, "rigid").
+/// each part checkpoints under its [`FINISH`] name (a part of 0 steps is skipped).
+/// `object_radius` scales the Gaussians' position rate. Training them with the poses
+/// instead let them absorb the poses' errors: on `cesium_man` the eval views lost 1.5 dB
+/// while the reference view gained 2.6 (docs/design.md, "rigid").
 #[allow(clippy::too_many_arguments)]
 pub fn finish(
     dataset: &Dataset,
@@ -775,16 +766,10 @@ pub fn finish(
     object_radius: f32,
     mut prior: Option<&mut dyn Guidance>,
     shape: Option<&ShapePrior>,
-    options: RunOptions,
+    mut run: RunOptions,
 ) -> Result<Finish, FitError> {
     let start = std::time::Instant::now();
-    let RunOptions {
-        dir,
-        resume,
-        config,
-        progress,
-    } = options;
-    let g = &config.rigid.refine_gaussians;
+    let g = &run.config.rigid.refine_gaussians;
     let frames = dataset.info.frames as u32;
     let mut trained = train_gaussians(
         dataset,
@@ -796,12 +781,7 @@ pub fn finish(
         object_radius,
         prior.as_mut().map(|g| &mut **g as &mut dyn Guidance),
         shape,
-        RunOptions {
-            dir,
-            resume,
-            config,
-            progress: &mut *progress,
-        },
+        run.reborrow(),
     )?;
     let (motion, refined) = match g.refit_steps_per_frame * frames {
         0 => (motion.clone(), None),
@@ -816,12 +796,7 @@ pub fn finish(
             true,
             prior.as_mut().map(|g| &mut **g as &mut dyn Guidance),
             shape,
-            RunOptions {
-                dir,
-                resume,
-                config,
-                progress: &mut *progress,
-            },
+            run.reborrow(),
         )?,
     };
     let refined = refined.map(|r| r.weights);
@@ -835,12 +810,7 @@ pub fn finish(
         object_radius,
         prior,
         shape,
-        RunOptions {
-            dir,
-            resume,
-            config,
-            progress,
-        },
+        run,
     )?;
     Ok(Finish {
         canonical: trained,

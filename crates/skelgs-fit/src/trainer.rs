@@ -108,6 +108,19 @@ pub struct RunOptions<'a> {
     pub progress: &'a mut dyn FnMut(&StepReport) -> ControlFlow<()>,
 }
 
+impl RunOptions<'_> {
+    /// The same options for one of several runs in a row (a stage's re-fits, the
+    /// rigid-mode finish).
+    pub fn reborrow(&mut self) -> RunOptions<'_> {
+        RunOptions {
+            dir: self.dir,
+            resume: self.resume,
+            config: self.config,
+            progress: &mut *self.progress,
+        }
+    }
+}
+
 /// What a finished run leaves besides the stage's own state.
 #[derive(Clone, Debug)]
 pub struct Trained {

@@ -196,6 +196,16 @@ fn fit_rigid(data: &Path, ds: &Dataset, dir: &Path, config: &FitConfig, frame: u
     .unwrap()
 }
 
+/// The eval views' scores over `frames` of `a` posed by its skeleton, weights and motion.
+fn eval_posed(ds: &Dataset, a: &Asset, frames: &[usize]) -> skelgs_fit::eval::EvalReport {
+    let (s, w, m) = (
+        a.skeleton().unwrap().unwrap(),
+        a.skin().unwrap().unwrap(),
+        a.motion().unwrap().unwrap(),
+    );
+    evaluate(ds, frames, |t| m.posed(&a.canonical, &s, &w, t)).unwrap()
+}
+
 /// Reruns only the rigid stage of the asset in `dir`, with `config`.
 fn rerun_rigid(data: &Path, ds: &Dataset, dir: &Path, config: &FitConfig, frame: usize) -> Asset {
     Pipeline::new(data, ds, dir, config, Mode::Rigid, Some(frame), false)
@@ -291,14 +301,7 @@ fn simplification_merges_still_joints_keeps_quality_and_reruns_from_the_rig() {
         "{recorded} vs {moved}"
     );
     let frames: Vec<usize> = (0..6).collect();
-    let score = |a: &Asset| {
-        let (s, w, m) = (
-            a.skeleton().unwrap().unwrap(),
-            a.skin().unwrap().unwrap(),
-            a.motion().unwrap().unwrap(),
-        );
-        evaluate(&ds, &frames, |t| m.posed(&a.canonical, &s, &w, t)).unwrap()
-    };
+    let score = |a: &Asset| eval_posed(&ds, a, &frames);
     let mut off = config.clone();
     off.rigid.simplify.enabled = false;
     let full = fit("off", &off);
@@ -438,14 +441,7 @@ fn rigid_mode_trains_the_gaussians_under_the_motion_and_reruns_from_the_static_m
     assert_eq!(g.len(), g0.len(), "the count stays");
     assert_ne!(g.sh, g0.sh, "the colours trained");
     let frames: Vec<usize> = (0..8).collect();
-    let score = |a: &Asset| {
-        let (s, w, m) = (
-            a.skeleton().unwrap().unwrap(),
-            a.skin().unwrap().unwrap(),
-            a.motion().unwrap().unwrap(),
-        );
-        evaluate(&ds, &frames, |t| m.posed(&a.canonical, &s, &w, t)).unwrap()
-    };
+    let score = |a: &Asset| eval_posed(&ds, a, &frames);
     let (a, b) = (score(&plain), score(&trained));
     eprintln!(
         "eval views, all frames: {:.2} dB / IoU {:.3} with the static model, {:.2} dB / IoU {:.3} trained under the motion",
