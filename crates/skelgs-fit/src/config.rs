@@ -522,6 +522,11 @@ pub struct ShapePriorConfig {
     /// Multiplies the depth scale (the half-depth of the thickest part, from the
     /// silhouette's own widths).
     pub depth_scale: f32,
+    /// Where the inflated volume's middle lies along the reference camera's axis,
+    /// relative to the world origin's depth (world units, positive away from the
+    /// camera). One silhouette cannot tell it; 0 assumes the object centred at the
+    /// origin, as `skelgs prepare` and the synthetic datasets place it.
+    pub depth_offset: f32,
 }
 
 impl Default for ShapePriorConfig {
@@ -533,6 +538,7 @@ impl Default for ShapePriorConfig {
             mask_weight: 0.5,
             rgb_weight: 0.1,
             depth_scale: 1.0,
+            depth_offset: 0.0,
         }
     }
 }
@@ -563,6 +569,12 @@ impl ShapePriorConfig {
             return bad(
                 "depth_scale",
                 format!("{} is outside (0, 10]", self.depth_scale),
+            );
+        }
+        if !self.depth_offset.is_finite() {
+            return bad(
+                "depth_offset",
+                format!("{} is not finite", self.depth_offset),
             );
         }
         Ok(())
@@ -626,11 +638,35 @@ impl RigConfig {
     }
 }
 
+/// Whether a fit trains on the dataset's anchor views.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum AnchorViews {
+    /// Train on them (where the dataset has them).
+    #[default]
+    Use,
+    /// Hold them out and train on the reference view alone, as if the dataset were one
+    /// video: to measure what a single video gives (the shape prior then applies).
+    Ignore,
+}
+
+impl AnchorViews {
+    pub fn name(self) -> &'static str {
+        match self {
+            AnchorViews::Use => "use",
+            AnchorViews::Ignore => "ignore",
+        }
+    }
+}
+
 /// Everything a fit is configured by.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct FitConfig {
     pub seed: u64,
+    /// Old manifests have no such key: they used their anchors.
+    #[serde(default)]
+    pub anchor_views: AnchorViews,
     #[serde(rename = "static")]
     pub static_stage: StaticConfig,
     #[serde(default)]
@@ -670,6 +706,7 @@ impl Preset {
     pub fn config(self) -> FitConfig {
         let paper = FitConfig {
             seed: 0,
+            anchor_views: AnchorViews::Use,
             static_stage: StaticConfig {
                 steps: 1500,
                 num_points: 10_000,
@@ -1305,6 +1342,10 @@ mod tests {
             (
                 "[shape_prior]\nviews_per_step = 0\n",
                 "shape_prior.views_per_step",
+            ),
+            (
+                "[shape_prior]\ndepth_offset = nan\n",
+                "shape_prior.depth_offset",
             ),
             (
                 "[shape_prior]\ndepth_scale = -1.0\n",

@@ -6,6 +6,7 @@
 
 use std::ops::ControlFlow;
 use std::path::Path;
+use std::sync::Arc;
 
 use skelgs_core::dataset::Dataset;
 use skelgs_prior::Guidance;
@@ -15,7 +16,7 @@ use crate::asset::{
     CANONICAL, CANONICAL_RIGID, RIG_TENSORS, SURFACE,
 };
 use crate::checkpoint::checkpoint_path;
-use crate::config::{FitConfig, ShapePriorFrames, ShapePriorKind};
+use crate::config::{AnchorViews, FitConfig, ShapePriorFrames, ShapePriorKind};
 use crate::rigging::{rig_asset, RigSource};
 use crate::shape_prior::ShapePrior;
 use crate::trainer::{RunOptions, StepReport};
@@ -72,7 +73,9 @@ pub type PriorLoader<'a> = Box<dyn FnMut() -> Result<Box<dyn Guidance>, FitError
 pub struct Pipeline<'a> {
     /// The dataset's folder, as recorded in the asset.
     pub dataset_path: &'a Path,
-    pub dataset: &'a Dataset,
+    /// The dataset as the fit sees it: without its anchor views when the configuration
+    /// holds them out. Shared, so a stage can read it while it borrows the pipeline.
+    dataset: Arc<Dataset>,
     pub dir: &'a Path,
     pub config: &'a FitConfig,
     pub mode: Mode,
@@ -111,6 +114,19 @@ impl<'a> Pipeline<'a> {
                 ),
             });
         }
+        let mut dataset = dataset.clone();
+        let anchors = dataset.info.views_with_role(skelgs_core::Role::Anchor);
+        if config.anchor_views == AnchorViews::Ignore && !anchors.is_empty() {
+            tracing::info!(
+                "anchor_views = \"ignore\": holding out {}'s {} anchor views; the fit trains on the reference view alone",
+                dataset_path.display(),
+                anchors.len()
+            );
+            dataset
+                .info
+                .views
+                .retain(|v| v.role != skelgs_core::Role::Anchor);
+        }
         let anchors = dataset
             .info
             .views_with_role(skelgs_core::Role::Anchor)
@@ -120,7 +136,7 @@ impl<'a> Pipeline<'a> {
             ("rigid", config.rigid.anchors_per_step),
             ("nonrigid", config.nonrigid.anchors_per_step),
         ] {
-            if per_step as usize > anchors {
+            if anchors > 0 && per_step as usize > anchors {
                 tracing::warn!(
                     "{stage}.anchors_per_step is {per_step}, but {} has {anchors} anchor views: each step renders all of them",
                     dataset_path.display()
@@ -130,7 +146,7 @@ impl<'a> Pipeline<'a> {
         prepare_dir(dir)?;
         Ok(Pipeline {
             dataset_path,
-            dataset,
+            dataset: Arc::new(dataset),
             dir,
             config,
             mode,
@@ -149,6 +165,18 @@ impl<'a> Pipeline<'a> {
             ShapePriorKind::Inflate => true,
             ShapePriorKind::None => false,
             ShapePriorKind::Auto => self.anchors() == 0 && self.prior.is_none(),
+        }
+    }
+
+    /// Why the fit has no anchor views: "DATASET has no anchor views", or that they are
+    /// held out.
+    pub fn no_anchors(&self) -> String {
+        match self.config.anchor_views {
+            AnchorViews::Ignore => format!(
+                "{}'s anchor views are held out (anchor_views = \"ignore\")",
+                self.dataset_path.display()
+            ),
+            AnchorViews::Use => format!("{} has no anchor views", self.dataset_path.display()),
         }
     }
 
@@ -192,10 +220,10 @@ impl<'a> Pipeline<'a> {
         }
         let mut shape = match self.shape.take() {
             Some(s) => s,
-            None => ShapePrior::new(self.dataset, self.frame, &self.config.shape_prior)?,
+            None => ShapePrior::new(&self.dataset, self.frame, &self.config.shape_prior)?,
         };
         if dynamic {
-            shape.add_frame_masks(self.dataset)?;
+            shape.add_frame_masks(&self.dataset)?;
         }
         Ok(Some(shape))
     }
@@ -221,12 +249,12 @@ impl<'a> Pipeline<'a> {
         }
         match self.constraints() {
             Constraints::ReferenceOnly => tracing::warn!(
-                "{} has no anchor views and the fit has no prior: the model is constrained only from the reference camera, and will not look right from other views (the shape prior, --shape-prior inflate, makes a plausible guess)",
-                self.dataset_path.display()
+                "{} and the fit has no prior: the model is constrained only from the reference camera, and will not look right from other views (the shape prior, --shape-prior inflate, makes a plausible guess)",
+                self.no_anchors()
             ),
             Constraints::ShapePrior => tracing::warn!(
-                "{} has no anchor views and the fit has no prior: the sides the reference camera does not see come from the shape prior (the inflated reference silhouette), a guess",
-                self.dataset_path.display()
+                "{} and the fit has no prior: the sides the reference camera does not see come from the shape prior (the inflated reference silhouette), a guess",
+                self.no_anchors()
             ),
             Constraints::Anchors | Constraints::Prior => {}
         }
@@ -269,7 +297,11 @@ impl<'a> Pipeline<'a> {
             return false;
         };
         let (m, c) = (&asset.manifest, self.config);
-        if !m.has(stage) || m.canonical_frame != self.frame || m.config.seed != c.seed {
+        if !m.has(stage)
+            || m.canonical_frame != self.frame
+            || m.config.seed != c.seed
+            || m.config.anchor_views != c.anchor_views
+        {
             return false;
         }
         let prior = self.prior.is_none() || m.config.prior == c.prior;
@@ -291,11 +323,27 @@ impl<'a> Pipeline<'a> {
             }
     }
 
+    /// The asset of the earlier stages, for `stage` to build on: fitted on the same
+    /// views as this run (a stage must not add anchor views its static model never saw,
+    /// nor drop them).
     fn load(&self, stage: StageId) -> Result<Asset, FitError> {
-        Asset::open(self.dir).map_err(|e| FitError::Asset {
+        let asset = Asset::open(self.dir).map_err(|e| FitError::Asset {
             path: self.dir.to_path_buf(),
             message: format!("the {stage} stage needs the asset of the earlier stages: {e}"),
-        })
+        })?;
+        let (was, now) = (asset.manifest.config.anchor_views, self.config.anchor_views);
+        if was != now {
+            return Err(FitError::Config {
+                key: "anchor_views".into(),
+                message: format!(
+                    "{}'s earlier stages were fitted with anchor_views = \"{}\", this {stage} stage would run with \"{}\"; give the same --anchors, or refit from the static stage",
+                    self.dir.display(),
+                    was.name(),
+                    now.name()
+                ),
+            });
+        }
+        Ok(asset)
     }
 
     /// The prior, loaded on first use, or none.
@@ -324,8 +372,9 @@ impl<'a> Pipeline<'a> {
     }
 
     fn static_stage(&mut self, observer: &mut dyn Observer) -> Result<String, FitError> {
+        let ds = Arc::clone(&self.dataset);
         let (ds, config, frame, dir, resume) =
-            (self.dataset, self.config, self.frame, self.dir, self.resume);
+            (&*ds, self.config, self.frame, self.dir, self.resume);
         let views = stage_static::training_views(ds, frame)?;
         tracing::info!(
             "static stage: frame {frame}, {} training views, {} steps",
@@ -435,7 +484,8 @@ impl<'a> Pipeline<'a> {
             .is_some_and(|r| r.source == "extracted");
         // The stage runs with the configuration of this call.
         asset.manifest.config.rigid = self.config.rigid.clone();
-        let (ds, dir, resume) = (self.dataset, self.dir, self.resume);
+        let ds = Arc::clone(&self.dataset);
+        let (ds, dir, resume) = (&*ds, self.dir, self.resume);
         observer.stage_started(StageId::Rigid, self.config.rigid.steps(ds.info.frames));
         let shape = self.take_shape(true)?;
         let canonical = asset.static_canonical()?;
@@ -616,7 +666,8 @@ impl<'a> Pipeline<'a> {
                 motion,
             });
         observer.stage_started(StageId::Nonrigid, self.config.nonrigid.steps);
-        let (ds, resume) = (self.dataset, self.resume);
+        let ds = Arc::clone(&self.dataset);
+        let (ds, resume) = (&*ds, self.resume);
         let shape = self.take_shape(true)?;
         let prior = self.guidance()?;
         let mut progress = |r: &StepReport| observer.step(r);

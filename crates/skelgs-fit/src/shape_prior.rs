@@ -206,7 +206,8 @@ pub fn anchor_cameras(reference: &Camera) -> Vec<Camera> {
 /// reference ray whose depth is within the half-depth of the world origin's depth.
 pub struct Volume {
     camera: Camera,
-    /// Camera-space depth of the world origin, where the object is assumed centred.
+    /// Camera-space depth of the volume's middle: the world origin's, where the object
+    /// is assumed centred, plus the configured offset.
     centre_depth: f32,
     inside: Vec<bool>,
     /// Half-depth along the camera's z in world units (0 outside).
@@ -216,18 +217,20 @@ pub struct Volume {
 }
 
 impl Volume {
-    /// The volume of the reference view's `target`, or `None` when its mask is empty
-    /// or the origin is not in front of the camera.
+    /// The volume of the reference view's `target`, its middle `depth_offset` behind
+    /// the world origin, or `None` when its mask is empty or that middle is not in
+    /// front of the camera.
     pub fn new(
         camera: &Camera,
         target: &Target,
         background: Vec3,
         depth_scale: f32,
+        depth_offset: f32,
     ) -> Option<Volume> {
         let (w, h) = (target.width as usize, target.height as usize);
         let inside: Vec<bool> = target.alpha.iter().map(|&a| a > INSIDE).collect();
         let inflation = inflate(&inside, w, h, depth_scale)?;
-        let centre_depth = camera.to_camera(Vec3::ZERO).z;
+        let centre_depth = camera.to_camera(Vec3::ZERO).z + depth_offset;
         if !(centre_depth > 0.0) {
             return None;
         }
@@ -479,12 +482,13 @@ impl ShapePrior {
             &target,
             info.background,
             config.depth_scale,
+            config.depth_offset,
         )
         .ok_or_else(|| FitError::Asset {
             path: dataset.dir.clone(),
             message: format!(
-                "view {} frame {frame}: the mask is empty, so the shape prior has no silhouette to inflate (fit with --shape-prior none)",
-                reference.name
+                "view {} frame {frame}: the mask is empty or shape_prior.depth_offset ({}) puts the volume behind the camera, so the shape prior has nothing to inflate (fit with --shape-prior none)",
+                reference.name, config.depth_offset
             ),
         })?;
         let cameras = anchor_cameras(&reference.camera);
@@ -520,9 +524,13 @@ impl ShapePrior {
         let mut masks = Vec::with_capacity(info.frames);
         for frame in 0..info.frames {
             let target = dataset.load(info.reference(), frame)?;
-            let Some(volume) =
-                Volume::new(camera, &target, info.background, self.config.depth_scale)
-            else {
+            let Some(volume) = Volume::new(
+                camera,
+                &target,
+                info.background,
+                self.config.depth_scale,
+                self.config.depth_offset,
+            ) else {
                 tracing::warn!("shape prior: frame {frame}'s mask is empty; no pseudo masks there");
                 masks.push(None);
                 continue;
@@ -769,10 +777,20 @@ mod tests {
         let r = 0.4;
         let target = sphere_target(&camera, r);
         let bg = Vec3::ONE;
-        let volume = Volume::new(&camera, &target, bg, 1.5).unwrap();
+        let volume = Volume::new(&camera, &target, bg, 1.5, 0.0).unwrap();
         assert!(volume.contains(Vec3::ZERO));
         assert!(!volume.contains(Vec3::new(0.0, 0.0, 0.45)));
         assert!(!volume.contains(Vec3::new(0.45, 0.0, 0.0)));
+        // An offset moves the volume's middle along the reference axis: 0.3 towards the
+        // camera (at +z) holds the point 0.3 in front of the origin and not the one behind.
+        let nearer = Volume::new(&camera, &target, bg, 1.5, -0.3).unwrap();
+        assert!(nearer.contains(Vec3::new(0.0, 0.0, 0.3)));
+        assert!(!nearer.contains(Vec3::new(0.0, 0.0, -0.3)));
+        assert!(volume.contains(Vec3::new(0.0, 0.0, -0.3)));
+        assert!(
+            Volume::new(&camera, &target, bg, 1.5, -2.5).is_none(),
+            "behind the camera"
+        );
         // Depth scale 1.5 makes the disc's flat-topped profile about as deep as the
         // ball: every pseudo view is nearly the ball's own silhouette.
         for cam in anchor_cameras(&camera) {

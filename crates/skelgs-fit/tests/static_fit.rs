@@ -271,19 +271,21 @@ fn the_prior_sees_its_views_and_moves_the_fit() {
 }
 
 /// The static stage through the pipeline (quick preset, `steps` steps) into `out`, with
-/// the shape prior `kind`; returns the asset's recorded constraints and its eval mask IoU and
-/// PSNR at the canonical frame.
+/// the shape prior `kind` and the anchor views `anchors`; returns the asset's recorded
+/// constraints and its eval mask IoU and PSNR at the canonical frame.
 fn pipeline_static(
     data: &Path,
     ds: &Dataset,
     out: &Path,
     kind: skelgs_fit::config::ShapePriorKind,
+    anchors: skelgs_fit::config::AnchorViews,
     steps: u32,
 ) -> (Option<skelgs_fit::asset::Constraints>, f64, f64) {
     use skelgs_fit::asset::{Asset, StageId};
     use skelgs_fit::pipeline::{Mode, Pipeline, Quiet};
     let mut config = Preset::Quick.config();
     config.shape_prior.kind = kind;
+    config.anchor_views = anchors;
     config.static_stage.steps = steps;
     let mut p = Pipeline::new(data, ds, out, &config, Mode::Full, Some(2), false).unwrap();
     p.run(&[StageId::Static], &mut Quiet).unwrap();
@@ -297,26 +299,27 @@ fn pipeline_static(
 fn the_shape_prior_fills_the_unseen_sides_of_a_reference_only_fit() {
     use skelgs_core::Role;
     use skelgs_fit::asset::Constraints;
+    use skelgs_fit::config::AnchorViews::{Ignore, Use};
     use skelgs_fit::config::ShapePriorKind;
     let tmp = tempfile::tempdir().unwrap();
     let data = tmp.path().join("data");
     let with_anchors = dataset(&data);
-    // The same subject seen by its reference camera alone.
-    let mut reference_only = Dataset::open(&data).unwrap();
-    reference_only.info.views.retain(|v| v.role != Role::Anchor);
 
+    // The same subject seen by its reference camera alone: its anchors held out.
     let (c0, iou0, psnr0) = pipeline_static(
         &data,
-        &reference_only,
+        &with_anchors,
         &tmp.path().join("none"),
         ShapePriorKind::None,
+        Ignore,
         300,
     );
     let (c1, iou1, psnr1) = pipeline_static(
         &data,
-        &reference_only,
+        &with_anchors,
         &tmp.path().join("auto"),
         ShapePriorKind::Auto,
+        Ignore,
         300,
     );
     eprintln!(
@@ -331,14 +334,35 @@ fn the_shape_prior_fills_the_unseen_sides_of_a_reference_only_fit() {
     // Stated margin: at least 0.2 of mask IoU and 3 dB on the held-out views (seed 0).
     assert!(iou1 >= iou0 + 0.2, "IoU {iou0:.4} → {iou1:.4}");
     assert!(psnr1 >= psnr0 + 3.0, "PSNR {psnr0:.2} → {psnr1:.2}");
+    let ply = |d: &str| std::fs::read(tmp.path().join(d).join("canonical.ply")).unwrap();
 
-    // With anchors, auto leaves the fit exactly as it was without the shape prior (a
-    // short run, through the first densification, is enough to see it).
+    // Holding the anchors out is the fit of a dataset that never had them (a short run,
+    // through the first densification, is enough to see it).
+    let mut reference_only = Dataset::open(&data).unwrap();
+    reference_only.info.views.retain(|v| v.role != Role::Anchor);
+    for (name, ds, anchors) in [
+        ("held_out", &with_anchors, Ignore),
+        ("never_had", &reference_only, Use),
+    ] {
+        let (c, _, _) = pipeline_static(
+            &data,
+            ds,
+            &tmp.path().join(name),
+            ShapePriorKind::Auto,
+            anchors,
+            60,
+        );
+        assert_eq!(c, Some(Constraints::ShapePrior), "{name}");
+    }
+    assert_eq!(ply("held_out"), ply("never_had"), "bit-identical");
+
+    // With anchors, auto leaves the fit exactly as it was without the shape prior.
     let (c2, iou2, _) = pipeline_static(
         &data,
         &with_anchors,
         &tmp.path().join("anchors_auto"),
         ShapePriorKind::Auto,
+        Use,
         60,
     );
     let (_, iou3, _) = pipeline_static(
@@ -346,10 +370,10 @@ fn the_shape_prior_fills_the_unseen_sides_of_a_reference_only_fit() {
         &with_anchors,
         &tmp.path().join("anchors_none"),
         ShapePriorKind::None,
+        Use,
         60,
     );
     assert_eq!(c2, Some(Constraints::Anchors));
     assert_eq!(iou2, iou3);
-    let ply = |d: &str| std::fs::read(tmp.path().join(d).join("canonical.ply")).unwrap();
     assert_eq!(ply("anchors_auto"), ply("anchors_none"), "bit-identical");
 }

@@ -10,7 +10,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use skelgs_core::dataset::{self, Dataset};
 use skelgs_fit::asset::Constraints;
 use skelgs_fit::asset::StageId;
-use skelgs_fit::config::{FitConfig, Preset, ShapePriorKind};
+use skelgs_fit::config::{AnchorViews, FitConfig, Preset, ShapePriorKind};
 use skelgs_fit::pipeline::{Mode, Observer, Pipeline};
 use skelgs_fit::trainer::StepReport;
 
@@ -134,6 +134,11 @@ pub struct ConfigArgs {
     /// dataset has no anchor views and no --prior is given).
     #[arg(long, value_enum, value_name = "KIND")]
     pub shape_prior: Option<ShapePriorKind>,
+    /// `ignore`: hold out the dataset's anchor views and fit the reference view alone, as
+    /// from one video (to measure what a single video gives; the shape prior then
+    /// applies). The configuration's `anchor_views`, `use` by default.
+    #[arg(long, value_enum, value_name = "use|ignore")]
+    pub anchors: Option<AnchorViews>,
     /// After the rigid stage, simplify an extracted skeleton: merge the joints that never
     /// bend into their parents, drop the leaves that carry almost nothing, re-skin and
     /// briefly re-fit, keeping the result only if the training views lose at most
@@ -173,6 +178,9 @@ impl ConfigArgs {
         }
         if let Some(kind) = self.shape_prior {
             config.shape_prior.kind = kind;
+        }
+        if let Some(anchors) = self.anchors {
+            config.anchor_views = anchors;
         }
         if let Some(on) = self.simplify {
             config.rigid.simplify.enabled = on;
@@ -229,8 +237,8 @@ pub fn run(args: &FitArgs) -> Result<()> {
     let constraints = pipeline.constraints();
     match constraints {
         Constraints::ReferenceOnly | Constraints::ShapePrior => println!(
-            "warning: {} has no anchor views and no prior was given; constraints: {}",
-            dataset.display(),
+            "warning: {} and no prior was given; constraints: {}",
+            pipeline.no_anchors(),
             Constraints::describe(Some(constraints))
         ),
         Constraints::Anchors | Constraints::Prior => {

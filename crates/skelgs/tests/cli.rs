@@ -398,6 +398,37 @@ fn fit_then_eval_then_render_an_asset() {
     );
     assert_eq!(std::fs::read(asset.join("canonical.ply")).unwrap(), ply);
 
+    // With the anchors held out, the fit is a single video's: the shape prior fills in,
+    // and the asset says so. A later stage may not bring the anchors back.
+    let held_out = tmp.path().join("held_out");
+    let fit_held_out = |extra: &[&str]| {
+        let mut cmd = skelgs();
+        cmd.arg("fit")
+            .arg(&data)
+            .args(["--preset", "quick", "--config"])
+            .arg(&config)
+            .arg("--out")
+            .arg(&held_out)
+            .args(extra);
+        cmd
+    };
+    let out = run_ok(&mut fit_held_out(&[
+        "--stages",
+        "static",
+        "--anchors",
+        "ignore",
+    ]));
+    assert!(out.contains("anchor views are held out"), "{out}");
+    let manifest: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(held_out.join("asset.json")).unwrap()).unwrap();
+    assert_eq!(manifest["constraints"], "shape-prior");
+    assert_eq!(manifest["config"]["anchor_views"], "ignore");
+    let err = run_err(&mut fit_held_out(&["--stages", "rig"]));
+    assert!(
+        err.contains("anchor_views") && err.contains("\"ignore\""),
+        "{err}"
+    );
+
     let json = tmp.path().join("eval.json");
     let sheet = tmp.path().join("eval.png");
     let out = run_ok(
