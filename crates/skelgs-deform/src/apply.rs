@@ -5,14 +5,14 @@
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::field::{Field, FieldCache, FieldGrad, OUTPUTS};
+use crate::field::{Dense, Field, FieldCache, FieldGrad, OUTPUTS};
 
-/// The backward's chunks: each sums into its own whole-field gradient, and the chunks are
-/// added in order, so the result does not depend on the thread count. Their size follows
-/// the Gaussian count only (never the threads): at most `MAX_PARTIALS` of them, so the
-/// zeroing and adding of the partial gradients (a full field's size each) stays small,
-/// and at least `MIN_CHUNK` Gaussians each; a few thousand Gaussians still spread over
-/// several threads.
+/// The backward's chunks of Gaussians: each sums into its own MLP gradient (the small
+/// part), and the chunks are added in order, so the result does not depend on the
+/// thread count. Their size follows the Gaussian count only (never the threads): at most
+/// `MAX_PARTIALS` of them, and at least `MIN_CHUNK` Gaussians each; a few thousand
+/// Gaussians still spread over several threads. The planes' gradients (the large part)
+/// are summed afterwards plane by plane, one task each, in Gaussian order.
 const MAX_PARTIALS: usize = 8;
 const MIN_CHUNK: usize = 256;
 
@@ -128,32 +128,67 @@ pub fn apply_backward(
     d_log_scales: &[f32],
     grad: &mut FieldGrad,
 ) {
-    let chunk = backward_chunk(d_means.len() / 3);
-    let partials: Vec<FieldGrad> = d_means
+    let n = d_means.len() / 3;
+    let chunk = backward_chunk(n);
+    // Per Gaussian: its query point and its sampled features' gradients, which the
+    // planes' pass below spreads onto the planes.
+    let per = field.planes.deferred_len();
+    let mut queries = vec![[0.0f32; 4]; n];
+    let mut deferred = vec![0.0f32; n * per];
+    let partials: Vec<(Dense, Dense)> = d_means
         .par_chunks_mut(3 * chunk)
+        .zip(queries.par_chunks_mut(chunk))
+        .zip(deferred.par_chunks_mut(per * chunk))
         .enumerate()
-        .map(|(c, d_means)| {
-            let mut partial = field.zero_grad();
+        .map(|(c, ((d_means, queries), deferred))| {
+            let mut mlp = (field.hidden.zeros_like(), field.heads.zeros_like());
             let mut scratch = field.scratch();
-            for j in 0..d_means.len() / 3 {
+            for (j, (q, deferred)) in queries
+                .iter_mut()
+                .zip(deferred.chunks_exact_mut(per))
+                .enumerate()
+            {
                 let i = c * chunk + j;
                 let x = bounds.normalise(&means_before[3 * i..3 * i + 3]);
                 let mut d_out = [0.0f32; OUTPUTS];
                 d_out[..3].copy_from_slice(&d_means[3 * j..3 * j + 3]);
                 d_out[3..7].copy_from_slice(&d_quats[4 * i..4 * i + 4]);
                 d_out[7..].copy_from_slice(&d_log_scales[3 * i..3 * i + 3]);
-                let q = [x[0], x[1], x[2], t];
-                let dq = field.query_backward(q, cache.get(i), &d_out, &mut partial, &mut scratch);
+                *q = [x[0], x[1], x[2], t];
+                let dq = field.query_backward_deferred(
+                    *q,
+                    cache.get(i),
+                    &d_out,
+                    (&mut mlp.0, &mut mlp.1),
+                    &mut scratch,
+                    deferred,
+                );
                 for a in 0..3 {
                     d_means[3 * j + a] += dq[a] * bounds.scale(a);
                 }
             }
-            partial
+            mlp
         })
         .collect();
-    for p in &partials {
-        grad.add(p);
+    for (hidden, heads) in &partials {
+        grad.hidden.add(hidden);
+        grad.heads.add(heads);
     }
+    let c = field.planes.features;
+    let planes: Vec<(usize, &mut Vec<f32>)> = grad
+        .planes
+        .iter_mut()
+        .flat_map(|six| six.iter_mut())
+        .enumerate()
+        .collect();
+    planes.into_par_iter().for_each(|(k, plane)| {
+        let (s, p) = (k / 6, k % 6);
+        for (q, g) in queries.iter().zip(deferred.chunks_exact(per)) {
+            field
+                .planes
+                .scatter(s, p, *q, &g[k * c..(k + 1) * c], plane);
+        }
+    });
 }
 
 #[cfg(test)]
@@ -242,6 +277,102 @@ mod tests {
                 })
                 .sum();
             assert!((grad.heads.bias[o] - expected).abs() < 1e-5);
+        }
+    }
+
+    /// The batched backward (the MLP per chunk, the planes per plane) is the per-query
+    /// backward summed over the Gaussians, and its bits do not depend on the threads.
+    #[test]
+    fn the_batched_backward_is_the_sum_of_the_queries_on_any_thread_count() {
+        let cfg = FieldConfig {
+            hexplane: HexPlaneConfig {
+                features: 11,
+                resolution: 4,
+                time_resolution: 3,
+                multires: vec![1, 2],
+            },
+            hidden: 9,
+        };
+        let mut field = Field::new(&cfg, 3);
+        let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(4);
+        for v in field.heads.weight.iter_mut().chain(&mut field.heads.bias) {
+            *v = rng.random_range(-0.3..0.3);
+        }
+        // Three backward chunks of Gaussians.
+        let n = 700;
+        let means: Vec<f32> = (0..3 * n).map(|_| rng.random_range(-0.5..0.5)).collect();
+        let quats: Vec<f32> = (0..4 * n).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let scales: Vec<f32> = (0..3 * n).map(|_| rng.random_range(-4.0..-2.0)).collect();
+        let probe: Vec<f32> = (0..10 * n).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let bounds = Bounds::of(&means, 0.1);
+        let t = time_coordinate(2, 5);
+        let (mut m, mut q, mut s) = (means.clone(), quats.clone(), scales.clone());
+        let cache = apply(&field, &bounds, t, &mut m, &mut q, &mut s);
+        let run = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            pool.install(|| {
+                let mut d_means = probe[..3 * n].to_vec();
+                let mut grad = field.zero_grad();
+                apply_backward(
+                    &field,
+                    &bounds,
+                    t,
+                    &means,
+                    &cache,
+                    &mut d_means,
+                    &probe[3 * n..7 * n],
+                    &probe[7 * n..],
+                    &mut grad,
+                );
+                let mut flat = vec![0.0; field.flat_planes().len()];
+                grad.write_flat_planes(&mut flat);
+                let mut mlp = vec![0.0; field.flat_mlp().len()];
+                grad.write_flat_mlp(&mut mlp);
+                (d_means, flat, mlp)
+            })
+        };
+        let one = run(1);
+        assert!(one == run(3), "bit-identical on 1 and 3 threads");
+
+        // The reference: every query's own backward, summed in f64.
+        let mut planes = vec![0.0f64; one.1.len()];
+        let mut mlp = vec![0.0f64; one.2.len()];
+        let mut scratch = field.scratch();
+        for i in 0..n {
+            let x = bounds.normalise(&means[3 * i..3 * i + 3]);
+            let mut d_out = [0.0f32; OUTPUTS];
+            d_out[..3].copy_from_slice(&probe[3 * i..3 * i + 3]);
+            d_out[3..7].copy_from_slice(&probe[3 * n + 4 * i..3 * n + 4 * i + 4]);
+            d_out[7..].copy_from_slice(&probe[7 * n + 3 * i..7 * n + 3 * i + 3]);
+            let mut g = field.zero_grad();
+            let q = [x[0], x[1], x[2], t];
+            let dq = field.query_backward(q, cache.get(i), &d_out, &mut g, &mut scratch);
+            for a in 0..3 {
+                let want = probe[3 * i + a] + dq[a] * bounds.scale(a);
+                assert!((one.0[3 * i + a] - want).abs() <= 1e-6 * (1.0 + want.abs()));
+            }
+            let mut flat = vec![0.0; planes.len()];
+            g.write_flat_planes(&mut flat);
+            planes
+                .iter_mut()
+                .zip(&flat)
+                .for_each(|(a, &b)| *a += b as f64);
+            let mut flat = vec![0.0; mlp.len()];
+            g.write_flat_mlp(&mut flat);
+            mlp.iter_mut().zip(&flat).for_each(|(a, &b)| *a += b as f64);
+        }
+        // f32 sums of up to 700 terms in another order: 1e-5 of the largest magnitude.
+        for (name, got, want) in [("planes", &one.1, &planes), ("mlp", &one.2, &mlp)] {
+            let scale = want.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+            for (k, (&g, &w)) in got.iter().zip(want.iter()).enumerate() {
+                assert!(
+                    (g as f64 - w).abs() <= 1e-5 * scale,
+                    "{name}[{k}]: {g} vs {w}"
+                );
+            }
         }
     }
 }

@@ -50,7 +50,15 @@ impl Dense {
         }
     }
 
-    fn zeros_like(&self) -> Dense {
+    /// Adds `other` (same shape) into `self`.
+    pub fn add(&mut self, other: &Dense) {
+        let pairs = self.weight.iter_mut().chain(&mut self.bias);
+        for (x, y) in pairs.zip(other.weight.iter().chain(&other.bias)) {
+            *x += y;
+        }
+    }
+
+    pub fn zeros_like(&self) -> Dense {
         Dense {
             inputs: self.inputs,
             outputs: self.outputs,
@@ -246,22 +254,47 @@ impl Field {
     pub fn query_backward(
         &self,
         q: [f32; 4],
-        (features, hidden): (&[f32], &[f32]),
+        kept: (&[f32], &[f32]),
         d_out: &[f32; OUTPUTS],
         grad: &mut FieldGrad,
         scratch: &mut Scratch,
     ) -> [f32; 4] {
+        let mut deferred = vec![0.0; self.planes.deferred_len()];
+        let mlp = (&mut grad.hidden, &mut grad.heads);
+        let dq = self.query_backward_deferred(q, kept, d_out, mlp, scratch, &mut deferred);
+        let c = self.planes.features;
+        for (s, planes) in grad.planes.iter_mut().enumerate() {
+            for (p, plane) in planes.iter_mut().enumerate() {
+                let g = &deferred[(6 * s + p) * c..(6 * s + p + 1) * c];
+                self.planes.scatter(s, p, q, g, plane);
+            }
+        }
+        dq
+    }
+
+    /// [`Field::query_backward`] with the planes' part deferred: adds the MLP's
+    /// gradients into `mlp` (hidden, heads), returns d/dq, and writes the sampled
+    /// features' gradients into `deferred` for [`HexPlane::scatter`].
+    pub fn query_backward_deferred(
+        &self,
+        q: [f32; 4],
+        (features, hidden): (&[f32], &[f32]),
+        d_out: &[f32; OUTPUTS],
+        (hidden_grad, heads_grad): (&mut Dense, &mut Dense),
+        scratch: &mut Scratch,
+        deferred: &mut [f32],
+    ) -> [f32; 4] {
         let dh = &mut scratch.d_hidden;
-        self.heads.backward(hidden, d_out, &mut grad.heads, dh);
+        self.heads.backward(hidden, d_out, heads_grad, dh);
         for (d, h) in dh.iter_mut().zip(hidden) {
             if *h <= 0.0 {
                 *d = 0.0;
             }
         }
         let df = &mut scratch.d_features;
-        self.hidden.backward(features, dh, &mut grad.hidden, df);
+        self.hidden.backward(features, dh, hidden_grad, df);
         self.planes
-            .sample_backward(q, df, &mut grad.planes, &mut scratch.planes)
+            .sample_backward_deferred(q, df, &mut scratch.planes, deferred)
     }
 }
 

@@ -111,7 +111,13 @@ impl HexPlane {
 
     /// Floats of scratch space that [`HexPlane::sample_backward`] needs.
     pub fn scratch_len(&self) -> usize {
-        14 * self.features
+        7 * self.features
+    }
+
+    /// Floats per query of [`HexPlane::sample_backward_deferred`]'s output: one feature
+    /// gradient per plane of every scale.
+    pub fn deferred_len(&self) -> usize {
+        6 * self.features * self.planes.len()
     }
 
     /// Back-propagates `d_out` at `q`: adds into `grad` (same layout as the planes) and
@@ -123,21 +129,45 @@ impl HexPlane {
         grad: &mut [[Vec<f32>; 6]],
         scratch: &mut [f32],
     ) -> [f32; 4] {
+        let mut deferred = vec![0.0; self.deferred_len()];
+        let dq = self.sample_backward_deferred(q, d_out, scratch, &mut deferred);
+        let c = self.features;
+        for (s, planes) in grad.iter_mut().enumerate() {
+            for (p, plane) in planes.iter_mut().enumerate() {
+                let g = &deferred[(6 * s + p) * c..(6 * s + p + 1) * c];
+                self.scatter(s, p, q, g, plane);
+            }
+        }
+        dq
+    }
+
+    /// The part of [`HexPlane::sample_backward`] that reads the planes only: returns
+    /// d/dq and writes into `deferred` ([`HexPlane::deferred_len`] floats) the gradient
+    /// of each plane's sampled feature, which [`HexPlane::scatter`] spreads onto the
+    /// plane's corners. Apart, many queries can be differentiated in parallel and each
+    /// plane's gradient summed by one task, in query order, with no per-task copies.
+    pub fn sample_backward_deferred(
+        &self,
+        q: [f32; 4],
+        d_out: &[f32],
+        scratch: &mut [f32],
+        deferred: &mut [f32],
+    ) -> [f32; 4] {
         let c = self.features;
         let mut dq = [0.0f32; 4];
-        let (feats, rest) = scratch[..14 * c].split_at_mut(6 * c);
-        let (after, rest) = rest.split_at_mut(6 * c);
-        let (before, g) = rest.split_at_mut(c);
+        let (feats, before) = scratch[..7 * c].split_at_mut(6 * c);
         for (s, planes) in self.planes.iter().enumerate() {
             for (p, plane) in planes.iter().enumerate() {
                 let f = &mut feats[p * c..(p + 1) * c];
                 bilinear(plane, c, q[PLANES[p].0], q[PLANES[p].1], |k, x| f[k] = x);
             }
             // d(product)/d(f_p) = the product of the other five: the planes before p
-            // times `after[p]`, d_out times the planes after p (built from the back).
-            after[5 * c..].copy_from_slice(&d_out[s * c..(s + 1) * c]);
+            // times d_out times the planes after p, the latter built from the back
+            // into this scale's deferred rows (row p holds d_out · f_{p+1} ⋯ f_5).
+            let out = &mut deferred[6 * s * c..6 * (s + 1) * c];
+            out[5 * c..].copy_from_slice(&d_out[s * c..(s + 1) * c]);
             for p in (0..5).rev() {
-                let (head, tail) = after.split_at_mut((p + 1) * c);
+                let (head, tail) = out.split_at_mut((p + 1) * c);
                 let f = &feats[(p + 1) * c..(p + 2) * c];
                 for ((a, &next), &x) in head[p * c..].iter_mut().zip(&tail[..c]).zip(f) {
                     *a = next * x;
@@ -145,18 +175,25 @@ impl HexPlane {
             }
             before.fill(1.0);
             for p in 0..6 {
-                let (f, rear) = (&feats[p * c..(p + 1) * c], &after[p * c..(p + 1) * c]);
-                for (((gk, b), &r), &x) in g.iter_mut().zip(before.iter_mut()).zip(rear).zip(f) {
-                    *gk = *b * r;
+                let (f, g) = (&feats[p * c..(p + 1) * c], &mut out[p * c..(p + 1) * c]);
+                for ((gk, b), &x) in g.iter_mut().zip(before.iter_mut()).zip(f) {
+                    *gk *= *b;
                     *b *= x;
                 }
                 let (a, b) = PLANES[p];
-                let (du, dv) = bilinear_backward(&planes[p], c, q[a], q[b], &g, &mut grad[s][p]);
+                let (du, dv) = bilinear_d_uv(&planes[p], c, q[a], q[b], g);
                 dq[a] += du;
                 dq[b] += dv;
             }
         }
         dq
+    }
+
+    /// Adds the feature gradient `g` of plane `p` of scale `s`, sampled at `q`, onto
+    /// that plane's four corners in `grad`.
+    pub fn scatter(&self, s: usize, p: usize, q: [f32; 4], g: &[f32], grad: &mut [f32]) {
+        let (a, b) = PLANES[p];
+        bilinear_scatter(&self.planes[s][p], self.features, q[a], q[b], g, grad);
     }
 
     /// Zeroed gradient buffers shaped like the planes.
@@ -183,23 +220,32 @@ fn bilinear(plane: &Plane, c: usize, u: f32, v: f32, mut emit: impl FnMut(usize,
     }
 }
 
-/// Scatters `g` into the four corners and returns d/du, d/dv.
-fn bilinear_backward(
-    plane: &Plane,
-    c: usize,
-    u: f32,
-    v: f32,
-    g: &[f32],
-    grad: &mut [f32],
-) -> (f32, f32) {
+/// The row-major offsets of corners (i, j) and (i, j + 1) of the cell that `(u, v)`
+/// falls in, and the bilinear position (see [`locate`]) along u and v. Corners (i, j)
+/// and (i + 1, j) are one run of 2c floats, and so are the two of row j + 1, a row (at
+/// least 2c floats) later.
+#[inline(always)]
+fn cell(plane: &Plane, c: usize, u: f32, v: f32) -> (usize, usize, (f32, f32), (f32, f32)) {
     let (i, fu, su) = locate(u, plane.width);
     let (j, fv, sv) = locate(v, plane.height);
-    // Corners (i, j) and (i + 1, j) are one run of 2c floats, and so are the two of row
-    // j + 1, a row (at least 2c floats) later.
     let top = (j * plane.width + i) * c;
-    let bottom = top + plane.width * c;
+    (top, top + plane.width * c, (fu, su), (fv, sv))
+}
+
+/// d/du, d/dv of the features sampled at `(u, v)` dotted with `g`.
+fn bilinear_d_uv(plane: &Plane, c: usize, u: f32, v: f32, g: &[f32]) -> (f32, f32) {
+    let (top, bottom, (fu, su), (fv, sv)) = cell(plane, c, u, v);
     let (a, b) = plane.data[top..top + 2 * c].split_at(c);
     let (cc, d) = plane.data[bottom..bottom + 2 * c].split_at(c);
+    let du = (1.0 - fv) * dot_of_difference(g, b, a) + fv * dot_of_difference(g, d, cc);
+    let dv = (1.0 - fu) * dot_of_difference(g, cc, a) + fu * dot_of_difference(g, d, b);
+    (du * su, dv * sv)
+}
+
+/// Scatters `g` into the four corners of the cell `(u, v)` falls in, with the bilinear
+/// weights.
+fn bilinear_scatter(plane: &Plane, c: usize, u: f32, v: f32, g: &[f32], grad: &mut [f32]) {
+    let (top, bottom, (fu, _), (fv, _)) = cell(plane, c, u, v);
     let (upper, lower) = grad[top..bottom + 2 * c].split_at_mut(bottom - top);
     let (ga, gb) = upper[..2 * c].split_at_mut(c);
     let (gc, gd) = lower.split_at_mut(c);
@@ -214,9 +260,6 @@ fn bilinear_backward(
             *gr += wk * gk;
         }
     }
-    let du = (1.0 - fv) * dot_of_difference(g, b, a) + fv * dot_of_difference(g, d, cc);
-    let dv = (1.0 - fu) * dot_of_difference(g, cc, a) + fu * dot_of_difference(g, d, b);
-    (du * su, dv * sv)
 }
 
 /// `Σ g_k (hi_k − lo_k)` in eight interleaved partial sums, which vectorise.
