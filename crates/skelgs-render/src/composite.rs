@@ -454,20 +454,6 @@ const LANES: [f32x8; 2] = [
     f32x8::new([8., 9., 10., 11., 12., 13., 14., 15.]),
 ];
 
-/// Lanes `8h..8h + 8` of a tile row of `cols` pixels: `f(lane)` where the lane is in the
-/// image, 0 past its edge.
-#[inline(always)]
-fn half_row(cols: usize, h: usize, f: impl Fn(usize) -> f32) -> f32x8 {
-    f32x8::from(std::array::from_fn::<f32, HALF, _>(|l| {
-        let lane = h * HALF + l;
-        if lane < cols {
-            f(lane)
-        } else {
-            0.0
-        }
-    }))
-}
-
 /// Output buffers of one forward pass and the state its backward needs.
 #[derive(Clone, Debug, Default)]
 pub struct Rendered {
@@ -515,19 +501,30 @@ pub fn forward(
                     (x0, y0),
                     (cols, rows),
                 );
-                let trans = rows_of(&trans);
-                let colour = colour.map(|plane| rows_of(&plane));
-                let last = rows_of(&last);
+                // Straight from the halves' vectors into the row slices.
                 for r in 0..rows {
-                    for lane in 0..cols {
-                        let q = r * width + x0 + lane;
-                        let t = trans[r][lane];
-                        for c in 0..3 {
-                            image[3 * q + c] = colour[c][r][lane] + t * background[c];
+                    let q0 = r * width + x0;
+                    let image = &mut image[3 * q0..3 * (q0 + cols)];
+                    let alpha = &mut alpha[q0..q0 + cols];
+                    let trans_out = &mut trans_out[q0..q0 + cols];
+                    let last_out = &mut last_out[q0..q0 + cols];
+                    for h in 0..cols.div_ceil(HALF) {
+                        let lanes = HALF * h..(HALF * h + HALF).min(cols);
+                        let n = lanes.len();
+                        let t = trans[h][r];
+                        let rgb = [0, 1, 2].map(|c| {
+                            (colour[c][h][r] + t * f32x8::splat(background[c])).to_array()
+                        });
+                        let pixels = image[3 * lanes.start..3 * lanes.end].chunks_exact_mut(3);
+                        for (l, px) in pixels.enumerate() {
+                            px.copy_from_slice(&[rgb[0][l], rgb[1][l], rgb[2][l]]);
                         }
-                        alpha[q] = 1.0 - t;
-                        trans_out[q] = t;
-                        last_out[q] = last[r][lane] as u32;
+                        alpha[lanes.clone()].copy_from_slice(&(f32x8::ONE - t).to_array()[..n]);
+                        trans_out[lanes.clone()].copy_from_slice(&t.to_array()[..n]);
+                        let k = last[h][r].to_array();
+                        for (o, &k) in last_out[lanes].iter_mut().zip(&k) {
+                            *o = k as u32;
+                        }
                     }
                 }
             }
@@ -620,17 +617,6 @@ fn composite_tile(
     (trans, colour, last)
 }
 
-/// A tile's state by half as rows of 16 floats.
-fn rows_of(halves: &[[f32x8; PADDED]; 2]) -> [[f32; TILE]; TILE] {
-    std::array::from_fn(|r| split_lanes([halves[0][r], halves[1][r]]))
-}
-
-/// A row of two 8-lane vectors as 16 floats.
-fn split_lanes(row: [f32x8; 2]) -> [f32; TILE] {
-    let (a, b) = (row[0].to_array(), row[1].to_array());
-    std::array::from_fn(|i| if i < 8 { a[i] } else { b[i - 8] })
-}
-
 /// Gradients of the loss with respect to each (tile, Gaussian) pair's screen quantities,
 /// written to `pair_grads` (`[intersections, 9]`, [`ScreenGrad`] layout), parallel over tile rows.
 #[allow(clippy::too_many_arguments)]
@@ -671,19 +657,35 @@ pub fn backward(
                 let mut d_trans_final = [[f32x8::ZERO; PADDED]; 2];
                 let mut last = [[f32x8::ZERO; PADDED]; 2];
                 for r in 0..rows {
-                    for h in 0..2 {
-                        let at = |l: usize| (y0 + r) * width + x0 + l;
-                        trans[h][r] = half_row(cols, h, |l| rendered.transmittance[at(l)]);
-                        for c in 0..3 {
-                            d_col[c][h][r] = half_row(cols, h, |l| d_image[3 * at(l) + c]);
+                    let q0 = (y0 + r) * width + x0;
+                    let t_row = &rendered.transmittance[q0..q0 + cols];
+                    let g_row = &d_image[3 * q0..3 * (q0 + cols)];
+                    let a_row = &d_alpha[q0..q0 + cols];
+                    let k_row = &rendered.last[q0..q0 + cols];
+                    for h in 0..cols.div_ceil(HALF) {
+                        let lanes = HALF * h..(HALF * h + HALF).min(cols);
+                        let (mut t, mut dc, mut dt, mut k) = (
+                            [0.0f32; HALF],
+                            [[0.0f32; HALF]; 3],
+                            [0.0f32; HALF],
+                            [0.0f32; HALF],
+                        );
+                        for (l, q) in lanes.enumerate() {
+                            let g = Vec3::from_slice(&g_row[3 * q..3 * q + 3]);
+                            t[l] = t_row[q];
+                            for c in 0..3 {
+                                dc[c][l] = g[c];
+                            }
+                            // image = C + T bg and alpha = 1 − T give dL/dT = g·bg − dL/dalpha.
+                            dt[l] = t_row[q] * (g.dot(background) - a_row[q]);
+                            k[l] = k_row[q] as f32;
                         }
-                        // image = C + T bg and alpha = 1 − T give dL/dT = g·bg − dL/dalpha.
-                        d_trans_final[h][r] = half_row(cols, h, |l| {
-                            let q = at(l);
-                            let g = Vec3::from_slice(&d_image[3 * q..3 * q + 3]);
-                            rendered.transmittance[q] * (g.dot(background) - d_alpha[q])
-                        });
-                        last[h][r] = half_row(cols, h, |l| rendered.last[at(l)] as f32);
+                        trans[h][r] = f32x8::from(t);
+                        for c in 0..3 {
+                            d_col[c][h][r] = f32x8::from(dc[c]);
+                        }
+                        d_trans_final[h][r] = f32x8::from(dt);
+                        last[h][r] = f32x8::from(k);
                     }
                 }
                 let k_end = last
