@@ -3,24 +3,62 @@
 //! sums weighted terms into one `d_image` / `d_alpha` per view.
 
 pub use crate::ssim::ssim;
+use rayon::prelude::*;
 
 /// Mean squared error `mean((p − t)²)`; adds `weight · 2 (p − t) / n` into `grad`.
 pub fn mse(pred: &[f32], target: &[f32], weight: f32, grad: Option<&mut [f32]>) -> f64 {
     assert_eq!(pred.len(), target.len(), "mse: sizes differ");
     let n = pred.len().max(1) as f64;
-    let sum = sum_pairs(pred, target, |p, t| ((p - t) as f64).powi(2));
-    if let Some(g) = grad {
-        let k = (2.0 * weight as f64 / n) as f32;
-        for ((g, p), t) in g.iter_mut().zip(pred).zip(target) {
-            *g += k * (p - t);
-        }
-    }
+    let k = (2.0 * weight as f64 / n) as f32;
+    let sum = sum_and_grad(
+        pred,
+        target,
+        grad,
+        |p, t| ((p - t) as f64).powi(2),
+        |g, p, t| *g += k * (p - t),
+    );
     sum / n
 }
 
+/// Elements per task of the losses' parallel passes: fixed, never the thread count, so
+/// their sums do not depend on it.
+const LOSS_CHUNK: usize = 16384;
+
+/// `Σ term(p_i, t_i)`, and `update(g_i, p_i, t_i)` on every gradient element when there
+/// is a gradient, in one parallel pass: chunks of [`LOSS_CHUNK`] elements, each summed
+/// in eight f64 partial sums (which vectorise), the chunks' sums added in order. The
+/// losses run between the rasterizer's parallel passes, where one thread alone would
+/// leave the other cores idle.
+fn sum_and_grad(
+    pred: &[f32],
+    target: &[f32],
+    grad: Option<&mut [f32]>,
+    term: impl Fn(f32, f32) -> f64 + Sync,
+    update: impl Fn(&mut f32, f32, f32) + Sync,
+) -> f64 {
+    let chunks = pred
+        .par_chunks(LOSS_CHUNK)
+        .zip(target.par_chunks(LOSS_CHUNK));
+    let sums: Vec<f64> = match grad {
+        Some(grad) => {
+            assert_eq!(grad.len(), pred.len(), "loss gradient: sizes differ");
+            chunks
+                .zip(grad.par_chunks_mut(LOSS_CHUNK))
+                .map(|((p, t), g)| {
+                    for ((g, &p), &t) in g.iter_mut().zip(p).zip(t) {
+                        update(g, p, t);
+                    }
+                    sum_pairs(p, t, &term)
+                })
+                .collect()
+        }
+        None => chunks.map(|(p, t)| sum_pairs(p, t, &term)).collect(),
+    };
+    sums.iter().sum()
+}
+
 /// `Σ f(p_i, t_i)` in eight f64 partial sums, which vectorise (one running sum is a
-/// chain of dependent adds, and the losses run on one thread between the parallel
-/// passes).
+/// chain of dependent adds).
 fn sum_pairs(pred: &[f32], target: &[f32], f: impl Fn(f32, f32) -> f64) -> f64 {
     let (p8, t8) = (pred.chunks_exact(8), target.chunks_exact(8));
     let tail: f64 = (p8.remainder().iter().zip(t8.remainder()))
@@ -39,16 +77,19 @@ fn sum_pairs(pred: &[f32], target: &[f32], f: impl Fn(f32, f32) -> f64) -> f64 {
 pub fn l1(pred: &[f32], target: &[f32], weight: f32, grad: Option<&mut [f32]>) -> f64 {
     assert_eq!(pred.len(), target.len(), "l1: sizes differ");
     let n = pred.len().max(1) as f64;
-    let sum = sum_pairs(pred, target, |p, t| (p - t).abs() as f64);
-    if let Some(g) = grad {
-        let k = (weight as f64 / n) as f32;
-        for ((g, p), t) in g.iter_mut().zip(pred).zip(target) {
+    let k = (weight as f64 / n) as f32;
+    let sum = sum_and_grad(
+        pred,
+        target,
+        grad,
+        |p, t| (p - t).abs() as f64,
+        |g, p, t| {
             let d = p - t;
             if d != 0.0 {
                 *g += k * d.signum();
             }
-        }
-    }
+        },
+    );
     sum / n
 }
 
