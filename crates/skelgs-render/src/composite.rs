@@ -492,15 +492,19 @@ pub fn forward(
         .for_each(|(row, (((image, alpha), trans_out), last_out))| {
             let y0 = row * TILE;
             let rows = TILE.min(height - y0);
+            // One tile's state, reused by the row's tiles (returning it would copy 6 KiB).
+            let mut state: TileState = Default::default();
             for tx in 0..bins.tiles_x {
                 let x0 = tx * TILE;
                 let cols = TILE.min(width - x0);
-                let (trans, colour, last) = composite_tile(
+                composite_tile(
                     bins.tile(row * bins.tiles_x + tx),
                     proj,
                     (x0, y0),
                     (cols, rows),
+                    &mut state,
                 );
+                let (trans, colour, last) = &state;
                 // Straight from the halves' vectors into the row slices.
                 for r in 0..rows {
                     let q0 = r * width + x0;
@@ -510,20 +514,27 @@ pub fn forward(
                     let last_out = &mut last_out[q0..q0 + cols];
                     for h in 0..cols.div_ceil(HALF) {
                         let lanes = HALF * h..(HALF * h + HALF).min(cols);
-                        let n = lanes.len();
                         let t = trans[h][r];
                         let rgb = [0, 1, 2].map(|c| {
                             (colour[c][h][r] + t * f32x8::splat(background[c])).to_array()
                         });
+                        // Element loops, not `copy_from_slice`: a copy of a run this
+                        // short whose length is not a constant is a call to memmove.
                         let pixels = image[3 * lanes.start..3 * lanes.end].chunks_exact_mut(3);
                         for (l, px) in pixels.enumerate() {
-                            px.copy_from_slice(&[rgb[0][l], rgb[1][l], rgb[2][l]]);
+                            for c in 0..3 {
+                                px[c] = rgb[c][l];
+                            }
                         }
-                        alpha[lanes.clone()].copy_from_slice(&(f32x8::ONE - t).to_array()[..n]);
-                        trans_out[lanes.clone()].copy_from_slice(&t.to_array()[..n]);
-                        let k = last[h][r].to_array();
-                        for (o, &k) in last_out[lanes].iter_mut().zip(&k) {
-                            *o = k as u32;
+                        let (t, k) = (t.to_array(), last[h][r].to_array());
+                        let outs = alpha[lanes.clone()]
+                            .iter_mut()
+                            .zip(&mut trans_out[lanes.clone()])
+                            .zip(&mut last_out[lanes]);
+                        for (l, ((a, t_out), k_out)) in outs.enumerate() {
+                            *a = 1.0 - t[l];
+                            *t_out = t[l];
+                            *k_out = k[l] as u32;
                         }
                     }
                 }
@@ -541,7 +552,7 @@ type TileState = (
 );
 
 /// Composites the depth-sorted Gaussians `ids` over the tile whose first pixel is
-/// `(x0, y0)` and which has `cols × rows` pixels in the image. Not inlined, so that
+/// `(x0, y0)` and which has `cols × rows` pixels in the image, into `state`. Not inlined, so that
 /// profiles show the compositing apart from its set-up.
 #[inline(never)]
 fn composite_tile(
@@ -549,11 +560,12 @@ fn composite_tile(
     proj: &Projected,
     (x0, y0): (usize, usize),
     (cols, rows): (usize, usize),
-) -> TileState {
+    (trans, colour, last): &mut TileState,
+) {
     // `alive` is a lane mask; padding rows are never alive.
-    let mut trans = [[f32x8::ONE; PADDED]; 2];
-    let mut colour = [[[f32x8::ZERO; PADDED]; 2]; 3];
-    let mut last = [[f32x8::ZERO; PADDED]; 2];
+    *trans = [[f32x8::ONE; PADDED]; 2];
+    *colour = [[[f32x8::ZERO; PADDED]; 2]; 3];
+    *last = [[f32x8::ZERO; PADDED]; 2];
     let mut alive = [[f32x8::ZERO; PADDED]; 2];
     for (h, half) in alive.iter_mut().enumerate() {
         let mask = f32x8::splat(cols as f32).simd_gt(LANES[h]);
@@ -614,7 +626,6 @@ fn composite_tile(
             }
         }
     }
-    (trans, colour, last)
 }
 
 /// Gradients of the loss with respect to each (tile, Gaussian) pair's screen quantities,
