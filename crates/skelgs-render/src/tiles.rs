@@ -20,9 +20,9 @@ pub struct TileBins {
     pub ids: Vec<u32>,
     /// The visible Gaussians' `(depth bits, index)`, sorted.
     keys: Vec<u64>,
-    cursor: Vec<usize>,
-    /// Per chunk of the depth-sorted Gaussians, its (tile, Gaussian) pairs in that order.
-    chunks: Vec<Vec<(u32, u32)>>,
+    /// Per chunk of the depth-sorted Gaussians, per tile row, the chunk's (tile,
+    /// Gaussian) pairs in that row, in depth order.
+    chunks: Vec<Vec<Vec<(u32, u32)>>>,
 }
 
 /// Gaussians per binning chunk: enough work per task, few tasks.
@@ -67,32 +67,53 @@ impl TileBins {
         let order = &self.keys;
         self.chunks
             .resize_with(order.len().div_ceil(CHUNK), Vec::new);
-        let tiles_x = self.tiles_x;
+        let (tiles_x, tiles_y) = (self.tiles_x, self.tiles_y);
         self.chunks
             .par_iter_mut()
             .zip(order.par_chunks(CHUNK))
-            .for_each(|(hits, keys)| {
-                hits.clear();
+            .for_each(|(rows, keys)| {
+                rows.resize_with(tiles_y, Vec::new);
+                rows.iter_mut().for_each(Vec::clear);
                 for &key in keys {
                     let i = key as u32;
-                    for_each_tile(proj, i as usize, tiles_x, |t| hits.push((t as u32, i)));
+                    for_each_tile(proj, i as usize, tiles_x, |t| {
+                        rows[t / tiles_x].push((t as u32, i))
+                    });
                 }
             });
-        for &(t, _) in self.chunks.iter().flatten() {
-            self.offsets[t as usize + 1] += 1;
-        }
+        // Per tile row in parallel: its tiles' counts, then (after the prefix sum) its
+        // tiles' lists, chunk after chunk, so each list keeps the depth order.
+        let chunks = &self.chunks;
+        self.offsets[1..]
+            .par_chunks_mut(tiles_x)
+            .enumerate()
+            .for_each(|(row, counts)| {
+                for &(t, _) in chunks.iter().flat_map(|rows| &rows[row]) {
+                    counts[t as usize - row * tiles_x] += 1;
+                }
+            });
         for t in 0..tiles {
             self.offsets[t + 1] += self.offsets[t];
         }
         self.ids.clear();
         self.ids.resize(self.offsets[tiles], 0);
-        self.cursor.clear();
-        self.cursor.extend_from_slice(&self.offsets[..tiles]);
-        for &(t, i) in self.chunks.iter().flatten() {
-            let t = t as usize;
-            self.ids[self.cursor[t]] = i;
-            self.cursor[t] += 1;
-        }
+        let row_starts: Vec<usize> = (0..=tiles_y).map(|r| self.offsets[r * tiles_x]).collect();
+        let offsets = &self.offsets;
+        split_by_offsets(&mut self.ids, &row_starts)
+            .into_par_iter()
+            .enumerate()
+            .for_each(|(row, ids)| {
+                let first = row * tiles_x;
+                let mut cursor: Vec<usize> = offsets[first..first + tiles_x]
+                    .iter()
+                    .map(|&o| o - row_starts[row])
+                    .collect();
+                for &(t, i) in chunks.iter().flat_map(|rows| &rows[row]) {
+                    let c = &mut cursor[t as usize - first];
+                    ids[*c] = i;
+                    *c += 1;
+                }
+            });
     }
 }
 
