@@ -22,10 +22,20 @@ for s in worm quadruped biped; do
     datasets+=("$work/$s")
 done
 
-# "PSNR / SSIM / IoU" of asset $1 on dataset $2.
+# "PSNR / SSIM / IoU" of asset $1 on dataset $2 (its eval JSON kept for the mean row).
 score() {
     "$skelgs" eval "$1" "$2" --json "$1.eval.json" >/dev/null
     python3 -c 'import json,sys; e=json.load(open(sys.argv[1])); print("%.2f / %.3f / %.2f" % (e["psnr"], e["ssim"], e["mask_iou"]))' "$1.eval.json"
+}
+
+# The mean "PSNR / SSIM / IoU" of the eval JSONs named by suffix $1 over all datasets.
+mean() {
+    python3 - "$1" "${names[@]}" <<'EOF'
+import json, sys
+rows = [json.load(open(f"{n}.{sys.argv[1]}.eval.json")) for n in sys.argv[2:]]
+m = lambda k: sum(r[k] for r in rows) / len(rows)
+print("%.2f / %.3f / %.2f" % (m("psnr"), m("ssim"), m("mask_iou")))
+EOF
 }
 
 # The true joints' mean depth at the canonical frame relative to the origin's, along
@@ -43,14 +53,21 @@ print("%.4f" % sum(row[k] * mean[k] for k in range(3)))
 EOF
 }
 
+# Fits dataset $1 into asset $2 from its reference view alone; on failure prints the log.
 fit() {
-    "$skelgs" fit "$1" --out "$2" --preset quick --anchors ignore "${@:3}" >/dev/null 2>&1
+    if ! "$skelgs" fit "$1" --out "$2" --preset quick --anchors ignore "${@:3}" >"$2.log" 2>&1; then
+        echo "fit of $1 into $2 failed:" >&2
+        cat "$2.log" >&2
+        exit 1
+    fi
 }
 
-echo "| dataset | canonical: none | inflate | inflate at the true depth (offset) | all frames: none | inflate |"
+echo "| dataset | canonical frame (static stage): none | inflate | inflate at the true depth (depth_offset) | all frames (full fit): none | inflate |"
 echo "|---|---|---|---|---|---|"
+names=()
 for d in "${datasets[@]}"; do
     n=$(basename "$d")
+    names+=("$n")
     offset=$(true_offset "$d")
     printf '[shape_prior]\ndepth_offset = %s\n' "$offset" >"$n.depth.toml"
     fit "$d" "$n.static_none" --stages static --shape-prior none
@@ -58,5 +75,6 @@ for d in "${datasets[@]}"; do
     fit "$d" "$n.static_depth" --stages static --config "$n.depth.toml"
     fit "$d" "$n.full_none" --shape-prior none
     fit "$d" "$n.full_inflate"
-    echo "| $n | $(score "$n.static_none" "$d") | $(score "$n.static_inflate" "$d") | $(score "$n.static_depth" "$d") ($offset) | $(score "$n.full_none" "$d") | $(score "$n.full_inflate" "$d") |"
+    echo "| $n | $(score "$n.static_none" "$d") | $(score "$n.static_inflate" "$d") | $(score "$n.static_depth" "$d") ($(printf "%.3f" "$offset")) | $(score "$n.full_none" "$d") | $(score "$n.full_inflate" "$d") |"
 done
+echo "| mean | $(mean static_none) | $(mean static_inflate) | $(mean static_depth) | $(mean full_none) | $(mean full_inflate) |"

@@ -16,6 +16,10 @@ use crate::field::{Dense, Field, FieldCache, FieldGrad, OUTPUTS};
 const MAX_PARTIALS: usize = 8;
 const MIN_CHUNK: usize = 256;
 
+/// At most about this many floats of per-Gaussian feature gradients at a time (16 MiB;
+/// at least one chunk's).
+const DEFERRED_FLOATS: usize = 1 << 22;
+
 fn backward_chunk(n: usize) -> usize {
     n.div_ceil(MAX_PARTIALS).max(MIN_CHUNK)
 }
@@ -128,67 +132,103 @@ pub fn apply_backward(
     d_log_scales: &[f32],
     grad: &mut FieldGrad,
 ) {
+    let d = (d_means, d_quats, d_log_scales);
+    backward_in_blocks(
+        field,
+        bounds,
+        t,
+        means_before,
+        cache,
+        d,
+        grad,
+        DEFERRED_FLOATS,
+    );
+}
+
+/// [`apply_backward`] holding at most about `budget` floats of per-Gaussian feature
+/// gradients at a time (at least one chunk's); the result does not depend on it.
+#[allow(clippy::too_many_arguments)]
+fn backward_in_blocks(
+    field: &Field,
+    bounds: &Bounds,
+    t: f32,
+    means_before: &[f32],
+    cache: &FieldCache,
+    (d_means, d_quats, d_log_scales): (&mut [f32], &[f32], &[f32]),
+    grad: &mut FieldGrad,
+    budget: usize,
+) {
     let n = d_means.len() / 3;
     let chunk = backward_chunk(n);
     // Per Gaussian: its query point and its sampled features' gradients, which the
-    // planes' pass below spreads onto the planes.
+    // planes' pass spreads onto the planes; in blocks of whole chunks, so a large model
+    // holds at most about `budget` of them at a time. Every sum runs in the same order
+    // whatever the block size: the MLP's per chunk, the planes' in Gaussian order.
     let per = field.planes.deferred_len();
-    let mut queries = vec![[0.0f32; 4]; n];
-    let mut deferred = vec![0.0f32; n * per];
-    let partials: Vec<(Dense, Dense)> = d_means
-        .par_chunks_mut(3 * chunk)
-        .zip(queries.par_chunks_mut(chunk))
-        .zip(deferred.par_chunks_mut(per * chunk))
-        .enumerate()
-        .map(|(c, ((d_means, queries), deferred))| {
-            let mut mlp = (field.hidden.zeros_like(), field.heads.zeros_like());
-            let mut scratch = field.scratch();
-            for (j, (q, deferred)) in queries
-                .iter_mut()
-                .zip(deferred.chunks_exact_mut(per))
-                .enumerate()
-            {
-                let i = c * chunk + j;
-                let x = bounds.normalise(&means_before[3 * i..3 * i + 3]);
-                let mut d_out = [0.0f32; OUTPUTS];
-                d_out[..3].copy_from_slice(&d_means[3 * j..3 * j + 3]);
-                d_out[3..7].copy_from_slice(&d_quats[4 * i..4 * i + 4]);
-                d_out[7..].copy_from_slice(&d_log_scales[3 * i..3 * i + 3]);
-                *q = [x[0], x[1], x[2], t];
-                let dq = field.query_backward_deferred(
-                    *q,
-                    cache.get(i),
-                    &d_out,
-                    (&mut mlp.0, &mut mlp.1),
-                    &mut scratch,
-                    deferred,
-                );
-                for a in 0..3 {
-                    d_means[3 * j + a] += dq[a] * bounds.scale(a);
+    let block = chunk * (budget / (per * chunk)).max(1);
+    let mut queries = vec![[0.0f32; 4]; block.min(n)];
+    let mut deferred = vec![0.0f32; block.min(n) * per];
+    let mut partials: Vec<(Dense, Dense)> = Vec::with_capacity(n.div_ceil(chunk));
+    let c = field.planes.features;
+    for (b, d_means) in d_means.chunks_mut(3 * block).enumerate() {
+        let m = d_means.len() / 3;
+        let (queries, deferred) = (&mut queries[..m], &mut deferred[..m * per]);
+        let first = b * block;
+        let block_partials: Vec<(Dense, Dense)> = d_means
+            .par_chunks_mut(3 * chunk)
+            .zip(queries.par_chunks_mut(chunk))
+            .zip(deferred.par_chunks_mut(per * chunk))
+            .enumerate()
+            .map(|(k, ((d_means, queries), deferred))| {
+                let mut mlp = (field.hidden.zeros_like(), field.heads.zeros_like());
+                let mut scratch = field.scratch();
+                for (j, (q, deferred)) in queries
+                    .iter_mut()
+                    .zip(deferred.chunks_exact_mut(per))
+                    .enumerate()
+                {
+                    let i = first + k * chunk + j;
+                    let x = bounds.normalise(&means_before[3 * i..3 * i + 3]);
+                    let mut d_out = [0.0f32; OUTPUTS];
+                    d_out[..3].copy_from_slice(&d_means[3 * j..3 * j + 3]);
+                    d_out[3..7].copy_from_slice(&d_quats[4 * i..4 * i + 4]);
+                    d_out[7..].copy_from_slice(&d_log_scales[3 * i..3 * i + 3]);
+                    *q = [x[0], x[1], x[2], t];
+                    let dq = field.query_backward_deferred(
+                        *q,
+                        cache.get(i),
+                        &d_out,
+                        (&mut mlp.0, &mut mlp.1),
+                        &mut scratch,
+                        deferred,
+                    );
+                    for a in 0..3 {
+                        d_means[3 * j + a] += dq[a] * bounds.scale(a);
+                    }
                 }
+                mlp
+            })
+            .collect();
+        partials.extend(block_partials);
+        let planes: Vec<(usize, &mut Vec<f32>)> = grad
+            .planes
+            .iter_mut()
+            .flat_map(|six| six.iter_mut())
+            .enumerate()
+            .collect();
+        planes.into_par_iter().for_each(|(k, plane)| {
+            let (s, p) = (k / 6, k % 6);
+            for (q, g) in queries.iter().zip(deferred.chunks_exact(per)) {
+                field
+                    .planes
+                    .scatter(s, p, *q, &g[k * c..(k + 1) * c], plane);
             }
-            mlp
-        })
-        .collect();
+        });
+    }
     for (hidden, heads) in &partials {
         grad.hidden.add(hidden);
         grad.heads.add(heads);
     }
-    let c = field.planes.features;
-    let planes: Vec<(usize, &mut Vec<f32>)> = grad
-        .planes
-        .iter_mut()
-        .flat_map(|six| six.iter_mut())
-        .enumerate()
-        .collect();
-    planes.into_par_iter().for_each(|(k, plane)| {
-        let (s, p) = (k / 6, k % 6);
-        for (q, g) in queries.iter().zip(deferred.chunks_exact(per)) {
-            field
-                .planes
-                .scatter(s, p, *q, &g[k * c..(k + 1) * c], plane);
-        }
-    });
 }
 
 #[cfg(test)]
@@ -336,6 +376,19 @@ mod tests {
         };
         let one = run(1);
         assert!(one == run(3), "bit-identical on 1 and 3 threads");
+        // Blocks of one chunk each (three blocks) give the same bits.
+        let mut d_means = probe[..3 * n].to_vec();
+        let mut grad = field.zero_grad();
+        let d = (&mut d_means[..], &probe[3 * n..7 * n], &probe[7 * n..]);
+        backward_in_blocks(&field, &bounds, t, &means, &cache, d, &mut grad, 1);
+        let mut flat = vec![0.0; one.1.len()];
+        grad.write_flat_planes(&mut flat);
+        let mut mlp = vec![0.0; one.2.len()];
+        grad.write_flat_mlp(&mut mlp);
+        assert!(
+            (&d_means, &flat, &mlp) == (&one.0, &one.1, &one.2),
+            "the block size changes nothing"
+        );
 
         // The reference: every query's own backward, summed in f64.
         let mut planes = vec![0.0f64; one.1.len()];

@@ -352,13 +352,8 @@ impl FieldGrad {
         for (a, b) in pairs {
             a.iter_mut().zip(b).for_each(|(x, y)| *x += y);
         }
-        let mine = mlp_slices_mut(&mut self.hidden, &mut self.heads);
-        for (a, b) in mine
-            .into_iter()
-            .zip(mlp_slices(&other.hidden, &other.heads))
-        {
-            a.iter_mut().zip(b).for_each(|(x, y)| *x += y);
-        }
+        self.hidden.add(&other.hidden);
+        self.heads.add(&other.heads);
     }
 }
 

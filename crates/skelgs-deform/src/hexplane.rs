@@ -109,39 +109,18 @@ impl HexPlane {
         }
     }
 
-    /// Floats of scratch space that [`HexPlane::sample_backward`] needs.
+    /// Floats of scratch space that [`HexPlane::sample_backward_deferred`] needs.
     pub fn scratch_len(&self) -> usize {
         7 * self.features
     }
 
     /// Floats per query of [`HexPlane::sample_backward_deferred`]'s output: one feature
-    /// gradient per plane of every scale.
+    /// gradient per plane of every scale, plane `p` of scale `s` at `(6 s + p) · features`.
     pub fn deferred_len(&self) -> usize {
         6 * self.features * self.planes.len()
     }
 
-    /// Back-propagates `d_out` at `q`: adds into `grad` (same layout as the planes) and
-    /// returns d/dq.
-    pub fn sample_backward(
-        &self,
-        q: [f32; 4],
-        d_out: &[f32],
-        grad: &mut [[Vec<f32>; 6]],
-        scratch: &mut [f32],
-    ) -> [f32; 4] {
-        let mut deferred = vec![0.0; self.deferred_len()];
-        let dq = self.sample_backward_deferred(q, d_out, scratch, &mut deferred);
-        let c = self.features;
-        for (s, planes) in grad.iter_mut().enumerate() {
-            for (p, plane) in planes.iter_mut().enumerate() {
-                let g = &deferred[(6 * s + p) * c..(6 * s + p + 1) * c];
-                self.scatter(s, p, q, g, plane);
-            }
-        }
-        dq
-    }
-
-    /// The part of [`HexPlane::sample_backward`] that reads the planes only: returns
+    /// Back-propagates `d_out` at `q` as far as the planes' sampled features: returns
     /// d/dq and writes into `deferred` ([`HexPlane::deferred_len`] floats) the gradient
     /// of each plane's sampled feature, which [`HexPlane::scatter`] spreads onto the
     /// plane's corners. Apart, many queries can be differentiated in parallel and each

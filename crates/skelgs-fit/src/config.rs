@@ -571,10 +571,14 @@ impl ShapePriorConfig {
                 format!("{} is outside (0, 10]", self.depth_scale),
             );
         }
-        if !self.depth_offset.is_finite() {
+        if !(self.depth_offset.abs() <= skelgs_core::limits::MAX_WORLD_COORDINATE) {
             return bad(
                 "depth_offset",
-                format!("{} is not finite", self.depth_offset),
+                format!(
+                    "{} is not finite or beyond {}",
+                    self.depth_offset,
+                    skelgs_core::limit_text!(MAX_WORLD_COORDINATE)
+                ),
             );
         }
         Ok(())

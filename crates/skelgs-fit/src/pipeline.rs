@@ -76,6 +76,8 @@ pub struct Pipeline<'a> {
     /// The dataset as the fit sees it: without its anchor views when the configuration
     /// holds them out. Shared, so a stage can read it while it borrows the pipeline.
     dataset: Arc<Dataset>,
+    /// How many anchor views the configuration held out of it.
+    held_out: usize,
     pub dir: &'a Path,
     pub config: &'a FitConfig,
     pub mode: Mode,
@@ -115,12 +117,17 @@ impl<'a> Pipeline<'a> {
             });
         }
         let mut dataset = dataset.clone();
-        let anchors = dataset.info.views_with_role(skelgs_core::Role::Anchor);
-        if config.anchor_views == AnchorViews::Ignore && !anchors.is_empty() {
+        let held_out = match config.anchor_views {
+            AnchorViews::Ignore => dataset
+                .info
+                .views_with_role(skelgs_core::Role::Anchor)
+                .len(),
+            AnchorViews::Use => 0,
+        };
+        if held_out > 0 {
             tracing::info!(
-                "anchor_views = \"ignore\": holding out {}'s {} anchor views; the fit trains on the reference view alone",
+                "anchor_views = \"ignore\": holding out {}'s {held_out} anchor views; the fit trains on the reference view alone",
                 dataset_path.display(),
-                anchors.len()
             );
             dataset
                 .info
@@ -147,6 +154,7 @@ impl<'a> Pipeline<'a> {
         Ok(Pipeline {
             dataset_path,
             dataset: Arc::new(dataset),
+            held_out,
             dir,
             config,
             mode,
@@ -170,13 +178,13 @@ impl<'a> Pipeline<'a> {
 
     /// Why the fit has no anchor views: "DATASET has no anchor views", or that they are
     /// held out.
-    pub fn no_anchors(&self) -> String {
-        match self.config.anchor_views {
-            AnchorViews::Ignore => format!(
-                "{}'s anchor views are held out (anchor_views = \"ignore\")",
+    pub fn no_anchors_reason(&self) -> String {
+        match self.held_out {
+            0 => format!("{} has no anchor views", self.dataset_path.display()),
+            n => format!(
+                "{}'s {n} anchor views are held out (anchor_views = \"ignore\")",
                 self.dataset_path.display()
             ),
-            AnchorViews::Use => format!("{} has no anchor views", self.dataset_path.display()),
         }
     }
 
@@ -250,11 +258,11 @@ impl<'a> Pipeline<'a> {
         match self.constraints() {
             Constraints::ReferenceOnly => tracing::warn!(
                 "{} and the fit has no prior: the model is constrained only from the reference camera, and will not look right from other views (the shape prior, --shape-prior inflate, makes a plausible guess)",
-                self.no_anchors()
+                self.no_anchors_reason()
             ),
             Constraints::ShapePrior => tracing::warn!(
                 "{} and the fit has no prior: the sides the reference camera does not see come from the shape prior (the inflated reference silhouette), a guess",
-                self.no_anchors()
+                self.no_anchors_reason()
             ),
             Constraints::Anchors | Constraints::Prior => {}
         }
@@ -331,8 +339,9 @@ impl<'a> Pipeline<'a> {
             path: self.dir.to_path_buf(),
             message: format!("the {stage} stage needs the asset of the earlier stages: {e}"),
         })?;
+        // Only a dataset with anchor views trains on other views with the other value.
         let (was, now) = (asset.manifest.config.anchor_views, self.config.anchor_views);
-        if was != now {
+        if was != now && self.held_out + self.anchors() > 0 {
             return Err(FitError::Config {
                 key: "anchor_views".into(),
                 message: format!(

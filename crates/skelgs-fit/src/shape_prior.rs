@@ -203,7 +203,8 @@ pub fn anchor_cameras(reference: &Camera) -> Vec<Camera> {
 }
 
 /// One frame's inflated volume in the world: the points along each silhouette pixel's
-/// reference ray whose depth is within the half-depth of the world origin's depth.
+/// reference ray whose depth is within the half-depth of the volume's middle (the world
+/// origin's depth plus `shape_prior.depth_offset`).
 pub struct Volume {
     camera: Camera,
     /// Camera-space depth of the volume's middle: the world origin's, where the object
@@ -484,12 +485,23 @@ impl ShapePrior {
             config.depth_scale,
             config.depth_offset,
         )
-        .ok_or_else(|| FitError::Asset {
-            path: dataset.dir.clone(),
-            message: format!(
-                "view {} frame {frame}: the mask is empty or shape_prior.depth_offset ({}) puts the volume behind the camera, so the shape prior has nothing to inflate (fit with --shape-prior none)",
-                reference.name, config.depth_offset
-            ),
+        .ok_or_else(|| {
+            let middle = reference.camera.to_camera(Vec3::ZERO).z + config.depth_offset;
+            let why = if middle > 0.0 {
+                "the mask is empty, so the shape prior has no silhouette to inflate".to_string()
+            } else {
+                format!(
+                    "shape_prior.depth_offset ({}) puts the inflated volume's middle behind the camera",
+                    config.depth_offset
+                )
+            };
+            FitError::Asset {
+                path: dataset.dir.clone(),
+                message: format!(
+                    "view {} frame {frame}: {why} (fit with --shape-prior none)",
+                    reference.name
+                ),
+            }
         })?;
         let cameras = anchor_cameras(&reference.camera);
         let samples = volume.samples();

@@ -131,12 +131,14 @@ pub struct ConfigArgs {
     /// The single-view shape prior (the reference silhouette inflated into a closed
     /// volume, seen from six anchor cameras as weak pseudo views): `inflate`, `none`, or
     /// `auto` (the configuration's `shape_prior.kind`, auto by default: inflate when the
-    /// dataset has no anchor views and no --prior is given).
+    /// dataset has no anchor views, or they are held out with --anchors ignore, and no
+    /// --prior is given).
     #[arg(long, value_enum, value_name = "KIND")]
     pub shape_prior: Option<ShapePriorKind>,
     /// `ignore`: hold out the dataset's anchor views and fit the reference view alone, as
-    /// from one video (to measure what a single video gives; the shape prior then
-    /// applies). The configuration's `anchor_views`, `use` by default.
+    /// from one video (to measure what a single video gives; without --prior, the shape
+    /// prior then applies by default). The configuration's `anchor_views`, `use` by
+    /// default.
     #[arg(long, value_enum, value_name = "use|ignore")]
     pub anchors: Option<AnchorViews>,
     /// After the rigid stage, simplify an extracted skeleton: merge the joints that never
@@ -238,7 +240,7 @@ pub fn run(args: &FitArgs) -> Result<()> {
     match constraints {
         Constraints::ReferenceOnly | Constraints::ShapePrior => println!(
             "warning: {} and no prior was given; constraints: {}",
-            pipeline.no_anchors(),
+            pipeline.no_anchors_reason(),
             Constraints::describe(Some(constraints))
         ),
         Constraints::Anchors | Constraints::Prior => {
