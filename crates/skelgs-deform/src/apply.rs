@@ -348,7 +348,15 @@ mod tests {
         let t = time_coordinate(2, 5);
         let (mut m, mut q, mut s) = (means.clone(), quats.clone(), scales.clone());
         let cache = apply(&field, &bounds, t, &mut m, &mut q, &mut s);
-        let run = |threads: usize| {
+        // The plane and MLP gradients, flat.
+        let flat = |g: &FieldGrad| {
+            let mut planes = vec![0.0; field.flat_planes().len()];
+            g.write_flat_planes(&mut planes);
+            let mut mlp = vec![0.0; field.flat_mlp().len()];
+            g.write_flat_mlp(&mut mlp);
+            (planes, mlp)
+        };
+        let run = |threads: usize, budget: usize| {
             let pool = rayon::ThreadPoolBuilder::new()
                 .num_threads(threads)
                 .build()
@@ -356,43 +364,23 @@ mod tests {
             pool.install(|| {
                 let mut d_means = probe[..3 * n].to_vec();
                 let mut grad = field.zero_grad();
-                apply_backward(
-                    &field,
-                    &bounds,
-                    t,
-                    &means,
-                    &cache,
-                    &mut d_means,
-                    &probe[3 * n..7 * n],
-                    &probe[7 * n..],
-                    &mut grad,
-                );
-                let mut flat = vec![0.0; field.flat_planes().len()];
-                grad.write_flat_planes(&mut flat);
-                let mut mlp = vec![0.0; field.flat_mlp().len()];
-                grad.write_flat_mlp(&mut mlp);
-                (d_means, flat, mlp)
+                let d = (&mut d_means[..], &probe[3 * n..7 * n], &probe[7 * n..]);
+                backward_in_blocks(&field, &bounds, t, &means, &cache, d, &mut grad, budget);
+                (d_means, flat(&grad))
             })
         };
-        let one = run(1);
-        assert!(one == run(3), "bit-identical on 1 and 3 threads");
-        // Blocks of one chunk each (three blocks) give the same bits.
-        let mut d_means = probe[..3 * n].to_vec();
-        let mut grad = field.zero_grad();
-        let d = (&mut d_means[..], &probe[3 * n..7 * n], &probe[7 * n..]);
-        backward_in_blocks(&field, &bounds, t, &means, &cache, d, &mut grad, 1);
-        let mut flat = vec![0.0; one.1.len()];
-        grad.write_flat_planes(&mut flat);
-        let mut mlp = vec![0.0; one.2.len()];
-        grad.write_flat_mlp(&mut mlp);
+        let one = run(1, DEFERRED_FLOATS);
         assert!(
-            (&d_means, &flat, &mlp) == (&one.0, &one.1, &one.2),
-            "the block size changes nothing"
+            one == run(3, DEFERRED_FLOATS),
+            "bit-identical on 1 and 3 threads"
         );
+        // Blocks of one chunk each (three blocks) give the same bits.
+        assert!(one == run(2, 1), "the block size changes nothing");
+        let (d_means, (planes_got, mlp_got)) = &one;
 
         // The reference: every query's own backward, summed in f64.
-        let mut planes = vec![0.0f64; one.1.len()];
-        let mut mlp = vec![0.0f64; one.2.len()];
+        let mut planes = vec![0.0f64; planes_got.len()];
+        let mut mlp = vec![0.0f64; mlp_got.len()];
         let mut scratch = field.scratch();
         for i in 0..n {
             let x = bounds.normalise(&means[3 * i..3 * i + 3]);
@@ -405,20 +393,14 @@ mod tests {
             let dq = field.query_backward(q, cache.get(i), &d_out, &mut g, &mut scratch);
             for a in 0..3 {
                 let want = probe[3 * i + a] + dq[a] * bounds.scale(a);
-                assert!((one.0[3 * i + a] - want).abs() <= 1e-6 * (1.0 + want.abs()));
+                assert!((d_means[3 * i + a] - want).abs() <= 1e-6 * (1.0 + want.abs()));
             }
-            let mut flat = vec![0.0; planes.len()];
-            g.write_flat_planes(&mut flat);
-            planes
-                .iter_mut()
-                .zip(&flat)
-                .for_each(|(a, &b)| *a += b as f64);
-            let mut flat = vec![0.0; mlp.len()];
-            g.write_flat_mlp(&mut flat);
-            mlp.iter_mut().zip(&flat).for_each(|(a, &b)| *a += b as f64);
+            let (p, m) = flat(&g);
+            planes.iter_mut().zip(&p).for_each(|(a, &b)| *a += b as f64);
+            mlp.iter_mut().zip(&m).for_each(|(a, &b)| *a += b as f64);
         }
         // f32 sums of up to 700 terms in another order: 1e-5 of the largest magnitude.
-        for (name, got, want) in [("planes", &one.1, &planes), ("mlp", &one.2, &mlp)] {
+        for (name, got, want) in [("planes", planes_got, &planes), ("mlp", mlp_got, &mlp)] {
             let scale = want.iter().fold(0.0f64, |m, v| m.max(v.abs()));
             for (k, (&g, &w)) in got.iter().zip(want.iter()).enumerate() {
                 assert!(

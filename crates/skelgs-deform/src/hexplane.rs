@@ -186,12 +186,9 @@ impl HexPlane {
 
 #[inline(always)]
 fn bilinear(plane: &Plane, c: usize, u: f32, v: f32, mut emit: impl FnMut(usize, f32)) {
-    let (i, fu, _) = locate(u, plane.width);
-    let (j, fv, _) = locate(v, plane.height);
-    let at = |jj: usize, ii: usize| {
-        &plane.data[(jj * plane.width + ii) * c..(jj * plane.width + ii + 1) * c]
-    };
-    let (a, b, cc, d) = (at(j, i), at(j, i + 1), at(j + 1, i), at(j + 1, i + 1));
+    let (top, bottom, (fu, _), (fv, _)) = cell(plane, c, u, v);
+    let (a, b) = plane.data[top..top + 2 * c].split_at(c);
+    let (cc, d) = plane.data[bottom..bottom + 2 * c].split_at(c);
     for k in 0..c {
         let top = a[k] + fu * (b[k] - a[k]);
         let bottom = cc[k] + fu * (d[k] - cc[k]);

@@ -217,23 +217,44 @@ pub struct Volume {
     colour: Vec<Vec3>,
 }
 
+/// Why a frame has no inflated volume.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum NoVolume {
+    EmptyMask,
+    BehindCamera { depth_offset: f32 },
+}
+
+impl std::fmt::Display for NoVolume {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            NoVolume::EmptyMask => {
+                write!(f, "the mask is empty, so the shape prior has no silhouette to inflate")
+            }
+            NoVolume::BehindCamera { depth_offset } => write!(
+                f,
+                "shape_prior.depth_offset ({depth_offset}) puts the inflated volume's middle behind the camera"
+            ),
+        }
+    }
+}
+
 impl Volume {
     /// The volume of the reference view's `target`, its middle `depth_offset` behind
-    /// the world origin, or `None` when its mask is empty or that middle is not in
-    /// front of the camera.
+    /// the world origin; none when its mask is empty or that middle is not in front of
+    /// the camera.
     pub fn new(
         camera: &Camera,
         target: &Target,
         background: Vec3,
         depth_scale: f32,
         depth_offset: f32,
-    ) -> Option<Volume> {
+    ) -> Result<Volume, NoVolume> {
         let (w, h) = (target.width as usize, target.height as usize);
         let inside: Vec<bool> = target.alpha.iter().map(|&a| a > INSIDE).collect();
-        let inflation = inflate(&inside, w, h, depth_scale)?;
+        let inflation = inflate(&inside, w, h, depth_scale).ok_or(NoVolume::EmptyMask)?;
         let centre_depth = camera.to_camera(Vec3::ZERO).z + depth_offset;
         if !(centre_depth > 0.0) {
-            return None;
+            return Err(NoVolume::BehindCamera { depth_offset });
         }
         // A pixel at the centre's depth spans centre_depth / fx world units.
         let world_per_pixel = centre_depth / camera.fx;
@@ -248,7 +269,7 @@ impl Volume {
                 }
             })
             .collect();
-        Some(Volume {
+        Ok(Volume {
             camera: camera.clone(),
             centre_depth,
             inside,
@@ -485,23 +506,12 @@ impl ShapePrior {
             config.depth_scale,
             config.depth_offset,
         )
-        .ok_or_else(|| {
-            let middle = reference.camera.to_camera(Vec3::ZERO).z + config.depth_offset;
-            let why = if middle > 0.0 {
-                "the mask is empty, so the shape prior has no silhouette to inflate".to_string()
-            } else {
-                format!(
-                    "shape_prior.depth_offset ({}) puts the inflated volume's middle behind the camera",
-                    config.depth_offset
-                )
-            };
-            FitError::Asset {
-                path: dataset.dir.clone(),
-                message: format!(
-                    "view {} frame {frame}: {why} (fit with --shape-prior none)",
-                    reference.name
-                ),
-            }
+        .map_err(|why| FitError::Asset {
+            path: dataset.dir.clone(),
+            message: format!(
+                "view {} frame {frame}: {why} (fit with --shape-prior none)",
+                reference.name
+            ),
         })?;
         let cameras = anchor_cameras(&reference.camera);
         let samples = volume.samples();
@@ -536,16 +546,19 @@ impl ShapePrior {
         let mut masks = Vec::with_capacity(info.frames);
         for frame in 0..info.frames {
             let target = dataset.load(info.reference(), frame)?;
-            let Some(volume) = Volume::new(
+            let volume = match Volume::new(
                 camera,
                 &target,
                 info.background,
                 self.config.depth_scale,
                 self.config.depth_offset,
-            ) else {
-                tracing::warn!("shape prior: frame {frame}'s mask is empty; no pseudo masks there");
-                masks.push(None);
-                continue;
+            ) {
+                Ok(volume) => volume,
+                Err(why) => {
+                    tracing::warn!("shape prior: frame {frame}: {why}; no pseudo masks there");
+                    masks.push(None);
+                    continue;
+                }
             };
             let samples = volume.samples();
             let views: Vec<Vec<u8>> = self
@@ -800,7 +813,8 @@ mod tests {
         assert!(!nearer.contains(Vec3::new(0.0, 0.0, -0.3)));
         assert!(volume.contains(Vec3::new(0.0, 0.0, -0.3)));
         assert!(
-            Volume::new(&camera, &target, bg, 1.5, -2.5).is_none(),
+            Volume::new(&camera, &target, bg, 1.5, -2.5).err()
+                == Some(NoVolume::BehindCamera { depth_offset: -2.5 }),
             "behind the camera"
         );
         // Depth scale 1.5 makes the disc's flat-topped profile about as deep as the
