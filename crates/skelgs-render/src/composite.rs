@@ -351,8 +351,26 @@ pub fn sigma_of<T: Lanes>(dx: T, dy: T, conic: [T; 3]) -> T {
     (cb * dx).mul_add(dy, half * ca * dx * dx + half * cc * dy * dy)
 }
 
-/// What one Gaussian contributes, gathered once per tile.
-struct Splat {
+/// How many Gaussians of a tile's list ahead the compositing loops ask for the packed
+/// record: the list visits them in depth order, scattered over the array, so each
+/// record is a cache miss that this hides behind the Gaussians before it.
+const PREFETCH: usize = 8;
+
+/// Asks the cache for `splat` without waiting for it.
+#[inline(always)]
+fn prefetch(splat: &crate::project::Splat) {
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: a prefetch is a hint; it reads nothing and cannot fault.
+    unsafe {
+        use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
+        _mm_prefetch::<_MM_HINT_T0>((splat as *const crate::project::Splat).cast());
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = splat;
+}
+
+/// One Gaussian as seen from one tile, set up once per (tile, Gaussian) pair.
+struct TileSplat {
     mean: [f32; 2],
     conic: [f32; 3],
     opacity: f32,
@@ -364,25 +382,23 @@ struct Splat {
     columns: (usize, usize),
 }
 
-impl Splat {
+impl TileSplat {
     /// The Gaussian `id` as seen from the tile whose first pixel is `(x0, y0)`, with
     /// `rows_in_tile` pixel rows.
-    fn new(proj: &Projected, id: usize, x0: usize, y0: usize, rows_in_tile: usize) -> Splat {
-        let b = &proj.bounds[4 * id..4 * id + 4];
+    #[inline(always)]
+    fn new(proj: &Projected, id: usize, x0: usize, y0: usize, rows_in_tile: usize) -> TileSplat {
+        let s = &proj.splats[id];
+        let b = s.bounds;
         let r0 = (b[1] as usize).max(y0) - y0;
         let r1 = (b[3] as usize).min(y0 + rows_in_tile - 1) - y0;
         let c0 = (b[0] as usize).max(x0) - x0;
         let c1 = (b[2] as usize).min(x0 + TILE - 1) - x0;
-        Splat {
-            mean: [proj.means2d[2 * id], proj.means2d[2 * id + 1]],
-            conic: [
-                proj.conics[3 * id],
-                proj.conics[3 * id + 1],
-                proj.conics[3 * id + 2],
-            ],
-            opacity: proj.opacities[id],
-            colour: Vec3::from_slice(&proj.colours[3 * id..3 * id + 3]),
-            sigma_limit: proj.sigma_limits[id],
+        TileSplat {
+            mean: s.mean,
+            conic: s.conic,
+            opacity: s.opacity,
+            colour: Vec3::from_array(s.colour),
+            sigma_limit: s.sigma_limit,
             rows: (r0, r1),
             columns: (c0, c1),
         }
@@ -577,7 +593,10 @@ fn composite_tile(
         if remaining == 0 {
             break;
         }
-        let s = Splat::new(proj, id as usize, x0, y0, rows);
+        if let Some(&ahead) = ids.get(k + PREFETCH) {
+            prefetch(&proj.splats[ahead as usize]);
+        }
+        let s = TileSplat::new(proj, id as usize, x0, y0, rows);
         let k1 = Block::splat((k + 1) as f32);
         let limit = Block::splat(s.sigma_limit);
         let conic = s.conic.map(Block::splat);
@@ -710,7 +729,10 @@ pub fn backward(
                 let ids = bins.tile(tile);
                 let zero = Block::splat(0.0);
                 for k in (0..k_end).rev() {
-                    let s = Splat::new(proj, ids[k] as usize, x0, y0, rows);
+                    if let Some(&ahead) = k.checked_sub(PREFETCH).map(|a| &ids[a]) {
+                        prefetch(&proj.splats[ahead as usize]);
+                    }
+                    let s = TileSplat::new(proj, ids[k] as usize, x0, y0, rows);
                     let chord = Chord::new(s.conic, s.sigma_limit);
                     let reached = s.reached_rows(&chord, x0, y0);
                     let conic = s.conic.map(Block::splat);

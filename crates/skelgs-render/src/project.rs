@@ -41,6 +41,24 @@ pub struct Projected {
     /// float rounding: the tiles and the pixel rows skip what lies outside the ellipse
     /// `σ ≤ sigma_limit` (the box `bounds` is its bounding box).
     pub sigma_limits: Vec<f32>,
+    /// `[N]` the same quantities as the compositing reads them, one cache line per
+    /// Gaussian: it visits a tile's Gaussians in depth order, scattered over the arrays
+    /// above, and gathering from six of them per (tile, Gaussian) pair cost more than the
+    /// pair's compositing in small tiles.
+    pub splats: Vec<Splat>,
+}
+
+/// One Gaussian's screen quantities packed together (the copy in [`Projected::splats`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+#[repr(C, align(64))]
+pub struct Splat {
+    pub mean: [f32; 2],
+    pub conic: [f32; 3],
+    pub opacity: f32,
+    pub colour: [f32; 3],
+    pub sigma_limit: f32,
+    /// Inclusive pixel box `x0, y0, x1, y1`, as [`Projected::bounds`].
+    pub bounds: [i32; 4],
 }
 
 impl Projected {
@@ -66,6 +84,7 @@ impl Projected {
         self.opacities.resize(n, 0.0);
         self.bounds.resize(4 * n, 0);
         self.sigma_limits.resize(n, 0.0);
+        self.splats.resize(n, Splat::default());
     }
 }
 
@@ -227,6 +246,7 @@ pub fn project(g: &Gaussians, cam: &Camera, out: &mut Projected) {
         opacities,
         bounds,
         sigma_limits,
+        splats,
     } = out;
     means2d
         .par_chunks_mut(2)
@@ -237,71 +257,85 @@ pub fn project(g: &Gaussians, cam: &Camera, out: &mut Projected) {
         .zip(opacities.par_iter_mut())
         .zip(bounds.par_chunks_mut(4))
         .zip(sigma_limits.par_iter_mut())
+        .zip(splats.par_iter_mut())
         .enumerate()
         .for_each(
-            |(i, (((((((mean2d, conic), depth), radius), colour), opacity), bound), limit))| {
-                let mean = g.mean(i);
-                *depth = (intr.rot * mean + intr.trans).z;
-                mean2d.fill(0.0);
-                conic.fill(0.0);
-                radius.fill(0);
-                bound.copy_from_slice(&[0, 0, -1, -1]);
-                *limit = 0.0;
-                let o = sigmoid(g.opacity_logits[i]);
-                *opacity = o;
-                let (dir, _) = intr.view_dir(mean);
-                let raw_colour = sh::colour(g.sh_degree, dir, &g.sh[k3 * i..k3 * (i + 1)]);
-                colour.copy_from_slice(&raw_colour.max(Vec3::ZERO).to_array());
-                // A NaN or infinite colour (non-finite SH, or SH that overflow) has no
-                // meaning, and compositing an infinite one turns the `0 · colour` of the
-                // pixels it does not cover into NaN along every row of its box: cull it.
-                if !raw_colour.is_finite() {
-                    return;
-                }
-                let Some(f) = intr.footprint(g, i) else {
-                    return;
+            |(
+                i,
+                ((((((((mean2d, conic), depth), radius), colour), opacity), bound), limit), splat),
+            )| {
+                (|| {
+                    let mean = g.mean(i);
+                    *depth = (intr.rot * mean + intr.trans).z;
+                    mean2d.fill(0.0);
+                    conic.fill(0.0);
+                    radius.fill(0);
+                    bound.copy_from_slice(&[0, 0, -1, -1]);
+                    *limit = 0.0;
+                    let o = sigmoid(g.opacity_logits[i]);
+                    *opacity = o;
+                    let (dir, _) = intr.view_dir(mean);
+                    let raw_colour = sh::colour(g.sh_degree, dir, &g.sh[k3 * i..k3 * (i + 1)]);
+                    colour.copy_from_slice(&raw_colour.max(Vec3::ZERO).to_array());
+                    // A NaN or infinite colour (non-finite SH, or SH that overflow) has no
+                    // meaning, and compositing an infinite one turns the `0 · colour` of the
+                    // pixels it does not cover into NaN along every row of its box: cull it.
+                    if !raw_colour.is_finite() {
+                        return;
+                    }
+                    let Some(f) = intr.footprint(g, i) else {
+                        return;
+                    };
+                    let z = f.p_cam.z;
+                    let m = Vec2::new(
+                        intr.fx * f.p_cam.x / z + intr.cx,
+                        intr.fy * f.p_cam.y / z + intr.cy,
+                    );
+                    let r = Vec2::new(
+                        (GSPLAT_RADIUS_SIGMAS * f.s00.sqrt()).ceil(),
+                        (GSPLAT_RADIUS_SIGMAS * f.s11.sqrt()).ceil(),
+                    );
+                    let inside = m.x + r.x > 0.0
+                        && m.x - r.x < intr.width
+                        && m.y + r.y > 0.0
+                        && m.y - r.y < intr.height;
+                    if !inside {
+                        return;
+                    }
+                    let det = f.s00 * f.s11 - f.s01 * f.s01;
+                    mean2d.copy_from_slice(&m.to_array());
+                    conic.copy_from_slice(&[f.s11 / det, -f.s01 / det, f.s00 / det]);
+                    radius.copy_from_slice(&[r.x as i32, r.y as i32]);
+                    // Opacity-aware extent: alpha ≥ 1/255 needs σ ≤ ln(255 o), and the largest |dx|
+                    // on that ellipse is sqrt(2 ln(255 o) Σ2d_xx). A hair of slack keeps float
+                    // rounding at the boundary from dropping a pixel the rule keeps.
+                    let level = (o / ALPHA_MIN).ln();
+                    if !(level >= 0.0) {
+                        return;
+                    }
+                    let e = (2.0 * level).sqrt() * 1.0001 + 1e-3;
+                    let (ex, ey) = (e * f.s00.sqrt(), e * f.s11.sqrt());
+                    // Pixel i has its centre at i + 0.5.
+                    let x0 = ((m.x - ex - 0.5).ceil().max(0.0)) as i32;
+                    let x1 = ((m.x + ex - 0.5).floor().min(intr.width - 1.0)) as i32;
+                    let y0 = ((m.y - ey - 0.5).ceil().max(0.0)) as i32;
+                    let y1 = ((m.y + ey - 0.5).floor().min(intr.height - 1.0)) as i32;
+                    if x0 <= x1 && y0 <= y1 {
+                        bound.copy_from_slice(&[x0, y0, x1, y1]);
+                    }
+                    // The same extent as a falloff, plus the rounding of σ's terms in f32: on
+                    // that ellipse they reach 2 e² s00 s11 / det, and a few roundings of 2^-24
+                    // each are far below the 1e-5 of it allowed.
+                    *limit = 0.5 * e * e * (1.0 + 4e-5 * f.s00 * f.s11 / det);
+                })();
+                *splat = Splat {
+                    mean: [mean2d[0], mean2d[1]],
+                    conic: [conic[0], conic[1], conic[2]],
+                    opacity: *opacity,
+                    colour: [colour[0], colour[1], colour[2]],
+                    sigma_limit: *limit,
+                    bounds: [bound[0], bound[1], bound[2], bound[3]],
                 };
-                let z = f.p_cam.z;
-                let m = Vec2::new(
-                    intr.fx * f.p_cam.x / z + intr.cx,
-                    intr.fy * f.p_cam.y / z + intr.cy,
-                );
-                let r = Vec2::new(
-                    (GSPLAT_RADIUS_SIGMAS * f.s00.sqrt()).ceil(),
-                    (GSPLAT_RADIUS_SIGMAS * f.s11.sqrt()).ceil(),
-                );
-                let inside = m.x + r.x > 0.0
-                    && m.x - r.x < intr.width
-                    && m.y + r.y > 0.0
-                    && m.y - r.y < intr.height;
-                if !inside {
-                    return;
-                }
-                let det = f.s00 * f.s11 - f.s01 * f.s01;
-                mean2d.copy_from_slice(&m.to_array());
-                conic.copy_from_slice(&[f.s11 / det, -f.s01 / det, f.s00 / det]);
-                radius.copy_from_slice(&[r.x as i32, r.y as i32]);
-                // Opacity-aware extent: alpha ≥ 1/255 needs σ ≤ ln(255 o), and the largest |dx|
-                // on that ellipse is sqrt(2 ln(255 o) Σ2d_xx). A hair of slack keeps float
-                // rounding at the boundary from dropping a pixel the rule keeps.
-                let level = (o / ALPHA_MIN).ln();
-                if !(level >= 0.0) {
-                    return;
-                }
-                let e = (2.0 * level).sqrt() * 1.0001 + 1e-3;
-                let (ex, ey) = (e * f.s00.sqrt(), e * f.s11.sqrt());
-                // Pixel i has its centre at i + 0.5.
-                let x0 = ((m.x - ex - 0.5).ceil().max(0.0)) as i32;
-                let x1 = ((m.x + ex - 0.5).floor().min(intr.width - 1.0)) as i32;
-                let y0 = ((m.y - ey - 0.5).ceil().max(0.0)) as i32;
-                let y1 = ((m.y + ey - 0.5).floor().min(intr.height - 1.0)) as i32;
-                if x0 <= x1 && y0 <= y1 {
-                    bound.copy_from_slice(&[x0, y0, x1, y1]);
-                }
-                // The same extent as a falloff, plus the rounding of σ's terms in f32: on
-                // that ellipse they reach 2 e² s00 s11 / det, and a few roundings of 2^-24
-                // each are far below the 1e-5 of it allowed.
-                *limit = 0.5 * e * e * (1.0 + 4e-5 * f.s00 * f.s11 / det);
             },
         );
 }

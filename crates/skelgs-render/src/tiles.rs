@@ -20,6 +20,8 @@ pub struct TileBins {
     pub ids: Vec<u32>,
     /// The visible Gaussians' `(depth bits, index)`, sorted.
     keys: Vec<u64>,
+    /// The radix sort's second buffer.
+    sort_scratch: Vec<u64>,
     /// Per chunk of the depth-sorted Gaussians, per tile row, the chunk's (tile,
     /// Gaussian) pairs in that row, in depth order.
     chunks: Vec<Vec<Vec<(u32, u32)>>>,
@@ -63,7 +65,7 @@ impl TileBins {
                 // the values.
                 .map(|i| ((proj.depths[i].to_bits() as u64) << 32) | i as u64),
         );
-        self.keys.par_sort_unstable();
+        sort_by_depth(&mut self.keys, &mut self.sort_scratch);
         let order = &self.keys;
         self.chunks
             .resize_with(order.len().div_ceil(CHUNK), Vec::new);
@@ -117,28 +119,57 @@ impl TileBins {
     }
 }
 
+/// Bits of the depth sorted per pass of [`sort_by_depth`]: three passes cover 32 bits,
+/// and the 2048 counts stay in L1.
+const RADIX_BITS: u32 = 11;
+
+/// Sorts keys `depth bits << 32 | index`, given in index order, by depth and then index,
+/// as sorting the u64s would: a stable least-significant-digit radix sort of the depth
+/// bits (the index order of equal depths is kept). A pass whose digit every key shares
+/// (the exponent's, for depths within a factor of two) moves nothing and is skipped.
+fn sort_by_depth(keys: &mut Vec<u64>, scratch: &mut Vec<u64>) {
+    let radix = 1usize << RADIX_BITS;
+    let mut counts = vec![0usize; radix];
+    scratch.clear();
+    scratch.resize(keys.len(), 0);
+    for pass in 0..32u32.div_ceil(RADIX_BITS) {
+        let shift = 32 + pass * RADIX_BITS;
+        let digit = |key: u64| (key >> shift) as usize & (radix - 1);
+        counts.fill(0);
+        for &key in keys.iter() {
+            counts[digit(key)] += 1;
+        }
+        if counts.iter().any(|&c| c == keys.len()) {
+            continue;
+        }
+        let mut start = 0;
+        for c in counts.iter_mut() {
+            (*c, start) = (start, start + *c);
+        }
+        for &key in keys.iter() {
+            let slot = &mut counts[digit(key)];
+            scratch[*slot] = key;
+            *slot += 1;
+        }
+        std::mem::swap(keys, scratch);
+    }
+}
+
 /// Calls `f` with every tile (row-major index) of the visible Gaussian `i` that its
 /// ellipse reaches: the tiles of its bounding box, less those whose pixel centres inside
 /// the box all lie outside the ellipse.
 fn for_each_tile(proj: &Projected, i: usize, tiles_x: usize, mut f: impl FnMut(usize)) {
-    let b = &proj.bounds[4 * i..4 * i + 4];
-    let (bx0, by0, bx1, by1) = (b[0] as usize, b[1] as usize, b[2] as usize, b[3] as usize);
+    let s = &proj.splats[i];
+    let [bx0, by0, bx1, by1] = s.bounds.map(|b| b as usize);
     let (tx0, ty0, tx1, ty1) = (bx0 / TILE, by0 / TILE, bx1 / TILE, by1 / TILE);
-    let (mx, my) = (proj.means2d[2 * i] as f64, proj.means2d[2 * i + 1] as f64);
+    let [mx, my] = s.mean.map(f64::from);
     // The pixel centres `lo..=hi` of the box inside tile `t`, as offsets from the mean.
     let span = |t: usize, lo: usize, hi: usize, m: f64| {
         let (p0, p1) = ((t * TILE).max(lo), (t * TILE + TILE - 1).min(hi));
         (p0 as f64 + 0.5 - m, p1 as f64 + 0.5 - m)
     };
     let single = (tx0 == tx1) as usize + (ty0 == ty1) as usize;
-    let ellipse = (single == 0).then(|| {
-        let conic = [
-            proj.conics[3 * i],
-            proj.conics[3 * i + 1],
-            proj.conics[3 * i + 2],
-        ];
-        ellipse::Ellipse::new(conic, proj.sigma_limits[i])
-    });
+    let ellipse = (single == 0).then(|| ellipse::Ellipse::new(s.conic, s.sigma_limit));
     for ty in ty0..=ty1 {
         let y = span(ty, by0, by1, my);
         for tx in tx0..=tx1 {
@@ -163,4 +194,35 @@ pub fn split_by_offsets<'a, T>(mut data: &'a mut [T], offsets: &[usize]) -> Vec<
         data = tail;
     }
     pieces
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+
+    /// The radix sort orders as sorting the u64 keys does: by depth, equal depths by
+    /// index; with many ties, with depths that share their high digits (skipped passes),
+    /// and with depths spread over the whole positive range.
+    #[test]
+    fn radix_sort_orders_as_a_u64_sort() {
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(7);
+        let spreads: [&dyn Fn(&mut rand_pcg::Pcg64) -> f32; 3] = [
+            &|r| 1.0 + r.random_range(0..8) as f32 * 0.125,
+            &|r| r.random_range(1.0f32..1.5),
+            &|r| f32::from_bits(r.random_range(1u32..0x7f80_0000)),
+        ];
+        let mut scratch = Vec::new();
+        for depth in spreads {
+            for n in [0, 1, 2, 1000, 5000] {
+                let mut keys: Vec<u64> = (0..n)
+                    .map(|i| ((depth(&mut rng).to_bits() as u64) << 32) | i as u64)
+                    .collect();
+                let mut expected = keys.clone();
+                expected.sort_unstable();
+                sort_by_depth(&mut keys, &mut scratch);
+                assert_eq!(keys, expected, "{n} keys");
+            }
+        }
+    }
 }

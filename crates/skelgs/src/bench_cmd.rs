@@ -109,6 +109,10 @@ pub struct BenchSdsArgs {
     /// kernel's gradient too): the before of the input-only backward.
     #[arg(long)]
     pub baseline: bool,
+    /// Where to run: cpu, or cuda (a build with the `cuda` feature; there the UNet is
+    /// candle's, as a fit uses it, and `--baseline` adds only the autograd encoder).
+    #[arg(long, value_enum, default_value = "cpu")]
+    pub device: crate::fit_cmd::Device,
 }
 
 #[derive(Args, Debug)]
@@ -562,22 +566,31 @@ fn bench_edit(args: &BenchEditArgs) -> Result<()> {
 fn bench_sds(args: &BenchSdsArgs) -> Result<()> {
     use skelgs_prior::zero123::{EncoderBackward, UnetKernels};
     anyhow::ensure!(args.iters >= 1, "--iters must be at least 1");
-    let mut kinds = vec![(EncoderBackward::InputOnly, UnetKernels::Ours)];
+    let device = skelgs_prior::zero123::device(args.device.name())?;
+    // Our UNet kernels are CPU kernels (on CUDA they would run candle's anyway).
+    let mut kinds = if device.is_cuda() {
+        vec![(EncoderBackward::InputOnly, UnetKernels::Candle)]
+    } else {
+        vec![(EncoderBackward::InputOnly, UnetKernels::Ours)]
+    };
     if args.baseline {
-        kinds.push((EncoderBackward::InputOnly, UnetKernels::Candle));
+        if !device.is_cuda() {
+            kinds.push((EncoderBackward::InputOnly, UnetKernels::Candle));
+        }
         kinds.push((EncoderBackward::Autograd, UnetKernels::Candle));
     }
     println!(
-        "{}, {} threads",
+        "{}, {}, {} threads",
         args.model
             .as_ref()
             .map_or("zero123-xl shapes, random weights".to_string(), |m| m
                 .display()
                 .to_string()),
+        args.device.name(),
         rayon::current_num_threads()
     );
     for (backward, unet) in kinds {
-        bench_sds_with(args, backward, unet)?;
+        bench_sds_with(args, &device, backward, unet)?;
     }
     // The high-water mark of the process (every configuration above, loaded one at a
     // time).
@@ -591,27 +604,27 @@ fn bench_sds(args: &BenchSdsArgs) -> Result<()> {
 #[cfg(feature = "zero123")]
 fn bench_sds_with(
     args: &BenchSdsArgs,
+    device: &skelgs_prior::zero123::Device,
     encoder_backward: skelgs_prior::zero123::EncoderBackward,
     unet: skelgs_prior::zero123::UnetKernels,
 ) -> Result<()> {
-    use skelgs_prior::zero123::{seeded_normal, Device, LoadOptions, Zero123};
+    use skelgs_prior::zero123::{seeded_normal, LoadOptions, Zero123};
     use skelgs_prior::RelativeCamera;
-    let device = Device::Cpu;
     let t0 = Instant::now();
     let model = match &args.model {
         Some(f) => {
             let options = LoadOptions {
                 encoder_backward,
                 unet,
-                ..LoadOptions::for_device(&device)
+                ..LoadOptions::for_device(device)
             };
-            Zero123::load_with(f, &device, options)?
+            Zero123::load_with(f, device, options)?
         }
-        None => Zero123::full_size_random(&device, encoder_backward, unet)?,
+        None => Zero123::full_size_random(device, encoder_backward, unet)?,
     };
     let load_s = t0.elapsed().as_secs_f64();
     let s = model.image_size;
-    let image = seeded_normal(1, &[1, 3, s, s], &device)?;
+    let image = seeded_normal(1, &[1, 3, s, s], device)?;
     let image = skelgs_prior::zero123::clamp01(&image)?;
     let pixels = model.clip_pixels(&vec![128u8; 3 * s * s], s, s)?;
     let t1 = Instant::now();
@@ -622,7 +635,7 @@ fn bench_sds_with(
         d_azimuth_deg: 45.0,
         d_radius: 0.0,
     };
-    let noise = seeded_normal(2, &[1, 4, model.latent_size, model.latent_size], &device)?;
+    let noise = seeded_normal(2, &[1, 4, model.latent_size, model.latent_size], device)?;
     // Each iteration times a whole step, then its UNet and its encoder forward apart;
     // the parts are reported as minima, the figure least disturbed by other work on
     // the machine.
@@ -633,11 +646,15 @@ fn bench_sds_with(
         let parts = model.sds_parts(&image, &cond, camera, 500, &noise, 5.0)?;
         let step_s = t.elapsed().as_secs_f64();
         anyhow::ensure!(parts.loss.is_finite(), "the SDS loss is not finite");
+        // A GPU runs the kernels asynchronously: each timed part ends by waiting for
+        // them (a no-op on the CPU).
         let t = Instant::now();
         model.eps(&noise, &cond, &projected, 500)?;
+        device.synchronize()?;
         let unet_s = t.elapsed().as_secs_f64();
         let t = Instant::now();
         model.encode_mean(&image)?;
+        device.synchronize()?;
         let encode_s = t.elapsed().as_secs_f64();
         if i > 0 {
             steps.push(step_s);

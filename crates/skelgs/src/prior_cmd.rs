@@ -19,7 +19,8 @@ pub enum PriorCommand {
 pub struct VerifyArgs {
     /// The folder.
     pub folder: PathBuf,
-    /// Where to run: cpu, or cuda (a build with the `cuda` feature).
+    /// Where to run: cpu, or cuda (a build with the `cuda` feature). The model runs in
+    /// f32 on either, whose tolerances the fixtures state (a fit on CUDA uses f16).
     #[arg(long, value_enum, default_value = "cpu")]
     pub device: crate::fit_cmd::Device,
 }

@@ -469,7 +469,14 @@ pub fn device(name: &str) -> Result<Device, PriorError> {
     match name {
         "cpu" => Ok(Device::Cpu),
         #[cfg(feature = "cuda")]
-        "cuda" => Device::new_cuda(0).map_err(run_err),
+        // candle's error carries a backtrace; its first line says what is wrong.
+        "cuda" => Device::new_cuda(0).map_err(|e| {
+            let e = e.to_string();
+            PriorError::Run(format!(
+                "CUDA device 0: {}",
+                e.lines().next().unwrap_or_default()
+            ))
+        }),
         #[cfg(not(feature = "cuda"))]
         "cuda" => Err(PriorError::Run(
             "this build has no CUDA support: build with --features cuda (needs the CUDA toolkit)"

@@ -11,7 +11,7 @@ use std::path::Path;
 use candle_core::{DType, Device, Tensor};
 use serde_json::Value;
 
-use super::{Conditioning, Zero123};
+use super::{Conditioning, LoadOptions, Zero123};
 use crate::{PriorError, RelativeCamera};
 
 /// One compared output.
@@ -77,9 +77,19 @@ impl Cases {
     }
 }
 
-/// Runs every case in `folder`; returns the checks (pass or not).
+/// Runs every case in `folder`; returns the checks (pass or not). The model is loaded in
+/// f32 on every device (the tolerances are f32's; a fit on CUDA runs in f16), so on a GPU
+/// this checks candle's CUDA kernels against the same references as the CPU.
 pub fn verify(folder: &Path, device: &Device) -> Result<Vec<Check>, PriorError> {
-    verify_model(&Zero123::load(folder, device)?, folder, device)
+    let options = LoadOptions {
+        dtype: DType::F32,
+        ..LoadOptions::for_device(device)
+    };
+    verify_model(
+        &Zero123::load_with(folder, device, options)?,
+        folder,
+        device,
+    )
 }
 
 /// [`verify`] with the model already loaded (in any precision).

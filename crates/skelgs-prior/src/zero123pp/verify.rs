@@ -6,7 +6,7 @@
 use std::collections::HashMap;
 use std::path::Path;
 
-use candle_core::{Device, Tensor};
+use candle_core::{DType, Device, Tensor};
 
 use super::{composite_on_grey, Generate, Noise, Trace, Zero123pp};
 use crate::weights::load_err;
@@ -57,9 +57,10 @@ impl Noise for Recorded {
     }
 }
 
-/// Runs the fixture's case; returns one check per compared tensor.
+/// Runs the fixture's case; returns one check per compared tensor. The model is loaded in
+/// f32 on every device, as in [`crate::zero123::verify::verify`].
 pub fn verify(folder: &Path, device: &Device) -> Result<Vec<Check>, PriorError> {
-    let model = Zero123pp::load(&folder.join("model"), device)?;
+    let model: Zero123pp = super::load::load(&folder.join("model"), device, DType::F32)?;
     let case_path = folder.join("case.json");
     let case: serde_json::Value = crate::zero123::load::read_config(&case_path)?;
     let expected_path = folder.join("expected.safetensors");
