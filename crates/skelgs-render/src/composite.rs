@@ -354,11 +354,11 @@ pub fn sigma_of<T: Lanes>(dx: T, dy: T, conic: [T; 3]) -> T {
 /// How many Gaussians of a tile's list ahead the compositing loops ask for the packed
 /// record: the list visits them in depth order, scattered over the array, so each
 /// record is a cache miss that this hides behind the Gaussians before it.
-const PREFETCH: usize = 8;
+pub(crate) const PREFETCH: usize = 8;
 
 /// Asks the cache for `splat` without waiting for it.
 #[inline(always)]
-fn prefetch(splat: &crate::project::Splat) {
+pub(crate) fn prefetch(splat: &crate::project::Splat) {
     #[cfg(target_arch = "x86_64")]
     // SAFETY: a prefetch is a hint; it reads nothing and cannot fault.
     unsafe {

@@ -8,45 +8,55 @@
 
 use wide::f32x8;
 
-/// One Gaussian's ellipse `σ ≤ limit`, in f64, asked whether it reaches rectangles (the
-/// binning's candidate tiles): the slopes of σ's minimum along each axis are computed
-/// once for all of them.
+/// One Gaussian's ellipse `σ ≤ limit`, in f64, asked which offsets `dx` it reaches within
+/// horizontal bands (the binning's tile rows): its extremes are found once for all of
+/// them.
 pub struct Ellipse {
-    conic: [f64; 3],
-    limit: f64,
-    /// `−b/c`: on a vertical line `dx`, σ is least at `dy = dx·(−b/c)`.
-    least_dy: f64,
-    /// `−b/a`: on a horizontal line `dy`, σ is least at `dx = dy·(−b/a)`.
-    least_dx: f64,
+    /// `−b/a`: the middle of the chord on the row `dy` is at `dx = dy·(−b/a)`.
+    slope: f64,
+    /// `2 a limit`, `det = ac − b²` and `1/a`: the chord's half-width is
+    /// `sqrt(2 a limit − det dy²) / a`.
+    reach: f64,
+    det: f64,
+    inv_a: f64,
+    /// The ellipse's extent in `dy`, `sqrt(2 a limit / det)`.
+    y_extent: f64,
+    /// `dy` of its rightmost point, `−(b/c)·sqrt(2 c limit / det)` (the leftmost is at
+    /// minus this).
+    y_of_right: f64,
 }
 
 impl Ellipse {
     pub fn new(conic: [f32; 3], limit: f32) -> Ellipse {
         let [a, b, c] = conic.map(f64::from);
+        let limit = f64::from(limit);
+        let det = a * c - b * b;
         Ellipse {
-            conic: [a, b, c],
-            limit: f64::from(limit),
-            least_dy: -b / c,
-            least_dx: -b / a,
+            slope: -b / a,
+            reach: 2.0 * a * limit,
+            det,
+            inv_a: 1.0 / a,
+            y_extent: (2.0 * a * limit / det).sqrt(),
+            y_of_right: -(b / c) * (2.0 * c * limit / det).sqrt(),
         }
     }
 
-    /// Whether some point of the rectangle `x × y` (offsets from the mean, inclusive) has
-    /// `σ ≤ limit`. σ is convex, so its minimum is at the mean when the rectangle holds
-    /// it, otherwise on an edge, where σ is a parabola in the free coordinate.
-    pub fn reaches_rect(&self, x: (f64, f64), y: (f64, f64)) -> bool {
-        if x.0 <= 0.0 && 0.0 <= x.1 && y.0 <= 0.0 && 0.0 <= y.1 {
-            return true;
+    /// The offsets `dx` (an interval) at which the ellipse meets the band of rows
+    /// `y.0 ≤ dy ≤ y.1`, or None where it misses the band. The chord's right end is
+    /// concave in `dy` and its left end convex, so over the band they are furthest out at
+    /// the ellipse's own extremes, or at the band's edge nearest them.
+    pub fn band_span(&self, y: (f64, f64)) -> Option<(f64, f64)> {
+        let (y0, y1) = (y.0.max(-self.y_extent), y.1.min(self.y_extent));
+        if !(y0 <= y1) {
+            return None;
         }
-        let [a, b, c] = self.conic;
-        let sigma = |dx: f64, dy: f64| 0.5 * (a * dx * dx + c * dy * dy) + b * dx * dy;
-        let on_vertical = |dx: f64| sigma(dx, (self.least_dy * dx).clamp(y.0, y.1));
-        let on_horizontal = |dy: f64| sigma((self.least_dx * dy).clamp(x.0, x.1), dy);
-        let least = on_vertical(x.0)
-            .min(on_vertical(x.1))
-            .min(on_horizontal(y.0))
-            .min(on_horizontal(y.1));
-        least <= self.limit
+        let half = |dy: f64| (self.reach - self.det * dy * dy).max(0.0).sqrt() * self.inv_a;
+        let right = self.y_of_right.clamp(y0, y1);
+        let left = (-self.y_of_right).clamp(y0, y1);
+        Some((
+            self.slope * left - half(left),
+            self.slope * right + half(right),
+        ))
     }
 }
 
@@ -122,33 +132,45 @@ mod tests {
         v
     }
 
-    /// Sampled densely, the rectangle test agrees with the samples wherever they are
-    /// decisive, and never says no where a sample is inside.
+    /// Sampled densely, the band's span holds every sample inside the ellipse, and
+    /// reaches at most a little beyond it; bands that no sample reaches have none.
     #[test]
-    fn rectangle_test_matches_sampling() {
+    fn band_spans_match_sampling() {
         for (conic, limit) in cases() {
-            for i in 0..200 {
-                let x0 = -30.0 + (i % 20) as f64 * 3.1;
-                let y0 = -30.0 + (i / 20) as f64 * 6.3;
-                let (x, y) = ((x0, x0 + 4.0), (y0, y0 + 2.5));
-                let mut inside = false;
-                let mut least = f64::INFINITY;
-                for sx in 0..=40 {
-                    for sy in 0..=40 {
-                        let dx = x.0 + (x.1 - x.0) * sx as f64 / 40.0;
-                        let dy = y.0 + (y.1 - y.0) * sy as f64 / 40.0;
-                        let s = sigma(conic, dx, dy);
-                        least = least.min(s);
-                        inside |= s <= limit as f64;
+            for i in 0..30 {
+                let y0 = -33.0 + i as f64 * 2.1;
+                let y = (y0, y0 + 2.5);
+                let e = Ellipse::new(conic, limit);
+                let span = e.band_span(y);
+                let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
+                for sy in 0..=50 {
+                    let dy = y.0 + (y.1 - y.0) * sy as f64 / 50.0;
+                    for sx in -4000..=4000 {
+                        let dx = sx as f64 * 0.025;
+                        if sigma(conic, dx, dy) <= limit as f64 {
+                            (lo, hi) = (lo.min(dx), hi.max(dx));
+                        }
                     }
                 }
-                let got = Ellipse::new(conic, limit).reaches_rect(x, y);
-                if inside {
-                    assert!(got, "{conic:?} {limit} {x:?} {y:?}: a sample is inside");
-                }
-                // The sampling's minimum is at most a grid step's worth above the true one.
-                if least > limit as f64 * 1.05 + 0.05 {
-                    assert!(!got, "{conic:?} {limit} {x:?} {y:?}: least sample {least}");
+                match span {
+                    None => assert!(lo > hi, "{conic:?} {limit} {y:?}: a sample is inside"),
+                    Some((a, b)) => {
+                        if lo <= hi {
+                            assert!(
+                                a <= lo && hi <= b,
+                                "{conic:?} {limit} {y:?}: {a}..{b} misses {lo}..{hi}"
+                            );
+                        }
+                        // Beyond the sampling's extremes by more than a sample step
+                        // (and its rows' spacing along the tilt), σ is above the limit.
+                        let step = 0.025 + 0.05 * (conic[1] / conic[0]).abs() as f64 + 1e-9;
+                        if lo <= hi {
+                            assert!(
+                                a >= lo - step && b <= hi + step,
+                                "{conic:?} {limit} {y:?}: {a}..{b} beyond {lo}..{hi}"
+                            );
+                        }
+                    }
                 }
             }
         }

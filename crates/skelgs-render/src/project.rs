@@ -75,7 +75,7 @@ impl Projected {
         self.bounds[4 * i] <= self.bounds[4 * i + 2]
     }
 
-    fn resize(&mut self, n: usize) {
+    pub(crate) fn resize(&mut self, n: usize) {
         self.means2d.resize(2 * n, 0.0);
         self.conics.resize(3 * n, 0.0);
         self.depths.resize(n, 0.0);

@@ -27,8 +27,9 @@ pub struct TileBins {
     chunks: Vec<Vec<Vec<(u32, u32)>>>,
 }
 
-/// Gaussians per binning chunk: enough work per task, few tasks.
-const CHUNK: usize = 2048;
+/// Gaussians per binning chunk: enough work per task, and enough tasks that two threads
+/// share 10k Gaussians evenly (with 2048, five chunks made one thread do three).
+const CHUNK: usize = 512;
 
 impl TileBins {
     /// Number of (tile, Gaussian) pairs.
@@ -76,10 +77,14 @@ impl TileBins {
             .for_each(|(rows, keys)| {
                 rows.resize_with(tiles_y, Vec::new);
                 rows.iter_mut().for_each(Vec::clear);
-                for &key in keys {
+                for (j, &key) in keys.iter().enumerate() {
+                    // The records are visited in depth order, scattered: ask ahead.
+                    if let Some(&ahead) = keys.get(j + crate::composite::PREFETCH) {
+                        crate::composite::prefetch(&proj.splats[ahead as u32 as usize]);
+                    }
                     let i = key as u32;
-                    for_each_tile(proj, i as usize, tiles_x, |t| {
-                        rows[t / tiles_x].push((t as u32, i))
+                    for_each_tile(proj, i as usize, tiles_x, |row, t| {
+                        rows[row].push((t as u32, i))
                     });
                 }
             });
@@ -155,32 +160,39 @@ fn sort_by_depth(keys: &mut Vec<u64>, scratch: &mut Vec<u64>) {
     }
 }
 
-/// Calls `f` with every tile (row-major index) of the visible Gaussian `i` that its
-/// ellipse reaches: the tiles of its bounding box, less those whose pixel centres inside
-/// the box all lie outside the ellipse.
-fn for_each_tile(proj: &Projected, i: usize, tiles_x: usize, mut f: impl FnMut(usize)) {
+/// Calls `f` with the tile row and the tile (row-major index) of every tile of the
+/// visible Gaussian `i` that its
+/// ellipse reaches: per tile row of its bounding box, the tiles holding a pixel centre
+/// of the box within the offsets where the ellipse meets the row's band of pixel centres.
+fn for_each_tile(proj: &Projected, i: usize, tiles_x: usize, mut f: impl FnMut(usize, usize)) {
     let s = &proj.splats[i];
     let [bx0, by0, bx1, by1] = s.bounds.map(|b| b as usize);
     let (tx0, ty0, tx1, ty1) = (bx0 / TILE, by0 / TILE, bx1 / TILE, by1 / TILE);
     let [mx, my] = s.mean.map(f64::from);
-    // The pixel centres `lo..=hi` of the box inside tile `t`, as offsets from the mean.
-    let span = |t: usize, lo: usize, hi: usize, m: f64| {
-        let (p0, p1) = ((t * TILE).max(lo), (t * TILE + TILE - 1).min(hi));
-        (p0 as f64 + 0.5 - m, p1 as f64 + 0.5 - m)
-    };
-    let single = (tx0 == tx1) as usize + (ty0 == ty1) as usize;
-    let ellipse = (single == 0).then(|| ellipse::Ellipse::new(s.conic, s.sigma_limit));
+    // A box within one tile row or column: every tile of it holds part of the ellipse's
+    // own bounding box's span, so the test matters only with more.
+    let ellipse = (tx0 != tx1 && ty0 != ty1).then(|| ellipse::Ellipse::new(s.conic, s.sigma_limit));
     for ty in ty0..=ty1 {
-        let y = span(ty, by0, by1, my);
-        for tx in tx0..=tx1 {
-            // A box within one tile row or column: every tile of it holds part of the
-            // ellipse's own bounding box's span, so the test matters only with more.
-            if ellipse
-                .as_ref()
-                .is_none_or(|e| e.reaches_rect(span(tx, bx0, bx1, mx), y))
-            {
-                f(ty * tiles_x + tx);
+        let (first, last) = match &ellipse {
+            None => (tx0, tx1),
+            Some(e) => {
+                // The pixel-centre rows of the box in this tile row, as offsets.
+                let (q0, q1) = ((ty * TILE).max(by0), (ty * TILE + TILE - 1).min(by1));
+                let band = (q0 as f64 + 0.5 - my, q1 as f64 + 0.5 - my);
+                let Some((lo, hi)) = e.band_span(band) else {
+                    continue;
+                };
+                // The box's pixel columns whose centres lie in lo..=hi.
+                let p0 = (lo + mx - 0.5).ceil().max(bx0 as f64);
+                let p1 = (hi + mx - 0.5).floor().min(bx1 as f64);
+                if !(p0 <= p1) {
+                    continue;
+                }
+                (p0 as usize / TILE, p1 as usize / TILE)
             }
+        };
+        for tx in first..=last {
+            f(ty, ty * tiles_x + tx);
         }
     }
 }
@@ -200,6 +212,124 @@ pub fn split_by_offsets<'a, T>(mut data: &'a mut [T], offsets: &[usize]) -> Vec<
 mod tests {
     use super::*;
     use rand::{Rng, SeedableRng};
+
+    /// `n` Gaussians with random means, tilted and elongated conics and limits, on a
+    /// `size`² image, each with the bounding box of its ellipse's pixel centres.
+    fn random_projected(n: usize, size: u32, rng: &mut rand_pcg::Pcg64) -> Projected {
+        let mut p = Projected::default();
+        p.resize(n);
+        for i in 0..n {
+            let (angle, s0, s1): (f32, f32, f32) = (
+                rng.random_range(0.0..std::f32::consts::PI),
+                rng.random_range(0.3f32..12.0),
+                rng.random_range(0.3f32..40.0),
+            );
+            let (c, s) = (angle.cos(), angle.sin());
+            // Σ = R diag(s0², s1²) Rᵀ; the conic is its inverse.
+            let (xx, xy, yy) = (
+                c * c * s0 * s0 + s * s * s1 * s1,
+                c * s * (s0 * s0 - s1 * s1),
+                s * s * s0 * s0 + c * c * s1 * s1,
+            );
+            let det = xx * yy - xy * xy;
+            let conic = [yy / det, -xy / det, xx / det];
+            let limit = rng.random_range(0.5f32..6.0);
+            let mean = [
+                rng.random_range(-20.0..size as f32 + 20.0),
+                rng.random_range(-20.0..size as f32 + 20.0),
+            ];
+            let (ex, ey) = ((2.0 * limit * xx).sqrt(), (2.0 * limit * yy).sqrt());
+            let last = size as f32 - 1.0;
+            let x0 = (mean[0] - ex - 0.5).ceil().max(0.0);
+            let x1 = (mean[0] + ex - 0.5).floor().min(last);
+            let y0 = (mean[1] - ey - 0.5).ceil().max(0.0);
+            let y1 = (mean[1] + ey - 0.5).floor().min(last);
+            let bounds = if x0 <= x1 && y0 <= y1 {
+                [x0 as i32, y0 as i32, x1 as i32, y1 as i32]
+            } else {
+                [0, 0, -1, -1]
+            };
+            p.bounds[4 * i..4 * i + 4].copy_from_slice(&bounds);
+            p.depths[i] = rng.random_range(1.0..3.0);
+            p.splats[i] = crate::project::Splat {
+                mean,
+                conic,
+                sigma_limit: limit,
+                bounds,
+                ..Default::default()
+            };
+        }
+        p
+    }
+
+    /// Every tile holding a pixel centre inside a Gaussian's ellipse has it in its list
+    /// (checked pixel by pixel), and every tile listed meets the ellipse (sampled at a
+    /// tenth of a pixel over the tile's part of the box).
+    #[test]
+    fn bins_hold_exactly_the_tiles_the_ellipses_reach() {
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(3);
+        let size = 96u32;
+        let proj = random_projected(300, size, &mut rng);
+        let mut bins = TileBins::default();
+        bins.build(&proj, size, size);
+        let tiles = bins.tiles_x * bins.tiles_y;
+        let listed = |t: usize, i: u32| bins.tile(t).contains(&i);
+        for (i, s) in proj.splats.iter().enumerate() {
+            if !proj.is_visible(i) {
+                continue;
+            }
+            let [a, b, c] = s.conic.map(f64::from);
+            let sigma = |dx: f64, dy: f64| 0.5 * (a * dx * dx + c * dy * dy) + b * dx * dy;
+            let [bx0, by0, bx1, by1] = s.bounds.map(|v| v as usize);
+            let [mx, my] = s.mean.map(f64::from);
+            for t in 0..tiles {
+                let (tx, ty) = (t % bins.tiles_x, t / bins.tiles_x);
+                let cols = (tx * TILE).max(bx0)..=(tx * TILE + TILE - 1).min(bx1);
+                let rows = (ty * TILE).max(by0)..=(ty * TILE + TILE - 1).min(by1);
+                let in_box = !cols.is_empty() && !rows.is_empty();
+                if !in_box {
+                    assert!(
+                        !listed(t, i as u32),
+                        "Gaussian {i} listed in tile {t} outside its box"
+                    );
+                    continue;
+                }
+                let inside = rows.clone().any(|q| {
+                    cols.clone().any(|p| {
+                        sigma(p as f64 + 0.5 - mx, q as f64 + 0.5 - my) <= s.sigma_limit as f64
+                    })
+                });
+                if inside {
+                    assert!(listed(t, i as u32), "Gaussian {i} missing from tile {t}");
+                }
+                if listed(t, i as u32) {
+                    let (x0, x1) = (
+                        *cols.start() as f64 + 0.5 - mx,
+                        *cols.end() as f64 + 0.5 - mx,
+                    );
+                    let (y0, y1) = (
+                        *rows.start() as f64 + 0.5 - my,
+                        *rows.end() as f64 + 0.5 - my,
+                    );
+                    let steps = |lo: f64, hi: f64| ((hi - lo) * 10.0).ceil() as usize + 1;
+                    let (nx, ny) = (steps(x0, x1), steps(y0, y1));
+                    let meets = (0..ny).any(|u| {
+                        let dy = y0 + (y1 - y0) * u as f64 / (ny - 1).max(1) as f64;
+                        (0..nx).any(|v| {
+                            let dx = x0 + (x1 - x0) * v as f64 / (nx - 1).max(1) as f64;
+                            sigma(dx, dy) <= s.sigma_limit as f64 * 1.01 + 0.01
+                        })
+                    });
+                    // A box of one tile row or column lists all its tiles.
+                    let single = bx0 / TILE == bx1 / TILE || by0 / TILE == by1 / TILE;
+                    assert!(
+                        meets || single,
+                        "Gaussian {i} listed in tile {t} it does not reach"
+                    );
+                }
+            }
+        }
+    }
 
     /// The radix sort orders as sorting the u64 keys does: by depth, equal depths by
     /// index; with many ties, with depths that share their high digits (skipped passes),
