@@ -662,7 +662,9 @@ pub fn backward(
     pair_grads: &mut Vec<f32>,
 ) {
     const F: usize = ScreenGrad::FLOATS;
-    pair_grads.clear();
+    // Every slot is written below (those of Gaussians no pixel reached as zeros), so
+    // the buffer is not cleared first (zeroing 2 MB, at 10k Gaussians and 512², was
+    // 1.5 % of a step's samples).
     pair_grads.resize(F * bins.intersections(), 0.0);
     let row_offsets: Vec<usize> = (0..=bins.tiles_y)
         .map(|r| F * bins.offsets[r * bins.tiles_x])
@@ -727,6 +729,9 @@ pub fn backward(
                     .fold(0.0, f32::max) as usize;
                 let mut behind = [[[f32x8::ZERO; PADDED]; 2]; 3];
                 let ids = bins.tile(tile);
+                // Gaussians behind every pixel's last one pass no gradient.
+                let tile_start = bins.offsets[tile] - row_start;
+                out[F * (tile_start + k_end)..F * (tile_start + ids.len())].fill(0.0);
                 let zero = Block::splat(0.0);
                 for k in (0..k_end).rev() {
                     if let Some(&ahead) = k.checked_sub(PREFETCH).map(|a| &ids[a]) {
@@ -812,7 +817,7 @@ pub fn backward(
                     // were skipped; then the moments to the mean and conic.
                     let [sx, sy, sxx, sxy, syy, ..] = sums;
                     let [ca, cb, cc] = s.conic;
-                    let slot = F * (bins.offsets[tile] + k - row_start);
+                    let slot = F * (tile_start + k);
                     out[slot] = -(ca * sx + cb * sy);
                     out[slot + 1] = -(cb * sx + cc * sy);
                     out[slot + 2] = 0.5 * sxx;
