@@ -41,10 +41,9 @@ pub struct Projected {
     /// float rounding: the tiles and the pixel rows skip what lies outside the ellipse
     /// `σ ≤ sigma_limit` (the box `bounds` is its bounding box).
     pub sigma_limits: Vec<f32>,
-    /// `[N]` the same quantities as the compositing reads them, one cache line per
-    /// Gaussian: it visits a tile's Gaussians in depth order, scattered over the arrays
-    /// above, and gathering from six of them per (tile, Gaussian) pair cost more than the
-    /// pair's compositing in small tiles.
+    /// `[N]` the same quantities as the binning and the compositing read them, one cache
+    /// line per Gaussian: they visit the Gaussians in depth order, scattered over the
+    /// arrays, and one line is what they can ask for ahead (`composite::prefetch`).
     pub splats: Vec<Splat>,
 }
 
@@ -264,6 +263,8 @@ pub fn project(g: &Gaussians, cam: &Camera, out: &mut Projected) {
                 i,
                 ((((((((mean2d, conic), depth), radius), colour), opacity), bound), limit), splat),
             )| {
+                // The Gaussian's arrays, written by a closure whose early returns are the
+                // culls; then the record copied from them.
                 (|| {
                     let mean = g.mean(i);
                     *depth = (intr.rot * mean + intr.trans).z;

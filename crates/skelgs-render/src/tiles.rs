@@ -80,7 +80,8 @@ impl TileBins {
                 for (j, &key) in keys.iter().enumerate() {
                     // The records are visited in depth order, scattered: ask ahead.
                     if let Some(&ahead) = keys.get(j + crate::composite::PREFETCH) {
-                        crate::composite::prefetch(&proj.splats[ahead as u32 as usize]);
+                        // The key's low half is the index.
+                        crate::composite::prefetch(&proj.splats[(ahead as u32) as usize]);
                     }
                     let i = key as u32;
                     for_each_tile(proj, i as usize, tiles_x, |row, t| {
@@ -144,7 +145,7 @@ fn sort_by_depth(keys: &mut Vec<u64>, scratch: &mut Vec<u64>) {
         for &key in keys.iter() {
             counts[digit(key)] += 1;
         }
-        if counts.iter().any(|&c| c == keys.len()) {
+        if counts.contains(&keys.len()) {
             continue;
         }
         let mut start = 0;
@@ -160,10 +161,10 @@ fn sort_by_depth(keys: &mut Vec<u64>, scratch: &mut Vec<u64>) {
     }
 }
 
-/// Calls `f` with the tile row and the tile (row-major index) of every tile of the
-/// visible Gaussian `i` that its
-/// ellipse reaches: per tile row of its bounding box, the tiles holding a pixel centre
-/// of the box within the offsets where the ellipse meets the row's band of pixel centres.
+/// Calls `f` with the tile row and the tile (row-major index) of every tile that the
+/// ellipse of the visible Gaussian `i` reaches: per tile row of its bounding box, the
+/// tiles holding a pixel centre of the box within the offsets where the ellipse meets
+/// the row's band of pixel centres.
 fn for_each_tile(proj: &Projected, i: usize, tiles_x: usize, mut f: impl FnMut(usize, usize)) {
     let s = &proj.splats[i];
     let [bx0, by0, bx1, by1] = s.bounds.map(|b| b as usize);
