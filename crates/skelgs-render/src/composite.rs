@@ -696,6 +696,30 @@ pub fn backward(
                     let k_row = &rendered.last[q0..q0 + cols];
                     for h in 0..cols.div_ceil(HALF) {
                         let lanes = HALF * h..(HALF * h + HALF).min(cols);
+                        if lanes.len() == HALF {
+                            // A whole half: the same arithmetic on eight lanes at once.
+                            let q = lanes.start;
+                            let eight = |row: &[f32]| {
+                                f32x8::from(<[f32; HALF]>::try_from(&row[q..q + HALF]).unwrap())
+                            };
+                            let rgb = &g_row[3 * q..3 * (q + HALF)];
+                            let g: [f32x8; 3] = std::array::from_fn(|c| {
+                                f32x8::from(std::array::from_fn::<f32, HALF, _>(|l| rgb[3 * l + c]))
+                            });
+                            let bg = background.to_array().map(f32x8::splat);
+                            // `Vec3::dot`'s order: (x x' + y y') + z z'.
+                            let dot = g[0] * bg[0] + g[1] * bg[1] + g[2] * bg[2];
+                            let t = eight(t_row);
+                            trans[h][r] = t;
+                            for c in 0..3 {
+                                d_col[c][h][r] = g[c];
+                            }
+                            d_trans_final[h][r] = t * (dot - eight(a_row));
+                            last[h][r] = f32x8::from(std::array::from_fn::<f32, HALF, _>(|l| {
+                                k_row[q + l] as f32
+                            }));
+                            continue;
+                        }
                         let (mut t, mut dc, mut dt, mut k) = (
                             [0.0f32; HALF],
                             [[0.0f32; HALF]; 3],
