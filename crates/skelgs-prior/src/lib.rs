@@ -160,6 +160,23 @@ pub enum PriorError {
     Run(String),
 }
 
+/// A candle error's message, without the backtrace candle appends to it when
+/// RUST_BACKTRACE is set: the message is for the user, and the command's own error
+/// reporting gives the backtrace where one is asked for.
+#[cfg(feature = "zero123")]
+pub(crate) fn candle_message(e: candle_core::Error) -> String {
+    match e {
+        candle_core::Error::WithBacktrace { inner, .. } => inner.to_string(),
+        e => e.to_string(),
+    }
+}
+
+/// A candle error as a [`PriorError::Run`].
+#[cfg(feature = "zero123")]
+pub(crate) fn run_err(e: candle_core::Error) -> PriorError {
+    PriorError::Run(candle_message(e))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

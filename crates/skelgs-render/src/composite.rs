@@ -13,7 +13,7 @@ use rayon::prelude::*;
 use wide::{f32x8, u32x8};
 
 use crate::ellipse::Chord;
-use crate::project::{Projected, ScreenGrad, ALPHA_MIN};
+use crate::project::{Projected, ScreenGrad, ALPHA_MIN, PREFETCH};
 use crate::tiles::{split_by_offsets, TileBins, TILE};
 
 /// Alpha is clamped to this before compositing.
@@ -351,24 +351,6 @@ pub fn sigma_of<T: Lanes>(dx: T, dy: T, conic: [T; 3]) -> T {
     (cb * dx).mul_add(dy, half * ca * dx * dx + half * cc * dy * dy)
 }
 
-/// How many Gaussians of a tile's list ahead the compositing loops ask for the packed
-/// record: the list visits them in depth order, scattered over the array, so each
-/// record is a cache miss that this hides behind the Gaussians before it.
-pub(crate) const PREFETCH: usize = 8;
-
-/// Asks the cache for `splat` without waiting for it.
-#[inline(always)]
-pub(crate) fn prefetch(splat: &crate::project::Splat) {
-    #[cfg(target_arch = "x86_64")]
-    // SAFETY: a prefetch is a hint; it reads nothing and cannot fault.
-    unsafe {
-        use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
-        _mm_prefetch::<_MM_HINT_T0>((splat as *const crate::project::Splat).cast());
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    let _ = splat;
-}
-
 /// One Gaussian as seen from one tile, set up once per (tile, Gaussian) pair.
 struct TileSplat {
     mean: [f32; 2],
@@ -469,6 +451,18 @@ const LANES: [f32x8; 2] = [
     f32x8::new([0., 1., 2., 3., 4., 5., 6., 7.]),
     f32x8::new([8., 9., 10., 11., 12., 13., 14., 15.]),
 ];
+
+/// The eight lanes of a tile row's half from `lane(0..len)`, zero past `len` where the
+/// image's edge cuts the half (there a zero transmittance and gradient change nothing).
+/// A whole half is a separate branch, so its lanes are gathered with known bounds.
+#[inline(always)]
+fn half_lanes(len: usize, lane: impl Fn(usize) -> f32) -> f32x8 {
+    f32x8::from(if len == HALF {
+        std::array::from_fn(lane)
+    } else {
+        std::array::from_fn(|l| if l < len { lane(l) } else { 0.0 })
+    })
+}
 
 /// Output buffers of one forward pass and the state its backward needs.
 #[derive(Clone, Debug, Default)]
@@ -594,7 +588,7 @@ fn composite_tile(
             break;
         }
         if let Some(&ahead) = ids.get(k + PREFETCH) {
-            prefetch(&proj.splats[ahead as usize]);
+            proj.prefetch(ahead as usize);
         }
         let s = TileSplat::new(proj, id as usize, x0, y0, rows);
         let k1 = Block::splat((k + 1) as f32);
@@ -695,53 +689,22 @@ pub fn backward(
                     let a_row = &d_alpha[q0..q0 + cols];
                     let k_row = &rendered.last[q0..q0 + cols];
                     for h in 0..cols.div_ceil(HALF) {
-                        let lanes = HALF * h..(HALF * h + HALF).min(cols);
-                        if lanes.len() == HALF {
-                            // A whole half: the same arithmetic on eight lanes at once.
-                            let q = lanes.start;
-                            let eight = |row: &[f32]| {
-                                f32x8::from(<[f32; HALF]>::try_from(&row[q..q + HALF]).unwrap())
-                            };
-                            let rgb = &g_row[3 * q..3 * (q + HALF)];
-                            let g: [f32x8; 3] = std::array::from_fn(|c| {
-                                f32x8::from(std::array::from_fn::<f32, HALF, _>(|l| rgb[3 * l + c]))
-                            });
-                            let bg = background.to_array().map(f32x8::splat);
-                            // `Vec3::dot`'s order: (x x' + y y') + z z'.
-                            let dot = g[0] * bg[0] + g[1] * bg[1] + g[2] * bg[2];
-                            let t = eight(t_row);
-                            trans[h][r] = t;
-                            for c in 0..3 {
-                                d_col[c][h][r] = g[c];
-                            }
-                            d_trans_final[h][r] = t * (dot - eight(a_row));
-                            last[h][r] = f32x8::from(std::array::from_fn::<f32, HALF, _>(|l| {
-                                k_row[q + l] as f32
-                            }));
-                            continue;
-                        }
-                        let (mut t, mut dc, mut dt, mut k) = (
-                            [0.0f32; HALF],
-                            [[0.0f32; HALF]; 3],
-                            [0.0f32; HALF],
-                            [0.0f32; HALF],
-                        );
-                        for (l, q) in lanes.enumerate() {
-                            let g = Vec3::from_slice(&g_row[3 * q..3 * q + 3]);
-                            t[l] = t_row[q];
-                            for c in 0..3 {
-                                dc[c][l] = g[c];
-                            }
-                            // image = C + T bg and alpha = 1 − T give dL/dT = g·bg − dL/dalpha.
-                            dt[l] = t_row[q] * (g.dot(background) - a_row[q]);
-                            k[l] = k_row[q] as f32;
-                        }
-                        trans[h][r] = f32x8::from(t);
+                        let (q, len) = (HALF * h, HALF.min(cols - HALF * h));
+                        let (t_half, a_half) = (&t_row[q..q + len], &a_row[q..q + len]);
+                        let (g_half, k_half) = (&g_row[3 * q..3 * (q + len)], &k_row[q..q + len]);
+                        let t = half_lanes(len, |l| t_half[l]);
+                        let g: [f32x8; 3] =
+                            std::array::from_fn(|c| half_lanes(len, |l| g_half[3 * l + c]));
+                        // image = C + T bg and alpha = 1 − T give dL/dT = g·bg − dL/dalpha
+                        // (the dot in `Vec3::dot`'s order, (x x' + y y') + z z').
+                        let bg = background.to_array().map(f32x8::splat);
+                        let dot = g[0] * bg[0] + g[1] * bg[1] + g[2] * bg[2];
+                        trans[h][r] = t;
                         for c in 0..3 {
-                            d_col[c][h][r] = f32x8::from(dc[c]);
+                            d_col[c][h][r] = g[c];
                         }
-                        d_trans_final[h][r] = f32x8::from(dt);
-                        last[h][r] = f32x8::from(k);
+                        d_trans_final[h][r] = t * (dot - half_lanes(len, |l| a_half[l]));
+                        last[h][r] = half_lanes(len, |l| k_half[l] as f32);
                     }
                 }
                 let k_end = last
@@ -759,7 +722,7 @@ pub fn backward(
                 let zero = Block::splat(0.0);
                 for k in (0..k_end).rev() {
                     if let Some(&ahead) = k.checked_sub(PREFETCH).map(|a| &ids[a]) {
-                        prefetch(&proj.splats[ahead as usize]);
+                        proj.prefetch(ahead as usize);
                     }
                     let s = TileSplat::new(proj, ids[k] as usize, x0, y0, rows);
                     let chord = Chord::new(s.conic, s.sigma_limit);

@@ -43,9 +43,15 @@ pub struct Projected {
     pub sigma_limits: Vec<f32>,
     /// `[N]` the same quantities as the binning and the compositing read them, one cache
     /// line per Gaussian: they visit the Gaussians in depth order, scattered over the
-    /// arrays, and one line is what they can ask for ahead (`composite::prefetch`).
+    /// arrays, and one line is what they can ask for ahead ([`Projected::prefetch`]).
     pub splats: Vec<Splat>,
 }
+
+/// How many Gaussians ahead the binning and the compositing ask for the record of
+/// [`Projected::prefetch`]: they visit the Gaussians in depth order, scattered over the
+/// array, so each record is a cache miss that this hides behind the Gaussians before it
+/// (eight measured a little better than four).
+pub(crate) const PREFETCH: usize = 8;
 
 /// One Gaussian's screen quantities packed together (the copy in [`Projected::splats`]).
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
@@ -67,6 +73,21 @@ impl Projected {
 
     pub fn is_empty(&self) -> bool {
         self.depths.is_empty()
+    }
+
+    /// Asks the cache for Gaussian i's record in [`Projected::splats`] without waiting
+    /// for it.
+    #[inline(always)]
+    pub(crate) fn prefetch(&self, i: usize) {
+        let record: *const Splat = &self.splats[i];
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: a prefetch is a hint; it reads nothing and cannot fault.
+        unsafe {
+            use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
+            _mm_prefetch::<_MM_HINT_T0>(record.cast());
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        let _ = record;
     }
 
     /// Whether Gaussian i reaches at least one pixel.

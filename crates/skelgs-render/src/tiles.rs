@@ -5,7 +5,7 @@
 use rayon::prelude::*;
 
 use crate::ellipse;
-use crate::project::Projected;
+use crate::project::{Projected, PREFETCH};
 
 /// Tile edge in pixels.
 pub const TILE: usize = 16;
@@ -78,10 +78,10 @@ impl TileBins {
                 rows.resize_with(tiles_y, Vec::new);
                 rows.iter_mut().for_each(Vec::clear);
                 for (j, &key) in keys.iter().enumerate() {
-                    // The records are visited in depth order, scattered: ask ahead.
-                    if let Some(&ahead) = keys.get(j + crate::composite::PREFETCH) {
-                        // The key's low half is the index.
-                        crate::composite::prefetch(&proj.splats[(ahead as u32) as usize]);
+                    // The records are visited in depth order, scattered: ask ahead
+                    // (a key's low half is the index).
+                    if let Some(&ahead) = keys.get(j + PREFETCH) {
+                        proj.prefetch((ahead as u32) as usize);
                     }
                     let i = key as u32;
                     for_each_tile(proj, i as usize, tiles_x, |row, t| {
@@ -134,13 +134,13 @@ const RADIX_BITS: u32 = 11;
 /// bits (the index order of equal depths is kept). A pass whose digit every key shares
 /// (the exponent's, for depths within a factor of two) moves nothing and is skipped.
 fn sort_by_depth(keys: &mut Vec<u64>, scratch: &mut Vec<u64>) {
-    let radix = 1usize << RADIX_BITS;
-    let mut counts = vec![0usize; radix];
+    const RADIX: usize = 1 << RADIX_BITS;
+    let mut counts = [0usize; RADIX];
     scratch.clear();
     scratch.resize(keys.len(), 0);
     for pass in 0..32u32.div_ceil(RADIX_BITS) {
         let shift = 32 + pass * RADIX_BITS;
-        let digit = |key: u64| (key >> shift) as usize & (radix - 1);
+        let digit = |key: u64| (key >> shift) as usize & (RADIX - 1);
         counts.fill(0);
         for &key in keys.iter() {
             counts[digit(key)] += 1;

@@ -564,17 +564,14 @@ fn bench_edit(args: &BenchEditArgs) -> Result<()> {
 
 #[cfg(feature = "zero123")]
 fn bench_sds(args: &BenchSdsArgs) -> Result<()> {
-    use skelgs_prior::zero123::{EncoderBackward, UnetKernels};
+    use skelgs_prior::zero123::{EncoderBackward, LoadOptions, UnetKernels};
     anyhow::ensure!(args.iters >= 1, "--iters must be at least 1");
     let device = skelgs_prior::zero123::device(args.device.name())?;
-    // Our UNet kernels are CPU kernels (on CUDA they would run candle's anyway).
-    let mut kinds = if device.is_cuda() {
-        vec![(EncoderBackward::InputOnly, UnetKernels::Candle)]
-    } else {
-        vec![(EncoderBackward::InputOnly, UnetKernels::Ours)]
-    };
+    // The UNet a fit runs on this device first; the baselines use candle's.
+    let unet = LoadOptions::for_device(&device).unet;
+    let mut kinds = vec![(EncoderBackward::InputOnly, unet)];
     if args.baseline {
-        if !device.is_cuda() {
+        if unet != UnetKernels::Candle {
             kinds.push((EncoderBackward::InputOnly, UnetKernels::Candle));
         }
         kinds.push((EncoderBackward::Autograd, UnetKernels::Candle));

@@ -20,7 +20,7 @@ use super::encoder::{EncoderShape, VaeEncoder};
 use super::unet::{LevelConfig, Unet, UnetConfig};
 use super::{EncoderBackward, LoadOptions, UnetKernels, UnetModel, Zero123};
 use crate::weights::{load_err, read_tensors, RandomWeights};
-use crate::PriorError;
+use crate::{run_err, PriorError};
 
 pub(crate) fn read_config<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T, PriorError> {
     let text =
@@ -370,7 +370,6 @@ pub fn zero123_xl_random(
     backward: EncoderBackward,
     unet: UnetKernels,
 ) -> Result<Zero123, PriorError> {
-    let err = |e: candle_core::Error| PriorError::Run(e.to_string());
     let vb = VarBuilder::from_backend(Box::new(RandomWeights), DType::F32, device.clone());
     let clip = ClipVisionTransformer::new(
         vb.pp("vision_model"),
@@ -386,10 +385,10 @@ pub fn zero123_xl_random(
             patch_size: 14,
         },
     )
-    .map_err(err)?;
+    .map_err(run_err)?;
     let visual_projection =
-        candle_nn::linear_no_bias(1024, 768, vb.pp("visual_projection")).map_err(err)?;
-    let projection = candle_nn::linear(772, 768, vb.pp("proj")).map_err(err)?;
+        candle_nn::linear_no_bias(1024, 768, vb.pp("visual_projection")).map_err(run_err)?;
+    let projection = candle_nn::linear(772, 768, vb.pp("proj")).map_err(run_err)?;
     let unet_cfg: UNetConfig = serde_json::from_value(serde_json::json!({
         "block_out_channels": [320, 640, 1280, 1280],
         "down_block_types": ["CrossAttnDownBlock2D", "CrossAttnDownBlock2D", "CrossAttnDownBlock2D", "DownBlock2D"],
@@ -397,13 +396,13 @@ pub fn zero123_xl_random(
         "in_channels": 8, "sample_size": 32
     }))
     .expect("a valid config");
-    let unet = build_unet(vb.pp("unet"), &unet_cfg, unet).map_err(err)?;
+    let unet = build_unet(vb.pp("unet"), &unet_cfg, unet).map_err(run_err)?;
     let vae_cfg: VaeConfig = serde_json::from_value(serde_json::json!({
         "block_out_channels": [128, 256, 512, 512], "layers_per_block": 2,
         "latent_channels": 4, "norm_num_groups": 32
     }))
     .expect("a valid config");
-    let (encoder, vae) = vae(&vb.pp("vae"), &vae_cfg, backward).map_err(err)?;
+    let (encoder, vae) = vae(&vb.pp("vae"), &vae_cfg, backward).map_err(run_err)?;
     let sched: SchedulerConfig = serde_json::from_value(serde_json::json!({})).expect("defaults");
     Ok(Zero123 {
         device: device.clone(),

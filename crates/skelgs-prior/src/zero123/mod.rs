@@ -27,7 +27,7 @@ pub use config::{ClipConfig, Layout};
 pub use encoder::VaeEncoder;
 pub use load::clip_vision;
 
-use crate::{Image, PriorError, RelativeCamera, SdsGradient};
+use crate::{run_err, Image, PriorError, RelativeCamera, SdsGradient};
 
 /// SD 1.x's latent scale.
 pub const LATENT_SCALE: f64 = 0.18215;
@@ -36,10 +36,6 @@ pub const LATENT_SCALE: f64 = 0.18215;
 pub const CLIP_MEAN: [f32; 3] = [0.481_454_66, 0.457_827_5, 0.408_210_73];
 #[allow(clippy::excessive_precision)]
 pub const CLIP_STD: [f32; 3] = [0.268_629_54, 0.261_302_58, 0.275_777_11];
-
-fn run_err(e: candle_core::Error) -> PriorError {
-    PriorError::Run(e.to_string())
-}
 
 /// A loaded zero123 model.
 pub struct Zero123 {
@@ -469,14 +465,8 @@ pub fn device(name: &str) -> Result<Device, PriorError> {
     match name {
         "cpu" => Ok(Device::Cpu),
         #[cfg(feature = "cuda")]
-        // candle's error carries a backtrace; its first line says what is wrong.
-        "cuda" => Device::new_cuda(0).map_err(|e| {
-            let e = e.to_string();
-            PriorError::Run(format!(
-                "CUDA device 0: {}",
-                e.lines().next().unwrap_or_default()
-            ))
-        }),
+        "cuda" => Device::new_cuda(0)
+            .map_err(|e| PriorError::Run(format!("CUDA device 0: {}", crate::candle_message(e)))),
         #[cfg(not(feature = "cuda"))]
         "cuda" => Err(PriorError::Run(
             "this build has no CUDA support: build with --features cuda (needs the CUDA toolkit)"

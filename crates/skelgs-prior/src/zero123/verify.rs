@@ -12,7 +12,7 @@ use candle_core::{DType, Device, Tensor};
 use serde_json::Value;
 
 use super::{Conditioning, LoadOptions, Zero123};
-use crate::{PriorError, RelativeCamera};
+use crate::{run_err, PriorError, RelativeCamera};
 
 /// One compared output.
 #[derive(Clone, Debug)]
@@ -26,10 +26,6 @@ impl Check {
     pub fn passed(&self) -> bool {
         self.rel <= self.tolerance
     }
-}
-
-fn run_err(e: candle_core::Error) -> PriorError {
-    PriorError::Run(e.to_string())
 }
 
 /// `max|a − b| / max|b|`.

@@ -22,7 +22,7 @@ use crate::zero123::load::{
 };
 use crate::zero123::unet::Unet;
 use crate::zero123::EncoderBackward;
-use crate::PriorError;
+use crate::{run_err, PriorError};
 
 const PARTS: [&str; 8] = [
     "unet",
@@ -311,7 +311,6 @@ fn assemble(
 
 /// See [`Zero123pp::full_size_random`].
 pub fn full_size_random(device: &Device) -> Result<Zero123pp, PriorError> {
-    let err = |e: candle_core::Error| PriorError::Run(e.to_string());
     let parts = Parts {
         unet: serde_json::from_value(serde_json::json!({
             "block_out_channels": [320, 640, 1280, 1280],
@@ -344,11 +343,11 @@ pub fn full_size_random(device: &Device) -> Result<Zero123pp, PriorError> {
     check(&parts, 77, 77, Path::new("zero123plus-v1.2 shapes"))?;
     let dtype = DType::F32;
     let vb = VarBuilder::from_backend(Box::new(RandomWeights), dtype, device.clone());
-    let text = TextTower::load(&vb.pp("text"), &parts.text).map_err(err)?;
-    let vision = VisionTower::load(&vb.pp("vision"), &parts.vision).map_err(err)?;
-    let unet = ours_unet(&vb.pp("unet"), &parts.unet, true).map_err(err)?;
+    let text = TextTower::load(&vb.pp("text"), &parts.text).map_err(run_err)?;
+    let vision = VisionTower::load(&vb.pp("vision"), &parts.vision).map_err(run_err)?;
+    let unet = ours_unet(&vb.pp("unet"), &parts.unet, true).map_err(run_err)?;
     let (encoder, decoder) =
-        vae(&vb.pp("vae"), &parts.vae, EncoderBackward::InputOnly).map_err(err)?;
+        vae(&vb.pp("vae"), &parts.vae, EncoderBackward::InputOnly).map_err(run_err)?;
     let sched: EulerConfig = serde_json::from_value(serde_json::json!({
         "beta_start": 0.00085, "beta_end": 0.012, "beta_schedule": "scaled_linear",
         "prediction_type": "v_prediction", "timestep_spacing": "trailing", "steps_offset": 1

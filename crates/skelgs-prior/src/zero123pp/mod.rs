@@ -33,12 +33,8 @@ use crate::clip::VisionTower;
 use crate::pil::ClipProcessor;
 use crate::zero123::encoder::VaeEncoder;
 use crate::zero123::unet::{Reference, Unet};
-use crate::PriorError;
+use crate::{run_err, PriorError};
 pub use scheduler::EulerAncestral;
-
-fn run_err(e: candle_core::Error) -> PriorError {
-    PriorError::Run(e.to_string())
-}
 
 /// A loaded Zero123++.
 pub struct Zero123pp {

@@ -11,7 +11,7 @@ use candle_core::{DType, Device, Tensor};
 use super::{composite_on_grey, Generate, Noise, Trace, Zero123pp};
 use crate::weights::load_err;
 use crate::zero123::verify::{relative_error, Check};
-use crate::PriorError;
+use crate::{run_err, PriorError};
 
 /// Tolerances (relative to the largest expected magnitude) of our f32 run against the
 /// float64 reference, about ten times the errors measured: the processors are exact up
@@ -86,15 +86,14 @@ pub fn verify(folder: &Path, device: &Device) -> Result<Vec<Check>, PriorError> 
                 .ok_or_else(|| load_err(&expected_path, format!("tensor noise.{i} is missing")))
         })
         .collect::<Result<Vec<_>, _>>()?;
-    let run = |e: candle_core::Error| PriorError::Run(e.to_string());
     let input = expected
         .get("input_rgba")
         .ok_or_else(|| load_err(&expected_path, "tensor input_rgba is missing"))?;
-    let (h, w, _) = input.dims3().map_err(run)?;
+    let (h, w, _) = input.dims3().map_err(run_err)?;
     let rgba: Vec<u8> = input
         .flatten_all()
         .and_then(|t| t.to_vec1::<f32>())
-        .map_err(run)?
+        .map_err(run_err)?
         .iter()
         .map(|&v| v as u8)
         .collect();
@@ -126,7 +125,7 @@ pub fn verify(folder: &Path, device: &Device) -> Result<Vec<Check>, PriorError> 
         }
         cfg.timestep_spacing = spacing.into();
         let s = super::EulerAncestral::new(&cfg, &sched_path)?.schedule(7)?;
-        let as_tensor = |v: &[f64]| Tensor::new(v, device).map_err(run);
+        let as_tensor = |v: &[f64]| Tensor::new(v, device).map_err(run_err);
         trace.insert(key, as_tensor(&s.timesteps)?);
         trace.insert(format!("schedule.{spacing}.sigmas"), as_tensor(&s.sigmas)?);
         trace.insert(
@@ -134,7 +133,7 @@ pub fn verify(folder: &Path, device: &Device) -> Result<Vec<Check>, PriorError> 
             as_tensor(&[s.init_noise_sigma])?,
         );
     }
-    let as_f32 = |v: Vec<f32>| Tensor::new(v, device).map_err(run);
+    let as_f32 = |v: Vec<f32>| Tensor::new(v, device).map_err(run_err);
     trace.insert(
         "token_ids".into(),
         as_f32(model.tokens.iter().map(|&t| t as f32).collect())?,
