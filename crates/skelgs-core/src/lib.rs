@@ -15,6 +15,7 @@ pub mod limits;
 pub mod linalg;
 pub mod ply;
 pub mod scene;
+pub mod simd;
 pub mod tensors;
 
 pub use camera::{Camera, Orbit};

@@ -95,24 +95,26 @@ pub fn apply(
         .zip(features.collect::<Vec<_>>())
         .zip(hidden.collect::<Vec<_>>())
         .for_each(|((((m, q), s), features), hidden)| {
-            let gaussians = m
-                .chunks_exact_mut(3)
-                .zip(q.chunks_exact_mut(4))
-                .zip(s.chunks_exact_mut(3));
-            let kept = features
-                .chunks_exact_mut(dim)
-                .zip(hidden.chunks_exact_mut(width));
-            for (((m, q), s), (features, hidden)) in gaussians.zip(kept) {
-                let x = bounds.normalise(m);
-                let out = field.query_into([x[0], x[1], x[2], t], features, hidden);
-                for a in 0..3 {
-                    m[a] += out[a];
-                    s[a] += out[7 + a];
+            skelgs_core::simd!({
+                let gaussians = m
+                    .chunks_exact_mut(3)
+                    .zip(q.chunks_exact_mut(4))
+                    .zip(s.chunks_exact_mut(3));
+                let kept = features
+                    .chunks_exact_mut(dim)
+                    .zip(hidden.chunks_exact_mut(width));
+                for (((m, q), s), (features, hidden)) in gaussians.zip(kept) {
+                    let x = bounds.normalise(m);
+                    let out = field.query_into([x[0], x[1], x[2], t], features, hidden);
+                    for a in 0..3 {
+                        m[a] += out[a];
+                        s[a] += out[7 + a];
+                    }
+                    for a in 0..4 {
+                        q[a] += out[3 + a];
+                    }
                 }
-                for a in 0..4 {
-                    q[a] += out[3 + a];
-                }
-            }
+            })
         });
     cache
 }
@@ -180,33 +182,35 @@ fn backward_in_blocks(
             .zip(deferred.par_chunks_mut(per * chunk))
             .enumerate()
             .map(|(k, ((d_means, queries), deferred))| {
-                let mut mlp = (field.hidden.zeros_like(), field.heads.zeros_like());
-                let mut scratch = field.scratch();
-                for (j, (q, deferred)) in queries
-                    .iter_mut()
-                    .zip(deferred.chunks_exact_mut(per))
-                    .enumerate()
-                {
-                    let i = first + k * chunk + j;
-                    let x = bounds.normalise(&means_before[3 * i..3 * i + 3]);
-                    let mut d_out = [0.0f32; OUTPUTS];
-                    d_out[..3].copy_from_slice(&d_means[3 * j..3 * j + 3]);
-                    d_out[3..7].copy_from_slice(&d_quats[4 * i..4 * i + 4]);
-                    d_out[7..].copy_from_slice(&d_log_scales[3 * i..3 * i + 3]);
-                    *q = [x[0], x[1], x[2], t];
-                    let dq = field.query_backward_deferred(
-                        *q,
-                        cache.get(i),
-                        &d_out,
-                        (&mut mlp.0, &mut mlp.1),
-                        &mut scratch,
-                        deferred,
-                    );
-                    for a in 0..3 {
-                        d_means[3 * j + a] += dq[a] * bounds.scale(a);
+                skelgs_core::simd!({
+                    let mut mlp = (field.hidden.zeros_like(), field.heads.zeros_like());
+                    let mut scratch = field.scratch();
+                    for (j, (q, deferred)) in queries
+                        .iter_mut()
+                        .zip(deferred.chunks_exact_mut(per))
+                        .enumerate()
+                    {
+                        let i = first + k * chunk + j;
+                        let x = bounds.normalise(&means_before[3 * i..3 * i + 3]);
+                        let mut d_out = [0.0f32; OUTPUTS];
+                        d_out[..3].copy_from_slice(&d_means[3 * j..3 * j + 3]);
+                        d_out[3..7].copy_from_slice(&d_quats[4 * i..4 * i + 4]);
+                        d_out[7..].copy_from_slice(&d_log_scales[3 * i..3 * i + 3]);
+                        *q = [x[0], x[1], x[2], t];
+                        let dq = field.query_backward_deferred(
+                            *q,
+                            cache.get(i),
+                            &d_out,
+                            (&mut mlp.0, &mut mlp.1),
+                            &mut scratch,
+                            deferred,
+                        );
+                        for a in 0..3 {
+                            d_means[3 * j + a] += dq[a] * bounds.scale(a);
+                        }
                     }
-                }
-                mlp
+                    mlp
+                })
             })
             .collect();
         partials.extend(block_partials);
@@ -218,11 +222,13 @@ fn backward_in_blocks(
             .collect();
         planes.into_par_iter().for_each(|(k, plane)| {
             let (s, p) = (k / 6, k % 6);
-            for (q, g) in queries.iter().zip(deferred.chunks_exact(per)) {
-                field
-                    .planes
-                    .scatter(s, p, *q, &g[k * c..(k + 1) * c], plane);
-            }
+            skelgs_core::simd!(
+                for (q, g) in queries.iter().zip(deferred.chunks_exact(per)) {
+                    field
+                        .planes
+                        .scatter(s, p, *q, &g[k * c..(k + 1) * c], plane);
+                }
+            )
         });
     }
     for (hidden, heads) in &partials {

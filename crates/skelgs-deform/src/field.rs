@@ -27,7 +27,10 @@ pub struct Dense {
     pub bias: Vec<f32>,
 }
 
+// The MLP's loops run inside `skelgs_core::simd!` (in `apply`), so they are inlined
+// into its AVX2 copy.
 impl Dense {
+    #[inline(always)]
     fn forward(&self, x: &[f32], y: &mut [f32]) {
         for o in 0..self.outputs {
             let row = &self.weight[o * self.inputs..(o + 1) * self.inputs];
@@ -36,6 +39,7 @@ impl Dense {
     }
 
     /// Adds dW, db into `grad` and writes dx.
+    #[inline(always)]
     fn backward(&self, x: &[f32], dy: &[f32], grad: &mut Dense, dx: &mut [f32]) {
         dx.fill(0.0);
         let rows = self.weight.chunks_exact(self.inputs);
@@ -218,6 +222,7 @@ impl Field {
     }
 
     /// [`Field::query`], keeping in `features` and `hidden` what the backward needs.
+    #[inline(always)]
     pub fn query_into(
         &self,
         q: [f32; 4],
@@ -275,6 +280,7 @@ impl Field {
     /// [`Field::query_backward`] with the planes' part deferred: adds the MLP's
     /// gradients into `mlp` (hidden, heads), returns d/dq, and writes the sampled
     /// features' gradients into `deferred` for [`HexPlane::scatter`].
+    #[inline(always)]
     pub fn query_backward_deferred(
         &self,
         q: [f32; 4],
@@ -300,6 +306,7 @@ impl Field {
 
 /// `Σ a_i b_i` in eight interleaved partial sums, which vectorise (a single running sum
 /// is a chain of dependent adds).
+#[inline(always)]
 fn dot(a: &[f32], b: &[f32]) -> f32 {
     let (a8, b8) = (a.chunks_exact(8), b.chunks_exact(8));
     let tail: f32 = a8

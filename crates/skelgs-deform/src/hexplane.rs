@@ -40,6 +40,7 @@ pub struct HexPlane {
 
 /// Bilinear sampling position of coordinate `x ∈ [−1, 1]` on `n` grid points (corners
 /// aligned): the lower index, the fraction, and d(fraction)/dx.
+#[inline(always)]
 fn locate(x: f32, n: usize) -> (usize, f32, f32) {
     let scale = 0.5 * (n - 1) as f32;
     let g = ((x.clamp(-1.0, 1.0) + 1.0) * scale).min((n - 1) as f32);
@@ -98,6 +99,7 @@ impl HexPlane {
     }
 
     /// Features at `q = (x, y, z, t)` into `out` (`output_dim` values).
+    #[inline(always)]
     pub fn sample(&self, q: [f32; 4], out: &mut [f32]) {
         let c = self.features;
         for (s, planes) in self.planes.iter().enumerate() {
@@ -125,6 +127,7 @@ impl HexPlane {
     /// of each plane's sampled feature, which [`HexPlane::scatter`] spreads onto the
     /// plane's corners. Apart, many queries can be differentiated in parallel and each
     /// plane's gradient summed by one task, in query order, with no per-task copies.
+    #[inline(always)]
     pub fn sample_backward_deferred(
         &self,
         q: [f32; 4],
@@ -170,6 +173,7 @@ impl HexPlane {
 
     /// Adds the feature gradient `g` of plane `p` of scale `s`, sampled at `q`, onto
     /// that plane's four corners in `grad`.
+    #[inline(always)]
     pub fn scatter(&self, s: usize, p: usize, q: [f32; 4], g: &[f32], grad: &mut [f32]) {
         let (a, b) = PLANES[p];
         bilinear_scatter(&self.planes[s][p], self.features, q[a], q[b], g, grad);
@@ -209,6 +213,7 @@ fn cell(plane: &Plane, c: usize, u: f32, v: f32) -> (usize, usize, (f32, f32), (
 }
 
 /// d/du, d/dv of the features sampled at `(u, v)` dotted with `g`.
+#[inline(always)]
 fn bilinear_d_uv(plane: &Plane, c: usize, u: f32, v: f32, g: &[f32]) -> (f32, f32) {
     let (top, bottom, (fu, su), (fv, sv)) = cell(plane, c, u, v);
     let (a, b) = plane.data[top..top + 2 * c].split_at(c);
@@ -220,6 +225,7 @@ fn bilinear_d_uv(plane: &Plane, c: usize, u: f32, v: f32, g: &[f32]) -> (f32, f3
 
 /// Scatters `g` into the four corners of the cell `(u, v)` falls in, with the bilinear
 /// weights.
+#[inline(always)]
 fn bilinear_scatter(plane: &Plane, c: usize, u: f32, v: f32, g: &[f32], grad: &mut [f32]) {
     let (top, bottom, (fu, _), (fv, _)) = cell(plane, c, u, v);
     let (upper, lower) = grad[top..bottom + 2 * c].split_at_mut(bottom - top);
@@ -239,6 +245,7 @@ fn bilinear_scatter(plane: &Plane, c: usize, u: f32, v: f32, g: &[f32], grad: &m
 }
 
 /// `Σ g_k (hi_k − lo_k)` in eight interleaved partial sums, which vectorise.
+#[inline(always)]
 fn dot_of_difference(g: &[f32], hi: &[f32], lo: &[f32]) -> f32 {
     let mut acc = [0.0f32; 8];
     let (g8, h8, l8) = (g.chunks_exact(8), hi.chunks_exact(8), lo.chunks_exact(8));

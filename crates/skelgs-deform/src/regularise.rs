@@ -22,22 +22,26 @@ pub fn plane_tv(hp: &HexPlane, weight: f32, grad: &mut [[Vec<f32>; 6]]) -> f64 {
         .map(|(_, _, pl)| c * ((pl.width - 1) * pl.height + pl.width * (pl.height - 1)))
         .sum();
     let scale = weight * 2.0 / count.max(1) as f32;
-    let mut sum = 0.0f64;
-    for (s, p, plane) in spatial() {
-        let (w, h, x) = (plane.width, plane.height, &plane.data);
-        let g = &mut grad[s][p];
-        let row = w * c;
-        // A row of cells is one run of `row` floats: its differences along u pair the run
-        // from the second cell on with the run up to the last but one, and those along v
-        // pair a row with the next. Whole runs at a time, so the loops vectorise.
-        for v in 0..h {
-            let r = v * row;
-            sum += difference_tv(x, g, (r + c, r), row - c, scale);
-            if v + 1 < h {
-                sum += difference_tv(x, g, (r + row, r), row, scale);
+    // In `simd!`'s copies: the runs' loops vectorise eight lanes wide where AVX2 is.
+    let sum = skelgs_core::simd!({
+        let mut sum = 0.0f64;
+        for (s, p, plane) in spatial() {
+            let (w, h, x) = (plane.width, plane.height, &plane.data);
+            let g = &mut grad[s][p];
+            let row = w * c;
+            // A row of cells is one run of `row` floats: its differences along u pair the run
+            // from the second cell on with the run up to the last but one, and those along v
+            // pair a row with the next. Whole runs at a time, so the loops vectorise.
+            for v in 0..h {
+                let r = v * row;
+                sum += difference_tv(x, g, (r + c, r), row - c, scale);
+                if v + 1 < h {
+                    sum += difference_tv(x, g, (r + row, r), row, scale);
+                }
             }
         }
-    }
+        sum
+    });
     sum / count.max(1) as f64
 }
 
@@ -45,6 +49,7 @@ pub fn plane_tv(hp: &HexPlane, weight: f32, grad: &mut [[Vec<f32>; 6]]) -> f64 {
 /// differences `d = x_hi − x_lo` (in eight f32 partial sums over the run, about 1e-7 of
 /// the run's sum; the reported value only); adds `scale · d` into the gradient at `hi`
 /// and takes it away at `lo`.
+#[inline(always)]
 fn difference_tv(
     x: &[f32],
     g: &mut [f32],

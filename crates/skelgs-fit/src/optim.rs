@@ -133,13 +133,13 @@ impl ParamGroup {
         let step_size = (lr as f64 / bias1) as f32;
         let bias2_sqrt = (bias2.sqrt()) as f32;
         let (b1, b2) = (adam.beta1, adam.beta2);
-        for i in 0..self.values.len() {
+        skelgs_core::simd!(for i in 0..self.values.len() {
             let g = self.grad[i];
             self.m[i] = b1 * self.m[i] + (1.0 - b1) * g;
             self.v[i] = b2 * self.v[i] + (1.0 - b2) * g * g;
             let denom = self.v[i].sqrt() / bias2_sqrt + adam.eps;
             self.values[i] -= step_size * self.m[i] / denom;
-        }
+        })
     }
 
     /// Keeps the rows where `keep` is true (values, gradient and moments).

@@ -10,9 +10,11 @@
 
 use glam::Vec3;
 use rayon::prelude::*;
-use wide::{f32x8, u32x8};
 
 use crate::ellipse::Chord;
+#[cfg(target_arch = "x86_64")]
+use crate::f32x8::Avx2;
+use crate::f32x8::{F32x8, Portable};
 use crate::project::{Projected, ScreenGrad, ALPHA_MIN, PREFETCH};
 use crate::tiles::{split_by_offsets, TileBins, TILE};
 
@@ -21,7 +23,7 @@ pub const ALPHA_MAX: f32 = 0.99;
 /// A pixel stops before the Gaussian that would take its transmittance to this or below.
 pub const T_STOP: f32 = 1e-4;
 
-/// The arithmetic of the per-pixel alpha, on eight pixels (`f32x8`, both compositing
+/// The arithmetic of the per-pixel alpha, on eight pixels ([`F32x8`], both compositing
 /// passes) or on one (`f32`, the scalar form the lanes are tested against bit for bit).
 /// [`exp_nonpositive_lanes`] and [`pixel_alpha`] are written once over it, so every user
 /// runs the same IEEE operations in the same order (a fused multiply-add is one rounded
@@ -39,9 +41,7 @@ pub trait Lanes:
     /// The smaller of `self` and `bound`, and `bound` where `self` is NaN (`bound` never is).
     fn min_bound(self, bound: Self) -> Self;
     fn ge(self, rhs: Self) -> Self::Mask;
-    /// `self · a + b`: rounded once where the build has FMA (x86-64-v3, as
-    /// `.cargo/config.toml` sets), as a product and a sum without it, on one lane as on
-    /// eight (`wide` makes the same choice at compile time).
+    /// `self · a + b`, rounded once (one instruction with FMA, a library call without).
     fn mul_add(self, a: Self, b: Self) -> Self;
     /// `2^n` from `shifted = x log2(e) + 1.5·2^23`, whose low mantissa bits hold the
     /// integer n in two's complement, with integer arithmetic only (no float-to-int
@@ -83,11 +83,7 @@ impl Lanes for f32 {
     }
     #[inline(always)]
     fn mul_add(self, a: f32, b: f32) -> f32 {
-        if cfg!(target_feature = "fma") {
-            f32::mul_add(self, a, b)
-        } else {
-            self * a + b
-        }
+        f32::mul_add(self, a, b)
     }
     #[inline(always)]
     fn pow2_from_shifted(shifted: f32) -> f32 {
@@ -101,36 +97,35 @@ impl Lanes for f32 {
     }
 }
 
-impl Lanes for f32x8 {
-    type Mask = f32x8;
+impl<V: F32x8> Lanes for V {
+    type Mask = V;
     #[inline(always)]
-    fn splat(v: f32) -> f32x8 {
-        f32x8::splat(v)
+    fn splat(v: f32) -> V {
+        F32x8::splat(v)
     }
     #[inline(always)]
-    fn max_bound(self, bound: f32x8) -> f32x8 {
-        // `maxps` alone, `self > bound ? self : bound` (so `bound` in NaN lanes of
-        // `self`); `wide`'s `max` adds a NaN test of `bound` and a blend, which LLVM did
-        // not fold away for constants (two more operations per vector in the exponential).
-        self.fast_max(bound)
+    fn max_bound(self, bound: V) -> V {
+        // `maxps`: `self > bound ? self : bound`, so `bound` in NaN lanes of `self`.
+        self.max(bound)
     }
     #[inline(always)]
-    fn min_bound(self, bound: f32x8) -> f32x8 {
-        self.fast_min(bound)
+    fn min_bound(self, bound: V) -> V {
+        self.min(bound)
     }
     #[inline(always)]
-    fn ge(self, rhs: f32x8) -> f32x8 {
-        self.simd_ge(rhs)
+    fn ge(self, rhs: V) -> V {
+        F32x8::ge(self, rhs)
     }
     #[inline(always)]
-    fn mul_add(self, a: f32x8, b: f32x8) -> f32x8 {
-        f32x8::mul_add(self, a, b)
+    fn mul_add(self, a: V, b: V) -> V {
+        F32x8::mul_add(self, a, b)
     }
     #[inline(always)]
-    fn pow2_from_shifted(shifted: f32x8) -> f32x8 {
-        let bits: u32x8 = bytemuck::cast(shifted);
-        let two_n = (bits - u32x8::splat(EXP_MAGIC.to_bits()) + u32x8::splat(127)) << 23;
-        bytemuck::cast(two_n)
+    fn pow2_from_shifted(shifted: V) -> V {
+        // (bits − magic + 127) << 23, the subtraction and addition as one wrapping add.
+        shifted
+            .add_bits(127u32.wrapping_sub(EXP_MAGIC.to_bits()))
+            .shl_bits_23()
     }
 }
 
@@ -146,14 +141,14 @@ const PADDED: usize = TILE + BLOCK - 1;
 
 /// `BLOCK` rows of eight pixels: the [`Lanes`] of both compositing loops.
 #[derive(Clone, Copy, Debug)]
-pub struct Block(pub [f32x8; BLOCK]);
+pub struct Block<V>(pub [V; BLOCK]);
 
 macro_rules! block_op {
     ($trait:ident, $method:ident) => {
-        impl std::ops::$trait for Block {
-            type Output = Block;
+        impl<V: F32x8> std::ops::$trait for Block<V> {
+            type Output = Block<V>;
             #[inline(always)]
-            fn $method(self, rhs: Block) -> Block {
+            fn $method(self, rhs: Block<V>) -> Block<V> {
                 Block(std::array::from_fn(|i| self.0[i].$method(rhs.0[i])))
             }
         }
@@ -166,18 +161,18 @@ block_op!(Div, div);
 block_op!(BitAnd, bitand);
 block_op!(BitXor, bitxor);
 
-impl Block {
+impl<V: F32x8> Block<V> {
     #[inline(always)]
-    fn map(self, f: impl Fn(f32x8) -> f32x8) -> Block {
-        Block(self.0.map(f))
+    fn map(self, f: impl Fn(V) -> V) -> Block<V> {
+        Block(std::array::from_fn(|i| f(self.0[i])))
     }
     #[inline(always)]
-    fn zip(self, other: Block, f: impl Fn(f32x8, f32x8) -> f32x8) -> Block {
+    fn zip(self, other: Block<V>, f: impl Fn(V, V) -> V) -> Block<V> {
         Block(std::array::from_fn(|i| f(self.0[i], other.0[i])))
     }
     /// Lanes of `on_true` where `self` (a mask) is set, else of `on_false`.
     #[inline(always)]
-    fn select(self, on_true: Block, on_false: Block) -> Block {
+    fn select(self, on_true: Block<V>, on_false: Block<V>) -> Block<V> {
         Block(std::array::from_fn(|i| {
             self.0[i].select(on_true.0[i], on_false.0[i])
         }))
@@ -187,94 +182,99 @@ impl Block {
     /// masked store (`vmaskmovps`), which is microcoded on AMD's Zen; with them the
     /// forward took 1.5× as long there.
     #[inline(always)]
-    fn merge(self, on_true: Block, on_false: Block) -> Block {
+    fn merge(self, on_true: Block<V>, on_false: Block<V>) -> Block<V> {
         Block(std::array::from_fn(|i| {
             on_false.0[i] ^ (self.0[i] & (on_true.0[i] ^ on_false.0[i]))
         }))
     }
     /// `self · a − b`, rounded once.
     #[inline(always)]
-    fn mul_sub(self, a: Block, b: Block) -> Block {
+    fn mul_sub(self, a: Block<V>, b: Block<V>) -> Block<V> {
         Block(std::array::from_fn(|i| self.0[i].mul_sub(a.0[i], b.0[i])))
     }
     /// `b − self · a`, rounded once.
     #[inline(always)]
-    fn mul_neg_add(self, a: Block, b: Block) -> Block {
+    fn mul_neg_add(self, a: Block<V>, b: Block<V>) -> Block<V> {
         Block(std::array::from_fn(|i| {
             self.0[i].mul_neg_add(a.0[i], b.0[i])
         }))
     }
     #[inline(always)]
-    fn lt(self, rhs: Block) -> Block {
-        self.zip(rhs, |a, b| a.simd_lt(b))
+    fn lt(self, rhs: Block<V>) -> Block<V> {
+        self.zip(rhs, V::lt)
     }
     #[inline(always)]
-    fn le(self, rhs: Block) -> Block {
-        self.zip(rhs, |a, b| a.simd_le(b))
+    fn le(self, rhs: Block<V>) -> Block<V> {
+        self.zip(rhs, V::le)
     }
     /// Number of set lanes of a mask.
     #[inline(always)]
     fn count(self) -> usize {
         self.0
             .iter()
-            .map(|m| m.to_bitmask().count_ones() as usize)
+            .map(|m| m.bitmask().count_ones() as usize)
             .sum()
     }
     /// Whether no lane of a mask is set.
     #[inline(always)]
     fn none(self) -> bool {
-        self.0.iter().fold(0, |bits, m| bits | m.to_bitmask()) == 0
+        self.0.iter().fold(0, |bits, m| bits | m.bitmask()) == 0
     }
     /// Rows `r..r + BLOCK` of one half of a tile's state.
     #[inline(always)]
-    fn load(rows: &[f32x8; PADDED], r: usize) -> Block {
+    fn load(rows: &[V; PADDED], r: usize) -> Block<V> {
         Block(std::array::from_fn(|i| rows[r + i]))
     }
     #[inline(always)]
-    fn store(self, rows: &mut [f32x8; PADDED], r: usize) {
+    fn store(self, rows: &mut [V; PADDED], r: usize) {
         rows[r..r + BLOCK].copy_from_slice(&self.0);
     }
 }
 
-impl Lanes for Block {
-    type Mask = Block;
+impl<V: F32x8> Lanes for Block<V> {
+    type Mask = Block<V>;
     #[inline(always)]
-    fn splat(v: f32) -> Block {
-        Block([f32x8::splat(v); BLOCK])
+    fn splat(v: f32) -> Block<V> {
+        Block([V::splat(v); BLOCK])
     }
     #[inline(always)]
-    fn max_bound(self, bound: Block) -> Block {
-        self.zip(bound, f32x8::max_bound)
+    fn max_bound(self, bound: Block<V>) -> Block<V> {
+        self.zip(bound, V::max_bound)
     }
     #[inline(always)]
-    fn min_bound(self, bound: Block) -> Block {
-        self.zip(bound, f32x8::min_bound)
+    fn min_bound(self, bound: Block<V>) -> Block<V> {
+        self.zip(bound, V::min_bound)
     }
     #[inline(always)]
-    fn ge(self, rhs: Block) -> Block {
-        self.zip(rhs, f32x8::ge)
+    fn ge(self, rhs: Block<V>) -> Block<V> {
+        self.zip(rhs, <V as Lanes>::ge)
     }
     #[inline(always)]
-    fn mul_add(self, a: Block, b: Block) -> Block {
-        Block(std::array::from_fn(|i| self.0[i].mul_add(a.0[i], b.0[i])))
+    fn mul_add(self, a: Block<V>, b: Block<V>) -> Block<V> {
+        Block(std::array::from_fn(|i| {
+            Lanes::mul_add(self.0[i], a.0[i], b.0[i])
+        }))
     }
     #[inline(always)]
-    fn pow2_from_shifted(shifted: Block) -> Block {
-        shifted.map(f32x8::pow2_from_shifted)
+    fn pow2_from_shifted(shifted: Block<V>) -> Block<V> {
+        shifted.map(V::pow2_from_shifted)
     }
 }
 
 /// All lanes set, as a mask.
-const ON: f32x8 = f32x8::new([f32::from_bits(u32::MAX); 8]);
+#[inline(always)]
+fn on<V: F32x8>() -> V {
+    V::splat(f32::from_bits(u32::MAX))
+}
 
 /// The mask of rows `r..r + BLOCK` of a tile: the rows whose bit is set in `rows`.
 #[inline(always)]
-fn rows_in(rows: u32, r: usize) -> Block {
+fn rows_in<V: F32x8>(rows: u32, r: usize) -> Block<V> {
     Block(std::array::from_fn(|i| {
         if rows >> (r + i) & 1 == 1 {
-            ON
+            on()
         } else {
-            f32x8::ZERO
+            V::splat(0.0)
         }
     }))
 }
@@ -399,15 +399,15 @@ impl TileSplat {
 
     /// The pixel offsets `dx` of half `h` of the tile starting at `x0` (every row alike).
     #[inline(always)]
-    fn dx(&self, x0: usize, h: usize) -> Block {
-        Block([f32x8::splat(self.dx0(x0)) + LANES[h]; BLOCK])
+    fn dx<V: F32x8>(&self, x0: usize, h: usize) -> Block<V> {
+        Block([V::splat(self.dx0(x0)) + lanes(h); BLOCK])
     }
 
     /// The pixel offsets `dy` of rows `r..r + BLOCK` of the tile starting at `y0`.
     #[inline(always)]
-    fn dy(&self, y0: usize, r: usize) -> Block {
+    fn dy<V: F32x8>(&self, y0: usize, r: usize) -> Block<V> {
         Block(std::array::from_fn(|i| {
-            f32x8::splat((y0 + r + i) as f32 + 0.5 - self.mean[1])
+            V::splat((y0 + r + i) as f32 + 0.5 - self.mean[1])
         }))
     }
 
@@ -418,25 +418,23 @@ impl TileSplat {
     /// pays there (measured on the donut at 512²), while in the forward it cost as much as
     /// it saved; the forward skips only the halves that the bounding box misses.
     #[inline(always)]
-    fn reached_rows(&self, chord: &Chord, x0: usize, y0: usize) -> [u32; 2] {
+    fn reached_rows<V: F32x8>(&self, chord: &Chord, x0: usize, y0: usize) -> [u32; 2] {
         let (dx0, mean_y) = (self.dx0(x0), self.mean[1]);
         let (c0, c1) = (self.columns.0 as f32, self.columns.1 as f32);
         let mut halves = [0u32; 2];
-        for (v, offsets) in LANES.iter().enumerate() {
-            let dy = (f32x8::splat(y0 as f32) + *offsets) + f32x8::splat(0.5 - mean_y);
+        for v in 0..2 {
+            let dy = (V::splat(y0 as f32) + lanes(v)) + V::splat(0.5 - mean_y);
             let (lo, hi, reached) = chord.spans(dy);
             // A thousandth of a pixel covers the rounding of `dx0 + l` and of the span.
-            let first = (lo - f32x8::splat(dx0 + 1e-3)).ceil().max(f32x8::splat(c0));
-            let last = (hi - f32x8::splat(dx0 - 1e-3))
-                .floor()
-                .min(f32x8::splat(c1));
-            let meets = reached & first.simd_le(last);
+            let first = (lo - V::splat(dx0 + 1e-3)).ceil().max(V::splat(c0));
+            let last = (hi - V::splat(dx0 - 1e-3)).floor().min(V::splat(c1));
+            let meets = reached & first.le(last);
             let bits = [
-                meets & first.simd_lt(f32x8::splat(HALF as f32)),
-                meets & last.simd_ge(f32x8::splat(HALF as f32)),
+                meets & first.lt(V::splat(HALF as f32)),
+                meets & F32x8::ge(last, V::splat(HALF as f32)),
             ];
             for h in 0..2 {
-                halves[h] |= bits[h].to_bitmask() << (HALF * v);
+                halves[h] |= bits[h].bitmask() << (HALF * v);
             }
         }
         halves.map(|rows| rows & self.box_rows())
@@ -446,18 +444,18 @@ impl TileSplat {
 /// Lanes of one vector: a tile row is two of them.
 const HALF: usize = 8;
 
-/// The pixel offsets of a tile row's two halves.
-const LANES: [f32x8; 2] = [
-    f32x8::new([0., 1., 2., 3., 4., 5., 6., 7.]),
-    f32x8::new([8., 9., 10., 11., 12., 13., 14., 15.]),
-];
+/// The pixel offsets of half `h` of a tile row.
+#[inline(always)]
+fn lanes<V: F32x8>(h: usize) -> V {
+    V::from_array(std::array::from_fn(|l| (HALF * h + l) as f32))
+}
 
 /// The eight lanes of a tile row's half from `lane(0..len)`, zero past `len` where the
 /// image's edge cuts the half (there a zero transmittance and gradient change nothing).
 /// A whole half is a separate branch, so its lanes are gathered with known bounds.
 #[inline(always)]
-fn half_lanes(len: usize, lane: impl Fn(usize) -> f32) -> f32x8 {
-    f32x8::from(if len == HALF {
+fn half_lanes<V: F32x8>(len: usize, lane: impl Fn(usize) -> f32) -> V {
+    V::from_array(if len == HALF {
         std::array::from_fn(lane)
     } else {
         std::array::from_fn(|l| if l < len { lane(l) } else { 0.0 })
@@ -499,86 +497,113 @@ pub fn forward(
         .zip(rendered.transmittance.par_chunks_mut(band))
         .zip(rendered.last.par_chunks_mut(band))
         .enumerate()
-        .for_each(|(row, (((image, alpha), trans_out), last_out))| {
-            let y0 = row * TILE;
-            let rows = TILE.min(height - y0);
-            // One tile's state, reused by the row's tiles (returning it would copy 6 KiB).
-            let mut state: TileState = Default::default();
-            for tx in 0..bins.tiles_x {
-                let x0 = tx * TILE;
-                let cols = TILE.min(width - x0);
-                composite_tile(
-                    bins.tile(row * bins.tiles_x + tx),
-                    proj,
-                    (x0, y0),
-                    (cols, rows),
-                    &mut state,
-                );
-                let (trans, colour, last) = &state;
-                // Straight from the halves' vectors into the row slices.
-                for r in 0..rows {
-                    let q0 = r * width + x0;
-                    let image = &mut image[3 * q0..3 * (q0 + cols)];
-                    let alpha = &mut alpha[q0..q0 + cols];
-                    let trans_out = &mut trans_out[q0..q0 + cols];
-                    let last_out = &mut last_out[q0..q0 + cols];
-                    for h in 0..cols.div_ceil(HALF) {
-                        let lanes = HALF * h..(HALF * h + HALF).min(cols);
-                        let t = trans[h][r];
-                        let rgb = [0, 1, 2].map(|c| {
-                            (colour[c][h][r] + t * f32x8::splat(background[c])).to_array()
-                        });
-                        // Element loops, not `copy_from_slice`: a copy of a run this
-                        // short whose length is not a constant is a call to memmove.
-                        let pixels = image[3 * lanes.start..3 * lanes.end].chunks_exact_mut(3);
-                        for (l, px) in pixels.enumerate() {
-                            for c in 0..3 {
-                                px[c] = rgb[c][l];
-                            }
-                        }
-                        let (t, k) = (t.to_array(), last[h][r].to_array());
-                        let outs = alpha[lanes.clone()]
-                            .iter_mut()
-                            .zip(&mut trans_out[lanes.clone()])
-                            .zip(&mut last_out[lanes]);
-                        for (l, ((a, t_out), k_out)) in outs.enumerate() {
-                            *a = 1.0 - t[l];
-                            *t_out = t[l];
-                            *k_out = k[l] as u32;
-                        }
+        .for_each(|(row, (((image, alpha), trans), last))| {
+            let out = RowOut {
+                image,
+                alpha,
+                trans,
+                last,
+            };
+            skelgs_core::simd!(V, Avx2, Portable => forward_row::<V>(bins, proj, row, (width, height), background, out))
+        });
+}
+
+/// One band of tile rows of the forward's outputs.
+struct RowOut<'a> {
+    image: &'a mut [f32],
+    alpha: &'a mut [f32],
+    trans: &'a mut [f32],
+    last: &'a mut [u32],
+}
+
+/// The forward of tile row `row` into its band of the outputs.
+#[inline(always)]
+fn forward_row<V: F32x8>(
+    bins: &TileBins,
+    proj: &Projected,
+    row: usize,
+    (width, height): (usize, usize),
+    background: Vec3,
+    out: RowOut,
+) {
+    let y0 = row * TILE;
+    let rows = TILE.min(height - y0);
+    // One tile's state, reused by the row's tiles (returning it would copy 6 KiB).
+    let mut state: TileState<V> = (
+        [[V::splat(0.0); PADDED]; 2],
+        [[[V::splat(0.0); PADDED]; 2]; 3],
+        [[V::splat(0.0); PADDED]; 2],
+    );
+    for tx in 0..bins.tiles_x {
+        let x0 = tx * TILE;
+        let cols = TILE.min(width - x0);
+        composite_tile(
+            bins.tile(row * bins.tiles_x + tx),
+            proj,
+            (x0, y0),
+            (cols, rows),
+            &mut state,
+        );
+        let (trans, colour, last) = &state;
+        // Straight from the halves' vectors into the row slices.
+        for r in 0..rows {
+            let q0 = r * width + x0;
+            let image = &mut out.image[3 * q0..3 * (q0 + cols)];
+            let alpha = &mut out.alpha[q0..q0 + cols];
+            let trans_out = &mut out.trans[q0..q0 + cols];
+            let last_out = &mut out.last[q0..q0 + cols];
+            for h in 0..cols.div_ceil(HALF) {
+                let lanes = HALF * h..(HALF * h + HALF).min(cols);
+                let t = trans[h][r];
+                let rgb: [[f32; 8]; 3] = std::array::from_fn(|c| {
+                    (colour[c][h][r] + t * V::splat(background[c])).to_array()
+                });
+                // Element loops, not `copy_from_slice`: a copy of a run this
+                // short whose length is not a constant is a call to memmove.
+                let pixels = image[3 * lanes.start..3 * lanes.end].chunks_exact_mut(3);
+                for (l, px) in pixels.enumerate() {
+                    for c in 0..3 {
+                        px[c] = rgb[c][l];
                     }
                 }
+                let (t, k) = (t.to_array(), last[h][r].to_array());
+                let outs = alpha[lanes.clone()]
+                    .iter_mut()
+                    .zip(&mut trans_out[lanes.clone()])
+                    .zip(&mut last_out[lanes]);
+                for (l, ((a, t_out), k_out)) in outs.enumerate() {
+                    *a = 1.0 - t[l];
+                    *t_out = t[l];
+                    *k_out = k[l] as u32;
+                }
             }
-        });
+        }
+    }
 }
 
 /// Tile state per 8-lane half, as padded columns of rows (a block of rows is contiguous):
 /// transmittance, colour, and one past the last list position composited (as floats,
 /// exact below 2^24).
-type TileState = (
-    [[f32x8; PADDED]; 2],
-    [[[f32x8; PADDED]; 2]; 3],
-    [[f32x8; PADDED]; 2],
-);
+type TileState<V> = ([[V; PADDED]; 2], [[[V; PADDED]; 2]; 3], [[V; PADDED]; 2]);
 
 /// Composites the depth-sorted Gaussians `ids` over the tile whose first pixel is
-/// `(x0, y0)` and which has `cols × rows` pixels in the image, into `state`. Not inlined, so that
-/// profiles show the compositing apart from its set-up.
-#[inline(never)]
-fn composite_tile(
+/// `(x0, y0)` and which has `cols × rows` pixels in the image, into `state`.
+#[inline(always)]
+fn composite_tile<V: F32x8>(
     ids: &[u32],
     proj: &Projected,
     (x0, y0): (usize, usize),
     (cols, rows): (usize, usize),
-    (trans, colour, last): &mut TileState,
+    (trans, colour, last): &mut TileState<V>,
 ) {
     // `alive` is a lane mask; padding rows are never alive.
-    *trans = [[f32x8::ONE; PADDED]; 2];
-    *colour = [[[f32x8::ZERO; PADDED]; 2]; 3];
-    *last = [[f32x8::ZERO; PADDED]; 2];
-    let mut alive = [[f32x8::ZERO; PADDED]; 2];
+    let zero = V::splat(0.0);
+    *trans = [[V::splat(1.0); PADDED]; 2];
+    *colour = [[[zero; PADDED]; 2]; 3];
+    *last = [[zero; PADDED]; 2];
+    let mut alive = [[zero; PADDED]; 2];
     for (h, half) in alive.iter_mut().enumerate() {
-        let mask = f32x8::splat(cols as f32).simd_gt(LANES[h]);
+        let mask = V::splat(cols as f32).gt(lanes(h));
         half[..rows].fill(mask);
     }
     let mut remaining = rows * cols;
@@ -593,9 +618,9 @@ fn composite_tile(
         let s = TileSplat::new(proj, id as usize, x0, y0, rows);
         let k1 = Block::splat((k + 1) as f32);
         let limit = Block::splat(s.sigma_limit);
-        let conic = s.conic.map(Block::splat);
+        let conic: [Block<V>; 3] = std::array::from_fn(|i| Block::splat(s.conic[i]));
         let opacity = Block::splat(s.opacity);
-        let col = s.colour.to_array().map(Block::splat);
+        let col: [Block<V>; 3] = std::array::from_fn(|c| Block::splat(s.colour[c]));
         let (h0, h1) = (s.columns.0 / HALF, s.columns.1 / HALF);
         let box_rows = s.box_rows();
         for h in h0..=h1 {
@@ -655,165 +680,209 @@ pub fn backward(
     d_alpha: &[f32],
     pair_grads: &mut Vec<f32>,
 ) {
-    const F: usize = ScreenGrad::FLOATS;
     // Every slot is written below (those of Gaussians no pixel reached as zeros), so
     // the buffer is not cleared first (zeroing 2 MB, at 10k Gaussians and 512², was
     // 1.5 % of a step's samples).
-    pair_grads.resize(F * bins.intersections(), 0.0);
+    pair_grads.resize(ScreenGrad::FLOATS * bins.intersections(), 0.0);
     let row_offsets: Vec<usize> = (0..=bins.tiles_y)
-        .map(|r| F * bins.offsets[r * bins.tiles_x])
+        .map(|r| ScreenGrad::FLOATS * bins.offsets[r * bins.tiles_x])
         .collect();
+    let pass = BackwardPass {
+        bins,
+        proj,
+        width,
+        height,
+        background,
+        rendered,
+        d_image,
+        d_alpha,
+    };
     split_by_offsets(pair_grads, &row_offsets)
         .into_par_iter()
         .enumerate()
         .for_each(|(row, out)| {
-            let y0 = row * TILE;
-            let rows = TILE.min(height - y0);
-            let row_start = bins.offsets[row * bins.tiles_x];
-            for tx in 0..bins.tiles_x {
-                let x0 = tx * TILE;
-                let cols = TILE.min(width - x0);
-                let tile = row * bins.tiles_x + tx;
-                // Per pixel, as the halves' padded columns of 8-lane vectors:
-                // transmittance in front of the current Gaussian, dL/dC, dL/dT_final, and
-                // one past the last list position composited (as a float, exact below
-                // 2^24; 0 outside the image); then the colour composited behind it.
-                let mut trans = [[f32x8::ZERO; PADDED]; 2];
-                let mut d_col = [[[f32x8::ZERO; PADDED]; 2]; 3];
-                let mut d_trans_final = [[f32x8::ZERO; PADDED]; 2];
-                let mut last = [[f32x8::ZERO; PADDED]; 2];
-                for r in 0..rows {
-                    let q0 = (y0 + r) * width + x0;
-                    let t_row = &rendered.transmittance[q0..q0 + cols];
-                    let g_row = &d_image[3 * q0..3 * (q0 + cols)];
-                    let a_row = &d_alpha[q0..q0 + cols];
-                    let k_row = &rendered.last[q0..q0 + cols];
-                    for h in 0..cols.div_ceil(HALF) {
-                        let (q, len) = (HALF * h, HALF.min(cols - HALF * h));
-                        let (t_half, a_half) = (&t_row[q..q + len], &a_row[q..q + len]);
-                        let (g_half, k_half) = (&g_row[3 * q..3 * (q + len)], &k_row[q..q + len]);
-                        let t = half_lanes(len, |l| t_half[l]);
-                        let g: [f32x8; 3] =
-                            std::array::from_fn(|c| half_lanes(len, |l| g_half[3 * l + c]));
-                        // image = C + T bg and alpha = 1 − T give dL/dT = g·bg − dL/dalpha
-                        // (the dot in `Vec3::dot`'s order, (x x' + y y') + z z').
-                        let bg = background.to_array().map(f32x8::splat);
-                        let dot = g[0] * bg[0] + g[1] * bg[1] + g[2] * bg[2];
-                        trans[h][r] = t;
-                        for c in 0..3 {
-                            d_col[c][h][r] = g[c];
-                        }
-                        d_trans_final[h][r] = t * (dot - half_lanes(len, |l| a_half[l]));
-                        last[h][r] = half_lanes(len, |l| k_half[l] as f32);
-                    }
+            skelgs_core::simd!(V, Avx2, Portable => backward_row::<V>(&pass, row, out))
+        });
+}
+
+/// What the backward of every tile row reads.
+struct BackwardPass<'a> {
+    bins: &'a TileBins,
+    proj: &'a Projected,
+    width: usize,
+    height: usize,
+    background: Vec3,
+    rendered: &'a Rendered,
+    d_image: &'a [f32],
+    d_alpha: &'a [f32],
+}
+
+/// The backward of tile row `row`: its pairs' gradients into `out`.
+#[inline(always)]
+fn backward_row<V: F32x8>(pass: &BackwardPass, row: usize, out: &mut [f32]) {
+    const F: usize = ScreenGrad::FLOATS;
+    let BackwardPass {
+        bins,
+        proj,
+        width,
+        height,
+        background,
+        rendered,
+        d_image,
+        d_alpha,
+    } = *pass;
+    let zero = V::splat(0.0);
+    let y0 = row * TILE;
+    let rows = TILE.min(height - y0);
+    let row_start = bins.offsets[row * bins.tiles_x];
+    for tx in 0..bins.tiles_x {
+        let x0 = tx * TILE;
+        let cols = TILE.min(width - x0);
+        let tile = row * bins.tiles_x + tx;
+        // Per pixel, as the halves' padded columns of 8-lane vectors:
+        // transmittance in front of the current Gaussian, dL/dC, dL/dT_final, and
+        // one past the last list position composited (as a float, exact below
+        // 2^24; 0 outside the image); then the colour composited behind it.
+        let mut trans = [[zero; PADDED]; 2];
+        let mut d_col = [[[zero; PADDED]; 2]; 3];
+        let mut d_trans_final = [[zero; PADDED]; 2];
+        let mut last = [[zero; PADDED]; 2];
+        for r in 0..rows {
+            let q0 = (y0 + r) * width + x0;
+            let t_row = &rendered.transmittance[q0..q0 + cols];
+            let g_row = &d_image[3 * q0..3 * (q0 + cols)];
+            let a_row = &d_alpha[q0..q0 + cols];
+            let k_row = &rendered.last[q0..q0 + cols];
+            for h in 0..cols.div_ceil(HALF) {
+                let (q, len) = (HALF * h, HALF.min(cols - HALF * h));
+                let (t_half, a_half) = (&t_row[q..q + len], &a_row[q..q + len]);
+                let (g_half, k_half) = (&g_row[3 * q..3 * (q + len)], &k_row[q..q + len]);
+                let t = half_lanes(len, |l| t_half[l]);
+                // Written out: a `from_fn`, or a closure over `c`, was left a call,
+                // its vector loads outside the AVX2 copy.
+                let g = [
+                    half_lanes::<V>(len, |l| g_half[3 * l]),
+                    half_lanes::<V>(len, |l| g_half[3 * l + 1]),
+                    half_lanes::<V>(len, |l| g_half[3 * l + 2]),
+                ];
+                // image = C + T bg and alpha = 1 − T give dL/dT = g·bg − dL/dalpha
+                // (the dot in `Vec3::dot`'s order, (x x' + y y') + z z').
+                let bg: [V; 3] = std::array::from_fn(|c| V::splat(background[c]));
+                let dot = g[0] * bg[0] + g[1] * bg[1] + g[2] * bg[2];
+                trans[h][r] = t;
+                for c in 0..3 {
+                    d_col[c][h][r] = g[c];
                 }
-                let k_end = last
-                    .iter()
-                    .flatten()
-                    .fold(f32x8::ZERO, |m, v| m.fast_max(*v))
-                    .to_array()
-                    .into_iter()
-                    .fold(0.0, f32::max) as usize;
-                let mut behind = [[[f32x8::ZERO; PADDED]; 2]; 3];
-                let ids = bins.tile(tile);
-                // Gaussians behind every pixel's last one pass no gradient.
-                let tile_start = bins.offsets[tile] - row_start;
-                out[F * (tile_start + k_end)..F * (tile_start + ids.len())].fill(0.0);
-                let zero = Block::splat(0.0);
-                for k in (0..k_end).rev() {
-                    if let Some(&ahead) = k.checked_sub(PREFETCH).map(|a| &ids[a]) {
-                        proj.prefetch(ahead as usize);
+                d_trans_final[h][r] = t * (dot - half_lanes(len, |l| a_half[l]));
+                last[h][r] = half_lanes(len, |l| k_half[l] as f32);
+            }
+        }
+        let k_end = last
+            .iter()
+            .flatten()
+            .fold(zero, |m, v| m.max(*v))
+            .to_array()
+            .into_iter()
+            .fold(0.0, f32::max) as usize;
+        let mut behind = [[[zero; PADDED]; 2]; 3];
+        let ids = bins.tile(tile);
+        // Gaussians behind every pixel's last one pass no gradient.
+        let tile_start = bins.offsets[tile] - row_start;
+        out[F * (tile_start + k_end)..F * (tile_start + ids.len())].fill(0.0);
+        let zeros = Block::splat(0.0);
+        for k in (0..k_end).rev() {
+            if let Some(&ahead) = k.checked_sub(PREFETCH).map(|a| &ids[a]) {
+                proj.prefetch(ahead as usize);
+            }
+            let s = TileSplat::new(proj, ids[k] as usize, x0, y0, rows);
+            let chord = Chord::new(s.conic, s.sigma_limit);
+            let reached = s.reached_rows::<V>(&chord, x0, y0);
+            let conic: [Block<V>; 3] = std::array::from_fn(|i| Block::splat(s.conic[i]));
+            let opacity = Block::splat(s.opacity);
+            let col: [Block<V>; 3] = std::array::from_fn(|c| Block::splat(s.colour[c]));
+            let k32 = Block::splat(k as f32);
+            let mut sums = [0.0f32; F];
+            for h in 0..2 {
+                // Per lane, summed over the rows: e, e dy, e dy² (e = −dσ), then
+                // w dL/dC (three) and e^{−σ} d_raw. `dx` is the same in every row
+                // of a half, so its moments come from these at the end.
+                let mut acc = [zero; 7];
+                let dx = s.dx(x0, h);
+                for r in (s.rows.0..=s.rows.1).step_by(BLOCK) {
+                    let in_chord = rows_in(reached[h], r);
+                    let wanted = in_chord & k32.lt(Block::load(&last[h], r));
+                    if wanted.none() {
+                        continue;
                     }
-                    let s = TileSplat::new(proj, ids[k] as usize, x0, y0, rows);
-                    let chord = Chord::new(s.conic, s.sigma_limit);
-                    let reached = s.reached_rows(&chord, x0, y0);
-                    let conic = s.conic.map(Block::splat);
-                    let opacity = Block::splat(s.opacity);
-                    let col = s.colour.to_array().map(Block::splat);
-                    let k32 = Block::splat(k as f32);
-                    let mut sums = [0.0f32; F];
-                    for h in 0..2 {
-                        // Per lane, summed over the rows: e, e dy, e dy² (e = −dσ), then
-                        // w dL/dC (three) and e^{−σ} d_raw. `dx` is the same in every row
-                        // of a half, so its moments come from these at the end.
-                        let mut acc = [f32x8::ZERO; 7];
-                        let dx = s.dx(x0, h);
-                        for r in (s.rows.0..=s.rows.1).step_by(BLOCK) {
-                            let in_chord = rows_in(reached[h], r);
-                            let wanted = in_chord & k32.lt(Block::load(&last[h], r));
-                            if wanted.none() {
-                                continue;
-                            }
-                            let dy = s.dy(y0, r);
-                            let px = pixel_alpha(dx, dy, conic, opacity);
-                            let (g, raw, a) = (px.falloff, px.raw, px.alpha);
-                            let valid = wanted & px.passes;
-                            // The alpha where this Gaussian was composited, 0 elsewhere,
-                            // where the updates below then leave the pixel exactly as it
-                            // was (`t · 1`, `0 · c + 1 · b`): no selects needed.
-                            let a = valid & a;
-                            let one_minus = Block::splat(1.0) - a;
-                            let inv = Block::splat(1.0) / one_minus;
-                            // Transmittance in front of this Gaussian.
-                            let t_behind = Block::load(&trans[h], r);
-                            let t = t_behind * inv;
-                            let b = [0, 1, 2].map(|c| Block::load(&behind[c][h], r));
-                            let gc = [0, 1, 2].map(|c| Block::load(&d_col[c][h], r));
-                            let dot = (col[2] - b[2]).mul_add(
-                                gc[2],
-                                (col[1] - b[1]).mul_add(gc[1], (col[0] - b[0]) * gc[0]),
-                            );
-                            let d_a = t.mul_sub(dot, Block::load(&d_trans_final[h], r) * inv);
-                            let w = a * t;
-                            // The clamp at 0.99 passes no gradient where it is active.
-                            let d_raw = (valid & raw.lt(Block::splat(ALPHA_MAX))).select(d_a, zero);
-                            let e = raw * d_raw;
-                            let ey = e * dy;
-                            for i in 0..BLOCK {
-                                acc[0] += e.0[i];
-                                acc[1] += ey.0[i];
-                                acc[2] = ey.0[i].mul_add(dy.0[i], acc[2]);
-                                for c in 0..3 {
-                                    acc[3 + c] = w.0[i].mul_add(gc[c].0[i], acc[3 + c]);
-                                }
-                                acc[6] = g.0[i].mul_add(d_raw.0[i], acc[6]);
-                            }
-                            for c in 0..3 {
-                                a.mul_add(col[c], one_minus * b[c])
-                                    .store(&mut behind[c][h], r);
-                            }
-                            t.store(&mut trans[h], r);
+                    let dy = s.dy(y0, r);
+                    let px = pixel_alpha(dx, dy, conic, opacity);
+                    let (g, raw, a) = (px.falloff, px.raw, px.alpha);
+                    let valid = wanted & px.passes;
+                    // The alpha where this Gaussian was composited, 0 elsewhere,
+                    // where the updates below then leave the pixel exactly as it
+                    // was (`t · 1`, `0 · c + 1 · b`): no selects needed.
+                    let a = valid & a;
+                    let one_minus = Block::splat(1.0) - a;
+                    let inv = Block::splat(1.0) / one_minus;
+                    // Transmittance in front of this Gaussian.
+                    let t_behind = Block::load(&trans[h], r);
+                    let t = t_behind * inv;
+                    let b: [Block<V>; 3] = std::array::from_fn(|c| Block::load(&behind[c][h], r));
+                    let gc: [Block<V>; 3] = std::array::from_fn(|c| Block::load(&d_col[c][h], r));
+                    let dot = (col[2] - b[2]).mul_add(
+                        gc[2],
+                        (col[1] - b[1]).mul_add(gc[1], (col[0] - b[0]) * gc[0]),
+                    );
+                    let d_a = t.mul_sub(dot, Block::load(&d_trans_final[h], r) * inv);
+                    let w = a * t;
+                    // The clamp at 0.99 passes no gradient where it is active.
+                    let d_raw = (valid & raw.lt(Block::splat(ALPHA_MAX))).select(d_a, zeros);
+                    let e = raw * d_raw;
+                    let ey = e * dy;
+                    for i in 0..BLOCK {
+                        acc[0] += e.0[i];
+                        acc[1] += ey.0[i];
+                        acc[2] = ey.0[i].mul_add(dy.0[i], acc[2]);
+                        for c in 0..3 {
+                            acc[3 + c] = w.0[i].mul_add(gc[c].0[i], acc[3 + c]);
                         }
-                        // dσ/d(mean, conic) are linear in dσ·(dx, dy, dx², dx dy, dy²).
-                        let dx = dx.0[0];
-                        let moments = [
-                            -(dx * acc[0]),
-                            -acc[1],
-                            -(dx * dx * acc[0]),
-                            -(dx * acc[1]),
-                            -acc[2],
-                        ];
-                        for (sum, lanes) in sums
-                            .iter_mut()
-                            .zip(moments.into_iter().chain(acc[3..].iter().copied()))
-                        {
-                            *sum += lanes.reduce_add();
-                        }
+                        acc[6] = g.0[i].mul_add(d_raw.0[i], acc[6]);
                     }
-                    // Sums in a fixed order, so the result does not depend on which halves
-                    // were skipped; then the moments to the mean and conic.
-                    let [sx, sy, sxx, sxy, syy, ..] = sums;
-                    let [ca, cb, cc] = s.conic;
-                    let slot = F * (tile_start + k);
-                    out[slot] = -(ca * sx + cb * sy);
-                    out[slot + 1] = -(cb * sx + cc * sy);
-                    out[slot + 2] = 0.5 * sxx;
-                    out[slot + 3] = sxy;
-                    out[slot + 4] = 0.5 * syy;
-                    out[slot + 5..slot + F].copy_from_slice(&sums[5..]);
+                    for c in 0..3 {
+                        a.mul_add(col[c], one_minus * b[c])
+                            .store(&mut behind[c][h], r);
+                    }
+                    t.store(&mut trans[h], r);
+                }
+                // dσ/d(mean, conic) are linear in dσ·(dx, dy, dx², dx dy, dy²).
+                let dx = dx.0[0];
+                let moments = [
+                    -(dx * acc[0]),
+                    -acc[1],
+                    -(dx * dx * acc[0]),
+                    -(dx * acc[1]),
+                    -acc[2],
+                ];
+                for (sum, lanes) in sums
+                    .iter_mut()
+                    .zip(moments.into_iter().chain(acc[3..].iter().copied()))
+                {
+                    *sum += lanes.reduce_add();
                 }
             }
-        });
+            // Sums in a fixed order, so the result does not depend on which halves
+            // were skipped; then the moments to the mean and conic.
+            let [sx, sy, sxx, sxy, syy, ..] = sums;
+            let [ca, cb, cc] = s.conic;
+            let slot = F * (tile_start + k);
+            out[slot] = -(ca * sx + cb * sy);
+            out[slot + 1] = -(cb * sx + cc * sy);
+            out[slot + 2] = 0.5 * sxx;
+            out[slot + 3] = sxy;
+            out[slot + 4] = 0.5 * syy;
+            out[slot + 5..slot + F].copy_from_slice(&sums[5..]);
+        }
+    }
 }
 
 /// Sums the per-pair gradients into per-Gaussian screen gradients `[N, 9]`, in a fixed
@@ -852,7 +921,7 @@ mod tests {
         for i in 0..100_000 {
             let base = -90.0 * i as f32 / 100_000.0;
             let x: [f32; 8] = std::array::from_fn(|j| base - j as f32 * 1.7e-4);
-            let v = exp_nonpositive_lanes(f32x8::from(x)).to_array();
+            let v = exp_nonpositive_lanes(Portable::from_array(x)).to_array();
             for j in 0..8 {
                 assert_eq!(
                     v[j].to_bits(),

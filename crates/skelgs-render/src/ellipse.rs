@@ -6,7 +6,7 @@
 //! only ever leave out pixels whose σ is above the limit, so the images and gradients are
 //! those of the per-pixel rule.
 
-use wide::f32x8;
+use crate::f32x8::F32x8;
 
 /// One Gaussian's ellipse `σ ≤ limit`, in f64, asked which offsets `dx` it reaches within
 /// horizontal bands (the binning's tile rows): its extremes are found once for all of
@@ -27,6 +27,7 @@ pub struct Ellipse {
 }
 
 impl Ellipse {
+    #[inline(always)]
     pub fn new(conic: [f32; 3], limit: f32) -> Ellipse {
         let [a, b, c] = conic.map(f64::from);
         let limit = f64::from(limit);
@@ -45,6 +46,7 @@ impl Ellipse {
     /// `y.0 ≤ dy ≤ y.1`, or None where it misses the band. The chord's right end is
     /// concave in `dy` and its left end convex, so over the band they are furthest out at
     /// the ellipse's own extremes, or at the band's edge nearest them.
+    #[inline(always)]
     pub fn band_span(&self, y: (f64, f64)) -> Option<(f64, f64)> {
         let (y0, y1) = (y.0.max(-self.y_extent), y.1.min(self.y_extent));
         if !(y0 <= y1) {
@@ -72,6 +74,7 @@ pub struct Chord {
 }
 
 impl Chord {
+    #[inline(always)]
     pub fn new(conic: [f32; 3], limit: f32) -> Chord {
         let [a, b, c] = conic.map(f64::from);
         let reach = 2.0 * f64::from(limit) / a;
@@ -98,11 +101,11 @@ impl Chord {
     /// where `reached` masks the rows that meet the ellipse (`lo`, `hi` are meaningless
     /// in the others).
     #[inline(always)]
-    pub fn spans(&self, dy: f32x8) -> (f32x8, f32x8, f32x8) {
-        let disc = f32x8::splat(self.reach) - f32x8::splat(self.narrowing) * dy * dy;
-        let reached = disc.simd_ge(f32x8::ZERO);
-        let centre = f32x8::splat(self.slope) * dy;
-        let half = disc.max(f32x8::ZERO).sqrt();
+    pub fn spans<V: F32x8>(&self, dy: V) -> (V, V, V) {
+        let disc = V::splat(self.reach) - V::splat(self.narrowing) * dy * dy;
+        let reached = disc.ge(V::splat(0.0));
+        let centre = V::splat(self.slope) * dy;
+        let half = disc.max(V::splat(0.0)).sqrt();
         (centre - half, centre + half, reached)
     }
 }
@@ -110,6 +113,7 @@ impl Chord {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::f32x8::Portable;
 
     fn sigma(conic: [f32; 3], dx: f64, dy: f64) -> f64 {
         let [a, b, c] = conic.map(f64::from);
@@ -194,9 +198,9 @@ mod tests {
                     .filter(|&dx| sigma(conic, dx, dy as f64) <= limit as f64)
                     .collect();
                 // The eight-row form agrees bit for bit.
-                let (lo8, hi8, reached) = chord.spans(f32x8::splat(dy));
+                let (lo8, hi8, reached) = chord.spans(Portable::splat(dy));
                 let vector =
-                    (reached.to_bitmask() == 0xff).then(|| (lo8.to_array()[3], hi8.to_array()[3]));
+                    (reached.bitmask() == 0xff).then(|| (lo8.to_array()[3], hi8.to_array()[3]));
                 let bits = |v: Option<(f32, f32)>| v.map(|(a, b)| (a.to_bits(), b.to_bits()));
                 assert_eq!(bits(vector), bits(chord.span(dy)), "{conic:?} row {dy}");
                 match chord.span(dy) {

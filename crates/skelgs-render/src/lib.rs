@@ -14,6 +14,7 @@
 
 pub mod composite;
 pub mod ellipse;
+pub mod f32x8;
 pub mod loss;
 pub mod project;
 pub mod reference;

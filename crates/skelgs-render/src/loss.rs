@@ -45,20 +45,25 @@ fn sum_and_grad(
             chunks
                 .zip(grad.par_chunks_mut(LOSS_CHUNK))
                 .map(|((p, t), g)| {
-                    for ((g, &p), &t) in g.iter_mut().zip(p).zip(t) {
-                        update(g, p, t);
-                    }
-                    sum_pairs(p, t, &term)
+                    skelgs_core::simd!({
+                        for ((g, &p), &t) in g.iter_mut().zip(p).zip(t) {
+                            update(g, p, t);
+                        }
+                        sum_pairs(p, t, &term)
+                    })
                 })
                 .collect()
         }
-        None => chunks.map(|(p, t)| sum_pairs(p, t, &term)).collect(),
+        None => chunks
+            .map(|(p, t)| skelgs_core::simd!(sum_pairs(p, t, &term)))
+            .collect(),
     };
     sums.iter().sum()
 }
 
 /// `Σ f(p_i, t_i)` in eight f64 partial sums, which vectorise (one running sum is a
 /// chain of dependent adds).
+#[inline(always)]
 fn sum_pairs(pred: &[f32], target: &[f32], f: impl Fn(f32, f32) -> f64) -> f64 {
     let (p8, t8) = (pred.chunks_exact(8), target.chunks_exact(8));
     let tail: f64 = (p8.remainder().iter().zip(t8.remainder()))

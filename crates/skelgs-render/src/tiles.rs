@@ -77,7 +77,7 @@ impl TileBins {
             .for_each(|(rows, keys)| {
                 rows.resize_with(tiles_y, Vec::new);
                 rows.iter_mut().for_each(Vec::clear);
-                for (j, &key) in keys.iter().enumerate() {
+                skelgs_core::simd!(for (j, &key) in keys.iter().enumerate() {
                     // The records are visited in depth order, scattered: ask ahead
                     // (a key's low half is the index).
                     if let Some(&ahead) = keys.get(j + PREFETCH) {
@@ -87,7 +87,7 @@ impl TileBins {
                     for_each_tile(proj, i as usize, tiles_x, |row, t| {
                         rows[row].push((t as u32, i))
                     });
-                }
+                })
             });
         // Per tile row in parallel: its tiles' counts, then (after the prefix sum) its
         // tiles' lists, chunk after chunk, so each list keeps the depth order.
@@ -165,6 +165,7 @@ fn sort_by_depth(keys: &mut Vec<u64>, scratch: &mut Vec<u64>) {
 /// ellipse of the visible Gaussian `i` reaches: per tile row of its bounding box, the
 /// tiles holding a pixel centre of the box within the offsets where the ellipse meets
 /// the row's band of pixel centres.
+#[inline(always)]
 fn for_each_tile(proj: &Projected, i: usize, tiles_x: usize, mut f: impl FnMut(usize, usize)) {
     let s = &proj.splats[i];
     let [bx0, by0, bx1, by1] = s.bounds.map(|b| b as usize);

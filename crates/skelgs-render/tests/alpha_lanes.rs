@@ -16,18 +16,26 @@ use skelgs_core::{Camera, Gaussians, Orbit};
 use skelgs_render::composite::{
     exp_nonpositive, exp_nonpositive_lanes, pixel_alpha, Lanes, ALPHA_MAX, T_STOP,
 };
+#[cfg(target_arch = "x86_64")]
+use skelgs_render::f32x8::Avx2;
+use skelgs_render::f32x8::{F32x8, Portable};
 use skelgs_render::project::ALPHA_MIN;
 use skelgs_render::tiles::TILE;
 use skelgs_render::Rasterizer;
-use wide::f32x8;
 
 /// One pixel's inputs: dx, dy, conic (a, b, c), opacity.
 type Input = (f32, f32, [f32; 3], f32);
 
-/// Checks eight inputs: the eight-lane result equals the one-lane result in every lane.
+/// Checks eight inputs: the eight-lane result equals the one-lane result in every lane,
+/// with both implementations of the lanes (the AVX2 one where the CPU has it).
 fn check_lanes(inputs: &[Input; 8]) {
-    let lane =
-        |f: fn(&Input) -> f32| f32x8::from(std::array::from_fn::<f32, 8, _>(|i| f(&inputs[i])));
+    check_lanes_with::<Portable>(inputs);
+    skelgs_core::simd!(V, Avx2, Portable => check_lanes_with::<V>(inputs));
+}
+
+#[inline(always)]
+fn check_lanes_with<V: F32x8>(inputs: &[Input; 8]) {
+    let lane = |f: fn(&Input) -> f32| V::from_array(std::array::from_fn(|i| f(&inputs[i])));
     let v = pixel_alpha(
         lane(|p| p.0),
         lane(|p| p.1),
@@ -40,7 +48,7 @@ fn check_lanes(inputs: &[Input; 8]) {
         v.raw.to_array(),
         v.alpha.to_array(),
     );
-    let passes = v.passes.to_bitmask();
+    let passes = v.passes.bitmask();
     for (i, &(dx, dy, conic, o)) in inputs.iter().enumerate() {
         let s = pixel_alpha(dx, dy, conic, o);
         let what = format!("dx {dx:e} dy {dy:e} conic {conic:?} opacity {o:e}");
@@ -206,7 +214,10 @@ fn exp_is_the_same_on_both_paths_everywhere() {
         xs.push(-1.0);
     }
     for chunk in xs.chunks_exact(8) {
-        let v = exp_nonpositive_lanes(f32x8::from(<[f32; 8]>::try_from(chunk).unwrap())).to_array();
+        let x = <[f32; 8]>::try_from(chunk).unwrap();
+        let v = exp_nonpositive_lanes(Portable::from_array(x)).to_array();
+        let fast = skelgs_core::simd!(V, Avx2, Portable => exp_nonpositive_lanes(V::from_array(x)).to_array());
+        assert_eq!(v.map(f32::to_bits), fast.map(f32::to_bits), "e^{x:?}");
         for (i, &x) in chunk.iter().enumerate() {
             let s = exp_nonpositive(x);
             assert_eq!(v[i].to_bits(), s.to_bits(), "e^{x}");

@@ -408,6 +408,7 @@ fn bench_render(args: &BenchRenderArgs) -> Result<()> {
             "gaussians": g.len(), "intersections": per_frame.round() as u64,
             "views": args.views, "width": w, "height": h, "iters": args.iters,
             "threads": rayon::current_num_threads(),
+            "kernels": skelgs_core::simd::kernels().name(),
         });
         if let Some(passes) = &passes {
             let passes: serde_json::Map<String, serde_json::Value> = passes
@@ -419,10 +420,11 @@ fn bench_render(args: &BenchRenderArgs) -> Result<()> {
         println!("{report}");
     } else {
         println!(
-            "{} Gaussians, {w}x{h}, {} view(s) per step, {} threads, {} steps",
+            "{} Gaussians, {w}x{h}, {} view(s) per step, {} threads, {} kernels, {} steps",
             g.len(),
             args.views,
             rayon::current_num_threads(),
+            skelgs_core::simd::kernels().name(),
             args.iters
         );
         println!("forward   {forward_ms:9.2} ms per step  ({fps:.1} frames/s)");

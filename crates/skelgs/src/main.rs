@@ -101,6 +101,7 @@ fn main() {
         .with_target(false)
         .without_time()
         .init();
+    tracing::debug!(kernels = skelgs_core::simd::kernels().name(), "CPU kernels");
     let cli = Cli::parse();
     if let Err(e) = dispatch(cli.command) {
         eprintln!("error: {e:#}");
