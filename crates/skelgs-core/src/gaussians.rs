@@ -82,6 +82,7 @@ impl Gaussians {
         self.sh.extend_from_slice(sh);
     }
 
+    #[inline]
     pub fn mean(&self, i: usize) -> Vec3 {
         Vec3::from_slice(&self.means[3 * i..3 * i + 3])
     }
@@ -119,6 +120,7 @@ impl Gaussians {
     }
 
     /// The SH coefficients of Gaussian i, `K*3` values.
+    #[inline]
     pub fn sh_of(&self, i: usize) -> &[f32] {
         let n = self.sh_coeffs() * 3;
         &self.sh[n * i..n * (i + 1)]
@@ -168,6 +170,7 @@ impl Gaussians {
 }
 
 /// The logistic function.
+#[inline]
 pub fn sigmoid(x: f32) -> f32 {
     1.0 / (1.0 + (-x).exp())
 }

@@ -109,6 +109,7 @@ impl Projected {
 }
 
 /// Rotation matrix of a normalised w-first quaternion.
+#[inline(always)]
 fn quat_to_mat(w: f32, x: f32, y: f32, z: f32) -> Mat3 {
     Mat3::from_cols(
         Vec3::new(
@@ -192,6 +193,7 @@ impl Intrinsics {
     }
 
     /// The EWA footprint of Gaussian i, or None when it is behind the near plane or degenerate.
+    #[inline(always)]
     fn footprint(&self, g: &Gaussians, i: usize) -> Option<Footprint> {
         let p_cam = self.rot * g.mean(i) + self.trans;
         let z = p_cam.z;
@@ -244,6 +246,7 @@ impl Intrinsics {
         })
     }
 
+    #[inline(always)]
     fn view_dir(&self, mean: Vec3) -> (Vec3, f32) {
         let v = mean - self.centre;
         let len = v.length();
@@ -285,8 +288,9 @@ pub fn project(g: &Gaussians, cam: &Camera, out: &mut Projected) {
                 ((((((((mean2d, conic), depth), radius), colour), opacity), bound), limit), splat),
             )| {
                 // The Gaussian's arrays, written by a closure whose early returns are the
-                // culls; then the record copied from them.
-                (|| {
+                // culls; then the record copied from them. In `simd!`'s copies: the SH
+                // sums and the small matrix products take AVX2 and FMA's encodings.
+                skelgs_core::simd!((|| {
                     let mean = g.mean(i);
                     *depth = (intr.rot * mean + intr.trans).z;
                     mean2d.fill(0.0);
@@ -349,7 +353,7 @@ pub fn project(g: &Gaussians, cam: &Camera, out: &mut Projected) {
                     // that ellipse they reach 2 e² s00 s11 / det, and a few roundings of 2^-24
                     // each are far below the 1e-5 of it allowed.
                     *limit = 0.5 * e * e * (1.0 + 4e-5 * f.s00 * f.s11 / det);
-                })();
+                })());
                 *splat = Splat {
                     mean: [mean2d[0], mean2d[1]],
                     conic: [conic[0], conic[1], conic[2]],
@@ -417,110 +421,113 @@ pub fn project_backward(
         .enumerate()
         .for_each(
             |(i, (((((d_mean, d_quat), d_log_scale), d_logit), d_sh), d_abs))| {
-                if !proj.is_visible(i) {
-                    return;
-                }
-                let sg = ScreenGrad::from_slice(
-                    &screen[ScreenGrad::FLOATS * i..ScreenGrad::FLOATS * (i + 1)],
-                );
-                *d_abs += length_without_overflow(sg.mean2d);
-                let Some(f) = intr.footprint(g, i) else {
-                    return;
-                };
-                let mean = g.mean(i);
-
-                // Opacity: o = sigmoid(l).
-                let o = proj.opacities[i];
-                *d_logit += sg.opacity * o * (1.0 - o);
-
-                // Colour: c = max(Σ sh_k Y_k(dir) + 0.5, 0), dir = normalise(mean − centre).
-                let coeffs = g.sh_of(i);
-                let (dir, dist) = intr.view_dir(mean);
-                let mut y = [0.0; 16];
-                let raw = sh::colour_and_basis(degree, dir, coeffs, &mut y);
-                let d_raw = Vec3::select(raw.cmpge(Vec3::ZERO), sg.colour, Vec3::ZERO);
-                for kk in 0..k {
-                    for c in 0..3 {
-                        d_sh[3 * kk + c] += d_raw[c] * y[kk];
+                skelgs_core::simd!({
+                    if !proj.is_visible(i) {
+                        return;
                     }
-                }
-                let mut d_mean_world = Vec3::ZERO;
-                if degree > 0 && dist > 0.0 {
-                    let mut dy = [Vec3::ZERO; 16];
-                    sh::basis_gradient(degree, dir, &mut dy);
-                    let mut d_dir = Vec3::ZERO;
-                    for kk in 1..k {
-                        let c = Vec3::new(coeffs[3 * kk], coeffs[3 * kk + 1], coeffs[3 * kk + 2]);
-                        d_dir += d_raw.dot(c) * dy[kk];
+                    let sg = ScreenGrad::from_slice(
+                        &screen[ScreenGrad::FLOATS * i..ScreenGrad::FLOATS * (i + 1)],
+                    );
+                    *d_abs += length_without_overflow(sg.mean2d);
+                    let Some(f) = intr.footprint(g, i) else {
+                        return;
+                    };
+                    let mean = g.mean(i);
+
+                    // Opacity: o = sigmoid(l).
+                    let o = proj.opacities[i];
+                    *d_logit += sg.opacity * o * (1.0 - o);
+
+                    // Colour: c = max(Σ sh_k Y_k(dir) + 0.5, 0), dir = normalise(mean − centre).
+                    let coeffs = g.sh_of(i);
+                    let (dir, dist) = intr.view_dir(mean);
+                    let mut y = [0.0; 16];
+                    let raw = sh::colour_and_basis(degree, dir, coeffs, &mut y);
+                    let d_raw = Vec3::select(raw.cmpge(Vec3::ZERO), sg.colour, Vec3::ZERO);
+                    for kk in 0..k {
+                        for c in 0..3 {
+                            d_sh[3 * kk + c] += d_raw[c] * y[kk];
+                        }
                     }
-                    d_mean_world += (d_dir - dir * dir.dot(d_dir)) / dist;
-                }
-
-                // Conic = inverse of the dilated 2D covariance: dΣ2 = −M G M.
-                let det = f.s00 * f.s11 - f.s01 * f.s01;
-                let (a, b, c) = (f.s11 / det, -f.s01 / det, f.s00 / det);
-                let (ga, gb, gc) = (sg.conic.x, 0.5 * sg.conic.y, sg.conic.z);
-                // M G = [[a ga + b gb, a gb + b gc], [b ga + c gb, b gb + c gc]]
-                let (mg00, mg01, mg10, mg11) = (
-                    a * ga + b * gb,
-                    a * gb + b * gc,
-                    b * ga + c * gb,
-                    b * gb + c * gc,
-                );
-                let g00 = -(mg00 * a + mg01 * b);
-                let g01 = -(mg00 * b + mg01 * c);
-                let g11 = -(mg10 * b + mg11 * c);
-
-                // Σ2 = T Σ Tᵀ + 0.3 I with T rows t0, t1: dΣ = Tᵀ G T, dT = 2 G T Σ.
-                let d_cov3d = g00 * outer(f.t0, f.t0)
-                    + g01 * (outer(f.t0, f.t1) + outer(f.t1, f.t0))
-                    + g11 * outer(f.t1, f.t1);
-                let d_t0 = 2.0 * (f.cov3d * (g00 * f.t0 + g01 * f.t1));
-                let d_t1 = 2.0 * (f.cov3d * (g01 * f.t0 + g11 * f.t1));
-
-                // T = J W: J00 = fx/z, J02 = −fx u/z, J11 = fy/z, J12 = −fy v/z.
-                let w = intr.rot.transpose();
-                let (d_j00, d_j02) = (d_t0.dot(w.col(0)), d_t0.dot(w.col(2)));
-                let (d_j11, d_j12) = (d_t1.dot(w.col(1)), d_t1.dot(w.col(2)));
-                let (x, yc, z) = (f.p_cam.x, f.p_cam.y, f.p_cam.z);
-                let (fx, fy) = (intr.fx, intr.fy);
-                let mut d_pc = Vec3::ZERO;
-                d_pc.z += -fx / (z * z) * d_j00 - fy / (z * z) * d_j11;
-                d_pc.z += fx * f.u.x / (z * z) * d_j02 + fy * f.u.y / (z * z) * d_j12;
-                let (d_u, d_v) = (-fx / z * d_j02, -fy / z * d_j12);
-                if !f.clamped[0] {
-                    d_pc.x += d_u / z;
-                    d_pc.z -= d_u * x / (z * z);
-                }
-                if !f.clamped[1] {
-                    d_pc.y += d_v / z;
-                    d_pc.z -= d_v * yc / (z * z);
-                }
-                // Mean: (fx x/z + cx, fy y/z + cy).
-                d_pc.x += fx / z * sg.mean2d.x;
-                d_pc.y += fy / z * sg.mean2d.y;
-                d_pc.z -= (fx * x * sg.mean2d.x + fy * yc * sg.mean2d.y) / (z * z);
-                d_mean_world += intr.rot.transpose() * d_pc;
-                for (dst, v) in d_mean.iter_mut().zip(d_mean_world.to_array()) {
-                    *dst += v;
-                }
-
-                // Σ = (R S)(R S)ᵀ: d(RS) = 2 dΣ R S, dR_ij = d(RS)_ij s_j, ds_j = Σ_i d(RS)_ij R_ij.
-                let rs = f.rot * Mat3::from_diagonal(f.scale);
-                let d_rs = 2.0 * d_cov3d * rs;
-                let mut d_rot = Mat3::ZERO;
-                for j in 0..3 {
-                    *d_rot.col_mut(j) = d_rs.col(j) * f.scale[j];
-                    d_log_scale[j] += d_rs.col(j).dot(f.rot.col(j)) * f.scale[j];
-                }
-                if f.q_norm > 0.0 && f.q_norm.is_finite() {
-                    let dq = quat_mat_backward(f.q, d_rot);
-                    let q = f.q;
-                    let dot = dq[0] * q[0] + dq[1] * q[1] + dq[2] * q[2] + dq[3] * q[3];
-                    for j in 0..4 {
-                        d_quat[j] += (dq[j] - q[j] * dot) / f.q_norm;
+                    let mut d_mean_world = Vec3::ZERO;
+                    if degree > 0 && dist > 0.0 {
+                        let mut dy = [Vec3::ZERO; 16];
+                        sh::basis_gradient(degree, dir, &mut dy);
+                        let mut d_dir = Vec3::ZERO;
+                        for kk in 1..k {
+                            let c =
+                                Vec3::new(coeffs[3 * kk], coeffs[3 * kk + 1], coeffs[3 * kk + 2]);
+                            d_dir += d_raw.dot(c) * dy[kk];
+                        }
+                        d_mean_world += (d_dir - dir * dir.dot(d_dir)) / dist;
                     }
-                }
+
+                    // Conic = inverse of the dilated 2D covariance: dΣ2 = −M G M.
+                    let det = f.s00 * f.s11 - f.s01 * f.s01;
+                    let (a, b, c) = (f.s11 / det, -f.s01 / det, f.s00 / det);
+                    let (ga, gb, gc) = (sg.conic.x, 0.5 * sg.conic.y, sg.conic.z);
+                    // M G = [[a ga + b gb, a gb + b gc], [b ga + c gb, b gb + c gc]]
+                    let (mg00, mg01, mg10, mg11) = (
+                        a * ga + b * gb,
+                        a * gb + b * gc,
+                        b * ga + c * gb,
+                        b * gb + c * gc,
+                    );
+                    let g00 = -(mg00 * a + mg01 * b);
+                    let g01 = -(mg00 * b + mg01 * c);
+                    let g11 = -(mg10 * b + mg11 * c);
+
+                    // Σ2 = T Σ Tᵀ + 0.3 I with T rows t0, t1: dΣ = Tᵀ G T, dT = 2 G T Σ.
+                    let d_cov3d = g00 * outer(f.t0, f.t0)
+                        + g01 * (outer(f.t0, f.t1) + outer(f.t1, f.t0))
+                        + g11 * outer(f.t1, f.t1);
+                    let d_t0 = 2.0 * (f.cov3d * (g00 * f.t0 + g01 * f.t1));
+                    let d_t1 = 2.0 * (f.cov3d * (g01 * f.t0 + g11 * f.t1));
+
+                    // T = J W: J00 = fx/z, J02 = −fx u/z, J11 = fy/z, J12 = −fy v/z.
+                    let w = intr.rot.transpose();
+                    let (d_j00, d_j02) = (d_t0.dot(w.col(0)), d_t0.dot(w.col(2)));
+                    let (d_j11, d_j12) = (d_t1.dot(w.col(1)), d_t1.dot(w.col(2)));
+                    let (x, yc, z) = (f.p_cam.x, f.p_cam.y, f.p_cam.z);
+                    let (fx, fy) = (intr.fx, intr.fy);
+                    let mut d_pc = Vec3::ZERO;
+                    d_pc.z += -fx / (z * z) * d_j00 - fy / (z * z) * d_j11;
+                    d_pc.z += fx * f.u.x / (z * z) * d_j02 + fy * f.u.y / (z * z) * d_j12;
+                    let (d_u, d_v) = (-fx / z * d_j02, -fy / z * d_j12);
+                    if !f.clamped[0] {
+                        d_pc.x += d_u / z;
+                        d_pc.z -= d_u * x / (z * z);
+                    }
+                    if !f.clamped[1] {
+                        d_pc.y += d_v / z;
+                        d_pc.z -= d_v * yc / (z * z);
+                    }
+                    // Mean: (fx x/z + cx, fy y/z + cy).
+                    d_pc.x += fx / z * sg.mean2d.x;
+                    d_pc.y += fy / z * sg.mean2d.y;
+                    d_pc.z -= (fx * x * sg.mean2d.x + fy * yc * sg.mean2d.y) / (z * z);
+                    d_mean_world += intr.rot.transpose() * d_pc;
+                    for (dst, v) in d_mean.iter_mut().zip(d_mean_world.to_array()) {
+                        *dst += v;
+                    }
+
+                    // Σ = (R S)(R S)ᵀ: d(RS) = 2 dΣ R S, dR_ij = d(RS)_ij s_j, ds_j = Σ_i d(RS)_ij R_ij.
+                    let rs = f.rot * Mat3::from_diagonal(f.scale);
+                    let d_rs = 2.0 * d_cov3d * rs;
+                    let mut d_rot = Mat3::ZERO;
+                    for j in 0..3 {
+                        *d_rot.col_mut(j) = d_rs.col(j) * f.scale[j];
+                        d_log_scale[j] += d_rs.col(j).dot(f.rot.col(j)) * f.scale[j];
+                    }
+                    if f.q_norm > 0.0 && f.q_norm.is_finite() {
+                        let dq = quat_mat_backward(f.q, d_rot);
+                        let q = f.q;
+                        let dot = dq[0] * q[0] + dq[1] * q[1] + dq[2] * q[2] + dq[3] * q[3];
+                        for j in 0..4 {
+                            d_quat[j] += (dq[j] - q[j] * dot) / f.q_norm;
+                        }
+                    }
+                })
             },
         );
 }
@@ -528,6 +535,7 @@ pub fn project_backward(
 /// `|v|`, also where `|v|²` overflows f32 although `|v|` does not (huge but finite
 /// gradients, e.g. behind a Gaussian with a huge colour, would otherwise give an infinite
 /// densification statistic); bit for bit `v.length()` wherever that is finite.
+#[inline(always)]
 fn length_without_overflow(v: Vec2) -> f32 {
     let plain = v.length();
     if plain.is_finite() || !v.is_finite() {
@@ -538,11 +546,13 @@ fn length_without_overflow(v: Vec2) -> f32 {
 }
 
 /// `a bᵀ`.
+#[inline(always)]
 fn outer(a: Vec3, b: Vec3) -> Mat3 {
     Mat3::from_cols(a * b.x, a * b.y, a * b.z)
 }
 
 /// Gradient of `quat_to_mat(q)` with respect to the normalised quaternion (w, x, y, z).
+#[inline(always)]
 fn quat_mat_backward(q: [f32; 4], d: Mat3) -> [f32; 4] {
     let [w, x, y, z] = q;
     // g(i, j) = dL/dR_ij (row i, column j).

@@ -24,6 +24,7 @@ const C3: [f32; 7] = [
 ];
 
 /// The basis values `Y_k(d)` for `k < (degree+1)²` at the unit direction `d`.
+#[inline(always)]
 pub fn basis(degree: u32, d: Vec3, out: &mut [f32; 16]) {
     let (x, y, z) = (d.x, d.y, d.z);
     out[0] = SH_C0;
@@ -52,6 +53,7 @@ pub fn basis(degree: u32, d: Vec3, out: &mut [f32; 16]) {
 }
 
 /// The gradients `∂Y_k/∂d` of [`basis`] with respect to the (unit) direction components.
+#[inline(always)]
 pub fn basis_gradient(degree: u32, d: Vec3, out: &mut [Vec3; 16]) {
     let (x, y, z) = (d.x, d.y, d.z);
     out[0] = Vec3::ZERO;
@@ -80,12 +82,14 @@ pub fn basis_gradient(degree: u32, d: Vec3, out: &mut [Vec3; 16]) {
 }
 
 /// The unclamped colour `Σ_k sh[k] Y_k(d) + 0.5` per channel; `sh` is `[K,3]`.
+#[inline(always)]
 pub fn colour(degree: u32, d: Vec3, sh: &[f32]) -> Vec3 {
     let mut y = [0.0; 16];
     colour_and_basis(degree, d, sh, &mut y)
 }
 
 /// [`colour`], also leaving the basis values in `y` (the backward needs both).
+#[inline(always)]
 pub fn colour_and_basis(degree: u32, d: Vec3, sh: &[f32], y: &mut [f32; 16]) -> Vec3 {
     basis(degree, d, y);
     let mut c = Vec3::splat(0.5);
