@@ -132,13 +132,17 @@ impl ParamGroup {
         let bias2 = 1.0 - (adam.beta2 as f64).powi(self.steps as i32);
         let step_size = (lr as f64 / bias1) as f32;
         let bias2_sqrt = (bias2.sqrt()) as f32;
-        let (b1, b2) = (adam.beta1, adam.beta2);
-        skelgs_core::simd!(for i in 0..self.values.len() {
-            let g = self.grad[i];
-            self.m[i] = b1 * self.m[i] + (1.0 - b1) * g;
-            self.v[i] = b2 * self.v[i] + (1.0 - b2) * g * g;
-            let denom = self.v[i].sqrt() / bias2_sqrt + adam.eps;
-            self.values[i] -= step_size * self.m[i] / denom;
+        let (b1, b2, eps) = (adam.beta1, adam.beta2, adam.eps);
+        // Zipped slices, taken apart before the loop: indexing the fields through the
+        // `self` that `simd!`'s closure captures reloads every vector's pointer after each
+        // store and does not vectorise (a sixth of a non-rigid step's samples).
+        let values = self.values.iter_mut().zip(&self.grad);
+        let moments = self.m.iter_mut().zip(self.v.iter_mut());
+        skelgs_core::simd!(for ((x, &g), (m, v)) in values.zip(moments) {
+            *m = b1 * *m + (1.0 - b1) * g;
+            *v = b2 * *v + (1.0 - b2) * g * g;
+            let denom = v.sqrt() / bias2_sqrt + eps;
+            *x -= step_size * *m / denom;
         })
     }
 
