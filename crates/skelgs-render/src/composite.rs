@@ -7,6 +7,10 @@
 //! a half at a time ([`Block`]), so the per-pixel arithmetic vectorises in both passes
 //! and keeps the core busy; each pixel still sees its Gaussians in depth order, so the
 //! result is the per-pixel rule.
+//!
+//! Both passes are generic over the 8-lane vector ([`F32x8`]) and run per tile row in
+//! `skelgs_core::simd!`: with [`Avx2`](crate::f32x8) where the CPU has AVX2 and FMA,
+//! with [`Portable`] elsewhere, the same bits either way.
 
 use glam::Vec3;
 use rayon::prelude::*;
@@ -504,7 +508,9 @@ pub fn forward(
                 trans,
                 last,
             };
-            skelgs_core::simd!(V, Avx2, Portable => forward_row::<V>(bins, proj, row, (width, height), background, out))
+            skelgs_core::simd!(V, Avx2, Portable => {
+                forward_row::<V>(bins, proj, row, (width, height), background, out)
+            })
         });
 }
 
