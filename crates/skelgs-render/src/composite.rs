@@ -448,10 +448,16 @@ impl TileSplat {
 /// Lanes of one vector: a tile row is two of them.
 const HALF: usize = 8;
 
-/// The pixel offsets of half `h` of a tile row.
+/// The pixel offsets of half `h` of a tile row: a load from a table (built per call,
+/// the eight conversions cost the forward's per-pair set-up a tenth of its time on the
+/// donut fixture).
 #[inline(always)]
 fn lanes<V: F32x8>(h: usize) -> V {
-    V::from_array(std::array::from_fn(|l| (HALF * h + l) as f32))
+    const OFFSETS: [[f32; HALF]; 2] = [
+        [0., 1., 2., 3., 4., 5., 6., 7.],
+        [8., 9., 10., 11., 12., 13., 14., 15.],
+    ];
+    V::from_array(OFFSETS[h])
 }
 
 /// The eight lanes of a tile row's half from `lane(0..len)`, zero past `len` where the
