@@ -140,6 +140,17 @@ impl<V: F32x8> Lanes for V {
 /// Gaussians at 512²; two rows measured in between).
 const BLOCK: usize = 4;
 
+/// `[f(0), f(1), …]`, as a loop into an array: `array::from_fn` was left a call in the
+/// portable copy, and the kernels' arithmetic behind it unvectorised (10× slower).
+#[inline(always)]
+fn each<T: Copy, const N: usize>(f: impl Fn(usize) -> T) -> [T; N] {
+    let mut out = [f(0); N];
+    for (i, o) in out.iter_mut().enumerate().skip(1) {
+        *o = f(i);
+    }
+    out
+}
+
 /// A tile's rows, padded so that a block starting at any row of the tile stays in bounds.
 const PADDED: usize = TILE + BLOCK - 1;
 
@@ -153,7 +164,7 @@ macro_rules! block_op {
             type Output = Block<V>;
             #[inline(always)]
             fn $method(self, rhs: Block<V>) -> Block<V> {
-                Block(std::array::from_fn(|i| self.0[i].$method(rhs.0[i])))
+                Block(each(|i| self.0[i].$method(rhs.0[i])))
             }
         }
     };
@@ -168,18 +179,16 @@ block_op!(BitXor, bitxor);
 impl<V: F32x8> Block<V> {
     #[inline(always)]
     fn map(self, f: impl Fn(V) -> V) -> Block<V> {
-        Block(std::array::from_fn(|i| f(self.0[i])))
+        Block(each(|i| f(self.0[i])))
     }
     #[inline(always)]
     fn zip(self, other: Block<V>, f: impl Fn(V, V) -> V) -> Block<V> {
-        Block(std::array::from_fn(|i| f(self.0[i], other.0[i])))
+        Block(each(|i| f(self.0[i], other.0[i])))
     }
     /// Lanes of `on_true` where `self` (a mask) is set, else of `on_false`.
     #[inline(always)]
     fn select(self, on_true: Block<V>, on_false: Block<V>) -> Block<V> {
-        Block(std::array::from_fn(|i| {
-            self.0[i].select(on_true.0[i], on_false.0[i])
-        }))
+        Block(each(|i| self.0[i].select(on_true.0[i], on_false.0[i])))
     }
     /// `select` written as `on_false ^ (mask & (on_true ^ on_false))`, the same bits: LLVM
     /// turns a select whose result is stored back where `on_false` was loaded from into a
@@ -187,21 +196,19 @@ impl<V: F32x8> Block<V> {
     /// forward took 1.5× as long there.
     #[inline(always)]
     fn merge(self, on_true: Block<V>, on_false: Block<V>) -> Block<V> {
-        Block(std::array::from_fn(|i| {
+        Block(each(|i| {
             on_false.0[i] ^ (self.0[i] & (on_true.0[i] ^ on_false.0[i]))
         }))
     }
     /// `self · a − b`, rounded once.
     #[inline(always)]
     fn mul_sub(self, a: Block<V>, b: Block<V>) -> Block<V> {
-        Block(std::array::from_fn(|i| self.0[i].mul_sub(a.0[i], b.0[i])))
+        Block(each(|i| self.0[i].mul_sub(a.0[i], b.0[i])))
     }
     /// `b − self · a`, rounded once.
     #[inline(always)]
     fn mul_neg_add(self, a: Block<V>, b: Block<V>) -> Block<V> {
-        Block(std::array::from_fn(|i| {
-            self.0[i].mul_neg_add(a.0[i], b.0[i])
-        }))
+        Block(each(|i| self.0[i].mul_neg_add(a.0[i], b.0[i])))
     }
     #[inline(always)]
     fn lt(self, rhs: Block<V>) -> Block<V> {
@@ -227,7 +234,7 @@ impl<V: F32x8> Block<V> {
     /// Rows `r..r + BLOCK` of one half of a tile's state.
     #[inline(always)]
     fn load(rows: &[V; PADDED], r: usize) -> Block<V> {
-        Block(std::array::from_fn(|i| rows[r + i]))
+        Block(each(|i| rows[r + i]))
     }
     #[inline(always)]
     fn store(self, rows: &mut [V; PADDED], r: usize) {
@@ -255,9 +262,7 @@ impl<V: F32x8> Lanes for Block<V> {
     }
     #[inline(always)]
     fn mul_add(self, a: Block<V>, b: Block<V>) -> Block<V> {
-        Block(std::array::from_fn(|i| {
-            Lanes::mul_add(self.0[i], a.0[i], b.0[i])
-        }))
+        Block(each(|i| Lanes::mul_add(self.0[i], a.0[i], b.0[i])))
     }
     #[inline(always)]
     fn pow2_from_shifted(shifted: Block<V>) -> Block<V> {
@@ -274,7 +279,7 @@ fn on<V: F32x8>() -> V {
 /// The mask of rows `r..r + BLOCK` of a tile: the rows whose bit is set in `rows`.
 #[inline(always)]
 fn rows_in<V: F32x8>(rows: u32, r: usize) -> Block<V> {
-    Block(std::array::from_fn(|i| {
+    Block(each(|i| {
         if rows >> (r + i) & 1 == 1 {
             on()
         } else {
@@ -410,9 +415,7 @@ impl TileSplat {
     /// The pixel offsets `dy` of rows `r..r + BLOCK` of the tile starting at `y0`.
     #[inline(always)]
     fn dy<V: F32x8>(&self, y0: usize, r: usize) -> Block<V> {
-        Block(std::array::from_fn(|i| {
-            V::splat((y0 + r + i) as f32 + 0.5 - self.mean[1])
-        }))
+        Block(each(|i| V::splat((y0 + r + i) as f32 + 0.5 - self.mean[1])))
     }
 
     /// Per 8-lane half of the tile starting at `(x0, y0)`, the rows (bit r for tile row
@@ -466,9 +469,9 @@ fn lanes<V: F32x8>(h: usize) -> V {
 #[inline(always)]
 fn half_lanes<V: F32x8>(len: usize, lane: impl Fn(usize) -> f32) -> V {
     V::from_array(if len == HALF {
-        std::array::from_fn(lane)
+        each(lane)
     } else {
-        std::array::from_fn(|l| if l < len { lane(l) } else { 0.0 })
+        each(|l| if l < len { lane(l) } else { 0.0 })
     })
 }
 
@@ -567,9 +570,8 @@ fn forward_row<V: F32x8>(
             for h in 0..cols.div_ceil(HALF) {
                 let lanes = HALF * h..(HALF * h + HALF).min(cols);
                 let t = trans[h][r];
-                let rgb: [[f32; 8]; 3] = std::array::from_fn(|c| {
-                    (colour[c][h][r] + t * V::splat(background[c])).to_array()
-                });
+                let rgb: [[f32; 8]; 3] =
+                    each(|c| (colour[c][h][r] + t * V::splat(background[c])).to_array());
                 // Element loops, not `copy_from_slice`: a copy of a run this
                 // short whose length is not a constant is a call to memmove.
                 let pixels = image[3 * lanes.start..3 * lanes.end].chunks_exact_mut(3);
@@ -630,9 +632,9 @@ fn composite_tile<V: F32x8>(
         let s = TileSplat::new(proj, id as usize, x0, y0, rows);
         let k1 = Block::splat((k + 1) as f32);
         let limit = Block::splat(s.sigma_limit);
-        let conic: [Block<V>; 3] = std::array::from_fn(|i| Block::splat(s.conic[i]));
+        let conic: [Block<V>; 3] = each(|i| Block::splat(s.conic[i]));
         let opacity = Block::splat(s.opacity);
-        let col: [Block<V>; 3] = std::array::from_fn(|c| Block::splat(s.colour[c]));
+        let col: [Block<V>; 3] = each(|c| Block::splat(s.colour[c]));
         let (h0, h1) = (s.columns.0 / HALF, s.columns.1 / HALF);
         let box_rows = s.box_rows();
         for h in h0..=h1 {
@@ -779,7 +781,7 @@ fn backward_row<V: F32x8>(pass: &BackwardPass, row: usize, out: &mut [f32]) {
                 ];
                 // image = C + T bg and alpha = 1 − T give dL/dT = g·bg − dL/dalpha
                 // (the dot in `Vec3::dot`'s order, (x x' + y y') + z z').
-                let bg: [V; 3] = std::array::from_fn(|c| V::splat(background[c]));
+                let bg: [V; 3] = each(|c| V::splat(background[c]));
                 let dot = g[0] * bg[0] + g[1] * bg[1] + g[2] * bg[2];
                 trans[h][r] = t;
                 for c in 0..3 {
@@ -809,9 +811,9 @@ fn backward_row<V: F32x8>(pass: &BackwardPass, row: usize, out: &mut [f32]) {
             let s = TileSplat::new(proj, ids[k] as usize, x0, y0, rows);
             let chord = Chord::new(s.conic, s.sigma_limit);
             let reached = s.reached_rows::<V>(&chord, x0, y0);
-            let conic: [Block<V>; 3] = std::array::from_fn(|i| Block::splat(s.conic[i]));
+            let conic: [Block<V>; 3] = each(|i| Block::splat(s.conic[i]));
             let opacity = Block::splat(s.opacity);
-            let col: [Block<V>; 3] = std::array::from_fn(|c| Block::splat(s.colour[c]));
+            let col: [Block<V>; 3] = each(|c| Block::splat(s.colour[c]));
             let k32 = Block::splat(k as f32);
             let mut sums = [0.0f32; F];
             for h in 0..2 {
@@ -839,8 +841,8 @@ fn backward_row<V: F32x8>(pass: &BackwardPass, row: usize, out: &mut [f32]) {
                     // Transmittance in front of this Gaussian.
                     let t_behind = Block::load(&trans[h], r);
                     let t = t_behind * inv;
-                    let b: [Block<V>; 3] = std::array::from_fn(|c| Block::load(&behind[c][h], r));
-                    let gc: [Block<V>; 3] = std::array::from_fn(|c| Block::load(&d_col[c][h], r));
+                    let b: [Block<V>; 3] = each(|c| Block::load(&behind[c][h], r));
+                    let gc: [Block<V>; 3] = each(|c| Block::load(&d_col[c][h], r));
                     let dot = (col[2] - b[2]).mul_add(
                         gc[2],
                         (col[1] - b[1]).mul_add(gc[1], (col[0] - b[0]) * gc[0]),

@@ -64,18 +64,32 @@ pub trait F32x8:
 #[repr(C, align(32))]
 pub struct Portable([f32; 8]);
 
+// Loops into an array, not `array::from_fn`: that was left a call per lane in the
+// portable copy (two thirds of its samples), and nothing then vectorised.
 impl Portable {
     #[inline(always)]
     fn map(self, f: impl Fn(f32) -> f32) -> Portable {
-        Portable(std::array::from_fn(|l| f(self.0[l])))
+        let mut out = [0.0; 8];
+        for l in 0..8 {
+            out[l] = f(self.0[l]);
+        }
+        Portable(out)
     }
     #[inline(always)]
     fn zip(self, rhs: Portable, f: impl Fn(f32, f32) -> f32) -> Portable {
-        Portable(std::array::from_fn(|l| f(self.0[l], rhs.0[l])))
+        let mut out = [0.0; 8];
+        for l in 0..8 {
+            out[l] = f(self.0[l], rhs.0[l]);
+        }
+        Portable(out)
     }
     #[inline(always)]
     fn zip3(self, a: Portable, b: Portable, f: impl Fn(f32, f32, f32) -> f32) -> Portable {
-        Portable(std::array::from_fn(|l| f(self.0[l], a.0[l], b.0[l])))
+        let mut out = [0.0; 8];
+        for l in 0..8 {
+            out[l] = f(self.0[l], a.0[l], b.0[l]);
+        }
+        Portable(out)
     }
     #[inline(always)]
     fn bits(self, rhs: Portable, f: impl Fn(u32, u32) -> u32) -> Portable {
@@ -219,7 +233,7 @@ impl F32x8 for Portable {
     #[inline(always)]
     fn reduce_add(self) -> f32 {
         let l = self.0;
-        let q: [f32; 4] = std::array::from_fn(|i| l[i] + l[i + 4]);
+        let q = [l[0] + l[4], l[1] + l[5], l[2] + l[6], l[3] + l[7]];
         (q[0] + q[2]) + (q[1] + q[3])
     }
     #[inline(always)]
