@@ -48,21 +48,18 @@ pub fn kernels() -> Kernels {
 
 #[cold]
 fn decide() -> Kernels {
-    let portable = std::env::var("SKELGS_SIMD").is_ok_and(|v| v == "portable");
-    let kernels = if !portable && cpu_has_avx2_fma() {
-        Kernels::Avx2Fma
-    } else {
-        Kernels::Portable
-    };
-    CHOICE.store(kernels_code(kernels), Ordering::Relaxed);
-    kernels
+    choose(std::env::var("SKELGS_SIMD").is_ok_and(|v| v == "portable"))
 }
 
-fn kernels_code(kernels: Kernels) -> u8 {
-    match kernels {
-        Kernels::Avx2Fma => 1,
-        Kernels::Portable => 2,
-    }
+/// Records the portable kernels (`portable`) or the best the CPU has, and returns them.
+fn choose(portable: bool) -> Kernels {
+    let (kernels, code) = if !portable && cpu_has_avx2_fma() {
+        (Kernels::Avx2Fma, 1)
+    } else {
+        (Kernels::Portable, 2)
+    };
+    CHOICE.store(code, Ordering::Relaxed);
+    kernels
 }
 
 /// Whether this CPU has AVX2 and FMA (false off x86-64).
@@ -80,12 +77,7 @@ pub fn cpu_has_avx2_fma() -> bool {
 /// From now on, run the portable kernels (`true`) or the best the CPU has (`false`).
 /// Both give the same bits, so a run that switches loses nothing but speed.
 pub fn force_portable(portable: bool) {
-    let kernels = if !portable && cpu_has_avx2_fma() {
-        Kernels::Avx2Fma
-    } else {
-        Kernels::Portable
-    };
-    CHOICE.store(kernels_code(kernels), Ordering::Relaxed);
+    choose(portable);
 }
 
 /// Calls `f` inside a function compiled for AVX2 and FMA. `f` must be an

@@ -18,7 +18,7 @@ use rayon::prelude::*;
 use crate::ellipse::Chord;
 #[cfg(target_arch = "x86_64")]
 use crate::f32x8::Avx2;
-use crate::f32x8::{F32x8, Portable};
+use crate::f32x8::{each, F32x8, Portable};
 use crate::project::{Projected, ScreenGrad, ALPHA_MIN, PREFETCH};
 use crate::tiles::{split_by_offsets, TileBins, TILE};
 
@@ -139,17 +139,6 @@ impl<V: F32x8> Lanes for V {
 /// the core busy (the forward 1.4× faster than one row at a time on a 2-core Zen 1, 10k
 /// Gaussians at 512²; two rows measured in between).
 const BLOCK: usize = 4;
-
-/// `[f(0), f(1), …]`, as a loop into an array: `array::from_fn` was left a call in the
-/// portable copy, and the kernels' arithmetic behind it unvectorised (10× slower).
-#[inline(always)]
-fn each<T: Copy, const N: usize>(f: impl Fn(usize) -> T) -> [T; N] {
-    let mut out = [f(0); N];
-    for (i, o) in out.iter_mut().enumerate().skip(1) {
-        *o = f(i);
-    }
-    out
-}
 
 /// A tile's rows, padded so that a block starting at any row of the tile stays in bounds.
 const PADDED: usize = TILE + BLOCK - 1;

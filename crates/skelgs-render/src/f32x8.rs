@@ -64,36 +64,31 @@ pub trait F32x8:
 #[repr(C, align(32))]
 pub struct Portable([f32; 8]);
 
-// Loops into an array, not `array::from_fn`: that was left a call per lane in the
-// portable copy (two thirds of its samples), and nothing then vectorised.
+/// `[f(0), f(1), …]`, as a loop into an array, for the kernels' small arrays of lanes
+/// and vectors. `array::from_fn`'s closure was left a call per element in the portable
+/// copy (two thirds of its samples under `perf`); with this loop the time went to the
+/// per-lane `fmaf` calls instead, so that copy's speed barely changed.
+#[inline(always)]
+pub(crate) fn each<T: Copy, const N: usize>(f: impl Fn(usize) -> T) -> [T; N] {
+    let mut out = [f(0); N];
+    for (i, o) in out.iter_mut().enumerate().skip(1) {
+        *o = f(i);
+    }
+    out
+}
+
 impl Portable {
     #[inline(always)]
     fn map(self, f: impl Fn(f32) -> f32) -> Portable {
-        let mut out = [0.0; 8];
-        for l in 0..8 {
-            out[l] = f(self.0[l]);
-        }
-        Portable(out)
+        Portable(each(|l| f(self.0[l])))
     }
     #[inline(always)]
     fn zip(self, rhs: Portable, f: impl Fn(f32, f32) -> f32) -> Portable {
-        let mut out = [0.0; 8];
-        for l in 0..8 {
-            out[l] = f(self.0[l], rhs.0[l]);
-        }
-        Portable(out)
+        Portable(each(|l| f(self.0[l], rhs.0[l])))
     }
     #[inline(always)]
     fn zip3(self, a: Portable, b: Portable, f: impl Fn(f32, f32, f32) -> f32) -> Portable {
-        let mut out = [0.0; 8];
-        for l in 0..8 {
-            out[l] = f(self.0[l], a.0[l], b.0[l]);
-        }
-        Portable(out)
-    }
-    #[inline(always)]
-    fn bits(self, rhs: Portable, f: impl Fn(u32, u32) -> u32) -> Portable {
-        self.zip(rhs, |a, b| f32::from_bits(f(a.to_bits(), b.to_bits())))
+        Portable(each(|l| f(self.0[l], a.0[l], b.0[l])))
     }
     #[inline(always)]
     fn mask(self, rhs: Portable, f: impl Fn(f32, f32) -> bool) -> Portable {
@@ -118,6 +113,12 @@ portable_op!(Add, add, |a, b| a + b);
 portable_op!(Sub, sub, |a, b| a - b);
 portable_op!(Mul, mul, |a, b| a * b);
 portable_op!(Div, div, |a, b| a / b);
+portable_op!(BitAnd, bitand, |a: f32, b: f32| f32::from_bits(
+    a.to_bits() & b.to_bits()
+));
+portable_op!(BitXor, bitxor, |a: f32, b: f32| f32::from_bits(
+    a.to_bits() ^ b.to_bits()
+));
 
 impl AddAssign for Portable {
     #[inline(always)]
@@ -131,22 +132,6 @@ impl Neg for Portable {
     #[inline(always)]
     fn neg(self) -> Portable {
         self.map(|a| -a)
-    }
-}
-
-impl BitAnd for Portable {
-    type Output = Portable;
-    #[inline(always)]
-    fn bitand(self, rhs: Portable) -> Portable {
-        self.bits(rhs, |a, b| a & b)
-    }
-}
-
-impl BitXor for Portable {
-    type Output = Portable;
-    #[inline(always)]
-    fn bitxor(self, rhs: Portable) -> Portable {
-        self.bits(rhs, |a, b| a ^ b)
     }
 }
 
