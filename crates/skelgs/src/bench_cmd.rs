@@ -2,7 +2,7 @@
 
 use std::time::Instant;
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use clap::{Args, Subcommand};
 use glam::Vec3;
 use rayon::prelude::*;
@@ -152,6 +152,11 @@ pub struct BenchRenderArgs {
     /// compositing, compositing backward, per-Gaussian reduction, projection backward).
     #[arg(long)]
     pub passes: bool,
+    /// Also write the benchmark's scene to FOLDER, so that another renderer can be timed
+    /// on exactly it: `gaussians.ply` (3DGS PLY), `camera_VV.json` (docs/formats.md) and
+    /// `render_VV.png` (this rasterizer's image of view VV, white background).
+    #[arg(long, value_name = "FOLDER")]
+    pub save_scene: Option<std::path::PathBuf>,
 }
 
 pub fn run(cmd: &BenchCommand) -> Result<()> {
@@ -332,6 +337,36 @@ fn bench_studio(args: &BenchStudioArgs) -> Result<()> {
     Ok(())
 }
 
+/// Writes the scene, its cameras and this rasterizer's images of it (`--save-scene`).
+fn save_scene(
+    dir: &std::path::Path,
+    g: &skelgs_core::Gaussians,
+    cameras: &[skelgs_core::Camera],
+    bg: Vec3,
+) -> Result<()> {
+    std::fs::create_dir_all(dir)
+        .with_context(|| format!("cannot create the folder {}", dir.display()))?;
+    skelgs_core::ply::write_ply(&dir.join("gaussians.ply"), g)?;
+    let mut r = Rasterizer::new();
+    for (v, cam) in cameras.iter().enumerate() {
+        cam.save(&dir.join(format!("camera_{v:02}.json")))?;
+        r.forward(g, cam, bg);
+        skelgs_core::image_io::save_png(
+            &dir.join(format!("render_{v:02}.png")),
+            cam.width,
+            cam.height,
+            &r.rendered.image,
+            None,
+        )?;
+    }
+    tracing::info!(
+        "wrote the scene and {} view(s) to {}",
+        cameras.len(),
+        dir.display()
+    );
+    Ok(())
+}
+
 fn bench_render(args: &BenchRenderArgs) -> Result<()> {
     anyhow::ensure!(
         args.views >= 1 && args.iters >= 1,
@@ -361,6 +396,9 @@ fn bench_render(args: &BenchRenderArgs) -> Result<()> {
         })
         .collect();
     let bg = Vec3::ONE;
+    if let Some(dir) = &args.save_scene {
+        save_scene(dir, &g, &cameras, bg)?;
+    }
     let mut total = Gradients::zeros_like(&g);
     let (mut fwd, mut bwd, mut intersections) = (0.0f64, 0.0f64, 0usize);
     for iter in 0..args.iters + 2 {

@@ -192,6 +192,50 @@ fn bench_prints_json() {
 }
 
 #[test]
+fn bench_saves_its_scene_for_other_renderers() {
+    let dir = tempfile::tempdir().unwrap();
+    let scene = dir.path().join("scene");
+    run_ok(
+        skelgs()
+            .args([
+                "bench", "render", "--random", "300", "--size", "40x32", "--views", "2",
+            ])
+            .args(["--iters", "1", "--save-scene"])
+            .arg(&scene),
+    );
+    // The saved cloud and cameras are the benchmark's: timing them again sees the same
+    // Gaussians and intersections.
+    let bench = |extra: &[&std::ffi::OsStr]| -> serde_json::Value {
+        let text = run_ok(
+            skelgs()
+                .args(["bench", "render", "--iters", "1", "--json"])
+                .args(extra),
+        );
+        serde_json::from_str(text.trim()).unwrap()
+    };
+    let original = bench(&[
+        "--random".as_ref(),
+        "300".as_ref(),
+        "--size".as_ref(),
+        "40x32".as_ref(),
+        "--orbit".as_ref(),
+        "180,0,2".as_ref(),
+    ]);
+    let saved = bench(&[
+        "--ply".as_ref(),
+        scene.join("gaussians.ply").as_os_str(),
+        "--camera".as_ref(),
+        scene.join("camera_01.json").as_os_str(),
+    ]);
+    assert_eq!(saved["gaussians"], 300);
+    assert_eq!(saved["intersections"], original["intersections"]);
+    for v in 0..2 {
+        let img = image::open(scene.join(format!("render_{v:02}.png"))).unwrap();
+        assert_eq!((img.width(), img.height()), (40, 32));
+    }
+}
+
+#[test]
 fn bad_input_gives_one_clear_line() {
     let dir = tempfile::tempdir().unwrap();
     let ply = dir.path().join("broken.ply");
