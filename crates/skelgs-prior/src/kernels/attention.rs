@@ -43,13 +43,14 @@ pub fn attention(
                 .for_each(|(b, out_b)| {
                     let rows = out_b.len() / d;
                     let qb = &qh[b * QUERY_BLOCK * d..][..rows * d];
-                    query_block(qb, kh, vh, (rows, m, d), scale, out_b);
+                    skelgs_core::simd!(query_block(qb, kh, vh, (rows, m, d), scale, out_b));
                 });
         });
     out
 }
 
 /// One block of `rows` queries against every key; `out` `[rows, d]`.
+#[inline(always)]
 fn query_block(
     q: &[f32],
     k: &[f32],
@@ -138,6 +139,7 @@ fn query_block(
 
 /// `x ← exp(x − shift)` over the row (every `x − shift` ≤ 0), returning the row's sum
 /// ([`exp_nonpositive`], vectorised).
+#[inline(always)]
 fn exp_shifted(row: &mut [f32], shift: f32) -> f32 {
     for x in row.iter_mut() {
         *x = exp_nonpositive(*x - shift);

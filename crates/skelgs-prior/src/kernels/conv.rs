@@ -85,7 +85,8 @@ fn fill_columns<T: Element>(
     let fill = |(ci, rows): (usize, &mut [T])| {
         for j in 0..count {
             let at = (first + j) * image + ci * plane;
-            fill_channel(&input[at..at + plane], s, y0, y1, rows, count * n, j * n);
+            let plane = &input[at..at + plane];
+            skelgs_core::simd!(fill_channel(plane, s, y0, y1, rows, count * n, j * n));
         }
     };
     let per_channel = s.k * s.k * count * n;
@@ -100,6 +101,7 @@ fn fill_columns<T: Element>(
 
 /// One input channel's `k²` im2col rows (`plane` is `[h, w]`): row `r` of the tile's
 /// `(y1 − y0)·w_out` values at `rows[r·ld + offset ..]`.
+#[inline(always)]
 fn fill_channel<T: Element>(
     plane: &[T],
     s: &ConvShape,
@@ -463,7 +465,7 @@ pub fn conv2d_input_grad_into<T: Element>(
                     let rows = unsafe {
                         std::slice::from_raw_parts_mut(shared.at(at), (last - first) * s.w)
                     };
-                    scatter_channel(taps, s, (y0, y1), first, rows);
+                    skelgs_core::simd!(scatter_channel(taps, s, (y0, y1), first, rows));
                 }
             });
     }
@@ -472,6 +474,7 @@ pub fn conv2d_input_grad_into<T: Element>(
 /// Adds one input channel's `k²` rows of tap values (for output rows `y0..y1`) onto the
 /// input pixels each tap read, `rows` holding the input rows from `first` on: the
 /// adjoint of [`fill_channel`].
+#[inline(always)]
 fn scatter_channel<T: Element>(
     taps: &[T],
     s: &ConvShape,

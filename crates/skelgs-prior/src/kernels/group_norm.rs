@@ -35,6 +35,7 @@ impl NormShape {
 const LANES: usize = 8;
 
 /// `(Σ u, Σ v)` over `(u, v) = f(a_i, b_i)`, in f64.
+#[inline(always)]
 fn pair_sums<T: Element>(a: &[T], b: &[T], f: impl Fn(f64, f64) -> (f64, f64)) -> (f64, f64) {
     let (mut su, mut sv) = ([0.0; LANES], [0.0; LANES]);
     let (ca, cb) = (a.chunks_exact(LANES), b.chunks_exact(LANES));
@@ -57,6 +58,7 @@ fn pair_sums<T: Element>(a: &[T], b: &[T], f: impl Fn(f64, f64) -> (f64, f64)) -
 
 /// The group's mean and `1 / √(σ² + ε)`, in one pass: the sums are of `x − x₀` so that
 /// `Σd² / n − (Σd / n)²` does not cancel where the mean is far from zero.
+#[inline(always)]
 fn stats<T: Element>(x: &[T], eps: f64) -> (f64, f64) {
     let shift = x.first().map_or(0.0, |v| v.to_f64());
     let (s1, s2) = pair_sums(x, x, |v, _| {
@@ -79,16 +81,19 @@ pub fn forward<T: Element>(x: &[T], gamma: &[T], beta: &[T], s: &NormShape) -> V
         .zip(x.par_chunks(len))
         .enumerate()
         .for_each(|(chunk, (z, x))| {
-            let (mean, r) = stats(x, s.eps);
-            for (c_local, (z, x)) in z.chunks_mut(s.pixels).zip(x.chunks(s.pixels)).enumerate() {
-                let c = s.channel(chunk, c_local * s.pixels);
-                let a = gamma[c].to_f64() * r;
-                let (a, b) = (T::from_f64(a), T::from_f64(beta[c].to_f64() - a * mean));
-                for (z, &x) in z.iter_mut().zip(x) {
-                    let y = a * x + b;
-                    *z = y * y.sigmoid();
+            skelgs_core::simd!({
+                let (mean, r) = stats(x, s.eps);
+                let channels = z.chunks_mut(s.pixels).zip(x.chunks(s.pixels));
+                for (c_local, (z, x)) in channels.enumerate() {
+                    let c = s.channel(chunk, c_local * s.pixels);
+                    let a = gamma[c].to_f64() * r;
+                    let (a, b) = (T::from_f64(a), T::from_f64(beta[c].to_f64() - a * mean));
+                    for (z, &x) in z.iter_mut().zip(x) {
+                        let y = a * x + b;
+                        *z = y * y.sigmoid();
+                    }
                 }
-            }
+            })
         });
     out
 }
@@ -110,35 +115,37 @@ pub fn input_grad<T: Element>(
         .zip(x.par_chunks(len).zip(grad.par_chunks(len)))
         .enumerate()
         .for_each(|(chunk, (dx, (x, dz)))| {
-            let (mean, r) = stats(x, s.eps);
-            let (mean_t, r_t) = (T::from_f64(mean), T::from_f64(r));
-            // Pass 1: g into dx (a loop that vectorises), then the two group sums while
-            // the channel is in cache.
-            let (mut sum_g, mut sum_gx) = (0.0, 0.0);
-            for (c_local, ((dx, x), dz)) in dx
-                .chunks_mut(s.pixels)
-                .zip(x.chunks(s.pixels))
-                .zip(dz.chunks(s.pixels))
-                .enumerate()
-            {
-                let c = s.channel(chunk, c_local * s.pixels);
-                let (gm, bt) = (gamma[c], beta[c]);
-                for ((dx, &x), &dz) in dx.iter_mut().zip(x).zip(dz) {
-                    let y = gm * ((x - mean_t) * r_t) + bt;
-                    let sg = y.sigmoid();
-                    *dx = gm * dz * sg * (T::ONE + y * (T::ONE - sg));
+            skelgs_core::simd!({
+                let (mean, r) = stats(x, s.eps);
+                let (mean_t, r_t) = (T::from_f64(mean), T::from_f64(r));
+                // Pass 1: g into dx (a loop that vectorises), then the two group sums while
+                // the channel is in cache.
+                let (mut sum_g, mut sum_gx) = (0.0, 0.0);
+                for (c_local, ((dx, x), dz)) in dx
+                    .chunks_mut(s.pixels)
+                    .zip(x.chunks(s.pixels))
+                    .zip(dz.chunks(s.pixels))
+                    .enumerate()
+                {
+                    let c = s.channel(chunk, c_local * s.pixels);
+                    let (gm, bt) = (gamma[c], beta[c]);
+                    for ((dx, &x), &dz) in dx.iter_mut().zip(x).zip(dz) {
+                        let y = gm * ((x - mean_t) * r_t) + bt;
+                        let sg = y.sigmoid();
+                        *dx = gm * dz * sg * (T::ONE + y * (T::ONE - sg));
+                    }
+                    let (g, gx) = pair_sums(dx, x, |g, x| (g, g * (x - mean) * r));
+                    sum_g += g;
+                    sum_gx += gx;
                 }
-                let (g, gx) = pair_sums(dx, x, |g, x| (g, g * (x - mean) * r));
-                sum_g += g;
-                sum_gx += gx;
-            }
-            // Pass 2: dx = r (g − mean(g) − x̂ mean(g x̂)).
-            let n = len as f64;
-            let (mean_g, mean_gx) = (T::from_f64(sum_g / n), T::from_f64(sum_gx / n));
-            for (dx, &x) in dx.iter_mut().zip(x) {
-                let xh = (x - mean_t) * r_t;
-                *dx = r_t * (*dx - mean_g - xh * mean_gx);
-            }
+                // Pass 2: dx = r (g − mean(g) − x̂ mean(g x̂)).
+                let n = len as f64;
+                let (mean_g, mean_gx) = (T::from_f64(sum_g / n), T::from_f64(sum_gx / n));
+                for (dx, &x) in dx.iter_mut().zip(x) {
+                    let xh = (x - mean_t) * r_t;
+                    *dx = r_t * (*dx - mean_g - xh * mean_gx);
+                }
+            })
         });
     out
 }

@@ -3,6 +3,12 @@
 //! and the UNets' attention without its logits matrix ([`attention`]). candle runs them
 //! as custom ops or on copied buffers (`crate::zero123`); the ONNX graph runner of
 //! skelgs-input runs the convolution directly.
+//!
+//! Their element-wise loops (GroupNorm's, the softmax's exponentials, the im2col fill and
+//! its adjoint) run inside `skelgs_core::simd!`: an AVX2 + FMA copy where the CPU has it
+//! (the baseline x86-64 copy has no vector `floor`, so the exponentials' loops would not
+//! vectorise there), with the same bits. The products are the gemm crate's, which
+//! chooses its kernels at run time itself.
 
 pub mod attention;
 pub mod conv;
@@ -30,12 +36,15 @@ pub trait Element:
 impl Element for f32 {
     const ZERO: f32 = 0.0;
     const ONE: f32 = 1.0;
+    #[inline(always)]
     fn to_f64(self) -> f64 {
         self as f64
     }
+    #[inline(always)]
     fn from_f64(v: f64) -> f32 {
         v as f32
     }
+    #[inline(always)]
     fn sigmoid(self) -> f32 {
         // With t = e^−|x| ≤ 1 nothing overflows: σ(x) = 1 / (1 + t) for x ≥ 0, and
         // t / (1 + t) below.
@@ -58,6 +67,7 @@ impl Element for f64 {
     fn from_f64(v: f64) -> f64 {
         v
     }
+    #[inline(always)]
     fn sigmoid(self) -> f64 {
         1.0 / (1.0 + (-self).exp())
     }
