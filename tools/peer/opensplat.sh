@@ -10,6 +10,10 @@
 # WORK           a scratch folder outside the repository.
 # SKELGS         our release binary (target/release/skelgs).
 #
+# Needs g++, Debian's nlohmann-json3-dev, and python3 with numpy and Pillow. A libtorch:
+#   python3 -m venv venv && venv/bin/pip install torch==2.5.1
+# (the CUDA wheels come along; only libtorch_cpu and libc10 are linked).
+#
 # OpenSplat's CPU path as shipped has two bugs, both fixed in the copy before timing:
 #  1. the depth sort reads the camera depths, a strided view (every third float of the
 #     projected points), as if packed, so Gaussians are composited out of order;
