@@ -28,10 +28,23 @@
 # rounds (default 3) both renderers time it in turn, and the table has each one's
 # minimum per step. The images of view 0 are compared (PSNR against ours).
 set -euo pipefail
+[ $# -ge 4 ] || { sed -n '2,/^set -euo/p' "$0" | sed '$d' >&2; exit 2; }
 src=$(realpath "$1") torch=$(realpath "$2") work=$3 skelgs=$(realpath "$4") rounds=${5:-3}
-mkdir -p "$work"
-work=$(realpath "$work")
 here=$(dirname "$(realpath "$0")")
+repo=$(realpath "$here/../..")
+work=$(realpath -m "$work")
+case "$work/" in
+    "$repo"/*) echo "WORK ($work) is inside the repository; OpenSplat's sources stay outside it" >&2
+        exit 2 ;;
+esac
+case "$work$repo" in
+    *" "*) echo "WORK and the repository's path must not contain spaces" >&2; exit 2 ;;
+esac
+mkdir -p "$work"
+config=$torch/share/cmake/Torch/TorchConfig.cmake
+[ -f "$config" ] || { echo "$torch is not a libtorch: no $config" >&2; exit 2; }
+# What the builds were made from; they are rebuilt when it changes.
+stamp="$(git -C "$src" rev-parse HEAD 2>/dev/null || echo unknown) $torch $(sha256sum "$here/opensplat_bench.cpp" | cut -c1-16)"
 
 build() { # build VARIANT (fixed | shipped)
     local out=$work/$1
@@ -59,17 +72,22 @@ EOF
     # CMake's Release flags for OpenSplat's C++ (-O3 -DNDEBUG), and the string ABI that
     # TorchConfig.cmake asks of code linked with this libtorch (pip's: the old one).
     local abi
-    abi=$(grep -o '_GLIBCXX_USE_CXX11_ABI=[01]' "$torch/share/cmake/Torch/TorchConfig.cmake" | head -1)
+    abi=$(grep -o '_GLIBCXX_USE_CXX11_ABI=[01]' "$config" | head -1 || true)
     g++ -O3 -DNDEBUG -std=c++17 -D"${abi:-_GLIBCXX_USE_CXX11_ABI=1}" \
         -I"$out" -I"$out/rasterizer" -I"$torch/include" -I"$torch/include/torch/csrc/api/include" \
         "$here/opensplat_bench.cpp" "$out/project_gaussians.cpp" "$out/rasterize_gaussians.cpp" \
         "$out/spherical_harmonics.cpp" "$out/rasterizer/gsplat-cpu/gsplat_cpu.cpp" \
         -L"$torch/lib" -Wl,-rpath,"$torch/lib" -ltorch_cpu -lc10 -o "$out/opensplat_bench"
+    echo "$stamp" >"$out/stamp"
 }
 
 for variant in fixed shipped; do
-    [ -x "$work/$variant/opensplat_bench" ] || { echo "building OpenSplat ($variant)" >&2; build $variant; }
+    if [ "$(cat "$work/$variant/stamp" 2>/dev/null)" != "$stamp" ]; then
+        echo "building OpenSplat ($variant)" >&2
+        build $variant
+    fi
 done
+echo "OpenSplat $(git -C "$src" log -1 --format=%h 2>/dev/null || echo '(not a git checkout)'), torch at $torch" >&2
 
 # The scenes of docs/performance.md: the donut fixture through its own camera, at 128²
 # and with the intrinsics scaled to 512² (as tools/perf_report.py does).

@@ -9,6 +9,9 @@
 // by tools/peer/opensplat.sh and never copied into it.
 //
 // usage: opensplat_bench DIR VIEWS ITERS [OUT.ppm]
+//
+// The scene's cameras must have the principal point at the image centre (OpenSplat's
+// CPU projection assumes it), and its PLY float properties only.
 
 #include <chrono>
 #include <cmath>
@@ -81,6 +84,9 @@ Scene readPly(const std::string &path) {
     int rest = 0;
     for (auto &n : names)
         if (n.rfind("f_rest_", 0) == 0) rest++;
+    if (rest != 0 && rest != 9 && rest != 24 && rest != 45)
+        throw std::runtime_error(path + ": " + std::to_string(rest) +
+                                 " f_rest properties, not those of SH degree 0-3");
     Scene s;
     s.shDegree = rest == 0 ? 0 : rest == 9 ? 1 : rest == 24 ? 2 : 3;
     s.means = torch::stack({column("x"), column("y"), column("z")}, -1).contiguous();
@@ -106,6 +112,11 @@ View readCamera(const std::string &path) {
     if (!in) throw std::runtime_error("cannot open " + path);
     nlohmann::json j = nlohmann::json::parse(in);
     View v{j["width"], j["height"], j["fx"], j["fy"], j["cx"], j["cy"], {}, {}};
+    // OpenSplat's CPU projection places the means with its projection matrix only, which
+    // has the principal point at the image centre.
+    if (std::abs(v.cx - 0.5f * v.width) > 1e-3f || std::abs(v.cy - 0.5f * v.height) > 1e-3f)
+        throw std::runtime_error(path + ": the principal point is not the image centre, "
+                                        "which OpenSplat's CPU projection assumes");
     std::vector<float> m;
     for (auto &row : j["world_to_camera"])
         for (auto &x : row) m.push_back(x.get<float>());
@@ -152,13 +163,14 @@ void writePpm(const std::string &path, const torch::Tensor &img) {
     out.write(reinterpret_cast<const char *>(bytes.data_ptr<uint8_t>()), bytes.numel());
 }
 
-int main(int argc, char **argv) {
+int run(int argc, char **argv) {
     if (argc < 4) {
         std::cerr << "usage: opensplat_bench DIR VIEWS ITERS [OUT.ppm]\n";
         return 2;
     }
     const std::string dir = argv[1];
     const int views = std::stoi(argv[2]), iters = std::stoi(argv[3]);
+    if (views < 1 || iters < 1) throw std::runtime_error("VIEWS and ITERS must be at least 1");
     Scene s = readPly(dir + "/gaussians.ply");
     std::vector<View> cams;
     for (int v = 0; v < views; v++) {
@@ -169,8 +181,9 @@ int main(int argc, char **argv) {
     for (torch::Tensor *t : {&s.means, &s.logScales, &s.quats, &s.logitOpacities, &s.featuresDc, &s.featuresRest})
         t->set_requires_grad(true);
     torch::Tensor background = torch::ones({3});
-    // The upstream gradient of `skelgs bench render`: ((i mod 7) - 3) / 10 over the
-    // interleaved RGB values.
+    // The upstream RGB gradient of `skelgs bench render`: ((i mod 7) - 3) / 10 over the
+    // interleaved values. (Ours also gets an alpha gradient; OpenSplat's rasterizer has
+    // no alpha output, and its backward is given zeros for it.)
     std::vector<torch::Tensor> upstream;
     for (auto &c : cams) {
         torch::Tensor i = torch::arange(static_cast<long>(c.height) * c.width * 3);
@@ -200,4 +213,13 @@ int main(int argc, char **argv) {
                 fwd / iters, bwd / iters, static_cast<long>(s.means.size(0)), views,
                 torch::get_num_threads());
     return 0;
+}
+
+int main(int argc, char **argv) {
+    try {
+        return run(argc, argv);
+    } catch (const std::exception &e) {
+        std::cerr << "opensplat_bench: " << e.what() << "\n";
+        return 1;
+    }
 }

@@ -32,7 +32,7 @@ fn bits(v: &[f32]) -> Vec<u32> {
 }
 
 /// Every kernel's outputs, with the copy `kernels` says.
-fn outputs() -> Vec<(&'static str, Vec<u32>)> {
+fn outputs() -> Vec<(String, Vec<u32>)> {
     let mut out = Vec::new();
     for (name, stride) in [("conv stride 1", 1), ("conv stride 2", 2)] {
         let s = ConvShape {
@@ -52,11 +52,11 @@ fn outputs() -> Vec<(&'static str, Vec<u32>)> {
         let bias = values(s.c_out, 3, 0.5);
         let mut y = vec![0.0; batch * s.c_out * s.out_h() * s.out_w()];
         conv2d_into(&input, batch, &kernel, Some(&bias), &s, &mut y);
-        out.push((name, bits(&y)));
+        out.push((name.to_string(), bits(&y)));
         let grad = values(y.len(), 4, 1.0);
         let mut dx = vec![0.0; input.len()];
         conv2d_input_grad_into(&grad, batch, &backward_kernel(&kernel, &s), &s, &mut dx);
-        out.push(("conv input gradient", bits(&dx)));
+        out.push((format!("{name}, input gradient"), bits(&dx)));
     }
     // 37 pixels: groups of 4 channels × 37 values, not a whole number of vectors.
     let s = NormShape {
@@ -68,10 +68,13 @@ fn outputs() -> Vec<(&'static str, Vec<u32>)> {
     let x = values(2 * s.channels * s.pixels, 5, 3.0);
     let gamma = values(s.channels, 6, 1.5);
     let beta = values(s.channels, 7, 1.0);
-    out.push(("group norm forward", bits(&forward(&x, &gamma, &beta, &s))));
+    out.push((
+        "group norm forward".into(),
+        bits(&forward(&x, &gamma, &beta, &s)),
+    ));
     let dz = values(x.len(), 8, 1.0);
     out.push((
-        "group norm input gradient",
+        "group norm input gradient".into(),
         bits(&input_grad(&x, &gamma, &beta, &dz, &s)),
     ));
     // Two query blocks (one partial) against two key blocks (one partial).
@@ -80,7 +83,7 @@ fn outputs() -> Vec<(&'static str, Vec<u32>)> {
     let k = values(heads * m * d, 10, 1.0);
     let v = values(heads * m * d, 11, 1.0);
     out.push((
-        "attention",
+        "attention".into(),
         bits(&attention(&q, &k, &v, heads, (n, m, d), 0.3)),
     ));
     out
@@ -93,8 +96,10 @@ fn avx2_and_portable_copies_give_the_same_bits() {
         "this CPU lacks AVX2 or FMA, so the two kernel copies cannot be compared"
     );
     simd::force_portable(false);
+    assert_eq!(simd::kernels(), simd::Kernels::Avx2Fma);
     let fast = outputs();
     simd::force_portable(true);
+    assert_eq!(simd::kernels(), simd::Kernels::Portable);
     let portable = outputs();
     simd::force_portable(false);
     for ((name, a), (_, b)) in fast.iter().zip(&portable) {
