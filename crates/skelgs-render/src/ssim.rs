@@ -5,6 +5,8 @@
 //! arithmetic is float64: it costs little next to rendering, and the mean of many
 //! nearly-equal terms keeps its precision.
 
+use rayon::prelude::*;
+
 /// Window radius: 11 taps.
 const RADIUS: usize = 5;
 const SIGMA: f64 = 1.5;
@@ -23,35 +25,43 @@ fn window() -> [f64; 2 * RADIUS + 1] {
 
 /// Separable Gaussian blur with zero padding ("same" size). The window is symmetric, so
 /// this operator is its own transpose, which the backward relies on.
+///
+/// Each pass adds one tap at a time over a whole row, so its loops vectorise; every
+/// output still sums its taps in order, from the first it reaches, as a loop per pixel
+/// would (the same bits).
 fn blur(plane: &[f64], w: usize, h: usize, tmp: &mut Vec<f64>, out: &mut Vec<f64>) {
     let g = window();
     tmp.clear();
     tmp.resize(w * h, 0.0);
     out.clear();
     out.resize(w * h, 0.0);
-    for y in 0..h {
-        let row = &plane[y * w..(y + 1) * w];
-        for x in 0..w {
-            let lo = x.saturating_sub(RADIUS);
-            let hi = (x + RADIUS).min(w - 1);
-            let mut acc = 0.0;
-            for (xx, &v) in row.iter().enumerate().take(hi + 1).skip(lo) {
-                acc += g[xx + RADIUS - x] * v;
-            }
-            tmp[y * w + x] = acc;
-        }
+    if w == 0 || h == 0 {
+        return;
     }
-    for y in 0..h {
-        let lo = y.saturating_sub(RADIUS);
-        let hi = (y + RADIUS).min(h - 1);
-        for x in 0..w {
-            let mut acc = 0.0;
-            for yy in lo..=hi {
-                acc += g[yy + RADIUS - y] * tmp[yy * w + x];
+    skelgs_core::simd!({
+        for (src, dst) in plane.chunks_exact(w).zip(tmp.chunks_exact_mut(w)) {
+            for (k, &gk) in g.iter().enumerate() {
+                // Output x reads input x + k − RADIUS, inside the row for x in x0..x1.
+                let x0 = RADIUS.saturating_sub(k);
+                let x1 = (w + RADIUS).saturating_sub(k).min(w);
+                if x0 < x1 {
+                    let from = x0 + k - RADIUS;
+                    let taps = src[from..from + (x1 - x0)].iter();
+                    for (d, &v) in dst[x0..x1].iter_mut().zip(taps) {
+                        *d += gk * v;
+                    }
+                }
             }
-            out[y * w + x] = acc;
         }
-    }
+        for (y, dst) in out.chunks_exact_mut(w).enumerate() {
+            for yy in y.saturating_sub(RADIUS)..=(y + RADIUS).min(h - 1) {
+                let gk = g[yy + RADIUS - y];
+                for (d, &v) in dst.iter_mut().zip(&tmp[yy * w..(yy + 1) * w]) {
+                    *d += gk * v;
+                }
+            }
+        }
+    })
 }
 
 /// Mean SSIM of `pred` against `target`, interleaved `[H, W, C]` images. When `grad` is
@@ -69,8 +79,16 @@ pub fn ssim(
     assert_eq!(target.len(), n * channels, "target must be [H,W,C]");
     let mut grad = grad;
     let total = (n * channels) as f64;
-    let (mut tmp, mut x, mut y) = (Vec::new(), vec![0.0f64; n], vec![0.0f64; n]);
+    let (mut x, mut y) = (vec![0.0f64; n], vec![0.0f64; n]);
+    // The planes' blurs are independent: one task each, with its own buffers.
     let mut blurred: [Vec<f64>; 5] = Default::default();
+    let mut tmp: [Vec<f64>; 5] = Default::default();
+    let blur_all = |planes: &[&Vec<f64>], out: &mut [Vec<f64>], tmp: &mut [Vec<f64>]| {
+        out.par_iter_mut()
+            .zip(tmp.par_iter_mut())
+            .zip(planes.par_iter())
+            .for_each(|((out, tmp), plane)| blur(plane, width, height, tmp, out));
+    };
     let mut sum = 0.0f64;
     for c in 0..channels {
         for i in 0..n {
@@ -80,9 +98,7 @@ pub fn ssim(
         let xx: Vec<f64> = x.iter().map(|v| v * v).collect();
         let yy: Vec<f64> = y.iter().map(|v| v * v).collect();
         let xy: Vec<f64> = x.iter().zip(&y).map(|(a, b)| a * b).collect();
-        for (k, plane) in [&x, &y, &xx, &yy, &xy].into_iter().enumerate() {
-            blur(plane, width, height, &mut tmp, &mut blurred[k]);
-        }
+        blur_all(&[&x, &y, &xx, &yy, &xy], &mut blurred, &mut tmp);
         let [mx, my, exx, eyy, exy] = &blurred;
         // Per-pixel SSIM S = A1 A2 / (B1 B2) and, for the backward, dS/dμx, dS/dE[x²],
         // dS/dE[xy] (E[·] the windowed means; σ² = E[x²] − μ², σxy = E[xy] − μx μy).
@@ -104,12 +120,9 @@ pub fn ssim(
         if let Some((g, weight)) = grad.as_mut() {
             // d(1 − mean S)/dx_q = −(1/N) [blur(dμ) + 2 x_q blur(dE[x²]) + y_q blur(dE[xy])].
             let scale = -(*weight as f64) / total;
-            let mut b_mu = Vec::new();
-            let mut b_exx = Vec::new();
-            let mut b_exy = Vec::new();
-            blur(&d_mu, width, height, &mut tmp, &mut b_mu);
-            blur(&d_exx, width, height, &mut tmp, &mut b_exx);
-            blur(&d_exy, width, height, &mut tmp, &mut b_exy);
+            let mut back: [Vec<f64>; 3] = Default::default();
+            blur_all(&[&d_mu, &d_exx, &d_exy], &mut back, &mut tmp[..3]);
+            let [b_mu, b_exx, b_exy] = &back;
             for i in 0..n {
                 g[i * channels + c] +=
                     (scale * (b_mu[i] + 2.0 * x[i] * b_exx[i] + y[i] * b_exy[i])) as f32;
@@ -122,6 +135,54 @@ pub fn ssim(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The blur, one output pixel at a time with its taps in order: the definition,
+    /// whose bits the tap-by-tap passes must reproduce.
+    fn blur_per_pixel(plane: &[f64], w: usize, h: usize) -> Vec<f64> {
+        let g = window();
+        let mut rows = vec![0.0; w * h];
+        for y in 0..h {
+            for x in 0..w {
+                let (lo, hi) = (x.saturating_sub(RADIUS), (x + RADIUS).min(w - 1));
+                let mut acc = 0.0;
+                for xx in lo..=hi {
+                    acc += g[xx + RADIUS - x] * plane[y * w + xx];
+                }
+                rows[y * w + x] = acc;
+            }
+        }
+        let mut out = vec![0.0; w * h];
+        for y in 0..h {
+            for x in 0..w {
+                let (lo, hi) = (y.saturating_sub(RADIUS), (y + RADIUS).min(h - 1));
+                let mut acc = 0.0;
+                for yy in lo..=hi {
+                    acc += g[yy + RADIUS - y] * rows[yy * w + x];
+                }
+                out[y * w + x] = acc;
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn the_blur_is_the_per_pixel_sum_bit_for_bit() {
+        // Narrower and wider than the window, so both edges clip the taps.
+        for (w, h) in [(1, 1), (3, 14), (9, 4), (37, 23)] {
+            let plane: Vec<f64> = image(w, h, 1, 9).iter().map(|&v| v as f64 - 0.4).collect();
+            let (mut tmp, mut out) = (Vec::new(), Vec::new());
+            blur(&plane, w, h, &mut tmp, &mut out);
+            let want = blur_per_pixel(&plane, w, h);
+            let same = out
+                .iter()
+                .zip(&want)
+                .all(|(a, b)| a.to_bits() == b.to_bits());
+            assert!(
+                same,
+                "{w}x{h}: the blur's bits differ from the per-pixel sum"
+            );
+        }
+    }
 
     fn image(w: usize, h: usize, c: usize, seed: u32) -> Vec<f32> {
         (0..w * h * c)

@@ -1,7 +1,8 @@
 //! The compositing kernels exist twice, for AVX2 + FMA and for the build's baseline
 //! (`skelgs_core::simd`, `skelgs_render::f32x8`), and must give the same bits. This
 //! renders random SH-2 Gaussians forward and backward with each and compares the images,
-//! the state the backward replays and every gradient, bit for bit. 101×70 pixels leaves
+//! the state the backward replays and every gradient, and D-SSIM with its gradient, bit
+//! for bit. 101×70 pixels leaves
 //! tiles cut by the image's edge in both directions, so the kernels' part halves run too.
 //!
 //! One test in its own binary: it switches the process-wide kernel choice.
@@ -11,6 +12,7 @@ use rand::{Rng, SeedableRng};
 use rand_pcg::Pcg64Mcg;
 use skelgs_core::simd::{self, Kernels};
 use skelgs_core::{Camera, Orbit};
+use skelgs_render::ssim::ssim;
 use skelgs_render::{Gradients, Rasterizer};
 
 #[test]
@@ -34,6 +36,7 @@ fn avx2_and_portable_kernels_render_the_same_bits() {
     let n = cam.pixel_count();
     let d_image: Vec<f32> = (0..3 * n).map(|_| rng.random_range(-1.0..1.0)).collect();
     let d_alpha: Vec<f32> = (0..n).map(|_| rng.random_range(-1.0..1.0)).collect();
+    let target: Vec<f32> = (0..3 * n).map(|_| rng.random_range(0.0..1.0)).collect();
     let run = |portable: bool| {
         simd::force_portable(portable);
         let expected = if portable {
@@ -46,11 +49,23 @@ fn avx2_and_portable_kernels_render_the_same_bits() {
         r.forward(&g, &cam, Vec3::new(0.2, 0.5, 0.9));
         let mut grads = Gradients::zeros_like(&g);
         r.backward(&g, &d_image, &d_alpha, &mut grads);
-        (r.rendered.clone(), grads)
+        // D-SSIM against a random target, with its gradient.
+        let mut d_ssim = vec![0.0f32; 3 * n];
+        let value = ssim(
+            &r.rendered.image,
+            &target,
+            101,
+            70,
+            3,
+            Some((&mut d_ssim, 0.7)),
+        );
+        (r.rendered.clone(), grads, (value, d_ssim))
     };
-    let (fast, fast_grads) = run(false);
-    let (portable, portable_grads) = run(true);
+    let (fast, fast_grads, fast_ssim) = run(false);
+    let (portable, portable_grads, portable_ssim) = run(true);
     simd::force_portable(false);
+    assert_eq!(fast_ssim.0.to_bits(), portable_ssim.0.to_bits(), "SSIM");
+    same_bits("SSIM gradient", &fast_ssim.1, &portable_ssim.1);
     assert!(
         fast.alpha.iter().any(|&a| a > 0.5),
         "the scene covers the image"
