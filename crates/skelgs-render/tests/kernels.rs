@@ -2,8 +2,8 @@
 //! (`skelgs_core::simd`, `skelgs_render::f32x8`), and must give the same bits. This
 //! renders random SH-2 Gaussians forward and backward with each and compares the images,
 //! the state the backward replays and every gradient, and D-SSIM with its gradient, bit
-//! for bit. 101×70 pixels leaves
-//! tiles cut by the image's edge in both directions, so the kernels' part halves run too.
+//! for bit. 101×70 pixels leaves tiles cut by the image's edge in both directions, so
+//! the kernels' part halves run too.
 //!
 //! One test in its own binary: it switches the process-wide kernel choice.
 
