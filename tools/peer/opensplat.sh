@@ -107,13 +107,14 @@ scenes=(
     "donut (45,624), 128²|--ply $donut/gaussians.ply --camera $donut/camera.json|1"
 )
 iters=10
+# The minimum forward and backward of JSON lines on stdin.
+best() { python3 -c "import sys,json; r=[json.loads(l) for l in sys.stdin]; print(min(x['forward_ms'] for x in r), min(x['backward_ms'] for x in r))"; }
 printf '| scene | skelgs forward / backward (ms) | OpenSplat forward / backward (ms) | ratio forward / forward+backward | PSNR of its image against ours: fixed / as shipped |\n|---|---|---|---|---|\n'
 for scene in "${scenes[@]}"; do
     IFS='|' read -r name args views <<<"$scene"
     dir=$work/scene_$(echo "$name" | tr -c 'a-z0-9' _)
     # shellcheck disable=SC2086
     "$skelgs" bench render $args --iters 1 --save-scene "$dir" --json >/dev/null
-    best() { python3 -c "import sys,json; r=[json.loads(l) for l in sys.stdin]; print(min(x['forward_ms'] for x in r), min(x['backward_ms'] for x in r))"; }
     ours="" peer=""
     for _ in $(seq "$rounds"); do
         # shellcheck disable=SC2086

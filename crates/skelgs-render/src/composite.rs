@@ -440,9 +440,9 @@ impl TileSplat {
 /// Lanes of one vector: a tile row is two of them.
 const HALF: usize = 8;
 
-/// The pixel offsets of half `h` of a tile row: a load from a table (built per call,
-/// the eight conversions cost the forward's per-pair set-up a tenth of its time on the
-/// donut fixture).
+/// The pixel offsets of half `h` of a tile row: a load from a table. Built by eight
+/// conversions per call, they cost the forward's per-pair set-up a tenth of its time on
+/// the donut fixture.
 #[inline(always)]
 fn lanes<V: F32x8>(h: usize) -> V {
     const OFFSETS: [[f32; HALF]; 2] = [

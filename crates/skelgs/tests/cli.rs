@@ -205,28 +205,20 @@ fn bench_saves_its_scene_for_other_renderers() {
     );
     // The saved cloud and cameras are the benchmark's: timing them again sees the same
     // Gaussians and intersections.
-    let bench = |extra: &[&std::ffi::OsStr]| -> serde_json::Value {
-        let text = run_ok(
-            skelgs()
-                .args(["bench", "render", "--iters", "1", "--json"])
-                .args(extra),
-        );
+    let bench = |cmd: &mut Command| -> serde_json::Value {
+        let text = run_ok(cmd.args(["--iters", "1", "--json"]));
         serde_json::from_str(text.trim()).unwrap()
     };
-    let original = bench(&[
-        "--random".as_ref(),
-        "300".as_ref(),
-        "--size".as_ref(),
-        "40x32".as_ref(),
-        "--orbit".as_ref(),
-        "180,0,2".as_ref(),
-    ]);
-    let saved = bench(&[
-        "--ply".as_ref(),
-        scene.join("gaussians.ply").as_os_str(),
-        "--camera".as_ref(),
-        scene.join("camera_01.json").as_os_str(),
-    ]);
+    let original = bench(skelgs().args([
+        "bench", "render", "--random", "300", "--size", "40x32", "--orbit", "180,0,2",
+    ]));
+    let saved = bench(
+        skelgs()
+            .args(["bench", "render", "--ply"])
+            .arg(scene.join("gaussians.ply"))
+            .arg("--camera")
+            .arg(scene.join("camera_01.json")),
+    );
     assert_eq!(saved["gaussians"], 300);
     assert_eq!(saved["intersections"], original["intersections"]);
     for v in 0..2 {
