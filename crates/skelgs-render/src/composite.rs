@@ -745,7 +745,9 @@ fn backward_row<V: F32x8>(pass: &BackwardPass, row: usize, out: &mut [f32]) {
         // Per pixel, as the halves' padded columns of 8-lane vectors:
         // transmittance in front of the current Gaussian, dL/dC, dL/dT_final, and
         // one past the last list position composited (as a float, exact below
-        // 2^24; 0 outside the image); then the colour composited behind it.
+        // 2^24; 0 outside the image); then the colour composited behind it, as its
+        // dot product with dL/dC: the gradient needs only that, and it is updated as
+        // the colour is (`a c + (1 − a) b`), with a third of the operations.
         let mut trans = [[zero; PADDED]; 2];
         let mut d_col = [[[zero; PADDED]; 2]; 3];
         let mut d_trans_final = [[zero; PADDED]; 2];
@@ -787,7 +789,7 @@ fn backward_row<V: F32x8>(pass: &BackwardPass, row: usize, out: &mut [f32]) {
             .to_array()
             .into_iter()
             .fold(0.0, f32::max) as usize;
-        let mut behind = [[[zero; PADDED]; 2]; 3];
+        let mut behind = [[zero; PADDED]; 2];
         let ids = bins.tile(tile);
         // Gaussians behind every pixel's last one pass no gradient.
         let tile_start = bins.offsets[tile] - row_start;
@@ -804,8 +806,14 @@ fn backward_row<V: F32x8>(pass: &BackwardPass, row: usize, out: &mut [f32]) {
             let opacity = Block::splat(s.opacity);
             let col: [Block<V>; 3] = each(|c| Block::splat(s.colour[c]));
             let k32 = Block::splat(k as f32);
-            let mut sums = [0.0f32; F];
+            // The first eight sums as lanes, then the ninth.
+            let (mut sums, mut sum_opacity) = (zero, 0.0f32);
             for h in 0..2 {
+                // A half no row of which is reached adds nothing: +0 to sums that
+                // start at +0 leaves every bit.
+                if reached[h] == 0 {
+                    continue;
+                }
                 // Per lane, summed over the rows: e, e dy, e dy² (e = −dσ), then
                 // w dL/dC (three) and e^{−σ} d_raw. `dx` is the same in every row
                 // of a half, so its moments come from these at the end.
@@ -830,12 +838,10 @@ fn backward_row<V: F32x8>(pass: &BackwardPass, row: usize, out: &mut [f32]) {
                     // Transmittance in front of this Gaussian.
                     let t_behind = Block::load(&trans[h], r);
                     let t = t_behind * inv;
-                    let b: [Block<V>; 3] = each(|c| Block::load(&behind[c][h], r));
+                    let b = Block::load(&behind[h], r);
                     let gc: [Block<V>; 3] = each(|c| Block::load(&d_col[c][h], r));
-                    let dot = (col[2] - b[2]).mul_add(
-                        gc[2],
-                        (col[1] - b[1]).mul_add(gc[1], (col[0] - b[0]) * gc[0]),
-                    );
+                    let cg = col[2].mul_add(gc[2], col[1].mul_add(gc[1], col[0] * gc[0]));
+                    let dot = cg - b;
                     let d_a = t.mul_sub(dot, Block::load(&d_trans_final[h], r) * inv);
                     let w = a * t;
                     // The clamp at 0.99 passes no gradient where it is active.
@@ -851,10 +857,7 @@ fn backward_row<V: F32x8>(pass: &BackwardPass, row: usize, out: &mut [f32]) {
                         }
                         acc[6] = g.0[i].mul_add(d_raw.0[i], acc[6]);
                     }
-                    for c in 0..3 {
-                        a.mul_add(col[c], one_minus * b[c])
-                            .store(&mut behind[c][h], r);
-                    }
+                    a.mul_add(cg, one_minus * b).store(&mut behind[h], r);
                     t.store(&mut trans[h], r);
                 }
                 // dσ/d(mean, conic) are linear in dσ·(dx, dy, dx², dx dy, dy²).
@@ -866,16 +869,16 @@ fn backward_row<V: F32x8>(pass: &BackwardPass, row: usize, out: &mut [f32]) {
                     -(dx * acc[1]),
                     -acc[2],
                 ];
-                for (sum, lanes) in sums
-                    .iter_mut()
-                    .zip(moments.into_iter().chain(acc[3..].iter().copied()))
-                {
-                    *sum += lanes.reduce_add();
-                }
+                let [m0, m1, m2, m3, m4] = moments;
+                sums += V::reduce_add_each([m0, m1, m2, m3, m4, acc[3], acc[4], acc[5]]);
+                sum_opacity += acc[6].reduce_add();
             }
             // Sums in a fixed order, so the result does not depend on which halves
             // were skipped; then the moments to the mean and conic.
-            let [sx, sy, sxx, sxy, syy, ..] = sums;
+            let mut all = [0.0f32; F];
+            all[..8].copy_from_slice(&sums.to_array());
+            all[8] = sum_opacity;
+            let [sx, sy, sxx, sxy, syy, ..] = all;
             let [ca, cb, cc] = s.conic;
             let slot = F * (tile_start + k);
             out[slot] = -(ca * sx + cb * sy);
@@ -883,7 +886,7 @@ fn backward_row<V: F32x8>(pass: &BackwardPass, row: usize, out: &mut [f32]) {
             out[slot + 2] = 0.5 * sxx;
             out[slot + 3] = sxy;
             out[slot + 4] = 0.5 * syy;
-            out[slot + 5..slot + F].copy_from_slice(&sums[5..]);
+            out[slot + 5..slot + F].copy_from_slice(&all[5..]);
         }
     }
 }

@@ -52,6 +52,9 @@ pub trait F32x8:
     fn bitmask(self) -> u32;
     /// The lanes' sum as `((l0 + l4) + (l2 + l6)) + ((l1 + l5) + (l3 + l7))`.
     fn reduce_add(self) -> f32;
+    /// Lane i is `v[i].reduce_add()`, the same bits: eight sums for the shuffles of
+    /// about three.
+    fn reduce_add_each(v: [Self; 8]) -> Self;
     /// Adds `k` to each lane's bit pattern as an integer (wrapping).
     fn add_bits(self, k: u32) -> Self;
     /// Shifts each lane's bit pattern left by 23 (an integer into an f32's exponent).
@@ -222,6 +225,10 @@ impl F32x8 for Portable {
         (q[0] + q[2]) + (q[1] + q[3])
     }
     #[inline(always)]
+    fn reduce_add_each(v: [Portable; 8]) -> Portable {
+        Portable(each(|i| v[i].reduce_add()))
+    }
+    #[inline(always)]
     fn add_bits(self, k: u32) -> Portable {
         self.map(|a| f32::from_bits(a.to_bits().wrapping_add(k)))
     }
@@ -381,6 +388,39 @@ mod avx2 {
             }
         }
         #[inline(always)]
+        fn reduce_add_each(v: [Avx2; 8]) -> Avx2 {
+            // `reduce_add`'s three steps on all eight at once, with q = lo + hi:
+            // `q0 + q2`, `q1 + q3`, then their sum; a vector's lanes are named by it.
+            unsafe {
+                // [v_j q | v_k q] for a pair (j, k).
+                let quads = |j: usize, k: usize| {
+                    let (a, b) = (v[j].0, v[k].0);
+                    _mm256_add_ps(
+                        _mm256_permute2f128_ps::<0x20>(a, b),
+                        _mm256_permute2f128_ps::<0x31>(a, b),
+                    )
+                };
+                // [j q0+q2, j q1+q3, l q0+q2, l q1+q3 | the same of k and m].
+                let duals = |jk: __m256, lm: __m256| {
+                    _mm256_add_ps(
+                        _mm256_shuffle_ps::<0b01_00_01_00>(jk, lm),
+                        _mm256_shuffle_ps::<0b11_10_11_10>(jk, lm),
+                    )
+                };
+                let low = duals(quads(0, 1), quads(2, 3));
+                let high = duals(quads(4, 5), quads(6, 7));
+                // [0, 2, 4, 6 | 1, 3, 5, 7], then in order.
+                let sums = _mm256_add_ps(
+                    _mm256_shuffle_ps::<0b10_00_10_00>(low, high),
+                    _mm256_shuffle_ps::<0b11_01_11_01>(low, high),
+                );
+                Avx2(_mm256_permutevar8x32_ps(
+                    sums,
+                    _mm256_setr_epi32(0, 4, 1, 5, 2, 6, 3, 7),
+                ))
+            }
+        }
+        #[inline(always)]
         fn add_bits(self, k: u32) -> Avx2 {
             Avx2(unsafe {
                 _mm256_castsi256_ps(_mm256_add_epi32(
@@ -490,6 +530,8 @@ mod tests {
         ];
         let mut out: Vec<f32> = vectors.iter().flat_map(|v| v.to_array()).collect();
         out.push(x.reduce_add());
+        let each8 = V::reduce_add_each([x, y, z, x * y, -x, mask, z - x, y.sqrt()]);
+        out.extend(each8.to_array());
         out.push(f32::from_bits(mask.bitmask()));
         let mut sum = x;
         sum += y;
