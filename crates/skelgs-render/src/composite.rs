@@ -259,18 +259,12 @@ impl<V: F32x8> Lanes for Block<V> {
     }
 }
 
-/// All lanes set, as a mask.
-#[inline(always)]
-fn on<V: F32x8>() -> V {
-    V::splat(f32::from_bits(u32::MAX))
-}
-
 /// The mask of rows `r..r + BLOCK` of a tile: the rows whose bit is set in `rows`.
 #[inline(always)]
 fn rows_in<V: F32x8>(rows: u32, r: usize) -> Block<V> {
     Block(each(|i| {
         if rows >> (r + i) & 1 == 1 {
-            on()
+            V::splat(f32::from_bits(u32::MAX))
         } else {
             V::splat(0.0)
         }
@@ -401,10 +395,27 @@ impl TileSplat {
         Block([V::splat(self.dx0(x0)) + lanes(h); BLOCK])
     }
 
-    /// The pixel offsets `dy` of rows `r..r + BLOCK` of the tile starting at `y0`.
+    /// The pixel offsets `dy` of rows `r..r + BLOCK` of the tile starting at `y0`, for
+    /// the forward.
     #[inline(always)]
     fn dy<V: F32x8>(&self, y0: usize, r: usize) -> Block<V> {
         Block(each(|i| V::splat((y0 + r + i) as f32 + 0.5 - self.mean[1])))
+    }
+
+    /// The same offsets for every row of the tile (and the padding rows after it), for
+    /// the backward: a vector's worth at a time, once per pair, where converting each
+    /// block's row numbers was a sixth of its instructions. The same bits, since the
+    /// row's centre `y + 0.5` is exact either way. In the forward, this and
+    /// [`blocks`] together were slower (8.04 against 7.45 ms at 10k and 512²,
+    /// nine interleaved rounds).
+    #[inline(always)]
+    fn dy_rows<V: F32x8>(&self, y0: usize) -> RowOffsets {
+        let (centre, mean) = (V::splat(y0 as f32 + 0.5), V::splat(self.mean[1]));
+        let mut rows = [0.0; 3 * HALF];
+        for (v, out) in rows.chunks_exact_mut(HALF).enumerate() {
+            out.copy_from_slice(&((centre + V::from_array(ROWS[v])) - mean).to_array());
+        }
+        rows
     }
 
     /// Per 8-lane half of the tile starting at `(x0, y0)`, the rows (bit r for tile row
@@ -439,6 +450,36 @@ impl TileSplat {
 
 /// Lanes of one vector: a tile row is two of them.
 const HALF: usize = 8;
+
+/// Row numbers 0..24 as floats, a vector each: a tile's rows and its padding.
+const ROWS: [[f32; HALF]; 3] = {
+    let mut rows = [[0.0; HALF]; 3];
+    let mut r = 0;
+    while r < 3 * HALF {
+        rows[r / HALF][r % HALF] = r as f32;
+        r += 1;
+    }
+    rows
+};
+
+/// The `dy` of each row of a tile and its padding ([`TileSplat::dy_rows`]).
+type RowOffsets = [f32; 3 * HALF];
+
+/// The first row of each block of rows from the lowest to the highest row set in
+/// `rows` (bit r for tile row r, not 0): a plain range, where `step_by`'s loop kept
+/// extra counters. Rows between set ones are the mask's to skip.
+#[inline(always)]
+fn blocks(rows: u32) -> impl Iterator<Item = usize> {
+    let first = rows.trailing_zeros() as usize;
+    let last = 31 - rows.leading_zeros() as usize;
+    (0..(last - first) / BLOCK + 1).map(move |b| first + BLOCK * b)
+}
+
+/// The `dy` of rows `r..r + BLOCK`, broadcast.
+#[inline(always)]
+fn dy_block<V: F32x8>(rows: &RowOffsets, r: usize) -> Block<V> {
+    Block(each(|i| V::splat(rows[r + i])))
+}
 
 /// The pixel offsets of half `h` of a tile row: a load from a table. Built by eight
 /// conversions per call, they cost the forward's per-pair set-up a tenth of its time on
@@ -802,6 +843,7 @@ fn backward_row<V: F32x8>(pass: &BackwardPass, row: usize, out: &mut [f32]) {
             let s = TileSplat::new(proj, ids[k] as usize, x0, y0, rows);
             let chord = Chord::new(s.conic, s.sigma_limit);
             let reached = s.reached_rows::<V>(&chord, x0, y0);
+            let dys = s.dy_rows::<V>(y0);
             let conic: [Block<V>; 3] = each(|i| Block::splat(s.conic[i]));
             let opacity = Block::splat(s.opacity);
             let col: [Block<V>; 3] = each(|c| Block::splat(s.colour[c]));
@@ -819,13 +861,15 @@ fn backward_row<V: F32x8>(pass: &BackwardPass, row: usize, out: &mut [f32]) {
                 // of a half, so its moments come from these at the end.
                 let mut acc = [zero; 7];
                 let dx = s.dx(x0, h);
-                for r in (s.rows.0..=s.rows.1).step_by(BLOCK) {
+                // From the first row the chord reaches to its last, which can be
+                // fewer blocks than the box's rows take.
+                for r in blocks(reached[h]) {
                     let in_chord = rows_in(reached[h], r);
                     let wanted = in_chord & k32.lt(Block::load(&last[h], r));
                     if wanted.none() {
                         continue;
                     }
-                    let dy = s.dy(y0, r);
+                    let dy = dy_block(&dys, r);
                     let px = pixel_alpha(dx, dy, conic, opacity);
                     let (g, raw, a) = (px.falloff, px.raw, px.alpha);
                     let valid = wanted & px.passes;
