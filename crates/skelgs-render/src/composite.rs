@@ -409,13 +409,16 @@ impl TileSplat {
     /// [`blocks`] together were slower (8.04 against 7.45 ms at 10k and 512²,
     /// nine interleaved rounds).
     #[inline(always)]
-    fn dy_rows<V: F32x8>(&self, y0: usize) -> RowOffsets {
+    /// Their squares come with them.
+    fn dy_rows<V: F32x8>(&self, y0: usize) -> (RowOffsets, RowOffsets) {
         let (centre, mean) = (V::splat(y0 as f32 + 0.5), V::splat(self.mean[1]));
-        let mut rows = [0.0; 3 * HALF];
-        for (v, out) in rows.chunks_exact_mut(HALF).enumerate() {
-            out.copy_from_slice(&((centre + V::from_array(ROWS[v])) - mean).to_array());
+        let (mut dys, mut squares) = ([0.0; 3 * HALF], [0.0; 3 * HALF]);
+        for v in 0..3 {
+            let dy = (centre + V::from_array(ROWS[v])) - mean;
+            dys[HALF * v..HALF * (v + 1)].copy_from_slice(&dy.to_array());
+            squares[HALF * v..HALF * (v + 1)].copy_from_slice(&(dy * dy).to_array());
         }
-        rows
+        (dys, squares)
     }
 
     /// Per 8-lane half of the tile starting at `(x0, y0)`, the rows (bit r for tile row
@@ -843,13 +846,13 @@ fn backward_row<V: F32x8>(pass: &BackwardPass, row: usize, out: &mut [f32]) {
             let s = TileSplat::new(proj, ids[k] as usize, x0, y0, rows);
             let chord = Chord::new(s.conic, s.sigma_limit);
             let reached = s.reached_rows::<V>(&chord, x0, y0);
-            let dys = s.dy_rows::<V>(y0);
+            let (dys, dy2s) = s.dy_rows::<V>(y0);
             let conic: [Block<V>; 3] = each(|i| Block::splat(s.conic[i]));
             let opacity = Block::splat(s.opacity);
             let col: [Block<V>; 3] = each(|c| Block::splat(s.colour[c]));
             let k32 = Block::splat(k as f32);
             // The first eight sums as lanes, then the ninth.
-            let (mut sums, mut sum_opacity) = (zero, 0.0f32);
+            let (mut sums, mut sum_e) = (zero, 0.0f32);
             for h in 0..2 {
                 // A half no row of which is reached adds nothing: +0 to sums that
                 // start at +0 leaves every bit.
@@ -857,9 +860,9 @@ fn backward_row<V: F32x8>(pass: &BackwardPass, row: usize, out: &mut [f32]) {
                     continue;
                 }
                 // Per lane, summed over the rows: e, e dy, e dy² (e = −dσ), then
-                // w dL/dC (three) and e^{−σ} d_raw. `dx` is the same in every row
-                // of a half, so its moments come from these at the end.
-                let mut acc = [zero; 7];
+                // w dL/dC (three). `dx` is the same in every row of a half, so its
+                // moments come from these at the end, and dL/dopacity is Σ e / o.
+                let mut acc = [zero; 6];
                 let dx = s.dx(x0, h);
                 // From the first row the chord reaches to its last, which can be
                 // fewer blocks than the box's rows take.
@@ -871,7 +874,7 @@ fn backward_row<V: F32x8>(pass: &BackwardPass, row: usize, out: &mut [f32]) {
                     }
                     let dy = dy_block(&dys, r);
                     let px = pixel_alpha(dx, dy, conic, opacity);
-                    let (g, raw, a) = (px.falloff, px.raw, px.alpha);
+                    let (raw, a) = (px.raw, px.alpha);
                     let valid = wanted & px.passes;
                     // The alpha where this Gaussian was composited, 0 elsewhere,
                     // where the updates below then leave the pixel exactly as it
@@ -891,15 +894,14 @@ fn backward_row<V: F32x8>(pass: &BackwardPass, row: usize, out: &mut [f32]) {
                     // The clamp at 0.99 passes no gradient where it is active.
                     let d_raw = (valid & raw.lt(Block::splat(ALPHA_MAX))).select(d_a, zeros);
                     let e = raw * d_raw;
-                    let ey = e * dy;
+                    let dy2 = dy_block(&dy2s, r);
                     for i in 0..BLOCK {
                         acc[0] += e.0[i];
-                        acc[1] += ey.0[i];
-                        acc[2] = ey.0[i].mul_add(dy.0[i], acc[2]);
+                        acc[1] = e.0[i].mul_add(dy.0[i], acc[1]);
+                        acc[2] = e.0[i].mul_add(dy2.0[i], acc[2]);
                         for c in 0..3 {
                             acc[3 + c] = w.0[i].mul_add(gc[c].0[i], acc[3 + c]);
                         }
-                        acc[6] = g.0[i].mul_add(d_raw.0[i], acc[6]);
                     }
                     a.mul_add(cg, one_minus * b).store(&mut behind[h], r);
                     t.store(&mut trans[h], r);
@@ -915,13 +917,19 @@ fn backward_row<V: F32x8>(pass: &BackwardPass, row: usize, out: &mut [f32]) {
                 ];
                 let [m0, m1, m2, m3, m4] = moments;
                 sums += V::reduce_add_each([m0, m1, m2, m3, m4, acc[3], acc[4], acc[5]]);
-                sum_opacity += acc[6].reduce_add();
+                sum_e += acc[0].reduce_add();
             }
             // Sums in a fixed order, so the result does not depend on which halves
             // were skipped; then the moments to the mean and conic.
             let mut all = [0.0f32; F];
             all[..8].copy_from_slice(&sums.to_array());
-            all[8] = sum_opacity;
+            // raw = o e^{−σ}, so dL/do = Σ e^{−σ} d_raw = Σ e / o; with o = 0 no pixel
+            // passes, and nothing is summed.
+            all[8] = if s.opacity > 0.0 {
+                sum_e / s.opacity
+            } else {
+                0.0
+            };
             let [sx, sy, sxx, sxy, syy, ..] = all;
             let [ca, cb, cc] = s.conic;
             let slot = F * (tile_start + k);
