@@ -517,7 +517,11 @@ pub struct Rendered {
     pub alpha: Vec<f32>,
     /// `[H,W]` final transmittance T.
     pub transmittance: Vec<f32>,
-    /// `[H,W]` one past the tile-list position of the last Gaussian composited.
+    /// `[H,W]` the tile-list position of the Gaussian before which the pixel stopped, or
+    /// the list's length where it did not: the backward replays the Gaussians before it.
+    /// (Those after the last one composited, up to there, do not pass the rule at the
+    /// pixel, so the backward finds them no gradient, and the forward keeps no per-pixel
+    /// record of the last one composited: updating it was a tenth of its operations.)
     pub last: Vec<u32>,
 }
 
@@ -629,8 +633,7 @@ fn forward_row<V: F32x8>(
 }
 
 /// Tile state per 8-lane half, as padded columns of rows (a block of rows is contiguous):
-/// transmittance, colour, and one past the last list position composited (as floats,
-/// exact below 2^24).
+/// transmittance, colour, and [`Rendered::last`] (as floats, exact below 2^24).
 type TileState<V> = ([[V; PADDED]; 2], [[[V; PADDED]; 2]; 3], [[V; PADDED]; 2]);
 
 /// Composites the depth-sorted Gaussians `ids` over the tile whose first pixel is
@@ -663,7 +666,6 @@ fn composite_tile<V: F32x8>(
             proj.prefetch(ahead as usize);
         }
         let s = TileSplat::new(proj, id as usize, x0, y0, rows);
-        let k1 = Block::splat((k + 1) as f32);
         let limit = Block::splat(s.sigma_limit);
         let conic: [Block<V>; 3] = each(|i| Block::splat(s.conic[i]));
         let opacity = Block::splat(s.opacity);
@@ -697,6 +699,8 @@ fn composite_tile<V: F32x8>(
                 } else {
                     let comp = ok ^ stop;
                     (Block::load(&alive[h], r) ^ stop).store(&mut alive[h], r);
+                    stop.merge(Block::splat(k as f32), Block::load(&last[h], r))
+                        .store(&mut last[h], r);
                     remaining -= stop.count();
                     (comp, stop.merge(t, t_next))
                 };
@@ -706,9 +710,14 @@ fn composite_tile<V: F32x8>(
                         .store(&mut colour[c][h], r);
                 }
                 t_kept.store(&mut trans[h], r);
-                comp.merge(k1, Block::load(&last[h], r))
-                    .store(&mut last[h], r);
             }
+        }
+    }
+    // The pixels that did not stop replay the whole list.
+    let end = V::splat(ids.len() as f32);
+    for (last, alive) in last.iter_mut().zip(&alive) {
+        for (k, alive) in last.iter_mut().zip(alive) {
+            *k = alive.select(end, *k);
         }
     }
 }
@@ -788,8 +797,8 @@ fn backward_row<V: F32x8>(pass: &BackwardPass, row: usize, out: &mut [f32]) {
         let tile = row * bins.tiles_x + tx;
         // Per pixel, as the halves' padded columns of 8-lane vectors:
         // transmittance in front of the current Gaussian, dL/dC, dL/dT_final, and
-        // one past the last list position composited (as a float, exact below
-        // 2^24; 0 outside the image); then the colour composited behind it, as its
+        // the end of its replay, `Rendered::last` (as a float, exact below 2^24; 0
+        // outside the image); then the colour composited behind it, as its
         // dot product with dL/dC: the gradient needs only that, and it is updated as
         // the colour is (`a c + (1 − a) b`), with a third of the operations.
         let mut trans = [[zero; PADDED]; 2];
@@ -835,7 +844,7 @@ fn backward_row<V: F32x8>(pass: &BackwardPass, row: usize, out: &mut [f32]) {
             .fold(0.0, f32::max) as usize;
         let mut behind = [[zero; PADDED]; 2];
         let ids = bins.tile(tile);
-        // Gaussians behind every pixel's last one pass no gradient.
+        // Gaussians from every pixel's end on pass no gradient.
         let tile_start = bins.offsets[tile] - row_start;
         out[F * (tile_start + k_end)..F * (tile_start + ids.len())].fill(0.0);
         let zeros = Block::splat(0.0);

@@ -5,8 +5,8 @@
 //! ends, NaN and infinite inputs) the eight-lane and the one-lane alpha are bit for bit
 //! the same, with the same verdict on whether the Gaussian is composited; and a scalar
 //! replay of the forward's per-pixel rule with the one-lane alpha reproduces the
-//! forward's image, transmittance and last-composited index bit for bit, so the set of
-//! (pixel, Gaussian) pairs the backward replays is the set the forward composited.
+//! forward's image, transmittance and where each pixel stops bit for bit, so the
+//! (pixel, Gaussian) pairs the backward replays are those the forward saw.
 
 use glam::Vec3;
 use rand::{Rng, SeedableRng};
@@ -238,8 +238,10 @@ fn scalar_replay(r: &Rasterizer, cam: &Camera, bg: Vec3) -> (Vec<f32>, Vec<f32>,
             let (x0, y0) = (tx * TILE, ty * TILE);
             let mut t = 1.0f32;
             let mut colour = [0.0f32; 3];
-            let mut end = 0u32;
-            for (k, &id) in r.bins.tile(ty * r.bins.tiles_x + tx).iter().enumerate() {
+            // Where the pixel stops, or the list's end (`Rendered::last`).
+            let list = r.bins.tile(ty * r.bins.tiles_x + tx);
+            let mut end = list.len() as u32;
+            for (k, &id) in list.iter().enumerate() {
                 let id = id as usize;
                 let b = &p.bounds[4 * id..4 * id + 4];
                 // The forward visits only the rows of the Gaussian's box.
@@ -257,6 +259,7 @@ fn scalar_replay(r: &Rasterizer, cam: &Camera, bg: Vec3) -> (Vec<f32>, Vec<f32>,
                 // The forward's fused operations, through the same `Lanes` method.
                 let t_next = Lanes::mul_add(-px.alpha, t, t);
                 if t_next <= T_STOP {
+                    end = k as u32;
                     break;
                 }
                 let wgt = px.alpha * t;
@@ -264,7 +267,6 @@ fn scalar_replay(r: &Rasterizer, cam: &Camera, bg: Vec3) -> (Vec<f32>, Vec<f32>,
                     colour[c] = Lanes::mul_add(wgt, p.colours[3 * id + c], colour[c]);
                 }
                 t = t_next;
-                end = k as u32 + 1;
             }
             let q = y * w + x;
             for c in 0..3 {
@@ -308,7 +310,7 @@ fn the_forward_composites_exactly_the_pairs_the_scalar_rule_does() {
             let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
             assert_eq!(
                 last, r.rendered.last,
-                "seed {seed} {w}x{h}: last composited"
+                "seed {seed} {w}x{h}: where each pixel stops"
             );
             assert_eq!(
                 bits(&trans),

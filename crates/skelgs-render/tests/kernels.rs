@@ -77,7 +77,7 @@ fn avx2_and_portable_kernels_render_the_same_bits() {
         &fast.transmittance,
         &portable.transmittance,
     );
-    assert_eq!(fast.last, portable.last, "last Gaussian composited");
+    assert_eq!(fast.last, portable.last, "where each pixel stops");
     for (name, a, b) in [
         ("means", &fast_grads.means, &portable_grads.means),
         ("quats", &fast_grads.quats, &portable_grads.quats),
