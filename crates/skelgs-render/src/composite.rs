@@ -407,9 +407,8 @@ impl TileSplat {
     /// block's row numbers was a sixth of its instructions. The same bits, since the
     /// row's centre `y + 0.5` is exact either way. In the forward, this and
     /// [`blocks`] together were slower (8.04 against 7.45 ms at 10k and 512²,
-    /// nine interleaved rounds).
+    /// nine interleaved rounds). Their squares come with them.
     #[inline(always)]
-    /// Their squares come with them.
     fn dy_rows<V: F32x8>(&self, y0: usize) -> (RowOffsets, RowOffsets) {
         let (centre, mean) = (V::splat(y0 as f32 + 0.5), V::splat(self.mean[1]));
         let (mut dys, mut squares) = ([0.0; 3 * HALF], [0.0; 3 * HALF]);
