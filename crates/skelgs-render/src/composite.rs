@@ -472,6 +472,7 @@ type RowOffsets = [f32; 3 * HALF];
 /// extra counters. Rows between set ones are the mask's to skip.
 #[inline(always)]
 fn blocks(rows: u32) -> impl Iterator<Item = usize> {
+    debug_assert_ne!(rows, 0);
     let first = rows.trailing_zeros() as usize;
     let last = 31 - rows.leading_zeros() as usize;
     (0..(last - first) / BLOCK + 1).map(move |b| first + BLOCK * b)
