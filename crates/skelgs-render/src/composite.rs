@@ -607,14 +607,18 @@ fn forward_row<V: F32x8>(
             for h in 0..cols.div_ceil(HALF) {
                 let lanes = HALF * h..(HALF * h + HALF).min(cols);
                 let t = trans[h][r];
-                let rgb: [[f32; 8]; 3] =
-                    each(|c| (colour[c][h][r] + t * V::splat(background[c])).to_array());
-                // Element loops, not `copy_from_slice`: a copy of a run this
-                // short whose length is not a constant is a call to memmove.
-                let pixels = image[3 * lanes.start..3 * lanes.end].chunks_exact_mut(3);
-                for (l, px) in pixels.enumerate() {
-                    for c in 0..3 {
-                        px[c] = rgb[c][l];
+                let rgb: [V; 3] = each(|c| colour[c][h][r] + t * V::splat(background[c]));
+                let pixels = &mut image[3 * lanes.start..3 * lanes.end];
+                if let Ok(whole) = <&mut [f32; 3 * HALF]>::try_from(&mut *pixels) {
+                    V::interleave3(rgb, whole);
+                } else {
+                    // Element loops, not `copy_from_slice`: a copy of a run this
+                    // short whose length is not a constant is a call to memmove.
+                    let rgb = rgb.map(V::to_array);
+                    for (l, px) in pixels.chunks_exact_mut(3).enumerate() {
+                        for c in 0..3 {
+                            px[c] = rgb[c][l];
+                        }
                     }
                 }
                 let (t, k) = (t.to_array(), last[h][r].to_array());
@@ -816,13 +820,17 @@ fn backward_row<V: F32x8>(pass: &BackwardPass, row: usize, out: &mut [f32]) {
                 let (t_half, a_half) = (&t_row[q..q + len], &a_row[q..q + len]);
                 let (g_half, k_half) = (&g_row[3 * q..3 * (q + len)], &k_row[q..q + len]);
                 let t = half_lanes(len, |l| t_half[l]);
-                // Written out: a `from_fn`, or a closure over `c`, was left a call,
-                // its vector loads outside the AVX2 copy.
-                let g = [
-                    half_lanes::<V>(len, |l| g_half[3 * l]),
-                    half_lanes::<V>(len, |l| g_half[3 * l + 1]),
-                    half_lanes::<V>(len, |l| g_half[3 * l + 2]),
-                ];
+                let g = if let Ok(whole) = <&[f32; 3 * HALF]>::try_from(g_half) {
+                    V::deinterleave3(whole)
+                } else {
+                    // Written out: a `from_fn`, or a closure over `c`, was left a call,
+                    // its vector loads outside the AVX2 copy.
+                    [
+                        half_lanes::<V>(len, |l| g_half[3 * l]),
+                        half_lanes::<V>(len, |l| g_half[3 * l + 1]),
+                        half_lanes::<V>(len, |l| g_half[3 * l + 2]),
+                    ]
+                };
                 // image = C + T bg and alpha = 1 − T give dL/dT = g·bg − dL/dalpha
                 // (the dot in `Vec3::dot`'s order, (x x' + y y') + z z').
                 let bg: [V; 3] = each(|c| V::splat(background[c]));

@@ -29,6 +29,11 @@ pub trait F32x8:
     fn splat(v: f32) -> Self;
     fn from_array(lanes: [f32; 8]) -> Self;
     fn to_array(self) -> [f32; 8];
+    /// Eight interleaved triples `[x0, y0, z0, x1, y1, z1, …]` (an RGB image's eight
+    /// pixels) as the vectors of their x, y and z.
+    fn deinterleave3(v: &[f32; 24]) -> [Self; 3];
+    /// The inverse of [`F32x8::deinterleave3`].
+    fn interleave3(xyz: [Self; 3], out: &mut [f32; 24]);
     /// `self · a + b`, rounded once.
     fn mul_add(self, a: Self, b: Self) -> Self;
     /// `self · a − b`, rounded once.
@@ -152,6 +157,18 @@ impl F32x8 for Portable {
         self.0
     }
     #[inline(always)]
+    fn deinterleave3(v: &[f32; 24]) -> [Portable; 3] {
+        each(|c| Portable(each(|l| v[3 * l + c])))
+    }
+    #[inline(always)]
+    fn interleave3(xyz: [Portable; 3], out: &mut [f32; 24]) {
+        for (l, triple) in out.chunks_exact_mut(3).enumerate() {
+            for c in 0..3 {
+                triple[c] = xyz[c].0[l];
+            }
+        }
+    }
+    #[inline(always)]
     fn mul_add(self, a: Portable, b: Portable) -> Portable {
         self.zip3(a, b, f32::mul_add)
     }
@@ -255,6 +272,20 @@ mod avx2 {
     #[repr(transparent)]
     pub struct Avx2(__m256);
 
+    /// Where [`F32x8::deinterleave3`]'s blends leave element l of x, y and z; x's and
+    /// z's orders are their own inverses, and y's inverse is where `interleave3` takes
+    /// y's lanes from.
+    const THREE_X: [i32; 8] = [0, 3, 6, 1, 4, 7, 2, 5];
+    const THREE_Y: [i32; 8] = [1, 4, 7, 2, 5, 0, 3, 6];
+    const THREE_Z: [i32; 8] = [2, 5, 0, 3, 6, 1, 4, 7];
+    const THREE_Y_INVERSE: [i32; 8] = [5, 0, 3, 6, 1, 4, 7, 2];
+
+    /// Lane i of the result is lane `order[i]` of `v`.
+    #[inline(always)]
+    unsafe fn permute(v: __m256, order: [i32; 8]) -> __m256 {
+        _mm256_permutevar8x32_ps(v, _mm256_loadu_si256(order.as_ptr().cast()))
+    }
+
     // SAFETY (every `unsafe` block below): the intrinsics need AVX, AVX2 or FMA, and an
     // `Avx2` is only operated on inside `simd!`'s AVX2 copy, which runs only where the
     // CPU has AVX2 and FMA (`skelgs_core::simd::kernels`). The loads and stores are of
@@ -315,6 +346,45 @@ mod avx2 {
             let mut lanes = [0.0; 8];
             unsafe { _mm256_storeu_ps(lanes.as_mut_ptr(), self.0) };
             lanes
+        }
+        #[inline(always)]
+        fn deinterleave3(v: &[f32; 24]) -> [Avx2; 3] {
+            // In the three loaded vectors, element l of a channel sits at lane l mod 3
+            // of one of them. Blending picks, per lane, the vector where that lane
+            // holds x (then y, then z); a permutation puts the lanes in order.
+            unsafe {
+                let p = v.as_ptr();
+                let (a, b, c) = (
+                    _mm256_loadu_ps(p),
+                    _mm256_loadu_ps(p.add(8)),
+                    _mm256_loadu_ps(p.add(16)),
+                );
+                let x = _mm256_blend_ps::<0b0010_0100>(_mm256_blend_ps::<0b1001_0010>(a, b), c);
+                let y = _mm256_blend_ps::<0b0100_1001>(_mm256_blend_ps::<0b0010_0100>(a, b), c);
+                let z = _mm256_blend_ps::<0b1001_0010>(_mm256_blend_ps::<0b0100_1001>(a, b), c);
+                [
+                    Avx2(permute(x, THREE_X)),
+                    Avx2(permute(y, THREE_Y)),
+                    Avx2(permute(z, THREE_Z)),
+                ]
+            }
+        }
+        #[inline(always)]
+        fn interleave3(xyz: [Avx2; 3], out: &mut [f32; 24]) {
+            // `deinterleave3` backwards: each channel permuted to the lanes it takes in
+            // the three output vectors, then blended into them.
+            unsafe {
+                let x = permute(xyz[0].0, THREE_X);
+                let y = permute(xyz[1].0, THREE_Y_INVERSE);
+                let z = permute(xyz[2].0, THREE_Z);
+                let a = _mm256_blend_ps::<0b0010_0100>(_mm256_blend_ps::<0b1001_0010>(x, y), z);
+                let b = _mm256_blend_ps::<0b0010_0100>(_mm256_blend_ps::<0b1001_0010>(z, x), y);
+                let c = _mm256_blend_ps::<0b0010_0100>(_mm256_blend_ps::<0b1001_0010>(y, z), x);
+                let p = out.as_mut_ptr();
+                _mm256_storeu_ps(p, a);
+                _mm256_storeu_ps(p.add(8), b);
+                _mm256_storeu_ps(p.add(16), c);
+            }
         }
         #[inline(always)]
         fn mul_add(self, a: Avx2, b: Avx2) -> Avx2 {
@@ -391,24 +461,28 @@ mod avx2 {
         fn reduce_add_each(v: [Avx2; 8]) -> Avx2 {
             // `reduce_add`'s three steps on all eight at once, with q = lo + hi:
             // `q0 + q2`, `q1 + q3`, then their sum; a vector's lanes are named by it.
+            // Helpers are functions, not closures: a closure can be left a call, its
+            // intrinsics outside the AVX2 copy (`tools/check_simd_calls.sh`).
+            // [v_j q | v_k q] for a pair (j, k).
+            #[inline(always)]
+            unsafe fn quads(a: __m256, b: __m256) -> __m256 {
+                _mm256_add_ps(
+                    _mm256_permute2f128_ps::<0x20>(a, b),
+                    _mm256_permute2f128_ps::<0x31>(a, b),
+                )
+            }
+            // [j q0+q2, j q1+q3, l q0+q2, l q1+q3 | the same of k and m].
+            #[inline(always)]
+            unsafe fn duals(jk: __m256, lm: __m256) -> __m256 {
+                _mm256_add_ps(
+                    _mm256_shuffle_ps::<0b01_00_01_00>(jk, lm),
+                    _mm256_shuffle_ps::<0b11_10_11_10>(jk, lm),
+                )
+            }
+            let v = v.map(|x| x.0);
             unsafe {
-                // [v_j q | v_k q] for a pair (j, k).
-                let quads = |j: usize, k: usize| {
-                    let (a, b) = (v[j].0, v[k].0);
-                    _mm256_add_ps(
-                        _mm256_permute2f128_ps::<0x20>(a, b),
-                        _mm256_permute2f128_ps::<0x31>(a, b),
-                    )
-                };
-                // [j q0+q2, j q1+q3, l q0+q2, l q1+q3 | the same of k and m].
-                let duals = |jk: __m256, lm: __m256| {
-                    _mm256_add_ps(
-                        _mm256_shuffle_ps::<0b01_00_01_00>(jk, lm),
-                        _mm256_shuffle_ps::<0b11_10_11_10>(jk, lm),
-                    )
-                };
-                let low = duals(quads(0, 1), quads(2, 3));
-                let high = duals(quads(4, 5), quads(6, 7));
+                let low = duals(quads(v[0], v[1]), quads(v[2], v[3]));
+                let high = duals(quads(v[4], v[5]), quads(v[6], v[7]));
                 // [0, 2, 4, 6 | 1, 3, 5, 7], then in order.
                 let sums = _mm256_add_ps(
                     _mm256_shuffle_ps::<0b10_00_10_00>(low, high),
@@ -530,6 +604,20 @@ mod tests {
         ];
         let mut out: Vec<f32> = vectors.iter().flat_map(|v| v.to_array()).collect();
         out.push(x.reduce_add());
+        let mut triples = [0.0f32; 24];
+        for (k, v) in triples.iter_mut().enumerate() {
+            *v = [a, b, c][k % 3][k / 3];
+        }
+        let channels = V::deinterleave3(&triples);
+        channels.iter().for_each(|v| out.extend(v.to_array()));
+        let mut back = [0.0f32; 24];
+        V::interleave3(channels, &mut back);
+        assert_eq!(
+            back.map(f32::to_bits),
+            triples.map(f32::to_bits),
+            "interleave3"
+        );
+        out.extend(back);
         let each8 = V::reduce_add_each([x, y, z, x * y, -x, mask, z - x, y.sqrt()]);
         out.extend(each8.to_array());
         out.push(f32::from_bits(mask.bitmask()));
