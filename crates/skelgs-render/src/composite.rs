@@ -496,6 +496,12 @@ fn lanes<V: F32x8>(h: usize) -> V {
     V::from_array(OFFSETS[h])
 }
 
+/// A whole half's run of a row slice (`HALF` long), as an array.
+#[inline(always)]
+fn whole_half<T>(run: &mut [T]) -> &mut [T; HALF] {
+    run.try_into().expect("a whole half")
+}
+
 /// The eight lanes of a tile row's half from `lane(0..len)`, zero past `len` where the
 /// image's edge cuts the half (there a zero transmittance and gradient change nothing).
 /// A whole half is a separate branch, so its lanes are gathered with known bounds.
@@ -621,15 +627,22 @@ fn forward_row<V: F32x8>(
                         }
                     }
                 }
-                let (t, k) = (t.to_array(), last[h][r].to_array());
-                let outs = alpha[lanes.clone()]
-                    .iter_mut()
-                    .zip(&mut trans_out[lanes.clone()])
-                    .zip(&mut last_out[lanes]);
-                for (l, ((a, t_out), k_out)) in outs.enumerate() {
-                    *a = 1.0 - t[l];
-                    *t_out = t[l];
-                    *k_out = k[l] as u32;
+                let (alpha, trans_out) = (&mut alpha[lanes.clone()], &mut trans_out[lanes.clone()]);
+                let last_out = &mut last_out[lanes];
+                let k = last[h][r].to_array();
+                if last_out.len() == HALF {
+                    // A whole half as arrays of known length, which vectorise.
+                    *whole_half(alpha) = (V::splat(1.0) - t).to_array();
+                    *whole_half(trans_out) = t.to_array();
+                    *whole_half(last_out) = each(|l| k[l] as u32);
+                } else {
+                    let t = t.to_array();
+                    let outs = alpha.iter_mut().zip(trans_out).zip(last_out);
+                    for (l, ((a, t_out), k_out)) in outs.enumerate() {
+                        *a = 1.0 - t[l];
+                        *t_out = t[l];
+                        *k_out = k[l] as u32;
+                    }
                 }
             }
         }
