@@ -502,16 +502,18 @@ fn whole_half<T>(run: &mut [T]) -> &mut [T; HALF] {
     run.try_into().expect("a whole half")
 }
 
-/// The eight lanes of a tile row's half from `lane(0..len)`, zero past `len` where the
-/// image's edge cuts the half (there a zero transmittance and gradient change nothing).
-/// A whole half is a separate branch, so its lanes are gathered with known bounds.
+/// A half's run of a row slice (N values per pixel, eight pixels) as an array, zero past
+/// its end where the image's edge cuts the half (there a zero transmittance and gradient
+/// change nothing). A whole half is one copy of known length.
 #[inline(always)]
-fn half_lanes<V: F32x8>(len: usize, lane: impl Fn(usize) -> f32) -> V {
-    V::from_array(if len == HALF {
-        each(lane)
+fn padded_half<T: Copy + Default, const N: usize>(run: &[T]) -> [T; N] {
+    if let Ok(whole) = <&[T; N]>::try_from(run) {
+        *whole
     } else {
-        each(|l| if l < len { lane(l) } else { 0.0 })
-    })
+        let mut padded = [T::default(); N];
+        padded[..run.len()].copy_from_slice(run);
+        padded
+    }
 }
 
 /// Output buffers of one forward pass and the state its backward needs.
@@ -832,18 +834,8 @@ fn backward_row<V: F32x8>(pass: &BackwardPass, row: usize, out: &mut [f32]) {
                 let (q, len) = (HALF * h, HALF.min(cols - HALF * h));
                 let (t_half, a_half) = (&t_row[q..q + len], &a_row[q..q + len]);
                 let (g_half, k_half) = (&g_row[3 * q..3 * (q + len)], &k_row[q..q + len]);
-                let t = half_lanes(len, |l| t_half[l]);
-                let g = if let Ok(whole) = <&[f32; 3 * HALF]>::try_from(g_half) {
-                    V::deinterleave3(whole)
-                } else {
-                    // Written out: a `from_fn`, or a closure over `c`, was left a call,
-                    // its vector loads outside the AVX2 copy.
-                    [
-                        half_lanes::<V>(len, |l| g_half[3 * l]),
-                        half_lanes::<V>(len, |l| g_half[3 * l + 1]),
-                        half_lanes::<V>(len, |l| g_half[3 * l + 2]),
-                    ]
-                };
+                let t = V::from_array(padded_half(t_half));
+                let g = V::deinterleave3(&padded_half(g_half));
                 // image = C + T bg and alpha = 1 − T give dL/dT = g·bg − dL/dalpha
                 // (the dot in `Vec3::dot`'s order, (x x' + y y') + z z').
                 let bg: [V; 3] = each(|c| V::splat(background[c]));
@@ -852,8 +844,8 @@ fn backward_row<V: F32x8>(pass: &BackwardPass, row: usize, out: &mut [f32]) {
                 for c in 0..3 {
                     d_col[c][h][r] = g[c];
                 }
-                d_trans_final[h][r] = t * (dot - half_lanes(len, |l| a_half[l]));
-                last[h][r] = half_lanes(len, |l| k_half[l] as f32);
+                d_trans_final[h][r] = t * (dot - V::from_array(padded_half(a_half)));
+                last[h][r] = V::from_array(padded_half::<u32, HALF>(k_half).map(|k| k as f32));
             }
         }
         let k_end = last
