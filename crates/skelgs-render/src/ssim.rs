@@ -79,7 +79,12 @@ pub fn ssim(
     assert_eq!(target.len(), n * channels, "target must be [H,W,C]");
     let mut grad = grad;
     let total = (n * channels) as f64;
-    let (mut x, mut y) = (vec![0.0f64; n], vec![0.0f64; n]);
+    // One set of planes for every channel (each is written whole before it is read).
+    let plane = || vec![0.0f64; n];
+    let (mut x, mut y) = (plane(), plane());
+    let (mut xx, mut yy, mut xy) = (plane(), plane(), plane());
+    let (mut d_mu, mut d_exx, mut d_exy) = (plane(), plane(), plane());
+    let mut back: [Vec<f64>; 3] = Default::default();
     // The planes' blurs are independent: one task each, with its own buffers.
     let mut blurred: [Vec<f64>; 5] = Default::default();
     let mut tmp: [Vec<f64>; 5] = Default::default();
@@ -94,17 +99,14 @@ pub fn ssim(
         for i in 0..n {
             x[i] = pred[i * channels + c] as f64;
             y[i] = target[i * channels + c] as f64;
+            xx[i] = x[i] * x[i];
+            yy[i] = y[i] * y[i];
+            xy[i] = x[i] * y[i];
         }
-        let xx: Vec<f64> = x.iter().map(|v| v * v).collect();
-        let yy: Vec<f64> = y.iter().map(|v| v * v).collect();
-        let xy: Vec<f64> = x.iter().zip(&y).map(|(a, b)| a * b).collect();
         blur_all(&[&x, &y, &xx, &yy, &xy], &mut blurred, &mut tmp);
         let [mx, my, exx, eyy, exy] = &blurred;
         // Per-pixel SSIM S = A1 A2 / (B1 B2) and, for the backward, dS/dμx, dS/dE[x²],
         // dS/dE[xy] (E[·] the windowed means; σ² = E[x²] − μ², σxy = E[xy] − μx μy).
-        let mut d_mu = vec![0.0f64; n];
-        let mut d_exx = vec![0.0f64; n];
-        let mut d_exy = vec![0.0f64; n];
         for i in 0..n {
             let (ux, uy) = (mx[i], my[i]);
             let a1 = 2.0 * ux * uy + C1;
@@ -120,7 +122,6 @@ pub fn ssim(
         if let Some((g, weight)) = grad.as_mut() {
             // d(1 − mean S)/dx_q = −(1/N) [blur(dμ) + 2 x_q blur(dE[x²]) + y_q blur(dE[xy])].
             let scale = -(*weight as f64) / total;
-            let mut back: [Vec<f64>; 3] = Default::default();
             blur_all(&[&d_mu, &d_exx, &d_exy], &mut back, &mut tmp[..3]);
             let [b_mu, b_exx, b_exy] = &back;
             for i in 0..n {
