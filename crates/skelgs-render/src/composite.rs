@@ -31,8 +31,8 @@ pub const T_STOP: f32 = 1e-4;
 /// passes) or on one (`f32`, the scalar form the lanes are tested against bit for bit).
 /// [`exp_nonpositive_lanes`] and [`pixel_alpha`] are written once over it, so every user
 /// runs the same IEEE operations in the same order (a fused multiply-add is one rounded
-/// operation on one lane as on eight, so it keeps the bits; Rust never contracts `a * b
-/// + c` by itself) and the backward sees bit for bit the alphas, and the set of
+/// operation on one lane as on eight, so it keeps the bits; Rust never contracts
+/// `a * b + c` by itself) and the backward sees bit for bit the alphas, and the set of
 /// contributing Gaussians, that the forward composited.
 pub trait Lanes:
     Copy + std::ops::Add<Output = Self> + std::ops::Sub<Output = Self> + std::ops::Mul<Output = Self>
@@ -395,11 +395,14 @@ impl TileSplat {
         Block([V::splat(self.dx0(x0)) + lanes(h); BLOCK])
     }
 
-    /// The pixel offsets `dy` of rows `r..r + BLOCK` of the tile starting at `y0`, for
-    /// the forward.
+    /// The pixel offsets `dy` of rows `r..r + BLOCK`, for the forward, from the tile's
+    /// row centres: a broadcast and a subtraction per row, where converting the row
+    /// number (with a branch on its sign, as a `usize`) was 7 % of an evaluated block's
+    /// instructions (`tools/count_instructions.py`). The same bits: `y + 0.5` is exact.
     #[inline(always)]
-    fn dy<V: F32x8>(&self, y0: usize, r: usize) -> Block<V> {
-        Block(each(|i| V::splat((y0 + r + i) as f32 + 0.5 - self.mean[1])))
+    fn dy<V: F32x8>(&self, centres: &RowCentres, r: usize) -> Block<V> {
+        let mean = V::splat(self.mean[1]);
+        Block(each(|i| V::splat(centres[r + i]) - mean))
     }
 
     /// The same offsets for every row of the tile (and the padding rows after it), for
@@ -466,6 +469,9 @@ const ROWS: [[f32; HALF]; 3] = {
 
 /// The `dy` of each row of a tile and its padding ([`TileSplat::dy_rows`]).
 type RowOffsets = [f32; 3 * HALF];
+
+/// The pixel centre `y + 0.5` of each row of a tile and its padding.
+type RowCentres = [f32; PADDED];
 
 /// The first row of each block of rows from the lowest to the highest row set in
 /// `rows` (bit r for tile row r, not 0): a plain range, where `step_by`'s loop kept
@@ -677,6 +683,7 @@ fn composite_tile<V: F32x8>(
     }
     let mut remaining = rows * cols;
     let t_stop = Block::splat(T_STOP);
+    let centres: RowCentres = each(|j| (y0 + j) as f32 + 0.5);
     for (k, &id) in ids.iter().enumerate() {
         if remaining == 0 {
             break;
@@ -690,15 +697,17 @@ fn composite_tile<V: F32x8>(
         let opacity = Block::splat(s.opacity);
         let col: [Block<V>; 3] = each(|c| Block::splat(s.colour[c]));
         let (h0, h1) = (s.columns.0 / HALF, s.columns.1 / HALF);
-        let box_rows = s.box_rows();
+        // The last block can reach past the box's rows. No mask is needed there: the
+        // box holds every pixel that can pass the rule (docs/formats.md), so the rule
+        // rejects the pixels outside it, and padding rows are never alive.
         for h in h0..=h1 {
             let dx = s.dx(x0, h);
             for r in (s.rows.0..=s.rows.1).step_by(BLOCK) {
-                let live = Block::load(&alive[h], r) & rows_in(box_rows, r);
+                let live = Block::load(&alive[h], r);
                 if live.none() {
                     continue;
                 }
-                let dy = s.dy(y0, r);
+                let dy = s.dy(&centres, r);
                 // Rows the ellipse misses cost only their σ.
                 if (live & sigma_of(dx, dy, conic).le(limit)).none() {
                     continue;
