@@ -722,17 +722,17 @@ fn composite_tile<V: F32x8>(
                 let t_next = a.mul_neg_add(t, t);
                 // Live pixels have t above T_STOP, so only lanes of `ok` stop.
                 let stop = t_next.le(t_stop);
-                let (comp, t_kept) = if stop.none() {
-                    (ok, t_next)
+                // The colour's weight: `a t` where nothing stops (`a` is already 0
+                // outside `ok`), and 0 too where the pixel stops.
+                let (w, t_kept) = if stop.none() {
+                    (a * t, t_next)
                 } else {
-                    let comp = ok ^ stop;
                     (Block::load(&alive[h], r) ^ stop).store(&mut alive[h], r);
                     stop.merge(Block::splat(k as f32), Block::load(&last[h], r))
                         .store(&mut last[h], r);
                     remaining -= stop.count();
-                    (comp, stop.merge(t, t_next))
+                    ((ok ^ stop) & a * t, stop.merge(t, t_next))
                 };
-                let w = (comp & a) * t;
                 for c in 0..3 {
                     w.mul_add(col[c], Block::load(&colour[c][h], r))
                         .store(&mut colour[c][h], r);
