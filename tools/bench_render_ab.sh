@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # A/B timing of the rasterizer: runs `skelgs bench render ARGS --json` for each binary in
 # turn, ROUNDS times interleaved (so drift of a shared machine hits both alike), and
-# prints each binary's minimum forward and backward time per step.
+# prints each binary's minimum forward and backward time per step (of the runs' means),
+# and the fastest single step of all its runs.
 #
 #   tools/bench_render_ab.sh "--random 10000 --size 512x512 --iters 20" old/skelgs target/release/skelgs
 #   ROUNDS=5 tools/bench_render_ab.sh "--random 10000 --size 256x256 --views 7" a b
@@ -30,6 +31,11 @@ for line in open(sys.argv[1]):
 for name, rs in runs.items():
     fwd = min(r["forward_ms"] for r in rs)
     bwd = min(r["backward_ms"] for r in rs)
-    print(f"{name}: forward {fwd:.2f} ms, backward {bwd:.2f} ms (min of {len(rs)}; "
-          f"{rs[0]['intersections']} intersections per frame)")
+    line = (f"{name}: forward {fwd:.2f} ms, backward {bwd:.2f} ms (min of {len(rs)}; "
+            f"{rs[0]['intersections']} intersections per frame)")
+    # Builds from before the fastest-step fields give only the means.
+    if all("forward_fastest_ms" in r for r in rs):
+        line += (f"; fastest step {min(r['forward_fastest_ms'] for r in rs):.2f} / "
+                 f"{min(r['backward_fastest_ms'] for r in rs):.2f} ms")
+    print(line)
 PY

@@ -401,6 +401,9 @@ fn bench_render(args: &BenchRenderArgs) -> Result<()> {
     }
     let mut total = Gradients::zeros_like(&g);
     let (mut fwd, mut bwd, mut intersections) = (0.0f64, 0.0f64, 0usize);
+    // The fastest single step too: on a shared machine a slow spell inflates the mean
+    // of a run, and the fastest step of each build is the steadier comparison.
+    let (mut fwd_min, mut bwd_min) = (f64::INFINITY, f64::INFINITY);
     for iter in 0..args.iters + 2 {
         let t0 = Instant::now();
         views
@@ -423,8 +426,9 @@ fn bench_render(args: &BenchRenderArgs) -> Result<()> {
         }
         let t2 = Instant::now();
         if iter >= 2 {
-            fwd += (t1 - t0).as_secs_f64() * 1e3;
-            bwd += (t2 - t1).as_secs_f64() * 1e3;
+            let (f, b) = ((t1 - t0).as_secs_f64() * 1e3, (t2 - t1).as_secs_f64() * 1e3);
+            (fwd, bwd) = (fwd + f, bwd + b);
+            (fwd_min, bwd_min) = (fwd_min.min(f), bwd_min.min(b));
             intersections += views
                 .iter()
                 .map(|(r, _)| r.bins.intersections())
@@ -443,6 +447,7 @@ fn bench_render(args: &BenchRenderArgs) -> Result<()> {
     if args.json {
         let mut report = serde_json::json!({
             "forward_ms": forward_ms, "backward_ms": backward_ms, "fps": fps,
+            "forward_fastest_ms": fwd_min, "backward_fastest_ms": bwd_min,
             "gaussians": g.len(), "intersections": per_frame.round() as u64,
             "views": args.views, "width": w, "height": h, "iters": args.iters,
             "threads": rayon::current_num_threads(),
@@ -468,6 +473,7 @@ fn bench_render(args: &BenchRenderArgs) -> Result<()> {
         println!("forward   {forward_ms:9.2} ms per step  ({fps:.1} frames/s)");
         println!("backward  {backward_ms:9.2} ms per step");
         println!("total     {:9.2} ms per step", forward_ms + backward_ms);
+        println!("fastest step: forward {fwd_min:.2} ms, backward {bwd_min:.2} ms");
         println!("tile intersections per frame: {}", per_frame.round());
         for (name, ms) in passes.iter().flatten() {
             println!("  {name:<22} {ms:8.2} ms");

@@ -182,6 +182,8 @@ fn bench_prints_json() {
     for key in [
         "forward_ms",
         "backward_ms",
+        "forward_fastest_ms",
+        "backward_fastest_ms",
         "fps",
         "gaussians",
         "intersections",
@@ -189,6 +191,17 @@ fn bench_prints_json() {
         assert!(v.get(key).is_some(), "missing {key} in {text}");
     }
     assert_eq!(v["gaussians"], 300);
+    // The fastest of the timed steps is positive and no slower than their mean.
+    for pass in ["forward", "backward"] {
+        let (fastest, mean) = (
+            v[format!("{pass}_fastest_ms")].as_f64().unwrap(),
+            v[format!("{pass}_ms")].as_f64().unwrap(),
+        );
+        assert!(
+            fastest > 0.0 && fastest <= mean,
+            "{pass}: {fastest} against {mean}"
+        );
+    }
 }
 
 #[test]
