@@ -276,9 +276,22 @@ fn rows_in<V: F32x8>(rows: u32, r: usize) -> Block<V> {
 /// same bits. Arguments above 0 give 1, below −87 (and NaN) give `e^−87`.
 #[inline(always)]
 pub fn exp_nonpositive_lanes<T: Lanes>(x: T) -> T {
+    let (poly, power) = exp_neg_parts(T::splat(0.0) - x);
+    poly * power
+}
+
+/// `e^{−σ}` as the factors `(p, 2^n)` of [`exp_nonpositive_lanes`]`(−σ) = p · 2^n`, the
+/// same bits, with σ clamped to `[0, 87]` (NaN to 87). The compositing loops scale
+/// `2^n` by the opacity while `p` is evaluated, and clamp σ rather than `−σ`: two
+/// operations fewer on the longest chain of the per-pixel arithmetic. (`p · 2^n` is
+/// exact: `p` is within a factor of √2 of 1 and `2^n ≥ 2^−126`.)
+#[inline(always)]
+pub fn exp_neg_parts<T: Lanes>(sigma: T) -> (T, T) {
     let s = T::splat;
-    let x = x.max_bound(s(-87.0)).min_bound(s(0.0));
-    let shifted = x.mul_add(s(std::f32::consts::LOG2_E), s(EXP_MAGIC));
+    let sigma = sigma.min_bound(s(87.0)).max_bound(s(0.0));
+    // `x = −σ` is needed only by the reduction below, so it is off the chain.
+    let x = s(0.0) - sigma;
+    let shifted = sigma.mul_add(s(-std::f32::consts::LOG2_E), s(EXP_MAGIC));
     let n = shifted - s(EXP_MAGIC);
     let r = n.mul_add(s(2.121_944_4e-4), n.mul_add(s(-0.693_359_4), x));
     // e^r ≈ 1 + r + r² P(r) on |r| ≤ ln2/2, P cubic, its coefficients fitted here for the
@@ -288,8 +301,7 @@ pub fn exp_nonpositive_lanes<T: Lanes>(x: T) -> T {
     for c in [0.041_890_115, 0.166_671_14, 0.499_992_3] {
         p = p.mul_add(r, s(c));
     }
-    let e = p.mul_add(r * r, r) + s(1.0);
-    e * T::pow2_from_shifted(shifted)
+    (p.mul_add(r * r, r) + s(1.0), T::pow2_from_shifted(shifted))
 }
 
 /// [`exp_nonpositive_lanes`] on one float.
@@ -320,8 +332,12 @@ pub struct PixelAlpha<T: Lanes> {
 #[inline(always)]
 pub fn pixel_alpha<T: Lanes>(dx: T, dy: T, conic: [T; 3], opacity: T) -> PixelAlpha<T> {
     let sigma = sigma_of(dx, dy, conic);
-    let falloff = exp_nonpositive_lanes(T::splat(0.0) - sigma);
-    let raw = opacity * falloff;
+    let (poly, power) = exp_neg_parts(sigma);
+    let falloff = poly * power;
+    // `o (p 2^n)` with `o 2^n` formed beside the polynomial: the same bits as
+    // `o · falloff` wherever `o 2^n` is a normal float, which it is wherever `raw` can
+    // reach ALPHA_MIN (there `o 2^n > 1/(255 √2)`).
+    let raw = poly * (opacity * power);
     let alpha = raw.min_bound(T::splat(ALPHA_MAX));
     let passes = sigma.ge(T::splat(0.0)) & alpha.ge(T::splat(ALPHA_MIN));
     PixelAlpha {
