@@ -518,7 +518,7 @@ pub fn parse_ply(path: &Path, bytes: &[u8]) -> Result<Gaussians> {
                 let reader = BinaryReader { path, element };
                 let left = body.len() - offset;
                 let min_row = element.min_row_bytes();
-                let need = element.count.checked_mul(min_row).unwrap_or(usize::MAX);
+                let need = element.count.saturating_mul(min_row);
                 if need > left {
                     return Err(err(format!(
                         "file is truncated: element '{}' declares {} rows of at least {min_row} bytes ({need} bytes), {left} bytes are left after the header{}",

@@ -286,7 +286,7 @@ pub fn exp_nonpositive_lanes<T: Lanes>(x: T) -> T {
 /// operations fewer on the longest chain of the per-pixel arithmetic. (`p · 2^n` is
 /// exact: `p` is within a factor of √2 of 1 and `2^n ≥ 2^−126`.)
 #[inline(always)]
-pub fn exp_neg_parts<T: Lanes>(sigma: T) -> (T, T) {
+fn exp_neg_parts<T: Lanes>(sigma: T) -> (T, T) {
     let s = T::splat;
     let sigma = sigma.min_bound(s(87.0)).max_bound(s(0.0));
     // `x = −σ` is needed only by the reduction below, so it is off the chain.
@@ -747,7 +747,7 @@ fn composite_tile<V: F32x8>(
                     stop.merge(Block::splat(k as f32), Block::load(&last[h], r))
                         .store(&mut last[h], r);
                     remaining -= stop.count();
-                    ((ok ^ stop) & a * t, stop.merge(t, t_next))
+                    ((ok ^ stop) & (a * t), stop.merge(t, t_next))
                 };
                 for c in 0..3 {
                     w.mul_add(col[c], Block::load(&colour[c][h], r))
