@@ -518,9 +518,9 @@ fn lanes<V: F32x8>(h: usize) -> V {
     V::from_array(OFFSETS[h])
 }
 
-/// A whole half's run of a row slice (`HALF` long), as an array.
+/// A whole half's run of a row slice (N values per pixel, eight pixels), as an array.
 #[inline(always)]
-fn whole_half<T>(run: &mut [T]) -> &mut [T; HALF] {
+fn whole<T, const N: usize>(run: &mut [T]) -> &mut [T; N] {
     run.try_into().expect("a whole half")
 }
 
@@ -639,30 +639,28 @@ fn forward_row<V: F32x8>(
                 let t = trans[h][r];
                 let rgb: [V; 3] = each(|c| colour[c][h][r] + t * V::splat(background[c]));
                 let pixels = &mut image[3 * lanes.start..3 * lanes.end];
-                if let Ok(whole) = <&mut [f32; 3 * HALF]>::try_from(&mut *pixels) {
-                    V::interleave3(rgb, whole);
-                } else {
-                    // Element loops, not `copy_from_slice`: a copy of a run this
-                    // short whose length is not a constant is a call to memmove.
-                    let rgb = rgb.map(V::to_array);
-                    for (l, px) in pixels.chunks_exact_mut(3).enumerate() {
-                        for c in 0..3 {
-                            px[c] = rgb[c][l];
-                        }
-                    }
-                }
                 let (alpha, trans_out) = (&mut alpha[lanes.clone()], &mut trans_out[lanes.clone()]);
                 let last_out = &mut last_out[lanes];
                 let k = last[h][r].to_array();
                 if last_out.len() == HALF {
                     // A whole half as arrays of known length, which vectorise.
-                    *whole_half(alpha) = (V::splat(1.0) - t).to_array();
-                    *whole_half(trans_out) = t.to_array();
-                    *whole_half(last_out) = each(|l| k[l] as u32);
+                    V::interleave3(rgb, whole(pixels));
+                    *whole(alpha) = (V::splat(1.0) - t).to_array();
+                    *whole(trans_out) = t.to_array();
+                    *whole(last_out) = k.map(|k| k as u32);
                 } else {
-                    let t = t.to_array();
-                    let outs = alpha.iter_mut().zip(trans_out).zip(last_out);
-                    for (l, ((a, t_out), k_out)) in outs.enumerate() {
+                    // Element loops, not `copy_from_slice`: a copy of a run this
+                    // short whose length is not a constant is a call to memmove.
+                    let (rgb, t) = (rgb.map(V::to_array), t.to_array());
+                    let outs = pixels
+                        .chunks_exact_mut(3)
+                        .zip(alpha)
+                        .zip(trans_out)
+                        .zip(last_out);
+                    for (l, (((px, a), t_out), k_out)) in outs.enumerate() {
+                        for c in 0..3 {
+                            px[c] = rgb[c][l];
+                        }
                         *a = 1.0 - t[l];
                         *t_out = t[l];
                         *k_out = k[l] as u32;
