@@ -39,7 +39,7 @@ def position(token, previous):
 def costs_by_function(path):
     """{function id: {instruction address: executions}} from a --dump-instr=yes profile."""
     costs = collections.defaultdict(collections.Counter)
-    function, address, line, after_call = None, 0, 0, False
+    function, address, after_call = None, 0, False
     for text in open(path):
         fields = text.split()
         if not fields:
@@ -52,9 +52,8 @@ def costs_by_function(path):
             continue
         if "=" in fields[0] or text[0] not in "0123456789+-*":
             continue
+        # `positions: instr line`: the address, then a source line this ignores.
         address = position(fields[0], address)
-        if len(fields) > 1:
-            line = position(fields[1], line)
         if after_call:
             after_call = False
             continue

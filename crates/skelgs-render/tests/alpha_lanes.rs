@@ -244,7 +244,9 @@ fn scalar_replay(r: &Rasterizer, cam: &Camera, bg: Vec3) -> (Vec<f32>, Vec<f32>,
             for (k, &id) in list.iter().enumerate() {
                 let id = id as usize;
                 let b = &p.bounds[4 * id..4 * id + 4];
-                // The forward visits only the rows of the Gaussian's box.
+                // Outside its box no pixel passes the rule (docs/formats.md). The
+                // forward also evaluates the rows its last block adds past the box and
+                // leaves them to the rule, so skipping them here checks that claim.
                 if (y as i32) < b[1] || (y as i32) > b[3] {
                     continue;
                 }
