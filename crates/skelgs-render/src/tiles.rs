@@ -22,9 +22,17 @@ pub struct TileBins {
     keys: Vec<u64>,
     /// The radix sort's second buffer.
     sort_scratch: Vec<u64>,
-    /// Per chunk of the depth-sorted Gaussians, per tile row, the chunk's (tile,
-    /// Gaussian) pairs in that row, in depth order.
-    chunks: Vec<Vec<Vec<(u32, u32)>>>,
+    /// Per chunk of the depth-sorted Gaussians, per tile row, the chunk's Gaussians
+    /// that reach the row with the tiles they reach there, in depth order.
+    chunks: Vec<Vec<Vec<RowSpan>>>,
+}
+
+/// One Gaussian in one tile row: the row's tiles `first..=last` (columns) reach it.
+#[derive(Clone, Copy, Debug)]
+struct RowSpan {
+    id: u32,
+    first: u32,
+    last: u32,
 }
 
 /// Gaussians per binning chunk: enough work per task, and enough tasks that two threads
@@ -83,21 +91,36 @@ impl TileBins {
                     if let Some(&ahead) = keys.get(j + PREFETCH) {
                         proj.prefetch((ahead as u32) as usize);
                     }
-                    let i = key as u32;
-                    for_each_tile(proj, i as usize, tiles_x, |row, t| {
-                        rows[row].push((t as u32, i))
+                    let id = key as u32;
+                    for_each_row_span(proj, id as usize, |row, first, last| {
+                        rows[row].push(RowSpan {
+                            id,
+                            first: first as u32,
+                            last: last as u32,
+                        })
                     });
                 })
             });
         // Per tile row in parallel: its tiles' counts, then (after the prefix sum) its
-        // tiles' lists, chunk after chunk, so each list keeps the depth order.
+        // tiles' lists, chunk after chunk, so each list keeps the depth order. A
+        // Gaussian is one record per row it reaches, not one per tile: at 1M Gaussians
+        // and 1080p, 3.8 M records where there are 16.6 M pairs.
         let chunks = &self.chunks;
         self.offsets[1..]
             .par_chunks_mut(tiles_x)
             .enumerate()
             .for_each(|(row, counts)| {
-                for &(t, _) in chunks.iter().flat_map(|rows| &rows[row]) {
-                    counts[t as usize - row * tiles_x] += 1;
+                // Each span adds one to its tiles: as a difference, +1 at its first
+                // and −1 after its last, then one running sum (no loop per span).
+                let mut steps = vec![0isize; tiles_x + 1];
+                for span in chunks.iter().flat_map(|rows| &rows[row]) {
+                    steps[span.first as usize] += 1;
+                    steps[span.last as usize + 1] -= 1;
+                }
+                let mut running = 0;
+                for (count, step) in counts.iter_mut().zip(&steps) {
+                    running += step;
+                    *count = running as usize;
                 }
             });
         for t in 0..tiles {
@@ -116,10 +139,11 @@ impl TileBins {
                     .iter()
                     .map(|&o| o - row_starts[row])
                     .collect();
-                for &(t, i) in chunks.iter().flat_map(|rows| &rows[row]) {
-                    let c = &mut cursor[t as usize - first];
-                    ids[*c] = i;
-                    *c += 1;
+                for span in chunks.iter().flat_map(|rows| &rows[row]) {
+                    for c in &mut cursor[span.first as usize..=span.last as usize] {
+                        ids[*c] = span.id;
+                        *c += 1;
+                    }
                 }
             });
     }
@@ -161,12 +185,12 @@ fn sort_by_depth(keys: &mut Vec<u64>, scratch: &mut Vec<u64>) {
     }
 }
 
-/// Calls `f` with the tile row and the tile (row-major index) of every tile that the
-/// ellipse of the visible Gaussian `i` reaches: per tile row of its bounding box, the
-/// tiles holding a pixel centre of the box within the offsets where the ellipse meets
-/// the row's band of pixel centres.
+/// Calls `f(row, first, last)` for every tile row that the ellipse of the visible
+/// Gaussian `i` reaches, with the columns of the tiles it reaches there: per tile row of
+/// its bounding box, the tiles holding a pixel centre of the box within the offsets
+/// where the ellipse meets the row's band of pixel centres.
 #[inline(always)]
-fn for_each_tile(proj: &Projected, i: usize, tiles_x: usize, mut f: impl FnMut(usize, usize)) {
+fn for_each_row_span(proj: &Projected, i: usize, mut f: impl FnMut(usize, usize, usize)) {
     let s = &proj.splats[i];
     let [bx0, by0, bx1, by1] = s.bounds.map(|b| b as usize);
     let (tx0, ty0, tx1, ty1) = (bx0 / TILE, by0 / TILE, bx1 / TILE, by1 / TILE);
@@ -193,9 +217,7 @@ fn for_each_tile(proj: &Projected, i: usize, tiles_x: usize, mut f: impl FnMut(u
                 (p0 as usize / TILE, p1 as usize / TILE)
             }
         };
-        for tx in first..=last {
-            f(ty, ty * tiles_x + tx);
-        }
+        f(ty, first, last);
     }
 }
 
@@ -252,7 +274,8 @@ mod tests {
                 [0, 0, -1, -1]
             };
             p.bounds[4 * i..4 * i + 4].copy_from_slice(&bounds);
-            p.depths[i] = rng.random_range(1.0..3.0);
+            // Few distinct depths, so that ties (broken by the index) are common.
+            p.depths[i] = 1.0 + rng.random_range(0..40) as f32 * 0.05;
             p.splats[i] = crate::project::Splat {
                 mean,
                 conic,
@@ -266,15 +289,28 @@ mod tests {
 
     /// Every tile holding a pixel centre inside a Gaussian's ellipse has it in its list
     /// (checked pixel by pixel), and every tile listed meets the ellipse (sampled at a
-    /// tenth of a pixel over the tile's part of the box).
+    /// tenth of a pixel over the tile's part of the box). Each list is in front-to-back
+    /// order, equal depths by index.
     #[test]
     fn bins_hold_exactly_the_tiles_the_ellipses_reach() {
         let mut rng = rand_pcg::Pcg64::seed_from_u64(3);
         let size = 96u32;
-        let proj = random_projected(300, size, &mut rng);
+        // More visible Gaussians than one binning chunk holds.
+        let proj = random_projected(1500, size, &mut rng);
         let mut bins = TileBins::default();
         bins.build(&proj, size, size);
         let tiles = bins.tiles_x * bins.tiles_y;
+        for t in 0..tiles {
+            let order: Vec<(f32, u32)> = bins
+                .tile(t)
+                .iter()
+                .map(|&i| (proj.depths[i as usize], i))
+                .collect();
+            assert!(
+                order.windows(2).all(|w| w[0] < w[1]),
+                "tile {t} is not in (depth, index) order: {order:?}"
+            );
+        }
         let listed = |t: usize, i: u32| bins.tile(t).contains(&i);
         for (i, s) in proj.splats.iter().enumerate() {
             if !proj.is_visible(i) {
