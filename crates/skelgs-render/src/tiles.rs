@@ -192,8 +192,12 @@ fn sort_by_depth(keys: &mut Vec<u64>, scratch: &mut Vec<u64>) {
 #[inline(always)]
 fn for_each_row_span(proj: &Projected, i: usize, mut f: impl FnMut(usize, usize, usize)) {
     let s = &proj.splats[i];
-    let [bx0, by0, bx1, by1] = s.bounds.map(|b| b as usize);
-    let (tx0, ty0, tx1, ty1) = (bx0 / TILE, by0 / TILE, bx1 / TILE, by1 / TILE);
+    // In u32 and f64 (a visible Gaussian's box is within the image): converting
+    // between usize and f64 takes several instructions on x86-64 where u32 and f64
+    // take one or two, and this is the binning's per-Gaussian work.
+    let [bx0, by0, bx1, by1] = s.bounds.map(|b| b as u32);
+    let tile = TILE as u32;
+    let (tx0, ty0, tx1, ty1) = (bx0 / tile, by0 / tile, bx1 / tile, by1 / tile);
     let [mx, my] = s.mean.map(f64::from);
     // A box within one tile row or column: every tile of it holds part of the ellipse's
     // own bounding box's span, so the test matters only with more.
@@ -203,21 +207,21 @@ fn for_each_row_span(proj: &Projected, i: usize, mut f: impl FnMut(usize, usize,
             None => (tx0, tx1),
             Some(e) => {
                 // The pixel-centre rows of the box in this tile row, as offsets.
-                let (q0, q1) = ((ty * TILE).max(by0), (ty * TILE + TILE - 1).min(by1));
-                let band = (q0 as f64 + 0.5 - my, q1 as f64 + 0.5 - my);
+                let (q0, q1) = ((ty * tile).max(by0), (ty * tile + tile - 1).min(by1));
+                let band = (f64::from(q0) + 0.5 - my, f64::from(q1) + 0.5 - my);
                 let Some((lo, hi)) = e.band_span(band) else {
                     continue;
                 };
                 // The box's pixel columns whose centres lie in lo..=hi.
-                let p0 = (lo + mx - 0.5).ceil().max(bx0 as f64);
-                let p1 = (hi + mx - 0.5).floor().min(bx1 as f64);
+                let p0 = (lo + mx - 0.5).ceil().max(f64::from(bx0));
+                let p1 = (hi + mx - 0.5).floor().min(f64::from(bx1));
                 if !(p0 <= p1) {
                     continue;
                 }
-                (p0 as usize / TILE, p1 as usize / TILE)
+                (p0 as u32 / tile, p1 as u32 / tile)
             }
         };
-        f(ty, first, last);
+        f(ty as usize, first as usize, last as usize);
     }
 }
 
