@@ -140,7 +140,7 @@ impl<L: F32x8> V3<L> {
         }
     }
 
-    /// Component c of the lanes' vectors `v(l)`.
+    /// Lane l of each component from the vector `v(l)`.
     #[inline(always)]
     fn gather(v: impl Fn(usize) -> Vec3) -> V3<L> {
         let lanes: [Vec3; 8] = each(v);
@@ -379,6 +379,16 @@ struct Batch {
 }
 
 impl Batch {
+    /// The batches that cover Gaussians `first..first + len` of `n`.
+    #[inline(always)]
+    fn covering(first: usize, len: usize, n: usize) -> impl Iterator<Item = Batch> {
+        (first..first + len).step_by(8).map(move |first| Batch {
+            first,
+            count: (n - first).min(8),
+            last: n - 1,
+        })
+    }
+
     #[inline(always)]
     fn index(&self, l: usize) -> usize {
         (self.first + l).min(self.last)
@@ -397,8 +407,8 @@ fn is_set<L: F32x8>(mask: L, l: usize) -> bool {
     mask.bitmask() & (1 << l) != 0
 }
 
-/// Everything the forward computes for eight Gaussians, kept so that the backward
-/// replays exactly the same arithmetic.
+/// The EWA footprint of eight Gaussians, made by the same code in the forward and in
+/// the backward (which makes it again rather than store it), so both see its bits.
 struct Footprint<L> {
     p_cam: V3<L>,
     /// Normalised quaternion (w, x, y, z), or (1, 0, 0, 0) where `rotates` is clear.
@@ -407,7 +417,6 @@ struct Footprint<L> {
     /// Set where the raw quaternion has a positive, finite norm.
     rotates: L,
     rot: M3<L>,
-    scale: V3<L>,
     /// `R S`.
     rs: M3<L>,
     cov3d: M3<L>,
@@ -518,7 +527,6 @@ impl Intrinsics {
             q_norm,
             rotates,
             rot,
-            scale,
             rs,
             cov3d,
             u,
@@ -610,12 +618,7 @@ pub fn project(g: &Gaussians, cam: &Camera, out: &mut Projected) {
                     splats,
                 };
                 skelgs_core::simd!(V, Avx2, Portable => {
-                    for first in (out.first..out.first + out.depths.len()).step_by(8) {
-                        let batch = Batch {
-                            first,
-                            count: (n - first).min(8),
-                            last: n - 1,
-                        };
+                    for batch in Batch::covering(out.first, out.depths.len(), n) {
                         project_batch::<V>(g, &intr, batch, &mut out);
                     }
                 })
@@ -808,12 +811,7 @@ pub fn project_backward(
                     means2d_abs,
                 };
                 skelgs_core::simd!(V, Avx2, Portable => {
-                    for first in (out.first..out.first + out.opacity_logits.len()).step_by(8) {
-                        let batch = Batch {
-                            first,
-                            count: (n - first).min(8),
-                            last: n - 1,
-                        };
+                    for batch in Batch::covering(out.first, out.opacity_logits.len(), n) {
                         project_backward_batch::<V>(g, &intr, proj, screen, batch, &mut out);
                     }
                 })
@@ -831,6 +829,10 @@ fn project_backward_batch<L: F32x8>(
     batch: Batch,
     out: &mut GradientsChunk,
 ) {
+    // Nothing reaches the gradients of a Gaussian that touches no pixel.
+    if (0..batch.count).all(|l| !proj.is_visible(batch.index(l))) {
+        return;
+    }
     let sg: [ScreenGrad; 8] = each(|l| {
         let i = batch.index(l);
         ScreenGrad::from_slice(&screen[ScreenGrad::FLOATS * i..ScreenGrad::FLOATS * (i + 1)])
@@ -839,7 +841,6 @@ fn project_backward_batch<L: F32x8>(
     let scale = V3::gather(|l| g.log_scale(batch.index(l)).exp());
     let quat = each(|c| batch.lanes(|i| g.quats[4 * i + c]));
     let f = intr.footprint(mean, quat, scale);
-    let valid = f.valid.bitmask();
     let (dir, dist) = intr.view_dir(mean);
     let (dirs, dists) = (dir.lanes(), dist.to_array());
 
@@ -854,7 +855,7 @@ fn project_backward_batch<L: F32x8>(
         }
         let j = i - out.first;
         out.means2d_abs[j] += length_without_overflow(sg[l].mean2d);
-        if valid & (1 << l) == 0 {
+        if !is_set(f.valid, l) {
             continue;
         }
         // Opacity: o = sigmoid(l).
@@ -939,13 +940,11 @@ fn project_backward_batch<L: F32x8>(
     d_pc.x += fx / z * gmx;
     d_pc.y += fy / z * gmy;
     d_pc.z = d_pc.z - (fx * x * gmx + fy * yc * gmy) / (z * z);
-    let d_mean = V3::gather(|l| sh_d_mean[l])
-        .add(M3::splat(intr.rot.transpose()).mul_vec(d_pc))
-        .lanes();
+    let d_mean = V3::gather(|l| sh_d_mean[l]).add(w.mul_vec(d_pc)).lanes();
 
     // Σ = (R S)(R S)ᵀ: d(RS) = 2 dΣ R S, dR_ij = d(RS)_ij s_j, ds_j = Σ_i d(RS)_ij R_ij.
     let d_rs = d_cov3d.scale(two).mul_mat(&f.rs);
-    let scales = [f.scale.x, f.scale.y, f.scale.z];
+    let scales = [scale.x, scale.y, scale.z];
     let d_rot = M3 {
         cols: each(|j| d_rs.cols[j].scale(scales[j])),
     };
@@ -958,7 +957,7 @@ fn project_backward_batch<L: F32x8>(
 
     for l in 0..batch.count {
         let i = batch.index(l);
-        if !proj.is_visible(i) || valid & (1 << l) == 0 {
+        if !proj.is_visible(i) || !is_set(f.valid, l) {
             continue;
         }
         let j = i - out.first;
