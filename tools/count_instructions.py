@@ -1,12 +1,15 @@
 #!/usr/bin/env python3
-"""Instructions executed by the compositing passes, counted exactly under callgrind.
+"""Instructions executed by the compositing and projection passes, counted exactly under
+callgrind.
 
     tools/count_instructions.py BINARY [BENCH RENDER ARGS ...]
     tools/count_instructions.py target/release/skelgs --random 10000 --size 256x256 --views 7
 
 Runs `BINARY bench render ARGS --iters 1` under `valgrind --tool=callgrind` (the bench's
 two warm-up steps and its one timed step: three frames per view) and prints, for the
-compositing forward and backward, the instructions per frame and the loop bodies that
+compositing forward and backward and the projection's eight-Gaussian batches forward and
+backward (not the maths library's `exp` and `ln` that they call, nor the SH sum when it
+is not inlined), the instructions per frame and the loop bodies that
 execute them: the instructions that ran the same number of times, grouped, with that
 count per frame. Wall time on a shared machine moves by tens of per cent from hour to
 hour; these counts do not move at all, so a change to a kernel can be judged by what it
@@ -21,9 +24,12 @@ import subprocess
 import sys
 import tempfile
 
+# An inlined function that marks each pass, and the source file of its loop bodies.
 PASSES = {
-    "forward_row": "compositing forward",
-    "backward_row": "compositing backward",
+    "forward_row": ("compositing forward", "composite.rs"),
+    "backward_row": ("compositing backward", "composite.rs"),
+    "project_batch": ("projection forward", "project.rs"),
+    "project_backward_batch": ("projection backward", "project.rs"),
 }
 
 
@@ -100,11 +106,12 @@ def main():
         located = inlined_frames(binary, sorted(counts))
         # Inlined frames are named without their module: composite.rs's functions.
         names = {name.split("<")[0] for chain in located.values() for name, _ in chain}
-        passes = [label for name, label in PASSES.items() if name in names]
+        passes = [pass_ for name, pass_ in PASSES.items() if name in names]
         if len(passes) != 1:
             continue
+        label, source = passes[0]
         total = sum(counts.values())
-        print(f"{passes[0]}: {total / frames / 1e6:.2f} M instructions per frame "
+        print(f"{label}: {total / frames / 1e6:.2f} M instructions per frame "
               f"({frames} frames of {report['width']}x{report['height']}, "
               f"{report['intersections']} tile intersections per frame)")
         groups = collections.defaultdict(list)
@@ -114,12 +121,12 @@ def main():
         print("  share  runs per frame  instructions  lines (most instructions first)")
         for n, addresses in ranked[:6]:
             lines = collections.Counter(
-                next((where for _, where in located[a] if "composite.rs" in where), "?")
+                next((where for _, where in located[a] if source in where), "?")
                 for a in addresses
             )
-            where = ", ".join(w.replace("composite.rs:", "") for w, _ in lines.most_common(4))
+            where = ", ".join(w.replace(f"{source}:", "") for w, _ in lines.most_common(4))
             print(f"  {100 * n * len(addresses) / total:4.1f} % {n / frames:14.0f}"
-                  f"  {len(addresses):12d}  composite.rs {where}")
+                  f"  {len(addresses):12d}  {source} {where}")
 
 
 if __name__ == "__main__":
