@@ -211,14 +211,47 @@ impl ParamGroup {
     }
 
     /// The first non-finite gradient entry, if any.
+    ///
+    /// Every step asks, of every parameter: a chunk is tested at once by the largest of
+    /// its exponent fields (all ones only for ±∞ and NaN), an integer maximum that
+    /// vectorises where a search that stops at the first hit does not, and only a chunk
+    /// that holds one is searched.
     pub fn first_non_finite_grad(&self) -> Option<usize> {
-        self.grad.iter().position(|g| !g.is_finite())
+        const EXPONENT: u32 = 0x7f80_0000;
+        const CHUNK: usize = 1024;
+        self.grad.chunks(CHUNK).enumerate().find_map(|(c, chunk)| {
+            let widest = chunk.iter().fold(0, |m, g| m.max(g.to_bits() & EXPONENT));
+            (widest == EXPONENT)
+                .then(|| CHUNK * c + chunk.iter().position(|g| !g.is_finite()).unwrap_or(0))
+        })
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_first_non_finite_gradient_is_found_in_any_chunk() {
+        let mut p = ParamGroup::new("x", 1, vec![0.0; 5000], Schedule::constant(0.1));
+        p.grad
+            .iter_mut()
+            .enumerate()
+            .for_each(|(i, g)| *g = i as f32 * -1e30);
+        assert_eq!(p.first_non_finite_grad(), None);
+        p.grad[4999] = f32::MAX;
+        assert_eq!(p.first_non_finite_grad(), None);
+        for (at, bad) in [
+            (4999, f32::NAN),
+            (3000, f32::NEG_INFINITY),
+            (1023, f32::INFINITY),
+        ] {
+            p.grad[at] = bad;
+            assert_eq!(p.first_non_finite_grad(), Some(at), "{bad} at {at}");
+        }
+        p.grad[0] = -f32::NAN;
+        assert_eq!(p.first_non_finite_grad(), Some(0));
+    }
 
     #[test]
     fn adam_matches_hand_computed_steps() {
