@@ -38,10 +38,14 @@ pub struct HexPlane {
     pub planes: Vec<[Plane; 6]>,
 }
 
+/// Where a coordinate falls on a grid axis: the lower index, the fraction, and
+/// d(fraction)/d(coordinate) ([`locate`]).
+type Position = (usize, f32, f32);
+
 /// Bilinear sampling position of coordinate `x ∈ [−1, 1]` on `n` grid points (corners
-/// aligned): the lower index, the fraction, and d(fraction)/dx.
+/// aligned).
 #[inline(always)]
-fn locate(x: f32, n: usize) -> (usize, f32, f32) {
+fn locate(x: f32, n: usize) -> Position {
     let scale = 0.5 * (n - 1) as f32;
     let g = ((x.clamp(-1.0, 1.0) + 1.0) * scale).min((n - 1) as f32);
     let i = (g.floor() as usize).min(n.saturating_sub(2));
@@ -105,8 +109,10 @@ impl HexPlane {
         for (s, planes) in self.planes.iter().enumerate() {
             let o = &mut out[s * c..(s + 1) * c];
             o.fill(1.0);
+            let at = positions(planes, q);
             for (p, plane) in planes.iter().enumerate() {
-                bilinear(plane, c, q[PLANES[p].0], q[PLANES[p].1], |k, x| o[k] *= x);
+                let (a, b) = PLANES[p];
+                bilinear(plane, c, at[a], at[b], |k, x| o[k] *= x);
             }
         }
     }
@@ -139,9 +145,11 @@ impl HexPlane {
         let mut dq = [0.0f32; 4];
         let (feats, before) = scratch[..7 * c].split_at_mut(6 * c);
         for (s, planes) in self.planes.iter().enumerate() {
+            let at = positions(planes, q);
             for (p, plane) in planes.iter().enumerate() {
                 let f = &mut feats[p * c..(p + 1) * c];
-                bilinear(plane, c, q[PLANES[p].0], q[PLANES[p].1], |k, x| f[k] = x);
+                let (a, b) = PLANES[p];
+                bilinear(plane, c, at[a], at[b], |k, x| f[k] = x);
             }
             // d(product)/d(f_p) = the product of the other five: the planes before p
             // times d_out times the planes after p, the latter built from the back
@@ -163,7 +171,7 @@ impl HexPlane {
                     *b *= x;
                 }
                 let (a, b) = PLANES[p];
-                let (du, dv) = bilinear_d_uv(&planes[p], c, q[a], q[b], g);
+                let (du, dv) = bilinear_d_uv(&planes[p], c, at[a], at[b], g);
                 dq[a] += du;
                 dq[b] += dv;
             }
@@ -175,8 +183,9 @@ impl HexPlane {
     /// that plane's four corners in `grad`.
     #[inline(always)]
     pub fn scatter(&self, s: usize, p: usize, q: [f32; 4], g: &[f32], grad: &mut [f32]) {
-        let (a, b) = PLANES[p];
-        bilinear_scatter(&self.planes[s][p], self.features, q[a], q[b], g, grad);
+        let ((a, b), plane) = (PLANES[p], &self.planes[s][p]);
+        let (u, v) = (locate(q[a], plane.width), locate(q[b], plane.height));
+        bilinear_scatter(plane, self.features, u, v, g, grad);
     }
 
     /// Zeroed gradient buffers shaped like the planes.
@@ -188,8 +197,23 @@ impl HexPlane {
     }
 }
 
+/// Where `q` falls along each axis on the grids of one scale's planes: each axis is
+/// located once per query and scale, not once per plane that spans it.
 #[inline(always)]
-fn bilinear(plane: &Plane, c: usize, u: f32, v: f32, mut emit: impl FnMut(usize, f32)) {
+fn positions(planes: &[Plane; 6], q: [f32; 4]) -> [Position; 4] {
+    // xy spans axes 0 and 1, xz axis 2, xt the time axis 3 (PLANES); `HexPlane::new`
+    // gives every plane of a scale the same size along the same axis.
+    let n = [
+        planes[0].width,
+        planes[0].height,
+        planes[1].height,
+        planes[3].height,
+    ];
+    std::array::from_fn(|axis| locate(q[axis], n[axis]))
+}
+
+#[inline(always)]
+fn bilinear(plane: &Plane, c: usize, u: Position, v: Position, mut emit: impl FnMut(usize, f32)) {
     let (top, bottom, (fu, _), (fv, _)) = cell(plane, c, u, v);
     let (a, b) = plane.data[top..top + 2 * c].split_at(c);
     let (cc, d) = plane.data[bottom..bottom + 2 * c].split_at(c);
@@ -200,21 +224,25 @@ fn bilinear(plane: &Plane, c: usize, u: f32, v: f32, mut emit: impl FnMut(usize,
     }
 }
 
-/// The row-major offsets of corners (i, j) and (i, j + 1) of the cell that `(u, v)`
-/// falls in, and the bilinear position (see [`locate`]) along u and v. Corners (i, j)
-/// and (i + 1, j) are one run of 2c floats, and so are the two of row j + 1, a row (at
-/// least 2c floats) later.
+/// The row-major offsets of corners (i, j) and (i, j + 1) of the cell at positions
+/// `(u, v)`, and the fractions and their derivatives along u and v. Corners (i, j) and
+/// (i + 1, j) are one run of 2c floats, and so are the two of row j + 1, a row (at least
+/// 2c floats) later.
 #[inline(always)]
-fn cell(plane: &Plane, c: usize, u: f32, v: f32) -> (usize, usize, (f32, f32), (f32, f32)) {
-    let (i, fu, su) = locate(u, plane.width);
-    let (j, fv, sv) = locate(v, plane.height);
+fn cell(
+    plane: &Plane,
+    c: usize,
+    u: Position,
+    v: Position,
+) -> (usize, usize, (f32, f32), (f32, f32)) {
+    let ((i, fu, su), (j, fv, sv)) = (u, v);
     let top = (j * plane.width + i) * c;
     (top, top + plane.width * c, (fu, su), (fv, sv))
 }
 
 /// d/du, d/dv of the features sampled at `(u, v)` dotted with `g`.
 #[inline(always)]
-fn bilinear_d_uv(plane: &Plane, c: usize, u: f32, v: f32, g: &[f32]) -> (f32, f32) {
+fn bilinear_d_uv(plane: &Plane, c: usize, u: Position, v: Position, g: &[f32]) -> (f32, f32) {
     let (top, bottom, (fu, su), (fv, sv)) = cell(plane, c, u, v);
     let (a, b) = plane.data[top..top + 2 * c].split_at(c);
     let (cc, d) = plane.data[bottom..bottom + 2 * c].split_at(c);
@@ -226,7 +254,14 @@ fn bilinear_d_uv(plane: &Plane, c: usize, u: f32, v: f32, g: &[f32]) -> (f32, f3
 /// Scatters `g` into the four corners of the cell `(u, v)` falls in, with the bilinear
 /// weights.
 #[inline(always)]
-fn bilinear_scatter(plane: &Plane, c: usize, u: f32, v: f32, g: &[f32], grad: &mut [f32]) {
+fn bilinear_scatter(
+    plane: &Plane,
+    c: usize,
+    u: Position,
+    v: Position,
+    g: &[f32],
+    grad: &mut [f32],
+) {
     let (top, bottom, (fu, _), (fv, _)) = cell(plane, c, u, v);
     let (upper, lower) = grad[top..bottom + 2 * c].split_at_mut(bottom - top);
     let (ga, gb) = upper[..2 * c].split_at_mut(c);
