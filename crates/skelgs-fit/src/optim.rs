@@ -221,8 +221,13 @@ impl ParamGroup {
         const CHUNK: usize = 1024;
         self.grad.chunks(CHUNK).enumerate().find_map(|(c, chunk)| {
             let widest = chunk.iter().fold(0, |m, g| m.max(g.to_bits() & EXPONENT));
-            (widest == EXPONENT)
-                .then(|| CHUNK * c + chunk.iter().position(|g| !g.is_finite()).unwrap_or(0))
+            if widest != EXPONENT {
+                return None;
+            }
+            chunk
+                .iter()
+                .position(|g| !g.is_finite())
+                .map(|i| CHUNK * c + i)
         })
     }
 }
