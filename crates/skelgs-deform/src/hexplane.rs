@@ -201,15 +201,21 @@ impl HexPlane {
 /// located once per query and scale, not once per plane that spans it.
 #[inline(always)]
 fn positions(planes: &[Plane; 6], q: [f32; 4]) -> [Position; 4] {
-    // xy spans axes 0 and 1, xz axis 2, xt the time axis 3 (PLANES); `HexPlane::new`
-    // gives every plane of a scale the same size along the same axis.
-    let n = [
+    let n = axis_sizes(planes);
+    std::array::from_fn(|axis| locate(q[axis], n[axis]))
+}
+
+/// The grid size of each axis of one scale: xy spans axes 0 and 1, xz axis 2, xt the
+/// time axis 3 ([`PLANES`]); [`HexPlane::new`] gives every plane of a scale the same
+/// size along the same axis.
+#[inline(always)]
+fn axis_sizes(planes: &[Plane; 6]) -> [usize; 4] {
+    [
         planes[0].width,
         planes[0].height,
         planes[1].height,
         planes[3].height,
-    ];
-    std::array::from_fn(|axis| locate(q[axis], n[axis]))
+    ]
 }
 
 #[inline(always)]
@@ -297,4 +303,27 @@ fn dot_of_difference(g: &[f32], hi: &[f32], lo: &[f32]) -> f32 {
         }
     }
     acc.iter().sum::<f32>() + tail
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// What [`positions`] relies on: every plane of a scale has the sizes of [`axis_sizes`].
+    #[test]
+    fn the_planes_of_a_scale_agree_on_every_axis() {
+        let cfg = HexPlaneConfig {
+            features: 2,
+            resolution: 5,
+            time_resolution: 3,
+            multires: vec![1, 2, 3],
+        };
+        for planes in &HexPlane::new(&cfg, 0).planes {
+            let n = axis_sizes(planes);
+            for (plane, (a, b)) in planes.iter().zip(PLANES) {
+                assert_eq!((plane.width, plane.height), (n[a], n[b]), "plane {a}{b}");
+            }
+            assert_ne!(n[3], n[0], "the time axis has its own size");
+        }
+    }
 }
