@@ -16,10 +16,17 @@ hour; these counts do not move at all, so a change to a kernel can be judged by 
 removes (a count is not a time: the core runs two or three of these instructions per
 cycle, and a load that misses costs more than an add).
 
+    tools/count_instructions.py --listing BINARY [BENCH RENDER ARGS ...]
+
+also prints each listed loop body's instructions (binutils' `objdump -d`, in address
+order), so that what a body is made of (its FMAs, its spills to the stack, its loads of
+constants) can be counted.
+
 Needs valgrind (Debian's package runs the AVX2 and FMA kernels) and binutils' addr2line.
 """
 import collections
 import json
+import re
 import subprocess
 import sys
 import tempfile
@@ -85,7 +92,22 @@ def inlined_frames(binary, addresses):
     return frames
 
 
+def listing(binary, addresses):
+    """The instructions at `addresses`, in address order, as objdump prints them."""
+    out = subprocess.run(
+        ["objdump", "-d", "--no-show-raw-insn", f"--start-address={min(addresses)}",
+         f"--stop-address={max(addresses) + 1}", binary],
+        capture_output=True, text=True, check=True,
+    ).stdout
+    wanted = set(addresses)
+    return [text.strip() for text in out.splitlines()
+            if (at := re.match(r"\s*([0-9a-f]+):", text)) and int(at.group(1), 16) in wanted]
+
+
 def main():
+    show = len(sys.argv) > 1 and sys.argv[1] == "--listing"
+    if show:
+        del sys.argv[1]
     if len(sys.argv) < 2:
         sys.exit(__doc__)
     binary, args = sys.argv[1], sys.argv[2:]
@@ -127,6 +149,9 @@ def main():
             where = ", ".join(w.replace(f"{source}:", "") for w, _ in lines.most_common(4))
             print(f"  {100 * n * len(addresses) / total:4.1f} % {n / frames:14.0f}"
                   f"  {len(addresses):12d}  {source} {where}")
+            if show:
+                for instruction in listing(binary, addresses):
+                    print(f"      {instruction}")
 
 
 if __name__ == "__main__":
