@@ -295,9 +295,9 @@ impl Camera {
     /// Reads a camera JSON file.
     pub fn load(path: &Path) -> Result<Camera> {
         let bytes = io::read_file_limited(path, crate::limits::MAX_JSON_BYTES)?;
-        let value = crate::json::parse(&bytes).map_err(|source| CoreError::Json {
+        let value = crate::json::parse(&bytes).map_err(|error| CoreError::Json {
             path: path.into(),
-            source,
+            error,
         })?;
         Camera::from_json_value(&value, &path.display().to_string())
     }

@@ -12,7 +12,7 @@ use serde_json::{json, Value};
 use crate::camera::Camera;
 use crate::error::{CoreError, Result};
 use crate::ground_truth::GroundTruth;
-use crate::limits::{MAX_DATASET_IMAGES, MAX_FRAMES, MAX_NAME_LEN, MAX_VIEWS};
+use crate::limits::{MAX_DATASET_IMAGES, MAX_FPS, MAX_FRAMES, MAX_NAME_LEN, MAX_VIEWS, MIN_FPS};
 use crate::{image_io, io};
 
 /// The `format` string of the dataset manifest.
@@ -229,7 +229,16 @@ impl DatasetInfo {
             }
         };
         let fps = match obj.get("fps").and_then(Value::as_f64) {
-            Some(f) if (f as f32).is_finite() && f as f32 > 0.0 => f as f32,
+            Some(f) if (MIN_FPS..=MAX_FPS).contains(&(f as f32)) => f as f32,
+            Some(f) if f > 0.0 => {
+                report.error(
+                    path,
+                    format!(
+                        "\"fps\" = {f} is outside [{MIN_FPS}, {MAX_FPS}] (MIN_FPS, MAX_FPS in skelgs_core::limits)"
+                    ),
+                );
+                0.0
+            }
             _ => {
                 report.error(path, "\"fps\" is missing or not a positive number");
                 0.0
@@ -253,6 +262,9 @@ impl DatasetInfo {
             .to_string();
 
         let mut views = Vec::new();
+        // The entries that were read, for the role check below: none when the list as a
+        // whole was refused, so that refusal is not followed by an untrue "no reference".
+        let mut entries: &[Value] = &[];
         match obj.get("views").and_then(Value::as_array) {
             None => report.error(path, "\"views\" is missing or not an array"),
             Some(list) if list.is_empty() => report.error(path, "\"views\" is empty"),
@@ -274,6 +286,7 @@ impl DatasetInfo {
                 ),
             ),
             Some(list) => {
+                entries = list;
                 for (i, entry) in list.iter().enumerate() {
                     if let Some(view) = parse_view(entry, i, path, report) {
                         views.push(view);
@@ -287,14 +300,16 @@ impl DatasetInfo {
                 report.error(path, format!("view name \"{}\" is used twice", v.name));
             }
         }
-        let references: Vec<&str> = views
+        // Counted over the entries' roles, not the views that parsed: a reference view
+        // refused for its camera is still the one reference.
+        let references: Vec<&str> = entries
             .iter()
-            .filter(|v| v.role == Role::Reference)
-            .map(|v| v.name.as_str())
+            .filter(|e| e.get("role").and_then(Value::as_str) == Some(Role::Reference.as_str()))
+            .map(|e| e.get("name").and_then(Value::as_str).unwrap_or("(unnamed)"))
             .collect();
         match references.len() {
             1 => {}
-            0 if obj.get("views").is_some() => {
+            0 if !entries.is_empty() => {
                 report.error(path, "no view has role \"reference\" (exactly one must)")
             }
             0 => {}
@@ -466,8 +481,8 @@ fn read_manifest(dir: &Path, report: &mut Report) -> Option<DatasetInfo> {
     }
     let bytes = match io::read_file_limited(&path, crate::limits::MAX_JSON_BYTES) {
         Ok(b) => b,
-        Err(CoreError::Io { source, .. }) => {
-            report.error(&path, format!("unreadable: {source}"));
+        Err(CoreError::Io { error, .. }) => {
+            report.error(&path, format!("unreadable: {error}"));
             return None;
         }
         Err(e) => {
@@ -571,20 +586,13 @@ struct Decoded {
 /// decoded, so a header that claims a huge image never sizes an allocation.
 fn decode_frame(path: &Path, view: &View) -> std::result::Result<Decoded, String> {
     use image::ImageDecoder;
-    if path.is_dir() {
-        return Err("is a folder, not a frame file (PNG)".into());
-    }
-    let bytes = std::fs::read(path).map_err(|e| {
-        if e.kind() == std::io::ErrorKind::NotFound {
-            "missing frame".to_string()
-        } else {
-            format!("unreadable: {e}")
-        }
-    })?;
-    // Every allocation of the decoder is bounded by the camera's image: 16-bit RGBA,
-    // the widest accepted layout, twice (image and conversion), plus a margin.
-    let mut limits = image::Limits::default();
-    limits.max_alloc = Some(16 * view.camera.pixel_count() as u64 + (1 << 20));
+    // What the entry is, before it is opened: reading a FIFO would wait for a writer.
+    frame_entry_kind(path).map_err(|why| why.message())?;
+    let bytes = std::fs::read(path).map_err(|e| format!("unreadable: {e}"))?;
+    // Every pixel allocation of the decoder is bounded by the camera's image: 16-bit
+    // RGBA, the widest accepted layout, twice (image and conversion), plus a margin; the
+    // file's metadata chunks come on top (`png_limits`).
+    let limits = image_io::png_limits(&bytes, 16 * view.camera.pixel_count() as u64 + (1 << 20));
     let decoder =
         image::codecs::png::PngDecoder::with_limits(std::io::Cursor::new(&bytes[..]), limits)
             .map_err(|e| format!("not a readable PNG: {e}"))?;
@@ -594,6 +602,7 @@ fn decode_frame(path: &Path, view: &View) -> std::result::Result<Decoded, String
     }
     let image = image::DynamicImage::from_decoder(decoder)
         .map_err(|e| format!("not a readable PNG: {e}"))?;
+    image_io::check_png_palette(&bytes)?;
     let (rgba, converted_from) = match image {
         image::DynamicImage::ImageRgba8(img) => (
             img.into_raw()
@@ -642,6 +651,67 @@ fn decode_frame(path: &Path, view: &View) -> std::result::Result<Decoded, String
         converted_from,
         opaque,
     })
+}
+
+/// Why an entry named like a frame file is not one.
+enum NotAFrame {
+    Missing,
+    /// What it is instead: "a folder", "a FIFO (named pipe)", "a symbolic link …".
+    Is(String),
+    Unreadable(std::io::Error),
+}
+
+impl NotAFrame {
+    /// The message for the entry's own path.
+    fn message(&self) -> String {
+        match self {
+            NotAFrame::Missing => "missing frame file".into(),
+            NotAFrame::Is(kind) => format!("is {kind}, not a frame file (PNG)"),
+            NotAFrame::Unreadable(e) => format!("unreadable: {e}"),
+        }
+    }
+}
+
+/// Whether the entry at `path` is a file: links are followed (a link to a frame file is
+/// a frame file); otherwise it is missing, a folder, a FIFO or another special file, or
+/// a link that does not resolve (dangling, or a loop).
+fn frame_entry_kind(path: &Path) -> std::result::Result<(), NotAFrame> {
+    let meta = match std::fs::metadata(path) {
+        Ok(m) => m,
+        Err(e) if std::fs::symlink_metadata(path).is_ok_and(|m| m.file_type().is_symlink()) => {
+            return Err(NotAFrame::Is(format!(
+                "a symbolic link that does not resolve to a file ({e})"
+            )))
+        }
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Err(NotAFrame::Missing),
+        Err(e) => return Err(NotAFrame::Unreadable(e)),
+    };
+    if meta.is_file() {
+        Ok(())
+    } else if meta.is_dir() {
+        Err(NotAFrame::Is("a folder".into()))
+    } else {
+        Err(NotAFrame::Is(special_file_kind(&meta.file_type()).into()))
+    }
+}
+
+#[cfg(unix)]
+fn special_file_kind(t: &std::fs::FileType) -> &'static str {
+    use std::os::unix::fs::FileTypeExt;
+    if t.is_fifo() {
+        "a FIFO (named pipe)"
+    } else if t.is_socket() {
+        "a socket"
+    } else if t.is_block_device() || t.is_char_device() {
+        "a device"
+    } else {
+        "neither a file nor a folder"
+    }
+}
+
+#[cfg(not(unix))]
+fn special_file_kind(_: &std::fs::FileType) -> &'static str {
+    "neither a file nor a folder"
 }
 
 /// How bad a problem is: errors make a dataset unusable, warnings are worth knowing.
@@ -813,32 +883,62 @@ fn check_view_folder(dir: &Path, view: &View, frames: usize, report: &mut Report
             return Vec::new();
         }
     };
+    // Per frame: whether an entry of its name is there, and whether it is a file.
+    let mut named = vec![false; frames];
     let mut present = vec![false; frames];
     let mut extra = Vec::new();
+    let mut surplus = Vec::new();
     for entry in entries.flatten() {
         let name = entry.file_name().to_string_lossy().into_owned();
-        let Some(stem) = name.strip_suffix(".png") else {
+        let index = name
+            .strip_suffix(".png")
+            .filter(|stem| stem.len() == 4 && stem.bytes().all(|b| b.is_ascii_digit()))
+            .map(|stem| stem.parse::<usize>().expect("four digits"));
+        let Some(index) = index else {
+            if looks_like_frame(&name) {
+                surplus.push(name);
+            }
             continue;
         };
-        if stem.len() != 4 || !stem.bytes().all(|b| b.is_ascii_digit()) {
-            continue;
-        }
-        let index: usize = stem.parse().expect("four digits");
-        // Follows symbolic links: a link to a frame file is a frame file.
-        if !entry.path().is_file() {
-            report.error(
-                &entry.path(),
-                "is named like a frame file but is not a file (a folder or another kind of entry)",
-            );
+        if let Err(why) = frame_entry_kind(&entry.path()) {
+            // Reported as what it is, not also as a missing frame.
+            let message = match why {
+                NotAFrame::Is(kind) => {
+                    format!("is named like a frame file but is {kind}, not a file")
+                }
+                other => other.message(),
+            };
+            report.error(&entry.path(), message);
+            if index < frames {
+                named[index] = true;
+            }
             continue;
         }
         if index < frames {
+            named[index] = true;
             present[index] = true;
         } else {
             extra.push(index);
         }
     }
-    let missing: Vec<usize> = (0..frames).filter(|&f| !present[f]).collect();
+    if !surplus.is_empty() {
+        surplus.sort_by(|a, b| a.cmp(b));
+        report.warning(
+            &folder,
+            format!(
+                "{} image file{} not named as a frame of dataset.json ({}), ignored: {}",
+                surplus.len(),
+                if surplus.len() == 1 { "" } else { "s" },
+                if frames == 1 {
+                    frame_file_name(0)
+                } else {
+                    format!("{}–{}", frame_file_name(0), frame_file_name(frames - 1))
+                },
+                list_text(&surplus)
+            ),
+        );
+    }
+    let missing: Vec<usize> = (0..frames).filter(|&f| !named[f]).collect();
     if !missing.is_empty() {
         report.error(
             &folder,
@@ -861,6 +961,29 @@ fn check_view_folder(dir: &Path, view: &View, frames: usize, report: &mut Report
         );
     }
     (0..frames).filter(|&f| present[f]).collect()
+}
+
+/// Whether a folder entry that is not named `NNNN.png` looks like an image meant as a
+/// frame (`00001.png`, `0001.PNG`, `frame.jpg`, …): such a file is reported, since the
+/// readers ignore it. Hidden files (`.DS_Store`, editors' backups) are not.
+fn looks_like_frame(name: &str) -> bool {
+    let lower = name.to_ascii_lowercase();
+    !name.starts_with('.')
+        && [
+            ".png", ".jpg", ".jpeg", ".gif", ".webp", ".tif", ".tiff", ".bmp",
+        ]
+        .iter()
+        .any(|ext| lower.ends_with(ext))
+}
+
+/// The first few of `names`, and how many more.
+fn list_text(names: &[String]) -> String {
+    const SHOWN: usize = 5;
+    let mut text = names[..names.len().min(SHOWN)].join(", ");
+    if names.len() > SHOWN {
+        text.push_str(&format!(" and {} more", names.len() - SHOWN));
+    }
+    text
 }
 
 /// `[1, 2, 3, 7]` → `"0001.png–0003.png, 0007.png"`.

@@ -3,19 +3,21 @@
 use std::path::PathBuf;
 
 /// Errors of reading, validating and writing the core types.
+///
+/// The messages of `Io` and `Json` hold the underlying error's text, so it is not also
+/// their `source()`: an error chain printed whole (`{:#}`) would say it twice
+/// ("Is a directory (os error 21): Is a directory (os error 21)").
 #[derive(Debug, thiserror::Error)]
 pub enum CoreError {
-    #[error("{path}: {source}")]
+    #[error("{path}: {error}")]
     Io {
         path: PathBuf,
-        #[source]
-        source: std::io::Error,
+        error: std::io::Error,
     },
-    #[error("{path}: invalid JSON: {source}")]
+    #[error("{path}: invalid JSON: {error}")]
     Json {
         path: PathBuf,
-        #[source]
-        source: serde_json::Error,
+        error: serde_json::Error,
     },
     #[error("{path}: {message}")]
     Ply { path: PathBuf, message: String },
@@ -45,7 +47,7 @@ impl CoreError {
     pub(crate) fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
         CoreError::Io {
             path: path.into(),
-            source,
+            error: source,
         }
     }
 }

@@ -107,9 +107,9 @@ impl GroundTruth {
     /// Reads and validates a ground-truth file.
     pub fn load(path: &Path) -> Result<GroundTruth> {
         let bytes = io::read_file_limited(path, crate::limits::MAX_JSON_BYTES)?;
-        let json = |source| CoreError::Json {
+        let json = |error| CoreError::Json {
             path: path.into(),
-            source,
+            error,
         };
         let value = crate::json::parse(&bytes).map_err(json)?;
         let gt: GroundTruth = serde_json::from_value(value).map_err(json)?;

@@ -7,6 +7,11 @@
 //! these limits (text formats, and sizes that decide later allocations, such as a
 //! camera's pixel count) before it allocates anything from it.
 
+/// Room a PNG reader gives its decoder, beyond the pixels, for a compressed ICC profile
+/// (`iCCP`): real profiles are at most a few MiB
+/// ([`crate::image_io::png_limits`]).
+pub const MAX_PNG_ICC_PROFILE_BYTES: u64 = 16 << 20;
+
 /// Largest width or height of a camera image, in pixels.
 pub const MAX_IMAGE_SIDE: u32 = 32_768;
 
@@ -33,6 +38,13 @@ pub const MAX_WORLD_COORDINATE: f32 = 1e6;
 /// Largest `frames` of a dataset (and of its ground truth): frame files are named with
 /// four digits, `0000.png` to `9999.png`.
 pub const MAX_FRAMES: usize = 10_000;
+
+/// Frame rates a dataset may have (`fps`), in frames per second: from one frame every
+/// 1000 s (a GIF's longest delay is 655.35 s) to 10⁴. Outside it the frame times are
+/// absurd (1e-30 fps puts frame 1 at 1e30 s).
+pub const MIN_FPS: f32 = 1e-3;
+/// See [`MIN_FPS`].
+pub const MAX_FPS: f32 = 1e4;
 
 /// Largest number of views of a dataset.
 pub const MAX_VIEWS: usize = 1_024;

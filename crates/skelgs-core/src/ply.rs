@@ -420,18 +420,33 @@ struct Builder<'a> {
 }
 
 impl Builder<'_> {
-    fn reserve(&mut self, n: usize) {
+    /// Room for `n` Gaussians. The count is bounded by the data present, but the arrays
+    /// are about as large again as the file already in memory, so the reservation is
+    /// fallible: a cloud that does not fit is a named error, not an abort.
+    fn reserve(&mut self, n: usize) -> Result<()> {
+        let per = 3 + 4 + 3 + 1 + 3 * self.k;
         let g = &mut self.g;
-        g.means.reserve(3 * n);
-        g.quats.reserve(4 * n);
-        g.log_scales.reserve(3 * n);
-        g.opacity_logits.reserve(n);
-        g.sh.reserve(3 * self.k * n);
+        let ok = g.means.try_reserve_exact(3 * n).is_ok()
+            && g.quats.try_reserve_exact(4 * n).is_ok()
+            && g.log_scales.try_reserve_exact(3 * n).is_ok()
+            && g.opacity_logits.try_reserve_exact(n).is_ok()
+            && g.sh.try_reserve_exact(3 * self.k * n).is_ok();
+        if ok {
+            return Ok(());
+        }
+        *g = Gaussians::new(g.sh_degree);
+        Err(CoreError::Ply {
+            path: self.path.into(),
+            message: format!(
+                "element 'vertex' has {n} rows: their {} bytes of Gaussians do not fit in memory",
+                n as u128 * per as u128 * 4
+            ),
+        })
     }
 
     /// Adds vertex `i` from its property values.
     fn push(&mut self, i: usize, v: &[f64]) -> Result<()> {
-        use crate::limits::OPACITY_LOGIT_INFINITY;
+        use crate::limits::{MAX_WORLD_COORDINATE, OPACITY_LOGIT_INFINITY};
         let layout = &self.layout;
         let get = |p: usize| -> Result<f32> {
             let x = v[p];
@@ -455,7 +470,18 @@ impl Builder<'_> {
         };
         let g = &mut self.g;
         for &p in &layout.xyz {
-            g.means.push(get(p)?);
+            let x = get(p)?;
+            if x.abs() > MAX_WORLD_COORDINATE {
+                return Err(CoreError::Ply {
+                    path: self.path.into(),
+                    message: format!(
+                        "vertex {i}: property '{}' = {x:e} is beyond ±{MAX_WORLD_COORDINATE:e}, {}",
+                        self.vertex.properties[p].name,
+                        crate::limit_text!(MAX_WORLD_COORDINATE)
+                    ),
+                });
+            }
+            g.means.push(x);
         }
         for &p in &layout.rot {
             g.quats.push(get(p)?);
@@ -484,7 +510,9 @@ impl Builder<'_> {
 /// from it (binary: the bytes after the header; ASCII: the rows present, and
 /// [`crate::limits::MAX_PLY_ELEMENT_ROWS`] for both), and data after the last element
 /// is refused. An opacity logit of ±inf is read as ±[`crate::limits::OPACITY_LOGIT_INFINITY`];
-/// every other value must be finite.
+/// every other value must be finite, and a mean within
+/// ±[`crate::limits::MAX_WORLD_COORDINATE`] (as cameras are): beyond, squaring it in the
+/// projection overflows float32.
 pub fn parse_ply(path: &Path, bytes: &[u8]) -> Result<Gaussians> {
     let err = |message: String| CoreError::Ply {
         path: path.into(),
@@ -529,7 +557,7 @@ pub fn parse_ply(path: &Path, bytes: &[u8]) -> Result<Gaussians> {
                 }
                 if ei == vertex_index {
                     // The count is now bounded by the bytes present.
-                    builder.reserve(n);
+                    builder.reserve(n)?;
                     for i in 0..n {
                         offset = reader.row(body, offset, i, &mut row)?;
                         builder.push(i, &row)?;
@@ -557,7 +585,7 @@ pub fn parse_ply(path: &Path, bytes: &[u8]) -> Result<Gaussians> {
                 .map_err(|_| err("ASCII PLY body is not valid text".into()))?;
             let mut lines = text.lines().filter(|l| !l.trim().is_empty());
             // At most one row per line present.
-            builder.reserve(n.min(text.len() / (2 * np.max(1))));
+            builder.reserve(n.min(text.len() / (2 * np.max(1))))?;
             for (ei, element) in header.elements.iter().enumerate() {
                 if element.properties.is_empty() {
                     continue;
@@ -816,6 +844,38 @@ mod tests {
             b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nend_header\n1\n",
             "missing",
         );
+    }
+
+    #[test]
+    fn a_cloud_that_does_not_fit_in_memory_is_a_named_error() {
+        let vertex = Element {
+            name: "vertex".into(),
+            count: 0,
+            properties: Vec::new(),
+        };
+        let mut builder = Builder {
+            path: p(),
+            vertex: &vertex,
+            layout: Layout {
+                sh_degree: 0,
+                xyz: [0; 3],
+                dc: [0; 3],
+                opacity: 0,
+                scale: [0; 3],
+                rot: [0; 4],
+                rest: Vec::new(),
+            },
+            k: 1,
+            g: Gaussians::new(0),
+        };
+        // More than the address space holds: the reservation fails, whatever the machine.
+        let n = isize::MAX as usize / 64;
+        let e = builder.reserve(n).unwrap_err().to_string();
+        assert!(
+            e.contains("test.ply") && e.contains(&n.to_string()) && e.contains("do not fit"),
+            "{e}"
+        );
+        builder.reserve(10).unwrap();
     }
 
     #[test]

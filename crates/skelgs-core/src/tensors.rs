@@ -320,8 +320,19 @@ impl TensorFile {
         self.parsed().tensor(name).ok().map(|t| t.shape().to_vec())
     }
 
-    /// The raw little-endian bytes of tensor `name`, checked for dtype and shape.
-    fn bytes(&self, name: &str, shape: &[usize], dtype: Dtype) -> Result<Vec<u8>> {
+    /// The values of tensor `name`, checked for dtype and shape, each decoded from its
+    /// four little-endian bytes by `decode`.
+    ///
+    /// The tensor's bytes are in memory already (its size was checked against the file),
+    /// but its values are as large again, so their allocation is fallible: a tensor that
+    /// does not fit is a named error, not an abort.
+    fn values<T>(
+        &self,
+        name: &str,
+        shape: &[usize],
+        dtype: Dtype,
+        decode: fn([u8; 4]) -> T,
+    ) -> Result<Vec<T>> {
         let err = |message: String| CoreError::Tensors {
             path: self.path.clone(),
             message,
@@ -342,16 +353,24 @@ impl TensorFile {
                 t.shape()
             )));
         }
-        Ok(t.data().to_vec())
+        let data = t.data();
+        let mut values = Vec::new();
+        values.try_reserve_exact(data.len() / 4).map_err(|_| {
+            err(format!(
+                "tensor '{name}' of shape {shape:?}: its {} bytes do not fit in memory",
+                data.len()
+            ))
+        })?;
+        values.extend(
+            data.chunks_exact(4)
+                .map(|b| decode(b.try_into().expect("4 bytes"))),
+        );
+        Ok(values)
     }
 
     /// Reads float32 tensor `name`, which must have exactly `shape` and finite values.
     pub fn f32(&self, name: &str, shape: &[usize]) -> Result<Vec<f32>> {
-        let values: Vec<f32> = self
-            .bytes(name, shape, Dtype::F32)?
-            .chunks_exact(4)
-            .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-            .collect();
+        let values = self.values(name, shape, Dtype::F32, f32::from_le_bytes)?;
         if let Some(i) = values.iter().position(|v| !v.is_finite()) {
             return Err(CoreError::Tensors {
                 path: self.path.clone(),
@@ -363,11 +382,7 @@ impl TensorFile {
 
     /// Reads int32 tensor `name`, which must have exactly `shape`.
     pub fn i32(&self, name: &str, shape: &[usize]) -> Result<Vec<i32>> {
-        Ok(self
-            .bytes(name, shape, Dtype::I32)?
-            .chunks_exact(4)
-            .map(|b| i32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-            .collect())
+        self.values(name, shape, Dtype::I32, i32::from_le_bytes)
     }
 }
 
