@@ -14,6 +14,196 @@ pub const MAX_STEPS: u32 = 1_000_000;
 pub const MAX_GAUSSIANS: u32 = 20_000_000;
 /// At most this many values in the non-rigid field's spatial planes (1 GiB of f32).
 pub const MAX_FIELD_PARAMETERS: u64 = 1 << 28;
+/// At most this many steps per frame of the clip in a per-frame budget (the rigid stage's,
+/// its re-fits' and the Gaussians' training in rigid mode).
+pub const MAX_STEPS_PER_FRAME: u32 = 10_000;
+/// At most this weight on a loss term or regulariser: over 30 times the presets' largest
+/// (3e4), far below where the f32 loss and its gradients overflow.
+pub const MAX_LOSS_WEIGHT: f32 = 1e6;
+
+/// World lengths (radii, offsets) are bounded as the readers bound coordinates.
+const WORLD: f32 = skelgs_core::limits::MAX_WORLD_COORDINATE;
+/// A stage's step count, and intervals in steps.
+const STEPS: Range = Range::Count(1, MAX_STEPS as u64);
+/// Step numbers and intervals where 0 means "from the start" or "never".
+const STEPS_OR_NONE: Range = Range::Count(0, MAX_STEPS as u64);
+/// A per-frame budget where 0 skips that phase.
+const PER_FRAME: Range = Range::Count(0, MAX_STEPS_PER_FRAME as u64);
+const GAUSSIANS: Range = Range::Count(1, MAX_GAUSSIANS as u64);
+/// Anchor views per step (the fit also refuses more than the dataset has).
+const ANCHORS: Range = Range::Count(0, skelgs_core::limits::MAX_VIEWS as u64);
+const UNIT: Range = Range::closed(0.0, 1.0);
+/// An Adam rate that may be 0 (the parameter frozen).
+const RATE: Range = Range::right_open(0.0, 1.0);
+/// An exponentially decaying rate's ends (0 has no logarithm).
+const DECAYING_RATE: Range = Range::open(0.0, 1.0);
+const WEIGHT: Range = Range::closed(0.0, MAX_LOSS_WEIGHT);
+
+/// A configuration value as read.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Number {
+    Count(u64),
+    Real(f32),
+}
+
+/// Shortest form that reads back as the same f32 (`0.2`, not `0.20000000298023224`), in
+/// exponent form when large or small (`1e7`, `1.6e-4`), as a user writes such values.
+impl std::fmt::Display for Number {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match *self {
+            Number::Count(n) => write!(f, "{n}"),
+            Number::Real(v) if v != 0.0 && v.is_finite() && !(1e-3..1e6).contains(&v.abs()) => {
+                write!(f, "{v:e}")
+            }
+            Number::Real(v) => write!(f, "{v}"),
+        }
+    }
+}
+
+/// The values a configuration key admits, as its error and docs/formats.md state them.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Range {
+    /// Whole numbers from the first to the second, both included.
+    Count(u64, u64),
+    /// Finite reals from `lo` to `hi`; an open end is excluded.
+    Real {
+        lo: f32,
+        lo_open: bool,
+        hi: f32,
+        hi_open: bool,
+    },
+}
+
+impl Range {
+    /// `[lo, hi]`.
+    pub const fn closed(lo: f32, hi: f32) -> Range {
+        Range::Real {
+            lo,
+            lo_open: false,
+            hi,
+            hi_open: false,
+        }
+    }
+
+    /// `(lo, hi)`.
+    pub const fn open(lo: f32, hi: f32) -> Range {
+        Range::Real {
+            lo,
+            lo_open: true,
+            hi,
+            hi_open: true,
+        }
+    }
+
+    /// `[lo, hi)`.
+    pub const fn right_open(lo: f32, hi: f32) -> Range {
+        Range::Real {
+            lo,
+            lo_open: false,
+            hi,
+            hi_open: true,
+        }
+    }
+
+    /// `(lo, hi]`.
+    pub const fn left_open(lo: f32, hi: f32) -> Range {
+        Range::Real {
+            lo,
+            lo_open: true,
+            hi,
+            hi_open: false,
+        }
+    }
+
+    /// Whether `value` lies in the range (NaN and infinities never do).
+    pub fn admits(&self, value: Number) -> bool {
+        match (*self, value) {
+            (Range::Count(lo, hi), Number::Count(n)) => (lo..=hi).contains(&n),
+            (
+                Range::Real {
+                    lo,
+                    lo_open,
+                    hi,
+                    hi_open,
+                },
+                Number::Real(v),
+            ) => {
+                v.is_finite()
+                    && if lo_open { v > lo } else { v >= lo }
+                    && if hi_open { v < hi } else { v <= hi }
+            }
+            _ => false,
+        }
+    }
+}
+
+impl std::fmt::Display for Range {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match *self {
+            Range::Count(lo, hi) => write!(f, "{lo}..={hi}"),
+            Range::Real {
+                lo,
+                lo_open,
+                hi,
+                hi_open,
+            } => write!(
+                f,
+                "{}{}, {}{}",
+                if lo_open { '(' } else { '[' },
+                Number::Real(lo),
+                Number::Real(hi),
+                if hi_open { ')' } else { ']' }
+            ),
+        }
+    }
+}
+
+/// One numeric key of a configuration (`rigid.window`), its value and its range.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Limit {
+    pub key: String,
+    pub value: Number,
+    pub range: Range,
+}
+
+/// The limits of a configuration's keys, as [`FitConfig::limits`] collects them.
+struct Limits(Vec<Limit>);
+
+impl Limits {
+    fn count(&mut self, key: impl Into<String>, value: u64, range: Range) {
+        self.0.push(Limit {
+            key: key.into(),
+            value: Number::Count(value),
+            range,
+        });
+    }
+
+    fn real(&mut self, key: impl Into<String>, value: f32, range: Range) {
+        self.0.push(Limit {
+            key: key.into(),
+            value: Number::Real(value),
+            range,
+        });
+    }
+}
+
+/// A refused configuration: the key and why.
+struct Refusal {
+    key: String,
+    message: String,
+}
+
+/// Why a stored configuration (in `asset.json` or a checkpoint) was refused.
+#[derive(Debug, thiserror::Error)]
+pub enum StoredConfigError {
+    /// Not a configuration's layout (a missing or unknown key, a wrong type).
+    #[error(transparent)]
+    Layout(#[from] serde_json::Error),
+    /// A value outside its range, or values that cannot work together, as
+    /// [`FitConfig::validate`] refuses them in a `--config` file.
+    #[error("{key}: {message}")]
+    Invalid { key: String, message: String },
+}
 
 /// Which photometric loss the RGB term uses.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -42,40 +232,32 @@ pub struct GaussianLr {
 }
 
 impl GaussianLr {
-    /// Refuses rates outside [0, 1) and an inconsistent position schedule, naming the key
-    /// under `section`.
-    fn validate(&self, section: &str) -> Result<(), FitError> {
-        let bad = |key: &str, message: String| {
-            Err(FitError::Config {
-                key: format!("{section}.lr.{key}"),
-                message,
-            })
-        };
+    /// The rates' limits under `prefix` (e.g. `static.lr`): Adam's steps in [0, 1).
+    fn limits(&self, prefix: &str, l: &mut Limits) {
         for (key, v) in [
             ("position_init", self.position_init),
             ("position_final", self.position_final),
+        ] {
+            l.real(format!("{prefix}.{key}"), v, RATE);
+        }
+        l.real(
+            format!("{prefix}.position_delay_mult"),
+            self.position_delay_mult,
+            UNIT,
+        );
+        l.count(
+            format!("{prefix}.position_delay_steps"),
+            self.position_delay_steps.into(),
+            STEPS_OR_NONE,
+        );
+        for (key, v) in [
             ("feature", self.feature),
             ("opacity", self.opacity),
             ("scaling", self.scaling),
             ("rotation", self.rotation),
         ] {
-            if !(v >= 0.0 && v.is_finite() && v < 1.0) {
-                return bad(key, format!("{v} is outside [0, 1)"));
-            }
+            l.real(format!("{prefix}.{key}"), v, RATE);
         }
-        if (self.position_init > 0.0) != (self.position_final > 0.0) {
-            return bad(
-                "position_final",
-                "must be 0 exactly when lr.position_init is".into(),
-            );
-        }
-        if !(0.0..=1.0).contains(&self.position_delay_mult) {
-            return bad(
-                "position_delay_mult",
-                format!("{} is outside [0, 1]", self.position_delay_mult),
-            );
-        }
-        Ok(())
     }
 }
 
@@ -157,46 +339,22 @@ impl Losses {
         Losses::PAPER.mask_coarse_blur
     }
 
-    /// Refuses negative or non-finite weights, an all-zero loss and a D-SSIM share outside
-    /// [0, 1], naming the key under `section`.
-    pub fn validate(&self, section: &str) -> Result<(), FitError> {
-        let bad = |key: &str, message: String| {
-            Err(FitError::Config {
-                key: format!("{section}.{key}"),
-                message,
-            })
-        };
-        for (key, v) in [
-            ("lambda_rgb", self.lambda_rgb),
-            ("lambda_mask", self.lambda_mask),
-            ("lambda_mask_coarse", self.lambda_mask_coarse),
-        ] {
-            if !(v >= 0.0 && v.is_finite()) {
-                return bad(key, format!("{v} must be ≥ 0"));
-            }
-        }
-        if self.lambda_rgb + self.lambda_mask <= 0.0 {
-            return bad(
-                "lambda_rgb",
-                "lambda_rgb and lambda_mask are both 0: nothing to fit".into(),
-            );
-        }
-        if !(0.0..=1.0).contains(&self.lambda_dssim) {
-            return bad(
-                "lambda_dssim",
-                format!("{} is outside [0, 1]", self.lambda_dssim),
-            );
-        }
-        if !(0.0..=1.0).contains(&self.mask_coarse_blur) {
-            return bad(
-                "mask_coarse_blur",
-                format!(
-                    "{} is outside [0, 1] (a fraction of the image height)",
-                    self.mask_coarse_blur
-                ),
-            );
-        }
-        Ok(())
+    /// The loss terms' limits under `prefix` (e.g. `rigid.loss`).
+    fn limits(&self, prefix: &str, l: &mut Limits) {
+        l.real(format!("{prefix}.lambda_rgb"), self.lambda_rgb, WEIGHT);
+        l.real(format!("{prefix}.lambda_mask"), self.lambda_mask, WEIGHT);
+        l.real(format!("{prefix}.lambda_dssim"), self.lambda_dssim, UNIT);
+        l.real(
+            format!("{prefix}.lambda_mask_coarse"),
+            self.lambda_mask_coarse,
+            WEIGHT,
+        );
+        // A fraction of the image height.
+        l.real(
+            format!("{prefix}.mask_coarse_blur"),
+            self.mask_coarse_blur,
+            UNIT,
+        );
     }
 }
 
@@ -543,48 +701,6 @@ impl Default for ShapePriorConfig {
     }
 }
 
-impl ShapePriorConfig {
-    fn validate(&self) -> Result<(), FitError> {
-        let bad = |key: &str, message: String| {
-            Err(FitError::Config {
-                key: format!("shape_prior.{key}"),
-                message,
-            })
-        };
-        if !(1..=6).contains(&self.views_per_step) {
-            return bad(
-                "views_per_step",
-                format!("{} is outside 1..=6", self.views_per_step),
-            );
-        }
-        for (key, v) in [
-            ("mask_weight", self.mask_weight),
-            ("rgb_weight", self.rgb_weight),
-        ] {
-            if !(0.0..=1.0).contains(&v) {
-                return bad(key, format!("{v} is outside [0, 1]"));
-            }
-        }
-        if !(self.depth_scale > 0.0 && self.depth_scale <= 10.0) {
-            return bad(
-                "depth_scale",
-                format!("{} is outside (0, 10]", self.depth_scale),
-            );
-        }
-        if !(self.depth_offset.abs() <= skelgs_core::limits::MAX_WORLD_COORDINATE) {
-            return bad(
-                "depth_offset",
-                format!(
-                    "{} is not finite or beyond {}",
-                    self.depth_offset,
-                    skelgs_core::limit_text!(MAX_WORLD_COORDINATE)
-                ),
-            );
-        }
-        Ok(())
-    }
-}
-
 /// Rigging after the static stage (paper §3.2's skeleton extraction): the skeleton
 /// extracted from the canonical Gaussians and the skinning weights of each Gaussian.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -622,23 +738,6 @@ impl RigConfig {
             max_joints: self.max_joints,
             ..RigOptions::default()
         }
-    }
-
-    /// The limits `skelgs rig` also enforces on its flags.
-    fn validate(&self) -> Result<(), FitError> {
-        for (key, v, lo, hi) in [
-            ("max_joints", self.max_joints, 1, 256),
-            ("k", self.k, 1, 16),
-            ("resolution", self.resolution, 16, 512),
-        ] {
-            if !(lo..=hi).contains(&v) {
-                return Err(FitError::Config {
-                    key: format!("rig.{key}"),
-                    message: format!("{v} is outside {lo}..={hi}"),
-                });
-            }
-        }
-        Ok(())
     }
 }
 
@@ -873,13 +972,17 @@ impl FitConfig {
                     key: origin.to_string(),
                     message: e.message().to_string(),
                 })?;
-        let mut merged = toml::Table::try_from(preset.config()).expect("config serialises");
-        merge(&mut merged, overrides);
+        let base = toml::Table::try_from(preset.config()).expect("config serialises");
+        let mut merged = base.clone();
+        merge(&mut merged, overrides.clone());
         let config: FitConfig =
             toml::Value::Table(merged)
                 .try_into()
                 .map_err(|e: toml::de::Error| FitError::Config {
-                    key: origin.to_string(),
+                    key: match culprit(&base, &overrides, &[]) {
+                        Some(key) => format!("{origin}: {key}"),
+                        None => origin.to_string(),
+                    },
                     message: e.message().to_string(),
                 })?;
         // A value out of range names the file as well as the key.
@@ -893,203 +996,310 @@ impl FitConfig {
         Ok(config)
     }
 
-    /// Refuses out-of-range values, naming the key.
-    pub fn validate(&self) -> Result<(), FitError> {
+    /// Every numeric key of the configuration with its value and the range it must lie
+    /// in, in the order of `--print-config`: what [`FitConfig::validate`] checks first
+    /// (docs/formats.md, "Configuration ranges", lists the same).
+    pub fn limits(&self) -> Vec<Limit> {
+        let mut l = Limits(Vec::new());
+        l.count("seed", self.seed, Range::Count(0, u64::MAX));
+
         let s = &self.static_stage;
-        let bad = |key: &str, message: String| {
+        l.count("static.steps", s.steps.into(), STEPS);
+        l.count("static.num_points", s.num_points.into(), GAUSSIANS);
+        // 0 estimates the radius from the masks.
+        l.real(
+            "static.init_radius",
+            s.init_radius,
+            Range::closed(0.0, WORLD),
+        );
+        l.count(
+            "static.sh_degree",
+            s.sh_degree.into(),
+            Range::Count(0, skelgs_core::gaussians::MAX_SH_DEGREE as u64),
+        );
+        l.count(
+            "static.anchors_per_step",
+            s.anchors_per_step.into(),
+            ANCHORS,
+        );
+        s.loss.limits("static.loss", &mut l);
+        s.lr.limits("static.lr", &mut l);
+        let d = &s.densify;
+        l.count("static.densify.from", d.from.into(), STEPS_OR_NONE);
+        l.count("static.densify.until", d.until.into(), STEPS_OR_NONE);
+        l.count("static.densify.every", d.every.into(), STEPS);
+        // 3DGS's threshold is 2e-4; at 1 nothing densifies.
+        l.real(
+            "static.densify.grad_threshold",
+            d.grad_threshold,
+            Range::left_open(0.0, 1.0),
+        );
+        l.real(
+            "static.densify.percent_dense",
+            d.percent_dense,
+            Range::left_open(0.0, 1.0),
+        );
+        l.real(
+            "static.densify.extent_radii",
+            d.extent_radii,
+            Range::left_open(0.0, 100.0),
+        );
+        l.real("static.densify.min_opacity", d.min_opacity, RATE);
+        l.count(
+            "static.densify.opacity_reset_every",
+            d.opacity_reset_every.into(),
+            STEPS_OR_NONE,
+        );
+        l.real(
+            "static.densify.max_screen_fraction",
+            d.max_screen_fraction,
+            Range::left_open(0.0, 10.0),
+        );
+        l.count(
+            "static.densify.max_gaussians",
+            d.max_gaussians.into(),
+            GAUSSIANS,
+        );
+        l.count("static.checkpoint_every", s.checkpoint_every.into(), STEPS);
+
+        // The limits `skelgs rig` also enforces on its flags.
+        let g = &self.rig;
+        l.count("rig.max_joints", g.max_joints as u64, Range::Count(1, 256));
+        l.count("rig.k", g.k as u64, Range::Count(1, 16));
+        l.count("rig.resolution", g.resolution as u64, Range::Count(16, 512));
+
+        let r = &self.rigid;
+        l.count(
+            "rigid.steps_per_frame",
+            r.steps_per_frame.into(),
+            Range::Count(1, MAX_STEPS_PER_FRAME.into()),
+        );
+        // 0 keeps the rest pose on every frame: asked for by name, not by a per-frame 0.
+        if let Some(steps) = r.steps {
+            l.count("rigid.steps", steps.into(), STEPS_OR_NONE);
+        }
+        l.count("rigid.anchors_per_step", r.anchors_per_step.into(), ANCHORS);
+        l.count("rigid.window", r.window.into(), Range::Count(0, 16));
+        l.real("rigid.sweep", r.sweep, UNIT);
+        for (key, v) in [
+            ("rigid.lr_pose_init", r.lr_pose_init),
+            ("rigid.lr_pose_final", r.lr_pose_final),
+            ("rigid.lr_root_init", r.lr_root_init),
+            ("rigid.lr_root_final", r.lr_root_final),
+        ] {
+            l.real(key, v, DECAYING_RATE);
+        }
+        r.loss.limits("rigid.loss", &mut l);
+        l.count("rigid.checkpoint_every", r.checkpoint_every.into(), STEPS);
+        let m = &r.simplify;
+        l.real(
+            "rigid.simplify.merge_degrees",
+            m.merge_degrees,
+            Range::closed(0.0, 180.0),
+        );
+        l.real("rigid.simplify.min_weight", m.min_weight, UNIT);
+        l.count(
+            "rigid.simplify.refit_steps_per_frame",
+            m.refit_steps_per_frame.into(),
+            PER_FRAME,
+        );
+        l.real(
+            "rigid.simplify.max_loss_db",
+            m.max_loss_db,
+            Range::closed(0.0, 100.0),
+        );
+        let f = &r.refine_skin;
+        l.real("rigid.refine_skin.from", f.from, UNIT);
+        l.real("rigid.refine_skin.lr", f.lr, Range::open(0.0, 10.0));
+        l.real("rigid.refine_skin.lambda_prior", f.lambda_prior, WEIGHT);
+        l.real("rigid.refine_skin.lambda_smooth", f.lambda_smooth, WEIGHT);
+        l.count(
+            "rigid.refine_skin.neighbours",
+            f.neighbours as u64,
+            Range::Count(1, 64),
+        );
+        let g = &r.refine_gaussians;
+        for (key, v) in [
+            ("steps_per_frame", g.steps_per_frame),
+            ("refit_steps_per_frame", g.refit_steps_per_frame),
+            ("again_steps_per_frame", g.again_steps_per_frame),
+        ] {
+            l.count(format!("rigid.refine_gaussians.{key}"), v.into(), PER_FRAME);
+        }
+        g.lr.limits("rigid.refine_gaussians.lr", &mut l);
+
+        let n = &self.nonrigid;
+        l.count("nonrigid.steps", n.steps.into(), STEPS);
+        l.count(
+            "nonrigid.anchors_per_step",
+            n.anchors_per_step.into(),
+            ANCHORS,
+        );
+        l.count("nonrigid.features", n.features as u64, Range::Count(1, 256));
+        l.count(
+            "nonrigid.resolution",
+            n.resolution as u64,
+            Range::Count(2, 512),
+        );
+        for (i, &m) in n.multires.iter().enumerate() {
+            l.count(
+                format!("nonrigid.multires[{i}]"),
+                m as u64,
+                Range::Count(1, 16),
+            );
+        }
+        l.count(
+            "nonrigid.frames_per_time_cell",
+            n.frames_per_time_cell as u64,
+            Range::Count(1, 1024),
+        );
+        l.count("nonrigid.hidden", n.hidden as u64, Range::Count(1, 1024));
+        // A fraction of the box's size per side: beyond 10 the Gaussians share a few
+        // cells of the planes.
+        l.real(
+            "nonrigid.bounds_padding",
+            n.bounds_padding,
+            Range::closed(0.0, 10.0),
+        );
+        for (key, v) in [
+            ("nonrigid.lr_planes_init", n.lr_planes_init),
+            ("nonrigid.lr_planes_final", n.lr_planes_final),
+            ("nonrigid.lr_mlp_init", n.lr_mlp_init),
+            ("nonrigid.lr_mlp_final", n.lr_mlp_final),
+        ] {
+            l.real(key, v, DECAYING_RATE);
+        }
+        n.lr.limits("nonrigid.lr", &mut l);
+        n.loss.limits("nonrigid.loss", &mut l);
+        for (key, v) in [
+            ("nonrigid.lambda_plane_tv", n.lambda_plane_tv),
+            ("nonrigid.lambda_time_smoothness", n.lambda_time_smoothness),
+            ("nonrigid.lambda_time_l1", n.lambda_time_l1),
+        ] {
+            l.real(key, v, WEIGHT);
+        }
+        l.count(
+            "nonrigid.checkpoint_every",
+            n.checkpoint_every.into(),
+            STEPS,
+        );
+
+        let p = &self.prior;
+        // Each SDS view is a diffusion evaluation (seconds on a CPU).
+        l.count(
+            "prior.views_per_step",
+            p.views_per_step.into(),
+            Range::Count(1, 16),
+        );
+        l.count("prior.dynamic_every", p.dynamic_every.into(), STEPS_OR_NONE);
+        l.real("prior.lambda_sds", p.lambda_sds, WEIGHT);
+        l.real(
+            "prior.elevation_range_deg",
+            p.elevation_range_deg,
+            Range::closed(0.0, 89.0),
+        );
+        l.real("prior.fov_deg", p.fov_deg, Range::open(1.0, 170.0));
+        l.real("prior.radius", p.radius, Range::left_open(0.0, WORLD));
+
+        let h = &self.shape_prior;
+        // Six anchor cameras.
+        l.count(
+            "shape_prior.views_per_step",
+            h.views_per_step.into(),
+            Range::Count(1, 6),
+        );
+        // Fractions of the reference view's: it keeps the authority.
+        l.real("shape_prior.mask_weight", h.mask_weight, UNIT);
+        l.real("shape_prior.rgb_weight", h.rgb_weight, UNIT);
+        l.real(
+            "shape_prior.depth_scale",
+            h.depth_scale,
+            Range::left_open(0.0, 10.0),
+        );
+        l.real(
+            "shape_prior.depth_offset",
+            h.depth_offset,
+            Range::closed(-WORLD, WORLD),
+        );
+        l.0
+    }
+
+    /// Refuses out-of-range values, naming the key, the value as written and the
+    /// range, and then combinations of values that cannot work.
+    pub fn validate(&self) -> Result<(), FitError> {
+        self.refusal().map_or(Ok(()), |r| {
             Err(FitError::Config {
-                key: format!("static.{key}"),
+                key: r.key,
+                message: r.message,
+            })
+        })
+    }
+
+    /// What [`FitConfig::validate`] refuses first, if anything.
+    fn refusal(&self) -> Option<Refusal> {
+        let refuse = |key: &str, message: String| {
+            Some(Refusal {
+                key: key.to_string(),
                 message,
             })
         };
-        for (key, steps) in [
-            ("static.steps", s.steps),
-            ("rigid.steps", self.rigid.steps.unwrap_or(0)),
-            ("rigid.steps_per_frame", self.rigid.steps_per_frame),
-            ("nonrigid.steps", self.nonrigid.steps),
-        ] {
-            if steps > MAX_STEPS {
-                return Err(FitError::Config {
-                    key: key.to_string(),
-                    message: format!("{steps} is above the limit of {MAX_STEPS} steps"),
-                });
+        for limit in self.limits() {
+            if !limit.range.admits(limit.value) {
+                return refuse(
+                    &limit.key,
+                    format!("{} is outside {}", limit.value, limit.range),
+                );
             }
         }
-        if s.steps == 0 {
-            return bad("steps", "must be at least 1".into());
+        for (prefix, lr) in [
+            ("static.lr", &self.static_stage.lr),
+            ("rigid.refine_gaussians.lr", &self.rigid.refine_gaussians.lr),
+            ("nonrigid.lr", &self.nonrigid.lr),
+        ] {
+            if (lr.position_init > 0.0) != (lr.position_final > 0.0) {
+                return refuse(
+                    &format!("{prefix}.position_final"),
+                    format!(
+                        "{} must be 0 exactly when {prefix}.position_init ({}) is",
+                        Number::Real(lr.position_final),
+                        Number::Real(lr.position_init)
+                    ),
+                );
+            }
         }
-        if s.num_points == 0 || s.num_points > MAX_GAUSSIANS {
-            return bad(
-                "num_points",
-                format!("{} is outside 1..={MAX_GAUSSIANS}", s.num_points),
-            );
+        for (prefix, loss) in [
+            ("static.loss", &self.static_stage.loss),
+            ("rigid.loss", &self.rigid.loss),
+            ("nonrigid.loss", &self.nonrigid.loss),
+        ] {
+            if loss.lambda_rgb + loss.lambda_mask <= 0.0 {
+                return refuse(
+                    &format!("{prefix}.lambda_rgb"),
+                    "lambda_rgb and lambda_mask are both 0: nothing to fit".into(),
+                );
+            }
         }
-        let d = &s.densify;
-        if d.max_gaussians == 0 || d.max_gaussians > MAX_GAUSSIANS {
-            return bad(
-                "densify.max_gaussians",
-                format!("{} is outside 1..={MAX_GAUSSIANS}", d.max_gaussians),
-            );
-        }
+        let d = &self.static_stage.densify;
         if d.from > d.until {
-            return bad(
-                "densify.from",
+            return refuse(
+                "static.densify.from",
                 format!(
                     "{} is after densify.until ({}): densification would never run",
                     d.from, d.until
                 ),
             );
         }
-        if !(s.init_radius >= 0.0 && s.init_radius.is_finite()) {
-            return bad(
-                "init_radius",
-                format!("{} is not ≥ 0 (0 = estimate)", s.init_radius),
-            );
-        }
-        if s.sh_degree > skelgs_core::gaussians::MAX_SH_DEGREE {
-            return bad("sh_degree", format!("{} is above 3", s.sh_degree));
-        }
-        s.loss.validate("static.loss")?;
-        s.lr.validate("static")?;
-        let d = &s.densify;
-        if d.every == 0 {
-            return bad("densify.every", "must be at least 1".into());
-        }
-        for (key, v) in [
-            ("densify.grad_threshold", d.grad_threshold),
-            ("densify.percent_dense", d.percent_dense),
-            ("densify.extent_radii", d.extent_radii),
-            ("densify.max_screen_fraction", d.max_screen_fraction),
-        ] {
-            if !(v > 0.0 && v.is_finite()) {
-                return bad(key, format!("{v} must be positive"));
-            }
-        }
-        if !(0.0..1.0).contains(&d.min_opacity) {
-            return bad(
-                "densify.min_opacity",
-                format!("{} is outside [0, 1)", d.min_opacity),
-            );
-        }
-        if s.checkpoint_every == 0 {
-            return bad("checkpoint_every", "must be at least 1".into());
-        }
-        let r = &self.rigid;
-        let bad_rigid = |key: &str, message: String| {
-            Err(FitError::Config {
-                key: format!("rigid.{key}"),
-                message,
-            })
-        };
-        for (key, v) in [
-            ("lr_pose_init", r.lr_pose_init),
-            ("lr_pose_final", r.lr_pose_final),
-            ("lr_root_init", r.lr_root_init),
-            ("lr_root_final", r.lr_root_final),
-        ] {
-            if !(v > 0.0 && v < 1.0) {
-                return bad_rigid(key, format!("{v} is outside (0, 1)"));
-            }
-        }
-        r.loss.validate("rigid.loss")?;
-        if r.checkpoint_every == 0 {
-            return bad_rigid("checkpoint_every", "must be at least 1".into());
-        }
-        if r.window > 16 {
-            return bad_rigid("window", format!("{} is above 16", r.window));
-        }
-        if !(0.0..=1.0).contains(&r.sweep) {
-            return bad_rigid("sweep", format!("{} is outside [0, 1]", r.sweep));
-        }
-        let m = &r.simplify;
-        for (key, v, hi) in [
-            ("simplify.merge_degrees", m.merge_degrees, 180.0),
-            ("simplify.min_weight", m.min_weight, 1.0),
-            ("simplify.max_loss_db", m.max_loss_db, 100.0),
-        ] {
-            if !(0.0..=hi).contains(&v) {
-                return bad_rigid(key, format!("{v} is outside [0, {hi}]"));
-            }
-        }
-        let g = &r.refine_gaussians;
-        for (key, v) in [
-            ("refine_gaussians.steps_per_frame", g.steps_per_frame),
-            (
-                "refine_gaussians.refit_steps_per_frame",
-                g.refit_steps_per_frame,
-            ),
-            (
-                "refine_gaussians.again_steps_per_frame",
-                g.again_steps_per_frame,
-            ),
-        ] {
-            if v > 10_000 {
-                return bad_rigid(key, format!("{v} is above 10000"));
-            }
-        }
-        g.lr.validate("rigid.refine_gaussians")?;
-        let f = &r.refine_skin;
-        if !(0.0..=1.0).contains(&f.from) {
-            return bad_rigid("refine_skin.from", format!("{} is outside [0, 1]", f.from));
-        }
-        if !(f.lr > 0.0 && f.lr < 10.0) {
-            return bad_rigid("refine_skin.lr", format!("{} is outside (0, 10)", f.lr));
-        }
-        for (key, v) in [
-            ("refine_skin.lambda_prior", f.lambda_prior),
-            ("refine_skin.lambda_smooth", f.lambda_smooth),
-        ] {
-            if !(v >= 0.0 && v.is_finite()) {
-                return bad_rigid(key, format!("{v} must be a finite number ≥ 0"));
-            }
-        }
-        if !(1..=64).contains(&f.neighbours) {
-            return bad_rigid(
-                "refine_skin.neighbours",
-                format!("{} is outside 1..=64", f.neighbours),
-            );
-        }
-        if m.refit_steps_per_frame > 10_000 {
-            return bad_rigid(
-                "simplify.refit_steps_per_frame",
-                format!("{} is above 10000", m.refit_steps_per_frame),
-            );
-        }
-        self.rig.validate()?;
-        self.validate_nonrigid()?;
-        let p = &self.prior;
-        let bad_prior = |key: &str, message: String| {
-            Err(FitError::Config {
-                key: format!("prior.{key}"),
-                message,
-            })
-        };
-        if !(p.lambda_sds >= 0.0 && p.lambda_sds.is_finite()) {
-            return bad_prior("lambda_sds", format!("{} must be ≥ 0", p.lambda_sds));
-        }
-        if !(0.0..=89.0).contains(&p.elevation_range_deg) {
-            return bad_prior(
-                "elevation_range_deg",
-                format!("{} is outside [0, 89]", p.elevation_range_deg),
-            );
-        }
-        if !(p.fov_deg > 1.0 && p.fov_deg < 170.0) {
-            return bad_prior("fov_deg", format!("{} is outside (1, 170)", p.fov_deg));
-        }
-        if !(p.radius > 0.0 && p.radius.is_finite()) {
-            return bad_prior("radius", format!("{} must be positive", p.radius));
-        }
-        self.shape_prior.validate()
-    }
-
-    fn validate_nonrigid(&self) -> Result<(), FitError> {
         let n = &self.nonrigid;
-        let bad = |key: &str, message: String| {
-            Err(FitError::Config {
-                key: format!("nonrigid.{key}"),
-                message,
-            })
-        };
+        if !(1..=8).contains(&n.multires.len()) {
+            return refuse(
+                "nonrigid.multires",
+                format!(
+                    "{:?} has {} scales: give one to eight multipliers in 1..=16",
+                    n.multires,
+                    n.multires.len()
+                ),
+            );
+        }
         // The three spatial planes of every scale, before anything is allocated (the
         // space-time planes grow with the clip, and are far smaller).
         let spatial: u64 = n
@@ -1098,62 +1308,15 @@ impl FitConfig {
             .map(|&m| 3 * (n.resolution as u64 * m as u64).pow(2) * n.features as u64)
             .sum();
         if spatial > MAX_FIELD_PARAMETERS {
-            return bad(
-                "resolution",
+            return refuse(
+                "nonrigid.resolution",
                 format!(
                     "the field's spatial planes (resolution {} × multires {:?} × {} features) would hold {spatial} values, above the limit of {MAX_FIELD_PARAMETERS}",
                     n.resolution, n.multires, n.features
                 ),
             );
         }
-        for (key, v, max) in [
-            ("features", n.features, 256),
-            ("resolution", n.resolution, 512),
-            ("frames_per_time_cell", n.frames_per_time_cell, 1024),
-            ("hidden", n.hidden, 1024),
-        ] {
-            if v == 0 || v > max {
-                return bad(key, format!("{v} is outside 1..={max}"));
-            }
-        }
-        if n.resolution < 2 {
-            return bad("resolution", "must be at least 2".into());
-        }
-        if n.multires.is_empty() || n.multires.iter().any(|&m| m == 0 || m > 16) {
-            return bad(
-                "multires",
-                format!("{:?}: give one to eight multipliers in 1..=16", n.multires),
-            );
-        }
-        if n.multires.len() > 8 {
-            return bad("multires", "at most eight scales".into());
-        }
-        for (key, v) in [
-            ("lr_planes_init", n.lr_planes_init),
-            ("lr_planes_final", n.lr_planes_final),
-            ("lr_mlp_init", n.lr_mlp_init),
-            ("lr_mlp_final", n.lr_mlp_final),
-        ] {
-            if !(v > 0.0 && v < 1.0) {
-                return bad(key, format!("{v} is outside (0, 1)"));
-            }
-        }
-        for (key, v) in [
-            ("bounds_padding", n.bounds_padding),
-            ("lambda_plane_tv", n.lambda_plane_tv),
-            ("lambda_time_smoothness", n.lambda_time_smoothness),
-            ("lambda_time_l1", n.lambda_time_l1),
-        ] {
-            if !(v >= 0.0 && v.is_finite()) {
-                return bad(key, format!("{v} must be ≥ 0"));
-            }
-        }
-        n.lr.validate("nonrigid")?;
-        n.loss.validate("nonrigid.loss")?;
-        if n.checkpoint_every == 0 {
-            return bad("checkpoint_every", "must be at least 1".into());
-        }
-        Ok(())
+        None
     }
 }
 
@@ -1166,7 +1329,7 @@ impl FitConfig {
     /// Reads a configuration stored as JSON (in `asset.json` or a checkpoint), moving
     /// the loss weights of configurations written before they had their own `loss`
     /// table into it.
-    pub fn from_json(mut value: serde_json::Value) -> Result<FitConfig, serde_json::Error> {
+    pub fn from_json(mut value: serde_json::Value) -> Result<FitConfig, StoredConfigError> {
         const LOSS_KEYS: [&str; 4] = ["lambda_rgb", "lambda_mask", "rgb_loss", "lambda_dssim"];
         for stage in ["static", "rigid", "nonrigid"] {
             let Some(table) = value.get_mut(stage).and_then(|s| s.as_object_mut()) else {
@@ -1183,8 +1346,40 @@ impl FitConfig {
             }
             table.insert("loss".into(), serde_json::Value::Object(loss));
         }
-        serde_json::from_value(value)
+        let config: FitConfig = serde_json::from_value(value)?;
+        // What a `--config` file may not hold, a stored configuration may not either.
+        match config.refusal() {
+            Some(r) => Err(StoredConfigError::Invalid {
+                key: r.key,
+                message: r.message,
+            }),
+            None => Ok(config),
+        }
     }
+}
+
+/// The key of `overrides` (the tables at `path` of a document) whose value alone makes
+/// `base` unreadable as a configuration: a deserialisation error does not say where it
+/// is (`invalid value: integer `-1`, expected u32`).
+fn culprit(base: &toml::Table, overrides: &toml::Table, path: &[&str]) -> Option<String> {
+    overrides.iter().find_map(|(k, v)| {
+        let mut one = toml::Table::from_iter([(k.clone(), v.clone())]);
+        for table in path.iter().rev() {
+            one = toml::Table::from_iter([(table.to_string(), toml::Value::Table(one))]);
+        }
+        let mut merged = base.clone();
+        merge(&mut merged, one);
+        if toml::Value::Table(merged).try_into::<FitConfig>().is_ok() {
+            return None;
+        }
+        let inner = [path, &[k.as_str()]].concat();
+        // The innermost key to blame, or the table itself.
+        match v {
+            toml::Value::Table(t) => culprit(base, t, &inner),
+            _ => None,
+        }
+        .or_else(|| Some(inner.join(".")))
+    })
 }
 
 /// Lays `over` onto `base`, recursing into tables.
