@@ -5,6 +5,10 @@
 //! written with OFFSET 0 and absolute position channels (`rest_root + t_o`), so readers
 //! that add the offset and readers that ignore it agree. Rotations are Euler angles in
 //! degrees, channel order Z X Y (`R = Rz · Rx · Ry`), the most common convention.
+//!
+//! A BVH joint name is one token, so joints are written under [`names`]: whitespace and
+//! control characters become `_`, and a name that would then clash gets a suffix. The
+//! motion importer matches a file's joints against the same names.
 
 use std::fmt::Write as _;
 use std::path::Path;
@@ -20,6 +24,44 @@ use crate::motion::Motion;
 use crate::skeleton::Skeleton;
 use crate::RigError;
 
+/// Whether `c` may stand in a BVH joint name: readers split the hierarchy at
+/// whitespace, and a line break would start a new hierarchy line.
+fn token_char(c: char) -> bool {
+    !(c.is_whitespace() || c.is_control())
+}
+
+/// The name each joint of `skeleton` has in a BVH file, one token each and all distinct:
+/// a name of token characters keeps itself; in any other, each whitespace or control
+/// character becomes `_`, and if that is another joint's name (`Left Arm` and
+/// `Left_Arm`) the first free `_2`, `_3`, … is appended. The writer and the motion
+/// importer both use it, so a file we wrote maps back to the asset's joints.
+pub fn names(skeleton: &Skeleton) -> Vec<String> {
+    let kept = |n: &String| !n.is_empty() && n.chars().all(token_char);
+    let mut taken: std::collections::HashSet<String> =
+        skeleton.names.iter().filter(|n| kept(n)).cloned().collect();
+    skeleton
+        .names
+        .iter()
+        .map(|n| {
+            if kept(n) {
+                return n.clone();
+            }
+            let base: String = n
+                .chars()
+                .map(|c| if token_char(c) { c } else { '_' })
+                .collect();
+            let base = if base.is_empty() { "_".into() } else { base };
+            let mut name = base.clone();
+            let mut k = 2;
+            while !taken.insert(name.clone()) {
+                name = format!("{base}_{k}");
+                k += 1;
+            }
+            name
+        })
+        .collect()
+}
+
 /// Writes `motion` on `skeleton` as BVH at `fps`.
 pub fn write(skeleton: &Skeleton, motion: &Motion, fps: f32, path: &Path) -> Result<(), RigError> {
     io::write_atomic(path, to_string(skeleton, motion, fps).as_bytes())?;
@@ -31,7 +73,8 @@ pub fn to_string(skeleton: &Skeleton, motion: &Motion, fps: f32) -> String {
     let mut s = String::from("HIERARCHY\n");
     let root = skeleton.parents.iter().position(|&p| p < 0).unwrap_or(0);
     let mut order = Vec::new();
-    hierarchy(skeleton, root, 0, &mut s, &mut order);
+    let names = names(skeleton);
+    hierarchy(skeleton, &names, root, 0, &mut s, &mut order);
     let _ = writeln!(
         s,
         "MOTION\nFrames: {}\nFrame Time: {:.8}",
@@ -53,7 +96,14 @@ pub fn to_string(skeleton: &Skeleton, motion: &Motion, fps: f32) -> String {
     s
 }
 
-fn hierarchy(sk: &Skeleton, j: usize, depth: usize, s: &mut String, order: &mut Vec<usize>) {
+fn hierarchy(
+    sk: &Skeleton,
+    names: &[String],
+    j: usize,
+    depth: usize,
+    s: &mut String,
+    order: &mut Vec<usize>,
+) {
     let pad = "  ".repeat(depth);
     let parent = sk.parents[j];
     let offset = if parent < 0 {
@@ -62,7 +112,7 @@ fn hierarchy(sk: &Skeleton, j: usize, depth: usize, s: &mut String, order: &mut 
         sk.positions[j] - sk.positions[parent as usize]
     };
     let kind = if parent < 0 { "ROOT" } else { "JOINT" };
-    let _ = writeln!(s, "{pad}{kind} {}\n{pad}{{", sk.names[j]);
+    let _ = writeln!(s, "{pad}{kind} {}\n{pad}{{", names[j]);
     let _ = writeln!(
         s,
         "{pad}  OFFSET {:.6} {:.6} {:.6}",
@@ -92,7 +142,7 @@ fn hierarchy(sk: &Skeleton, j: usize, depth: usize, s: &mut String, order: &mut 
         );
     }
     for c in children {
-        hierarchy(sk, c, depth + 1, s, order);
+        hierarchy(sk, names, c, depth + 1, s, order);
     }
     let _ = writeln!(s, "{pad}}}");
 }
@@ -160,6 +210,27 @@ pub fn read(path: &Path) -> Result<Bvh, RigError> {
         origin: path.display().to_string(),
         message,
     })
+}
+
+/// An open block of the hierarchy: a joint's, or an end site of `joint`.
+struct Block {
+    joint: usize,
+    end_site: bool,
+    /// Where it starts (its `JOINT`, `ROOT` or `End` line).
+    line: usize,
+    /// The line of its `OFFSET`, once read.
+    offset: Option<usize>,
+}
+
+impl Block {
+    /// `joint spine` or `the End Site of joint head`.
+    fn label(&self, names: &[String]) -> String {
+        if self.end_site {
+            format!("the End Site of joint {}", names[self.joint])
+        } else {
+            format!("joint {}", names[self.joint])
+        }
+    }
 }
 
 const CHANNEL_NAMES: [&str; 6] = [
@@ -232,8 +303,7 @@ pub fn parse(text: &str) -> Result<Bvh, String> {
         }
         Ok(n)
     };
-    // Stack of open blocks: Some(joint) or None for an end site.
-    let mut stack: Vec<Option<usize>> = Vec::new();
+    let mut stack: Vec<Block> = Vec::new();
     let mut names = std::collections::HashMap::new();
     loop {
         let (line, t) = next("a joint or MOTION")?;
@@ -247,7 +317,7 @@ pub fn parse(text: &str) -> Result<Bvh, String> {
                         "line {line}: a second ROOT; a BVH hierarchy has one root"
                     ));
                 }
-                if stack.last() == Some(&None) {
+                if stack.last().is_some_and(|b| b.end_site) {
                     return Err(format!("line {line}: JOINT inside an End Site"));
                 }
                 let (_, name) = next("a joint name")?;
@@ -262,24 +332,37 @@ pub fn parse(text: &str) -> Result<Bvh, String> {
                         crate::limit!(MAX_JOINTS)
                     ));
                 }
-                let parent = stack.iter().rev().find_map(|s| *s).map_or(-1, |p| p as i32);
+                let parent = stack.last().map_or(-1, |b| b.joint as i32);
                 bvh.names.push(name.to_string());
                 bvh.parents.push(parent);
                 bvh.offsets.push(Vec3::ZERO);
                 bvh.channels.push(Vec::new());
-                let (line, brace) = next("{")?;
+                let (brace_line, brace) = next("{")?;
                 if brace != "{" {
-                    return Err(format!("line {line}: expected {{ after {t} {name}"));
+                    return Err(format!("line {brace_line}: expected {{ after {t} {name}"));
                 }
-                stack.push(Some(bvh.names.len() - 1));
+                stack.push(Block {
+                    joint: bvh.names.len() - 1,
+                    end_site: false,
+                    line,
+                    offset: None,
+                });
             }
             "End" => {
-                let (line, site) = next("Site")?;
+                let (site_line, site) = next("Site")?;
                 let (_, brace) = next("{")?;
-                if site != "Site" || brace != "{" || !matches!(stack.last(), Some(Some(_))) {
-                    return Err(format!("line {line}: expected End Site {{ inside a joint"));
-                }
-                stack.push(None);
+                let joint = stack.last().filter(|b| !b.end_site).map(|b| b.joint);
+                let (Some(joint), "Site", "{") = (joint, site, brace) else {
+                    return Err(format!(
+                        "line {site_line}: expected End Site {{ inside a joint"
+                    ));
+                };
+                stack.push(Block {
+                    joint,
+                    end_site: true,
+                    line,
+                    offset: None,
+                });
             }
             "OFFSET" => {
                 let v = Vec3::new(
@@ -287,14 +370,22 @@ pub fn parse(text: &str) -> Result<Bvh, String> {
                     coordinate(next("y")?, "OFFSET y")?,
                     coordinate(next("z")?, "OFFSET z")?,
                 );
-                match stack.last() {
-                    Some(Some(j)) => bvh.offsets[*j] = v,
-                    Some(None) => {}
-                    None => return Err(format!("line {line}: OFFSET outside a joint")),
+                let Some(block) = stack.last_mut() else {
+                    return Err(format!("line {line}: OFFSET outside a joint"));
+                };
+                if let Some(first) = block.offset {
+                    return Err(format!(
+                        "line {line}: {} has a second OFFSET (the first on line {first})",
+                        block.label(&bvh.names)
+                    ));
+                }
+                block.offset = Some(line);
+                if !block.end_site {
+                    bvh.offsets[block.joint] = v;
                 }
             }
             "CHANNELS" => {
-                let Some(Some(j)) = stack.last().copied() else {
+                let Some(j) = stack.last().filter(|b| !b.end_site).map(|b| b.joint) else {
                     return Err(format!("line {line}: CHANNELS outside a joint"));
                 };
                 if !bvh.channels[j].is_empty() {
@@ -328,8 +419,16 @@ pub fn parse(text: &str) -> Result<Bvh, String> {
                 }
             }
             "}" => {
-                if stack.pop().is_none() {
+                let Some(block) = stack.pop() else {
                     return Err(format!("line {line}: unmatched }}"));
+                };
+                // Without it the joint would silently sit on its parent.
+                if block.offset.is_none() {
+                    return Err(format!(
+                        "line {}: {} has no OFFSET (its block closes on line {line})",
+                        block.line,
+                        block.label(&bvh.names)
+                    ));
                 }
             }
             "MOTION" => {

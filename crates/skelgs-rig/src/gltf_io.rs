@@ -141,11 +141,20 @@ pub(crate) fn load_checked(path: &Path) -> Result<(gltf::Gltf, Vec<Vec<u8>>), Ri
         message,
     };
     let bytes = crate::read_limited(path, MAX_BUFFER_BYTES, "MAX_BUFFER_BYTES")?;
+    let (json, blob) = if bytes.starts_with(b"glTF") {
+        glb_chunks(&bytes).map_err(|e| bad(format!("not a readable glTF: {e}")))?
+    } else {
+        (&bytes[..], None)
+    };
     // Structure only: files may carry attributes of extensions the gltf crate's
     // validation does not know (KHR_gaussian_splatting's among them); what the
     // importers use is checked by `gltf_read`.
-    let gltf = gltf::Gltf::from_slice_without_validation(&bytes)
-        .map_err(|e| bad(format!("not a readable glTF: {e}")))?;
+    let root =
+        gltf::json::Root::from_slice(json).map_err(|e| bad(format!("not a readable glTF: {e}")))?;
+    let gltf = gltf::Gltf {
+        document: gltf::Document::from_json_without_validation(root),
+        blob: blob.map(<[u8]>::to_vec),
+    };
     let mut buffers = Vec::new();
     for (b, buffer) in gltf.document.as_json().buffers.iter().enumerate() {
         let declared = buffer.byte_length.0;
@@ -181,6 +190,84 @@ pub(crate) fn load_checked(path: &Path) -> Result<(gltf::Gltf, Vec<Vec<u8>>), Ri
         buffers.push(data);
     }
     Ok((gltf, buffers))
+}
+
+/// The JSON and BIN chunks of a GLB container (glTF 2.0, "Binary glTF Layout"). The
+/// header's length must be the file's and the first chunk JSON; one chunk may be BIN;
+/// chunks of other types are skipped, as the spec asks of readers (extensions may add
+/// them). The `gltf` crate's reader refuses those, so the container is read here.
+fn glb_chunks(bytes: &[u8]) -> Result<(&[u8], Option<&[u8]>), String> {
+    let word = |at: usize| u32::from_le_bytes(bytes[at..at + 4].try_into().expect("4 bytes"));
+    let kind_name = |kind: &[u8]| match kind {
+        b"BIN\0" => "BIN".to_string(),
+        _ => format!("\"{}\"", kind.escape_ascii()),
+    };
+    if bytes.len() < 12 {
+        return Err(format!(
+            "a GLB of {} bytes, fewer than the 12 of its header",
+            bytes.len()
+        ));
+    }
+    let version = word(4);
+    if version != 2 {
+        return Err(format!(
+            "GLB version {version}; only version 2 (glTF 2.0) is read"
+        ));
+    }
+    let declared = word(8);
+    if declared as usize != bytes.len() {
+        return Err(format!(
+            "the GLB header says the file has {declared} bytes, but it has {}",
+            bytes.len()
+        ));
+    }
+    let (mut json, mut bin) = (None, None);
+    let (mut at, mut k) = (12, 0);
+    while at < bytes.len() {
+        if bytes.len() - at < 8 {
+            return Err(format!(
+                "GLB chunk {k} at byte {at}: its 8-byte header runs past the end of the file ({} bytes)",
+                bytes.len()
+            ));
+        }
+        let len = word(at) as usize;
+        let kind = &bytes[at + 4..at + 8];
+        let start = at + 8;
+        let Some(end) = start.checked_add(len).filter(|&e| e <= bytes.len()) else {
+            return Err(format!(
+                "GLB chunk {k} ({}) at byte {at} is {len} bytes long, which runs past the end of the file ({} bytes)",
+                kind_name(kind),
+                bytes.len()
+            ));
+        };
+        let data = &bytes[start..end];
+        match kind {
+            b"JSON" if k == 0 => json = Some(data),
+            _ if k == 0 => {
+                return Err(format!(
+                    "GLB chunk 0 is of type {}; the first chunk must be JSON",
+                    kind_name(kind)
+                ))
+            }
+            b"JSON" => return Err(format!("GLB chunk {k} is a second JSON chunk")),
+            b"BIN\0" if bin.is_some() => {
+                return Err(format!(
+                    "GLB chunk {k} is a second BIN chunk; a GLB has at most one"
+                ))
+            }
+            b"BIN\0" => bin = Some(data),
+            _ => tracing::debug!(
+                "skipping GLB chunk {k} of unknown type {} ({len} bytes)",
+                kind_name(kind)
+            ),
+        }
+        at = end;
+        k += 1;
+    }
+    match json {
+        Some(json) => Ok((json, bin)),
+        None => Err("a GLB without chunks: the JSON chunk is missing".into()),
+    }
 }
 
 /// The GLB container: header, JSON chunk (space padded), BIN chunk (zero padded).

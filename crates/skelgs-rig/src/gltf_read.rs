@@ -227,8 +227,10 @@ impl<'a> Doc<'a> {
             .sum::<f64>()
             .sqrt();
         if !len.is_finite() || len < 1e-6 {
+            let shown: Vec<String> = q.iter().map(f32::to_string).collect();
             return Err(self.err(format!(
-                "{what} {q:?} is not a rotation (expected a finite, non-zero quaternion x, y, z, w)"
+                "{what} {} is not a rotation (expected a finite, non-zero quaternion x, y, z, w)",
+                shown.join(", ")
             )));
         }
         Ok(Quat::from_array(q.map(|v| (v as f64 / len) as f32)))

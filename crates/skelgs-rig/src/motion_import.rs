@@ -28,10 +28,12 @@ fn bad(path: &Path, message: String) -> RigError {
     }
 }
 
-/// Every skeleton joint must be in the file; lists the misses on both sides.
+/// Every skeleton joint must be in the file, under `wanted[j]`, its name in the file's
+/// format (a BVH name is mapped, `bvh::names`); lists the misses on both sides.
 fn match_names(
     path: &Path,
     skeleton: &Skeleton,
+    wanted: &[String],
     file_names: &[String],
 ) -> Result<Vec<usize>, RigError> {
     let index: HashMap<&str, usize> = file_names
@@ -39,16 +41,22 @@ fn match_names(
         .enumerate()
         .map(|(i, n)| (n.as_str(), i))
         .collect();
-    let missing: Vec<&str> = skeleton
-        .names
+    let missing: Vec<String> = wanted
         .iter()
-        .filter(|n| !index.contains_key(n.as_str()))
-        .map(String::as_str)
+        .zip(&skeleton.names)
+        .filter(|(w, _)| !index.contains_key(w.as_str()))
+        .map(|(w, n)| {
+            if w == n {
+                w.clone()
+            } else {
+                format!("{w} (the asset's \"{}\")", n.escape_debug())
+            }
+        })
         .collect();
     if !missing.is_empty() {
         let extra: Vec<&str> = file_names
             .iter()
-            .filter(|n| !skeleton.names.contains(n))
+            .filter(|n| !wanted.contains(n))
             .map(String::as_str)
             .collect();
         return Err(bad(
@@ -64,7 +72,7 @@ fn match_names(
             ),
         ));
     }
-    Ok(skeleton.names.iter().map(|n| index[n.as_str()]).collect())
+    Ok(wanted.iter().map(|n| index[n.as_str()]).collect())
 }
 
 /// Reads the motion of a `.glb`/`.gltf` or `.bvh` file onto `skeleton`, sampling
@@ -84,18 +92,20 @@ pub fn import_motion(path: &Path, skeleton: &Skeleton, fps: f32) -> Result<Motio
 
 fn import_bvh(path: &Path, skeleton: &Skeleton) -> Result<Motion, RigError> {
     let b = bvh::read(path)?;
-    let map = match_names(path, skeleton, &b.names)?;
+    let wanted = bvh::names(skeleton);
+    let map = match_names(path, skeleton, &wanted, &b.names)?;
     for (j, &f) in map.iter().enumerate() {
-        let parent_ok = match (skeleton.parents[j], b.parents[f]) {
-            (-1, _) => true,
-            (p, q) => q >= 0 && b.names[q as usize] == skeleton.names[p as usize],
-        };
-        if !parent_ok {
+        let parent = skeleton.parents[j];
+        if parent >= 0 && b.parents[f] != map[parent as usize] as i32 {
+            let in_file = match b.parents[f] {
+                q if q >= 0 => b.names[q as usize].as_str(),
+                _ => "none (it is the file's root)",
+            };
             return Err(bad(
                 path,
                 format!(
-                    "joint {}'s parent differs from the asset's",
-                    skeleton.names[j]
+                    "joint {}'s parent is {in_file} in the file but {} in the asset",
+                    wanted[j], wanted[parent as usize]
                 ),
             ));
         }
@@ -194,7 +204,7 @@ fn import_gltf_motion(path: &Path, skeleton: &Skeleton, fps: f32) -> Result<Moti
             )));
         }
     }
-    let map = match_names(path, skeleton, &names)?;
+    let map = match_names(path, skeleton, &skeleton.names, &names)?;
     let ibm = doc.inverse_bind_matrices(0, nodes.len())?;
 
     let Some(animation) = doc.root.animations.first() else {

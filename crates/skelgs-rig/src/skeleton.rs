@@ -82,6 +82,24 @@ impl Skeleton {
                 crate::limit!(MAX_JOINTS)
             )));
         }
+        let mut seen = std::collections::HashSet::new();
+        for (j, name) in names.iter().enumerate() {
+            if name.is_empty() {
+                return Err(bad(format!("joint {j} has an empty name")));
+            }
+            // A line break or other control character would break the text formats a
+            // name is written into (BVH lines, logs); any other character is kept.
+            if let Some(c) = name.chars().find(|c| c.is_control()) {
+                return Err(bad(format!(
+                    "joint {j} \"{}\" has the control character U+{:04X} in its name; joint names must be printable",
+                    name.escape_debug(),
+                    c as u32
+                )));
+            }
+            if !seen.insert(name.as_str()) {
+                return Err(bad(format!("joint name \"{name}\" is used twice")));
+            }
+        }
         for (j, p) in positions.iter().enumerate() {
             if !p.is_finite() {
                 return Err(bad(format!(
@@ -95,15 +113,6 @@ impl Skeleton {
                     names[j],
                     crate::limit!(MAX_COORDINATE)
                 )));
-            }
-        }
-        let mut seen = std::collections::HashSet::new();
-        for name in &names {
-            if name.is_empty() {
-                return Err(bad("a joint has an empty name".into()));
-            }
-            if !seen.insert(name.as_str()) {
-                return Err(bad(format!("joint name \"{name}\" is used twice")));
             }
         }
         for (j, &p) in parents.iter().enumerate() {

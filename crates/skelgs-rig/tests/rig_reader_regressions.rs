@@ -249,10 +249,7 @@ fn motion_glb_bad_key_times_and_values_are_named() {
     let p = glb_with(d, |j, b| put(b, element(j, 3, 1), &[0.0; 4]));
     has(
         &motion_error(&p),
-        &[
-            "channels[1]",
-            "key 1 rotation [0.0, 0.0, 0.0, 0.0] is not a rotation",
-        ],
+        &["channels[1]", "key 1 rotation 0, 0, 0, 0 is not a rotation"],
     );
     let p = glb_with(d, |j, b| put(b, element(j, 6, 0), &[1e30, 0.0, 0.0]));
     has(
