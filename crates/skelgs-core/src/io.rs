@@ -65,3 +65,83 @@ pub fn read_file_limited(path: &Path, max: u64) -> Result<Vec<u8>> {
     }
     Ok(bytes)
 }
+
+/// The file a manifest names by `name`, inside `dir`: a relative path of plain
+/// components (no root, no `..`, nothing empty) that, where it exists, resolves inside
+/// `dir` after symbolic links are followed. Manifests are input: a name that points
+/// elsewhere would make a reader read, or a writer overwrite, a file outside the folder.
+/// The error says what is wrong with the name, for the caller to attach to its key.
+pub fn file_inside(dir: &Path, name: &str) -> std::result::Result<std::path::PathBuf, String> {
+    use std::path::Component;
+    let rel = Path::new(name);
+    if name.is_empty() {
+        return Err("is empty".into());
+    }
+    if let Some(c) = rel
+        .components()
+        .find(|c| !matches!(c, Component::Normal(_)))
+    {
+        return Err(match c {
+            Component::ParentDir => format!("\"{name}\" leaves the folder (\"..\")"),
+            Component::RootDir | Component::Prefix(_) => {
+                format!("\"{name}\" is an absolute path, not a name inside the folder")
+            }
+            _ => format!("\"{name}\" is not a plain file name"),
+        });
+    }
+    let path = dir.join(rel);
+    // Only a path that exists can escape through a link; a missing one is the
+    // reader's "missing file" to report.
+    if fs::symlink_metadata(&path).is_ok() {
+        let (Ok(inside), Ok(folder)) = (fs::canonicalize(&path), fs::canonicalize(dir)) else {
+            return Err(format!("\"{name}\" is a link that does not resolve"));
+        };
+        if !inside.starts_with(&folder) {
+            return Err(format!(
+                "\"{name}\" is a link to {}, outside the folder",
+                inside.display()
+            ));
+        }
+    }
+    Ok(path)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::file_inside;
+
+    #[test]
+    fn a_manifest_name_must_stay_inside_its_folder() {
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = tmp.path().join("asset");
+        std::fs::create_dir(&dir).unwrap();
+        std::fs::write(dir.join("rig.safetensors"), b"x").unwrap();
+        std::fs::write(tmp.path().join("victim"), b"x").unwrap();
+        assert_eq!(
+            file_inside(&dir, "rig.safetensors").unwrap(),
+            dir.join("rig.safetensors")
+        );
+        // Absent files are the reader's to report.
+        assert!(file_inside(&dir, "sub/new.ply").is_ok());
+        for (name, why) in [
+            ("", "empty"),
+            ("../victim", "leaves the folder"),
+            ("a/../../victim", "leaves the folder"),
+            ("/etc/passwd", "absolute"),
+            ("./rig.safetensors", "plain file name"),
+        ] {
+            let err = file_inside(&dir, name).unwrap_err();
+            assert!(err.contains(why), "{name}: {err}");
+        }
+        #[cfg(unix)]
+        {
+            std::os::unix::fs::symlink(tmp.path().join("victim"), dir.join("link")).unwrap();
+            let err = file_inside(&dir, "link").unwrap_err();
+            assert!(err.contains("outside the folder"), "{err}");
+            std::os::unix::fs::symlink("rig.safetensors", dir.join("inner")).unwrap();
+            assert!(file_inside(&dir, "inner").is_ok());
+            std::os::unix::fs::symlink("nowhere", dir.join("dangling")).unwrap();
+            assert!(file_inside(&dir, "dangling").unwrap_err().contains("does not resolve"));
+        }
+    }
+}

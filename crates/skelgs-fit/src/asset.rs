@@ -250,6 +250,12 @@ pub struct AssetManifest {
     /// The rigid stage's skeleton simplification, when it ran.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub simplified: Option<SimplifiedInfo>,
+    /// `sha256:HEX` of each data file the manifest names, as it was when the manifest
+    /// was written ([`AssetManifest::save`]). The manifest is written last, so a command
+    /// stopped between its writes leaves a file that does not match, which the check
+    /// names and `fit --resume` redoes (absent in assets written before it was kept).
+    #[serde(default, skip_serializing_if = "std::collections::BTreeMap::is_empty")]
+    pub digests: std::collections::BTreeMap<String, String>,
 }
 
 /// Where an edited motion came from.
@@ -412,11 +418,51 @@ impl AssetManifest {
         self.stages.push(stage.name().into());
     }
 
-    pub fn save(&self, dir: &Path) -> Result<(), FitError> {
+    /// The data files the manifest names: the static model, the current model, the
+    /// rig's tensors and surface, the field.
+    pub fn data_files(&self) -> Vec<&str> {
+        let mut names = vec![CANONICAL, self.canonical.as_str()];
+        names.extend(self.skinning.as_ref().map(|s| s.file.as_str()));
+        names.extend(self.rig.as_ref().and_then(|r| r.surface.as_deref()));
+        names.extend(self.deformation.as_ref().map(|d| d.file.as_str()));
+        names.sort_unstable();
+        names.dedup();
+        names
+    }
+
+    /// Writes `asset.json` into `dir`, recording the digest of every data file it names
+    /// as the folder holds it now: callers write their data files first.
+    pub fn save(&mut self, dir: &Path) -> Result<(), FitError> {
+        let mut digests = std::collections::BTreeMap::new();
+        for name in self.data_files() {
+            let path = contained(dir, name, "a data file")?;
+            if path.is_file() {
+                digests.insert(name.to_string(), digest_of(&path)?);
+            }
+        }
+        self.digests = digests;
         let text = serde_json::to_string_pretty(self).expect("serialisable");
         io::write_atomic(&dir.join(MANIFEST), text.as_bytes())?;
         Ok(())
     }
+}
+
+/// `sha256:HEX` of the file at `path`.
+pub fn digest_of(path: &Path) -> Result<String, FitError> {
+    use sha2::Digest;
+    let bytes = io::read_file(path)?;
+    let hash = sha2::Sha256::digest(&bytes);
+    let hex: String = hash.iter().map(|b| format!("{b:02x}")).collect();
+    Ok(format!("sha256:{hex}"))
+}
+
+/// The file `name` (from `asset.json`'s `key`) inside the asset folder `dir`, refused
+/// when it would lead outside it ([`io::file_inside`]).
+fn contained(dir: &Path, name: &str, key: &str) -> Result<PathBuf, FitError> {
+    io::file_inside(dir, name).map_err(|why| FitError::Asset {
+        path: dir.join(MANIFEST),
+        message: format!("{key} {why}"),
+    })
 }
 
 impl Asset {
@@ -439,6 +485,56 @@ impl Asset {
         files
     }
 
+    /// Puts the manifest back to what the rig stage made, the rigid stage's start: the
+    /// rig's skeleton and skinning (from `simplified` when the rigid stage simplified
+    /// them), the rigid and non-rigid stages forgotten.
+    pub fn back_to_rig_stage(&mut self) {
+        let m = &mut self.manifest;
+        if let Some(s) = m.simplified.take() {
+            m.skeleton = Some(s.rig_skeleton);
+            m.skinning = Some(s.rig_skinning);
+        }
+        if let Some(info) = &mut m.skinning {
+            info.refined = None;
+        }
+        self.forget_later(StageId::Rig);
+    }
+
+    /// The data file `name` of the manifest, inside the folder (checked again at each
+    /// use: a link can appear after the asset was loaded).
+    pub fn file(&self, name: &str) -> Result<PathBuf, FitError> {
+        contained(&self.dir, name, "a data file")
+    }
+
+    /// The data files whose content is not what `asset.json` recorded (see
+    /// [`AssetManifest::digests`]), each with what is wrong.
+    pub fn unrecorded_changes(&self) -> Vec<(String, String)> {
+        let mut changed = Vec::new();
+        for (name, want) in &self.manifest.digests {
+            let found = self.file(name).and_then(|p| {
+                if p.is_file() {
+                    digest_of(&p).map(Some)
+                } else {
+                    Ok(None)
+                }
+            });
+            let why = match found {
+                Ok(Some(d)) if &d == want => continue,
+                Ok(Some(_)) => format!(
+                    "{}: its content is not what {MANIFEST} recorded (a command was stopped between writing it and writing the manifest): rerun that command, or `skelgs fit DATASET --out ASSET --resume`, which redoes the stages whose files changed",
+                    self.dir.join(name).display()
+                ),
+                Ok(None) => format!(
+                    "{}: missing or not a file, but {MANIFEST} records it",
+                    self.dir.join(name).display()
+                ),
+                Err(e) => e.to_string(),
+            };
+            changed.push((name.clone(), why));
+        }
+        changed
+    }
+
     /// The static stage's canonical model (`canonical.ply`), which the dynamic stages
     /// start from; [`Asset::canonical`] is the asset's current one (refined by the
     /// non-rigid stage once it has run, or in `rigid` mode by the rigid stage).
@@ -446,7 +542,7 @@ impl Asset {
     /// Read from the file: a stage forgotten in this session may have reset the manifest's
     /// `canonical` while [`Asset::canonical`] still holds that stage's model.
     pub fn static_canonical(&self) -> Result<Gaussians, FitError> {
-        Ok(ply::read_ply(&self.dir.join(CANONICAL))?)
+        Ok(ply::read_ply(&self.file(CANONICAL)?)?)
     }
 
     /// The radius the static stage started from, which scales the dynamic stages'
@@ -461,8 +557,21 @@ impl Asset {
         let Some(info) = &self.manifest.skinning else {
             return Ok(None);
         };
-        let file = skelgs_core::tensors::TensorFile::open(&self.dir.join(&info.file))?;
+        let path = self.file(&info.file)?;
+        let file = skelgs_core::tensors::TensorFile::open(&path)?;
         let n = self.canonical.len();
+        // Rows for another model: say which two files disagree, not only the shape.
+        if let Some(rows) = file.shape("skin_weights").and_then(|s| s.first().copied()) {
+            if rows != n {
+                return Err(FitError::Asset {
+                    path,
+                    message: format!(
+                        "holds skinning weights for {rows} Gaussians, but the canonical model {} has {n}: the two files do not belong together",
+                        self.dir.join(&self.manifest.canonical).display()
+                    ),
+                });
+            }
+        }
         let indices = file.i32("skin_indices", &[n, info.k])?;
         let weights = file.f32("skin_weights", &[n, info.k])?;
         Ok(Some(skelgs_rig::skinning::SkinWeights {
@@ -480,7 +589,7 @@ impl Asset {
         let (Some(skeleton), Some(info)) = (self.skeleton()?, &self.manifest.skinning) else {
             return Ok(None);
         };
-        let file = skelgs_core::tensors::TensorFile::open(&self.dir.join(&info.file))?;
+        let file = skelgs_core::tensors::TensorFile::open(&self.file(&info.file)?)?;
         let t = self.manifest.frames;
         Ok(Some(skelgs_rig::motion::Motion {
             frames: t,
@@ -524,7 +633,7 @@ impl Asset {
         let n = self.canonical.len();
         let indices: Vec<i32> = skin.indices.iter().map(|&i| i as i32).collect();
         tensors::write(
-            &self.dir.join(&info.file),
+            &self.file(&info.file)?,
             &[
                 NamedTensor::i32("skin_indices", &[n, skin.k], &indices),
                 NamedTensor::f32("skin_weights", &[n, skin.k], &skin.weights),
@@ -542,7 +651,7 @@ impl Asset {
             self.manifest.stages.iter().any(|s| s == "nonrigid"),
         ) {
             (Some(info), true) => {
-                let d = crate::deformation::Deformation::load(&self.dir.join(&info.file))?;
+                let d = crate::deformation::Deformation::load(&self.file(&info.file)?)?;
                 if d.frames != self.manifest.source_frames() {
                     return Err(FitError::Asset {
                         path: self.dir.join(&info.file),
@@ -619,9 +728,6 @@ impl Asset {
                 else {
                     return Ok(None);
                 };
-                if info.refined.is_none() {
-                    return Ok(self.skin()?.map(|skin| (skeleton, skin, info)));
-                }
                 let info = SkinningInfo {
                     refined: None,
                     ..info
@@ -629,7 +735,9 @@ impl Asset {
                 (skeleton, info)
             }
         };
-        // The file holds other weights (simplified or refined): the rig's are remade.
+        // The rig's weights are a function of the static model and the skeleton, remade
+        // rather than read: the file may hold refined or simplified weights, or those of
+        // a rigid stage that was stopped before its manifest.
         let points = self.static_canonical()?.centres();
         let weights = skelgs_rig::skinning::skin(&points, &skeleton, info.k, info.mode);
         Ok(Some((skeleton, weights, info)))
@@ -661,9 +769,9 @@ impl Asset {
                 message: "is not an asset folder".into(),
             });
         }
-        let bytes = std::fs::read(&path).map_err(|e| err(format!("unreadable: {e}")))?;
-        let value: serde_json::Value =
-            serde_json::from_slice(&bytes).map_err(|e| err(format!("invalid JSON: {e}")))?;
+        let bytes = io::read_file_limited(&path, skelgs_core::limits::MAX_JSON_BYTES)?;
+        // The strict reader of every other manifest: no duplicate key, bounded nesting.
+        let value = skelgs_core::json::parse(&bytes).map_err(|e| err(format!("invalid JSON: {e}")))?;
         match value.get("format").and_then(|f| f.as_str()) {
             Some(ASSET_FORMAT) => {}
             Some(other) => {
@@ -683,6 +791,22 @@ impl Asset {
         value["config"] = serde_json::to_value(&config).expect("serialisable");
         let manifest: AssetManifest =
             serde_json::from_value(value).map_err(|e| err(e.to_string()))?;
+        // Every tensor's shape is per frame: with no frame, nothing else can be checked.
+        if manifest.frames == 0 {
+            return Err(err("frames is 0: an asset covers at least one frame".into()));
+        }
+        for (key, name) in [
+            ("skinning.file", manifest.skinning.as_ref().map(|s| &s.file)),
+            ("deformation.file", manifest.deformation.as_ref().map(|d| &d.file)),
+            ("rig.surface", manifest.rig.as_ref().and_then(|r| r.surface.as_ref())),
+        ]
+        .into_iter()
+        .chain(manifest.digests.keys().map(|k| ("digests", Some(k))))
+        {
+            if let Some(name) = name {
+                contained(dir, name, key)?;
+            }
+        }
         let known = [CANONICAL, CANONICAL_RIGID, CANONICAL_REFINED];
         if !known.contains(&manifest.canonical.as_str()) {
             return Err(err(format!(
@@ -690,7 +814,7 @@ impl Asset {
                 manifest.canonical
             )));
         }
-        let canonical = ply::read_ply(&dir.join(&manifest.canonical))?;
+        let canonical = ply::read_ply(&contained(dir, &manifest.canonical, "canonical")?)?;
         Ok(Asset {
             dir: dir.to_path_buf(),
             manifest,

@@ -3,7 +3,7 @@
 
 use std::path::Path;
 
-use crate::asset::{Asset, MANIFEST};
+use crate::asset::{Asset, StageId, MANIFEST};
 use crate::FitError;
 
 /// What a valid asset holds.
@@ -26,7 +26,7 @@ const ORDER: [&str; 4] = ["static", "rig", "rigid", "nonrigid"];
 pub fn check(dir: &Path) -> (Vec<String>, Option<Summary>) {
     match Asset::load(dir) {
         Ok(asset) => {
-            let (problems, summary) = check_loaded(&asset);
+            let (problems, summary) = check_loaded(&asset, &[]);
             (problems, Some(summary))
         }
         Err(e) => (vec![e.to_string()], None),
@@ -38,28 +38,75 @@ impl Asset {
     /// reads an asset opens it this way, so none works on (or copies) a corrupt one.
     pub fn open(dir: &Path) -> Result<Asset, FitError> {
         let asset = Asset::load(dir)?;
-        let (problems, _) = check_loaded(&asset);
+        let (problems, _) = check_loaded(&asset, &[]);
         if problems.is_empty() {
             Ok(asset)
         } else {
-            Err(FitError::Asset {
-                path: dir.to_path_buf(),
-                message: format!(
-                    "is not a valid asset (see `skelgs asset check`):\n{}",
-                    problems.join("\n")
-                ),
-            })
+            Err(invalid(dir, &problems))
+        }
+    }
+
+    /// Opens the asset for `stage` to run on it again: checked as [`Asset::open`] does,
+    /// except for the files that `stage` and the later stages write, which the run
+    /// replaces (a command stopped while writing them leaves them unlike the manifest's
+    /// record, and a rerun must be able to mend that). The manifest comes back as the
+    /// stage before left it: for the rig stage, without a skeleton; for the rigid stage,
+    /// with the rig's ([`Asset::back_to_rig_stage`]), whose weights it remakes rather
+    /// than reads, since it rewrites `rig.safetensors` with its motion.
+    pub fn open_to_redo(dir: &Path, stage: StageId) -> Result<Asset, FitError> {
+        let mut asset = Asset::load(dir)?;
+        let mut replaced: Vec<String> = StageId::ALL
+            .into_iter()
+            .filter(|s| *s >= stage)
+            .flat_map(|s| s.files())
+            .collect();
+        match stage {
+            StageId::Static => {}
+            StageId::Rig => {
+                asset.forget_later(StageId::Static);
+            }
+            StageId::Rigid => {
+                asset.back_to_rig_stage();
+                replaced.push(crate::asset::RIG_TENSORS.into());
+            }
+            StageId::Nonrigid => {}
+        }
+        asset
+            .manifest
+            .digests
+            .retain(|name, _| !replaced.contains(name));
+        let (problems, _) = check_loaded(&asset, &replaced);
+        if problems.is_empty() {
+            Ok(asset)
+        } else {
+            Err(invalid(dir, &problems))
         }
     }
 }
 
-/// The problems of a loaded asset and its summary.
-fn check_loaded(asset: &Asset) -> (Vec<String>, Summary) {
+fn invalid(dir: &Path, problems: &[String]) -> FitError {
+    FitError::Asset {
+        path: dir.to_path_buf(),
+        message: format!(
+            "is not a valid asset (see `skelgs asset check`):\n{}",
+            problems.join("\n")
+        ),
+    }
+}
+
+/// The problems of a loaded asset and its summary; the files `replaced` (about to be
+/// written anew) are not read.
+fn check_loaded(asset: &Asset, replaced: &[String]) -> (Vec<String>, Summary) {
     let mut problems = Vec::new();
     let dir = asset.dir.as_path();
     let m = &asset.manifest;
     let manifest = dir.join(MANIFEST).display().to_string();
     let mut say = |what: String| problems.push(what);
+
+    // Files the manifest does not describe: nothing read from them can be trusted.
+    for (_, why) in asset.unrecorded_changes() {
+        say(why);
+    }
 
     // Stages: known, in order, each with what it needs.
     let mut last = None;
@@ -118,7 +165,18 @@ fn check_loaded(asset: &Asset) -> (Vec<String>, Summary) {
             "{manifest}: stage \"rig\" but no skeleton or skinning"
         ));
     }
-    if let (Some(skeleton), Some(_)) = (&skeleton, &m.skinning) {
+    // Σ_k |w_k − w⁰_k| of two weight rows that each sum to 1 is at most 2.
+    if let Some(r) = m.skinning.as_ref().and_then(|s| s.refined) {
+        if !(0.0..=2.0).contains(&r) {
+            say(format!(
+                "{manifest}: skinning.refined {r} is outside 0..=2 (the mean change of weights that sum to 1)"
+            ));
+        }
+    }
+    // A missing file name is read as nothing, and reported below.
+    let read = |file: Option<&String>| file.is_none_or(|f| !replaced.contains(f));
+    let skin_file = m.skinning.as_ref().map(|s| &s.file);
+    if let (Some(skeleton), Some(_), true) = (&skeleton, &m.skinning, read(skin_file)) {
         match asset.skin() {
             Err(e) => say(e.to_string()),
             Ok(Some(w)) => {
@@ -147,11 +205,21 @@ fn check_loaded(asset: &Asset) -> (Vec<String>, Summary) {
             Ok(None) => {}
         }
     }
-    if has("rigid") {
+    if has("rigid") && read(skin_file) {
         match asset.motion() {
             Err(e) => say(e.to_string()),
             Ok(None) => say(format!("{manifest}: stage \"rigid\" but no motion")),
             Ok(Some(motion)) => {
+                let limit = skelgs_core::limits::MAX_WORLD_COORDINATE;
+                if let Some(i) = motion.root.iter().position(|v| v.abs() > limit) {
+                    say(format!(
+                        "{}: root_translation {} at frame {} is beyond ±{} (what import and edit accept)",
+                        dir.join(crate::asset::RIG_TENSORS).display(),
+                        motion.root[i],
+                        i / 3,
+                        skelgs_core::limit_text!(MAX_WORLD_COORDINATE)
+                    ));
+                }
                 if let Some(f) = motion
                     .theta
                     .chunks(4)
@@ -192,7 +260,7 @@ fn check_loaded(asset: &Asset) -> (Vec<String>, Summary) {
 
     // The field.
     let mut field_parameters = 0;
-    if has("nonrigid") {
+    if has("nonrigid") && read(m.deformation.as_ref().map(|d| &d.file)) {
         match asset.deformation() {
             Err(e) => say(e.to_string()),
             Ok(None) => say(format!("{manifest}: stage \"nonrigid\" but no deformation")),

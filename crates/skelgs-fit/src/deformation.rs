@@ -44,6 +44,46 @@ fn plane_name(s: usize, p: usize) -> String {
     format!("planes.{s}.{}{}", AXES[a], AXES[b])
 }
 
+/// Whether every tensor the field's configuration asks for is in `file` with that
+/// shape: the header's sizes are input, and the field is allocated from them only once
+/// the file is known to hold that much.
+fn check_sizes(file: &TensorFile, config: &FieldConfig) -> Result<(), String> {
+    let h = &config.hexplane;
+    let too_large = || format!("the field config's sizes overflow (features {}, resolution {}, multires {:?})", h.features, h.resolution, h.multires);
+    let axis = |a: usize, m: usize| -> Option<usize> {
+        Some(if a == 3 {
+            h.time_resolution.max(2)
+        } else {
+            h.resolution.checked_mul(m)?.max(2)
+        })
+    };
+    let mut wanted = Vec::new();
+    for (s, &m) in h.multires.iter().enumerate() {
+        for (p, &(a, b)) in PLANES.iter().enumerate() {
+            let (w, ht) = (axis(a, m).ok_or_else(too_large)?, axis(b, m).ok_or_else(too_large)?);
+            wanted.push((plane_name(s, p), vec![ht, w, h.features]));
+        }
+    }
+    let inputs = h.features.checked_mul(h.multires.len()).ok_or_else(too_large)?;
+    let outputs = skelgs_deform::field::OUTPUTS;
+    wanted.push(("hidden.weight".into(), vec![config.hidden, inputs]));
+    wanted.push(("hidden.bias".into(), vec![config.hidden]));
+    wanted.push(("heads.weight".into(), vec![outputs, config.hidden]));
+    wanted.push(("heads.bias".into(), vec![outputs]));
+    for (name, shape) in wanted {
+        match file.shape(&name) {
+            Some(found) if found == shape => {}
+            Some(found) => {
+                return Err(format!(
+                    "tensor {name} has shape {found:?}, but the field config asks for {shape:?}"
+                ))
+            }
+            None => return Err(format!("has no tensor {name}, which the field config asks for")),
+        }
+    }
+    Ok(())
+}
+
 impl Deformation {
     /// Offsets `g` (already posed, or canonical for `FieldInput::Canonical`) by the field
     /// at `frame`.
@@ -147,20 +187,27 @@ impl Deformation {
         if frames == 0 {
             return Err(err("frames is 0".into()));
         }
+        let limit = skelgs_core::limits::MAX_WORLD_COORDINATE;
         let box_ok = (0..3).all(|a| {
-            bounds.lo[a].is_finite() && bounds.hi[a].is_finite() && bounds.hi[a] > bounds.lo[a]
+            let (lo, hi) = (bounds.lo[a], bounds.hi[a]);
+            lo.abs() <= limit && hi.abs() <= limit && hi > lo
         });
         if !box_ok {
             return Err(err(format!(
-                "the bounds {bounds:?} are empty or not finite"
+                "the bounds lo {:?} hi {:?} are empty, not finite or beyond ±{}",
+                bounds.lo,
+                bounds.hi,
+                skelgs_core::limit_text!(MAX_WORLD_COORDINATE)
             )));
         }
         let h = &config.hexplane;
         if h.features == 0 || h.resolution < 2 || h.multires.is_empty() || config.hidden == 0 {
             return Err(err(format!(
-                "the field config {config:?} has an empty size"
+                "the field config (features {}, resolution {}, multires {:?}, hidden {}) has an empty size",
+                h.features, h.resolution, h.multires, config.hidden
             )));
         }
+        check_sizes(&file, &config).map_err(err)?;
         let mut field = Field::new(&config, 0);
         let c = h.features;
         for (s, planes) in field.planes.planes.iter_mut().enumerate() {

@@ -7,7 +7,7 @@ use std::path::Path;
 use skelgs_core::io;
 use skelgs_rig::motion::Motion;
 
-use crate::asset::{Asset, MotionInfo};
+use crate::asset::{Asset, MotionInfo, MANIFEST};
 use crate::pipeline::{check_dir, prepare_dir};
 use crate::FitError;
 
@@ -77,14 +77,21 @@ pub fn write_edited(
 }
 
 /// Moves the finished `staging` folder to `out`: renamed whole when `out` is absent,
-/// else file by file (each move atomic), then `staging` is removed.
+/// else file by file (each move atomic) with `asset.json` last, so that until the
+/// manifest lands the data files that moved do not match its digests and the check
+/// refuses the folder; then `staging` is removed.
 fn publish(staging: &Path, out: &Path) -> Result<(), FitError> {
     if !out.exists() {
         return std::fs::rename(staging, out).map_err(io_error(out, "moving the new asset in"));
     }
+    let mut names = Vec::new();
     for entry in std::fs::read_dir(staging).map_err(io_error(staging, "reading"))? {
-        let entry = entry.map_err(io_error(staging, "reading"))?;
-        std::fs::rename(entry.path(), out.join(entry.file_name()))
+        names.push(entry.map_err(io_error(staging, "reading"))?.file_name());
+    }
+    // Sorted for a repeatable order, the manifest after every data file.
+    names.sort_by_key(|n| (n == MANIFEST, n.clone()));
+    for name in names {
+        std::fs::rename(staging.join(&name), out.join(&name))
             .map_err(io_error(out, "moving a file in"))?;
     }
     std::fs::remove_dir(staging).map_err(io_error(staging, "removing"))

@@ -305,7 +305,18 @@ impl<'a> Pipeline<'a> {
             return false;
         };
         let (m, c) = (&asset.manifest, self.config);
+        // The stage's own files must be the ones the manifest describes.
+        let own = stage.files();
+        if let Some((name, why)) = asset
+            .unrecorded_changes()
+            .into_iter()
+            .find(|(name, _)| own.contains(name))
+        {
+            tracing::warn!("{stage}: redone ({name} changed): {why}");
+            return false;
+        }
         if !m.has(stage)
+            || self.same_dataset(&asset).is_err()
             || m.canonical_frame != self.frame
             || m.config.seed != c.seed
             || m.config.anchor_views != c.anchor_views
@@ -335,10 +346,15 @@ impl<'a> Pipeline<'a> {
     /// views as this run (a stage must not add anchor views its static model never saw,
     /// nor drop them).
     fn load(&self, stage: StageId) -> Result<Asset, FitError> {
-        let asset = Asset::open(self.dir).map_err(|e| FitError::Asset {
+        let asset = Asset::open_to_redo(self.dir, stage).map_err(|e| FitError::Asset {
             path: self.dir.to_path_buf(),
             message: format!("the {stage} stage needs the asset of the earlier stages: {e}"),
         })?;
+        self.same_dataset(&asset)
+            .map_err(|message| FitError::Asset {
+                path: self.dataset_path.to_path_buf(),
+                message: format!("the {stage} stage cannot build on {}: {message}", self.dir.display()),
+            })?;
         // Only a dataset with anchor views trains on other views with the other value.
         let (was, now) = (asset.manifest.config.anchor_views, self.config.anchor_views);
         if was != now && self.held_out + self.anchors() > 0 {
@@ -353,6 +369,24 @@ impl<'a> Pipeline<'a> {
             });
         }
         Ok(asset)
+    }
+
+    /// Whether `asset`'s earlier stages were fitted on this run's dataset (its name and
+    /// frame count: a later stage's tensors are per frame of the clip), or why not.
+    fn same_dataset(&self, asset: &Asset) -> Result<(), String> {
+        let (m, info) = (&asset.manifest, &self.dataset.info);
+        if m.dataset.name == info.name && m.source_frames() == info.frames {
+            return Ok(());
+        }
+        Err(format!(
+            "its earlier stages were fitted on the dataset \"{}\" ({}, {} frames), not on \"{}\" ({}, {} frames); refit it from the static stage (`--stages static,…`) or give the dataset it was fitted on",
+            m.dataset.name,
+            m.dataset.path,
+            m.source_frames(),
+            info.name,
+            self.dataset_path.display(),
+            info.frames
+        ))
     }
 
     /// The prior, loaded on first use, or none.
@@ -382,8 +416,13 @@ impl<'a> Pipeline<'a> {
 
     fn static_stage(&mut self, observer: &mut dyn Observer) -> Result<String, FitError> {
         let ds = Arc::clone(&self.dataset);
-        let (ds, config, frame, dir, resume) =
-            (&*ds, self.config, self.frame, self.dir, self.resume);
+        let (ds, config, frame, dir) = (&*ds, self.config, self.frame, self.dir);
+        // The checkpoint of a fit on another dataset is no start for this one.
+        let other = Asset::load(dir).ok().and_then(|a| self.same_dataset(&a).err());
+        if let (true, Some(why)) = (self.resume, &other) {
+            tracing::warn!("--resume: the static stage starts afresh: {} {why}", dir.display());
+        }
+        let resume = self.resume && other.is_none();
         let views = stage_static::training_views(ds, frame)?;
         tracing::info!(
             "static stage: frame {frame}, {} training views, {} steps",
@@ -406,7 +445,7 @@ impl<'a> Pipeline<'a> {
         self.shape = shape;
         let result = result?;
         stage_static::write_canonical(&result.model, &dir.join(CANONICAL))?;
-        let manifest = AssetManifest {
+        let mut manifest = AssetManifest {
             format: asset::ASSET_FORMAT.into(),
             dataset: DatasetRef {
                 path: self.dataset_path.display().to_string(),
@@ -436,6 +475,7 @@ impl<'a> Pipeline<'a> {
             deformation: None,
             motion: None,
             simplified: None,
+            digests: Default::default(),
         };
         manifest.save(dir)?;
         let stale: Vec<_> = StageId::ALL[1..]

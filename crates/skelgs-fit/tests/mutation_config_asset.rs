@@ -217,6 +217,43 @@ fn asset_reader_survives_mutations() {
             false,
         ));
     }
+    // Every file name the manifest holds, pointed outside the folder: refused, never
+    // read nor written.
+    for key in [
+        &["skinning", "file"][..],
+        &["deformation", "file"],
+        &["rig", "surface"],
+        &["canonical"],
+    ] {
+        for name in [
+            "/etc/passwd",
+            "../rig.safetensors",
+            "sub/../../rig.safetensors",
+            "",
+            "./rig.safetensors",
+        ] {
+            let mut m = manifest.clone();
+            let mut at = &mut m;
+            for k in key {
+                at = &mut at[*k];
+            }
+            *at = serde_json::json!(name);
+            cases.push(Case::new(
+                format!("asset.json {} = {name:?}", key.join(".")),
+                ("asset.json".to_string(), serde_json::to_vec(&m).unwrap()),
+                true,
+            ));
+        }
+    }
+    {
+        let mut m = manifest.clone();
+        m["digests"]["../victim"] = serde_json::json!("sha256:00");
+        cases.push(Case::new(
+            "asset.json digests of ../victim",
+            ("asset.json".to_string(), serde_json::to_vec(&m).unwrap()),
+            true,
+        ));
+    }
     for stages in [
         serde_json::json!(["static", "rigid"]),
         serde_json::json!(["rig", "static"]),
