@@ -23,6 +23,12 @@ pub const FOCAL_AT_256: f32 = 280.0;
 /// Held-out views of the Consistent4D protocol: elevation 0.
 pub const EVAL_AZIMUTHS: [f32; 4] = [-75.0, 15.0, 105.0, 195.0];
 
+/// Frame rates a synthetic clip may have: the motion is defined in seconds, so a rate
+/// near zero samples it at absurd times (1e-30 fps puts frame 1 at 1e30 s) and a huge
+/// one makes every frame the same.
+pub const MIN_FPS: f32 = 0.1;
+pub const MAX_FPS: f32 = 1000.0;
+
 /// What `skelgs synth` makes.
 #[derive(Clone, Debug, PartialEq)]
 pub struct SynthOptions {
@@ -145,6 +151,21 @@ pub fn synthesize(
     out: &Path,
     progress: &(dyn Fn() + Sync),
 ) -> Result<Dataset> {
+    if !(MIN_FPS..=MAX_FPS).contains(&options.fps) {
+        return Err(skelgs_core::CoreError::Dataset {
+            path: out.to_path_buf(),
+            message: format!(
+                "fps {} is outside [{MIN_FPS}, {MAX_FPS}] (MIN_FPS, MAX_FPS in skelgs_synth::dataset)",
+                options.fps
+            ),
+        });
+    }
+    if options.frames == 0 {
+        return Err(skelgs_core::CoreError::Dataset {
+            path: out.to_path_buf(),
+            message: "a dataset needs at least one frame".into(),
+        });
+    }
     let norm = Normalisation::of(subject, options);
     let info = DatasetInfo {
         name: format!("synth_{}", subject.name),
@@ -236,4 +257,30 @@ pub fn synthesize(
     };
     writer.write_file(GROUND_TRUTH, gt.to_json_string().as_bytes())?;
     writer.finish()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_frame_rate_outside_the_bounds_is_refused_before_anything_is_written() {
+        let tmp = tempfile::tempdir().unwrap();
+        let subject = Subject::build("worm", 0).unwrap();
+        for fps in [1e-30, 0.0, -1.0, f32::NAN, f32::INFINITY, 1e5] {
+            let out = tmp.path().join("d");
+            let options = SynthOptions {
+                frames: 2,
+                size: 16,
+                fps,
+                ..SynthOptions::default()
+            };
+            let e = synthesize(&subject, &options, &out, &|| {}).unwrap_err();
+            assert!(
+                e.to_string().contains("is outside [0.1, 1000]"),
+                "{fps}: {e}"
+            );
+            assert!(!out.exists(), "{fps}: wrote {}", out.display());
+        }
+    }
 }

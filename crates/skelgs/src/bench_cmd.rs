@@ -9,6 +9,10 @@ use rayon::prelude::*;
 use skelgs_render::{Gradients, Rasterizer};
 
 use crate::scene_args::SceneArgs;
+use crate::values;
+
+/// Most timed iterations (or steps) a benchmark takes: more only overflows its loops.
+const MAX_ITERS: usize = 1_000_000;
 
 #[derive(Subcommand, Debug)]
 pub enum BenchCommand {
@@ -48,7 +52,7 @@ pub struct BenchZero123ppArgs {
     #[arg(long, value_name = "FOLDER")]
     pub model: Option<std::path::PathBuf>,
     /// Timed denoising steps (one generation of this many steps).
-    #[arg(long, default_value_t = 2)]
+    #[arg(long, default_value_t = 2, value_parser = values::count(1, MAX_ITERS))]
     pub steps: usize,
     /// The grid's size.
     #[arg(long, value_name = "WxH", default_value = "640x960", value_parser = crate::scene_args::parse_size)]
@@ -64,23 +68,23 @@ pub struct BenchSegmentArgs {
     #[arg(long, value_name = "PATH", env = "SKELGS_ISNET")]
     pub segment_model: std::path::PathBuf,
     /// Timed frames (after one warm-up).
-    #[arg(long, default_value_t = 3)]
+    #[arg(long, default_value_t = 3, value_parser = values::count(1, MAX_ITERS))]
     pub iters: usize,
-    /// Frame side (the model itself always runs at its own input size).
-    #[arg(long, default_value_t = 720)]
+    /// Frame side, 16 to 4096 (the model itself always runs at its own input size).
+    #[arg(long, default_value_t = 720, value_parser = clap::value_parser!(u32).range(16..=4096))]
     pub size: u32,
 }
 
 #[derive(Args, Debug)]
 pub struct BenchMetricsArgs {
     /// Frames per view.
-    #[arg(long, default_value_t = 32)]
+    #[arg(long, default_value_t = 32, value_parser = values::count(1, skelgs_core::limits::MAX_FRAMES))]
     pub frames: usize,
     /// Views.
-    #[arg(long, default_value_t = 4)]
+    #[arg(long, default_value_t = 4, value_parser = values::count(1, skelgs_core::limits::MAX_VIEWS))]
     pub views: usize,
-    /// Image side.
-    #[arg(long, default_value_t = 256)]
+    /// Image side, 64 to 2048.
+    #[arg(long, default_value_t = 256, value_parser = values::count(64, 2048))]
     pub size: usize,
 }
 
@@ -92,7 +96,7 @@ pub struct BenchStudioArgs {
     #[arg(long, value_name = "WxH", default_value = "512x512", value_parser = crate::scene_args::parse_size)]
     pub size: (u32, u32),
     /// Timed messages of each kind (after two warm-up ones).
-    #[arg(long, default_value_t = 40)]
+    #[arg(long, default_value_t = 40, value_parser = values::count(1, MAX_ITERS))]
     pub iters: usize,
 }
 
@@ -102,7 +106,7 @@ pub struct BenchSdsArgs {
     #[arg(long, value_name = "FOLDER")]
     pub model: Option<std::path::PathBuf>,
     /// Timed steps (after one warm-up).
-    #[arg(long, default_value_t = 3)]
+    #[arg(long, default_value_t = 3, value_parser = values::count(1, MAX_ITERS))]
     pub iters: usize,
     /// Also time the step with candle-transformers' UNet (the before of ours), and with
     /// it and candle's autograd through the VAE encoder (which computes every frozen
@@ -118,7 +122,7 @@ pub struct BenchSdsArgs {
 #[derive(Args, Debug)]
 pub struct BenchConvArgs {
     /// Timed calls per shape (after one warm-up); the minimum is reported.
-    #[arg(long, default_value_t = 5)]
+    #[arg(long, default_value_t = 5, value_parser = values::count(1, MAX_ITERS))]
     pub iters: usize,
 }
 
@@ -126,11 +130,11 @@ pub struct BenchConvArgs {
 pub struct BenchEditArgs {
     /// An asset with a skeletal motion.
     pub asset: std::path::PathBuf,
-    /// Render size (square).
-    #[arg(long, default_value_t = 256)]
+    /// Render size (square), 16 to 4096.
+    #[arg(long, default_value_t = 256, value_parser = clap::value_parser!(u32).range(16..=4096))]
     pub size: u32,
     /// Timed edits (after two warm-up ones).
-    #[arg(long, default_value_t = 50)]
+    #[arg(long, default_value_t = 50, value_parser = values::count(1, MAX_ITERS))]
     pub iters: usize,
 }
 
@@ -140,10 +144,10 @@ pub struct BenchRenderArgs {
     pub scene: SceneArgs,
     /// Views per step, on an orbit evenly spaced in azimuth (a training step of a later
     /// stage renders the reference and anchor views together).
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, default_value_t = 1, value_parser = values::count(1, skelgs_core::limits::MAX_VIEWS))]
     pub views: usize,
     /// Timed steps (after two warm-up steps).
-    #[arg(long, default_value_t = 20)]
+    #[arg(long, default_value_t = 20, value_parser = values::count(1, MAX_ITERS))]
     pub iters: usize,
     /// Print one JSON object instead of text.
     #[arg(long)]

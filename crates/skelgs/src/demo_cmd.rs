@@ -8,6 +8,8 @@ use anyhow::Result;
 use clap::Args;
 use skelgs_fit::asset::Asset;
 
+use crate::values;
+
 #[derive(Args, Debug)]
 pub struct DemoArgs {
     /// Where everything goes.
@@ -17,11 +19,11 @@ pub struct DemoArgs {
     #[arg(long, default_value = "quadruped",
           value_parser = clap::builder::PossibleValuesParser::new(skelgs_synth::subjects::SUBJECTS))]
     pub subject: String,
-    /// Frames of the clip.
-    #[arg(long, default_value_t = 24)]
+    /// Frames of the clip (1 to 10000, as `synth` makes).
+    #[arg(long, default_value_t = 24, value_parser = values::count(1, 10_000))]
     pub frames: usize,
-    /// Image size.
-    #[arg(long, default_value_t = 192)]
+    /// Image size (16 to 4096, as `synth` makes).
+    #[arg(long, default_value_t = 192, value_parser = clap::value_parser!(u32).range(16..=4096))]
     pub size: u32,
 }
 

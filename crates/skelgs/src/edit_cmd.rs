@@ -7,12 +7,15 @@ use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 use clap::Args;
-use glam::{Quat, Vec3};
+use glam::{Quat, Vec3, Vec4};
 use skelgs_fit::asset::Asset;
 use skelgs_fit::edited::write_edited;
 use skelgs_rig::edit::{self, joint_index, parse_frames, Edit, Rotation};
 use skelgs_rig::motion::Retime;
 use skelgs_rig::skeleton::Skeleton;
+use skelgs_studio::protocol::MAX_WINDOW;
+
+use crate::values::{self, Interval};
 
 #[derive(Args, Debug)]
 pub struct EditArgs {
@@ -24,25 +27,30 @@ pub struct EditArgs {
     /// Set a joint's local rotation (relative to its parent), Euler degrees in --order:
     /// `JOINT@FRAME=RX,RY,RZ`. JOINT is a name or an index; FRAME is `K` or a range
     /// `A:B`, or omitted for --range. Repeatable.
-    #[arg(long, value_name = "JOINT@FRAME=RX,RY,RZ")]
+    #[arg(long, value_name = "JOINT@FRAME=RX,RY,RZ", allow_hyphen_values = true)]
     pub rotate: Vec<String>,
     /// Axis order of --rotate's Euler angles, turning about the parent's fixed axes in
     /// this order (Blender's Euler modes).
     #[arg(long, default_value = "XYZ")]
     pub order: String,
     /// Set a joint's local rotation as an axis and an angle: `JOINT@FRAME=AX,AY,AZ,DEG`.
-    #[arg(long, value_name = "JOINT@FRAME=AX,AY,AZ,DEG")]
+    #[arg(
+        long,
+        value_name = "JOINT@FRAME=AX,AY,AZ,DEG",
+        allow_hyphen_values = true
+    )]
     pub rotate_axis: Vec<String>,
-    /// Set a joint's local rotation as a quaternion: `JOINT@FRAME=W,X,Y,Z`.
-    #[arg(long, value_name = "JOINT@FRAME=W,X,Y,Z")]
+    /// Set a joint's local rotation as a quaternion: `JOINT@FRAME=W,X,Y,Z` (any length
+    /// but zero: it is normalised).
+    #[arg(long, value_name = "JOINT@FRAME=W,X,Y,Z", allow_hyphen_values = true)]
     pub rotate_quat: Vec<String>,
     /// Set the root translation (the offset from the rest pose, world units):
     /// `FRAME=X,Y,Z`.
-    #[arg(long, value_name = "FRAME=X,Y,Z")]
+    #[arg(long, value_name = "FRAME=X,Y,Z", allow_hyphen_values = true)]
     pub translate: Vec<String>,
     /// Frames on each side of the edited frames over which the change fades out
-    /// (raised cosine); 0 changes only the edited frames.
-    #[arg(long, default_value_t = 4)]
+    /// (raised cosine), at most 10000; 0 changes only the edited frames.
+    #[arg(long, default_value_t = 4, value_parser = values::count(0, MAX_WINDOW))]
     pub window: usize,
     /// The frames of edits that name none, `A:B`.
     #[arg(long, value_name = "A:B")]
@@ -51,8 +59,9 @@ pub struct EditArgs {
     /// reverse, loop).
     #[arg(long, value_name = "A:B")]
     pub trim: Option<String>,
-    /// Play F times as fast.
-    #[arg(long, value_name = "F")]
+    /// Play F times as fast, F in (0, 1e6].
+    #[arg(long, value_name = "F", allow_negative_numbers = true,
+          value_parser = values::number::<f32>(Interval::above(0.0, 1e6)))]
     pub speed: Option<f32>,
     /// Play backwards.
     #[arg(long)]
@@ -72,6 +81,19 @@ fn parse_numbers(s: &str, n: usize, what: &str) -> Result<Vec<f32>> {
         bail!("{what}: \"{s}\" is not {n} comma-separated finite numbers");
     }
     Ok(v)
+}
+
+/// The quaternion `W,X,Y,Z` scaled to unit length, its components divided by the
+/// largest first so that large ones (1e20, whose squares overflow f32) normalise too. Zero
+/// stays zero, for [`Rotation::quat`] to refuse.
+fn normalised_quat(v: &[f32]) -> Quat {
+    let xyzw = Vec4::new(v[1], v[2], v[3], v[0]);
+    let largest = xyzw.abs().max_element();
+    if largest > 0.0 {
+        Quat::from_vec4(xyzw / largest).normalize()
+    } else {
+        Quat::from_vec4(xyzw)
+    }
 }
 
 /// `JOINT[@FRAMES]=VALUES` → (joint, frames, values).
@@ -116,7 +138,7 @@ pub fn edits_of(args: &EditArgs, skeleton: &Skeleton) -> Result<Vec<Edit>> {
                     axis: Vec3::new(v[0], v[1], v[2]),
                     degrees: v[3],
                 },
-                _ => Rotation::Quat(Quat::from_xyzw(v[1], v[2], v[3], v[0])),
+                _ => Rotation::Quat(normalised_quat(&v)),
             };
             // Refuse a bad rotation here, naming the flag, rather than when applied.
             rotation

@@ -16,6 +16,7 @@ use skelgs_render::Rasterizer;
 
 use crate::consistent4d;
 use crate::perceptual::{self, LpipsNetArg, MetricArgs, Metrics};
+use crate::values::{self, Interval};
 
 /// What the asset is scored against.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, ValueEnum)]
@@ -38,17 +39,20 @@ pub struct EvalArgs {
     pub dataset: PathBuf,
     #[arg(long, value_enum, default_value = "dataset")]
     pub protocol: Protocol,
-    /// Consistent4D cameras: distance from the object (default: the fitted dataset's
-    /// reference camera's).
-    #[arg(long)]
+    /// Consistent4D cameras: distance from the object, in (0, 1e6] (default: the fitted
+    /// dataset's reference camera's).
+    #[arg(long, allow_negative_numbers = true,
+          value_parser = values::number::<f32>(Interval::above(0.0, values::MAX_WORLD)))]
     pub c4d_radius: Option<f32>,
-    /// Consistent4D cameras: vertical field of view, degrees (default: the reference
-    /// camera's).
-    #[arg(long)]
+    /// Consistent4D cameras: vertical field of view, degrees in (0, 180) (default: the
+    /// reference camera's).
+    #[arg(long, allow_negative_numbers = true,
+          value_parser = values::number::<f32>(Interval::open(0.0, 180.0)))]
     pub c4d_fov: Option<f32>,
     /// Consistent4D cameras: the azimuths of eval_0/, eval_1/, … relative to the input
     /// view, degrees (the benchmark's four by default).
-    #[arg(long, value_delimiter = ',', allow_hyphen_values = true, default_value = consistent4d::AZIMUTHS)]
+    #[arg(long, value_delimiter = ',', allow_hyphen_values = true, default_value = consistent4d::AZIMUTHS,
+          value_parser = values::number::<f32>(Interval::symmetric(values::MAX_DEGREES)))]
     pub c4d_azimuths: Vec<f32>,
     #[command(flatten)]
     pub metrics: MetricArgs,

@@ -32,7 +32,7 @@ pub struct ExportArgs {
     /// Frames per second of the GLB animation and the BVH (default: the clip's). The
     /// motion is resampled (slerp) to this rate, so every key lands on a frame of an
     /// animation tool set to it (Blender: Output Properties → Frame Rate).
-    #[arg(long, value_name = "FPS", value_parser = parse_fps)]
+    #[arg(long, value_name = "FPS", allow_negative_numbers = true, value_parser = parse_fps)]
     pub fps: Option<f32>,
     /// Leave the proxy mesh out of the GLB.
     #[arg(long)]

@@ -14,6 +14,8 @@ use skelgs_fit::config::{AnchorViews, FitConfig, Preset, ShapePriorKind};
 use skelgs_fit::pipeline::{Mode, Observer, Pipeline};
 use skelgs_fit::trainer::StepReport;
 
+use crate::values::{self, Interval};
+
 /// The diffusion prior that guides a fit.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
 pub enum PriorKind {
@@ -55,7 +57,8 @@ pub struct FitArgs {
     /// redo the motion of an asset). Later stages use the asset's earlier ones.
     #[arg(long, value_enum, value_delimiter = ',')]
     pub stages: Vec<StageId>,
-    /// The frame of the canonical model (default: the middle frame).
+    /// The frame of the canonical model (default: the middle frame). Only the static
+    /// stage fits it: with `--stages` that leave static out, the asset's own is kept.
     #[arg(long, value_name = "K")]
     pub frame: Option<usize>,
     #[command(flatten)]
@@ -77,9 +80,11 @@ pub struct FitArgs {
     /// Where the prior runs.
     #[arg(long, value_enum, default_value = "cpu")]
     pub device: Device,
-    /// Seconds one SDS step takes here (`skelgs bench sds` prints it), for the expected
-    /// wall time printed before a fit with a prior; by default a stated CPU estimate.
-    #[arg(long, value_name = "S", requires = "prior")]
+    /// Seconds one SDS step takes here (`skelgs bench sds` prints it), in (0, 1e6], for
+    /// the expected wall time printed before a fit with a prior; by default a stated CPU
+    /// estimate.
+    #[arg(long, value_name = "S", requires = "prior", allow_negative_numbers = true,
+          value_parser = values::number::<f64>(Interval::above(0.0, 1e6)))]
     pub sds_seconds: Option<f64>,
 }
 
@@ -203,6 +208,7 @@ pub fn run(args: &FitArgs) -> Result<()> {
     let (Some(dataset), Some(out)) = (&args.dataset, &args.out) else {
         bail!("give the dataset folder and --out ASSET");
     };
+    check_frame(args, out)?;
     let ds = open_dataset(dataset)?;
     let mut pipeline = Pipeline::new(
         dataset,
@@ -248,6 +254,33 @@ pub fn run(args: &FitArgs) -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// `--frame` is the canonical frame, which only the static stage fits (the later stages
+/// build on the asset's canonical model): with `--stages` that leave static out, a frame
+/// other than the asset's own would be silently ignored, so it is refused.
+fn check_frame(args: &FitArgs, out: &Path) -> Result<()> {
+    let Some(k) = args.frame else {
+        return Ok(());
+    };
+    if args.stages.is_empty() || args.stages.contains(&StageId::Static) {
+        return Ok(());
+    }
+    let own = skelgs_fit::asset::Asset::load(out)
+        .ok()
+        .map(|a| a.manifest.canonical_frame);
+    if own == Some(k) {
+        return Ok(());
+    }
+    let stages: Vec<&str> = args.stages.iter().map(|s| s.name()).collect();
+    bail!(
+        "--frame {k} sets the canonical frame, which only the static stage fits, and --stages {} leaves it out: the asset's {} would be kept; add static to --stages to refit at frame {k}, or drop --frame",
+        stages.join(","),
+        match own {
+            Some(f) => format!("canonical frame {f}"),
+            None => "canonical model".to_string(),
+        }
+    )
 }
 
 /// Opens a dataset after checking it, listing every problem.

@@ -21,6 +21,7 @@ mod rig_cmd;
 mod scene_args;
 mod studio_cmd;
 mod synth_cmd;
+mod values;
 mod video;
 
 use clap::{Parser, Subcommand};

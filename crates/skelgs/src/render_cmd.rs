@@ -15,14 +15,20 @@ use skelgs_fit::asset::{Animator, Asset, Constraints};
 use skelgs_render::{Gradients, Rasterizer};
 use skelgs_rig::skeleton::Skeleton;
 
-use crate::scene_args::{parse_triple, SceneArgs};
+use crate::scene_args::SceneArgs;
+use crate::values::{self, Interval};
+
+/// Largest |loss weight| `--loss-weights` takes: the gradients sum weights over pixels
+/// and Gaussians, and much larger ones overflow f32.
+pub const MAX_LOSS_WEIGHT: f32 = 1e6;
 
 #[derive(Args, Debug)]
 pub struct RenderArgs {
     #[command(flatten)]
     pub scene: SceneArgs,
-    /// Background colour `R,G,B` in [0, 1].
-    #[arg(long, value_name = "R,G,B", default_value = "1,1,1", value_parser = parse_triple)]
+    /// Background colour `R,G,B`, each in [0, 1].
+    #[arg(long, value_name = "R,G,B", default_value = "1,1,1", allow_hyphen_values = true,
+          value_parser = values::triple(["R", "G", "B"], [Interval::closed(0.0, 1.0); 3]))]
     pub background: Vec3,
     /// Output: a PNG, or with `--turntable` a `.gif` or `.mp4` (MP4 needs ffmpeg).
     #[arg(long, value_name = "OUT.png|gif|mp4")]
@@ -52,8 +58,9 @@ pub struct RenderArgs {
     /// Write RGBA (alpha = 1 − transmittance) instead of RGB.
     #[arg(long)]
     pub rgba: bool,
-    /// Safetensors with `w_image` [H,W,3] and `w_alpha` [H,W]: the loss
-    /// `sum(image * w_image) + sum(alpha * w_alpha)` is differentiated (other tensors are ignored).
+    /// Safetensors with `w_image` [H,W,3] and `w_alpha` [H,W], finite and at most 1e6 in
+    /// magnitude: the loss `sum(image * w_image) + sum(alpha * w_alpha)` is differentiated
+    /// (other tensors are ignored).
     #[arg(long, value_name = "W.safetensors", requires = "grads_out")]
     pub loss_weights: Option<PathBuf>,
     /// Where to write the gradients (`grad_means`, `grad_quats`, `grad_log_scales`,
@@ -261,12 +268,25 @@ pub fn run(args: &RenderArgs) -> Result<()> {
             let file = TensorFile::open(path)?;
             let w_image = file.f32("w_image", &[h, w, 3]).context("loss weights")?;
             let w_alpha = file.f32("w_alpha", &[h, w]).context("loss weights")?;
+            for (name, values) in [("w_image", &w_image), ("w_alpha", &w_alpha)] {
+                check_weights(path, name, values)?;
+            }
             Some((w_image, w_alpha))
         }
         None => None,
     };
     let mut r = Rasterizer::new();
     r.forward(&g, &cam, args.background);
+    // The gradients too come before anything is written: overflowed ones leave nothing.
+    let grads = match &weights {
+        Some((w_image, w_alpha)) => {
+            let mut grads = Gradients::zeros_like(&g);
+            r.backward(&g, w_image, w_alpha, &mut grads);
+            check_gradients(&grads)?;
+            Some(grads)
+        }
+        None => None,
+    };
     if args.rgba {
         image_io::save_png(
             &args.out,
@@ -292,9 +312,7 @@ pub fn run(args: &RenderArgs) -> Result<()> {
         args.out.display()
     );
 
-    if let (Some((w_image, w_alpha)), Some(out)) = (&weights, &args.grads_out) {
-        let mut grads = Gradients::zeros_like(&g);
-        r.backward(&g, w_image, w_alpha, &mut grads);
+    if let (Some(grads), Some(out)) = (&grads, &args.grads_out) {
         let n = g.len();
         let k = g.sh_coeffs();
         let p = &r.projected;
@@ -319,6 +337,41 @@ pub fn run(args: &RenderArgs) -> Result<()> {
     Ok(())
 }
 
+/// Refuses loss weights that are not finite or beyond [`MAX_LOSS_WEIGHT`], naming the
+/// file, the tensor and the first bad element.
+fn check_weights(path: &std::path::Path, name: &str, values: &[f32]) -> Result<()> {
+    if let Some((i, v)) = values
+        .iter()
+        .enumerate()
+        .find(|(_, v)| !(v.abs() <= MAX_LOSS_WEIGHT))
+    {
+        anyhow::bail!(
+            "--loss-weights {}: {name}[{i}] = {v:e} is not a finite number of magnitude at most {MAX_LOSS_WEIGHT:e} (MAX_LOSS_WEIGHT)",
+            path.display()
+        );
+    }
+    Ok(())
+}
+
+/// Refuses to write gradients that overflowed (weights within bounds can still meet an
+/// extreme scene), naming the first one.
+fn check_gradients(grads: &Gradients) -> Result<()> {
+    for (name, values) in [
+        ("grad_means", &grads.means),
+        ("grad_quats", &grads.quats),
+        ("grad_log_scales", &grads.log_scales),
+        ("grad_opacity_logits", &grads.opacity_logits),
+        ("grad_sh", &grads.sh),
+    ] {
+        if let Some((i, v)) = values.iter().enumerate().find(|(_, v)| !v.is_finite()) {
+            anyhow::bail!(
+                "the gradient {name}[{i}] is {v}: the loss overflowed f32 (give smaller --loss-weights); nothing was written"
+            );
+        }
+    }
+    Ok(())
+}
+
 /// Renders `n` views around the object and encodes them as a GIF or, with ffmpeg, an MP4.
 fn turntable(
     args: &RenderArgs,
@@ -336,4 +389,32 @@ fn turntable(
     crate::video::write_by_extension(&args.out, &frames, args.fps)?;
     tracing::info!("wrote a {n}-view turntable to {}", args.out.display());
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn gradients_that_overflowed_are_named_not_written() {
+        let mut grads = Gradients {
+            means: vec![0.0; 6],
+            quats: vec![0.0; 8],
+            log_scales: vec![0.0; 6],
+            opacity_logits: vec![0.0; 2],
+            sh: vec![0.0; 6],
+            means2d_abs: vec![0.0; 2],
+        };
+        assert!(check_gradients(&grads).is_ok());
+        grads.log_scales[4] = f32::INFINITY;
+        let e = check_gradients(&grads).unwrap_err().to_string();
+        assert!(
+            e.starts_with("the gradient grad_log_scales[4] is inf"),
+            "{e}"
+        );
+        grads.log_scales[4] = 0.0;
+        grads.sh[1] = f32::NAN;
+        let e = check_gradients(&grads).unwrap_err().to_string();
+        assert!(e.starts_with("the gradient grad_sh[1] is NaN"), "{e}");
+    }
 }

@@ -4,11 +4,13 @@ use std::path::PathBuf;
 
 use anyhow::{bail, Result};
 use clap::Args;
-use skelgs_fit::asset::Asset;
+use skelgs_fit::asset::{Asset, StageId};
 use skelgs_fit::rigging::{rig_asset, RigSource};
 use skelgs_rig::align::RigTransform;
 use skelgs_rig::extract::RigOptions;
 use skelgs_rig::skinning::SkinningMode;
+
+use crate::values::{self, Interval};
 
 #[derive(Args, Debug)]
 pub struct RigArgs {
@@ -18,8 +20,10 @@ pub struct RigArgs {
     /// output, a Blender export) or a rig JSON (docs/formats.md).
     #[arg(long, value_name = "FILE")]
     pub import: Option<PathBuf>,
-    /// Map the imported rig: `S,TX,TY,TZ[,RX,RY,RZ]` (p ↦ S·R p + T, degrees).
-    #[arg(long, value_name = "S,TX,TY,TZ[,RX,RY,RZ]", requires = "import", value_parser = RigTransform::parse)]
+    /// Map the imported rig: `S,TX,TY,TZ[,RX,RY,RZ]` (p ↦ S·R p + T, degrees): S in
+    /// [1e-6, 1e6], |T| ≤ 1e6, |R| ≤ 1e6°.
+    #[arg(long, value_name = "S,TX,TY,TZ[,RX,RY,RZ]", requires = "import",
+          allow_hyphen_values = true, value_parser = parse_rig_transform)]
     pub rig_transform: Option<RigTransform>,
     /// At most this many extracted joints [default: the asset's `[rig]` configuration,
     /// 40 unless configured].
@@ -37,8 +41,9 @@ pub struct RigArgs {
     /// 128 unless configured].
     #[arg(long, value_parser = clap::value_parser!(u32).range(16..=512))]
     pub resolution: Option<u32>,
-    /// Density iso-level of the surface.
-    #[arg(long, default_value_t = 0.5)]
+    /// Density iso-level of the surface, in (0, 1e6].
+    #[arg(long, default_value_t = 0.5, allow_negative_numbers = true,
+          value_parser = values::number::<f32>(Interval::above(0.0, 1e6)))]
     pub iso: f32,
     /// Compare with the true joints of this dataset's `ground_truth.json` at the canonical
     /// frame: symmetric Chamfer distance.
@@ -49,6 +54,32 @@ pub struct RigArgs {
     pub mesh_out: Option<PathBuf>,
 }
 
+/// `--rig-transform`: [`RigTransform::parse`], then the bounds it leaves open, so that a
+/// scale of 1e-30 or an angle of 1e9° (whose remainder f32 no longer holds) is refused by
+/// name rather than applied.
+fn parse_rig_transform(s: &str) -> Result<RigTransform, String> {
+    let t = RigTransform::parse(s)?;
+    let (tr, r) = (t.translation, t.rotation_deg);
+    let world = Interval::symmetric(values::MAX_WORLD);
+    let degrees = Interval::symmetric(values::MAX_DEGREES);
+    let components = [
+        ("S", t.scale, Interval::closed(1e-6, values::MAX_WORLD)),
+        ("TX", tr.x, world),
+        ("TY", tr.y, world),
+        ("TZ", tr.z, world),
+        ("RX", r.x, degrees),
+        ("RY", r.y, degrees),
+        ("RZ", r.z, degrees),
+    ];
+    // The components as written (parse checked their count), for the error.
+    for ((name, v, range), text) in components.into_iter().zip(s.split(',')) {
+        range
+            .check(v as f64)
+            .map_err(|why| format!("{name} = {} {why}", text.trim()))?;
+    }
+    Ok(t)
+}
+
 /// The surface mesh formats `--mesh-out` writes.
 #[derive(Clone, Copy)]
 enum MeshFormat {
@@ -57,9 +88,6 @@ enum MeshFormat {
 }
 
 pub fn run(args: &RigArgs) -> Result<()> {
-    if !(args.iso.is_finite() && args.iso > 0.0) {
-        bail!("--iso must be a positive number, got {}", args.iso);
-    }
     // Refuse a bad mesh path before the asset is touched.
     let mesh_format = match &args.mesh_out {
         None => None,
@@ -74,7 +102,9 @@ pub fn run(args: &RigArgs) -> Result<()> {
             _ => bail!("--mesh-out {}: write a .ply or .obj", path.display()),
         },
     };
-    let mut asset = Asset::open(&args.asset)?;
+    // A re-rig replaces the rig and what was fitted on it, so files of an earlier
+    // re-rig that was stopped half-way do not keep it from running again.
+    let mut asset = Asset::open_to_redo(&args.asset, StageId::Rig)?;
     // The flags override the asset's `[rig]` configuration, which records what was used.
     let rig = &mut asset.manifest.config.rig;
     if let Some(v) = args.max_joints {

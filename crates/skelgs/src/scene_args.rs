@@ -7,6 +7,8 @@ use clap::Args;
 use glam::Vec3;
 use skelgs_core::{ply, scene, Camera, Gaussians, Orbit};
 
+use crate::values::{self, Interval};
+
 /// A scene and the camera to look at it with.
 #[derive(Args, Debug, Clone)]
 pub struct SceneArgs {
@@ -68,20 +70,32 @@ impl SceneSource {
     }
 }
 
+/// The ranges of `--orbit`'s azimuth, elevation and radius.
+const ORBIT: [Interval; 3] = [
+    Interval::symmetric(values::MAX_DEGREES),
+    Interval::closed(-90.0, 90.0),
+    Interval::above(0.0, values::MAX_WORLD),
+];
+
 /// The camera: a camera JSON (`docs/formats.md`), or an orbit around the origin.
 #[derive(Args, Debug, Clone)]
 pub struct CameraArgs {
     /// A camera JSON file, as in docs/formats.md (overrides the orbit options).
     #[arg(long, value_name = "CAM.json")]
     pub camera: Option<PathBuf>,
-    /// Orbit camera `AZIMUTH,ELEVATION,RADIUS` (degrees, degrees, world units).
-    #[arg(long, value_name = "AZ,EL,R", default_value = "0,0,2", value_parser = parse_triple)]
+    /// Orbit camera `AZIMUTH,ELEVATION,RADIUS` (degrees, degrees, world units): |azimuth|
+    /// ≤ 1e6, elevation in [-90, 90], radius in (0, 1e6]. Negative values as they are
+    /// (`--orbit -30,10,2`).
+    #[arg(long, value_name = "AZ,EL,R", default_value = "0,0,2", allow_hyphen_values = true,
+          value_parser = values::triple(["azimuth", "elevation", "radius"], ORBIT))]
     pub orbit: Vec3,
     /// Image size of the orbit camera.
     #[arg(long, value_name = "WxH", default_value = "512x512", value_parser = parse_size)]
     pub size: (u32, u32),
-    /// Vertical field of view of the orbit camera, degrees (Zero-1-to-3's is 49.1).
-    #[arg(long, default_value_t = 49.1)]
+    /// Vertical field of view of the orbit camera, degrees in (0, 180) (Zero-1-to-3's is
+    /// 49.1).
+    #[arg(long, default_value_t = 49.1, allow_negative_numbers = true,
+          value_parser = values::number::<f32>(Interval::open(0.0, 180.0)))]
     pub fov: f32,
 }
 
@@ -90,12 +104,6 @@ impl CameraArgs {
     pub fn camera(&self, extra_azimuth_deg: f32) -> Result<Camera> {
         if let Some(path) = &self.camera {
             return Ok(Camera::load(path)?);
-        }
-        if self.fov <= 0.0 || self.fov >= 180.0 {
-            bail!("--fov {} must be between 0 and 180 degrees", self.fov);
-        }
-        if self.orbit.z <= 0.0 {
-            bail!("--orbit radius {} must be positive", self.orbit.z);
         }
         let orbit = Orbit {
             azimuth_deg: self.orbit.x + extra_azimuth_deg,
@@ -107,16 +115,6 @@ impl CameraArgs {
             .map_err(anyhow::Error::msg)
             .context("orbit camera")?;
         Ok(cam)
-    }
-}
-
-/// Parses `A,B,C` into three floats.
-pub fn parse_triple(s: &str) -> Result<Vec3, String> {
-    let parts: Vec<&str> = s.split(',').map(str::trim).collect();
-    let values: Result<Vec<f32>, _> = parts.iter().map(|p| p.parse::<f32>()).collect();
-    match values {
-        Ok(v) if v.len() == 3 && v.iter().all(|x| x.is_finite()) => Ok(Vec3::new(v[0], v[1], v[2])),
-        _ => Err(format!("'{s}' is not three comma-separated numbers")),
     }
 }
 

@@ -5,9 +5,11 @@ use std::time::Instant;
 
 use anyhow::{Context, Result};
 use clap::Args;
-use skelgs_synth::dataset::{synthesize, SynthOptions};
+use skelgs_synth::dataset::{synthesize, SynthOptions, MAX_FPS, MIN_FPS};
 use skelgs_synth::raster::RenderOptions;
 use skelgs_synth::subjects::{Subject, SUBJECTS};
+
+use crate::values::{self, Interval};
 
 #[derive(Args, Debug)]
 pub struct SynthArgs {
@@ -23,8 +25,9 @@ pub struct SynthArgs {
     /// Width and height of every view in pixels.
     #[arg(long, default_value_t = 256, value_parser = clap::value_parser!(u32).range(16..=4096))]
     pub size: u32,
-    /// Frames per second: the motion is defined in seconds.
-    #[arg(long, default_value_t = 16.0)]
+    /// Frames per second, in [0.1, 1000]: the motion is defined in seconds.
+    #[arg(long, default_value_t = 16.0, allow_negative_numbers = true,
+          value_parser = values::number::<f32>(Interval::closed(MIN_FPS as f64, MAX_FPS as f64)))]
     pub fps: f32,
     /// Seed of the colours, girth and motion variation.
     #[arg(long, default_value_t = 0)]
@@ -35,11 +38,6 @@ pub struct SynthArgs {
 }
 
 pub fn run(args: &SynthArgs) -> Result<()> {
-    anyhow::ensure!(
-        args.fps.is_finite() && args.fps > 0.0,
-        "--fps must be a positive number, got {}",
-        args.fps
-    );
     let subject = Subject::build(&args.subject, args.seed).expect("clap checked the name");
     let options = SynthOptions {
         frames: args.frames as usize,
