@@ -20,6 +20,7 @@ pub const MAX_WINDOW: usize = 10_000;
 /// An orbit camera about `target`: azimuth and elevation in degrees, distance in world
 /// units, vertical field of view in degrees.
 #[derive(Clone, Copy, Debug, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
 pub struct OrbitView {
     pub azimuth: f32,
     pub elevation: f32,
@@ -30,6 +31,7 @@ pub struct OrbitView {
 
 /// What the page shows: everything a render needs, sent whole on every change.
 #[derive(Clone, Copy, Debug, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
 pub struct View {
     pub frame: usize,
     pub camera: OrbitView,
@@ -76,7 +78,9 @@ pub enum EditRequest {
     Speed {
         factor: f32,
     },
-    Reverse,
+    /// (An empty struct, like the requests without fields: serde's internally tagged unit
+    /// variants ignore unknown fields, which `deny_unknown_fields` refuses on structs.)
+    Reverse {},
     Loop {
         count: usize,
     },
@@ -116,10 +120,11 @@ pub enum Request {
         #[serde(default)]
         draft: bool,
     },
-    Commit,
-    Cancel,
-    Undo,
-    Redo,
+    // Empty structs rather than unit variants, as `EditRequest::Reverse`.
+    Commit {},
+    Cancel {},
+    Undo {},
+    Redo {},
     /// Save the edited asset to the output folder fixed at start. When that is the
     /// input asset, the first request is answered with `confirm` and only a second one
     /// with `overwrite: true` writes.
@@ -127,6 +132,16 @@ pub enum Request {
         #[serde(default)]
         overwrite: bool,
     },
+}
+
+impl Request {
+    /// A message from the page, read strictly: a key given twice, a field no request of
+    /// its type has (a `joint` on a `reverse` edit) and nesting deeper than the manifests
+    /// allow are errors, not ignored.
+    pub fn parse(text: &str) -> Result<Request, String> {
+        let value = skelgs_core::json::parse(text.as_bytes()).map_err(|e| e.to_string())?;
+        serde_json::from_value(value).map_err(|e| e.to_string())
+    }
 }
 
 /// A joint of the skeleton, for the tree list.
@@ -232,4 +247,58 @@ pub fn parse_frame_message(bytes: &[u8]) -> Result<(FrameHeader, &[u8]), String>
         .ok_or("frame message shorter than its header")?;
     let header = serde_json::from_slice(json).map_err(|e| format!("frame header: {e}"))?;
     Ok((header, &bytes[4 + len..]))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn view_json() -> serde_json::Value {
+        serde_json::json!({"frame": 0, "width": 64, "height": 64, "nonrigid": true,
+            "joint": null, "camera": {"azimuth": 0, "elevation": 0, "distance": 2,
+            "target": [0, 0, 0], "fov": 40}})
+    }
+
+    #[test]
+    fn a_field_no_request_has_is_refused_not_ignored() {
+        let mut view_extra = view_json();
+        view_extra["zoom"] = 2.into();
+        let mut camera_extra = view_json();
+        camera_extra["camera"]["roll"] = 5.into();
+        let bad = [
+            r#"{"type": "edit", "edit": {"kind": "reverse", "joint": 9999}}"#.to_string(),
+            r#"{"type": "edit", "edit": {"kind": "speed", "factor": 2, "joint": 9999}}"#.into(),
+            r#"{"type": "edit", "edit": {"kind": "speed", "factor": 2}, "joint": 9999}"#.into(),
+            r#"{"type": "edit", "edit": {"kind": "rotate", "joint": 1, "frames": [0, 0], "degrees": [1, 2, 3], "window": 0, "axis": [1, 0, 0]}}"#.into(),
+            r#"{"type": "commit", "joint": 1}"#.into(),
+            r#"{"type": "undo", "steps": 3}"#.into(),
+            r#"{"type": "play", "playing": true, "speed": 2}"#.into(),
+            serde_json::json!({"type": "view", "view": view_extra}).to_string(),
+            serde_json::json!({"type": "view", "view": camera_extra}).to_string(),
+            serde_json::json!({"type": "view", "view": view_json(), "joint": 3}).to_string(),
+            // A key twice: serde_json alone would keep the last.
+            r#"{"type": "edit", "edit": {"kind": "speed", "factor": 2, "factor": 0.5}}"#.into(),
+            r#"{"type": "play", "type": "undo", "playing": true}"#.into(),
+        ];
+        let accepted: Vec<&String> = bad.iter().filter(|t| Request::parse(t).is_ok()).collect();
+        assert!(accepted.is_empty(), "accepted {accepted:#?}");
+        let good = [
+            r#"{"type": "edit", "edit": {"kind": "reverse"}}"#.to_string(),
+            r#"{"type": "edit", "edit": {"kind": "speed", "factor": 2}, "draft": true}"#.into(),
+            r#"{"type": "commit"}"#.into(),
+            serde_json::json!({"type": "view", "view": view_json()}).to_string(),
+        ];
+        for text in &good {
+            Request::parse(text).unwrap_or_else(|e| panic!("{text}: {e}"));
+        }
+    }
+
+    #[test]
+    fn the_error_names_the_unknown_field() {
+        let e = Request::parse(
+            r#"{"type": "edit", "edit": {"kind": "speed", "factor": 2, "joint": 9999}}"#,
+        )
+        .unwrap_err();
+        assert!(e.contains("joint"), "{e}");
+    }
 }

@@ -30,12 +30,25 @@ pub fn camera_of(v: &OrbitView, width: u32, height: u32) -> Result<Camera> {
     if !(MIN_SIDE..=MAX_SIDE).contains(&width) || !(MIN_SIDE..=MAX_SIDE).contains(&height) {
         bail!("picture {width}×{height} is not between {MIN_SIDE} and {MAX_SIDE} pixels a side");
     }
-    let finite = [v.azimuth, v.elevation, v.distance, v.fov]
-        .iter()
-        .chain(&v.target)
-        .all(|x| x.is_finite());
-    if !finite || v.distance <= 0.0 || !(1.0..=170.0).contains(&v.fov) {
-        bail!("camera {v:?}: needs finite values, a positive distance and a field of view in 1..=170°");
+    let fields = [
+        ("azimuth", v.azimuth),
+        ("elevation", v.elevation),
+        ("distance", v.distance),
+        ("fov", v.fov),
+        ("target[0]", v.target[0]),
+        ("target[1]", v.target[1]),
+        ("target[2]", v.target[2]),
+    ];
+    // Beyond 1e6 (degrees or world units) f32 keeps no precision for a camera.
+    let max = skelgs_core::limits::MAX_WORLD_COORDINATE;
+    if let Some((name, x)) = fields.iter().find(|(_, x)| !(x.abs() <= max)) {
+        bail!("camera: {name} = {x} is not a finite number of magnitude at most {max}");
+    }
+    if v.distance <= 0.0 {
+        bail!("camera: distance = {} must be positive", v.distance);
+    }
+    if !(1.0..=170.0).contains(&v.fov) {
+        bail!("camera: fov = {}° is outside 1..=170°", v.fov);
     }
     let orbit = skelgs_core::camera::Orbit {
         azimuth_deg: v.azimuth,

@@ -436,7 +436,7 @@ fn handle(studio: &Studio, c: &mut Connection, text: &str) -> Vec<Message> {
             text.len()
         ))];
     }
-    let request: Request = match serde_json::from_str(text) {
+    let request = match Request::parse(text) {
         Ok(r) => r,
         Err(e) => return vec![error(format!("bad message: {e}"))],
     };
@@ -459,6 +459,23 @@ fn handle(studio: &Studio, c: &mut Connection, text: &str) -> Vec<Message> {
             if let Err(e) = crate::render::camera_of(&view.camera, view.width, view.height) {
                 return vec![error(e)];
             }
+            // A picked joint the skeleton lacks is refused, not shown as none picked.
+            if let Some(j) = view.joint {
+                match &studio.scene.skeleton {
+                    Some(s) if j < s.len() => {}
+                    Some(s) => {
+                        return vec![error(format!(
+                            "view: joint {j} is not one of the skeleton's {}",
+                            s.len()
+                        ))]
+                    }
+                    None => {
+                        return vec![error(format!(
+                            "view: joint {j}, but the asset has no skeleton"
+                        ))]
+                    }
+                }
+            }
             c.view = Some(view);
             c.dirty = true;
             Vec::new()
@@ -475,25 +492,25 @@ fn handle(studio: &Studio, c: &mut Connection, text: &str) -> Vec<Message> {
             c.dirty = true;
             edits(&|s| s.edit(&edit, draft))
         }
-        Request::Commit => {
+        Request::Commit {} => {
             c.dirty = true;
             edits(&|s| {
                 s.commit();
                 Ok(())
             })
         }
-        Request::Cancel => {
+        Request::Cancel {} => {
             c.dirty = true;
             edits(&|s| {
                 s.cancel();
                 Ok(())
             })
         }
-        Request::Undo => {
+        Request::Undo {} => {
             c.dirty = true;
             edits(&|s| s.undo().map(|_| ()))
         }
-        Request::Redo => {
+        Request::Redo {} => {
             c.dirty = true;
             edits(&|s| s.redo().map(|_| ()))
         }

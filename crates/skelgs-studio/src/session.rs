@@ -248,7 +248,7 @@ impl Session {
             },
             EditRequest::Trim { first, last } => Edit::Retime(Retime::Trim(first, last)),
             EditRequest::Speed { factor } => Edit::Retime(Retime::Speed(factor)),
-            EditRequest::Reverse => Edit::Retime(Retime::Reverse),
+            EditRequest::Reverse {} => Edit::Retime(Retime::Reverse),
             EditRequest::Loop { count } => Edit::Retime(Retime::Loop(count)),
         })
     }

@@ -438,6 +438,85 @@ fn bad_messages_get_an_error_and_the_session_survives() {
     });
 }
 
+/// A joint the skeleton lacks and a field no message of its type has are answered with
+/// an error naming them (they were ignored: a `reverse` edit with `joint: 9999` reversed
+/// the clip, a view picking joint 9999 rendered with none picked), and change nothing.
+#[test]
+fn a_joint_or_field_that_does_not_exist_is_named_in_an_error() {
+    let tmp = tempfile::tempdir().unwrap();
+    let asset = common::asset_copy(tmp.path());
+    let served = common::serve(common::options(&asset, &tmp.path().join("o")));
+    let joints = served.studio.scene.skeleton.as_ref().unwrap().len();
+    let mut picked = serde_json::to_value(view(48, 40, 1)).unwrap();
+    picked["joint"] = 9999.into();
+    let mut zoom = serde_json::to_value(view(48, 40, 1)).unwrap();
+    zoom["zoom"] = 2.into();
+    let cases = [
+        (
+            serde_json::json!({"type": "view", "view": picked}),
+            format!("view: joint 9999 is not one of the skeleton's {joints}"),
+        ),
+        (
+            serde_json::json!({"type": "edit", "edit": {"kind": "rotate", "joint": 9999,
+                "frames": [0, 0], "degrees": [1, 2, 3], "window": 0}}),
+            format!("joint 9999 is not one of the skeleton's {joints}"),
+        ),
+        (
+            serde_json::json!({"type": "edit", "edit": {"kind": "reverse", "joint": 9999}}),
+            "unknown field `joint`".to_string(),
+        ),
+        (
+            serde_json::json!({"type": "edit", "edit": {"kind": "speed", "factor": 2,
+                "joint": 9999}}),
+            "unknown field `joint`".to_string(),
+        ),
+        (
+            serde_json::json!({"type": "edit", "edit": {"kind": "reverse"}, "joint": 9999}),
+            "unknown field `joint`".to_string(),
+        ),
+        (
+            serde_json::json!({"type": "view", "view": zoom}),
+            "unknown field `zoom`".to_string(),
+        ),
+        (
+            serde_json::json!({"type": "undo", "steps": 3}),
+            "unknown field `steps`".to_string(),
+        ),
+    ];
+    served.runtime.block_on(async {
+        let mut c = Client::connect(&served.ws_url()).await;
+        for (message, expected) in &cases {
+            c.send(message.clone()).await;
+            loop {
+                match c.reply().await {
+                    Reply::Error { message: m } => {
+                        assert!(m.contains(expected.as_str()), "{message}: {m}");
+                        break;
+                    }
+                    Reply::State { state } => {
+                        assert!(state.edits.is_empty(), "{message} made an edit");
+                    }
+                    other => panic!("{message}: expected an error, got {other:?}"),
+                }
+            }
+        }
+        // A key given twice is refused too (serde_json alone keeps the last).
+        c.ws.send(Message::Text(
+            r#"{"type": "edit", "edit": {"kind": "speed", "factor": 2, "factor": 0.5}}"#.into(),
+        ))
+        .await
+        .unwrap();
+        match c.reply().await {
+            Reply::Error { message } => assert!(message.contains("factor"), "{message}"),
+            other => panic!("a duplicated key: expected an error, got {other:?}"),
+        }
+        // The session is as it was: no edit, the clip's length, frames still come.
+        let (h, _) = c.view(&view(48, 40, 1)).await;
+        assert_eq!((h.frames, h.width), (common::FRAMES, 48));
+        assert!(h.rotation.is_some(), "the valid view's joint is picked");
+    });
+}
+
 fn http_status(addr: std::net::SocketAddr, path: &str) -> u16 {
     let mut s = TcpStream::connect(addr).unwrap();
     write!(
