@@ -985,6 +985,17 @@ impl FitConfig {
                     },
                     message: e.message().to_string(),
                 })?;
+        // A number beyond f32 reads as ±inf: the error shows it as written.
+        for limit in config.limits() {
+            if let (Number::Real(v), Some(w)) = (limit.value, written(&overrides, &limit.key)) {
+                if v.is_infinite() && w.is_finite() {
+                    return Err(FitError::Config {
+                        key: format!("{origin}: {}", limit.key),
+                        message: format!("{w:e} is outside {}", limit.range),
+                    });
+                }
+            }
+        }
         // A value out of range names the file as well as the key.
         config.validate().map_err(|e| match e {
             FitError::Config { key, message } => FitError::Config {
@@ -1380,6 +1391,18 @@ fn culprit(base: &toml::Table, overrides: &toml::Table, path: &[&str]) -> Option
         }
         .or_else(|| Some(inner.join(".")))
     })
+}
+
+/// The float that `overrides` sets at the dotted `key`, if any.
+fn written(overrides: &toml::Table, key: &str) -> Option<f64> {
+    let (tables, leaf) = match key.rsplit_once('.') {
+        Some((tables, leaf)) => (tables.split('.').collect(), leaf),
+        None => (Vec::new(), key),
+    };
+    let table = tables
+        .into_iter()
+        .try_fold(overrides, |t, k| t.get(k)?.as_table())?;
+    table.get(leaf)?.as_float()
 }
 
 /// Lays `over` onto `base`, recursing into tables.

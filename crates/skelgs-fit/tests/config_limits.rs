@@ -248,6 +248,15 @@ fn the_issue_s_silent_accepts_are_refused() {
             "[static.loss]\nlambda_rgb = 1e38\n",
             "static.loss.lambda_rgb: 1e38 is outside [0, 1e6]",
         ),
+        // Beyond f32, where it would read as ±inf.
+        (
+            "[static]\ninit_radius = 1e39\n",
+            "static.init_radius: 1e39 is outside [0, 1e6]",
+        ),
+        (
+            "[shape_prior]\ndepth_offset = -2.5e300\n",
+            "shape_prior.depth_offset: -2.5e300 is outside [-1e6, 1e6]",
+        ),
         (
             "[shape_prior]\ndepth_offset = nan\n",
             "shape_prior.depth_offset: NaN is outside [-1e6, 1e6]",
