@@ -141,7 +141,9 @@ mod tests {
             std::os::unix::fs::symlink("rig.safetensors", dir.join("inner")).unwrap();
             assert!(file_inside(&dir, "inner").is_ok());
             std::os::unix::fs::symlink("nowhere", dir.join("dangling")).unwrap();
-            assert!(file_inside(&dir, "dangling").unwrap_err().contains("does not resolve"));
+            assert!(file_inside(&dir, "dangling")
+                .unwrap_err()
+                .contains("does not resolve"));
         }
     }
 }

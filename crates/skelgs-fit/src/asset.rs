@@ -771,7 +771,8 @@ impl Asset {
         }
         let bytes = io::read_file_limited(&path, skelgs_core::limits::MAX_JSON_BYTES)?;
         // The strict reader of every other manifest: no duplicate key, bounded nesting.
-        let value = skelgs_core::json::parse(&bytes).map_err(|e| err(format!("invalid JSON: {e}")))?;
+        let value =
+            skelgs_core::json::parse(&bytes).map_err(|e| err(format!("invalid JSON: {e}")))?;
         match value.get("format").and_then(|f| f.as_str()) {
             Some(ASSET_FORMAT) => {}
             Some(other) => {
@@ -797,8 +798,14 @@ impl Asset {
         }
         for (key, name) in [
             ("skinning.file", manifest.skinning.as_ref().map(|s| &s.file)),
-            ("deformation.file", manifest.deformation.as_ref().map(|d| &d.file)),
-            ("rig.surface", manifest.rig.as_ref().and_then(|r| r.surface.as_ref())),
+            (
+                "deformation.file",
+                manifest.deformation.as_ref().map(|d| &d.file),
+            ),
+            (
+                "rig.surface",
+                manifest.rig.as_ref().and_then(|r| r.surface.as_ref()),
+            ),
         ]
         .into_iter()
         .chain(manifest.digests.keys().map(|k| ("digests", Some(k))))

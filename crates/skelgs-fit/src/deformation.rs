@@ -49,7 +49,12 @@ fn plane_name(s: usize, p: usize) -> String {
 /// the file is known to hold that much.
 fn check_sizes(file: &TensorFile, config: &FieldConfig) -> Result<(), String> {
     let h = &config.hexplane;
-    let too_large = || format!("the field config's sizes overflow (features {}, resolution {}, multires {:?})", h.features, h.resolution, h.multires);
+    let too_large = || {
+        format!(
+            "the field config's sizes overflow (features {}, resolution {}, multires {:?})",
+            h.features, h.resolution, h.multires
+        )
+    };
     let axis = |a: usize, m: usize| -> Option<usize> {
         Some(if a == 3 {
             h.time_resolution.max(2)
@@ -60,11 +65,17 @@ fn check_sizes(file: &TensorFile, config: &FieldConfig) -> Result<(), String> {
     let mut wanted = Vec::new();
     for (s, &m) in h.multires.iter().enumerate() {
         for (p, &(a, b)) in PLANES.iter().enumerate() {
-            let (w, ht) = (axis(a, m).ok_or_else(too_large)?, axis(b, m).ok_or_else(too_large)?);
+            let (w, ht) = (
+                axis(a, m).ok_or_else(too_large)?,
+                axis(b, m).ok_or_else(too_large)?,
+            );
             wanted.push((plane_name(s, p), vec![ht, w, h.features]));
         }
     }
-    let inputs = h.features.checked_mul(h.multires.len()).ok_or_else(too_large)?;
+    let inputs = h
+        .features
+        .checked_mul(h.multires.len())
+        .ok_or_else(too_large)?;
     let outputs = skelgs_deform::field::OUTPUTS;
     wanted.push(("hidden.weight".into(), vec![config.hidden, inputs]));
     wanted.push(("hidden.bias".into(), vec![config.hidden]));
@@ -78,7 +89,11 @@ fn check_sizes(file: &TensorFile, config: &FieldConfig) -> Result<(), String> {
                     "tensor {name} has shape {found:?}, but the field config asks for {shape:?}"
                 ))
             }
-            None => return Err(format!("has no tensor {name}, which the field config asks for")),
+            None => {
+                return Err(format!(
+                    "has no tensor {name}, which the field config asks for"
+                ))
+            }
         }
     }
     Ok(())

@@ -353,7 +353,10 @@ impl<'a> Pipeline<'a> {
         self.same_dataset(&asset)
             .map_err(|message| FitError::Asset {
                 path: self.dataset_path.to_path_buf(),
-                message: format!("the {stage} stage cannot build on {}: {message}", self.dir.display()),
+                message: format!(
+                    "the {stage} stage cannot build on {}: {message}",
+                    self.dir.display()
+                ),
             })?;
         // Only a dataset with anchor views trains on other views with the other value.
         let (was, now) = (asset.manifest.config.anchor_views, self.config.anchor_views);
@@ -418,9 +421,14 @@ impl<'a> Pipeline<'a> {
         let ds = Arc::clone(&self.dataset);
         let (ds, config, frame, dir) = (&*ds, self.config, self.frame, self.dir);
         // The checkpoint of a fit on another dataset is no start for this one.
-        let other = Asset::load(dir).ok().and_then(|a| self.same_dataset(&a).err());
+        let other = Asset::load(dir)
+            .ok()
+            .and_then(|a| self.same_dataset(&a).err());
         if let (true, Some(why)) = (self.resume, &other) {
-            tracing::warn!("--resume: the static stage starts afresh: {} {why}", dir.display());
+            tracing::warn!(
+                "--resume: the static stage starts afresh: {} {why}",
+                dir.display()
+            );
         }
         let resume = self.resume && other.is_none();
         let views = stage_static::training_views(ds, frame)?;

@@ -6,9 +6,8 @@
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 
-fn skelgs() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_skelgs"))
-}
+mod common;
+use common::{computed_files, run_err, run_ok, skelgs};
 
 fn output(cmd: &mut Command) -> (bool, String) {
     let out = cmd.output().unwrap();
@@ -20,18 +19,6 @@ fn output(cmd: &mut Command) -> (bool, String) {
     (out.status.success(), text)
 }
 
-fn run_ok(cmd: &mut Command) -> String {
-    let (ok, text) = output(cmd);
-    assert!(ok, "failed: {text}");
-    text
-}
-
-fn run_err(cmd: &mut Command) -> String {
-    let (ok, text) = output(cmd);
-    assert!(!ok, "expected a failure, got: {text}");
-    text
-}
-
 const CONFIG: &str = "[static]\nsteps = 40\nnum_points = 400\n[rig]\nresolution = 40\n\
                       [rigid]\nsteps = 12\n[nonrigid]\nsteps = 12\n";
 
@@ -40,7 +27,14 @@ fn dataset(tmp: &Path, name: &str, frames: u32) -> PathBuf {
     let data = tmp.join(name);
     run_ok(
         skelgs()
-            .args(["synth", "worm", "--frames", &frames.to_string(), "--size", "40"])
+            .args([
+                "synth",
+                "worm",
+                "--frames",
+                &frames.to_string(),
+                "--size",
+                "40",
+            ])
             .arg("--out")
             .arg(&data),
     );
@@ -77,28 +71,11 @@ fn manifest(dir: &Path) -> serde_json::Value {
 }
 
 fn set_manifest(dir: &Path, m: &serde_json::Value) {
-    std::fs::write(dir.join("asset.json"), serde_json::to_vec_pretty(m).unwrap()).unwrap();
-}
-
-/// The fit's computed files by name (the manifest's times differ between runs).
-fn computed_files(dir: &Path) -> Vec<(String, Vec<u8>)> {
-    let mut files: Vec<(String, Vec<u8>)> = std::fs::read_dir(dir)
-        .unwrap()
-        .map(|e| e.unwrap().path())
-        .filter(|p| {
-            let name = p.file_name().unwrap().to_string_lossy().to_string();
-            name.ends_with(".ply")
-                || (name.ends_with(".safetensors") && !name.starts_with("checkpoint_"))
-        })
-        .map(|p| {
-            (
-                p.file_name().unwrap().to_string_lossy().to_string(),
-                std::fs::read(&p).unwrap(),
-            )
-        })
-        .collect();
-    files.sort();
-    files
+    std::fs::write(
+        dir.join("asset.json"),
+        serde_json::to_vec_pretty(m).unwrap(),
+    )
+    .unwrap();
 }
 
 fn assert_same_files(a: &Path, b: &Path, what: &str) {
@@ -167,7 +144,11 @@ fn a_manifest_cannot_make_a_command_read_or_write_outside_its_folder() {
                 .arg(&imported),
         );
         assert!(err.contains(key), "import-motion, {key} = {name}: {err}");
-        assert_eq!(std::fs::read(&victim_file).unwrap(), precious, "{key} = {name}");
+        assert_eq!(
+            std::fs::read(&victim_file).unwrap(),
+            precious,
+            "{key} = {name}"
+        );
     }
 
     // A data file that is a link out of the folder is refused too, by every reader.
@@ -214,7 +195,10 @@ fn a_half_landed_rig_is_caught_and_mended() {
         std::fs::read(rerigged.join("rig.safetensors")).unwrap(),
         std::fs::read(whole.join("rig.safetensors")).unwrap()
     );
-    for partial in [&["rig.safetensors"][..], &["rig.safetensors", "surface.ply"]] {
+    for partial in [
+        &["rig.safetensors"][..],
+        &["rig.safetensors", "surface.ply"],
+    ] {
         let torn = tmp.path().join("torn");
         let _ = std::fs::remove_dir_all(&torn);
         copy_dir(&whole, &torn);
@@ -235,9 +219,10 @@ fn a_half_landed_rig_is_caught_and_mended() {
                 .arg(tmp.path().join("r.png")),
         );
         assert!(err.contains("rig.safetensors"), "{err}");
-        let out = run_ok(&mut fit(tmp.path(), &data, &torn, &["--resume"]));
+        let (ok, out) = output(&mut fit(tmp.path(), &data, &torn, &["--resume"]));
         assert!(
-            out.contains("static: kept") && !out.contains("rig: kept"),
+            ok && out.contains("static: kept")
+                && out.contains("rig: redone (rig.safetensors changed)"),
             "{out}"
         );
         run_ok(skelgs().args(["asset", "check"]).arg(&torn));
@@ -246,7 +231,11 @@ fn a_half_landed_rig_is_caught_and_mended() {
     // The same re-rig run again over the torn folder lands whole.
     let torn = tmp.path().join("torn_again");
     copy_dir(&whole, &torn);
-    std::fs::copy(rerigged.join("rig.safetensors"), torn.join("rig.safetensors")).unwrap();
+    std::fs::copy(
+        rerigged.join("rig.safetensors"),
+        torn.join("rig.safetensors"),
+    )
+    .unwrap();
     run_ok(skelgs().arg("rig").arg(&torn).args(["--max-joints", "3"]));
     run_ok(skelgs().args(["asset", "check"]).arg(&torn));
     assert_same_files(&torn, &rerigged, "the re-rig run again");
@@ -268,9 +257,9 @@ fn a_later_stage_on_another_dataset_is_refused() {
     assert!(computed_files(&asset) == before, "the asset is untouched");
     run_ok(skelgs().args(["asset", "check"]).arg(&asset));
     // With --resume the other dataset's stages are not "kept" either: they are redone.
-    let out = run_ok(&mut fit(tmp.path(), &d2, &asset, &["--resume"]));
+    let (ok, out) = output(&mut fit(tmp.path(), &d2, &asset, &["--resume"]));
     assert!(
-        !out.contains(": kept (") && !out.contains("resuming the static stage"),
+        ok && !out.contains(": kept (") && out.contains("the static stage starts afresh"),
         "{out}"
     );
     run_ok(skelgs().args(["asset", "check"]).arg(&asset));
@@ -284,7 +273,8 @@ fn snapshot(dir: &Path) -> Vec<(String, Vec<u8>)> {
         .filter_map(|e| {
             let p = e.ok()?.path();
             let name = p.file_name()?.to_string_lossy().to_string();
-            let data = name == "asset.json" || name.ends_with(".ply") || name.ends_with(".safetensors");
+            let data =
+                name == "asset.json" || name.ends_with(".ply") || name.ends_with(".safetensors");
             (data && !name.starts_with('.') && !name.starts_with("checkpoint_"))
                 .then(|| Some((name, std::fs::read(&p).ok()?)))
                 .flatten()
@@ -301,7 +291,11 @@ fn kill_after_writes(base: &Path, dir: &Path, mut cmd: Command, after: usize) ->
     let _ = std::fs::remove_dir_all(dir);
     copy_dir(base, dir);
     let start = snapshot(dir);
-    let mut child = cmd.stdout(Stdio::null()).stderr(Stdio::null()).spawn().unwrap();
+    let mut child = cmd
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
     loop {
         if child.try_wait().unwrap().is_some() {
             return true;
@@ -335,9 +329,21 @@ fn commands_that_change_an_asset_in_place_survive_a_kill_between_their_writes() 
     run_ok(&mut fit(tmp.path(), &data, &base, &[]));
     // The motion played twice as fast: an import that changes the asset.
     let fast = tmp.path().join("fast");
-    run_ok(skelgs().arg("edit").arg(&base).args(["--speed", "2", "--out"]).arg(&fast));
+    run_ok(
+        skelgs()
+            .arg("edit")
+            .arg(&base)
+            .args(["--speed", "2", "--out"])
+            .arg(&fast),
+    );
     let fast_bvh = tmp.path().join("fast.bvh");
-    run_ok(skelgs().arg("export").arg(&fast).arg("--bvh").arg(&fast_bvh));
+    run_ok(
+        skelgs()
+            .arg("export")
+            .arg(&fast)
+            .arg("--bvh")
+            .arg(&fast_bvh),
+    );
 
     let work = tmp.path().join("work");
     let rig = |dir: &Path| {
@@ -347,7 +353,11 @@ fn commands_that_change_an_asset_in_place_survive_a_kill_between_their_writes() 
     };
     // The rigid stage refitted with fewer steps: other poses than the fit's.
     let other = tmp.path().join("other.toml");
-    std::fs::write(&other, CONFIG.replace("[rigid]\nsteps = 12", "[rigid]\nsteps = 6")).unwrap();
+    std::fs::write(
+        &other,
+        CONFIG.replace("[rigid]\nsteps = 12", "[rigid]\nsteps = 6"),
+    )
+    .unwrap();
     let rigid = |dir: &Path, resume: bool| {
         let mut c = skelgs();
         c.arg("fit")
@@ -363,7 +373,11 @@ fn commands_that_change_an_asset_in_place_survive_a_kill_between_their_writes() 
     };
     let import = |dir: &Path| {
         let mut c = skelgs();
-        c.arg("import-motion").arg(dir).arg(&fast_bvh).arg("--out").arg(dir);
+        c.arg("import-motion")
+            .arg(dir)
+            .arg(&fast_bvh)
+            .arg("--out")
+            .arg(dir);
         c
     };
     let resume_fit = |dir: &Path| fit(tmp.path(), &data, dir, &["--resume"]);
@@ -372,7 +386,12 @@ fn commands_that_change_an_asset_in_place_survive_a_kill_between_their_writes() 
     type Make<'a> = &'a dyn Fn(&Path) -> Command;
     let commands: [(&str, Make, Make, bool); 3] = [
         ("rig", &rig, &rig, true),
-        ("fit --stages rigid", &|d: &Path| rigid(d, false), &|d: &Path| rigid(d, false), true),
+        (
+            "fit --stages rigid",
+            &|d: &Path| rigid(d, false),
+            &|d: &Path| rigid(d, false),
+            true,
+        ),
         ("import-motion in place", &import, &resume_fit, false),
     ];
     let mut rng = 0x2545_f491_4f6c_dd1du64;
@@ -383,7 +402,10 @@ fn commands_that_change_an_asset_in_place_survive_a_kill_between_their_writes() 
         run_ok(&mut make(&reference));
         run_ok(skelgs().args(["asset", "check"]).arg(&reference));
         let old = snapshot(&base);
-        let writes = snapshot(&reference).iter().filter(|f| !old.contains(f)).count();
+        let writes = snapshot(&reference)
+            .iter()
+            .filter(|f| !old.contains(f))
+            .count();
         assert!(writes >= 2, "{label} changes {writes} file(s)");
         let mut points: Vec<Option<usize>> = (0..writes).map(Some).collect();
         points.extend([None, None]);
@@ -424,7 +446,10 @@ fn commands_that_change_an_asset_in_place_survive_a_kill_between_their_writes() 
                     "{what}: passes the check, but is neither the old asset nor the new one"
                 );
             } else {
-                assert!(report.contains("is not what asset.json recorded"), "{what}: {report}");
+                assert!(
+                    report.contains("is not what asset.json recorded"),
+                    "{what}: {report}"
+                );
             }
             // Mended, it is the command's result (or the fit's, which keeps an import
             // that landed whole) again.
@@ -432,7 +457,11 @@ fn commands_that_change_an_asset_in_place_survive_a_kill_between_their_writes() 
             run_ok(&mut mend(&work));
             run_ok(skelgs().args(["asset", "check"]).arg(&work));
             let want = if own || landed { &reference } else { &base };
-            assert_eq!(recorded(&work), recorded(want), "{what}: mended to something else");
+            assert_eq!(
+                recorded(&work),
+                recorded(want),
+                "{what}: mended to something else"
+            );
         }
     }
 }

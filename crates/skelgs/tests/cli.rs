@@ -3,34 +3,8 @@
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-fn skelgs() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_skelgs"))
-}
-
-fn run_ok(cmd: &mut Command) -> String {
-    let out = cmd.output().unwrap();
-    assert!(
-        out.status.success(),
-        "failed: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8_lossy(&out.stdout).to_string()
-}
-
-fn run_err(cmd: &mut Command) -> String {
-    let out = cmd.output().unwrap();
-    assert!(!out.status.success(), "expected failure");
-    String::from_utf8_lossy(&out.stderr).to_string()
-}
-
-/// The repository's `testdata/` folder.
-fn testdata_dir() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .ancestors()
-        .nth(2)
-        .expect("crates/<name> is two levels below the repository root")
-        .join("testdata")
-}
+mod common;
+use common::{computed_files, run_err, run_ok, skelgs, testdata, testdata_dir};
 
 /// A synth worm of `frames` frames at 48 px fitted with the TOML `config` and
 /// `fit_args` (placed before `--config`): the dataset, the asset and the fit's output.
@@ -68,17 +42,6 @@ fn fitted_worm(
             .arg(&asset),
     );
     (data, asset, out)
-}
-
-/// `testdata/<rel>` of the repository; panics, naming the path, when it is missing.
-fn testdata(rel: &str) -> PathBuf {
-    let path = testdata_dir().join(rel);
-    assert!(
-        path.exists(),
-        "the test data {} is missing (it is part of the repository)",
-        path.display()
-    );
-    path
 }
 
 #[test]
@@ -2144,28 +2107,6 @@ fn prepare_segments_a_real_clip_with_isnet() {
     let m = manifest(&data);
     assert_eq!(m["frames"], 2);
     assert!(m["source"].as_str().unwrap().contains("ISNet"), "{m}");
-}
-
-/// The files a fit computes, by name, for comparing two assets (the manifest's times
-/// differ from run to run and are left out).
-fn computed_files(dir: &Path) -> Vec<(String, Vec<u8>)> {
-    let mut files: Vec<(String, Vec<u8>)> = std::fs::read_dir(dir)
-        .unwrap()
-        .map(|e| e.unwrap().path())
-        .filter(|p| {
-            let name = p.file_name().unwrap().to_string_lossy().to_string();
-            name.ends_with(".ply")
-                || (name.ends_with(".safetensors") && !name.starts_with("checkpoint_"))
-        })
-        .map(|p| {
-            (
-                p.file_name().unwrap().to_string_lossy().to_string(),
-                std::fs::read(&p).unwrap(),
-            )
-        })
-        .collect();
-    files.sort();
-    files
 }
 
 /// A fit killed (SIGKILL) at many points, inside every stage and during its writes,
