@@ -3,34 +3,12 @@
 //! `import-motion`; a name with a newline is refused at import; a BVH joint without
 //! `OFFSET` is refused; GLBs with a chunk of unknown type or non-object `extras` are read.
 
+mod common;
+
 use std::path::{Path, PathBuf};
-use std::process::Command;
 
+use common::{run_err, run_ok, skelgs};
 use serde_json::{json, Value};
-
-fn skelgs() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_skelgs"))
-}
-
-fn run_ok(cmd: &mut Command) -> String {
-    let out = cmd.output().unwrap();
-    assert!(
-        out.status.success(),
-        "failed: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8_lossy(&out.stdout).to_string()
-}
-
-fn run_err(cmd: &mut Command) -> String {
-    let out = cmd.output().unwrap();
-    assert!(
-        !out.status.success(),
-        "expected failure: {}",
-        String::from_utf8_lossy(&out.stdout)
-    );
-    String::from_utf8_lossy(&out.stderr).to_string()
-}
 
 fn has(e: &str, parts: &[&str]) {
     for p in parts {
