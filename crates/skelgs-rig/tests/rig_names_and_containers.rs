@@ -378,3 +378,75 @@ fn write_rotation(dir: &Path, q: [f32; 4]) -> std::path::PathBuf {
     std::fs::write(&path, glb(&serde_json::to_vec(&doc).unwrap(), &bin)).unwrap();
     path
 }
+
+/// Every name a rig JSON is imported with survives a BVH round trip onto the imported
+/// rig, in any joint and beside names it could clash with; a name that is refused is
+/// refused naming the file.
+#[test]
+fn every_imported_name_comes_back_through_bvh() {
+    let dir = tempfile::tempdir().unwrap();
+    let rig = dir.path().join("names.json");
+    let bvh_path = dir.path().join("names.bvh");
+    let hostile = [
+        " ",
+        "   ",
+        "a b",
+        "a_b",
+        "a  b",
+        "a_b_2",
+        "\u{a0}",
+        "\u{2028}",
+        "\u{3000}x",
+        "{",
+        "}",
+        "ROOT",
+        "JOINT",
+        "End",
+        "OFFSET",
+        "MOTION",
+        "Frames:",
+        "_",
+        "__",
+        "ümlaut 骨",
+        "🦴 bone",
+        "a\nb",
+        "a\rb",
+        "\t",
+        "\u{0}",
+        "\u{85}",
+    ];
+    let m = small_motion(3);
+    let mut accepted = 0;
+    for (i, &name) in hostile.iter().enumerate() {
+        // The name in joint i % 4, the others the neighbouring hostile names.
+        let names: [&str; 4] =
+            std::array::from_fn(|k| hostile[(i + k + 4 - i % 4) % hostile.len()]);
+        if names.iter().collect::<std::collections::HashSet<_>>().len() < 4 {
+            continue;
+        }
+        let mut doc = four_joints().to_json();
+        for (k, n) in names.iter().enumerate() {
+            doc["joints"][k]["name"] = json!(n);
+        }
+        std::fs::write(&rig, serde_json::to_vec(&doc).unwrap()).unwrap();
+        let sk = match import_rig(&rig) {
+            Ok(sk) => sk,
+            Err(e) => {
+                let e = e.to_string();
+                has(&e, &["names.json", "control character"]);
+                assert!(names.iter().any(|n| n.chars().any(char::is_control)), "{e}");
+                continue;
+            }
+        };
+        accepted += 1;
+        bvh::write(&sk, &m, 8.0, &bvh_path).unwrap();
+        let back = import_motion(&bvh_path, &sk, 8.0).unwrap_or_else(|e| {
+            panic!(
+                "{names:?}: {e}\n{}",
+                std::fs::read_to_string(&bvh_path).unwrap()
+            )
+        });
+        same_motion(&back, &m);
+    }
+    assert!(accepted > 10, "{accepted}");
+}
