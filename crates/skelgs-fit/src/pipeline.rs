@@ -106,7 +106,16 @@ impl<'a> Pipeline<'a> {
         resume: bool,
     ) -> Result<Pipeline<'a>, FitError> {
         let frames = dataset.info.frames;
-        let frame = frame.unwrap_or(frames / 2);
+        // Resumed without --frame, a fit keeps the canonical frame it was started with.
+        let started_at = || {
+            let asset = Asset::load(dir).ok()?;
+            let m = &asset.manifest;
+            (m.dataset.name == dataset.info.name && m.source_frames() == frames)
+                .then_some(m.canonical_frame)
+        };
+        let frame = frame
+            .or_else(|| if resume { started_at() } else { None })
+            .unwrap_or(frames / 2);
         if frame >= frames {
             return Err(FitError::Asset {
                 path: dataset_path.to_path_buf(),

@@ -465,3 +465,19 @@ fn commands_that_change_an_asset_in_place_survive_a_kill_between_their_writes() 
         }
     }
 }
+
+/// `--resume` without `--frame` continues the fit at the canonical frame it was started
+/// with, not at the default middle frame (which would redo every stage).
+#[test]
+fn a_resumed_fit_keeps_its_canonical_frame() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = dataset(tmp.path(), "worm", 3);
+    let asset = tmp.path().join("asset");
+    run_ok(&mut fit(tmp.path(), &data, &asset, &["--frame", "0"]));
+    let (ok, out) = output(&mut fit(tmp.path(), &data, &asset, &["--resume"]));
+    assert!(ok, "{out}");
+    for stage in ["static", "rig", "rigid", "nonrigid"] {
+        assert!(out.contains(&format!("{stage}: kept (")), "{stage}: {out}");
+    }
+    assert_eq!(manifest(&asset)["canonical_frame"], 0);
+}
