@@ -210,11 +210,29 @@ impl Skeleton {
 
     /// Parses a rig JSON value (`docs/formats.md`; `origin` names it in errors).
     pub fn from_json(value: &serde_json::Value, origin: &str) -> Result<Skeleton, RigError> {
-        let rig: RigJson =
-            serde_json::from_value(value.clone()).map_err(|e| RigError::Invalid {
-                origin: origin.to_string(),
-                message: format!("not a rig JSON: {e}"),
-            })?;
+        let bad = |message: String| RigError::Invalid {
+            origin: origin.to_string(),
+            message: format!("not a rig JSON: {message}"),
+        };
+        // Joint by joint, so an error names the joint (serde's names only the field).
+        let Some(list) = value.get("joints") else {
+            return Err(bad("expected an object with a \"joints\" list".into()));
+        };
+        let list = list.as_array().ok_or_else(|| {
+            let kind = match list {
+                serde_json::Value::Object(_) => "an object",
+                serde_json::Value::String(_) => "a string",
+                serde_json::Value::Number(_) => "a number",
+                serde_json::Value::Bool(_) => "a boolean",
+                _ => "null",
+            };
+            bad(format!("\"joints\" is {kind}, not a list"))
+        })?;
+        let mut joints = Vec::with_capacity(list.len());
+        for (k, j) in list.iter().enumerate() {
+            joints.push(JointJson::deserialize(j).map_err(|e| bad(format!("joints[{k}]: {e}")))?);
+        }
+        let rig = RigJson { joints };
         let parents: Result<Vec<i32>, RigError> = rig
             .joints
             .iter()
@@ -223,7 +241,8 @@ impl Skeleton {
                     origin: origin.to_string(),
                     message: format!(
                         "joint \"{}\" has parent {}, which does not exist (a parent is a joint index or -1)",
-                        j.name, j.parent
+                        j.name.escape_debug(),
+                        j.parent
                     ),
                 })
             })

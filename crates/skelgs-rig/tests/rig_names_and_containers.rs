@@ -450,3 +450,34 @@ fn every_imported_name_comes_back_through_bvh() {
     }
     assert!(accepted > 10, "{accepted}");
 }
+
+/// A rig JSON of the wrong shape names the joint (`joints[1]`), not only the field.
+#[test]
+fn rig_json_errors_name_the_joint() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("bad.json");
+    let error = |doc: Value| {
+        std::fs::write(&path, serde_json::to_vec(&doc).unwrap()).unwrap();
+        import_rig(&path).unwrap_err().to_string()
+    };
+    let mut doc = four_joints().to_json();
+    doc["joints"][1]["name"] = json!(6);
+    has(
+        &error(doc),
+        &[
+            "bad.json",
+            "not a rig JSON: joints[1]: invalid type: integer `6`, expected a string",
+        ],
+    );
+    let mut doc = four_joints().to_json();
+    doc["joints"][2]["position"] = json!([0, 1]);
+    has(&error(doc), &["joints[2]: invalid length 2"]);
+    has(
+        &error(json!({"joints": "many"})),
+        &["\"joints\" is a string, not a list"],
+    );
+    has(
+        &error(json!([1, 2])),
+        &["expected an object with a \"joints\" list"],
+    );
+}
