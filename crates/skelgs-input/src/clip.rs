@@ -8,13 +8,22 @@ use std::process::{Command, Stdio};
 
 use image::RgbaImage;
 
+use skelgs_core::limits::{MAX_FPS, MIN_FPS};
+
 use crate::InputError;
 
 type Result<T> = std::result::Result<T, InputError>;
 
-/// The most pixels (all selected frames together) a clip may hold in memory: 2³² RGBA
-/// pixels is 16 GiB. Select fewer frames (`frames`, `fps`, `start`/`end`) for more.
-pub const MAX_CLIP_PIXELS: u64 = 1 << 32;
+/// The most pixels (all selected frames together; for a GIF, all its frames, since they
+/// are decoded before the selection) a clip may hold in memory: 2³⁰ RGBA pixels is
+/// 4 GiB, and their masks (a float each) as much again. Select fewer frames (`frames`,
+/// `fps`, `start`/`end`) for more.
+pub const MAX_CLIP_PIXELS: u64 = 1 << 30;
+
+/// The most pixels of one frame (for a GIF, of its logical screen, the canvas every
+/// frame is drawn on): 2²⁶ is 8192 × 8192, 256 MiB as RGBA. Checked from the header,
+/// before anything is decoded.
+pub const MAX_FRAME_PIXELS: u64 = 1 << 26;
 
 /// Which frames of a clip to keep.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
@@ -90,6 +99,16 @@ pub fn open(path: &Path, selection: &Selection) -> Result<Clip> {
     if clip.frames.is_empty() {
         return Err(InputError::new(path, "the selection holds no frames"));
     }
+    if !(MIN_FPS..=MAX_FPS).contains(&clip.fps) {
+        return Err(InputError::new(
+            path,
+            format!(
+                "the selected frames are {} fps apart, outside [{MIN_FPS}, {MAX_FPS}] fps \
+                 (MIN_FPS, MAX_FPS in skelgs_core::limits): select them with --fps",
+                crate::number_text(clip.fps)
+            ),
+        ));
+    }
     same_size(
         path,
         clip.frames
@@ -126,19 +145,29 @@ fn extension(path: &Path) -> String {
 }
 
 fn check_selection(path: &Path, s: &Selection) -> Result<()> {
-    let positive = |v: Option<f32>, what: &str| match v {
-        Some(v) if !(v.is_finite() && v > 0.0) => Err(InputError::new(
+    let rate = |v: Option<f32>, what: &str| match v {
+        Some(v) if !(MIN_FPS..=MAX_FPS).contains(&v) => Err(InputError::new(
             path,
-            format!("{what} must be a positive number, got {v}"),
+            format!(
+                "{what} {} is outside [{MIN_FPS}, {MAX_FPS}] frames per second \
+                 (MIN_FPS, MAX_FPS in skelgs_core::limits)",
+                crate::number_text(v)
+            ),
         )),
         _ => Ok(()),
     };
-    positive(s.fps, "--fps")?;
-    positive(s.folder_fps, "--folder-fps")?;
+    rate(s.fps, "--fps")?;
+    rate(s.folder_fps, "--folder-fps")?;
     if let Some(t) = s.start.filter(|t| !(t.is_finite() && *t >= 0.0)) {
         return Err(InputError::new(
             path,
             format!("--start must be a time ≥ 0 s, got {t}"),
+        ));
+    }
+    if let Some(t) = s.end.filter(|t| !(t.is_finite() && *t > 0.0)) {
+        return Err(InputError::new(
+            path,
+            format!("--end must be a time > 0 s, got {t}"),
         ));
     }
     if let (Some(a), Some(b)) = (s.start, s.end) {
@@ -233,6 +262,28 @@ fn kept_rate(times: &[f32], kept: &[usize], fallback: f32) -> f32 {
     }
 }
 
+/// One frame (or a GIF's canvas) of `w`×`h`, named `what` in the message, must have
+/// pixels, and at most [`MAX_FRAME_PIXELS`].
+fn check_frame_size(path: &Path, what: &str, w: u32, h: u32) -> Result<()> {
+    let pixels = w as u64 * h as u64;
+    if pixels == 0 {
+        return Err(InputError::new(
+            path,
+            format!("{what} is {w}x{h}: it has no pixels"),
+        ));
+    }
+    if pixels > MAX_FRAME_PIXELS {
+        return Err(InputError::new(
+            path,
+            format!(
+                "{what} is {w}x{h} = {pixels} pixels, above the limit MAX_FRAME_PIXELS = \
+                 {MAX_FRAME_PIXELS} (skelgs_input::clip)"
+            ),
+        ));
+    }
+    Ok(())
+}
+
 fn check_pixels(path: &Path, count: usize, w: u32, h: u32) -> Result<()> {
     let total = count as u64 * w as u64 * h as u64;
     if total > MAX_CLIP_PIXELS {
@@ -292,15 +343,67 @@ pub fn image_files(dir: &Path) -> Result<Vec<PathBuf>> {
     Ok(files)
 }
 
-fn decode_file(path: &Path) -> Result<RgbaImage> {
-    let reader = image::ImageReader::open(path)
+/// The size of an image file from its header. The decoder may keep a PNG's metadata
+/// chunks (text, ICC profile, Exif) while it reads the header, so its allocations are
+/// bounded by the file's length, plus room for a compressed ICC profile, rather than by
+/// the `image` crate's default (which refuses a valid file with a large text chunk).
+pub fn image_size(path: &Path) -> Result<(u32, u32)> {
+    let unreadable =
+        |e: image::ImageError| InputError::new(path, format!("not a readable image: {e}"));
+    let len = std::fs::metadata(path)
+        .map_err(|e| InputError::io(path, e))?
+        .len();
+    let mut limits = image::Limits::default();
+    limits.max_alloc = Some(3 * len + skelgs_core::limits::MAX_PNG_ICC_PROFILE_BYTES + (1 << 20));
+    let mut reader = image::ImageReader::open(path)
         .map_err(|e| InputError::io(path, e))?
         .with_guessed_format()
         .map_err(|e| InputError::io(path, e))?;
-    reader
-        .decode()
-        .map(|i| i.to_rgba8())
-        .map_err(|e| InputError::new(path, format!("not a readable image: {e}")))
+    reader.limits(limits);
+    reader.into_dimensions().map_err(unreadable)
+}
+
+/// Decodes an image file (PNG, JPEG), its size checked from the header first
+/// ([`MAX_FRAME_PIXELS`]). The decoder's allocations are bounded by that size (16-bit
+/// RGBA and a conversion), plus a PNG's metadata chunks, which its file bounds
+/// (`skelgs_core::image_io::png_limits`); a palette PNG must not index past its palette.
+pub fn decode_image(path: &Path) -> Result<image::DynamicImage> {
+    let unreadable =
+        |e: image::ImageError| InputError::new(path, format!("not a readable image: {e}"));
+    let (w, h) = image_size(path)?;
+    check_frame_size(path, "the image", w, h)?;
+    let bytes = std::fs::read(path).map_err(|e| InputError::io(path, e))?;
+    let mut reader = image::ImageReader::new(std::io::Cursor::new(&bytes[..]))
+        .with_guessed_format()
+        .map_err(|e| InputError::io(path, e))?;
+    let png = reader.format() == Some(image::ImageFormat::Png);
+    let pixels = 16 * w as u64 * h as u64 + (1 << 20);
+    reader.limits(if png {
+        skelgs_core::image_io::png_limits(&bytes, pixels)
+    } else {
+        let mut l = image::Limits::default();
+        l.max_alloc = Some(pixels);
+        l
+    });
+    let image = reader.decode().map_err(unreadable)?;
+    if (image.width(), image.height()) != (w, h) {
+        return Err(InputError::new(
+            path,
+            format!(
+                "not a readable image: its header says {w}x{h}, its pixels are {}x{}",
+                image.width(),
+                image.height()
+            ),
+        ));
+    }
+    if png {
+        skelgs_core::image_io::check_png_palette(&bytes).map_err(|m| InputError::new(path, m))?;
+    }
+    Ok(image)
+}
+
+fn decode_file(path: &Path) -> Result<RgbaImage> {
+    decode_image(path).map(|i| i.to_rgba8())
 }
 
 fn read_folder(dir: &Path, s: &Selection) -> Result<Clip> {
@@ -319,16 +422,14 @@ fn read_folder(dir: &Path, s: &Selection) -> Result<Clip> {
         .collect();
     let sizes: Vec<(u32, u32)> = kept
         .iter()
-        .map(|&i| {
-            image::image_dimensions(&files[i])
-                .map_err(|e| InputError::new(&files[i], format!("not a readable image: {e}")))
-        })
+        .map(|&i| image_size(&files[i]))
         .collect::<Result<_>>()?;
     same_size(
         dir,
         names.iter().map(String::as_str).zip(sizes.iter().copied()),
     )?;
-    if let Some(&(w, h)) = sizes.first() {
+    if let (Some(&(w, h)), Some(&first)) = (sizes.first(), kept.first()) {
+        check_frame_size(&files[first], "the frame", w, h)?;
         check_pixels(dir, kept.len(), w, h)?;
     }
     let frames = kept
@@ -437,15 +538,14 @@ pub fn companions(clip: &Clip, dir: &Path, what: &str) -> Result<Vec<PathBuf>> {
 
 /// Decodes a companion file (checking its size against its frame's).
 pub fn read_companion(path: &Path, width: u32, height: u32) -> Result<image::DynamicImage> {
-    let (w, h) = image::image_dimensions(path)
-        .map_err(|e| InputError::new(path, format!("not a readable image: {e}")))?;
+    let (w, h) = image_size(path)?;
     if (w, h) != (width, height) {
         return Err(InputError::new(
             path,
             format!("{w}x{h}, but its frame is {width}x{height}"),
         ));
     }
-    image::open(path).map_err(|e| InputError::new(path, format!("not a readable image: {e}")))
+    decode_image(path)
 }
 
 fn finish(frames: Vec<Frame>, fps: f32, source: String) -> Clip {
@@ -461,9 +561,18 @@ fn finish(frames: Vec<Frame>, fps: f32, source: String) -> Clip {
 fn read_gif(path: &Path, s: &Selection) -> Result<Clip> {
     use image::AnimationDecoder;
     let file = std::fs::File::open(path).map_err(|e| InputError::io(path, e))?;
-    let decoder = image::codecs::gif::GifDecoder::new(std::io::BufReader::new(file))
+    let mut decoder = image::codecs::gif::GifDecoder::new(std::io::BufReader::new(file))
         .map_err(|e| InputError::new(path, format!("not a readable GIF: {e}")))?;
     let (w, h) = image::ImageDecoder::dimensions(&decoder);
+    // Every frame is drawn on a canvas of the logical screen's size, which the header
+    // states apart from the frames' own: a small GIF may claim 65535x65535 (16 GiB).
+    check_frame_size(path, "the GIF's logical screen", w, h)?;
+    // And the decoder's own allocations, per frame: the canvas, the previous one, the
+    // frame's buffer and its composite, each at most the screen's size as RGBA.
+    let mut limits = image::Limits::default();
+    limits.max_alloc = Some(4 * 4 * MAX_FRAME_PIXELS);
+    image::ImageDecoder::set_limits(&mut decoder, limits)
+        .map_err(|e| InputError::new(path, format!("not a readable GIF: {e}")))?;
     // GIF frames are composited onto the canvas in order, so all are decoded (the clip's
     // size is checked as they come), then the selection is kept.
     let mut all = Vec::new();
@@ -563,6 +672,7 @@ fn probe(path: &Path) -> Result<Probe> {
     let (Some(width), Some(height)) = (dim("width"), dim("height")) else {
         return Err(InputError::new(path, "the video stream has no valid size"));
     };
+    check_frame_size(path, "a frame of the video", width, height)?;
     Ok(Probe {
         width,
         height,

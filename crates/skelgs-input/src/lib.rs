@@ -41,3 +41,12 @@ impl InputError {
         InputError::new(path, e.to_string())
     }
 }
+
+/// A number as a message shows it: `1e-30` rather than thirty decimals.
+pub(crate) fn number_text(v: f32) -> String {
+    if v != 0.0 && v.is_finite() && !(1e-4..1e7).contains(&v.abs()) {
+        format!("{v:e}")
+    } else {
+        format!("{v}")
+    }
+}

@@ -16,7 +16,7 @@ use skelgs_core::camera::Orbit;
 use skelgs_core::dataset::{DatasetInfo, DatasetWriter, View};
 use skelgs_core::{Camera, Role};
 use skelgs_input::clip::{self, Clip, Selection};
-use skelgs_input::crop::{Crop, DEFAULT_BORDER};
+use skelgs_input::crop::{self, Crop, DEFAULT_BORDER};
 use skelgs_input::grid;
 use skelgs_input::mask::Mask;
 use skelgs_input::masking::{self, Method, Sources};
@@ -32,21 +32,24 @@ pub struct PrepareArgs {
     /// Output size (square).
     #[arg(long, default_value_t = 256)]
     pub size: u32,
-    /// Share of the image the object's box leaves free on each side (0.2, as the
-    /// single-image-to-3D peers prepare inputs, so generated side views stay inside).
-    #[arg(long, default_value_t = DEFAULT_BORDER)]
+    /// Share of the image the object's box leaves free on each side, 0 to 0.45 (0.2, as
+    /// the single-image-to-3D peers prepare inputs, so generated side views stay inside).
+    // Negative numbers are taken as values (and refused by the range check), so that
+    // `--border -1` is not read as an unknown flag.
+    #[arg(long, default_value_t = DEFAULT_BORDER, allow_negative_numbers = true)]
     pub border: f32,
-    /// Sample the clip at this rate (frames per second); default: the clip's own.
-    #[arg(long)]
+    /// Sample the clip at this rate (frames per second, 0.001 to 10000); default: the
+    /// clip's own.
+    #[arg(long, allow_negative_numbers = true)]
     pub fps: Option<f32>,
-    /// The rate of a folder of frames (a folder does not say).
-    #[arg(long, default_value_t = clip::FOLDER_FPS)]
+    /// The rate of a folder of frames (a folder does not say), 0.001 to 10000.
+    #[arg(long, default_value_t = clip::FOLDER_FPS, allow_negative_numbers = true)]
     pub folder_fps: f32,
     /// Keep frames from this time (seconds).
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true)]
     pub start: Option<f32>,
     /// Keep frames before this time (seconds).
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true)]
     pub end: Option<f32>,
     /// Keep this many frames, spread evenly over the selection.
     #[arg(long)]
@@ -152,6 +155,8 @@ fn clip_masks(args: &PrepareArgs, clip: &Clip) -> Result<(Vec<Mask>, Method)> {
 }
 
 pub fn run(args: &PrepareArgs) -> Result<()> {
+    // Options are checked before the clip is read (the clip's own, in `clip::open`).
+    crop::check_border(args.border).map_err(anyhow::Error::msg)?;
     let selection = Selection {
         start: args.start,
         end: args.end,
@@ -293,11 +298,10 @@ pub fn run(args: &PrepareArgs) -> Result<()> {
 /// reference frames', through both fields of view.
 type GridAnchors = (Vec<[image::RgbaImage; 6]>, Vec<(f32, f32, f32, f32)>);
 
-/// An image file as RGBA, with the file named when it is not one.
+/// An image file as RGBA, with the file named when it is not one (read as the clip's
+/// frames are: size checked first, palette indices checked).
 fn read_image(p: &Path) -> Result<image::RgbaImage> {
-    Ok(image::open(p)
-        .with_context(|| format!("{}: not a readable image", p.display()))?
-        .to_rgba8())
+    Ok(clip::decode_image(p)?.to_rgba8())
 }
 
 /// `grids`: per frame its grid image and the file it came from (named in errors).
