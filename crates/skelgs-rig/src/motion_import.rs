@@ -47,17 +47,22 @@ fn match_names(
         .filter(|(w, _)| !index.contains_key(w.as_str()))
         .map(|(w, n)| {
             if w == n {
-                w.clone()
+                w.escape_debug().to_string()
             } else {
-                format!("{w} (the asset's \"{}\")", n.escape_debug())
+                format!(
+                    "{} (the asset's \"{}\")",
+                    w.escape_debug(),
+                    n.escape_debug()
+                )
             }
         })
         .collect();
     if !missing.is_empty() {
-        let extra: Vec<&str> = file_names
+        // Escaped: a glTF node name may hold a line break.
+        let extra: Vec<String> = file_names
             .iter()
             .filter(|n| !wanted.contains(n))
-            .map(String::as_str)
+            .map(|n| n.escape_debug().to_string())
             .collect();
         return Err(bad(
             path,

@@ -113,6 +113,28 @@ fn joint_names_with_control_characters_are_refused_at_import() {
     let e = import_rig(&glb_path).unwrap_err().to_string();
     has(&e, &["bad.glb", "joint 3 \"le\\tg\"", "U+0009"]);
 
+    // A motion GLB's node names are only matched, and shown escaped when they miss.
+    let motion_glb = dir.path().join("motion.glb");
+    std::fs::write(
+        &motion_glb,
+        to_glb(&Export {
+            skeleton: &named(["hips", "spi\nne", "head", "leg"]),
+            motion: Some((&small_motion(2), 8.0)),
+            mesh: None,
+            gaussians: None,
+        })
+        .unwrap(),
+    )
+    .unwrap();
+    let e = import_motion(&motion_glb, &four_joints(), 8.0)
+        .unwrap_err()
+        .to_string();
+    has(
+        &e,
+        &["not in the file: spine;", "not in the asset: spi\\nne"],
+    );
+    assert!(!e.contains('\n'), "{e}");
+
     let sk = named(["hips", "spine\nJOINT evil\n{", "head", "leg"]);
     let b = bvh::parse(&bvh::to_string(&sk, &small_motion(2), 8.0)).unwrap();
     assert_eq!(b.names.len(), 4, "{:?}", b.names);
