@@ -680,7 +680,7 @@ fn frame_entry_kind(path: &Path) -> std::result::Result<(), NotAFrame> {
         Ok(m) => m,
         Err(e) if std::fs::symlink_metadata(path).is_ok_and(|m| m.file_type().is_symlink()) => {
             return Err(NotAFrame::Is(format!(
-                "a symbolic link that does not resolve to a file ({e})"
+                "a symbolic link that does not resolve ({e})"
             )))
         }
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Err(NotAFrame::Missing),
