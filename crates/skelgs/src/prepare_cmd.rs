@@ -29,7 +29,7 @@ pub struct PrepareArgs {
     /// The dataset to write.
     #[arg(long, value_name = "DATASET")]
     pub out: PathBuf,
-    /// Output size (square).
+    /// Output size (square), 1 to 5792 (a dataset image holds at most 2²⁵ pixels).
     #[arg(long, default_value_t = 256)]
     pub size: u32,
     /// Share of the image the object's box leaves free on each side, 0 to 0.45 (0.2, as
@@ -154,9 +154,28 @@ fn clip_masks(args: &PrepareArgs, clip: &Clip) -> Result<(Vec<Mask>, Method)> {
     Ok((masks, chosen))
 }
 
+/// The largest `--size`: the square output is the reference camera's image, which a
+/// dataset holds to `MAX_IMAGE_PIXELS` (and the frames are cropped to it before the
+/// dataset is written, so a larger one would size those allocations unchecked).
+fn max_size() -> u32 {
+    (skelgs_core::limits::MAX_IMAGE_PIXELS as f64).sqrt() as u32
+}
+
+fn check_size(size: u32) -> Result<()> {
+    let max = max_size();
+    anyhow::ensure!(
+        (1..=max).contains(&size),
+        "--size {size} is outside [1, {max}]: the output is size x size pixels, at most \
+         MAX_IMAGE_PIXELS = {} (skelgs_core::limits)",
+        skelgs_core::limits::MAX_IMAGE_PIXELS
+    );
+    Ok(())
+}
+
 pub fn run(args: &PrepareArgs) -> Result<()> {
     // Options are checked before the clip is read (the clip's own, in `clip::open`).
     crop::check_border(args.border).map_err(anyhow::Error::msg)?;
+    check_size(args.size)?;
     let selection = Selection {
         start: args.start,
         end: args.end,

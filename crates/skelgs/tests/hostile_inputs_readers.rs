@@ -63,15 +63,22 @@ fn prepare_refuses_border_and_rates_outside_their_range() {
         ),
         (vec!["--fps", "0"], "--fps 0 is outside [0.001, 10000]"),
         (vec!["--fps", "-5"], "--fps -5 is outside [0.001, 10000]"),
+        (vec!["--size", "0"], "--size 0 is outside [1, 5792]"),
+        // The frames are cropped to the size before the dataset is written: 40 GB.
+        (
+            vec!["--size", "100000"],
+            "--size 100000 is outside [1, 5792]",
+        ),
     ] {
-        let o = skelgs()
-            .arg("prepare")
-            .arg(&input)
-            .arg("--out")
-            .arg(&out)
-            .args(&args)
-            .output()
-            .unwrap();
+        // Under a limit: without the checks, `--size 100000` would allocate 40 GB.
+        let mut argv: Vec<&std::ffi::OsStr> = vec![
+            "prepare".as_ref(),
+            input.as_os_str(),
+            "--out".as_ref(),
+            out.as_os_str(),
+        ];
+        argv.extend(args.iter().map(|a| std::ffi::OsStr::new(*a)));
+        let o = skelgs_limited(4 << 20, &argv);
         let e = named_failure(&o);
         assert!(e.contains(needle), "{args:?}: {e}");
         assert!(!out.exists(), "{args:?} wrote the dataset");
