@@ -573,6 +573,17 @@ impl Asset {
             }
         }
         let indices = file.i32("skin_indices", &[n, info.k])?;
+        if let Some(at) = indices.iter().position(|&i| i < 0) {
+            return Err(FitError::Asset {
+                path,
+                message: format!(
+                    "skin_indices[{}, {}] is {}: a joint index is at least 0",
+                    at / info.k,
+                    at % info.k,
+                    indices[at]
+                ),
+            });
+        }
         let weights = file.f32("skin_weights", &[n, info.k])?;
         Ok(Some(skelgs_rig::skinning::SkinWeights {
             k: info.k,

@@ -160,7 +160,8 @@ fn check_loaded(asset: &Asset, replaced: &[String]) -> (Vec<String>, Summary) {
             None
         }
     };
-    if has("rig") && (skeleton.is_none() || m.skinning.is_none()) {
+    // A skeleton that could not be read is reported above, not again as missing.
+    if has("rig") && (m.skeleton.is_none() || m.skinning.is_none()) {
         say(format!(
             "{manifest}: stage \"rig\" but no skeleton or skinning"
         ));

@@ -27,10 +27,13 @@ impl Rotation {
             Rotation::Euler { order, degrees } => euler_degrees(order, *degrees),
             Rotation::AxisAngle { axis, degrees } => axis_angle(*axis, *degrees),
             Rotation::Quat(q) => {
-                if !q.is_finite() || q.length() < 1e-6 {
+                // Scaled by its largest component first, so that a long quaternion
+                // (1e20, …) does not overflow its length.
+                let largest = glam::Vec4::from(*q).abs().max_element();
+                if !q.is_finite() || largest < 1e-6 {
                     return Err(invalid(format!("quaternion {q} is not a rotation")));
                 }
-                Ok(q.normalize())
+                Ok(Quat::from_vec4(glam::Vec4::from(*q) / largest).normalize())
             }
         }
     }
@@ -264,6 +267,21 @@ mod tests {
             positions: vec![Vec3::ZERO, Vec3::Y, 2.0 * Vec3::Y],
             parents: vec![-1, 0, 1],
             names: vec!["root".into(), "arm".into(), "hand".into()],
+        }
+    }
+
+    #[test]
+    fn a_long_quaternion_is_normalised_and_a_zero_one_refused() {
+        let q = Rotation::Quat(Quat::from_xyzw(1e20, 0.0, 0.0, 1e20))
+            .quat()
+            .unwrap();
+        let want = Quat::from_xyzw(1.0, 0.0, 0.0, 1.0).normalize();
+        assert!(q.dot(want) > 1.0 - 1e-6, "{q}");
+        for bad in [
+            Quat::from_xyzw(0.0, 0.0, 0.0, 0.0),
+            Quat::from_xyzw(f32::NAN, 0.0, 0.0, 1.0),
+        ] {
+            assert!(Rotation::Quat(bad).quat().is_err(), "{bad}");
         }
     }
 

@@ -55,7 +55,8 @@ pub fn falloff(d: usize, w: usize) -> f32 {
     if d > w {
         0.0
     } else {
-        0.5 * (1.0 + (std::f32::consts::PI * d as f32 / (w + 1) as f32).cos())
+        // `w + 1` in f32 (the same value below 2²⁴): as usize it overflows at usize::MAX.
+        0.5 * (1.0 + (std::f32::consts::PI * d as f32 / (w as f32 + 1.0)).cos())
     }
 }
 
@@ -201,7 +202,12 @@ impl Motion {
         let delta_first = rotation * self.rotation(first, joint).inverse();
         let delta_last = rotation * self.rotation(last, joint).inverse();
         let at = |t: usize| 4 * (t * b + joint)..4 * (t * b + joint) + 4;
-        for t in first.saturating_sub(window)..(last + window + 1).min(self.frames) {
+        for t in first.saturating_sub(window)
+            ..last
+                .saturating_add(window)
+                .saturating_add(1)
+                .min(self.frames)
+        {
             let q = if keys.contains(&t) {
                 rotation
             } else {
@@ -238,7 +244,12 @@ impl Motion {
         let (first, last) = (*keys.start(), *keys.end());
         let delta_first = translation - self.root_translation(first);
         let delta_last = translation - self.root_translation(last);
-        for t in first.saturating_sub(window)..(last + window + 1).min(self.frames) {
+        for t in first.saturating_sub(window)
+            ..last
+                .saturating_add(window)
+                .saturating_add(1)
+                .min(self.frames)
+        {
             let p = if keys.contains(&t) {
                 translation
             } else if t < first {
@@ -519,6 +530,17 @@ mod tests {
                 assert!((*p - *q).length() < 1e-6, "frame {t}");
             }
         }
+    }
+
+    #[test]
+    fn the_widest_window_reaches_the_clip_s_ends_without_overflow() {
+        let s = chain();
+        let mut m = random_motion(6, 0).baked(&s);
+        let target = euler_degrees("XYZ", Vec3::new(30.0, 0.0, 0.0)).unwrap();
+        m.set_rotation(1, 4..=4, target, usize::MAX).unwrap();
+        m.set_root_translation(4..=4, Vec3::X, usize::MAX).unwrap();
+        assert!(m.theta.iter().chain(&m.root).all(|v| v.is_finite()));
+        assert!(close(m.rotation(4, 1), target, 1e-6));
     }
 
     #[test]

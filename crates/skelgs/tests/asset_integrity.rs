@@ -481,3 +481,42 @@ fn a_resumed_fit_keeps_its_canonical_frame() {
     }
     assert_eq!(manifest(&asset)["canonical_frame"], 0);
 }
+
+/// A negative skin index is named as the number it is, not as a wrapped u32.
+#[test]
+fn a_negative_skin_index_is_shown_as_written() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = dataset(tmp.path(), "worm", 2);
+    let asset = tmp.path().join("asset");
+    run_ok(&mut fit(
+        tmp.path(),
+        &data,
+        &asset,
+        &["--stages", "static,rig"],
+    ));
+    let path = asset.join("rig.safetensors");
+    let bytes = std::fs::read(&path).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    let mut tensors: Vec<(String, safetensors::Dtype, Vec<usize>, Vec<u8>)> = st
+        .tensors()
+        .into_iter()
+        .map(|(n, t)| (n, t.dtype(), t.shape().to_vec(), t.data().to_vec()))
+        .collect();
+    let indices = tensors.iter_mut().find(|t| t.0 == "skin_indices").unwrap();
+    indices.3[..4].copy_from_slice(&(-1i32).to_le_bytes());
+    let views: Vec<(String, safetensors::tensor::TensorView)> = tensors
+        .iter()
+        .map(|(n, d, s, b)| {
+            (
+                n.clone(),
+                safetensors::tensor::TensorView::new(*d, s.clone(), b).unwrap(),
+            )
+        })
+        .collect();
+    std::fs::write(&path, safetensors::serialize(views, None).unwrap()).unwrap();
+    let err = run_err(skelgs().args(["asset", "check"]).arg(&asset));
+    assert!(
+        err.contains("skin_indices[0, 0] is -1") && !err.contains("4294967295"),
+        "{err}"
+    );
+}
