@@ -103,7 +103,7 @@ pub fn open(path: &Path, selection: &Selection) -> Result<Clip> {
         return Err(InputError::new(
             path,
             format!(
-                "the selected frames are {} fps apart, outside [{MIN_FPS}, {MAX_FPS}] fps \
+                "the selected frames' rate is {} fps, outside [{MIN_FPS}, {MAX_FPS}] \
                  (MIN_FPS, MAX_FPS in skelgs_core::limits): select them with --fps",
                 crate::number_text(clip.fps)
             ),
