@@ -23,11 +23,10 @@ pub const FOCAL_AT_256: f32 = 280.0;
 /// Held-out views of the Consistent4D protocol: elevation 0.
 pub const EVAL_AZIMUTHS: [f32; 4] = [-75.0, 15.0, 105.0, 195.0];
 
-/// Frame rates a synthetic clip may have: the motion is defined in seconds, so a rate
-/// near zero samples it at absurd times (1e-30 fps puts frame 1 at 1e30 s) and a huge
-/// one makes every frame the same.
-pub const MIN_FPS: f32 = 0.1;
-pub const MAX_FPS: f32 = 1000.0;
+/// Frame rates a synthetic clip may have, those every dataset may have: the motion is
+/// defined in seconds, so a rate near zero samples it at absurd times (1e-30 fps puts
+/// frame 1 at 1e30 s) and a huge one makes every frame the same.
+pub use skelgs_core::limits::{MAX_FPS, MIN_FPS};
 
 /// What `skelgs synth` makes.
 #[derive(Clone, Debug, PartialEq)]
@@ -155,7 +154,7 @@ pub fn synthesize(
         return Err(skelgs_core::CoreError::Dataset {
             path: out.to_path_buf(),
             message: format!(
-                "fps {} is outside [{MIN_FPS}, {MAX_FPS}] (MIN_FPS, MAX_FPS in skelgs_synth::dataset)",
+                "fps {} is outside [{MIN_FPS}, {MAX_FPS}] (MIN_FPS, MAX_FPS in skelgs_core::limits)",
                 options.fps
             ),
         });
@@ -277,7 +276,7 @@ mod tests {
             };
             let e = synthesize(&subject, &options, &out, &|| {}).unwrap_err();
             assert!(
-                e.to_string().contains("is outside [0.1, 1000]"),
+                e.to_string().contains("is outside [0.001, 10000]"),
                 "{fps}: {e}"
             );
             assert!(!out.exists(), "{fps}: wrote {}", out.display());

@@ -203,7 +203,7 @@ fn negative_values_after_a_space_are_values_not_flags() {
         ),
         (
             vec!["synth", "worm", "--fps", "-1", "--out", "d"],
-            "invalid value '-1' for '--fps <FPS>': -1 is outside [0.1, 1000]",
+            "invalid value '-1' for '--fps <FPS>': -1 is outside [0.001, 10000]",
         ),
         (
             vec!["rig", "nowhere", "--iso", "-1"],
@@ -263,9 +263,9 @@ fn synth_refuses_a_frame_rate_outside_its_range() {
     for (fps, expected) in [
         (
             "1e-30",
-            "invalid value '1e-30' for '--fps <FPS>': 1e-30 is outside [0.1, 1000]",
+            "invalid value '1e-30' for '--fps <FPS>': 1e-30 is outside [0.001, 10000]",
         ),
-        ("1e9", "1e9 is outside [0.1, 1000]"),
+        ("1e9", "1e9 is outside [0.001, 10000]"),
         ("inf", "inf is not a finite number"),
     ] {
         refused(
@@ -460,4 +460,30 @@ fn counts_and_sizes_beyond_their_range_are_refused_without_a_panic() {
     ] {
         refused(skelgs().args(&args), expected);
     }
+}
+
+/// Logs written to a file or a pipe carry no terminal colour codes.
+#[test]
+fn logs_to_a_pipe_have_no_colour_codes() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("worm");
+    run_ok(
+        skelgs()
+            .args(["synth", "worm", "--frames", "2", "--size", "32", "--out"])
+            .arg(&data),
+    );
+    let config = tmp.path().join("c.toml");
+    std::fs::write(&config, "[static]\nsteps = 5\nnum_points = 100\n").unwrap();
+    let out = skelgs()
+        .arg("fit")
+        .arg(&data)
+        .args(["--preset", "quick", "--stages", "static", "--config"])
+        .arg(&config)
+        .arg("--out")
+        .arg(tmp.path().join("a"))
+        .output()
+        .unwrap();
+    let log = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success() && log.contains("INFO"), "{log}");
+    assert!(!log.contains('\u{1b}'), "{log:?}");
 }
