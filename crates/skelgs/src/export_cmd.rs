@@ -1,4 +1,4 @@
-//! `skelgs export` (GLB, BVH, per-frame PLY) and `skelgs import-motion` (GLB/BVH back
+//! `skelgs export` (GLB, BVH, one-frame and per-frame PLY) and `skelgs import-motion` (GLB/BVH back
 //! onto the asset's skeleton).
 
 use std::path::PathBuf;
@@ -24,14 +24,19 @@ pub struct ExportArgs {
     /// PLY files, `DIR/frame_0000.ply` …
     #[arg(long, value_name = "DIR")]
     pub ply_frames: Option<PathBuf>,
-    /// The axes of the exported PLY frames: `3dgs` (the usual 3DGS PLY frame, y down,
+    /// The asset's own model (the canonical Gaussians its GLB and motion use: the
+    /// `canonical` file of asset.json) as one standard 3DGS PLY for splat viewers.
+    #[arg(long, value_name = "OUT.ply")]
+    pub ply: Option<PathBuf>,
+    /// The axes of `--ply` and `--ply-frames`: `3dgs` (the usual 3DGS PLY frame, y down,
     /// which SuperSplat, PlayCanvas and other splat viewers open upright: ours turned
     /// 180° about Z) or `skelgs` (the asset's own, +Y up, as `canonical.ply`).
     #[arg(long, value_enum, default_value = "3dgs")]
     pub ply_axes: PlyAxes,
     /// Frames per second of the GLB animation and the BVH (default: the clip's). The
     /// motion is resampled (slerp) to this rate, so every key lands on a frame of an
-    /// animation tool set to it (Blender: Output Properties → Frame Rate).
+    /// animation tool set to it (Blender: Output Properties → Frame Rate), keeping the
+    /// clip's duration (its frames / its fps, rounded up to a whole frame).
     #[arg(long, value_name = "FPS", allow_negative_numbers = true, value_parser = parse_fps)]
     pub fps: Option<f32>,
     /// Leave the proxy mesh out of the GLB.
@@ -50,6 +55,23 @@ pub enum PlyAxes {
     Gaussian,
     /// The asset's own frame (+Y up).
     Skelgs,
+}
+
+impl PlyAxes {
+    /// `g` (in the asset's axes) in these axes.
+    fn apply(self, g: Gaussians) -> Gaussians {
+        match self {
+            PlyAxes::Gaussian => turned_about_z(&g),
+            PlyAxes::Skelgs => g,
+        }
+    }
+
+    fn describe(self) -> &'static str {
+        match self {
+            PlyAxes::Gaussian => "3DGS, y down",
+            PlyAxes::Skelgs => "skelgs, +Y up",
+        }
+    }
 }
 
 fn parse_fps(s: &str) -> Result<f32, String> {
@@ -88,8 +110,8 @@ fn turned_about_z(g: &Gaussians) -> Gaussians {
 }
 
 pub fn run(args: &ExportArgs) -> Result<()> {
-    if args.glb.is_none() && args.bvh.is_none() && args.ply_frames.is_none() {
-        bail!("nothing to export: give --glb, --bvh and/or --ply-frames");
+    if args.glb.is_none() && args.bvh.is_none() && args.ply.is_none() && args.ply_frames.is_none() {
+        bail!("nothing to export: give --glb, --bvh, --ply and/or --ply-frames");
     }
     let asset = Asset::open(&args.asset)?;
     let clip_fps = asset.manifest.fps;
@@ -101,9 +123,11 @@ pub fn run(args: &ExportArgs) -> Result<()> {
             Some(if fps == clip_fps || baked.frames < 2 {
                 baked
             } else {
-                // The same duration at the new rate: frame i shows clip time i / fps.
-                let last = (baked.frames - 1) as f64 / clip_fps as f64;
-                let n = (last * fps as f64 + 1e-6).floor() as usize + 1;
+                // The same duration at the new rate: N frames at r last N / r (each
+                // shows for 1 / r, as in an animation tool's frame range), so ⌈N fps / r⌉
+                // frames, frame i showing clip time i / fps; one past the clip's last
+                // frame holds it (`resample` clamps).
+                let n = (baked.frames as f64 * fps as f64 / clip_fps as f64 - 1e-6).ceil() as usize;
                 let times: Vec<f32> = (0..n)
                     .map(|i| (i as f64 * clip_fps as f64 / fps as f64) as f32)
                     .collect();
@@ -150,26 +174,29 @@ pub fn run(args: &ExportArgs) -> Result<()> {
             );
         }
     }
+    if let Some(path) = &args.ply {
+        ply::write_ply(path, &args.ply_axes.apply(asset.canonical.clone()))?;
+        println!(
+            "wrote {}: the {} Gaussians of {} ({} axes)",
+            path.display(),
+            asset.canonical.len(),
+            asset.manifest.canonical,
+            args.ply_axes.describe()
+        );
+    }
     if let Some(dir) = &args.ply_frames {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
         let animator = asset.animator()?;
         let frames = asset.frames()?;
         for &f in &frames {
-            let g = animator.gaussians_at(f);
-            let g = match args.ply_axes {
-                PlyAxes::Gaussian => turned_about_z(&g),
-                PlyAxes::Skelgs => g,
-            };
+            let g = args.ply_axes.apply(animator.gaussians_at(f));
             ply::write_ply(&dir.join(format!("frame_{f:04}.ply")), &g)?;
         }
         println!(
             "wrote {} PLY frames into {} ({} axes)",
             frames.len(),
             dir.display(),
-            match args.ply_axes {
-                PlyAxes::Gaussian => "3DGS, y down",
-                PlyAxes::Skelgs => "skelgs, +Y up",
-            }
+            args.ply_axes.describe()
         );
     }
     Ok(())
