@@ -35,8 +35,8 @@ pub struct ExportArgs {
     pub ply_axes: PlyAxes,
     /// Frames per second of the GLB animation and the BVH (default: the clip's). The
     /// motion is resampled (slerp) to this rate, so every key lands on a frame of an
-    /// animation tool set to it (Blender: Output Properties → Frame Rate), keeping the
-    /// clip's duration (its frames / its fps, rounded up to a whole frame).
+    /// animation tool set to it (Blender: Output Properties → Frame Rate), over the whole
+    /// clip: the last key is the first at or past the clip's last frame.
     #[arg(long, value_name = "FPS", allow_negative_numbers = true, value_parser = parse_fps)]
     pub fps: Option<f32>,
     /// Leave the proxy mesh out of the GLB.
@@ -123,11 +123,11 @@ pub fn run(args: &ExportArgs) -> Result<()> {
             Some(if fps == clip_fps || baked.frames < 2 {
                 baked
             } else {
-                // The same duration at the new rate: N frames at r last N / r (each
-                // shows for 1 / r, as in an animation tool's frame range), so ⌈N fps / r⌉
-                // frames, frame i showing clip time i / fps; one past the clip's last
-                // frame holds it (`resample` clamps).
-                let n = (baked.frames as f64 * fps as f64 / clip_fps as f64 - 1e-6).ceil() as usize;
+                // The whole clip, first key to last ((N − 1) / r), at the new rate:
+                // frame i shows clip time i / fps, up to the first at or past the clip's
+                // last frame, which holds its pose (`resample` clamps).
+                let last = (baked.frames - 1) as f64 / clip_fps as f64;
+                let n = (last * fps as f64 - 1e-6).ceil() as usize + 1;
                 let times: Vec<f32> = (0..n)
                     .map(|i| (i as f64 * clip_fps as f64 / fps as f64) as f32)
                     .collect();

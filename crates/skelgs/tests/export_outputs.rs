@@ -133,9 +133,9 @@ fn bvh_timing(path: &Path) -> (usize, f64, String) {
     )
 }
 
-/// A clip of N frames at rate r lasts N / r (each frame shows for 1 / r); a resample to
-/// f has ⌈N f / r⌉ frames at times i / f, the same in the GLB and the BVH, the last one
-/// holding the clip's last pose.
+/// A clip of N frames at rate r spans (N − 1) / r, first key to last; a resample to f
+/// covers it with keys at i / f up to the first at or past the end, which holds the
+/// clip's last pose: the same samples in the GLB and the BVH.
 #[test]
 fn an_fps_resample_keeps_the_clips_whole_duration_in_glb_and_bvh() {
     let tmp = tempfile::tempdir().unwrap();
@@ -146,7 +146,7 @@ fn an_fps_resample_keeps_the_clips_whole_duration_in_glb_and_bvh() {
         m["fps"].as_f64().unwrap(),
     );
     assert_eq!((frames, clip_fps), (4, 16.0));
-    let duration = frames as f64 / clip_fps;
+    let duration = (frames - 1) as f64 / clip_fps;
 
     let export = |fps: Option<&str>| {
         let tag = fps.unwrap_or("clip");
@@ -167,11 +167,16 @@ fn an_fps_resample_keeps_the_clips_whole_duration_in_glb_and_bvh() {
         run_ok(cmd.arg("--no-mesh").arg("--no-gaussians"));
         (glb_key_times(&glb), bvh_timing(&bvh))
     };
-    let ((keys, _), (_, _, clip_last)) = export(None);
+    let ((keys, max), (_, _, clip_last)) = export(None);
     assert_eq!(keys, frames);
+    assert!(
+        (max - duration).abs() < 1e-6,
+        "the clip's own GLB ends at {max}"
+    );
 
-    // (rate, frames): 24 and 8 fps divide the clip exactly, 30 fps rounds up to a frame.
-    for (fps, want) in [(24.0, 6), (8.0, 2), (30.0, 8)] {
+    // (rate, frames): 32 fps lands on the clip's end exactly; at 24 (4.5 frame times),
+    // 30 (5.625) and 8 (1.5) the last key is the next one past it.
+    for (fps, want) in [(32.0, 7), (24.0, 6), (30.0, 7), (8.0, 3)] {
         let ((keys, max), (bvh_frames, frame_time, last)) = export(Some(&fps.to_string()));
         assert_eq!(
             (keys, bvh_frames),
@@ -182,20 +187,18 @@ fn an_fps_resample_keeps_the_clips_whole_duration_in_glb_and_bvh() {
             (frame_time - 1.0 / fps).abs() < 1e-7,
             "{fps} fps: Frame Time {frame_time}"
         );
+        let bvh_end = (bvh_frames - 1) as f64 * frame_time;
         assert!(
-            (max - (want - 1) as f64 / fps).abs() < 1e-6,
-            "{fps} fps: the GLB's last key at {max}"
+            (max - (want - 1) as f64 / fps).abs() < 1e-6 && (max - bvh_end).abs() < 1e-6,
+            "{fps} fps: the GLB's last key at {max}, the BVH's at {bvh_end}"
         );
-        let lasts = bvh_frames as f64 * frame_time;
         assert!(
-            lasts >= duration - 1e-6 && lasts < duration + 1.0 / fps,
-            "{fps} fps: {bvh_frames} frames last {lasts} s, the clip {duration} s"
+            max >= duration - 1e-6 && max < duration + 1.0 / fps,
+            "{fps} fps: the last key at {max} s, the clip's at {duration} s"
         );
-        if fps > clip_fps {
-            assert_eq!(
-                last, clip_last,
-                "{fps} fps: the last frame holds the clip's last pose"
-            );
-        }
+        assert_eq!(
+            last, clip_last,
+            "{fps} fps: the last frame holds the clip's last pose"
+        );
     }
 }
