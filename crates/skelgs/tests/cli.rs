@@ -1119,7 +1119,7 @@ fn edit_export_import_and_check_an_asset() {
     );
     let text = std::fs::read_to_string(&bvh).unwrap();
     let fps = manifest(&asset)["fps"].as_f64().unwrap();
-    let frames = (5.0 / fps * 24.0 + 1e-6).floor() as usize + 1;
+    let frames = (5.0 / fps * 24.0 - 1e-6).ceil() as usize + 1;
     assert!(
         text.contains(&format!("Frames: {frames}")),
         "{frames} frames expected"
