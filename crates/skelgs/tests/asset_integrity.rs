@@ -6,18 +6,10 @@
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 
-mod common;
-use common::{computed_files, run_err, run_ok, skelgs};
+use skelgs_core::tensors::{self, NamedTensor, TensorFile};
 
-fn output(cmd: &mut Command) -> (bool, String) {
-    let out = cmd.output().unwrap();
-    let text = format!(
-        "{}{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    (out.status.success(), text)
-}
+mod common;
+use common::{computed_files, output, run_err, run_ok, skelgs};
 
 const CONFIG: &str = "[static]\nsteps = 40\nnum_points = 400\n[rig]\nresolution = 40\n\
                       [rigid]\nsteps = 12\n[nonrigid]\nsteps = 12\n";
@@ -495,25 +487,22 @@ fn a_negative_skin_index_is_shown_as_written() {
         &["--stages", "static,rig"],
     ));
     let path = asset.join("rig.safetensors");
-    let bytes = std::fs::read(&path).unwrap();
-    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
-    let mut tensors: Vec<(String, safetensors::Dtype, Vec<usize>, Vec<u8>)> = st
-        .tensors()
-        .into_iter()
-        .map(|(n, t)| (n, t.dtype(), t.shape().to_vec(), t.data().to_vec()))
-        .collect();
-    let indices = tensors.iter_mut().find(|t| t.0 == "skin_indices").unwrap();
-    indices.3[..4].copy_from_slice(&(-1i32).to_le_bytes());
-    let views: Vec<(String, safetensors::tensor::TensorView)> = tensors
-        .iter()
-        .map(|(n, d, s, b)| {
-            (
-                n.clone(),
-                safetensors::tensor::TensorView::new(*d, s.clone(), b).unwrap(),
-            )
-        })
-        .collect();
-    std::fs::write(&path, safetensors::serialize(views, None).unwrap()).unwrap();
+    let file = TensorFile::open(&path).unwrap();
+    let (ishape, wshape) = (
+        file.shape("skin_indices").unwrap(),
+        file.shape("skin_weights").unwrap(),
+    );
+    let mut indices = file.i32("skin_indices", &ishape).unwrap();
+    let weights = file.f32("skin_weights", &wshape).unwrap();
+    indices[0] = -1;
+    tensors::write(
+        &path,
+        &[
+            NamedTensor::i32("skin_indices", &ishape, &indices),
+            NamedTensor::f32("skin_weights", &wshape, &weights),
+        ],
+    )
+    .unwrap();
     let err = run_err(skelgs().args(["asset", "check"]).arg(&asset));
     assert!(
         err.contains("skin_indices[0, 0] is -1") && !err.contains("4294967295"),

@@ -10,26 +10,8 @@ use std::sync::OnceLock;
 
 use skelgs_core::tensors::{self, NamedTensor, TensorFile};
 
-fn skelgs() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_skelgs"))
-}
-
-fn output(cmd: &mut Command) -> (bool, String) {
-    let out = cmd.output().unwrap();
-    let text = format!(
-        "{}{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    assert!(!text.contains("panicked"), "a panic: {text}");
-    (out.status.success(), text)
-}
-
-fn run_ok(cmd: &mut Command) -> String {
-    let (ok, text) = output(cmd);
-    assert!(ok, "failed: {text}");
-    text
-}
+mod common;
+use common::{output, run_ok, skelgs};
 
 /// The error of a command that must fail, which must contain `expected`.
 fn refused(cmd: &mut Command, expected: &str) -> String {

@@ -25,6 +25,19 @@ pub fn run_err(cmd: &mut Command) -> String {
     String::from_utf8_lossy(&out.stderr).to_string()
 }
 
+/// Runs `cmd`: whether it succeeded, and its stdout and stderr together (the logs are
+/// on stderr). A panic is never an answer.
+pub fn output(cmd: &mut Command) -> (bool, String) {
+    let out = cmd.output().unwrap();
+    let text = format!(
+        "{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(!text.contains("panicked"), "a panic: {text}");
+    (out.status.success(), text)
+}
+
 /// The repository's `testdata/` folder.
 pub fn testdata_dir() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
