@@ -133,6 +133,10 @@ pub struct StageStatistics {
     pub cloned: usize,
     pub split: usize,
     pub pruned: usize,
+    /// Nearly transparent Gaussians no training view needed, removed before the model
+    /// was written (`STAGE.prune_opacity`; 0 in assets written before).
+    #[serde(default)]
+    pub pruned_floaters: usize,
 }
 
 impl StageStatistics {
@@ -149,6 +153,7 @@ impl StageStatistics {
             cloned: 0,
             split: 0,
             pruned: 0,
+            pruned_floaters: 0,
         }
     }
 }

@@ -304,6 +304,14 @@ pub struct StaticConfig {
     pub densify: DensifyConfig,
     /// Checkpoint interval in steps (a checkpoint is also written at the end).
     pub checkpoint_every: u32,
+    /// Floaters pruned before the model is written: Gaussians below this opacity whose
+    /// largest weight in a training view (Σ over its pixels of `T α`) is under
+    /// `prune_weight` pixels (0: keep every Gaussian; absent in assets written before
+    /// it existed, which were not pruned).
+    #[serde(default)]
+    pub prune_opacity: f32,
+    #[serde(default)]
+    pub prune_weight: f32,
 }
 
 /// The photometric and mask loss terms of a stage (`[STAGE.loss]`).
@@ -578,6 +586,19 @@ pub struct NonrigidConfig {
     pub lambda_time_l1: f32,
     /// Checkpoint interval in steps (a checkpoint is also written at the end).
     pub checkpoint_every: u32,
+    /// Floaters pruned from the refined model before it is written, as
+    /// `static.prune_opacity`, over every frame's training views; only in `nonrigid`
+    /// mode, where no skinning weights share its rows (absent in assets written before
+    /// it existed, which were not pruned).
+    #[serde(default = "zero")]
+    pub prune_opacity: f32,
+    #[serde(default = "zero")]
+    pub prune_weight: f32,
+}
+
+/// A key that manifests written before it existed do not have: off.
+fn zero() -> f32 {
+    0.0
 }
 
 impl NonrigidConfig {
@@ -840,6 +861,12 @@ impl Preset {
                     max_gaussians: 200_000,
                 },
                 checkpoint_every: 500,
+                // Off: the rig is extracted from this model's opacity-weighted density,
+                // and pruning it moved quick full fits of the demo's data by -0.2 to
+                // -4.6 dB on the eval views (the static model alone: +0.04 dB); 0.05 is
+                // the value to turn it on with.
+                prune_opacity: 0.0,
+                prune_weight: 0.5,
             },
             rigid: RigidConfig {
                 // The paper's 2500 steps were for 32-frame clips.
@@ -899,6 +926,11 @@ impl Preset {
                 lambda_time_smoothness: 0.2,
                 lambda_time_l1: 0.02,
                 checkpoint_every: 1000,
+                // Quick nonrigid-mode fits of the demo's data and of a 4-frame quadruped:
+                // 0.05 cost them -0.02 and -0.07 dB on the eval views, 0.02 0.00 and
+                // -0.01 dB (977 and 1152 of their 1728 Gaussians pruned).
+                prune_opacity: 0.02,
+                prune_weight: 0.5,
             },
         };
         match self {
@@ -1072,6 +1104,13 @@ impl FitConfig {
             GAUSSIANS,
         );
         l.count("static.checkpoint_every", s.checkpoint_every.into(), STEPS);
+        // 0 prunes no floater; at 1 every Gaussian under the weight would go.
+        l.real("static.prune_opacity", s.prune_opacity, RATE);
+        l.real(
+            "static.prune_weight",
+            s.prune_weight,
+            Range::closed(0.0, WORLD),
+        );
 
         // The limits `skelgs rig` also enforces on its flags.
         let g = &self.rig;
@@ -1193,6 +1232,12 @@ impl FitConfig {
             "nonrigid.checkpoint_every",
             n.checkpoint_every.into(),
             STEPS,
+        );
+        l.real("nonrigid.prune_opacity", n.prune_opacity, RATE);
+        l.real(
+            "nonrigid.prune_weight",
+            n.prune_weight,
+            Range::closed(0.0, WORLD),
         );
 
         let p = &self.prior;

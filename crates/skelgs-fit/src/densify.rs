@@ -5,7 +5,8 @@
 use glam::{Quat, Vec3};
 use rand::Rng;
 use skelgs_core::gaussians::{logit, sigmoid};
-use skelgs_render::Projected;
+use skelgs_core::{Camera, Gaussians};
+use skelgs_render::{Gradients, Projected, Rasterizer};
 
 use crate::config::DensifyConfig;
 use crate::model::GaussianModel;
@@ -182,6 +183,90 @@ pub fn reset_opacity(model: &mut GaussianModel) {
     model.opacity_logits.replace_values(values);
 }
 
+/// Each Gaussian's largest accumulated weight over `cameras`: in each view the sum over
+/// the pixels of `T α` (its share of the pixel's colour, occlusion included), in pixels.
+/// It is the colour gradient of a backward with `dL/dC = 1` on one channel, so it
+/// needs no change to the rasterizer and holds whatever the Gaussian's colour.
+pub fn max_view_weights(
+    gaussians: &Gaussians,
+    cameras: &[&Camera],
+    background: Vec3,
+    raster: &mut Rasterizer,
+) -> Vec<f32> {
+    let mut weights = vec![0.0f32; gaussians.len()];
+    let mut grads = Gradients::default();
+    for camera in cameras {
+        let pixels = camera.width as usize * camera.height as usize;
+        raster.forward(gaussians, camera, background);
+        let mut d_image = vec![0.0f32; 3 * pixels];
+        d_image.iter_mut().step_by(3).for_each(|d| *d = 1.0);
+        grads.reset(gaussians);
+        raster.backward(gaussians, &d_image, &vec![0.0; pixels], &mut grads);
+        // `[N, 9]`: dmean2d (2), dconic (3), dcolour (3), dopacity (1).
+        let screen = raster.screen_gradients();
+        for (i, w) in weights.iter_mut().enumerate() {
+            *w = w.max(screen[9 * i + 5]);
+        }
+    }
+    weights
+}
+
+/// Which Gaussians are floaters: opacity below `max_opacity` and a largest view weight
+/// ([`max_view_weights`]) below `max_weight` pixels. An opaque Gaussian hidden inside the
+/// object stays (a pose or an eval view may show it); a nearly transparent one that no
+/// training view draws with a pixel's worth of colour is only render time.
+pub fn floaters(
+    model: &GaussianModel,
+    weights: &[f32],
+    max_opacity: f32,
+    max_weight: f32,
+) -> Vec<bool> {
+    (0..model.len())
+        .map(|i| sigmoid(model.opacity_logits.values[i]) < max_opacity && weights[i] < max_weight)
+        .collect()
+}
+
+/// Removes the floaters of `model` as [`floaters`] finds them over `cameras` (nothing when
+/// `max_opacity` is 0); returns how many went.
+pub fn prune_floaters(
+    model: &mut GaussianModel,
+    cameras: &[&Camera],
+    background: Vec3,
+    max_opacity: f32,
+    max_weight: f32,
+) -> usize {
+    if max_opacity <= 0.0 || model.is_empty() {
+        return 0;
+    }
+    let weights = max_view_weights(
+        &model.gaussians(),
+        cameras,
+        background,
+        &mut Rasterizer::new(),
+    );
+    let gone = floaters(model, &weights, max_opacity, max_weight);
+    let pruned = gone.iter().filter(|&&f| f).count();
+    if tracing::enabled!(tracing::Level::DEBUG) {
+        let transparent = (0..model.len())
+            .filter(|&i| sigmoid(model.opacity_logits.values[i]) < max_opacity)
+            .count();
+        let mut w: Vec<f32> = weights.clone();
+        w.sort_by(f32::total_cmp);
+        let q = |f: f32| {
+            w.get(((w.len() as f32 - 1.0) * f) as usize)
+                .copied()
+                .unwrap_or(0.0)
+        };
+        tracing::debug!(
+            "floaters: {transparent} of {} below opacity {max_opacity}, {pruned} of them with view weight < {max_weight} px; weight quantiles 10% {:.3} 50% {:.3} 90% {:.3}",
+            model.len(), q(0.1), q(0.5), q(0.9)
+        );
+    }
+    let keep: Vec<bool> = gone.iter().map(|&f| !f).collect();
+    model.retain(&keep);
+    pruned
+}
+
 fn mean(model: &GaussianModel, i: usize) -> Vec3 {
     Vec3::from_slice(&model.means.values[3 * i..3 * i + 3])
 }
@@ -271,6 +356,65 @@ mod tests {
                 "sampled near the parent"
             );
         }
+    }
+
+    #[test]
+    fn view_weights_are_a_gaussian_s_pixels_and_floaters_need_both_tests() {
+        // Camera at z = -2 looking down +z, f = 100 px, 128 × 64.
+        let camera = Camera {
+            width: 128,
+            height: 64,
+            fx: 100.0,
+            fy: 100.0,
+            cx: 64.0,
+            cy: 32.0,
+            rotation: glam::Mat3::IDENTITY,
+            translation: Vec3::new(0.0, 0.0, 2.0),
+            orbit: None,
+        };
+        let mut g = skelgs_core::Gaussians::new(0);
+        let q = [1.0, 0.0, 0.0, 0.0];
+        let mut add = |p: Vec3, scale: f32, opacity: f32| {
+            g.push(p, q, Vec3::splat(scale.ln()), logit(opacity), &[0.0; 3])
+        };
+        // 0: alone, σ = 2.5 px; 1: behind two opaque ones (σ = 10 px) on its line of
+        // sight; 4: off screen.
+        add(Vec3::new(-0.6, 0.0, 0.0), 0.05, 0.04);
+        add(Vec3::new(0.675, 0.0, 1.0), 0.05, 0.04);
+        add(Vec3::new(0.45, 0.0, 0.0), 0.2, 0.999);
+        add(Vec3::new(0.45, 0.0, 0.05), 0.2, 0.999);
+        add(Vec3::new(30.0, 0.0, 0.0), 0.05, 0.04);
+        let w = max_view_weights(&g, &[&camera], Vec3::ZERO, &mut Rasterizer::new());
+        // Σ α = 2π σ² (o − 1/255) over the pixels where α passes 1/255 (the disc that
+        // holds 1 − (1/255)/o of the mass), σ² = 2.5² + 0.3 with the 2D dilation; within
+        // 6 %, since the pixels on the disc's rim (~35, each 1/255 at the cut) come and go
+        // with where the centre falls.
+        let expected = std::f32::consts::TAU * (2.5f32 * 2.5 + 0.3) * (0.04 - 1.0 / 255.0);
+        assert!(
+            (w[0] - expected).abs() < 0.06 * expected,
+            "{} vs {expected}",
+            w[0]
+        );
+        assert!(w[1] < 0.01 * w[0], "hidden: {}", w[1]);
+        assert!(w[2] > 300.0, "about 2π (10 px)² at 0.99: {}", w[2]);
+        assert_eq!(w[4], 0.0);
+        let m = GaussianModel::from_gaussians(&g, &Preset::Paper.config().static_stage.lr, 10, 0.5);
+        // Only transparent and unseen: the hidden and the off-screen one, not the opaque.
+        assert_eq!(
+            floaters(&m, &w, 0.05, 0.5),
+            [false, true, false, false, true]
+        );
+        let mut pruned = m.clone();
+        let n = prune_floaters(&mut pruned, &[&camera], Vec3::ZERO, 0.05, 0.5);
+        assert_eq!((n, pruned.len()), (2, 3));
+        assert_eq!(pruned.gaussians().mean(1), Vec3::new(0.45, 0.0, 0.0));
+        // prune_opacity 0 keeps everything.
+        let mut kept = m.clone();
+        assert_eq!(
+            prune_floaters(&mut kept, &[&camera], Vec3::ZERO, 0.0, 0.5),
+            0
+        );
+        assert_eq!(kept, m);
     }
 
     #[test]

@@ -29,6 +29,7 @@ use crate::asset::{
 use crate::checkpoint::{value, Checkpoint};
 use crate::config::FitConfig;
 use crate::deformation::{Deformation, FieldInput};
+use crate::densify::{floaters, max_view_weights};
 use crate::loss::LossBuffers;
 use crate::model::GaussianModel;
 use crate::optim::{Adam, ParamGroup, Schedule};
@@ -55,6 +56,8 @@ pub struct NonrigidResult {
     pub seconds: f64,
     /// The step the run continued from, when it was resumed.
     pub resumed_from: Option<u32>,
+    /// Floaters removed from `canonical` (`nonrigid.prune_opacity`).
+    pub pruned_floaters: usize,
 }
 
 /// The field's box: the posed Gaussians of every frame (or the canonical ones without a
@@ -124,7 +127,15 @@ pub fn fit_with_shape(
     );
     let trained = trainer::run(&mut stage, options)?;
     let posed = stage.rig.is_some();
+    // With a rig, the skinning weights in rig.safetensors share the static model's rows,
+    // which a rerun of this stage starts from again: only the rigless model is pruned.
+    let pruned_floaters = if posed {
+        0
+    } else {
+        stage.prune_floaters(shape)
+    };
     Ok(NonrigidResult {
+        pruned_floaters,
         canonical: stage.model.gaussians(),
         deformation: Deformation {
             config: stage.config.nonrigid.field(dataset.info.frames),
@@ -232,6 +243,41 @@ impl<'a> NonrigidStage<'a> {
             d_canon_means: vec![0.0; 3 * n],
             d_canon_quats: vec![0.0; 4 * n],
         }
+    }
+
+    /// Removes the floaters of the trained model (`nonrigid.prune_opacity`): their
+    /// largest weight over the training views (and the shape prior's) of every frame,
+    /// offset by the field; returns how many went.
+    fn prune_floaters(&mut self, shape: Option<&ShapePrior>) -> usize {
+        let cfg = &self.config.nonrigid;
+        if cfg.prune_opacity <= 0.0 || self.model.is_empty() {
+            return 0;
+        }
+        let info = &self.dataset.info;
+        let mut views = vec![info.reference()];
+        views.extend(info.views_with_role(Role::Anchor));
+        let mut cameras: Vec<&skelgs_core::Camera> =
+            views.iter().map(|&v| &info.views[v].camera).collect();
+        cameras.extend(shape.iter().flat_map(|s| &s.cameras));
+        let canon = self.model.gaussians();
+        let mut weights = vec![0.0f32; canon.len()];
+        for frame in 0..info.frames {
+            let mut g = canon.clone();
+            apply::apply(
+                &self.field,
+                &self.bounds,
+                time_coordinate(frame, info.frames),
+                &mut g.means,
+                &mut g.quats,
+                &mut g.log_scales,
+            );
+            let w = max_view_weights(&g, &cameras, info.background, &mut self.raster);
+            weights.iter_mut().zip(w).for_each(|(a, b)| *a = a.max(b));
+        }
+        let gone = floaters(&self.model, &weights, cfg.prune_opacity, cfg.prune_weight);
+        let keep: Vec<bool> = gone.iter().map(|&f| !f).collect();
+        self.model.retain(&keep);
+        gone.iter().filter(|&&f| f).count()
     }
 
     fn groups_mut(&mut self) -> Vec<&mut ParamGroup> {
@@ -440,11 +486,10 @@ pub fn store(asset: &mut Asset, result: &NonrigidResult) -> Result<(), FitError>
     asset.canonical = result.canonical.clone();
     let n = result.canonical.len();
     let man = &mut asset.manifest;
-    man.statistics.nonrigid = Some(StageStatistics::of_history(
-        &result.history,
-        result.seconds,
-        n,
-    ));
+    man.statistics.nonrigid = Some(StageStatistics {
+        pruned_floaters: result.pruned_floaters,
+        ..StageStatistics::of_history(&result.history, result.seconds, n)
+    });
     man.loss_history.nonrigid = Some(result.history.clone());
     man.deformation = Some(DeformationInfo {
         file: DEFORM.into(),

@@ -15,7 +15,9 @@ use skelgs_render::{Gradients, Rasterizer};
 use crate::asset::{HistoryEntry, StageStatistics};
 use crate::checkpoint::{value, Checkpoint};
 use crate::config::FitConfig;
-use crate::densify::{densify_and_prune, reset_opacity, DensifyReport, DensifyStats};
+use crate::densify::{
+    densify_and_prune, prune_floaters, reset_opacity, DensifyReport, DensifyStats,
+};
 use crate::loss::{view_loss, LossBuffers};
 use crate::model::GaussianModel;
 use crate::optim::{Adam, ParamGroup};
@@ -117,6 +119,18 @@ pub fn fit_with_shape(
     let prior = prior.map(|g| g as &mut dyn Guidance);
     let mut stage = StaticStage::new(views, background, frame, options.config, prior, shape);
     let trained = trainer::run(&mut stage, options)?;
+    // After the checkpoint, so that a resumed stage prunes the same model again.
+    let cfg = &stage.config.static_stage;
+    let mut cameras: Vec<&Camera> = views.iter().map(|v| &v.camera).collect();
+    // The shape prior's pseudo views are the sides the training views do not see.
+    cameras.extend(shape.iter().flat_map(|s| &s.cameras));
+    let pruned_floaters = prune_floaters(
+        &mut stage.model,
+        &cameras,
+        background,
+        cfg.prune_opacity,
+        cfg.prune_weight,
+    );
     let last = trained.history.last().copied();
     let statistics = StageStatistics {
         steps: stage.config.static_stage.steps,
@@ -128,6 +142,7 @@ pub fn fit_with_shape(
         cloned: stage.totals.cloned,
         split: stage.totals.split,
         pruned: stage.totals.pruned,
+        pruned_floaters,
     };
     Ok(StaticResult {
         model: stage.model,
