@@ -1376,10 +1376,52 @@ impl FitConfig {
     }
 }
 
+/// `line` of TOML with each float of its value (after `=`, outside strings) in the
+/// shortest form that reads back as the same f32.
+fn shortest_floats(line: &str) -> String {
+    let Some((key, value)) = line.split_once('=') else {
+        return line.to_string();
+    };
+    if value.contains('"') || value.contains('\'') {
+        return line.to_string();
+    }
+    let mut out = String::with_capacity(line.len());
+    let mut token = String::new();
+    let flush = |token: &mut String, out: &mut String| {
+        let is_float = token.contains(['.', 'e', 'E']);
+        match token.parse::<f64>() {
+            Ok(x) if is_float && (x as f32) as f64 == x => out.push_str(&format!("{:?}", x as f32)),
+            _ => out.push_str(token),
+        }
+        token.clear();
+    };
+    for c in value.chars() {
+        let continues = c.is_ascii_digit()
+            || matches!(c, '.' | 'e' | 'E')
+            || (matches!(c, '-' | '+') && (token.is_empty() || token.ends_with(['e', 'E'])));
+        if continues {
+            token.push(c);
+        } else {
+            flush(&mut token, &mut out);
+            out.push(c);
+        }
+    }
+    flush(&mut token, &mut out);
+    format!("{key}={out}")
+}
+
 impl FitConfig {
-    /// The configuration as TOML that [`FitConfig::from_toml`] reads back.
+    /// The configuration as TOML that [`FitConfig::from_toml`] reads back, each number
+    /// as the user would write it: the `toml` crate widens an f32 to f64 before it
+    /// prints it (`0.2` becomes `0.20000000298023224`), and every float of the
+    /// configuration is an f32, so each float is printed again in its shortest f32 form.
     pub fn to_toml(&self) -> String {
-        toml::to_string(self).expect("the configuration serialises to TOML")
+        let text = toml::to_string(self).expect("the configuration serialises to TOML");
+        text.lines()
+            .map(shortest_floats)
+            .collect::<Vec<_>>()
+            .join("\n")
+            + "\n"
     }
 
     /// Reads a configuration stored as JSON (in `asset.json` or a checkpoint), moving
@@ -1465,6 +1507,19 @@ fn merge(base: &mut toml::Table, over: toml::Table) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn printed_numbers_are_as_a_person_writes_them() {
+        let text = Preset::Quick.config().to_toml();
+        assert!(text.contains("lambda_dssim = 0.2\n"), "{text}");
+        assert!(!text.contains("0000000"), "{text}");
+        let widened = format!("a = [-10.0, {:e}, {}, 7]", 3e-5f32 as f64, 0.05f32 as f64);
+        assert_eq!(shortest_floats(&widened), "a = [-10.0, 3e-5, 0.05, 7]");
+        assert_eq!(
+            shortest_floats("name = \"1.10000002\""),
+            "name = \"1.10000002\""
+        );
+    }
 
     #[test]
     fn printed_toml_reads_back_and_old_json_migrates() {
