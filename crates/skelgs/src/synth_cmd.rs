@@ -25,7 +25,8 @@ pub struct SynthArgs {
     /// Width and height of every view in pixels.
     #[arg(long, default_value_t = 256, value_parser = clap::value_parser!(u32).range(16..=4096))]
     pub size: u32,
-    /// Frames per second, in [0.1, 1000]: the motion is defined in seconds.
+    /// Frames per second, in [0.001, 10000] (every dataset's range): the motion is
+    /// defined in seconds.
     #[arg(long, default_value_t = 16.0, allow_negative_numbers = true,
           value_parser = values::number::<f32>(Interval::closed(MIN_FPS as f64, MAX_FPS as f64)))]
     pub fps: f32,

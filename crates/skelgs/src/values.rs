@@ -1,7 +1,7 @@
 //! Parsers of numeric option values that refuse, while clap parses, what a command cannot
 //! use: NaN, infinities, and numbers outside the option's stated range. Clap's error then
 //! names the option and the value (`invalid value '1e-30' for '--fps <FPS>': 1e-30 is
-//! outside [0.1, 1000]`), before any work is done.
+//! outside [0.001, 10000]`), before any work is done.
 //!
 //! Options whose values may start with a minus also set `allow_negative_numbers` (one
 //! number) or `allow_hyphen_values` (a list such as `-30,10,2`): without it clap reads
