@@ -27,42 +27,10 @@ pub const RIG_TENSORS: &str = "rig.safetensors";
 pub const SURFACE: &str = "surface.ply";
 pub const DEFORM: &str = "deform.safetensors";
 
-/// A stage of the pipeline, as `asset.json` lists the ones done.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash, clap::ValueEnum)]
-pub enum StageId {
-    /// The canonical Gaussians of one frame.
-    Static,
-    /// The skeleton and skinning weights.
-    Rig,
-    /// The joint poses of every frame.
-    Rigid,
-    /// The non-rigid field on top.
-    Nonrigid,
-}
+pub use crate::stage_id::StageId;
 
+/// What each stage writes into the asset folder.
 impl StageId {
-    /// Every stage, in pipeline order.
-    pub const ALL: [StageId; 4] = [
-        StageId::Static,
-        StageId::Rig,
-        StageId::Rigid,
-        StageId::Nonrigid,
-    ];
-
-    pub fn name(self) -> &'static str {
-        match self {
-            StageId::Static => "static",
-            StageId::Rig => "rig",
-            StageId::Rigid => "rigid",
-            StageId::Nonrigid => "nonrigid",
-        }
-    }
-
-    /// The stage named `name` in `asset.json`.
-    pub fn parse(name: &str) -> Option<StageId> {
-        StageId::ALL.into_iter().find(|s| s.name() == name)
-    }
-
     /// The files this stage alone writes into the asset folder (besides `asset.json`;
     /// the rigid stage's motion joins the rig's weights in `rig.safetensors`).
     pub fn files(self) -> Vec<String> {
@@ -78,9 +46,9 @@ impl StageId {
             StageId::Rigid => [
                 vec![CANONICAL_RIGID.to_string()],
                 trained("rigid"),
-                crate::stage_rigid::REFITS
+                crate::stage_id::RIGID_REFITS
                     .iter()
-                    .chain(&crate::stage_rigid::FINISH)
+                    .chain(&crate::stage_id::RIGID_FINISH)
                     .map(|n| crate::checkpoint::checkpoint_file(n))
                     .collect(),
             ]
@@ -91,12 +59,6 @@ impl StageId {
             ]
             .concat(),
         }
-    }
-}
-
-impl std::fmt::Display for StageId {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(self.name())
     }
 }
 

@@ -5,7 +5,7 @@ use serde::{Deserialize, Serialize};
 use skelgs_rig::extract::RigOptions;
 use skelgs_rig::skinning::SkinningMode;
 
-use crate::asset::StageId;
+use crate::stage_id::StageId;
 use crate::FitError;
 
 /// At most this many steps in a stage (a stage's history is kept in memory).

@@ -2,7 +2,7 @@
 //!
 //! - [`config`]: what a fit is configured by (presets, TOML, validation);
 //! - [`pipeline`]: the stages of each motion model, run in order on an asset folder,
-//!   with which stage makes which later ones stale;
+//!   with which stage makes which later ones stale; [`stage_id`] names them;
 //! - [`trainer`]: the one loop every training stage runs in (resume, the non-finite
 //!   guard, history, checkpoints, progress, interruption), over a [`trainer::Stage`];
 //! - the stages: [`stage_static`] (the canonical Gaussians of one frame, with
@@ -38,6 +38,7 @@ pub mod rng;
 pub mod sds;
 pub mod shape_prior;
 pub mod skin_refine;
+pub mod stage_id;
 pub mod stage_nonrigid;
 pub mod stage_rigid;
 pub mod stage_static;

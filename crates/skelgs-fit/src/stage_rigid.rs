@@ -30,6 +30,7 @@ use crate::rng::{step_rng, Purpose};
 use crate::sds::SdsStep;
 use crate::shape_prior::ShapePrior;
 use crate::skin_refine::{mean_change, SkinRefiner};
+use crate::stage_id::{RIGID_FINISH, RIGID_REFITS};
 use crate::targets::{TargetCache, DEFAULT_BUDGET};
 use crate::trainer::{self, restore_groups, RunOptions, Stage, StepLoss};
 use crate::views::{draw_views, render_views};
@@ -536,9 +537,6 @@ impl Sweep {
     }
 }
 
-/// The checkpoint names of the re-fits on a simplified skeleton, one per attempt.
-pub const REFITS: [&str; 3] = ["rigid_refit_1", "rigid_refit_2", "rigid_refit_3"];
-
 /// A fit's skeleton simplified (`rigid.simplify`), with the motion re-fitted on it.
 pub struct Simplification {
     pub skeleton: Skeleton,
@@ -595,7 +593,7 @@ pub fn simplify(
     };
     let mut rejected: Option<SimplifiedInfo> = None;
     let mut options = cfg.options();
-    for name in REFITS {
+    for name in RIGID_REFITS {
         let plan = skelgs_rig::simplify::simplify(
             skeleton,
             fitted,
@@ -730,13 +728,6 @@ fn refit(
     Ok((motion, refined))
 }
 
-/// The checkpoint names of [`finish`]'s three trainings.
-pub const FINISH: [&str; 3] = [
-    "rigid_gaussians",
-    "rigid_gaussians_refit",
-    "rigid_gaussians_again",
-];
-
 /// What [`finish`] made: the Gaussians trained under the motion, the motion re-fitted to
 /// them, and the seconds it took.
 pub struct Finish {
@@ -752,7 +743,7 @@ pub struct Finish {
 /// `skeleton` with `skin` (all frozen) for `steps_per_frame × frames` steps, then the
 /// motion is re-fitted to them, the weights refined further with `rigid.refine_skin`
 /// (`refit_steps_per_frame`), then they train again under it (`again_steps_per_frame`);
-/// each part checkpoints under its [`FINISH`] name (a part of 0 steps is skipped).
+/// each part checkpoints under its [`RIGID_FINISH`] name (a part of 0 steps is skipped).
 /// `object_radius` scales the Gaussians' position rate. Training them with the poses
 /// instead let them absorb the poses' errors: on `cesium_man` the eval views lost 1.5 dB
 /// while the reference view gained 2.6 (docs/design.md, "rigid").
@@ -777,7 +768,7 @@ pub fn finish(
         skeleton,
         skin,
         motion,
-        (g.steps_per_frame * frames, FINISH[0]),
+        (g.steps_per_frame * frames, RIGID_FINISH[0]),
         object_radius,
         prior.as_mut().map(|g| &mut **g as &mut dyn Guidance),
         shape,
@@ -792,7 +783,7 @@ pub fn finish(
             skin,
             motion,
             steps,
-            FINISH[1],
+            RIGID_FINISH[1],
             true,
             prior.as_mut().map(|g| &mut **g as &mut dyn Guidance),
             shape,
@@ -806,7 +797,7 @@ pub fn finish(
         skeleton,
         refined.as_ref().unwrap_or(skin),
         &motion,
-        (g.again_steps_per_frame * frames, FINISH[2]),
+        (g.again_steps_per_frame * frames, RIGID_FINISH[2]),
         object_radius,
         prior,
         shape,
