@@ -53,6 +53,23 @@ fn locate(x: f32, n: usize) -> Position {
     (i, g - i as f32, if inside { scale } else { 0.0 })
 }
 
+impl HexPlaneConfig {
+    /// The (width, height) of plane `p` (of [`PLANES`]) at the spatial multiplier `m`, or
+    /// `None` when it overflows: a stored field's header is checked against its tensors
+    /// with these sizes before the field is made from them.
+    pub fn plane_size(&self, p: usize, m: usize) -> Option<(usize, usize)> {
+        let size = |axis: usize| {
+            Some(if axis == 3 {
+                self.time_resolution.max(2)
+            } else {
+                self.resolution.checked_mul(m)?.max(2)
+            })
+        };
+        let (a, b) = PLANES[p];
+        Some((size(a)?, size(b)?))
+    }
+}
+
 impl HexPlane {
     /// Spatial planes uniform in [0.1, 0.5] (a small positive product), time planes at 1
     /// (the identity of the product), as K-Planes initialises them.
@@ -63,15 +80,10 @@ impl HexPlane {
             .iter()
             .map(|&m| {
                 std::array::from_fn(|p| {
-                    let (a, b) = PLANES[p];
-                    let size = |axis: usize| {
-                        if axis == 3 {
-                            cfg.time_resolution.max(2)
-                        } else {
-                            (cfg.resolution * m).max(2)
-                        }
-                    };
-                    let (width, height) = (size(a), size(b));
+                    let b = PLANES[p].1;
+                    let (width, height) = cfg
+                        .plane_size(p, m)
+                        .expect("a configuration's sizes are validated before a field is made");
                     let n = width * height * cfg.features;
                     let data = if b == 3 {
                         vec![1.0; n]

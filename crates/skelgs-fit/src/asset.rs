@@ -334,6 +334,12 @@ pub struct Asset {
 }
 
 impl AssetManifest {
+    /// Whether the asset's stages were fitted on the dataset `info`: its name and the
+    /// fitted clip's frame count (a later stage's tensors are per frame of the clip).
+    pub fn fitted_on(&self, info: &skelgs_core::DatasetInfo) -> bool {
+        self.dataset.name == info.name && self.source_frames() == info.frames
+    }
+
     /// Frames of the clip the asset was fitted on (the field's time axis).
     pub fn source_frames(&self) -> usize {
         self.motion
@@ -414,11 +420,17 @@ impl AssetManifest {
     }
 }
 
-/// `sha256:HEX` of the file at `path`.
+/// `sha256:HEX` of the file at `path`, read as a stream (a model can be large).
 pub fn digest_of(path: &Path) -> Result<String, FitError> {
     use sha2::Digest;
-    let bytes = io::read_file(path)?;
-    let hash = sha2::Sha256::digest(&bytes);
+    let mut hasher = sha2::Sha256::new();
+    std::fs::File::open(path)
+        .and_then(|mut f| std::io::copy(&mut f, &mut hasher))
+        .map_err(|e| FitError::Asset {
+            path: path.to_path_buf(),
+            message: format!("unreadable: {e}"),
+        })?;
+    let hash = hasher.finalize();
     let hex: String = hash.iter().map(|b| format!("{b:02x}")).collect();
     Ok(format!("sha256:{hex}"))
 }

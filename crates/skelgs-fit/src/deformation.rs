@@ -55,20 +55,10 @@ fn check_sizes(file: &TensorFile, config: &FieldConfig) -> Result<(), String> {
             h.features, h.resolution, h.multires
         )
     };
-    let axis = |a: usize, m: usize| -> Option<usize> {
-        Some(if a == 3 {
-            h.time_resolution.max(2)
-        } else {
-            h.resolution.checked_mul(m)?.max(2)
-        })
-    };
     let mut wanted = Vec::new();
     for (s, &m) in h.multires.iter().enumerate() {
-        for (p, &(a, b)) in PLANES.iter().enumerate() {
-            let (w, ht) = (
-                axis(a, m).ok_or_else(too_large)?,
-                axis(b, m).ok_or_else(too_large)?,
-            );
+        for p in 0..PLANES.len() {
+            let (w, ht) = h.plane_size(p, m).ok_or_else(too_large)?;
             wanted.push((plane_name(s, p), vec![ht, w, h.features]));
         }
     }

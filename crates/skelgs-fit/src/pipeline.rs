@@ -108,10 +108,8 @@ impl<'a> Pipeline<'a> {
         let frames = dataset.info.frames;
         // Resumed without --frame, a fit keeps the canonical frame it was started with.
         let started_at = || {
-            let asset = Asset::load(dir).ok()?;
-            let m = &asset.manifest;
-            (m.dataset.name == dataset.info.name && m.source_frames() == frames)
-                .then_some(m.canonical_frame)
+            let m = Asset::load(dir).ok()?.manifest;
+            m.fitted_on(&dataset.info).then_some(m.canonical_frame)
         };
         let frame = frame
             .or_else(|| if resume { started_at() } else { None })
@@ -383,11 +381,11 @@ impl<'a> Pipeline<'a> {
         Ok(asset)
     }
 
-    /// Whether `asset`'s earlier stages were fitted on this run's dataset (its name and
-    /// frame count: a later stage's tensors are per frame of the clip), or why not.
+    /// Whether `asset`'s earlier stages were fitted on this run's dataset
+    /// ([`AssetManifest::fitted_on`]), or why not.
     fn same_dataset(&self, asset: &Asset) -> Result<(), String> {
         let (m, info) = (&asset.manifest, &self.dataset.info);
-        if m.dataset.name == info.name && m.source_frames() == info.frames {
+        if m.fitted_on(info) {
             return Ok(());
         }
         Err(format!(
